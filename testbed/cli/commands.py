@@ -1,0 +1,1 @@
+"""Imports every module that registers sub-commands on `app`."""

@@ -1,0 +1,265 @@
+"""Kinematics and dynamics of the planar dual-arm robot, derived (not transcribed).
+
+Coordinates (DESIGN §3): q = (θ1, θ2, θ1', θ2', θ0, X0, Y0), where (X0, Y0) is
+O in the table frame. The model is Lagrangian: every body's centroid is
+
+    c_b(q) = (X0, Y0) + Σ_{k ∈ b} r_k u(a_k·q + α_k),   u(φ) = (cos φ, sin φ),
+
+a sum of "terms" k whose angle φ_k is linear in q. With that structure the
+mass matrix and the velocity-product terms have closed forms:
+
+    M = m_T EᵀE + Σ_b I_b g_b g_bᵀ + Eᵀ G + Gᵀ E + Aᵀ (W ∘ cos(φ_k − φ_l)) A
+    bias = −Eᵀ Σ_k w_k φ̇_k² u_k − Aᵀ (W ∘ sin(φ_k − φ_l)) φ̇²
+
+(A: rows a_k; W_kl = m_b r_k r_l for terms of one body b; E selects X0, Y0;
+G = Σ_k w_k u'_k a_kᵀ with w_k = m_b r_k). They are checked against MuJoCo and
+against conservation of momentum and energy in tests/test_model_dynamics.py.
+
+The paper's body-referenced form (23)-(24), H q̈_p + V = u with
+q_p = (θ1, θ2, θ1', θ2', θ0, x0, y0) and (x0, y0) the body components of O,
+follows from the change of coordinates (X0, Y0) = R(θ0)(x0, y0):
+q̇ = T q̇_p, q̈ = T q̈_p + Ṫ q̇_p and Q(u) = B u give H = B⁻¹ M T and
+V = B⁻¹ (M Ṫ q̇_p + bias). (A-32) then holds as
+diag(I4, Q) H diag(I4, P) = diag(I5, Rᵀ) M with P = T⁻¹: the paper's
+"manipulator mass-inertia matrix" is M with its force rows in body components.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from testbed.model.frames import rot as _rot
+from testbed.model.frames import unit as _u
+from testbed.model.params import RobotParams
+
+# Indices into q.
+TH1, TH2, TH1P, TH2P, TH0, X0, Y0 = range(7)
+N = 7
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
+
+
+def _e(*idx: int) -> np.ndarray:
+    v = np.zeros(N)
+    for i in idx:
+        v[i] = 1.0
+    return v
+
+
+class DualArmModel:
+    """Mass matrix, bias, generalized forces, forward dynamics, kinematics."""
+
+    BODIES = ("base", "link1", "link2", "link1p", "link2p")
+
+    def __init__(self, params: RobotParams):
+        p = self.params = params
+        r_co = math.hypot(p.x_co, p.y_co)
+        a_co = math.atan2(p.y_co, p.x_co)
+        g_base, g1, g2 = _e(TH0), _e(TH0, TH1), _e(TH0, TH1, TH2)
+        g1p, g2p = _e(TH0, TH1P), _e(TH0, TH1P, TH2P)
+        # (body, r_k, α_k, a_k) for every term of every centroid.
+        terms = [
+            (0, r_co, a_co, g_base),
+            (1, p.lc1, 0.0, g1),
+            (2, p.l1, 0.0, g1), (2, p.lc2, 0.0, g2),
+            (3, p.w, 0.0, g_base), (3, p.lc1p, 0.0, g1p),
+            (4, p.w, 0.0, g_base), (4, p.l1p, 0.0, g1p), (4, p.lc2p, 0.0, g2p),
+        ]
+        masses = np.array([p.m0, p.m1, p.m2, p.m1p, p.m2p])
+        inertias = np.array([p.I0, p.I1, p.I2, p.I1p, p.I2p])
+        body = np.array([t[0] for t in terms])
+        r = np.array([t[1] for t in terms])
+        self._alpha = np.array([t[2] for t in terms])
+        self._A = np.array([t[3] for t in terms])  # (K, 7)
+        self._w = masses[body] * r  # w_k = m_b r_k
+        same = body[:, None] == body[None, :]
+        self._W = np.where(same, masses[body][:, None] * np.outer(r, r), 0.0)
+        m_tot = masses.sum()
+        const = np.zeros((N, N))
+        const[X0, X0] = const[Y0, Y0] = m_tot
+        for g, inertia in zip((g_base, g1, g2, g1p, g2p), inertias, strict=True):
+            const += inertia * np.outer(g, g)
+        self._M_const = const
+        self.total_mass = float(m_tot)
+        self._masses, self._inertias = masses, inertias
+        self._body_rows = [np.flatnonzero(body == b) for b in range(5)]
+        self._ang = np.array([g_base, g1, g2, g1p, g2p])  # absolute angle = ang @ q
+
+    # -- dynamics -------------------------------------------------------------
+    def _trig(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi = self._A @ q + self._alpha
+        return np.cos(phi), np.sin(phi)
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Symmetric positive-definite M(q), 7×7, coordinates of DESIGN §3."""
+        c, s = self._trig(np.asarray(q, dtype=float))
+        C = np.outer(c, c) + np.outer(s, s)
+        M = self._M_const + self._A.T @ (self._W * C) @ self._A
+        G = np.stack((-s * self._w, c * self._w)) @ self._A  # (2, 7)
+        M[X0:, :] += G
+        M[:, X0:] += G.T
+        return M
+
+    def bias(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Coriolis and centrifugal terms: M q̈ + bias = Q(u)."""
+        q = np.asarray(q, dtype=float)
+        c, s = self._trig(q)
+        phid2 = (self._A @ np.asarray(qd, dtype=float)) ** 2
+        S = np.outer(c, s) - np.outer(s, c)  # S_lk = sin(φ_k − φ_l)
+        b = -(self._A.T @ ((self._W * S) @ phid2))
+        wp = self._w * phid2
+        b[X0] -= wp @ c
+        b[Y0] -= wp @ s
+        return b
+
+    def force_map(self, q: np.ndarray) -> np.ndarray:
+        """B(q) with Q = B u for u = (τ1, τ2, τ1', τ2', τc, fcx, fcy).
+
+        Joint torques are conjugate to the relative joint angles; the base
+        force acts at the centroid in body components, so it also gives the
+        moment r_0,co × f about O on θ0.
+        """
+        p = self.params
+        B = np.eye(N)
+        B[TH0, X0] = -p.y_co
+        B[TH0, Y0] = p.x_co
+        c0, s0 = math.cos(q[TH0]), math.sin(q[TH0])
+        B[X0:, X0:] = ((c0, -s0), (s0, c0))
+        return B
+
+    def generalized_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.force_map(q) @ np.asarray(u, dtype=float)
+
+    def forward_dynamics(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """q̈ = M⁻¹ (Q(u) − bias)."""
+        M = self.mass_matrix(q)
+        return np.linalg.solve(M, self.generalized_force(q, u) - self.bias(q, qd))
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """Generalized forces M q̈ + bias needed for a given acceleration."""
+        return self.mass_matrix(q) @ np.asarray(qdd, dtype=float) + self.bias(q, qd)
+
+    # -- the paper's body-referenced form (23)-(24) ---------------------------
+    def to_paper(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q_p, q̇_p): the same state with O in body components (x0, y0)."""
+        q, qd = np.asarray(q, float), np.asarray(qd, float)
+        R = _rot(q[TH0])
+        xb = R.T @ q[X0:]
+        xbd = R.T @ qd[X0:] - qd[TH0] * (_J @ xb)
+        return np.concatenate((q[:X0], xb)), np.concatenate((qd[:X0], xbd))
+
+    def paper_velocity_map(self, q: np.ndarray) -> np.ndarray:
+        """T(q) with q̇ = T q̇_p (its inverse is the paper's P block of (A-33))."""
+        R = _rot(q[TH0])
+        xb = R.T @ np.asarray(q, float)[X0:]
+        T = np.eye(N)
+        T[X0:, TH0] = R @ _J @ xb
+        T[X0:, X0:] = R
+        return T
+
+    def paper_form(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, V) of (23): H q̈_p + V = u, with u of DESIGN §3 (forces in body axes)."""
+        q, qd = np.asarray(q, float), np.asarray(qd, float)
+        _, qpd = self.to_paper(q, qd)
+        M, b = self.mass_matrix(q), self.bias(q, qd)
+        T = self.paper_velocity_map(q)
+        R = _rot(q[TH0])
+        tdot = np.zeros(N)
+        tdot[X0:] = R @ (-qpd[TH0] ** 2 * (R.T @ q[X0:]) + 2.0 * qpd[TH0] * (_J @ qpd[X0:]))
+        Binv = np.linalg.inv(self.force_map(q))
+        return Binv @ M @ T, Binv @ (M @ tdot + b)
+
+    def paper_accel_to_q(self, q: np.ndarray, qd: np.ndarray, qpdd: np.ndarray) -> np.ndarray:
+        """q̈ from the paper's q̈_p (q̈ = T q̈_p + Ṫ q̇_p)."""
+        q, qd = np.asarray(q, float), np.asarray(qd, float)
+        _, qpd = self.to_paper(q, qd)
+        R = _rot(q[TH0])
+        out = self.paper_velocity_map(q) @ qpdd
+        out[X0:] += R @ (-qpd[TH0] ** 2 * (R.T @ q[X0:]) + 2.0 * qpd[TH0] * (_J @ qpd[X0:]))
+        return out
+
+    # -- momentum and energy (for conservation checks and the EKF) ------------
+    def centroids(self, q: np.ndarray) -> np.ndarray:
+        """Centroids of (base, link1, link2, link1', link2') in the table frame, (5, 2)."""
+        q = np.asarray(q, float)
+        c, s = self._trig(q)
+        out = np.tile(q[X0:], (5, 1))
+        for b, rows in enumerate(self._body_rows):
+            out[b, 0] += self._w[rows] @ c[rows] / self._masses[b]
+            out[b, 1] += self._w[rows] @ s[rows] / self._masses[b]
+        return out
+
+    def kinetic_energy(self, q: np.ndarray, qd: np.ndarray) -> float:
+        qd = np.asarray(qd, float)
+        return 0.5 * float(qd @ self.mass_matrix(q) @ qd)
+
+    def momentum(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, float]:
+        """Total linear momentum and angular momentum about the table origin.
+
+        Linear momentum is the X0/Y0 rows of M q̇ (their coordinates are pure
+        translations); angular momentum sums m (r × v) + I ω over bodies.
+        """
+        q, qd = np.asarray(q, float), np.asarray(qd, float)
+        h = self.mass_matrix(q) @ qd
+        c, s = self._trig(q)
+        phid = self._A @ qd
+        cents = self.centroids(q)
+        L = 0.0
+        for b, rows in enumerate(self._body_rows):
+            v = qd[X0:] + np.array([-(self._w[rows] * phid[rows]) @ s[rows],
+                                    (self._w[rows] * phid[rows]) @ c[rows]]) / self._masses[b]
+            m = self._masses[b]
+            L += m * (cents[b, 0] * v[1] - cents[b, 1] * v[0]) + self._inertias[b] * (self._ang[b] @ qd)
+        return h[X0:].copy(), float(L)
+
+    # -- kinematics -----------------------------------------------------------
+    def joint_points(self, q: np.ndarray) -> np.ndarray:
+        """Table-frame points (O, elbow 1, end-effector 1, O', elbow 1', end-effector 2), (6, 2)."""
+        p = self.params
+        q = np.asarray(q, float)
+        t0 = q[TH0]
+        a1, a12 = t0 + q[TH1], t0 + q[TH1] + q[TH2]
+        b1, b12 = t0 + q[TH1P], t0 + q[TH1P] + q[TH2P]
+        O = q[X0:]
+        Op = O + p.w * _u(t0)
+        P1 = O + p.l1 * _u(a1)
+        P1p = Op + p.l1p * _u(b1)
+        return np.array([O, P1, P1 + p.l2 * _u(a12), Op, P1p, P1p + p.l2p * _u(b12)])
+
+    def end_effectors(self, q: np.ndarray) -> np.ndarray:
+        """(2, 2): end-effector of arm 1 and arm 2 (tips of links 2 and 2')."""
+        return self.joint_points(q)[[2, 5]]
+
+    def link_segments(self, q: np.ndarray) -> np.ndarray:
+        """(4, 2, 2): links 1, 2, 1', 2' as (start, end) points."""
+        P = self.joint_points(q)
+        return np.array([[P[0], P[1]], [P[1], P[2]], [P[3], P[4]], [P[4], P[5]]])
+
+    def end_effector_jacobian(self, q: np.ndarray, arm: int) -> np.ndarray:
+        """2×7 Jacobian of end-effector `arm` (0 or 1) with respect to q."""
+        p = self.params
+        q = np.asarray(q, float)
+        J = np.zeros((2, N))
+        J[:, X0:] = np.eye(2)
+        t0 = q[TH0]
+        if arm == 0:
+            i1, i2, l1, l2, base = TH1, TH2, p.l1, p.l2, 0.0
+        else:
+            i1, i2, l1, l2, base = TH1P, TH2P, p.l1p, p.l2p, p.w
+        a1, a12 = t0 + q[i1], t0 + q[i1] + q[i2]
+        d1, d12 = l1 * _du(a1), l2 * _du(a12)
+        J[:, i1] = d1 + d12
+        J[:, i2] = d12
+        J[:, TH0] = base * _du(t0) + d1 + d12
+        return J
+
+    def arm_jacobian(self, q: np.ndarray, arm: int) -> np.ndarray:
+        """2×2 Jacobian of an end-effector in C_B with respect to its own joints."""
+        J = self.end_effector_jacobian(q, arm)
+        cols = (TH1, TH2) if arm == 0 else (TH1P, TH2P)
+        return _rot(q[TH0]).T @ J[:, cols]
+
+
+def _du(a: float) -> np.ndarray:
+    return np.array([-math.sin(a), math.cos(a)])
