@@ -110,6 +110,7 @@ class ImuConfig(_Section):
 
 class GrippersConfig(_Section):
     close_time: Pos
+    length: Pos
     capture_tolerance: Pos
     capture_tolerance_angle_deg: Pos
 
@@ -272,31 +273,48 @@ def _pydantic_problems(err: ValidationError) -> list[Problem]:
         elif kind == "extra_forbidden":
             msg = "unknown key"
         elif kind == "greater_than":
-            msg = f"must be > {e['ctx']['gt']} (got {e['input']!r})"
+            msg = f"must be > {e['ctx']['gt']:g} (got {e['input']!r})"
         elif kind == "greater_than_equal":
-            msg = f"must be >= {e['ctx']['ge']} (got {e['input']!r})"
+            msg = f"must be >= {e['ctx']['ge']:g} (got {e['input']!r})"
         else:
             msg = f"{e['msg']} (got {e['input']!r})" if "input" in e else e["msg"]
         problems.append(Problem(_key(e["loc"]), msg))
     return problems
 
 
+def _c1_problems(robot: dict) -> list[Problem]:
+    """The paper's C1 (l1 > l2, l1 + l2 < w) and centroids inside the links.
+
+    Works on the raw `[robot]` table too, so a file with type errors elsewhere
+    still hears about its link lengths in the same run.
+    """
+    p: list[Problem] = []
+
+    def num(d: object, k: str) -> float | None:
+        v = d.get(k) if isinstance(d, dict) else None
+        return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+    w = num(robot, "w")
+    for arm in ("arm1", "arm2"):
+        a = robot.get(arm) if isinstance(robot, dict) else None
+        k = f"robot.{arm}"
+        l1, l2, lc1, lc2 = (num(a, n) for n in ("l1", "l2", "lc1", "lc2"))
+        if l1 is not None and l2 is not None:
+            if not l1 > l2:
+                p.append(Problem(f"{k}.l1", f"must be > {k}.l2 (C1), got {l1:g} <= {l2:g}"))
+            if w is not None and not l1 + l2 < w:
+                p.append(Problem(f"{k}.l1", f"{k}.l1 + {k}.l2 must be < robot.w (C1), got {l1 + l2:g} >= {w:g}"))
+        if lc1 is not None and l1 is not None and not lc1 < l1:
+            p.append(Problem(f"{k}.lc1", f"must be < {k}.l1 (centroid inside the link)"))
+        if lc2 is not None and l2 is not None and not lc2 <= l2:
+            p.append(Problem(f"{k}.lc2", f"must be <= {k}.l2 (centroid inside the link)"))
+    return p
+
+
 def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
     """Constraints that span several keys: the paper's C1, mounting, rates."""
-    p: list[Problem] = []
+    p: list[Problem] = _c1_problems(cfg.robot.model_dump())
     r = cfg.robot
-    for arm in ("arm1", "arm2"):
-        a: ArmConfig = getattr(r, arm)
-        k = f"robot.{arm}"
-        if not a.l1 > a.l2:
-            p.append(Problem(f"{k}.l1", f"must be > {k}.l2 (C1), got {a.l1} <= {a.l2}"))
-        if not a.l1 + a.l2 < r.w:
-            p.append(Problem(f"{k}.l1", f"{k}.l1 + {k}.l2 must be < robot.w (C1), "
-                                        f"got {a.l1 + a.l2:g} >= {r.w:g}"))
-        if not a.lc1 < a.l1:
-            p.append(Problem(f"{k}.lc1", f"must be < {k}.l1 (centroid inside the link)"))
-        if not a.lc2 <= a.l2:
-            p.append(Problem(f"{k}.lc2", f"must be <= {k}.l2 (centroid inside the link)"))
     b = cfg.base
     if not b.x_range[0] < b.x_range[1]:
         p.append(Problem("base.x_range", "must be [min, max] with min < max"))
@@ -357,7 +375,12 @@ def parse_config(data: dict, source: str = "<config>") -> TestbedConfig:
     try:
         cfg = TestbedConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(source, _pydantic_problems(err)) from None
+        problems = _pydantic_problems(err)
+        seen = {x.key for x in problems}
+        robot = data.get("robot") if isinstance(data, dict) else None
+        if isinstance(robot, dict):
+            problems += [x for x in _c1_problems(robot) if x.key not in seen]
+        raise ConfigError(source, problems) from None
     problems = _rule_problems(cfg)
     if problems:
         raise ConfigError(source, problems)

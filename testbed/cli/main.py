@@ -35,7 +35,8 @@ def load_or_fail(path: Path | None) -> TestbedConfig:
     except ConfigError as e:
         for p in e.problems:
             err_console.print(p.render(e.source), highlight=False, markup=False, soft_wrap=True)
-        err_console.print(f"{len(e.problems)} problem(s) in {e.source}", highlight=False)
+        err_console.print(f"{len(e.problems)} problem(s) in {e.source}", highlight=False, markup=False,
+                          soft_wrap=True)
         raise typer.Exit(1) from None
 
 

@@ -1,0 +1,166 @@
+"""Computed-torque control laws for the elementary maneuvers (paper §4.2).
+
+Every elementary maneuver (rotation in place, straight-line translation, arm
+repositioning with the base held, joint locking) is one reference `Setpoint`
+for all seven coordinates; the law turns it into u = (τ1, τ2, τ1', τ2', τc,
+fcx, fcy) by computed torque on the model,
+
+    q̈_des = q̈_ref + Kp e + Kd ė (+ Ki ∫e on the base),   u = B⁻¹ (M q̈_des + bias),
+
+which is the paper's (29)-(30) when the reference is a pure rotation: with the
+joints and the centroid held, q̈_des = e_θ0 (Kp Δθ0 + Kr Δθ̇0) and the rows of
+B⁻¹ M give h_i5 (Kp Δθ0 + Kr Δθ̇0) and B⁻¹ bias gives V_i
+(tests/test_control_laws.py checks this against `DualArmModel.paper_form`).
+The base reference is for its centroid (the point a rotation in place keeps
+still, and the one thrust acts on) rather than O.
+
+Gains come from stated bandwidths: base loops place a triple pole at −ω
+((s + ω)³: Kp = 3ω², Kd = 3ω, Ki = ω³), the integral rejecting the constant
+disturbance of the table tilt; joint loops are critically damped PD at ω_j.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from testbed.model import DualArmModel, RobotParams, rot, wrap
+from testbed.model.dynamics import TH0, X0
+
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Reference for all coordinates at one instant (table frame, SI)."""
+
+    joints: np.ndarray  # (4,) rad
+    joints_rate: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    joints_acc: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    centroid: np.ndarray = field(default_factory=lambda: np.zeros(2))  # base centroid, table frame
+    centroid_vel: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    centroid_acc: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    theta0: float = 0.0
+    theta0_rate: float = 0.0
+    theta0_acc: float = 0.0
+
+
+@dataclass(frozen=True)
+class Gains:
+    kp_t: float
+    kd_t: float
+    ki_t: float
+    kp_r: float
+    kd_r: float
+    ki_r: float
+    kp_j: float
+    kd_j: float
+
+    @classmethod
+    def from_bandwidths(cls, translation: float, rotation: float, joint: float,
+                        damping: float = 1.0) -> Gains:
+        wt, wr, wj = translation, rotation, joint
+        return cls(kp_t=3 * wt**2, kd_t=3 * wt, ki_t=wt**3,
+                   kp_r=3 * wr**2, kd_r=3 * wr, ki_r=wr**3,
+                   kp_j=wj**2, kd_j=2 * damping * wj)
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A body rigidly held by the base (the grasped rod with the joints locked)."""
+
+    mass: float
+    inertia: float
+    r_body: np.ndarray  # its centroid in C_B
+
+
+class ComputedTorqueLaw:
+    """u from a Setpoint and the state; stepped with explicit times, no I/O."""
+
+    def __init__(self, params: RobotParams, gains: Gains, integral_limit: float = 0.05):
+        self.model = DualArmModel(params)
+        self.params = params
+        self.gains = gains
+        self.c_body = np.array([params.x_co, params.y_co])
+        self.payload: Payload | None = None
+        self.integral_limit = integral_limit
+        self._int_p = np.zeros(2)
+        self._int_th = 0.0
+        self._M: np.ndarray | None = None
+        self._b = np.zeros(7)
+        self._Binv = np.eye(7)
+
+    def reset_integrators(self) -> None:
+        self._int_p[:] = 0.0
+        self._int_th = 0.0
+
+    def centroid(self, q: np.ndarray) -> np.ndarray:
+        return q[X0:] + rot(q[TH0]) @ self.c_body
+
+    def centroid_velocity(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        return qd[X0:] + qd[TH0] * (rot(q[TH0]) @ _J @ self.c_body)
+
+    def desired_acceleration(self, q: np.ndarray, qd: np.ndarray, sp: Setpoint) -> np.ndarray:
+        g = self.gains
+        qdd = np.zeros(7)
+        qdd[:4] = sp.joints_acc + g.kp_j * (sp.joints - q[:4]) + g.kd_j * (sp.joints_rate - qd[:4])
+        e_th = wrap(sp.theta0 - q[TH0])
+        a0 = sp.theta0_acc + g.kp_r * e_th + g.kd_r * (sp.theta0_rate - qd[TH0]) + g.ki_r * self._int_th
+        e_p = sp.centroid - self.centroid(q)
+        e_v = sp.centroid_vel - self.centroid_velocity(q, qd)
+        ac = sp.centroid_acc + g.kp_t * e_p + g.kd_t * e_v + g.ki_t * self._int_p
+        qdd[TH0] = a0
+        # c = O + R c_b  =>  c̈ = Ö + θ̈0 R J c_b − θ̇0² R c_b
+        R = rot(q[TH0])
+        qdd[X0:] = ac - a0 * (R @ _J @ self.c_body) + qd[TH0] ** 2 * (R @ self.c_body)
+        return qdd
+
+    def integrate(self, q: np.ndarray, sp: Setpoint, dt: float) -> None:
+        """Advance the base integrators by dt (call once per base-control tick)."""
+        lim = self.integral_limit
+        self._int_p = np.clip(self._int_p + dt * (sp.centroid - self.centroid(q)), -lim, lim)
+        self._int_th = float(np.clip(self._int_th + dt * wrap(sp.theta0 - q[TH0]), -lim, lim))
+
+    def update_model(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Evaluate M, bias and B⁻¹ at the state (with the payload, if any).
+
+        The composition layer calls this at the supervisor rate and `command`
+        at the joint rate: the configuration moves little in 20 ms, the
+        feedback terms are what must be fresh.
+        """
+        q = np.asarray(q, float)
+        qd = np.asarray(qd, float)
+        M = self.model.mass_matrix(q)
+        b = self.model.bias(q, qd)
+        if self.payload is not None:
+            Mp, bp = self._payload_terms(q, qd)
+            M = M + Mp
+            b = b + bp
+        self._M, self._b = M, b
+        self._Binv = np.linalg.inv(self.model.force_map(q))
+
+    def command(self, q: np.ndarray, qd: np.ndarray, sp: Setpoint, fresh: bool = True) -> np.ndarray:
+        """u = B⁻¹ (M q̈_des + bias): (τ1, τ2, τ1', τ2', τc, fcx, fcy).
+
+        fresh=False reuses the model terms of the last `update_model`.
+        """
+        q = np.asarray(q, float)
+        qd = np.asarray(qd, float)
+        if fresh or self._M is None:
+            self.update_model(q, qd)
+        qdd = self.desired_acceleration(q, qd, sp)
+        return self._Binv @ (self._M @ qdd + self._b)
+
+    def _payload_terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mass-matrix and bias terms of a body fixed in C_B at r_body."""
+        p = self.payload
+        R = rot(q[TH0])
+        Jp = np.zeros((2, 7))
+        Jp[:, TH0] = R @ _J @ p.r_body
+        Jp[:, X0:] = np.eye(2)
+        M = p.mass * Jp.T @ Jp
+        M[TH0, TH0] += p.inertia
+        b = p.mass * Jp.T @ (-(qd[TH0] ** 2) * (R @ p.r_body))
+        return M, b
+

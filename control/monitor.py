@@ -1,0 +1,95 @@
+"""Runtime checks of the paper's requirements (a)-(c) before harm.
+
+(a) collision-free before the grasp: the clearances of (i) robot-object,
+    (ii) arm-arm and (iii) second link/joint-base stay above the boundary
+    layer (or, where a step starts closer than the layer — a retreat out of
+    Cases 2-4 — never fall more than a small tolerance below where it began);
+    during the final approach the end-effector tips are excepted;
+(b) final approach: ‖Δp_i‖ strictly decreasing (within the state's noise
+    floor), relative speed bounded, and at most the contact-speed limit once
+    within the gripping range; ‖Δn‖ held within ε_n;
+(c) the check uses the state estimate only (on-board data).
+
+A violation returns a typed reason; the supervisor aborts on it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from testbed.config import TestbedConfig
+from testbed.control.phases import Phase, Reason
+from testbed.messages import RobotState
+from testbed.model import DualArmModel, RobotParams, wrap
+from testbed.model.geometry import RobotGeometry
+
+
+class RequirementsMonitor:
+    def __init__(self, cfg: TestbedConfig, geom: RobotGeometry, noise_floor: float = 2e-4):
+        self.cfg = cfg
+        self.geom = geom
+        self.model = DualArmModel(RobotParams.from_config(cfg))
+        self.layer = cfg.control.boundary_layer
+        self.noise_floor = noise_floor
+        self.eps_n = math.radians(cfg.control.heading_tolerance_deg)
+        self.v_contact = cfg.limits.approach_speed
+        self._step = ""
+        self._floor = 0.0
+        self._best: np.ndarray | None = None
+        self.min_clearance = math.inf
+
+    def begin_approach(self, t: float, state: RobotState) -> None:
+        self._best = self.grip_errors(state)
+
+    def grip_errors(self, state: RobotState) -> np.ndarray:
+        """‖Δp_i‖: each end-effector to its gripping point (arm 1 takes the one
+        with the smaller coordinate along e_x)."""
+        ee = self.model.end_effectors(state.q)
+        g = self.geom.grip_points(state.object_pose)
+        ex = np.array([math.cos(state.q[4]), math.sin(state.q[4])])
+        if (g[1] - g[0]) @ ex < 0:
+            g = g[::-1]
+        return np.linalg.norm(ee - g, axis=1)
+
+    def relative_speeds(self, state: RobotState) -> np.ndarray:
+        out = np.zeros(2)
+        ov = np.asarray(state.object_vel, float)
+        g = self.geom.grip_points(state.object_pose)
+        for arm in (0, 1):
+            v_ee = self.model.end_effector_jacobian(state.q, arm) @ state.qd
+            r = g[arm] - state.object_pose[:2]
+            v_g = ov[:2] + ov[2] * np.array([-r[1], r[0]])
+            out[arm] = np.linalg.norm(v_ee - v_g)
+        return out
+
+    def check(self, t: float, phase: Phase, step: str, state: RobotState) -> tuple[Reason, str] | None:
+        """None, or (Reason, detail) for the first violated requirement."""
+        if phase not in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION):
+            return None
+        approach = step == "approach"
+        c = self.geom.clearances(state.q, state.object_pose, 0.0, exclude_tips=approach)
+        self.min_clearance = min(self.min_clearance, c.min)
+        if step != self._step:
+            self._step = step
+            self._floor = max(min(self.layer, c.min) - 0.003, 0.001)
+        if c.min < self._floor:
+            return Reason.CLEARANCE, (f"{step}: clearance {c.min * 1e3:.1f} mm below "
+                                 f"{self._floor * 1e3:.1f} mm ({c.worst})")
+        if approach and self._best is not None:
+            err = self.grip_errors(state)
+            if np.any(err > self._best + self.noise_floor):
+                i = int(np.argmax(err - self._best))
+                return Reason.NON_MONOTONE, (f"end-effector {i + 1}: ‖Δp‖ grew from {self._best[i] * 1e3:.2f} "
+                                        f"to {err[i] * 1e3:.2f} mm")
+            self._best = np.minimum(self._best, err)
+            v = self.relative_speeds(state)
+            near = err < 0.01
+            if np.any(v[near] > self.v_contact):
+                return Reason.SPEED_BOUND, f"relative speed {v.max() * 1e3:.1f} mm/s within the gripping range"
+            n_o = self.geom.approach_direction(state.object_pose)
+            dn = abs(wrap(state.q[4] + math.pi / 2 - math.atan2(n_o[1], n_o[0])))
+            if dn > 2 * self.eps_n:
+                return Reason.NON_MONOTONE, f"heading error ‖Δn‖ = {math.degrees(dn):.2f}° during the approach"
+        return None

@@ -1,0 +1,438 @@
+"""The phase supervisor: the paper's three-phase strategy as an explicit state machine.
+
+P1 alignment (§4.1): retreat along a collision-free straight line when Γ(r_co)
+meets the object (Cases 1-4, control/retreat.py); rotate in place so that
+n_R = n_o; translate (straight lines) to the pre-approach point, in front of
+the object with the reference point of the base lined up with the midpoint of
+the gripping points; preset the arm joints to the grasp configuration
+(control/grasp.py) with the base held.
+P2 acquisition: joints locked, straight-line approach along n_o, monotone,
+contact speed below the limit.
+P3 task: grasp, lock the joints, rotate and translate the composite to the
+target, settle, release, back away along a straight line.
+HOLD (operator pause), ABORT (with a reason; everything held) and DONE.
+
+Each step is built lazily from the state at the moment it starts, so a
+drifting object is planned against where it is, not where it was. Every
+transition is an `Event` with a typed `Reason`. The supervisor is a plain
+object stepped with explicit times and inputs; it never reads ground truth —
+the state it gets is whatever the composition layer feeds it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from testbed.config import TestbedConfig
+from testbed.control.grasp import GraspConfig, grasp_configuration
+from testbed.control.laws import Payload, Setpoint
+from testbed.control.maneuvers import (
+    ApproachObject,
+    Hold,
+    JointMove,
+    Maneuver,
+    Pose,
+    Rotate,
+    Tolerances,
+    Translate,
+)
+from testbed.control.monitor import RequirementsMonitor
+from testbed.control.phases import Phase, Reason
+from testbed.control.retreat import plan_retreat
+from testbed.messages import Event, GripperState, RobotState
+from testbed.model import RobotParams, rot, table_to_body, unit, wrap
+from testbed.model.geometry import RobotGeometry
+
+
+@dataclass
+class Step:
+    """A named step of the plan; `build` makes its maneuver from the live state."""
+
+    phase: Phase
+    name: str
+    build: Callable[[float, RobotState], Maneuver]
+    grippers: tuple[bool, bool] | None = None  # command issued when the step starts
+    wait_grippers: str | None = None  # "holding" / "open": also wait for the grippers
+
+
+@dataclass
+class SupervisorStatus:
+    phase: Phase
+    step: str
+    outcome: str | None  # placed / aborted / infeasible, once ended
+    reason: str
+    grippers: tuple[bool, bool]
+    events: list[Event] = field(default_factory=list)
+
+
+class Supervisor:
+    """Picks the phase and the maneuver; exposes the setpoint for the control law."""
+
+    def __init__(self, cfg: TestbedConfig, params: RobotParams, target_pose: np.ndarray,
+                 geometry: RobotGeometry | None = None):
+        self.cfg = cfg
+        self.params = params
+        self.geom = geometry or RobotGeometry(cfg)
+        self.target = np.asarray(target_pose, float)
+        self.c_body = np.array([params.x_co, params.y_co])
+        lim, ctl = cfg.limits, cfg.control
+        self.layer = ctl.boundary_layer
+        self.v_max = 0.8 * lim.base_speed
+        self.rate_max = 0.8 * math.radians(lim.base_rate_deg)
+        # Accelerations at about a third of what the thrusters can give, so the
+        # feedback keeps authority for disturbances and model error.
+        f_max = 2 * max(v.force for v in cfg.thrusters.valve)
+        m_tot = params.total_mass + cfg.object.mass
+        self.a_max = f_max / m_tot / 3.0
+        self.alpha_max = 0.04
+        self.joint_rate = math.radians(lim.joint_speed_deg) * 0.5
+        self.monitor = RequirementsMonitor(cfg, self.geom)
+        self.phase = Phase.INIT
+        self.step_name = "init"
+        self.outcome: str | None = None
+        self.reason = ""
+        self.grippers = (False, False)
+        self.grasp_cfg: GraspConfig | None = None
+        self.payload: Payload | None = None
+        self._pending: list[Event] = []
+        self._steps: list[Step] = []
+        self._current: Step | None = None
+        self._maneuver: Maneuver | None = None
+        self._resume_phase: Phase | None = None
+        self._grasp_obj_body: np.ndarray | None = None  # rod pose in C_B at grasp
+
+    # -- public API -----------------------------------------------------------
+    def start(self, t: float, state: RobotState) -> None:
+        if self.phase is not Phase.INIT:
+            return
+        self._transition(t, Phase.P1_ALIGNMENT, Reason.START, "alignment")
+        self._plan_alignment(t, state)
+
+    def abort(self, t: float, reason: Reason = Reason.OPERATOR_ABORT, detail: str = "") -> None:
+        if self.phase in (Phase.DONE, Phase.ABORT):
+            return
+        self.outcome = "infeasible" if reason in (Reason.INFEASIBLE, Reason.NO_GRASP_CONFIGURATION,
+                                                  Reason.NO_SAFE_PATH) else "aborted"
+        self._transition(t, Phase.ABORT, reason, detail or reason.value)
+        self._steps.clear()
+        self._current = None
+
+    def hold(self, t: float) -> None:
+        if self.phase in (Phase.DONE, Phase.ABORT, Phase.HOLD, Phase.INIT):
+            return
+        self._resume_phase = self.phase
+        self._transition(t, Phase.HOLD, Reason.OPERATOR_HOLD, "hold")
+
+    def resume(self, t: float, state: RobotState) -> None:
+        if self.phase is not Phase.HOLD or self._resume_phase is None:
+            return
+        self._transition(t, self._resume_phase, Reason.RESUME, "resume")
+        if self._current is not None:  # rebuild the interrupted step from here
+            self._maneuver = self._current.build(t, state)
+
+    def status(self) -> SupervisorStatus:
+        return SupervisorStatus(self.phase, self.step_name, self.outcome, self.reason, self.grippers)
+
+    def setpoint(self, t: float, state: RobotState) -> Setpoint:
+        """Reference for the control law at time t (called at the joint-loop rate)."""
+        if self._maneuver is None or self.phase in (Phase.HOLD, Phase.ABORT, Phase.DONE):
+            if self._hold_pose is None:
+                self._hold_pose = self._pose_now(state)
+            p = self._hold_pose
+            return Setpoint(joints=p.joints, centroid=p.centroid, theta0=p.theta0)
+        return self._maneuver.setpoint(t, state)
+
+    _hold_pose: Pose | None = None
+
+    def step(self, t: float, state: RobotState, grippers: GripperState | None = None) -> SupervisorStatus:
+        """One supervisor tick: monitor requirements (a)-(c), advance the plan."""
+        if self.phase in (Phase.INIT, Phase.HOLD, Phase.ABORT, Phase.DONE):
+            return self._status_with_events()
+        self._hold_pose = None
+        verdict = self.monitor.check(t, self.phase, self.step_name, state)
+        if verdict is not None:
+            self.abort(t, verdict[0], verdict[1])
+            return self._status_with_events()
+        m = self._maneuver
+        if m is None:
+            self._next_step(t, state)
+            return self._status_with_events()
+        if self.step_name == "approach":
+            self._check_contact(t, state)
+            return self._status_with_events()
+        if m.timed_out(t):
+            self.abort(t, Reason.TIMEOUT, f"{self.step_name} did not settle within {m.timeout:g} s")
+            return self._status_with_events()
+        cen = state.q[5:7] + rot(state.q[4]) @ self.c_body
+        cen_v = state.qd[5:7] + state.qd[4] * (rot(state.q[4]) @ np.array([-self.c_body[1], self.c_body[0]]))
+        if m.profile_done(t) and m.settled(state, cen, cen_v) and self._grippers_ready(grippers):
+            self._next_step(t, state)
+        return self._status_with_events()
+
+    # -- planning -------------------------------------------------------------
+    def _pose_now(self, state: RobotState) -> Pose:
+        q = state.q
+        return Pose(q[5:7] + rot(q[4]) @ self.c_body, float(q[4]), q[:4].copy())
+
+    def _plan_alignment(self, t: float, state: RobotState) -> None:
+        cfg = self.cfg
+        plan = plan_retreat(self.geom, state.q, state.object_pose, cfg.control.eps_A, self.layer)
+        self._event(t, "plan", f"retreat case {plan.case}: {plan.reason}",
+                    {"case": plan.case, "direction": list(map(float, plan.direction)),
+                     "distance": float(plan.distance), "feasible": plan.feasible})
+        if not plan.feasible:
+            self.abort(t, Reason.INFEASIBLE, plan.reason)
+            return
+        grasp = grasp_configuration(
+            self.params, self._grip_spacing(state), cfg.object.length,
+            lambda j: self.geom.arm_admissible(np.concatenate((j, [0.0, 0.0, 0.0])), self.layer),
+            cfg.base.link_radius, self.layer, math.radians(1.0), cfg.grippers.length)
+        if grasp is None:
+            self.abort(t, Reason.NO_GRASP_CONFIGURATION, "no grasp configuration inside C2")
+            return
+        self.grasp_cfg = grasp
+        steps: list[Step] = []
+        for i, js in enumerate(plan.joint_targets):
+            steps.append(Step(Phase.P1_ALIGNMENT, f"retreat_joints_{i}", self._joint_move_builder(np.asarray(js))))
+        if plan.distance > 0.0:
+            d = np.asarray(plan.direction, float) * float(plan.distance)
+            steps.append(Step(Phase.P1_ALIGNMENT, "retreat",
+                              lambda t0, s, d=d: self._translate(t0, s, "retreat", self._pose_now(s).centroid + d)))
+        steps.append(Step(Phase.P1_ALIGNMENT, "rotate", self._build_align_rotation))
+        steps.append(Step(Phase.P1_ALIGNMENT, "translate", self._build_pre_approach_path))
+        steps.append(Step(Phase.P1_ALIGNMENT, "preset", self._joint_move_builder(grasp.joints)))
+        steps.append(Step(Phase.P2_ACQUISITION, "approach", self._build_approach))
+        self._steps = steps
+
+    def _grip_spacing(self, state: RobotState) -> float:
+        g = self.geom.grip_points(state.object_pose)
+        return float(np.linalg.norm(g[1] - g[0]))
+
+    def _aligned_theta(self, state: RobotState) -> float:
+        n_o = self.geom.approach_direction(state.object_pose)
+        # e_y = (−sin θ0, cos θ0) = n_o
+        return math.atan2(n_o[1], n_o[0]) - math.pi / 2
+
+    def _goal(self, state: RobotState) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        """Centroid and heading at which both end-effectors sit on their gripping points.
+
+        Returns (centroid, θ0, n_o, velocity of that goal point).
+        """
+        g = self.geom.grip_points(state.object_pose)
+        n_o = self.geom.approach_direction(state.object_pose)
+        th = math.atan2(n_o[1], n_o[0]) - math.pi / 2
+        R = rot(th)
+        ex = R[:, 0]
+        g1, g2 = (g[0], g[1]) if (g[1] - g[0]) @ ex > 0 else (g[1], g[0])
+        e = self.grasp_cfg.ee_body
+        # Least-squares O from both points (they are s apart in both frames).
+        O = 0.5 * ((g1 - R @ e[0]) + (g2 - R @ e[1]))
+        c = O + R @ self.c_body
+        ov = np.asarray(state.object_vel, float)
+        r = c - np.asarray(state.object_pose[:2], float)
+        vel = ov[:2] + ov[2] * np.array([-r[1], r[0]])
+        return c, th, n_o, vel
+
+    def _translate(self, t0: float, state: RobotState, name: str, goal: np.ndarray,
+                   start: Pose | None = None) -> Translate:
+        start = start or self._pose_now(state)
+        return Translate(name, start, t0, goal=np.asarray(goal, float), v_max=self.v_max, a_max=self.a_max)
+
+    def _joint_move_builder(self, goal: np.ndarray) -> Callable[[float, RobotState], Maneuver]:
+        def build(t0: float, state: RobotState) -> Maneuver:
+            return JointMove("joints", self._pose_now(state), t0, goal_joints=np.asarray(goal, float),
+                             rate_max=self.joint_rate, acc_max=self.joint_rate)
+        return build
+
+    def _build_align_rotation(self, t0: float, state: RobotState) -> Maneuver:
+        return Rotate("rotate", self._pose_now(state), t0, goal_theta=self._aligned_theta(state),
+                      rate_max=self.rate_max, acc_max=self.alpha_max)
+
+    def _pre_approach(self, state: RobotState) -> tuple[np.ndarray, float]:
+        """Centroid of the pre-approach point and the approach length.
+
+        Far enough back along n_o that Γ lies wholly on the robot's side of the
+        gripping face, ε_A clear: there the arm preset is collision-free and the
+        lateral translation cannot meet the object.
+        """
+        c_goal, th, n_o, _ = self._goal(state)
+        g = self.geom.grip_points(state.object_pose)
+        radius = self.geom.swept_radius(self.layer)
+        face = float(np.min(g @ n_o))
+        back = radius + self.cfg.control.eps_A - (c_goal @ n_o - face)
+        # Extra standoff: the approach starts with some run-up.
+        back = max(back, 0.0) + self.cfg.control.approach_standoff
+        return c_goal - back * n_o, back
+
+    def _build_pre_approach_path(self, t0: float, state: RobotState) -> Maneuver:
+        c_pre, _ = self._pre_approach(state)
+        start = self._pose_now(state)
+        n_o = self.geom.approach_direction(state.object_pose)
+        lat = np.array([n_o[1], -n_o[0]])
+        c = start.centroid
+        # Candidates: along n_o then lateral, lateral then along. The first whose
+        # sampled sweep keeps the boundary layer is used; the last leg is queued.
+        along_pt = c + ((c_pre - c) @ n_o) * n_o
+        lat_pt = c + ((c_pre - c) @ lat) * lat
+        for first in (along_pt, lat_pt):
+            if self._path_clear(state, [c, first, c_pre]):
+                self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "translate_lateral",
+                                           lambda t1, s, g=c_pre: self._translate(t1, s, "translate", g)))
+                return self._translate(t0, state, "translate", first, start)
+        self.abort(t0, Reason.NO_SAFE_PATH, "no collision-free straight-line path to the pre-approach point")
+        return Hold("abort", start, t0)
+
+    def _path_clear(self, state: RobotState, points: list[np.ndarray]) -> bool:
+        q = state.q.copy()
+        for a, b in zip(points[:-1], points[1:], strict=False):
+            n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
+            for s in np.linspace(0.0, 1.0, n):
+                c = a + s * (b - a)
+                q[5:7] = c - rot(q[4]) @ self.c_body
+                if self.geom.clearances(q, state.object_pose, 0.0).min < 0.5 * self.layer:
+                    return False
+        return True
+
+    def _build_approach(self, t0: float, state: RobotState) -> Maneuver:
+        c_goal, _, n_o, _ = self._goal(state)
+        start = self._pose_now(state)
+        dist = float((c_goal - start.centroid) @ n_o)
+        self.monitor.begin_approach(t0, state)
+        return ApproachObject("approach", start, t0, goal_fn=self._goal, distance=max(dist, 0.0),
+                              v_cruise=min(0.02, self.v_max), v_end=0.6 * self.cfg.limits.approach_speed,
+                              a_max=self.a_max)
+
+    def _check_contact(self, t: float, state: RobotState) -> None:
+        m = self._maneuver
+        err = self.monitor.grip_errors(state)
+        trigger = min(0.0015, self.cfg.control.grasp_tolerance)
+        if max(err) <= trigger or (m.profile_done(t) and max(err) <= self.cfg.control.grasp_tolerance):
+            self._event(t, "grasp", f"contact: errors {err[0] * 1e3:.2f}, {err[1] * 1e3:.2f} mm",
+                        {"errors_m": [float(e) for e in err]})
+            self._transition(t, Phase.P3_TASK, Reason.CONTACT, "grasp")
+            self._plan_task(t, state)
+            self._next_step(t, state)
+        elif m.timed_out(t):
+            self.abort(t, Reason.TIMEOUT, "approach did not reach the gripping points")
+
+    def _plan_task(self, t: float, state: RobotState) -> None:
+        obj = np.asarray(state.object_pose, float)
+        q = state.q
+        self._grasp_obj_body = np.concatenate((table_to_body((q[5], q[6], q[4]), obj[:2]),
+                                               [wrap(obj[2] - q[4])]))
+        o = self.cfg.object
+        self.payload = Payload(o.mass, o.inertia, self._grasp_obj_body[:2].copy())
+        close_time = self.cfg.grippers.close_time
+        steps = [Step(Phase.P3_TASK, "grasp", lambda t0, s: Hold("grasp", self._pose_now(s), t0,
+                                                                  dwell=close_time, timeout=2.0),
+                      grippers=(True, True), wait_grippers="holding")]
+        steps += self._carry_steps(state)
+        steps.append(Step(Phase.P3_TASK, "release", lambda t0, s: Hold("release", self._pose_now(s), t0,
+                                                                        dwell=close_time, timeout=2.0),
+                          grippers=(False, False), wait_grippers="open"))
+        steps.append(Step(Phase.P3_TASK, "back_away", self._build_back_away))
+        self._steps = steps
+
+    def _carry_steps(self, state: RobotState) -> list[Step]:
+        """Rotate and translate the composite; the order keeps it on the table."""
+        ob = self._grasp_obj_body
+        th_goal = wrap(self.target[2] - ob[2])
+        R = rot(th_goal)
+        O_goal = self.target[:2] - R @ ob[:2]
+        c_goal = O_goal + R @ self.c_body
+        c_now = self._pose_now(state).centroid
+        reach = self._composite_radius()
+        order = "rotate_first"
+        if not self._disc_on_table(c_now, reach) and self._disc_on_table(c_goal, reach):
+            order = "translate_first"
+        tol = Tolerances(position=0.001, speed=0.001, angle=math.radians(0.05))
+
+        def rotate(t0: float, s: RobotState) -> Maneuver:
+            m = Rotate("carry_rotate", self._pose_now(s), t0, goal_theta=th_goal,
+                       rate_max=self.rate_max * 0.5, acc_max=self.alpha_max * 0.5)
+            m.tol = tol
+            return m
+
+        def translate(t0: float, s: RobotState) -> Maneuver:
+            # Rotation in place keeps the centroid, so either order ends at
+            # (c_goal, th_goal): the rod on the target.
+            m = self._translate(t0, s, "carry_translate", c_goal)
+            m.tol = tol
+            return m
+
+        steps = [Step(Phase.P3_TASK, "carry_rotate", rotate), Step(Phase.P3_TASK, "carry_translate", translate)]
+        return steps if order == "rotate_first" else steps[::-1]
+
+    def _composite_radius(self) -> float:
+        ob = self._grasp_obj_body
+        o = self.cfg.object
+        rod = np.hypot(o.length / 2, o.width / 2) + np.linalg.norm(ob[:2] - self.c_body)
+        return max(self.geom.swept_radius(0.0), rod)
+
+    def _disc_on_table(self, c: np.ndarray, r: float) -> bool:
+        hx, hy = self.cfg.table.size[0] / 2 - self.cfg.table.keep_out, self.cfg.table.size[1] / 2 - self.cfg.table.keep_out
+        return bool(abs(c[0]) + r <= hx and abs(c[1]) + r <= hy)
+
+    def _build_back_away(self, t0: float, state: RobotState) -> Maneuver:
+        start = self._pose_now(state)
+        n_r = unit(start.theta0 + math.pi / 2)
+        return self._translate(t0, state, "back_away", start.centroid - 0.20 * n_r, start)
+
+    # -- plan execution -------------------------------------------------------
+    def _grippers_ready(self, g: GripperState | None) -> bool:
+        if self._current is None or self._current.wait_grippers is None:
+            return True
+        if g is None:
+            return False
+        if self._current.wait_grippers == "holding":
+            return all(g.holding)
+        return not any(g.closed)
+
+    def _next_step(self, t: float, state: RobotState) -> None:
+        prev = self._current
+        if prev is not None and prev.wait_grippers == "holding":
+            self._event(t, "grasp", "both grippers holding", {})
+            self._transition(t, Phase.P3_TASK, Reason.GRASPED, "grasped")
+        if prev is not None and prev.name == "release":
+            self._transition(t, Phase.P3_TASK, Reason.PLACED, "released")
+        if self.phase is Phase.ABORT:
+            return
+        if not self._steps:
+            self._current = self._maneuver = None
+            self.outcome = "placed"
+            self._transition(t, Phase.DONE, Reason.BACKED_AWAY, "done")
+            return
+        step = self._steps.pop(0)
+        self._current = step
+        if step.phase is not self.phase:
+            reason = Reason.ALIGNED if step.phase is Phase.P2_ACQUISITION else Reason.STEP_DONE
+            self._transition(t, step.phase, reason, step.name)
+        if step.grippers is not None:
+            self.grippers = step.grippers
+        self._maneuver = step.build(t, state)
+        if self.phase is Phase.ABORT:  # the builder found no safe way
+            self._maneuver = None
+            return
+        self.step_name = step.name
+        self._event(t, "step", step.name, {"phase": step.phase.value, "duration_s": float(self._maneuver.duration)})
+        if step.name == "release":
+            self.payload = None
+
+    def _transition(self, t: float, phase: Phase, reason: Reason, detail: str) -> None:
+        old = self.phase
+        self.phase = phase
+        self.reason = reason.value
+        self._event(t, "phase", reason.value, {"from": old.value, "to": phase.value, "detail": detail})
+
+    def _event(self, t: float, kind: str, reason: str, detail: dict) -> None:
+        self._pending.append(Event(t, kind, reason, detail))
+
+    def _status_with_events(self) -> SupervisorStatus:
+        """Status with every event since the last tick (also those of start/abort)."""
+        s = self.status()
+        s.events, self._pending = self._pending, []
+        return s

@@ -1,0 +1,260 @@
+"""The vision pipeline: marker corners → planar poses of the base and the object.
+
+Per frame (`VisionPipeline.process`):
+
+1. Reject bad frames (undecodable, empty, wrong size or format, black,
+   saturated) with a counted reason and no observation.
+2. Detect markers (`markers.MarkerDetector`, tracked between frames).
+3. Every marker lies on a known horizontal plane (its configured height), so
+   its corners are back-projected onto that plane: undistort, then the plane
+   homography (`CameraGeometry.backproject`). That fixes the top-down
+   ambiguity a free planar PnP has (a marker seen straight down has two
+   poses of nearly equal error): the plane is known, only (x, y, φ) is not.
+   A marker whose corners do not fit its printed square (reprojection RMS
+   above `max_reprojection_px`) is rejected; so are unknown ids.
+4. All corners of a body's markers are fitted together to the body's marker
+   layout by weighted Gauss-Newton on (x, y, θ) (a rigid 2-D fit; each corner
+   weighted by the information of its back-projection, J_iᵀ J_i / σ², where
+   J_i = ∂pixel/∂(x, y) on the marker's plane and σ the corner noise). A
+   marker that disagrees with the others (its corners' RMS residual above
+   `max_fit_residual_px`) is dropped and the fit repeated; two markers that
+   disagree reject the body. The covariance is the inverse of the
+   Gauss-Newton information, i.e. the corner noise propagated to the pose.
+5. Outputs: `PoseObservation` of the base (x, y, θ0 of O, the origin of C_B,
+   DESIGN §3) and of the object (rod centre and long-axis angle), and a
+   `GripPointsObservation` (the two gripping points of cfg.object, n_o and
+   their 4×4 covariance by the Jacobian of the points with respect to the
+   rod pose), all stamped with the frame's CAPTURE time.
+
+Nothing here raises on bad input: every problem is a reason in `counters`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from testbed.estimation.markers import MarkerDetection, MarkerDetector
+from testbed.messages import GripPointsObservation, PoseObservation
+from testbed.model.camera_geometry import CameraGeometry, Frame
+from testbed.model.frames import body_to_table, rot, wrap
+
+# Corner noise of the detector (px, 1 σ per coordinate) for a marker imaged at
+# 4 px per cell, and how it grows on smaller markers: σ = σ0 (cell_px / 4)^-p.
+# Measured on mock-rendered frames of the default camera (noise 2 grey levels,
+# PSF 0.6 px, blur on) as the σ that makes the pose errors consistent (see
+# tests/test_vision_pipeline.py); a lab re-measures it on its own camera (the
+# spread of the poses of static markers). The effective σ is what reaches the
+# pose: it leaves out error modes that only scale a marker about its centre.
+CORNER_SIGMA_PX = 0.0154
+CORNER_SIGMA_EXPONENT = 0.88
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
+
+Observation = PoseObservation | GripPointsObservation
+
+
+def square_corners(size: float) -> np.ndarray:
+    """Corners of a printed marker in its own frame, OpenCV order (TL, TR, BR, BL).
+
+    The print is read from above unmirrored: its top edge is along the body's
+    +y, its left edge along -x (the camera convention of camera_geometry).
+    """
+    s = size / 2
+    return np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
+
+
+@dataclass(frozen=True)
+class RigidFit:
+    pose: np.ndarray  # (x, y, θ)
+    cov: np.ndarray  # 3×3
+    residual: np.ndarray  # (N,) per-corner residual length in units of its σ (√(rᵀ W r))
+
+
+def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterations: int = 3) -> RigidFit:
+    """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
+
+    `info` (N, 2, 2) is each measured point's information matrix (inverse
+    covariance). Starts from the closed-form (Procrustes) solution, then
+    Gauss-Newton; the covariance is the inverse information of the fit.
+    """
+    mc, pc = model.mean(axis=0), measured.mean(axis=0)
+    a, b = model - mc, measured - pc
+    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    t = pc - rot(th) @ mc
+    H = np.eye(3)
+    for _ in range(iterations):
+        R = rot(th)
+        rm = model @ R.T
+        r = measured - (rm + t)
+        Jt = rm @ _J.T  # ∂(R m)/∂θ = R J m
+        Jac = np.zeros((len(model), 2, 3))
+        Jac[:, :, :2] = np.eye(2)
+        Jac[:, :, 2] = Jt
+        JW = np.einsum("nki,nkl->nil", Jac, info)  # Jᵀ W
+        H = np.einsum("nil,nlj->ij", JW, Jac)
+        g = np.einsum("nil,nl->i", JW, r)
+        d = np.linalg.solve(H, g)
+        t = t + d[:2]
+        th = th + d[2]
+    R = rot(th)
+    r = measured - (model @ R.T + t)
+    res = np.sqrt(np.einsum("ni,nij,nj->n", r, info, r))
+    return RigidFit(np.array([t[0], t[1], wrap(th)]), np.linalg.inv(H), res)
+
+
+@dataclass(frozen=True)
+class VisionResult:
+    """What one frame gave: its markers, the observations and why not, if nothing."""
+
+    frame: int
+    t: float
+    source: str
+    markers: list[MarkerDetection]
+    observations: list[Observation]
+    reason: str | None = None
+    rejected: dict[int, str] = field(default_factory=dict)
+
+
+class VisionPipeline:
+    """Markers to observations for one camera; `process(frame)` per frame, never raises."""
+
+    def __init__(self, cfg, camera: CameraGeometry | None = None, *, dictionary: str | None = None,
+                 corner_sigma_px: float = CORNER_SIGMA_PX,
+                 corner_sigma_exponent: float = CORNER_SIGMA_EXPONENT, max_reprojection_px: float = 1.0,
+                 max_fit_residual_px: float = 1.0, track: bool = True, refinement: str = "none",
+                 detector: MarkerDetector | None = None):
+        self.cfg = cfg
+        self.camera = camera if camera is not None else CameraGeometry.from_config(cfg.camera)
+        self.markers = {m.id: m for m in cfg.markers.marker}
+        self.detector = detector or MarkerDetector(dictionary or cfg.markers.dictionary,
+                                                   known_ids=set(self.markers), track=track,
+                                                   track_ids={m.id for m in cfg.markers.marker
+                                                              if m.body != "table"},
+                                                   refinement=refinement, camera=self.camera)
+        self.sigma = corner_sigma_px
+        self.sigma_exponent = corner_sigma_exponent
+        self._cells = self.detector.cells
+        self.max_reprojection_px = max_reprojection_px
+        self.max_fit_residual_px = max_fit_residual_px
+        self.counters: Counter[str] = Counter()
+        self.frames = 0
+        o = cfg.object
+        self._grip = np.asarray(o.gripping_points, float)
+        self._approach = np.asarray(o.approach, float)
+
+    # -- frame checks ---------------------------------------------------------
+    def frame_problem(self, frame: Frame) -> str | None:
+        """Why a frame cannot be measured ("corrupt", "empty", ...), or None when it can."""
+        img = frame.image
+        if img is None:
+            return "corrupt"
+        if not isinstance(img, np.ndarray) or img.size == 0:
+            return "empty"
+        if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
+            return "bad_format"
+        w, h = self.camera.size
+        if img.shape[1] != w or img.shape[0] != h:
+            return "wrong_size"
+        sub = img[::16, ::16]
+        if np.mean(sub >= 250) > 0.5:
+            return "saturated"
+        if np.mean(sub <= 10) > 0.9 or int(sub.max()) - int(sub.min()) < 8:
+            return "black" if float(sub.mean()) < 128 else "saturated"
+        return None
+
+    def corner_sigma(self, corners: np.ndarray) -> float:
+        """Corner noise (px) of a marker from its size in the image (pixels per cell)."""
+        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        return self.sigma * (max(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
+
+    # -- per frame ------------------------------------------------------------
+    def process(self, frame: Frame) -> VisionResult:
+        self.frames += 1
+        problem = self.frame_problem(frame)
+        if problem is not None:
+            self.counters[problem] += 1
+            return VisionResult(frame.index, frame.t, frame.source, [], [], problem)
+        try:
+            dets = self.detector.detect(frame.image)
+        except Exception as e:  # noqa: BLE001 - OpenCV errors on odd input must not stop the loop
+            self.counters["detector_error"] += 1
+            return VisionResult(frame.index, frame.t, frame.source, [], [], f"detector_error: {e}")
+        obs, rejected = self.observe(dets, frame.t)
+        reason = None
+        if not dets:
+            reason = "no_markers"
+            self.counters[reason] += 1
+        return VisionResult(frame.index, frame.t, frame.source, dets, obs, reason, rejected)
+
+    def observe(self, dets: list[MarkerDetection], t: float) -> tuple[list[Observation], dict[int, str]]:
+        """Observations from detected markers (capture time t) and the markers rejected, with why."""
+        rejected: dict[int, str] = {}
+        good: dict[str, list[tuple]] = {"base": [], "object": [], "table": []}
+        for d in dets:
+            m = self.markers.get(d.id)
+            if m is None:
+                rejected[d.id] = "unknown_id"
+                continue
+            xy = self.camera.backproject(d.corners, m.height)
+            A = self.camera.pixel_jacobian(xy, m.height)
+            sigma = self.corner_sigma(d.corners)
+            info = np.einsum("nki,nkj->nij", A, A) / sigma**2
+            single = fit_rigid(square_corners(m.size), xy, info, iterations=2)
+            if not np.all(np.isfinite(single.pose)) or \
+                    np.sqrt(np.mean(single.residual**2)) * sigma > self.max_reprojection_px:
+                rejected[d.id] = "reprojection"
+                continue
+            good[m.body].append((m, xy, info, sigma))
+        self.counters.update(rejected.values())
+        out: list[Observation] = []
+        for body in ("base", "object"):
+            fit = self._fit_body(good[body], rejected)
+            if fit is None:
+                continue
+            n = len(good[body])
+            out.append(PoseObservation(t, body, fit.pose, fit.cov, n))
+            if body == "object":
+                out.append(self._grip_points(t, fit))
+        return out, rejected
+
+    def _fit_body(self, items: list[tuple], rejected: dict[int, str]) -> RigidFit | None:
+        while items:
+            model = np.concatenate([np.asarray(it[0].position) + square_corners(it[0].size) for it in items])
+            meas = np.concatenate([it[1] for it in items])
+            info = np.concatenate([it[2] for it in items])
+            fit = fit_rigid(model, meas, info)
+            res = fit.residual.reshape(len(items), 4) * np.array([it[3] for it in items])[:, None]
+            rms = np.sqrt(np.mean(res**2, axis=1))
+            worst = int(np.argmax(rms))
+            if rms[worst] <= self.max_fit_residual_px:
+                return fit
+            # The markers disagree: with three or more drop the worst; two that
+            # disagree cannot say which is wrong, so the body is not observed.
+            drop = [worst] if len(items) >= 3 else list(range(len(items)))
+            for k in sorted(drop, reverse=True):
+                rejected[items[k][0].id] = "inconsistent"
+                self.counters["inconsistent"] += 1
+                del items[k]
+        return None
+
+    def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
+        x, y, th = fit.pose
+        pts = body_to_table(fit.pose, self._grip)
+        # ∂p/∂(x, y, θ) for each point: [I, R J g].
+        G = np.zeros((4, 3))
+        for i, g in enumerate(self._grip):
+            G[2 * i:2 * i + 2, :2] = np.eye(2)
+            G[2 * i:2 * i + 2, 2] = rot(th) @ _J @ g
+        return GripPointsObservation(t, pts, rot(th) @ self._approach, G @ fit.cov @ G.T)
+
+
+def observation_to_json(obs: Observation) -> dict:
+    """A JSON-ready dict of one observation (SI units, as in telemetry)."""
+    if isinstance(obs, PoseObservation):
+        return {"type": "pose", "t": obs.t, "body": obs.body, "pose": [float(v) for v in obs.pose],
+                "cov": np.asarray(obs.cov).tolist(), "n_markers": obs.n_markers}
+    return {"type": "grip_points", "t": obs.t, "points": np.asarray(obs.points).tolist(),
+            "approach": [float(v) for v in obs.approach], "cov": np.asarray(obs.cov).tolist()}

@@ -1,0 +1,399 @@
+"""Mock CiA 402 joint drive answering on the CAN wire.
+
+Built on `canopen.LocalNode` (its SDO server and NMT slave) with the drive's
+object dictionary from `testbed.drivers.od`, the one definition both sides
+use. What the drive does on top:
+
+- PDO mapping honoured: the layouts are read from the dictionary as the
+  master wrote them (0x1400-0x1A03); mapping entries are checked when
+  written (SDO abort 0x06040041 / 0x06040042, PDO must be invalid first);
+- synchronous RPDOs are latched and applied at the next SYNC, TPDOs are sent
+  on SYNC (every n-th for transmission type n), with the plant sampled at
+  the SYNC time; an RPDO of the wrong length gives EMCY 0x8210;
+- the full CiA 402 state machine (transitions 2-16 of CiA 402-2 fig. 8)
+  from the controlword, by RPDO or SDO; quick stop holds position (0x605A);
+- CST: target torque (per-mille of rated) limited by 0x6072 and by the
+  drive's max torque; CSP: the drive's own position loop on its encoder
+  plus the torque offset 0x60B2, same limits;
+- encoder quantisation (counts at the motor, `DriveScaling`);
+- heartbeat producer (0x1017) on the mock's virtual clock, heartbeat
+  consumer of the master (0x1016, EMCY 0x8130) and an RPDO watchdog (no
+  command for 3 communication cycles 0x1006, EMCY 0x8250): both fault the
+  drive, which then applies no torque;
+- faults raise EMCY (code, error register 0x1001, 0x603F) and FAULT state;
+  fault reset sends the EMCY "error reset".
+
+The drive is passive: `MockCanNetwork` (can_devices.py) feeds it frames and
+calls `sync_step(t, q, qd)` after a SYNC; `torque` is what it applies.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+import canopen
+from canopen import objectdictionary as odm
+from canopen.sdo import SdoAbortedError
+
+from testbed.config import DriveConfig
+from testbed.drivers import od
+from testbed.drivers.od import Mode, State402
+
+
+@dataclass
+class _Pdo:
+    cob_id: int
+    trans_type: int
+    entries: list[tuple[int, int, int]]
+    codec: struct.Struct
+
+
+class MockDrive:
+    """One mock drive on a canopen `Network` owned by `MockCanNetwork`."""
+
+    def __init__(self, cfg: DriveConfig, index: int, network: canopen.Network, *,
+                 kp: float = 40.0, kd: float = 1.5):
+        self.cfg = cfg
+        self.index = index
+        self.node_id = cfg.node_id
+        self.scale = od.DriveScaling.from_config(cfg)
+        self.kp, self.kd = kp, kd  # N m/rad, N m s/rad: the drive's CSP/hold position loop
+        self.network = network
+        self.node = canopen.LocalNode(cfg.node_id, od.drive_object_dictionary(cfg.node_id))
+        network.add_node(self.node)
+        self.dic = self.node.object_dictionary
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        network.subscribe(od.SYNC_ID, self._on_sync)
+        network.subscribe(od.NMT_ID, self._on_nmt)  # after the NmtSlave's own handler
+        network.subscribe(od.HEARTBEAT_BASE + od.MASTER_NODE_ID, self._on_master_heartbeat)
+        self._rpdo_subscribed: set[int] = set()
+        self.t = 0.0
+        self.silent = False  # fault injection: sends nothing at all
+        self._reset_application()
+        self._boot()
+
+    # -- life cycle -------------------------------------------------------------------
+    def _reset_application(self) -> None:
+        self.state = State402.SWITCH_ON_DISABLED
+        self.controlword = 0
+        self.mode = Mode.NONE
+        self.target_torque = 0
+        self.target_position = 0
+        self.torque_offset = 0
+        self.error_code = 0
+        self.error_register = 0
+        self.position = 0  # counts
+        self.velocity = 0  # counts/s
+        self.torque_actual = 0  # per-mille
+        self.torque = 0.0  # N m applied to the plant
+        self.hold_position = 0
+        self.sync_count = 0
+        self.sync_pending = False
+        self.last_rpdo_t: float | None = None
+        self.master_hb_t: float | None = None
+        self._latched: dict[int, int] = {}
+        self._dirty = True
+        self.rpdos: dict[int, _Pdo] = {}
+        self.tpdos: dict[int, _Pdo] = {}
+        self._next_event: dict[int, float] = {}
+
+    def _boot(self) -> None:
+        """Boot-up: INITIALISING -> boot-up frame -> PRE-OPERATIONAL (CiA 301 §7.3.2)."""
+        self.node.nmt._state = 0
+        self.network.send_message(od.HEARTBEAT_BASE + self.node_id, bytes([0]))
+        self.node.nmt.state = "PRE-OPERATIONAL"  # starts the 0x1017 heartbeat task
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        if data[0] in (0x81, 0x82):  # reset node / reset communication
+            self.node.nmt.stop_heartbeat()
+            if data[0] == 0x81:
+                self.node.data_store.clear()
+                self._reset_application()
+            else:
+                for index in [i for i in self.node.data_store if i < 0x2000]:
+                    del self.node.data_store[index]
+                self._dirty = True
+            self._boot()
+
+    # -- object access ------------------------------------------------------------------
+    def _raw(self, index: int, sub: int = 0) -> int:
+        obj = self.dic[index]
+        var = obj if isinstance(obj, odm.ODVariable) else obj[sub]
+        return var.decode_raw(self.node.get_data(index, sub))
+
+    def _live(self) -> dict[int, int]:
+        return {
+            od.STATUSWORD: self.statusword,
+            od.POSITION_ACTUAL: self.position,
+            od.VELOCITY_ACTUAL: self.velocity,
+            od.TORQUE_ACTUAL: self.torque_actual,
+            od.MODES_DISPLAY: int(self.mode),
+            od.ERROR_CODE: self.error_code,
+            od.ERROR_REGISTER: self.error_register,
+            od.MODES_OF_OPERATION: int(self.mode),
+            od.CONTROLWORD: self.controlword,
+            od.TARGET_TORQUE: self.target_torque,
+            od.TARGET_POSITION: self.target_position,
+            od.TORQUE_OFFSET: self.torque_offset,
+        }
+
+    _LIVE = frozenset((od.STATUSWORD, od.POSITION_ACTUAL, od.VELOCITY_ACTUAL, od.TORQUE_ACTUAL,
+                       od.MODES_DISPLAY, od.ERROR_CODE, od.ERROR_REGISTER, od.MODES_OF_OPERATION,
+                       od.CONTROLWORD, od.TARGET_TORQUE, od.TARGET_POSITION, od.TORQUE_OFFSET))
+
+    def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
+        if subindex == 0 and index in self._LIVE:
+            return self._live()[index]
+        return None
+
+    def _on_write(self, index: int, subindex: int, data: bytes, **kw: object) -> None:
+        var: odm.ODVariable = kw["od"]  # type: ignore[assignment]
+        value = var.decode_raw(data)
+        if index == od.CONTROLWORD:
+            self._apply_controlword(value)
+        elif index == od.MODES_OF_OPERATION:
+            if value not in (m.value for m in Mode):
+                raise SdoAbortedError(od.ABORT_VALUE_RANGE)
+            self.mode = Mode(value)
+        elif index == od.TARGET_TORQUE:
+            self.target_torque = value
+        elif index == od.TARGET_POSITION:
+            self.target_position = value
+        elif index == od.TORQUE_OFFSET:
+            self.torque_offset = value
+        elif index == od.MAX_TORQUE and value > self.scale.max_torque_permille:
+            raise SdoAbortedError(od.ABORT_VALUE_RANGE)
+        elif od.RPDO_MAP <= index < od.RPDO_MAP + od.N_PDO or \
+                od.TPDO_MAP <= index < od.TPDO_MAP + od.N_PDO:
+            self._check_mapping_write(index, subindex, value)
+        self._dirty = True  # stored after this callback returns: re-read lazily
+
+    def _check_mapping_write(self, index: int, sub: int, value: int) -> None:
+        com = index - 0x200  # 0x1600 -> 0x1400, 0x1A00 -> 0x1800
+        if not self._raw(com, 1) & od.PDO_NOT_VALID:
+            raise SdoAbortedError(od.ABORT_STATE)  # CiA 301: invalidate the PDO first
+        if sub == 0:
+            entries = [self._entry(index, k) for k in range(1, value + 1)]
+            try:
+                od.pdo_struct(self.dic, entries)
+            except ValueError:
+                raise SdoAbortedError(od.ABORT_PDO_TOO_LONG) from None
+        elif value:
+            try:
+                od.pdo_struct(self.dic, [(value >> 16, (value >> 8) & 0xFF, value & 0xFF)])
+            except ValueError:
+                raise SdoAbortedError(od.ABORT_CANNOT_MAP) from None
+
+    def _entry(self, index: int, k: int) -> tuple[int, int, int]:
+        v = self._raw(index, k)
+        return v >> 16, (v >> 8) & 0xFF, v & 0xFF
+
+    def _layouts(self) -> None:
+        """Rebuild the PDO codecs from the mapping the master wrote."""
+        self._dirty = False
+        for com_base, map_base, store in ((od.RPDO_COM, od.RPDO_MAP, self.rpdos),
+                                          (od.TPDO_COM, od.TPDO_MAP, self.tpdos)):
+            store.clear()
+            for n in range(od.N_PDO):
+                cob = self._raw(com_base + n, 1)
+                count = self._raw(map_base + n, 0)
+                if cob & od.PDO_NOT_VALID or count == 0:
+                    continue
+                entries = [self._entry(map_base + n, k) for k in range(1, count + 1)]
+                store[n + 1] = _Pdo(cob & 0x7FF, self._raw(com_base + n, 2), entries,
+                                    od.pdo_struct(self.dic, entries))
+        consumer = self._raw(od.CONSUMER_HEARTBEAT, 1)
+        self._consumer_ok = (consumer >> 16) & 0x7F == od.MASTER_NODE_ID
+        self._consumer_limit = (consumer & 0xFFFF) / 1000.0
+        self._cycle = self._raw(od.COMM_CYCLE_PERIOD) * 1e-6
+        self._torque_limit = min(self.scale.max_torque, self.scale.torque(self._raw(od.MAX_TORQUE)))
+        self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self.tpdos}
+        for p in self.rpdos.values():
+            if p.cob_id not in self._rpdo_subscribed:
+                self.network.subscribe(p.cob_id, self._on_rpdo)
+                self._rpdo_subscribed.add(p.cob_id)
+
+    # -- CiA 402 state machine -------------------------------------------------------------
+    @property
+    def statusword(self) -> int:
+        extra = od.SW_FOLLOWS_COMMAND if self.state is State402.OPERATION_ENABLED else 0
+        return od.statusword_for(self.state, extra)
+
+    def _apply_controlword(self, cw: int) -> None:
+        """CiA 402-2 table 28 commands and the transitions of fig. 8."""
+        s, S = self.state, State402
+        edge = cw & od.CW_FAULT_RESET and not self.controlword & od.CW_FAULT_RESET
+        self.controlword = cw
+        if s is S.FAULT:
+            if edge:  # transition 15
+                self.state = S.SWITCH_ON_DISABLED
+                self.error_code = 0
+                self.error_register = 0
+                self._emcy(0x0000, 0)
+            return
+        if cw & od.CW_FAULT_RESET or s in (S.NOT_READY, S.FAULT_REACTION_ACTIVE):
+            return
+        disable_voltage = cw & 0x02 == 0
+        quick_stop = not disable_voltage and cw & 0x04 == 0
+        shutdown = cw & 0x07 == 0x06
+        switch_on = cw & 0x0F == 0x07
+        enable_op = cw & 0x0F == 0x0F
+        if disable_voltage:
+            self.state = S.SWITCH_ON_DISABLED  # 7, 9, 10, 12
+        elif quick_stop:
+            if s is S.OPERATION_ENABLED:  # 11
+                self.state = S.QUICK_STOP_ACTIVE
+                self.hold_position = self.position
+            elif s is not S.QUICK_STOP_ACTIVE:
+                self.state = S.SWITCH_ON_DISABLED  # 7, 10
+        elif s is S.SWITCH_ON_DISABLED:
+            if shutdown:
+                self.state = S.READY_TO_SWITCH_ON  # 2
+        elif s is S.READY_TO_SWITCH_ON:
+            if switch_on:
+                self.state = S.SWITCHED_ON  # 3
+            elif enable_op:
+                self.state = S.OPERATION_ENABLED  # 3 + 4
+        elif s is S.SWITCHED_ON:
+            if enable_op:
+                self.state = S.OPERATION_ENABLED  # 4
+            elif shutdown:
+                self.state = S.READY_TO_SWITCH_ON  # 6
+        elif s is S.OPERATION_ENABLED:
+            if switch_on:
+                self.state = S.SWITCHED_ON  # 5
+            elif shutdown:
+                self.state = S.READY_TO_SWITCH_ON  # 8
+        elif s is S.QUICK_STOP_ACTIVE and enable_op:
+            self.state = S.OPERATION_ENABLED  # 16 (quick stop option 5-8)
+
+    def fault(self, code: int, register: int | None = None) -> None:
+        """Enter FAULT (fault reaction: torque off) and send the EMCY."""
+        if self.state is State402.FAULT:
+            return
+        self.state = State402.FAULT
+        self.error_code = code
+        self.error_register = od.emcy_register_for(code) if register is None else register
+        self.torque = 0.0
+        self._emcy(code, self.error_register)
+
+    def _emcy(self, code: int, register: int) -> None:
+        self.network.send_message(od.EMCY_BASE + self.node_id,
+                                  od.EMCY_STRUCT.pack(code, register, b"\0" * 5))
+
+    # -- frames --------------------------------------------------------------------------
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt.state == "OPERATIONAL":
+            self.sync_pending = True
+
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        if self._dirty:
+            self._layouts()
+        for p in self.rpdos.values():
+            if p.cob_id != can_id:
+                continue
+            if len(data) != p.codec.size:
+                self._emcy(0x8210, od.ERR_REG_COMMUNICATION)  # PDO length error
+                return
+            values = dict(zip((e[0] for e in p.entries), p.codec.unpack(bytes(data)),
+                              strict=True))
+            self.last_rpdo_t = timestamp
+            if p.trans_type <= 240:
+                self._latched.update(values)  # applied at the next SYNC
+            else:
+                self._apply(values)
+
+    def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.master_hb_t = timestamp
+
+    def _apply(self, values: dict[int, int]) -> None:
+        if od.MODES_OF_OPERATION in values and values[od.MODES_OF_OPERATION] in (8, 10):
+            self.mode = Mode(values[od.MODES_OF_OPERATION])
+        if od.TARGET_TORQUE in values:
+            self.target_torque = values[od.TARGET_TORQUE]
+        if od.TARGET_POSITION in values:
+            self.target_position = values[od.TARGET_POSITION]
+        if od.TORQUE_OFFSET in values:
+            self.torque_offset = values[od.TORQUE_OFFSET]
+        if od.CONTROLWORD in values:
+            self._apply_controlword(values[od.CONTROLWORD])
+
+    # -- per step --------------------------------------------------------------------------
+    def watchdogs(self, t: float) -> None:
+        """The drive's own supervision: master heartbeat (0x1016) and RPDO timeout (0x1006)."""
+        self.t = t
+        if self.node.nmt.state != "OPERATIONAL" or self.state is State402.FAULT:
+            return
+        if self._dirty:
+            self._layouts()
+        limit, cycle = self._consumer_limit, self._cycle
+        if limit > 0 and self._consumer_ok \
+                and self.master_hb_t is not None and t - self.master_hb_t > limit:
+            self.fault(0x8130)
+            return
+        active = self.state in (State402.OPERATION_ENABLED, State402.QUICK_STOP_ACTIVE)
+        if active and cycle > 0 and self.last_rpdo_t is not None \
+                and t - self.last_rpdo_t > 3 * cycle + 1e-9:
+            self.fault(0x8250)
+
+    def sync_step(self, t: float, angle: float, rate: float) -> None:
+        """After a SYNC: apply the latched RPDOs, sample the plant, compute torque, send TPDOs.
+
+        Also called without a SYNC (sync_pending False) to keep the torque law
+        running on the new sample; TPDOs go out only on SYNC.
+        """
+        self.t = t
+        if self._dirty:
+            self._layouts()
+        synced = self.sync_pending
+        if synced:
+            self.sync_pending = False
+            self.sync_count += 1
+            if self._latched:
+                self._apply(self._latched)
+                self._latched = {}
+        self.position = self.scale.counts(angle)  # encoder quantisation
+        self.velocity = self.scale.counts_per_s(rate)
+        self.torque = self._torque_law(rate)
+        self.torque_actual = int(round(1000.0 * self.torque / self.scale.rated_torque))
+        if synced and not self.silent:
+            for p in self.tpdos.values():
+                if p.trans_type == 0 or (p.trans_type <= 240 and self.sync_count % p.trans_type == 0):
+                    self._send_tpdo(p)
+        if not self.silent:
+            for n, p in self.tpdos.items():
+                if p.trans_type >= 254:
+                    timer = self._event_timer.get(n, 0.0)
+                    if timer > 0 and t >= self._next_event.get(n, 0.0):
+                        self._send_tpdo(p)
+                        self._next_event[n] = t + timer
+
+    def _send_tpdo(self, p: _Pdo) -> None:
+        live = self._live()
+        self.network.send_message(p.cob_id, p.codec.pack(*(live[e[0]] for e in p.entries)))
+
+    def _torque_law(self, rate: float) -> float:
+        S = State402
+        limit = self._torque_limit
+        if self.state is S.OPERATION_ENABLED and self.mode is Mode.CST:
+            tau = self.scale.torque(self.target_torque)
+        elif self.state is S.OPERATION_ENABLED and self.mode is Mode.CSP:
+            err = self.scale.angle(self.target_position - self.position)
+            tau = self.kp * err - self.kd * rate + self.scale.torque(self.torque_offset)
+        elif self.state is S.QUICK_STOP_ACTIVE:
+            err = self.scale.angle(self.hold_position - self.position)
+            tau = self.kp * err - self.kd * rate
+        else:
+            return 0.0
+        return max(-limit, min(limit, tau)) if math.isfinite(tau) else 0.0

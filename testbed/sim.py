@@ -1,0 +1,168 @@
+"""`testbed sim`: a mission on the mock testbed, scored from its ground truth.
+
+The composition layer: it wires the mock plant, the controller (supervisor,
+computed-torque law, thruster allocation and modulation) and the scorer, in
+lockstep on the virtual clock. In truth mode the controller's state is the
+mock's truth (issue 4); the controller code is the same that runs on sensors.
+
+Rates (cfg.rates): joint loop 250 Hz (torques), supervisor and base control
+50 Hz (model terms refreshed, wrench allocated), valve PWM period 100 ms.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from testbed.config import TestbedConfig
+from testbed.control.allocation import ThrusterAllocator
+from testbed.control.laws import ComputedTorqueLaw, Gains
+from testbed.control.modulation import SigmaDeltaModulator
+from testbed.control.phases import Phase
+from testbed.control.supervisor import Supervisor
+from testbed.messages import GripperState, RobotState
+from testbed.mocksim.imperfections import Imperfections
+from testbed.mocksim.plant import MockPlant
+from testbed.model import RobotParams
+from testbed.model.geometry import RobotGeometry
+from testbed.scenario import Scenario
+from testbed.scoring import MissionScore
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    seed: int = 0
+    estimator: str = "truth"  # "truth" (issue 4) or "ekf" (full stack)
+    imperfections: bool = True
+    model_error: float = 0.0  # controller's masses/inertias drawn within ±this (relative)
+    max_time: float = 900.0  # s of simulated time
+    settle_after_end: float = 1.0  # s simulated after DONE/ABORT (safe state observed)
+
+
+def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
+    """The controller's model: nominal, or with a seeded ±model_error on masses and inertias."""
+    p = RobotParams.from_config(cfg)
+    if opts.model_error <= 0:
+        return p
+    rng = np.random.default_rng([opts.seed, 7])
+    fm, fi = 1.0 + rng.uniform(-opts.model_error, opts.model_error, 2)
+    return p.scaled(mass=float(fm), inertia=float(fi))
+
+
+def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> MockPlant:
+    imp = Imperfections.default(opts.seed) if opts.imperfections else Imperfections.none()
+    if scenario.disturbances:
+        imp = imp.with_overrides(**scenario.disturbances)
+    plant = MockPlant(cfg, seed=opts.seed, imperfections=imp)
+    plant.reset(scenario.q0(), np.asarray(scenario.object_pose, float))
+    return plant
+
+
+def truth_state(truth) -> RobotState:
+    return RobotState(t=truth.t, q=truth.q, qd=truth.qd, object_pose=truth.object_pose,
+                      object_vel=truth.object_vel, grasped=all(truth.grasped), source="truth")
+
+
+def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None) -> dict:
+    """Run one mission to its end; return the result dictionary of DESIGN §6."""
+    opts = opts or RunOptions(seed=scenario.seed or 0)
+    wall0 = time.perf_counter()
+    geom = RobotGeometry(cfg)
+    params = controller_params(cfg, opts)
+    ctl = cfg.control
+    law = ComputedTorqueLaw(params, Gains.from_bandwidths(ctl.translation_bandwidth, ctl.rotation_bandwidth,
+                                                          ctl.joint_bandwidth, ctl.damping))
+    alloc = ThrusterAllocator(cfg, centroid=(params.x_co, params.y_co))
+    modulator = SigmaDeltaModulator(cfg)
+    target = np.asarray(scenario.target_pose, float)
+    sup = Supervisor(cfg, params, target, geom)
+    plant = make_plant(cfg, scenario, opts)
+    score = MissionScore(cfg, geom)
+
+    rates = cfg.rates
+    dt = 1.0 / rates.joint_loop
+    n_sup = round(rates.joint_loop / rates.supervisor)
+    n_valve = round(rates.joint_loop * cfg.thrusters.pwm_period)
+    max_tau = np.array([cfg.drive_for(j).max_torque for j in ("theta1", "theta2", "theta1p", "theta2p")])
+    grippers_cmd = (False, False)
+    end_t: float | None = None
+    wrench = np.zeros(3)
+    k = 0
+    state = truth_state(plant.truth())
+    sup.start(plant.t, state)
+    while True:
+        truth = plant.truth()
+        state = truth_state(truth)
+        t = truth.t
+        if k % n_sup == 0:
+            closed, holding = plant.gripper_state()
+            status = sup.step(t, state, GripperState(t, closed, holding))
+            law.payload = sup.payload
+            law.update_model(state.q, state.qd)
+            sp = sup.setpoint(t, state)
+            law.integrate(state.q, sp, dt * n_sup)
+            score.on_events(status.events)
+            for e in status.events:
+                if e.kind == "grasp" and e.reason.startswith("contact"):
+                    score.on_grasp(truth)
+                if e.kind == "step" and e.reason == "release":
+                    score.on_release(truth, target)
+            approaching = sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION
+            score.tick(truth, grasped=sup.phase is Phase.P3_TASK or any(truth.grasped), approaching=approaching)
+            if status.grippers != grippers_cmd:
+                grippers_cmd = status.grippers
+                for arm in (0, 1):
+                    plant.set_gripper(arm, grippers_cmd[arm])
+            if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
+                end_t = t
+        sp = sup.setpoint(t, state)
+        u = law.command(state.q, state.qd, sp, fresh=False)
+        plant.set_joint_torques(np.clip(u[:4], -max_tau, max_tau))
+        if k % n_sup == 0:
+            wrench = u[4:]
+        if k % n_valve == 0:
+            a = alloc.allocate(np.array([wrench[1], wrench[2]]), float(wrench[0]))
+            if end_t is not None:
+                modulator.reset()
+                plant.set_valve_command(t, np.zeros(len(cfg.thrusters.valve)))
+            else:
+                plant.set_valve_command(t, modulator.update(t, a.thrusts).on_times)
+        plant.step(dt)
+        k += 1
+        if end_t is not None and plant.t >= end_t + opts.settle_after_end:
+            break
+        if plant.t >= opts.max_time:
+            break
+    return _result(cfg, scenario, opts, sup, plant, score, time.perf_counter() - wall0)
+
+
+def _result(cfg, scenario: Scenario, opts: RunOptions, sup: Supervisor, plant: MockPlant,
+            score: MissionScore, wall: float) -> dict:
+    truth = plant.truth()
+    score.close(truth.t)
+    outcome = sup.outcome or "timeout"
+    placed = outcome == "placed"
+    ok = placed and score.placement is not None
+    return {
+        "success": bool(ok),
+        "outcome": outcome,
+        "reason": sup.reason,
+        "seed": opts.seed,
+        "scenario": scenario.name,
+        "phases": [{"name": p.name, "t_start": p.t_start, "t_end": p.t_end} for p in score.phases],
+        "grasp": score.grasp,
+        "placement": score.placement,
+        "min_clearance_m": None if math.isinf(score.min_clearance) else float(score.min_clearance),
+        "collisions": int(plant.collision_count()),
+        "table_violations": int(plant.table_violations()),
+        "fuel_Ns": float(truth.impulse_Ns),
+        "sim_time_s": float(truth.t),
+        "wall_time_s": float(wall),
+        "realtime_factor": float(truth.t / wall) if wall > 0 else None,
+        "log": None,
+        "estimator": opts.estimator,
+        "estimation_error": score.estimation_error() if opts.estimator == "ekf" else None,
+    }

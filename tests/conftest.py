@@ -1,0 +1,31 @@
+"""Shared fixtures: the default configuration and model."""
+
+from __future__ import annotations
+
+import tomllib
+
+import pytest
+
+from testbed.config import default_config, default_toml_text
+from testbed.model import DualArmModel, RobotParams
+
+
+@pytest.fixture(scope="session")
+def cfg():
+    return default_config()
+
+
+@pytest.fixture(scope="session")
+def params():
+    return RobotParams.default()
+
+
+@pytest.fixture(scope="session")
+def model(params):
+    return DualArmModel(params)
+
+
+@pytest.fixture
+def default_doc():
+    """The default TOML as a fresh dict a test may mutate."""
+    return tomllib.loads(default_toml_text())

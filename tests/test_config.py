@@ -1,0 +1,121 @@
+"""Configuration: the default testbed, and one clear message per problem for bad files."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from testbed.config import ConfigError, load_config, parse_config, with_overrides
+from testbed.model import RobotParams
+
+
+def _write(tmp_path: Path, doc: dict) -> Path:
+    p = tmp_path / "lab.toml"
+    p.write_bytes(tomli_w.dumps(doc).encode())
+    return p
+
+
+def test_default_is_the_design_card_testbed(cfg):
+    p = RobotParams.from_config(cfg)
+    assert (p.m0, p.I0, p.w, p.x_co, p.y_co) == (14.0, 0.61, 0.50, 0.25, -0.20)
+    assert (p.l1, p.l2, p.lc1, p.lc2, p.m1, p.m2, p.I1, p.I2) == (0.28, 0.20, 0.14, 0.12, 0.9, 0.6, 0.0059, 0.0020)
+    assert p == RobotParams.default()
+    assert len(cfg.thrusters.valve) == 8 and all(v.force == 0.25 for v in cfg.thrusters.valve)
+    assert [d.node_id for d in cfg.drives] == [1, 2, 3, 4]
+    assert cfg.markers.dictionary == "DICT_APRILTAG_36h11"
+    assert cfg.zenoh.multicast_scouting is False and cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    # the base rectangle is 0.60 × 0.40 m with O, O' 0.05 m in from the corners
+    assert math.isclose(cfg.base.x_range[1] - cfg.base.x_range[0], 0.60)
+    assert math.isclose(cfg.base.y_range[1] - cfg.base.y_range[0], 0.40)
+    assert math.isclose(-cfg.base.x_range[0], 0.05) and math.isclose(cfg.base.x_range[1] - cfg.robot.w, 0.05)
+
+
+def _problems(doc: dict) -> list[str]:
+    with pytest.raises(ConfigError) as ei:
+        parse_config(doc, "lab.toml")
+    return [p.render("lab.toml") for p in ei.value.problems]
+
+
+def test_missing_key(default_doc):
+    del default_doc["robot"]["arm1"]["lc2"]
+    assert _problems(default_doc) == ["lab.toml: robot.arm1.lc2: missing (required key)"]
+
+
+def test_wrong_type(default_doc):
+    default_doc["camera"]["fx"] = "wide"
+    (msg,) = _problems(default_doc)
+    assert msg.startswith("lab.toml: camera.fx: Input should be a valid number") and "'wide'" in msg
+
+
+def test_negative_mass(default_doc):
+    default_doc["robot"]["arm2"]["m2"] = -0.6
+    assert _problems(default_doc) == ["lab.toml: robot.arm2.m2: must be > 0 (got -0.6)"]
+
+
+def test_unknown_key_is_refused(default_doc):
+    default_doc["robot"]["arm1"]["l3"] = 0.1
+    assert _problems(default_doc) == ["lab.toml: robot.arm1.l3: unknown key"]
+
+
+def test_c1_link_lengths(default_doc):
+    default_doc["robot"]["arm1"]["l1"] = 0.20
+    default_doc["robot"]["arm1"]["lc1"] = 0.10
+    assert _problems(default_doc) == ["lab.toml: robot.arm1.l1: must be > robot.arm1.l2 (C1), got 0.2 <= 0.2"]
+
+
+def test_c1_reach_against_w(default_doc):
+    default_doc["robot"]["arm2"]["l1"] = 0.33
+    assert _problems(default_doc) == [
+        "lab.toml: robot.arm2.l1: robot.arm2.l1 + robot.arm2.l2 must be < robot.w (C1), got 0.53 >= 0.5"]
+
+
+def test_every_problem_reported_once(default_doc):
+    default_doc["robot"]["arm1"]["l1"] = 0.1
+    default_doc["robot"]["arm1"]["lc1"] = 0.05
+    default_doc["robot"]["arm2"]["l1"] = 0.4
+    msgs = _problems(default_doc)
+    assert len(msgs) == 2 and "robot.arm1.l1: must be > robot.arm1.l2 (C1)" in msgs[0] and "robot.arm2.l1" in msgs[1]
+
+
+def test_toml_syntax_error(tmp_path):
+    p = tmp_path / "broken.toml"
+    p.write_text("[robot\nm0 = 1\n")
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    (prob,) = ei.value.problems
+    assert prob.render(str(p)).startswith(f"{p}: TOML syntax error:") and "line 1" in prob.message
+
+
+def test_overrides_revalidate(cfg):
+    c2 = with_overrides(cfg, robot={"m0": 15.0})
+    assert c2.robot.m0 == 15.0 and cfg.robot.m0 == 14.0
+    with pytest.raises(ConfigError, match="robot.w"):
+        with_overrides(cfg, robot={"w": 0.4})
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "testbed.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_check_config_cli_ok_and_errors(tmp_path, default_doc):
+    ok = _cli("check-config")
+    assert ok.returncode == 0, ok.stderr
+    assert "embedded default: OK" in ok.stdout and "dualarm" in ok.stdout
+    default_doc["robot"]["arm1"]["l1"] = 0.1
+    default_doc["robot"]["arm1"]["lc1"] = 0.05
+    default_doc["robot"]["m0"] = -14.0
+    del default_doc["imu"]["rate"]
+    bad = _cli("check-config", str(_write(tmp_path, default_doc)))
+    assert bad.returncode == 1
+    lines = [ln for ln in bad.stderr.splitlines() if ln.strip()]
+    assert f"{tmp_path / 'lab.toml'}: robot.m0: must be > 0 (got -14.0)" in lines
+    assert f"{tmp_path / 'lab.toml'}: imu.rate: missing (required key)" in lines
+    assert f"{tmp_path / 'lab.toml'}: robot.arm1.l1: must be > robot.arm1.l2 (C1), got 0.1 <= 0.2" in lines
+    assert "Traceback" not in bad.stderr and "Traceback" not in bad.stdout
+    missing = _cli("check-config", str(tmp_path / "nope.toml"))
+    assert missing.returncode == 1 and "cannot read: No such file or directory" in missing.stderr
