@@ -206,9 +206,10 @@ class ApproachObject(Maneuver):
     v_cruise: float = 0.02
     v_end: float = 0.003
     a_max: float = 0.005
+    creep: float = 0.01
 
     def __post_init__(self) -> None:
-        self._prof = Approach(self.distance, self.v_cruise, self.v_end, self.a_max)
+        self._prof = Approach(self.distance, self.v_cruise, self.v_end, self.a_max, self.creep)
 
     @property
     def duration(self) -> float:

@@ -76,7 +76,7 @@ class RequirementsMonitor:
             self._floor = max(min(self.layer, c.min) - 0.003, 0.001)
         if c.min < self._floor:
             return Reason.CLEARANCE, (f"{step}: clearance {c.min * 1e3:.1f} mm below "
-                                 f"{self._floor * 1e3:.1f} mm ({c.worst})")
+                                 f"{self._floor * 1e3:.1f} mm ({c.closest})")
         if approach and self._best is not None:
             err = self.grip_errors(state)
             if np.any(err > self._best + self.noise_floor):

@@ -86,38 +86,41 @@ class RestToRest:
 
 @dataclass(frozen=True)
 class Approach:
-    """0 → distance with a cruise speed, ending at `v_end` > 0 exactly at `distance`.
+    """0 → distance: cruise, decelerate, then creep the last `creep` metres at v_end > 0.
 
-    Deceleration from v_cruise to v_end is linear in velocity over the last
-    `decel_distance`; the velocity is ≥ v_end > 0 throughout, so the distance
-    to go is strictly decreasing. Past the end it holds still.
+    The velocity is ≥ v_end > 0 throughout, so the distance to go decreases
+    strictly (requirement (b)); within the gripping range (the last `creep`)
+    the speed is v_end, below the contact-speed limit. Past the end it holds.
     """
 
     distance: float
     v_cruise: float
     v_end: float
     a_max: float
+    creep: float = 0.01
 
     @property
-    def _phases(self) -> tuple[float, float, float, float]:
-        d, vc, ve, am = self.distance, self.v_cruise, self.v_end, self.a_max
-        vc = max(vc, ve)
-        # Start: accelerate from v_end to v_cruise; end: decelerate back.
+    def _phases(self) -> tuple[float, float, float, float, float]:
+        """(v_peak, ramp time, cruise time, ramp distance, creep distance)."""
+        ve, am = self.v_end, self.a_max
+        creep = min(self.creep, self.distance)
+        d = self.distance - creep
+        vc = max(self.v_cruise, ve)
         d_ramp = (vc * vc - ve * ve) / (2.0 * am)
         if 2.0 * d_ramp > d:
-            vc = math.sqrt(max(am * d + ve * ve, ve * ve))
+            vc = math.sqrt(am * d + ve * ve)
             d_ramp = (vc * vc - ve * ve) / (2.0 * am)
         t_ramp = (vc - ve) / am
         t_cruise = (d - 2.0 * d_ramp) / vc if vc > 0 else 0.0
-        return vc, t_ramp, max(t_cruise, 0.0), d_ramp
+        return vc, t_ramp, max(t_cruise, 0.0), d_ramp, creep
 
     @property
     def duration(self) -> float:
-        _, tr, tc, _ = self._phases
-        return 2.0 * tr + tc
+        _, tr, tc, _, creep = self._phases
+        return 2.0 * tr + tc + creep / self.v_end
 
     def at(self, t: float) -> Sample:
-        vc, tr, tc, d_ramp = self._phases
+        vc, tr, tc, d_ramp, creep = self._phases
         ve, am = self.v_end, self.a_max
         if t <= 0.0:
             return Sample(0.0, ve, 0.0)
@@ -128,4 +131,8 @@ class Approach:
         t3 = t - tr - tc
         if t3 < tr:
             return Sample(d_ramp + vc * tc + vc * t3 - 0.5 * am * t3 * t3, vc - am * t3, -am)
+        t4 = t3 - tr
+        s_dec = 2.0 * d_ramp + vc * tc
+        if t4 < creep / ve:
+            return Sample(s_dec + ve * t4, ve, 0.0)
         return Sample(self.distance, 0.0, 0.0)

@@ -263,7 +263,7 @@ class Supervisor:
         g = self.geom.grip_points(state.object_pose)
         radius = self.geom.swept_radius(self.layer)
         face = float(np.min(g @ n_o))
-        back = radius + self.cfg.control.eps_A - (c_goal @ n_o - face)
+        back = radius + self.cfg.control.eps_A - (face - c_goal @ n_o)
         # Extra standoff: the approach starts with some run-up.
         back = max(back, 0.0) + self.cfg.control.approach_standoff
         return c_goal - back * n_o, back
@@ -304,7 +304,7 @@ class Supervisor:
         self.monitor.begin_approach(t0, state)
         return ApproachObject("approach", start, t0, goal_fn=self._goal, distance=max(dist, 0.0),
                               v_cruise=min(0.02, self.v_max), v_end=0.6 * self.cfg.limits.approach_speed,
-                              a_max=self.a_max)
+                              a_max=0.5 * self.a_max, creep=0.012)
 
     def _check_contact(self, t: float, state: RobotState) -> None:
         m = self._maneuver

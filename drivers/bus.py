@@ -216,6 +216,7 @@ class CanBus:
             h.tx_dropped += 1
             return False
         msg.timestamp = self.clock()
+        msg.is_rx = False  # the log tells the master's frames from the others
         tries = 0
         with self._lock:
             while True:
@@ -241,7 +242,6 @@ class CanBus:
     # -- receiving ------------------------------------------------------------------
     def receive(self) -> list[can.Message]:
         """All frames received since the last call, error frames consumed into health."""
-        self._supervise()
         out: list[can.Message] = []
         if self._notifier is not None:
             frames = self._buffer.frames
@@ -257,6 +257,7 @@ class CanBus:
                 if msg is None:
                     break
                 self._take(msg, out)
+        self._supervise()  # after the drain: a re-opened bus must not lose queued frames
         return out
 
     def set_direct_handler(self, handler: Callable[[can.Message], None] | None) -> None:
@@ -368,6 +369,11 @@ class CanBus:
     def health(self) -> BusHealth:
         h = self._health
         return BusHealth(**{k: getattr(h, k) for k in h.__dataclass_fields__})
+
+    @property
+    def threaded(self) -> bool:
+        """True when a Notifier thread receives (hardware); False in lockstep."""
+        return self._notifier is not None
 
     @property
     def ok(self) -> bool:

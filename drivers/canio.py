@@ -76,6 +76,9 @@ class CanCodec:
         self.db = load_dbc(cfg)
         self.bad = bad if bad is not None else BadFrames()
         self.n_valves = len(cfg.thrusters.valve)
+        if self.n_valves > 8:
+            raise ValueError(f"thrusters.valve: the valve board (VALVE_CMD) drives at most 8 "
+                             f"valves, the config has {self.n_valves}")
         self.period = cfg.thrusters.pwm_period
         self.resolution = cfg.thrusters.resolution
         self.clipped_commands = 0
@@ -142,7 +145,7 @@ class CanCodec:
             return None
         try:
             v = dbmsg.decode(bytes(msg.data), decode_choices=False)
-        except (cantools.database.DecodeError, ValueError) as e:
+        except Exception as e:  # whatever the payload, never into the loop
             self.bad.add("decode_error", msg, f"{dbmsg.name}: {e}")
             return None
         for name, lo, hi in self._ranges[msg.arbitration_id]:
@@ -229,6 +232,12 @@ class CanNodes:
         self.bad = BadFrames()
         self.drives = JointDrives(cfg, self.bus, self.bad)
         self.codec = CanCodec(cfg, self.bad)
+        clash = self.codec.ids & set(self.drives.cob_ids)
+        if clash:
+            self.bus.close()
+            raise ValueError("can ids used twice: " + ", ".join(
+                f"0x{i:03X} ({self.drives.cob_ids[i]} and a DBC frame)" for i in sorted(clash))
+                + "; change imu.can_id or the drives' node ids")
         self._latest: dict[type, object] = {}
         self._t_rx: dict[str, float] = {}
         self._joints: JointMeasurement | None = None
@@ -275,7 +284,15 @@ class CanNodes:
         self._now(cmd.t)
         self.bus.send(self.codec.encode_grippers(cmd))
 
+    def enable(self) -> None:
+        """(Re-)request the enable sequence; releases a latched quick stop."""
+        self.drives.enable()
+
+    def disable(self) -> None:
+        self.drives.disable()
+
     def quick_stop(self) -> None:
+        """All drives to QUICK STOP ACTIVE (holding position) until `enable()`."""
         self.drives.quick_stop()
 
     def fault_reset(self, joint: str | None = None) -> None:

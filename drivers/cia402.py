@@ -72,7 +72,7 @@ class DriveFault:
     t: float
     joint: str
     node_id: int
-    kind: str  # "emcy", "heartbeat", "bootup"
+    kind: str  # "emcy", "statusword" (FAULT without its EMCY), "heartbeat", "bootup"
     code: int  # EMCY error code (0 for the non-EMCY kinds)
     register: int
     text: str
@@ -165,7 +165,8 @@ class JointDrives:
         self.stale = cfg.safety.stale_joints_cycles * self.cycle
         self.mode = Mode.CST
         self.want_enabled = False
-        self.hold = False
+        self.hold = False  # quick stop in effect this cycle
+        self._qs_latched = False  # quick_stop() holds until enable()
         self.faults_new: list[DriveFault] = []
         self.fault_log: list[DriveFault] = []
         self.syncs = 0
@@ -173,7 +174,6 @@ class JointDrives:
         self._next_master_hb = -math.inf
         self._t = 0.0
         self._routes: dict[int, Callable[[can.Message], bool]] = {}
-        self._last_cmd: JointCommand | None = None
         for d in self.drives:
             for n, cob in d.tpdo_id.items():
                 self._routes[cob] = self._tpdo_route(d, n)
@@ -192,12 +192,19 @@ class JointDrives:
         """
         self._t = t
         self.mode = Mode(mode)
+        if peer is None and not self.bus.threaded:
+            raise ValueError("start-up on a lockstep bus needs a peer to answer the SDO "
+                             "requests (e.g. MockCanNetwork.service), or a notifier bus")
         if peer is not None:
             def pump() -> None:
                 peer()
                 for msg in self.bus.receive():
                     self.feed(msg)
             self.network.after_send = pump
+            # The answer is queued before the client waits, or it never comes: do not
+            # wait on the wall clock for it.
+            for d in self.drives:
+                d.node.sdo.RESPONSE_TIMEOUT = 0.0
         else:
             self.bus.set_direct_handler(self.feed)
         try:
@@ -207,6 +214,8 @@ class JointDrives:
         finally:
             self.network.after_send = None
             self.bus.set_direct_handler(None)
+            for d in self.drives:
+                d.node.sdo.__dict__.pop("RESPONSE_TIMEOUT", None)
         for d in self.drives:
             d.started = True
             d.hb_t = t  # supervision grace: the first heartbeat is due within one period
@@ -259,15 +268,16 @@ class JointDrives:
 
     # -- commands (cyclic path, non-blocking) ----------------------------------------------
     def enable(self) -> None:
+        """Request the enable sequence (and release a latched quick stop)."""
         self.want_enabled = True
-        self.hold = False
+        self._qs_latched = False
 
     def disable(self) -> None:
         self.want_enabled = False
 
     def quick_stop(self) -> None:
-        """Every drive to QUICK STOP ACTIVE (holds position, 0x605A = 6) until re-commanded."""
-        self.hold = True
+        """Every drive to QUICK STOP ACTIVE (holds position, 0x605A = 6) until `enable()`."""
+        self._qs_latched = True
 
     def fault_reset(self, joint: str | None = None) -> None:
         """Reset the fault of one drive (or all): 0x0000 then the 0x0080 rising edge."""
@@ -281,10 +291,8 @@ class JointDrives:
         t = cmd.t
         self._t = t
         self._close_sync_window()
-        if cmd.mode is JointMode.HOLD:
-            self.hold = True
-        elif self.hold and self.want_enabled:
-            self.hold = False
+        # HOLD holds for as long as it is commanded; quick_stop() until enable().
+        self.hold = self._qs_latched or cmd.mode is JointMode.HOLD
         if cmd.mode is JointMode.POSITION:
             mode = Mode.CSP
         elif cmd.mode is JointMode.TORQUE:
@@ -294,6 +302,10 @@ class JointDrives:
         self.mode = mode
         torque = np.asarray(cmd.torque, dtype=float)
         pos = None if cmd.position is None else np.asarray(cmd.position, dtype=float)
+        for name, arr in (("torque", torque), ("position", pos)):
+            if arr is not None and arr.shape != (4,):
+                raise ValueError(f"JointCommand.{name}: expected 4 values (θ1, θ2, θ1', θ2'), "
+                                 f"got shape {arr.shape}")
         send = self.network.send_message
         for d in self.drives:
             if not d.started:
@@ -315,7 +327,6 @@ class JointDrives:
         if t >= self._next_master_hb:
             send(od.HEARTBEAT_BASE + od.MASTER_NODE_ID, bytes([0x05]))
             self._next_master_hb = t + self.hb_period
-        self._last_cmd = cmd
 
     def _controlword(self, d: _Drive) -> int:
         s = d.state
@@ -439,6 +450,10 @@ class JointDrives:
                 d.hb_lost = True
                 self._fault(d, t, "heartbeat", 0, 0, f"no heartbeat for {t - d.hb_t:.3f} s "
                                                      f"(limit {self.hb_consumer:.3f} s)")
+            if d.state is State402.FAULT and d.fault is None and d.reset_phase == 0:
+                # FAULT seen on the statusword without its EMCY (lost, e.g. during bus-off)
+                self._fault(d, t, "statusword", d.error_code, 0,
+                            od.emcy_text(d.error_code) if d.error_code else "fault on statusword")
             pos[i] = d.scale.angle(d.position)
             vel[i] = d.scale.rate(d.velocity)
             tq[i] = d.scale.torque(d.torque)
@@ -451,6 +466,21 @@ class JointDrives:
         if not np.isfinite(t_sample):
             t_sample = t
         return JointMeasurement(t=t_sample, position=pos, velocity=vel, torque=tq, valid=valid)
+
+    @property
+    def cob_ids(self) -> dict[int, str]:
+        """Every COB-ID the drives and the master use on the bus, with what it is."""
+        ids = {od.NMT_ID: "NMT", od.SYNC_ID: "SYNC",
+               od.HEARTBEAT_BASE + od.MASTER_NODE_ID: "master heartbeat"}
+        for d in self.drives:
+            n = d.node_id
+            for base, what in ((od.EMCY_BASE, "EMCY"), (od.SDO_TX_BASE, "SDO tx"),
+                               (od.SDO_RX_BASE, "SDO rx"), (od.HEARTBEAT_BASE, "heartbeat")):
+                ids[base + n] = f"{d.joint} {what}"
+            for k in range(od.N_PDO):
+                ids[od.TPDO_BASE[k] + n] = f"{d.joint} TPDO{k + 1}"
+                ids[od.RPDO_BASE[k] + n] = f"{d.joint} RPDO{k + 1}"
+        return ids
 
     def new_faults(self) -> list[DriveFault]:
         """Faults since the last call (for events); `health()` keeps the active ones."""

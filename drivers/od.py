@@ -154,7 +154,9 @@ EMCY_TEXT: dict[int, str] = {
     0x4310: "drive over-temperature",
     0x5530: "EEPROM fault",
     0x7305: "incremental encoder 1 fault",
+    0x8110: "CAN overrun: frames lost",
     0x8130: "heartbeat error: master heartbeat lost",
+    0x8210: "PDO not processed: length error",
     0x8250: "RPDO timeout: no command from the master",
     0x8611: "following error",
 }
@@ -218,14 +220,14 @@ class DriveScaling:
         return int(round(1000.0 * self.max_torque / self.rated_torque))
 
     def counts(self, angle: float) -> int:
-        """Joint angle (rad) -> position in counts (nearest count)."""
-        return int(round(angle * self.counts_per_rad))
+        """Joint angle (rad) -> position in counts (nearest count, within INTEGER32)."""
+        return _int32(angle * self.counts_per_rad)
 
     def angle(self, counts: int) -> float:
         return counts / self.counts_per_rad
 
     def counts_per_s(self, rate: float) -> int:
-        return int(round(rate * self.counts_per_rad))
+        return _int32(rate * self.counts_per_rad)
 
     def rate(self, counts_per_s: int) -> float:
         return counts_per_s / self.counts_per_rad
@@ -237,6 +239,10 @@ class DriveScaling:
 
     def torque(self, permille: int) -> float:
         return permille * self.rated_torque / 1000.0
+
+
+def _int32(x: float) -> int:
+    return int(round(min(max(x, -2.0**31), 2.0**31 - 1)))
 
 
 # -- the object dictionary -------------------------------------------------------------
@@ -325,6 +331,11 @@ def drive_object_dictionary(node_id: int) -> odm.ObjectDictionary:
         ("Interpolation time period value", odm.UNSIGNED8, "rw", 1),
         ("Interpolation time index", odm.INTEGER8, "rw", -3)]))
     return od
+
+
+def write_eds(path: str, node_id: int = 1) -> None:
+    """Export the dictionary as an EDS file for lab tools; generated, never edited by hand."""
+    odm.export_od(drive_object_dictionary(node_id), path, doc_type="eds")
 
 
 # -- PDO layouts -------------------------------------------------------------------------

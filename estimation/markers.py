@@ -59,21 +59,34 @@ def detector_parameters(refinement: str = "subpix", window: int | None = None
     return p
 
 
-def _bilinear(gray: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
-    """Grey values at sub-pixel points (..., 2) (float64), None if any falls off the image."""
-    x, y = pts[..., 0], pts[..., 1]
-    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
+def _bilinear(gray: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grey values at sub-pixel points (..., 2) and whether each point is on the image."""
     h, w = gray.shape
-    if x0.min() < 0 or y0.min() < 0 or x0.max() >= w - 1 or y0.max() >= h - 1:
-        return None
+    x = np.clip(pts[..., 0], 0.0, w - 1.001)
+    y = np.clip(pts[..., 1], 0.0, h - 1.001)
+    ok = (x == pts[..., 0]) & (y == pts[..., 1])
+    x0, y0 = x.astype(np.intp), y.astype(np.intp)
     fx, fy = x - x0, y - y0
-    g00, g01 = gray[y0, x0].astype(np.float64), gray[y0, x0 + 1].astype(np.float64)
-    g10, g11 = gray[y0 + 1, x0].astype(np.float64), gray[y0 + 1, x0 + 1].astype(np.float64)
-    return (g00 * (1 - fx) + g01 * fx) * (1 - fy) + (g10 * (1 - fx) + g11 * fx) * fy
+    flat = gray.reshape(-1)
+    i = y0 * w + x0
+    g00, g01 = flat.take(i).astype(np.float32), flat.take(i + 1).astype(np.float32)
+    g10, g11 = flat.take(i + w).astype(np.float32), flat.take(i + w + 1).astype(np.float32)
+    top = g00 + (g01 - g00) * fx
+    return top + (g10 + (g11 - g10) * fx - top) * fy, ok
 
 
-def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None) -> np.ndarray | None:
-    """Corners re-located from the marker's four outer edges, or None where that fails.
+_PROFILES = 12  # profiles across each edge
+_SAMPLES = 17  # samples along each profile, over ±0.6 cell
+_ITERATIONS = 3  # re-centring passes of the profiles on the edge
+_REACH = 0.6  # half-length of a profile, in cells (less than the one-cell border)
+
+
+def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of markers (M, 4, 2) re-located from their four outer edges.
+
+    Returns (corners (M, 4, 2), ok (M,)); where ok is False the input corners
+    are returned unchanged.
 
     OpenCV's corner refinement (cornerSubPix) looks at a few pixels round each
     corner and is biased by ~0.1-0.4 px on markers of a few pixels per cell
@@ -84,60 +97,59 @@ def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None)
     between ink and paper), which is unbiased for any symmetric blur and
     linear in the noise. The edge points are undistorted (lines stay lines),
     a line is fitted to each edge and adjacent lines are intersected; the
-    corners are distorted back into image pixels.
+    corners are distorted back into image pixels. All markers of a frame are
+    refined together (one array pass, not one per marker).
     """
-    c = np.asarray(corners, float)
-    nxt = np.roll(c, -1, axis=0)
-    side = np.linalg.norm(nxt - c, axis=1)
-    if side.min() < 4:
-        return None
-    cell = float(side.mean()) / cells
-    a = max(0.6 * cell, 1.0)
-    d = np.linspace(-a, a, max(int(round(2 * a / 0.4)), 4) + 1)
-    k = int(np.clip(side.mean() / 2.0, 6, 24))
-    ts = np.linspace(0.2, 0.8, k)
-    tdir = (nxt - c) / side[:, None]
-    normal = np.column_stack((tdir[:, 1], -tdir[:, 0]))
-    mid = (c + nxt) / 2 - c.mean(axis=0)
-    normal *= np.where(np.sum(mid * normal, axis=1) < 0, -1.0, 1.0)[:, None]  # outward
-    base = c[:, None, :] + ts[None, :, None] * (nxt - c)[:, None, :]  # (4, k, 2)
-    shift = np.zeros((4, k))
-    for _ in range(2):
-        off = shift[..., None] + d  # (4, k, m)
-        pts = base[:, :, None, :] + off[..., None] * normal[:, None, None, :]
-        v = _bilinear(gray, pts)
-        if v is None:
-            return None
-        ink = v[:, :, :2].mean(axis=(1, 2))[:, None, None]
-        paper = v[:, :, -2:].mean(axis=(1, 2))[:, None, None]
-        if np.any(paper - ink < 10):
-            return None
-        n = (v - ink) / (paper - ink)
-        area = np.sum((n[..., 1:] + n[..., :-1]) * 0.5 * np.diff(d), axis=-1)
-        shift = shift + np.clip(a - area, -a, a)
-    edge = base + shift[..., None] * normal[:, None, :]  # (4, k, 2)
-    flat = edge.reshape(-1, 2)
-    und = camera.normalize(flat) if camera is not None else flat
-    und = und.reshape(4, k, 2)
+    c = np.asarray(corners, float).reshape(-1, 4, 2)
+    M = len(c)
+    if M == 0:
+        return c, np.zeros(0, bool)
+    nxt = np.roll(c, -1, axis=1)
+    side = np.linalg.norm(nxt - c, axis=2)  # (M, 4)
+    cell = side.mean(axis=1) / cells  # (M,)
+    a = np.maximum(_REACH * cell, 1.0)  # (M,)
+    d = a[:, None] * np.linspace(-1.0, 1.0, _SAMPLES)  # (M, m)
+    ts = np.linspace(0.2, 0.8, _PROFILES)
+    tdir = (nxt - c) / np.maximum(side, 1e-9)[..., None]
+    normal = np.stack((tdir[..., 1], -tdir[..., 0]), axis=-1)  # (M, 4, 2)
+    mid = (c + nxt) / 2 - c.mean(axis=1, keepdims=True)
+    normal *= np.where(np.sum(mid * normal, axis=-1) < 0, -1.0, 1.0)[..., None]  # outward
+    base = c[:, :, None, :] + ts[None, None, :, None] * (nxt - c)[:, :, None, :]  # (M, 4, k, 2)
+    shift = np.zeros((M, 4, _PROFILES))
+    ok = side.min(axis=1) >= 4
+    dd = np.diff(d, axis=1)[:, None, None, :]
+    for _ in range(_ITERATIONS):
+        off = shift[..., None] + d[:, None, None, :]  # (M, 4, k, m)
+        pts = base[:, :, :, None, :] + off[..., None] * normal[:, :, None, None, :]
+        v, on = _bilinear(gray, pts)
+        ok &= on.all(axis=(1, 2, 3))
+        ink = v[..., :2].mean(axis=(2, 3))[..., None, None]  # per edge
+        paper = v[..., -2:].mean(axis=(2, 3))[..., None, None]
+        contrast = paper - ink
+        ok &= np.all(contrast[..., 0, 0] >= 10, axis=1)
+        n = (v - ink) / np.where(contrast > 0, contrast, 1.0)
+        area = np.sum((n[..., 1:] + n[..., :-1]) * 0.5 * dd, axis=-1)
+        shift = np.clip(shift + a[:, None, None] - area, -a[:, None, None], a[:, None, None])
+    edge = base + shift[..., None] * normal[:, :, None, :]  # (M, 4, k, 2)
+    und = camera.normalize(edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
     # Total least squares line per edge: centroid and principal direction
     # (the angle of the scatter's major axis, ½ atan2(2 Sxy, Sxx - Syy)).
-    cen = und.mean(axis=1)
-    r = und - cen[:, None, :]
-    phi = 0.5 * np.arctan2(2 * np.sum(r[..., 0] * r[..., 1], axis=1),
-                           np.sum(r[..., 0] ** 2 - r[..., 1] ** 2, axis=1))
-    dirs = np.column_stack((np.cos(phi), np.sin(phi)))
-    out = np.empty((4, 2))
-    for i in range(4):
-        j = (i - 1) % 4  # corner i ends edge i-1 and starts edge i
-        A = np.column_stack((dirs[i], -dirs[j]))
-        if abs(np.linalg.det(A)) < 1e-9:
-            return None
-        s_ = np.linalg.solve(A, cen[j] - cen[i])
-        out[i] = cen[i] + s_[0] * dirs[i]
-    px = camera.project_normalized(out) if camera is not None else out
-    if not np.all(np.isfinite(px)) or np.max(np.linalg.norm(px - c, axis=1)) > max(2.0, 0.8 * cell):
-        return None
-    return px
+    cen = und.mean(axis=2)  # (M, 4, 2)
+    r = und - cen[:, :, None, :]
+    phi = 0.5 * np.arctan2(2 * np.sum(r[..., 0] * r[..., 1], axis=2),
+                           np.sum(r[..., 0] ** 2 - r[..., 1] ** 2, axis=2))
+    dirs = np.stack((np.cos(phi), np.sin(phi)), axis=-1)  # (M, 4, 2)
+    # Corner i ends edge i-1 and starts edge i: cen_i + s dir_i = cen_j + u dir_j.
+    dj, cj = np.roll(dirs, 1, axis=1), np.roll(cen, 1, axis=1)
+    det = dirs[..., 0] * -dj[..., 1] + dj[..., 0] * dirs[..., 1]
+    ok &= np.all(np.abs(det) > 1e-6, axis=1)
+    rhs = cj - cen
+    s_ = (rhs[..., 0] * -dj[..., 1] + dj[..., 0] * rhs[..., 1]) / np.where(np.abs(det) > 1e-6, det, 1.0)
+    out = cen + s_[..., None] * dirs
+    px = camera.project_normalized(out.reshape(-1, 2)).reshape(M, 4, 2) if camera is not None else out
+    moved = np.linalg.norm(px - c, axis=2).max(axis=1)
+    ok &= np.all(np.isfinite(px), axis=(1, 2)) & (moved <= np.maximum(2.0, 0.8 * cell))
+    return np.where(ok[:, None, None], px, c), ok
 
 
 def _to_gray(image: np.ndarray) -> np.ndarray:
@@ -155,16 +167,25 @@ class _Track:
 
 
 class MarkerDetector:
-    """Detects markers of one dictionary; tracks them between frames when `track` is on."""
+    """Detects markers of one dictionary; tracks them between frames when `track` is on.
 
-    def __init__(self, dictionary: str, *, known_ids: set[int] | None = None, refinement: str = "subpix",
+    With `edges` on (the default) corners come from `refine_edges` and OpenCV's
+    own refinement is not needed (`refinement="none"`); with edges off use
+    refinement="subpix". `camera` (a CameraGeometry) lets the edge fit
+    undistort; without it edges are fitted in image pixels.
+    """
+
+    def __init__(self, dictionary: str, *, known_ids: set[int] | None = None, refinement: str = "none",
                  track: bool = True, margin_px: float = 12.0, margin_frac: float = 0.35,
                  tiles: tuple[int, int] = (6, 6), max_misses: int = 3, edges: bool = True,
-                 camera=None, roi_window: int = 13, track_ids: set[int] | None = None, parameters: cv2.aruco.DetectorParameters | None = None):
+                 camera=None, track_ids: set[int] | None = None,
+                 parameters: cv2.aruco.DetectorParameters | None = None):
         self.dictionary_name = dictionary
         dictionary_ = dictionary_by_name(dictionary)
         self._detector = cv2.aruco.ArucoDetector(dictionary_, parameters or detector_parameters(refinement))
-        self._roi_detector = cv2.aruco.ArucoDetector(dictionary_, detector_parameters(refinement, roi_window))
+        self._roi_params = detector_parameters(refinement)
+        self._roi_detector = cv2.aruco.ArucoDetector(dictionary_, self._roi_params)
+        self._full_min_perimeter_rate = self._detector.getDetectorParameters().minMarkerPerimeterRate
         self.cells = dictionary_.markerSize + 2
         self.edges = edges
         self.camera = camera
@@ -186,28 +207,43 @@ class MarkerDetector:
         self._tracks.clear()
 
     # -- detection ------------------------------------------------------------
-    def detect_region(self, gray: np.ndarray, box: tuple[int, int, int, int] | None = None
-                      ) -> list[MarkerDetection]:
-        """Markers inside box (x0, y0, x1, y1) (the whole image when None), in image pixels."""
+    def detect_region(self, gray: np.ndarray, box: tuple[int, int, int, int] | None = None,
+                      side: float | None = None) -> list[MarkerDetection]:
+        """Markers inside box (x0, y0, x1, y1) (the whole image when None), in image pixels.
+
+        In a box around markers of known size (`side`, px, the smallest there)
+        the detector examines only candidates of at least half that perimeter
+        (OpenCV's limit is relative to the image size, so in a small box it
+        would take every data cell for a candidate and cost ten times more)
+        and thresholds once, with a window of about a third of the side (one
+        fixed window misses either the small or the large markers). Without
+        `side` (a tile of the rolling search) it uses OpenCV's three windows and
+        a full frame's smallest perimeter.
+        """
         if box is None:
             x0 = y0 = 0
             crop = gray
+            detector = self._detector
         else:
             x0, y0, x1, y1 = box
             crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-        detector = self._detector if box is None else self._roi_detector
+            p = self._roi_params
+            if side is None:
+                p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax = 3, 23
+                min_perimeter = self._full_min_perimeter_rate * max(gray.shape[:2])
+            else:
+                win = int(np.clip(round(side / 3.0), 3, 23)) | 1
+                p.adaptiveThreshWinSizeMin = p.adaptiveThreshWinSizeMax = win
+                min_perimeter = 2.0 * side
+            p.minMarkerPerimeterRate = min(min_perimeter / max(crop.shape[:2]), 4.0)
+            self._roi_detector.setDetectorParameters(p)
+            detector = self._roi_detector
         corners, ids, _ = detector.detectMarkers(crop)
         if ids is None:
             return []
         off = np.array([x0, y0], float)
-        out = []
-        for c, i in zip(corners, ids.ravel(), strict=True):
-            px = c.reshape(4, 2).astype(float) + off
-            if self.edges:
-                refined = refine_edges(gray, px, self.cells, self.camera)
-                px = refined if refined is not None else px
-            out.append(MarkerDetection(int(i), px))
-        return out
+        return [MarkerDetection(int(i), c.reshape(4, 2).astype(float) + off)
+                for c, i in zip(corners, ids.ravel(), strict=True)]
 
     def detect(self, image: np.ndarray) -> list[MarkerDetection]:
         """The markers of one frame: tracked regions and a rolling tile, or the full frame."""
@@ -221,17 +257,24 @@ class MarkerDetector:
             found = []
             # The tile is searched on its own (not merged): merging it with a
             # tracked box would make one large region and cost more than both.
-            for box in _merge(self._boxes(gray.shape)) + [self._next_tile(gray.shape)]:
-                found.extend(self.detect_region(gray, box))
+            for box, side in self._boxes(gray.shape):
+                found.extend(self.detect_region(gray, box, side))
+            if self._missing():
+                found.extend(self.detect_region(gray, self._next_tile(gray.shape)))
         found = self._unique(found)
+        if self.edges and found:
+            px, _ = refine_edges(gray, np.array([f.corners for f in found]), self.cells, self.camera)
+            found = [MarkerDetection(f.id, p) for f, p in zip(found, px, strict=True)]
         if self.track:
             self._update(found)
         return found
 
     # -- tracking -------------------------------------------------------------
-    def _boxes(self, shape: tuple[int, ...]) -> list[tuple[int, int, int, int]]:
+    def _boxes(self, shape: tuple[int, ...]) -> list[tuple[tuple[int, int, int, int], float]]:
+        """Search boxes round the predicted markers (overlapping ones merged), each with the
+        side (px) of the smallest marker predicted in it."""
         h, w = shape[:2]
-        boxes = []
+        boxes, perims = [], []
         for tr in self._tracks.values():
             gap = self._count - tr.last
             c = tr.corners + tr.velocity * gap
@@ -242,7 +285,18 @@ class MarkerDetector:
             box = (max(x0, 0), max(y0, 0), min(x1, w), min(y1, h))
             if box[2] - box[0] > 8 and box[3] - box[1] > 8:
                 boxes.append(box)
-        return boxes
+                perims.append(side)
+        out = []
+        for box in _merge(boxes):
+            inside = [p for b, p in zip(boxes, perims, strict=True)
+                      if b[0] >= box[0] and b[1] >= box[1] and b[2] <= box[2] and b[3] <= box[3]]
+            out.append((box, min(inside, default=8.0)))
+        return out
+
+    def _missing(self) -> bool:
+        """Whether some marker that should be followed is not (lost, occluded or never seen)."""
+        live = {i for i, t in self._tracks.items() if t.misses == 0}
+        return self.track_ids is None or not set(self.track_ids) <= live
 
     def _next_tile(self, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
         h, w = shape[:2]
@@ -250,10 +304,10 @@ class MarkerDetector:
         i = self._tile % (nx * ny)
         self._tile += 1
         tx, ty = i % nx, i // nx
-        # Tiles overlap by the largest tracked marker (or 1/12 of the frame), so
-        # a marker on a seam lies wholly inside one of them.
+        # Tiles overlap by more than the largest tracked marker (or 1/40 of the
+        # frame), so a marker on a seam lies wholly inside one of them.
         sides = [float(np.ptp(t.corners, axis=0).max()) for t in self._tracks.values()]
-        ov = int(1.2 * max(sides + [max(w, h) / 40]))
+        ov = int(0.6 * max(sides + [max(w, h) / 40])) + 2
         x0, x1 = tx * w // nx - ov, (tx + 1) * w // nx + ov
         y0, y1 = ty * h // ny - ov, (ty + 1) * h // ny + ov
         return max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)

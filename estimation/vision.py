@@ -73,17 +73,22 @@ class RigidFit:
     residual: np.ndarray  # (N,) per-corner residual length in units of its σ (√(rᵀ W r))
 
 
-def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterations: int = 3) -> RigidFit:
+def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
+    """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
+    mc, pc = model.mean(axis=0), measured.mean(axis=0)
+    a, b = model - mc, measured - pc
+    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    return th, pc - rot(th) @ mc
+
+
+def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterations: int = 2) -> RigidFit:
     """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
 
     `info` (N, 2, 2) is each measured point's information matrix (inverse
     covariance). Starts from the closed-form (Procrustes) solution, then
     Gauss-Newton; the covariance is the inverse information of the fit.
     """
-    mc, pc = model.mean(axis=0), measured.mean(axis=0)
-    a, b = model - mc, measured - pc
-    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
-    t = pc - rot(th) @ mc
+    th, t = procrustes(model, measured)
     H = np.eye(3)
     for _ in range(iterations):
         R = rot(th)
@@ -193,21 +198,34 @@ class VisionPipeline:
         """Observations from detected markers (capture time t) and the markers rejected, with why."""
         rejected: dict[int, str] = {}
         good: dict[str, list[tuple]] = {"base": [], "object": [], "table": []}
+        known = []
         for d in dets:
-            m = self.markers.get(d.id)
-            if m is None:
+            if d.id in self.markers:
+                known.append(d)
+            else:
                 rejected[d.id] = "unknown_id"
-                continue
-            xy = self.camera.backproject(d.corners, m.height)
-            A = self.camera.pixel_jacobian(xy, m.height)
-            sigma = self.corner_sigma(d.corners)
-            info = np.einsum("nki,nkj->nij", A, A) / sigma**2
-            single = fit_rigid(square_corners(m.size), xy, info, iterations=2)
-            if not np.all(np.isfinite(single.pose)) or \
-                    np.sqrt(np.mean(single.residual**2)) * sigma > self.max_reprojection_px:
-                rejected[d.id] = "reprojection"
-                continue
-            good[m.body].append((m, xy, info, sigma))
+        if known:
+            # All corners of the frame at once: undistort, onto each marker's
+            # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).
+            ms = [self.markers[d.id] for d in known]
+            px = np.concatenate([d.corners for d in known])
+            heights = np.repeat([m.height for m in ms], 4)
+            xy = self.camera.backproject(px, heights).reshape(-1, 4, 2)
+            A = self.camera.pixel_jacobian(xy.reshape(-1, 2), heights)
+            AtA = np.einsum("nki,nkj->nij", A, A).reshape(-1, 4, 2, 2)
+            A = A.reshape(-1, 4, 2, 2)
+            for k, (d, m) in enumerate(zip(known, ms, strict=True)):
+                sigma = self.corner_sigma(d.corners)
+                # The marker alone against its printed square: corners that do
+                # not make that square (a wrong height, a partly hidden marker,
+                # a false detection) are not used.
+                th, shift = procrustes(square_corners(m.size), xy[k])
+                r = xy[k] - (square_corners(m.size) @ rot(th).T + shift)
+                rms = float(np.sqrt(np.mean(np.einsum("nij,nj->ni", A[k], r) ** 2) * 2))
+                if not math.isfinite(rms) or rms > self.max_reprojection_px:
+                    rejected[d.id] = "reprojection"
+                    continue
+                good[m.body].append((m, xy[k], AtA[k] / sigma**2, sigma))
         self.counters.update(rejected.values())
         out: list[Observation] = []
         for body in ("base", "object"):

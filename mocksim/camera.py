@@ -325,3 +325,27 @@ def _densify(poly: np.ndarray, per_edge: int = 16) -> np.ndarray:
     poly = np.asarray(poly, float)
     s = np.arange(per_edge)[:, None] / per_edge
     return np.concatenate([a + s * (b - a) for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True)])
+
+
+def random_scene(cfg: TestbedConfig, rng: np.random.Generator, clearance: float = 1.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A random scene for vision tests and benchmarks: (q, qd, object pose, object velocity).
+
+    The base anywhere in view at any heading, joints in their usual ranges,
+    velocities up to cfg.limits, and the object at least `clearance` from the
+    base centre so no arm passes over it (occlusion is tested on purpose, not
+    by chance).
+    """
+    lim = cfg.limits
+    q = np.array([*rng.uniform([0.3, -1.2, 1.8, 0.3], [1.3, -0.3, 2.8, 1.2]), rng.uniform(-math.pi, math.pi),
+                  *rng.uniform([-1.2, -0.8], [1.2, 0.8])])
+    centre = body_to_table((q[5], q[6], q[4]), [np.mean(cfg.base.x_range), np.mean(cfg.base.y_range)])
+    while True:
+        obj = np.array([*rng.uniform([-1.5, -1.1], [1.5, 1.1]), rng.uniform(-math.pi, math.pi)])
+        if np.linalg.norm(obj[:2] - centre) > clearance:
+            break
+    w_j, w_b = math.radians(lim.joint_speed_deg), math.radians(lim.base_rate_deg)
+    qd = np.array([*rng.uniform(-w_j, w_j, 4), rng.uniform(-w_b, w_b),
+                   *rng.uniform(-1, 1, 2) * lim.base_speed / math.sqrt(2)])
+    ov = np.array([*rng.uniform(-1, 1, 2) * lim.base_speed / math.sqrt(2), rng.uniform(-w_b, w_b)])
+    return q, qd, obj, ov

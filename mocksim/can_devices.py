@@ -34,7 +34,7 @@ import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.mocksim.can_faults import CanFaults
-from testbed.mocksim.cia402_device import MockDrive
+from testbed.mocksim.cia402_device import MockDrive, effective_joint_inertia, position_gains
 
 ESTOP_PERIOD = 0.050
 VALVE_STATUS_PERIOD = 0.020
@@ -53,7 +53,8 @@ class PlantPort(Protocol):
     def valve_open_mask(self) -> int: ...
     def supply_pressure(self) -> float: ...
     def set_gripper(self, arm: int, close: bool) -> None: ...
-    def gripper_state(self) -> tuple[tuple[bool, bool], tuple[bool, bool]]: ...
+    def gripper_state(self) -> tuple[tuple[bool, bool], tuple[bool, bool]]:
+        """((closed1, closed2), (holding1, holding2))."""
 
 
 def load_dbc(cfg: TestbedConfig) -> cantools.database.can.Database:
@@ -195,6 +196,7 @@ class MockImu(_DbcNode):
         self.bias = float(rng.normal(0.0, self.bias_sigma))
         self._phi = math.exp(-self.period / GYRO_BIAS_TAU)
         self.silent = False
+        self.temperature = 25.0  # °C
         self.counter = 0
         self.next_due = 0.0
 
@@ -212,7 +214,7 @@ class MockImu(_DbcNode):
         self.counter = (self.counter + 1) & 0xFF
         if self.silent:
             return
-        self.send("IMU_RATE", {"RATE_Z": rate, "TEMPERATURE": 25.0 + 0.01 * self.counter / 256,
+        self.send("IMU_RATE", {"RATE_Z": rate, "TEMPERATURE": self.temperature,
                                "STATUS": status, "COUNTER": self.counter})
 
 
@@ -235,7 +237,7 @@ class MockGrippers(_DbcNode):
         if t < self._next_status - 1e-9:
             return
         self._next_status = t + GRIPPER_STATUS_PERIOD
-        (c1, h1), (c2, h2) = self.plant.gripper_state()
+        (c1, c2), (h1, h2) = self.plant.gripper_state()  # ((closed), (holding)) per arm
         self.counter = (self.counter + 1) & 0xFF
         self.send("GRIPPER_STATUS", {"CLOSED_1": int(c1), "HOLDING_1": int(h1),
                                      "CLOSED_2": int(c2), "HOLDING_2": int(h2),
@@ -271,7 +273,10 @@ class MockCanNetwork:
     """All mock CAN nodes on one bus, stepped in lockstep with the plant."""
 
     def __init__(self, cfg: TestbedConfig, bus: BusSource, plant: PlantPort, seed: int = 0, *,
-                 drive_kp: float = 40.0, drive_kd: float = 1.5):
+                 drive_bandwidth: float = 30.0,
+                 drive_gains: list[tuple[float, float]] | None = None):
+        """`drive_gains` [(kp, kd)] per joint overrides the drives' position-loop tuning,
+        by default `position_gains` on `effective_joint_inertia(cfg)` at `drive_bandwidth`."""
         if bus is None:
             bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel,
                           preserve_timestamps=True)
@@ -287,8 +292,10 @@ class MockCanNetwork:
         self.t = 0.0
         self.frames_rx = 0
         self.frames_tx = 0
-        self.drives = [MockDrive(cfg.drive_for(j), i, self.network, kp=drive_kp, kd=drive_kd)
-                       for i, j in enumerate(JOINT_NAMES)]
+        if drive_gains is None:
+            drive_gains = [position_gains(J, drive_bandwidth) for J in effective_joint_inertia(cfg)]
+        self.drives = [MockDrive(cfg.drive_for(j), i, self.network, kp=drive_gains[i][0],
+                                 kd=drive_gains[i][1]) for i, j in enumerate(JOINT_NAMES)]
         self.valves = MockValveBoard(cfg, self.network, self.db, plant)
         self.imu = MockImu(cfg, self.network, self.db, plant, self.rng)
         self.grippers = MockGrippers(self.network, self.db, plant)

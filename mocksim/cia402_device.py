@@ -34,12 +34,37 @@ import struct
 from dataclasses import dataclass
 
 import canopen
+import numpy as np
 from canopen import objectdictionary as odm
 from canopen.sdo import SdoAbortedError
 
-from testbed.config import DriveConfig
+from testbed.config import DriveConfig, TestbedConfig
 from testbed.drivers import od
 from testbed.drivers.od import Mode, State402
+from testbed.model import DualArmModel, RobotParams
+
+
+def effective_joint_inertia(cfg: TestbedConfig,
+                            joints: tuple[float, float, float, float] = (1.5708, 0.6, 1.5708, -0.6),
+                            ) -> np.ndarray:
+    """Inertia each joint drive sees (kg m²): the diagonal of the joint-space mass matrix
+    with the free-floating base eliminated (Schur complement), at a nominal pose.
+
+    The mock drives tune their position loops on it, as a drive is commissioned on its axis.
+    """
+    M = DualArmModel(RobotParams.from_config(cfg)).mass_matrix(np.r_[joints, 0.0, 0.0, 0.0])
+    Mjj, Mjb, Mbb = M[:4, :4], M[:4, 4:], M[4:, 4:]
+    return np.diag(Mjj - Mjb @ np.linalg.solve(Mbb, Mjb.T)).copy()
+
+
+def position_gains(inertia: float, bandwidth: float = 30.0, damping: float = 0.8
+                   ) -> tuple[float, float]:
+    """(kp N m/rad, kd N m s/rad) of a drive's position loop for one axis.
+
+    Run at the SYNC rate only (the mock is stepped at 250 Hz), so the bandwidth
+    stays well below the sampling rate: kd T / J = 2 ζ ω T ≈ 0.2 at the defaults.
+    """
+    return inertia * bandwidth ** 2, 2.0 * damping * inertia * bandwidth
 
 
 @dataclass
@@ -54,7 +79,7 @@ class MockDrive:
     """One mock drive on a canopen `Network` owned by `MockCanNetwork`."""
 
     def __init__(self, cfg: DriveConfig, index: int, network: canopen.Network, *,
-                 kp: float = 40.0, kd: float = 1.5):
+                 kp: float = 2.0, kd: float = 0.1):
         self.cfg = cfg
         self.index = index
         self.node_id = cfg.node_id
@@ -82,6 +107,7 @@ class MockDrive:
         self.mode = Mode.NONE
         self.target_torque = 0
         self.target_position = 0
+        self.target_velocity = 0.0  # counts/s
         self.torque_offset = 0
         self.error_code = 0
         self.error_register = 0
@@ -96,8 +122,8 @@ class MockDrive:
         self.master_hb_t: float | None = None
         self._latched: dict[int, int] = {}
         self._dirty = True
-        self.rpdos: dict[int, _Pdo] = {}
-        self.tpdos: dict[int, _Pdo] = {}
+        self._rpdos: dict[int, _Pdo] = {}
+        self._tpdos: dict[int, _Pdo] = {}
         self._next_event: dict[int, float] = {}
 
     def _boot(self) -> None:
@@ -200,8 +226,8 @@ class MockDrive:
     def _layouts(self) -> None:
         """Rebuild the PDO codecs from the mapping the master wrote."""
         self._dirty = False
-        for com_base, map_base, store in ((od.RPDO_COM, od.RPDO_MAP, self.rpdos),
-                                          (od.TPDO_COM, od.TPDO_MAP, self.tpdos)):
+        for com_base, map_base, store in ((od.RPDO_COM, od.RPDO_MAP, self._rpdos),
+                                          (od.TPDO_COM, od.TPDO_MAP, self._tpdos)):
             store.clear()
             for n in range(od.N_PDO):
                 cob = self._raw(com_base + n, 1)
@@ -216,11 +242,26 @@ class MockDrive:
         self._consumer_limit = (consumer & 0xFFFF) / 1000.0
         self._cycle = self._raw(od.COMM_CYCLE_PERIOD) * 1e-6
         self._torque_limit = min(self.scale.max_torque, self.scale.torque(self._raw(od.MAX_TORQUE)))
-        self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self.tpdos}
-        for p in self.rpdos.values():
+        ip = self._raw(od.INTERPOLATION_PERIOD, 1) * 10.0 ** self._raw(od.INTERPOLATION_PERIOD, 2)
+        self._interp_period = ip if ip > 0 else 0.0
+        self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self._tpdos}
+        for p in self._rpdos.values():
             if p.cob_id not in self._rpdo_subscribed:
                 self.network.subscribe(p.cob_id, self._on_rpdo)
                 self._rpdo_subscribed.add(p.cob_id)
+
+    @property
+    def tpdos(self) -> dict[int, _Pdo]:
+        """The TPDOs as mapped now (number 1-4 -> COB-ID, transmission type, entries)."""
+        if self._dirty:
+            self._layouts()
+        return self._tpdos
+
+    @property
+    def rpdos(self) -> dict[int, _Pdo]:
+        if self._dirty:
+            self._layouts()
+        return self._rpdos
 
     # -- CiA 402 state machine -------------------------------------------------------------
     @property
@@ -300,7 +341,7 @@ class MockDrive:
             return
         if self._dirty:
             self._layouts()
-        for p in self.rpdos.values():
+        for p in self._rpdos.values():
             if p.cob_id != can_id:
                 continue
             if len(data) != p.codec.size:
@@ -318,12 +359,19 @@ class MockDrive:
         self.master_hb_t = timestamp
 
     def _apply(self, values: dict[int, int]) -> None:
+        tracking = self.mode is Mode.CSP and self.state is State402.OPERATION_ENABLED
         if od.MODES_OF_OPERATION in values and values[od.MODES_OF_OPERATION] in (8, 10):
             self.mode = Mode(values[od.MODES_OF_OPERATION])
         if od.TARGET_TORQUE in values:
             self.target_torque = values[od.TARGET_TORQUE]
         if od.TARGET_POSITION in values:
-            self.target_position = values[od.TARGET_POSITION]
+            new = values[od.TARGET_POSITION]
+            # Velocity feed-forward of the drive's interpolator: the target's slope over
+            # one interpolation period (0x60C2), as CSP drives do.
+            ip = self._interp_period
+            self.target_velocity = (new - self.target_position) / ip if ip > 0 and tracking \
+                else 0.0
+            self.target_position = new
         if od.TORQUE_OFFSET in values:
             self.torque_offset = values[od.TORQUE_OFFSET]
         if od.CONTROLWORD in values:
@@ -368,11 +416,11 @@ class MockDrive:
         self.torque = self._torque_law(rate)
         self.torque_actual = int(round(1000.0 * self.torque / self.scale.rated_torque))
         if synced and not self.silent:
-            for p in self.tpdos.values():
+            for p in self._tpdos.values():
                 if p.trans_type == 0 or (p.trans_type <= 240 and self.sync_count % p.trans_type == 0):
                     self._send_tpdo(p)
         if not self.silent:
-            for n, p in self.tpdos.items():
+            for n, p in self._tpdos.items():
                 if p.trans_type >= 254:
                     timer = self._event_timer.get(n, 0.0)
                     if timer > 0 and t >= self._next_event.get(n, 0.0):
@@ -390,7 +438,8 @@ class MockDrive:
             tau = self.scale.torque(self.target_torque)
         elif self.state is S.OPERATION_ENABLED and self.mode is Mode.CSP:
             err = self.scale.angle(self.target_position - self.position)
-            tau = self.kp * err - self.kd * rate + self.scale.torque(self.torque_offset)
+            rate_err = self.scale.rate(self.target_velocity) - rate
+            tau = self.kp * err + self.kd * rate_err + self.scale.torque(self.torque_offset)
         elif self.state is S.QUICK_STOP_ACTIVE:
             err = self.scale.angle(self.hold_position - self.position)
             tau = self.kp * err - self.kd * rate

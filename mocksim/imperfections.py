@@ -42,6 +42,16 @@ THRUST_SCATTER = 0.10
 DELAY_SCATTER = 0.25
 
 
+_PAIRS = ("drag_base", "drag_object", "centroid_offset", "joint_friction")
+
+
+def _check_names(where: str, names) -> None:
+    known = Imperfections.__dataclass_fields__
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {', '.join(known)}")
+
+
 @dataclass(frozen=True)
 class Imperfections:
     """One table's deviations from the ideal model. Empty per-valve tuples mean "none"."""
@@ -84,12 +94,43 @@ class Imperfections:
 
     def only(self, *names: str) -> Imperfections:
         """A copy keeping just the named imperfections (tests isolate one effect)."""
-        ideal = Imperfections.none()
-        keep = {k: getattr(self, k) for k in names}
-        unknown = set(names) - set(ideal.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"Imperfections.only: unknown field(s) {sorted(unknown)}")
-        return replace(ideal, **keep)
+        _check_names("Imperfections.only", names)
+        return replace(Imperfections.none(), **{k: getattr(self, k) for k in names})
+
+    def with_overrides(self, **values) -> Imperfections:
+        """A copy with some fields set (a scenario's `[disturbances]` table).
+
+        Keys are the field names; `tilt_g` may stand for `tilt` as the in-plane
+        fraction of g (sin tilt). Lists become tuples; a bad key or value is a
+        ValueError naming it.
+        """
+        values = dict(values)
+        if "tilt_g" in values:
+            g = values.pop("tilt_g")
+            if not isinstance(g, int | float) or not 0.0 <= g < 1.0:
+                raise ValueError(f"disturbances.tilt_g: must be a number in [0, 1), got {g!r}")
+            values["tilt"] = math.asin(g)
+        _check_names("disturbances", values)
+        out = {}
+        for k, v in values.items():
+            cur = getattr(self, k)
+            try:
+                if isinstance(cur, bool):
+                    if not isinstance(v, bool):
+                        raise TypeError
+                    out[k] = v
+                elif isinstance(cur, tuple):
+                    out[k] = tuple(float(x) for x in v)
+                    if k in _PAIRS and len(out[k]) != len(cur):
+                        raise TypeError
+                else:
+                    out[k] = float(v)
+            except (TypeError, ValueError):
+                kind = ("true/false" if isinstance(cur, bool) else
+                        f"a list of {len(cur)} numbers" if k in _PAIRS else
+                        "a list of numbers" if isinstance(cur, tuple) else "a number")
+                raise ValueError(f"disturbances.{k}: must be {kind}, got {v!r}") from None
+        return replace(self, **out)
 
     # Per-valve accessors: an empty tuple means "no scatter".
     def thrust_of(self, i: int) -> float:

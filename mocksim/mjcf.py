@@ -32,10 +32,13 @@ child, which MuJoCo never collides (link 1 on the base, link 2 on link 1); the
 elbow housing belongs to link 2 so that elbow-base contact is seen, as the
 paper's requirement (a) wants.
 
-Every geom has margin = gap = `PROXIMITY`: MuJoCo then lists geoms closer than
-that in `mjData.contact` but marks them excluded from the solver. The plant
-uses it as a cheap proximity alarm (it checks contacts every physics step
-while anything is that close), and no force acts until real penetration.
+Geom margins are 0, so a contact acts only on real penetration. The plant's
+proximity probe runs MuJoCo's collision detection with every margin set to
+`PROBE_MARGIN` (and the midphase off: its bounding boxes are compiled for
+the compiled margins) for that one call, which lists every pair closer than
+twice that with its distance (MuJoCo 4 adds the two geoms' margins and no longer
+lets `gap` make such contacts inactive, so a permanent margin would push
+geoms apart from a distance).
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ G0 = 9.80665  # m/s², standard gravity (also the g0 of Isp)
 ROBOT, OBJECT, WALL = 1, 2, 4
 ROBOT_AFFINITY = ROBOT | OBJECT | WALL
 HOLDING_AFFINITY = ROBOT | WALL
-PROXIMITY = 0.01  # m, margin = gap of every geom (see module docstring)
+PROBE_MARGIN = 0.05  # m per geom: the plant's probe sees pairs closer than 0.1 m
 Z = 0.05  # m, height of the plane all collision geometry shares
 HALF_HEIGHT = 0.04  # m, half-height of boxes and cylinders
 WALL_THICKNESS = 0.10  # m
@@ -107,7 +110,8 @@ def _arm(cfg: TestbedConfig, arm: int, imp: Imperfections) -> str:
         <body name="link2{sfx}" pos="{_f(a.l1, 0, 0)}">
           <joint name="{j2}" type="hinge" axis="0 0 1" frictionloss="{_f(f2)}"/>
           {_inertial((a.lc2, 0.0), a.m2, a.I2)}
-          <geom name="elbow{arm + 1}" type="cylinder" pos="{_f(0, 0, Z)}" size="{_f(jr, HALF_HEIGHT)}"/>
+          <geom name="elbow{arm + 1}" type="cylinder" pos="{_f(0, 0, Z)}"
+                size="{_f(jr, HALF_HEIGHT)}"/>
           <geom name="link2{sfx}" type="capsule" fromto="{_f(0, 0, Z, a.l2 - 2 * r, 0, Z)}"
                 size="{_f(r)}"/>
           <geom name="gripper{arm + 1}" type="box" pos="{_f(a.l2 - r, 0, Z)}"
@@ -142,9 +146,10 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
                integrator: str = "RK4") -> str:
     """The MJCF text of the mock testbed for `cfg` (imperfections off by default).
 
-    RK4 because the conservation tests need it: semi-implicit Euler at 1 kHz
-    drifts the total momentum by ~1e-5 relative in 10 s (O(h) globally, the
-    mass matrix changes along the step), RK4 by < 1e-11 (measured).
+    RK4 because the conservation tests need it. Measured over 10 s at 1 kHz
+    from a free-floating state: semi-implicit Euler and implicitfast drift the
+    linear momentum by 4e-5 to 4e-4 relative (first order: the mass matrix
+    changes along a step), RK4 by 2e-15.
     """
     imp = imperfections or Imperfections.none()
     r = cfg.robot
@@ -172,8 +177,7 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
   <option timestep="{_f(1.0 / cfg.rates.physics)}" integrator="{integrator}"
           gravity="{_f(gx, gy, 0.0)}"/>
   <default>
-    <geom contype="{ROBOT}" conaffinity="{ROBOT_AFFINITY}" margin="{_f(PROXIMITY)}"
-          gap="{_f(PROXIMITY)}" condim="3" friction="0.5 0.005 0.0001"/>
+    <geom contype="{ROBOT}" conaffinity="{ROBOT_AFFINITY}" condim="3" friction="0.5 0.005 0.0001"/>
     <joint armature="0" damping="0" frictionloss="0"/>
     <site type="sphere" size="0.005"/>
   </default>
@@ -185,8 +189,10 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
     <body name="base" pos="0 0 0">
       {_planar_joints("base", imp.drag_base)}
       {_inertial((cx, cy), r.m0, r.I0)}
-      <geom name="base" type="box" pos="{_f(bx[0], by[0], Z)}" size="{_f(bx[1], by[1], HALF_HEIGHT)}"/>
-      <geom name="housing_O" type="cylinder" pos="{_f(0, 0, Z)}" size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
+      <geom name="base" type="box" pos="{_f(bx[0], by[0], Z)}"
+            size="{_f(bx[1], by[1], HALF_HEIGHT)}"/>
+      <geom name="housing_O" type="cylinder" pos="{_f(0, 0, Z)}"
+            size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
       <geom name="housing_Op" type="cylinder" pos="{_f(r.w, 0, Z)}"
             size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
       <site name="origin" pos="{_f(0, 0, Z)}"/>
@@ -199,7 +205,8 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
     <body name="object" pos="0 0 0">
       {_planar_joints("object", imp.drag_object)}
       {_inertial((0.0, 0.0), o.mass, o.inertia)}
-      <geom name="object" type="box" pos="{_f(0, 0, Z)}" size="{_f(o.length / 2, o.width / 2, HALF_HEIGHT)}"
+      <geom name="object" type="box" pos="{_f(0, 0, Z)}"
+            size="{_f(o.length / 2, o.width / 2, HALF_HEIGHT)}"
             contype="{OBJECT}" conaffinity="{WALL}"/>
       {grips}
       {_marker_sites(cfg, "object")}

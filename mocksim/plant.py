@@ -12,13 +12,17 @@ Stepping is exact where it matters and cheap where nothing happens:
 - between valve edges the actuator inputs are constant, so whole runs of
   steps go to `mj_step(m, d, k)` in C; a step that contains an edge gets the
   valves' exact open fractions (impulse = force × effective on-time);
-- contacts: every geom has a proximity margin (mjcf.PROXIMITY) whose contacts
-  MuJoCo lists but does not act on. Each run starts with collision detection
-  at the current state; if nothing is that close, the run (at most `MAX_RUN`
-  steps, so nothing closing at < PROXIMITY / (MAX_RUN dt) = 1 m/s can cross
-  the margin) skips the collision pipeline, which changes no number because
-  no contact would have acted. While anything is close the plant steps one
-  step at a time with collision on and records every contact that touches;
+- contacts: a probe runs MuJoCo's collision detection at the current state
+  with every geom's margin at mjcf.PROBE_MARGIN (margins are 0 otherwise) and
+  finds the smallest gap g between any two geoms that may collide. Bounds V
+  and A on the speed and acceleration of every geom point follow from q̇ and
+  q̈ (link lengths times absolute rates), so no pair can touch while
+  (2V + V_ACC) t + A t² < g - NEAR: for that long (at most CLEAR_MAX; a joint
+  torque step or a grasp change ends it) the plant skips the collision
+  pipeline, which changes no number because no contact would have acted
+  (tests/test_mocksim.py checks bit-identity with plain mj_step through a
+  collision). When g < NEAR it steps one step at a time with collision on and
+  records every contact that touches;
 - the table keep-out margin is checked every `TABLE_CHECK_PERIOD`.
 """
 
@@ -31,13 +35,19 @@ import mujoco
 import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.messages import Event, RobotState
 from testbed.model.frames import wrap
 
 from . import mjcf
 from .imperfections import Imperfections
 from .thrusters import STUCK_CLOSED, STUCK_OPEN, TANK_GAS_MASS, ThrusterBank
 
-MAX_RUN = 10  # physics steps taken without collision checks when nothing is near
+MAX_RUN = 20  # physics steps per mj_step call at most (pressure and gas mass update)
+NEAR = 0.005  # m: a gap below this steps with collision on
+CLEAR_MAX = 0.02  # s, longest stretch without a probe
+V_ACC = 0.5  # m/s: speed allowance for what the last step's q̈ does not show (25 m/s² over
+#              CLEAR_MAX: a torque change below TORQUE_STEP moves a tip < 20 m/s²)
+TORQUE_STEP = 1.0  # N m: a joint torque change beyond this forces a new probe
 TABLE_CHECK_PERIOD = 0.02  # s
 WELD_SOLREF = (0.004, 1.0)  # s, 1: a stiff grasp (time constant 4 physics steps)
 FAULTS = ("valve_stuck_open", "valve_stuck_closed", "valve_ok")
@@ -59,6 +69,11 @@ class Truth:
     contacts: int  # collision events so far (allowed gripper contacts excluded)
     table_violations: int = 0
 
+    def robot_state(self) -> RobotState:
+        """The truth as the state record the controller takes (estimator "truth")."""
+        return RobotState(t=self.t, q=self.q, qd=self.qd, object_pose=self.object_pose,
+                          object_vel=self.object_vel, grasped=all(self.grasped), source="truth")
+
 
 @dataclass(frozen=True)
 class ContactEvent:
@@ -76,6 +91,11 @@ class ContactEvent:
     def collision(self) -> bool:
         return not self.allowed
 
+    def as_event(self) -> Event:
+        return Event(t=self.t, kind="contact", reason=self.kind,
+                     detail={"bodies": list(self.bodies), "geoms": list(self.geoms),
+                             "depth_m": self.depth, "allowed": self.allowed, "t_end": self.t_end})
+
 
 @dataclass(frozen=True)
 class GraspEvent:
@@ -87,6 +107,12 @@ class GraspEvent:
     reason: str  # "attached" or "outside tolerance"
     position_error: float  # m, end-effector to its gripping point
     angle_error: float  # rad, link 2 direction to the approach direction
+
+    def as_event(self) -> Event:
+        return Event(t=self.t, kind="grasp", reason=self.reason,
+                     detail={"arm": self.arm, "success": self.success,
+                             "position_error_m": self.position_error,
+                             "angle_error_rad": self.angle_error})
 
 
 @dataclass
@@ -123,6 +149,12 @@ class MockPlant:
         self.imperfections = (Imperfections.default(seed, cfg) if imperfections is None
                               else imperfections)
         imp = self.imperfections
+        n = len(cfg.thrusters.valve)
+        for name in ("thrust_scale", "open_delay_scale", "close_delay_scale"):
+            got = len(getattr(imp, name))
+            if got not in (0, n):
+                raise ValueError(f"imperfections.{name}: drawn for {got} valves, the config has "
+                                 f"{n} (use Imperfections.default(seed, cfg))")
         self.model = mjcf.build_model(cfg, imp, integrator)
         self.data = mujoco.MjData(self.model)
         self.index = mjcf.ModelIndex.of(self.model)
@@ -139,6 +171,7 @@ class MockPlant:
         self._has_friction = any(f > 0 for f in imp.joint_friction)
         self._no_contact = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         self._no_constraint = int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        self._no_midphase = int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
         self._m0 = cfg.robot.m0
         self._base_id = ix.body["base"]
         self._obj_id = ix.body["object"]
@@ -156,6 +189,15 @@ class MockPlant:
         self._grip_zone = 2.0 * cfg.base.link_radius + self._tol
         self._classify_geoms()
         b = cfg.base
+        # Radii for _motion_bounds: base geometry about O; links (elbow, tip + radius);
+        # arm roots about O; object half-diagonal.
+        corners = [math.hypot(x, y) for x in b.x_range for y in b.y_range]
+        r_link = b.link_radius
+        a1, a2 = cfg.robot.arm1, cfg.robot.arm2
+        self._reach = (max(*corners, cfg.robot.w + b.joint_radius),
+                       (a1.l1 + b.joint_radius, a1.l2 + r_link * math.sqrt(2)),
+                       (a2.l1 + b.joint_radius, a2.l2 + r_link * math.sqrt(2)),
+                       0.0, cfg.robot.w, math.hypot(o.length, o.width) / 2)
         self._base_corners = [(x, y) for x in b.x_range for y in b.y_range]
         hl, hw = o.length / 2, o.width / 2
         self._obj_corners = [(x, y) for x in (-hl, hl) for y in (-hw, hw)]
@@ -185,7 +227,11 @@ class MockPlant:
 
     # -- state ------------------------------------------------------------------
     def reset(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None) -> None:
-        """Initial state (q of DESIGN §3, object (x, y, θ) at rest); clock, gas and events to 0."""
+        """Initial state (q of DESIGN §3, object (x, y, θ) at rest).
+
+        Clock, gas, events, faults, valve commands and joint torques go back to
+        zero; grippers open.
+        """
         q = _as_vector("reset: q", q, 7)
         object_pose = _as_vector("reset: object_pose", object_pose, 3)
         qd = np.zeros(7) if qd is None else _as_vector("reset: qd", qd, 7)
@@ -194,6 +240,7 @@ class MockPlant:
         mjcf.set_state(m, d, q, qd, object_pose, np.zeros(3))
         self._n = 0
         self._bank.reset()
+        self._thrusting = False  # mj_resetData zeroed ctrl and qfrc_applied
         self._impulse = 0.0
         self._update_gas_mass()
         self._grippers = [_Gripper(), _Gripper()]
@@ -205,9 +252,11 @@ class MockPlant:
         self._outside: dict[str, bool] = {}
         self._violations = 0
         self._next_table_check = 0.0
-        m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        self._clear_until = 0.0
+        self._tau_probe = np.zeros(4)
+        m.opt.disableflags &= ~(self._no_contact | self._no_constraint | self._no_midphase)
         mujoco.mj_forward(m, d)
-        self._record_contacts()
+        self._probe()
         self._check_table()
 
     @property
@@ -225,7 +274,10 @@ class MockPlant:
     def set_joint_torques(self, tau: np.ndarray) -> None:
         """Joint torques (τ1, τ2, τ1', τ2') in N m, clipped at the drives' max_torque; held."""
         tau = _as_vector("set_joint_torques: tau", tau, 4)
-        self.data.qfrc_applied[mjcf.DOF_JOINTS] = np.clip(tau, -self._max_torque, self._max_torque)
+        tau = np.clip(tau, -self._max_torque, self._max_torque)
+        self.data.qfrc_applied[mjcf.DOF_JOINTS] = tau
+        if np.abs(tau - self._tau_probe).max() > TORQUE_STEP:
+            self._clear_until = 0.0  # last q̈ no longer bounds the motion: probe again
 
     def set_valve_command(self, t_start: float, on_times: np.ndarray) -> None:
         """Valve i's coil on over [t_start, t_start + on_times[i]) (valve delays follow)."""
@@ -255,7 +307,9 @@ class MockPlant:
         if fault not in FAULTS:
             raise ValueError(f"inject: unknown fault {fault!r}; known: {', '.join(FAULTS)}")
         valve = params.get("valve")
-        if not isinstance(valve, int) or not 0 <= valve < self._bank.n:
+        if isinstance(valve, np.integer):
+            valve = int(valve)
+        if not isinstance(valve, int) or isinstance(valve, bool) or not 0 <= valve < self._bank.n:
             raise ValueError(f"inject {fault}: valve must be an index 0..{self._bank.n - 1}, "
                              f"got {valve!r}")
         extra = set(params) - {"valve"}
@@ -278,6 +332,10 @@ class MockPlant:
 
     def valve_open_mask(self) -> int:
         return self._bank.open_mask(self.t)
+
+    def valve_delays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-valve (open, close) delays in s, scatter included (ground truth)."""
+        return np.array(self._bank.open_delay), np.array(self._bank.close_delay)
 
     def gripper_state(self) -> tuple[tuple[bool, bool], tuple[bool, bool]]:
         """((closed1, closed2), (holding1, holding2))."""
@@ -304,7 +362,7 @@ class MockPlant:
         return self._n_collisions
 
     def table_violations(self) -> int:
-        """Entries of base, object or an arm into the table's keep-out margin (each counted once)."""
+        """Entries of base, object or an arm into the table's keep-out margin (each once)."""
         return self._violations
 
     def site_position(self, name: str) -> np.ndarray:
@@ -329,27 +387,38 @@ class MockPlant:
             for g in self._grippers:
                 if g.closing_done is not None:
                     k = min(k, max(1, math.ceil((g.closing_done - t) / dt - 1e-9)))
-            tb = bank.next_change(t)
-            if tb < t + dt - 1e-12:
-                k = 1  # an edge inside this step: its exact open fractions
-                frac = bank.fractions(t, t + dt)
+            if bank.idle:
+                thrust_sum = 0.0
+                if self._thrusting:  # all valves shut: zero wrench, once
+                    d.ctrl[mjcf.ACT_THRUST] = 0.0
+                    d.qfrc_applied[mjcf.DOF_BASE_TH] = 0.0
+                    self._thrusting = False
             else:
-                if tb - t < k * dt:
-                    k = max(1, math.floor((tb - t) / dt + 1e-9))
-                frac = bank.states(t + 0.5 * dt)
-            thrust = bank.force * (bank.gas.ratio * frac)
-            w = self._wrench @ thrust
-            d.ctrl[mjcf.ACT_THRUST] = w[:2]
-            d.qfrc_applied[mjcf.DOF_BASE_TH] = w[2]
-            if self._probe():
+                tb = bank.next_change(t)
+                if tb < t + dt - 1e-12:
+                    k = 1  # an edge inside this step: its exact open fractions
+                    frac = bank.fractions(t, t + dt)
+                else:
+                    if tb - t < k * dt:
+                        k = max(1, math.floor((tb - t) / dt + 1e-9))
+                    frac = bank.states(t + 0.5 * dt)
+                thrust = bank.force * (bank.gas.ratio * frac)
+                thrust_sum = float(thrust.sum())
+                w = self._wrench @ thrust
+                d.ctrl[mjcf.ACT_THRUST] = w[:2]
+                d.qfrc_applied[mjcf.DOF_BASE_TH] = w[2]
+                self._thrusting = True
+            near = t + dt > self._clear_until + 1e-12 and self._probe()
+            if not near:
+                k = min(k, math.floor((self._clear_until - t) / dt + 1e-9))
+            if near:
                 for _ in range(k):  # something is near: every step's contacts count
                     mujoco.mj_step(m, d)
                     self._n += 1
                     self._record_contacts()
             else:
-                # Nothing within PROXIMITY: no contact can act in k ≤ MAX_RUN steps,
-                # so skip collision; with no weld and no friction there is no
-                # constraint at all (nefc would be 0 anyway).
+                # No pair can touch before _clear_until: skip collision; with no
+                # weld and no friction there is no constraint at all (nefc = 0).
                 off = self._no_contact
                 if not self._has_friction and not any(g.holding for g in self._grippers):
                     off |= self._no_constraint
@@ -357,21 +426,66 @@ class MockPlant:
                 mujoco.mj_step(m, d, k)
                 m.opt.disableflags &= ~off
                 self._n += k
-            impulse = float(thrust.sum()) * k * dt
-            if impulse:
+            if thrust_sum:
+                impulse = thrust_sum * k * dt
                 self._impulse += impulse
                 bank.gas.consume(impulse)
                 self._update_gas_mass()
-            bank.prune(self.t)
+            if self._thrusting:
+                bank.prune(self.t)
             if self.t >= self._next_table_check - 1e-12:
                 self._check_table()
         self._finish_closing()
 
     def _probe(self) -> bool:
-        """Collision detection at the current state; records touches; True if anything is near."""
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_collision(self.model, self.data)
-        return self._record_contacts()
+        """Collision detection at the current state with every geom's margin at PROBE_MARGIN.
+
+        Records what touches; True if some gap is below NEAR, else sets how long
+        no pair can touch (`_clear_until`).
+        """
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        # The midphase culls with bounding boxes compiled for margin 0: off for the probe.
+        m.opt.disableflags |= self._no_midphase
+        m.geom_margin[:] = mjcf.PROBE_MARGIN
+        mujoco.mj_collision(m, d)
+        m.geom_margin[:] = 0.0
+        m.opt.disableflags &= ~self._no_midphase
+        self._record_contacts()
+        gap = float(d.contact.dist.min()) if d.ncon else 2.0 * mjcf.PROBE_MARGIN
+        self._tau_probe = d.qfrc_applied[mjcf.DOF_JOINTS].copy()
+        # Two points close at most at 2V + V_ACC + 2A t: no touch while
+        # (2V + V_ACC) t + A t² < gap - NEAR.
+        speed, acc = self._motion_bounds()
+        b, room = 2.0 * speed + V_ACC, gap - NEAR
+        clear = (2.0 * room / (b + math.sqrt(b * b + 4.0 * acc * room)) if room > 0 else 0.0)
+        clear = min(CLEAR_MAX, clear)
+        if clear < self.dt:
+            return True
+        self._clear_until = self.t + clear
+        return False
+
+    def _motion_bounds(self) -> tuple[float, float]:
+        """Upper bounds on the speed and the acceleration of any point of any geom.
+
+        From q̇ and the last step's q̈: a point at distance r along a chain moves at
+        most Σ |ω| r and accelerates at most Σ (|α| + ω²) r, plus its root's.
+        """
+        v, a = self.data.qvel, self.data.qacc
+        vo, ao = math.hypot(v[0], v[1]), math.hypot(a[0], a[1])
+        w0, e0 = abs(v[2]), abs(a[2]) + v[2] * v[2]
+        r = self._reach
+        speed, acc = vo + w0 * r[0], ao + e0 * r[0]
+        for arm, (i1, i2) in enumerate(((3, 4), (5, 6))):
+            w1, w2 = v[2] + v[i1], v[2] + v[i1] + v[i2]
+            e1, e2 = abs(a[2] + a[i1]) + w1 * w1, abs(a[2] + a[i1] + a[i2]) + w2 * w2
+            l1, l2 = r[1 + arm]
+            root = r[3 + arm]
+            speed = max(speed, vo + w0 * root + abs(w1) * l1 + abs(w2) * l2)
+            acc = max(acc, ao + e0 * root + e1 * l1 + e2 * l2)
+        speed = max(speed, math.hypot(v[7], v[8]) + abs(v[9]) * r[5])
+        acc = max(acc, math.hypot(a[7], a[8]) + (abs(a[9]) + v[9] * v[9]) * r[5])
+        return speed, acc
 
     def _update_gas_mass(self) -> None:
         if self.imperfections.gas_mass:
@@ -486,6 +600,7 @@ class MockPlant:
             m.eq_data[w, 6:10] = relquat
             m.eq_data[w, 10] = 1.0
         d.eq_active[w] = 1 if hold else 0
+        self._clear_until = 0.0  # which pairs may collide changed: probe again
         # The weld carries the grasp: that link 2 no longer collides with the object.
         aff = mjcf.HOLDING_AFFINITY if hold else mjcf.ROBOT_AFFINITY
         for g in self._link2_geoms[arm]:

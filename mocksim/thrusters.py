@@ -37,7 +37,8 @@ STUCK_OPEN, STUCK_CLOSED = "open", "closed"
 class GasSupply:
     """The tank: pressure falls linearly with the gas mass used."""
 
-    def __init__(self, p0: float, isp: float, tank_mass: float = TANK_GAS_MASS, g0: float = 9.80665):
+    def __init__(self, p0: float, isp: float, tank_mass: float = TANK_GAS_MASS,
+                 g0: float = 9.80665):
         self.p0, self.isp, self.g0 = p0, isp, g0
         self.tank_mass = tank_mass
         self.used = 0.0  # kg
@@ -85,8 +86,8 @@ class ThrusterBank:
             coil = self._coil[i]
             kept = []
             for a, b in coil:
-                if a >= cut:
-                    continue
+                if a >= cut or b + self.close_delay[i] < now - EPS_T:
+                    continue  # replaced, or long over (its valve has shut)
                 kept.append([a, min(b, cut)])
             end = t_start + float(on)
             if end > cut + EPS_T:
@@ -115,12 +116,18 @@ class ThrusterBank:
         self._open[i] = out
         self.prune(now)
 
+    @property
+    def idle(self) -> bool:
+        """No valve is open or scheduled to open, and none is stuck open."""
+        return not any(self._open) and STUCK_OPEN not in self._stuck
+
     def prune(self, now: float) -> None:
         """Forget what ended before `now` (keeps the interval lists short)."""
         for i in range(self.n):
             if self._open[i] and self._open[i][0][1] < now - EPS_T:
                 self._open[i] = [iv for iv in self._open[i] if iv[1] >= now - EPS_T]
-                self._coil[i] = [c for c in self._coil[i] if c[1] + self.close_delay[i] >= now - EPS_T]
+                cd = self.close_delay[i]
+                self._coil[i] = [c for c in self._coil[i] if c[1] + cd >= now - EPS_T]
 
     # -- state ------------------------------------------------------------------
     def is_open(self, i: int, t: float) -> bool:

@@ -59,11 +59,11 @@ class MissionScore:
             g = g[::-1]
         return ee - g
 
-    def tick(self, truth, grasped: bool, approaching: bool) -> None:
-        """Per supervisor tick: clearance before the grasp, approach errors."""
-        if not grasped:
-            c = self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
-            self.min_clearance = min(self.min_clearance, c.min)
+    def tick(self, truth, approaching: bool) -> None:
+        """Per supervisor tick before the grasp: clearance (tips excepted in the
+        final approach) and the approach errors."""
+        c = self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
+        self.min_clearance = min(self.min_clearance, c.min)
         if approaching:
             self.approach_errors.append(np.linalg.norm(self.grip_errors(truth.q, truth.object_pose), axis=1))
 
@@ -89,7 +89,8 @@ class MissionScore:
             "position_error_m": [float(v) for v in np.linalg.norm(err, axis=1)],
             "heading_error_rad": float(heading),
             "contact_speed_mps": speeds,
-            "monotone": bool(max_rise <= 0.0),
+            # Strict decrease up to 10 µm: the thrusters' PWM ripple, far below any tolerance.
+            "monotone": bool(max_rise <= 1e-5),
             "max_error_increase_m": max(max_rise, 0.0),
         }
 

@@ -111,7 +111,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
                 if e.kind == "step" and e.reason == "release":
                     score.on_release(truth, target)
             approaching = sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION
-            score.tick(truth, grasped=sup.phase is Phase.P3_TASK or any(truth.grasped), approaching=approaching)
+            if sup.phase in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION):
+                score.tick(truth, approaching=approaching)
             if status.grippers != grippers_cmd:
                 grippers_cmd = status.grippers
                 for arm in (0, 1):

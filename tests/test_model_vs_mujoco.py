@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from testbed.config import JOINT_NAMES, default_config
+from testbed.config import JOINT_NAMES, default_config, with_overrides
 from testbed.mocksim import mjcf
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
@@ -147,3 +147,27 @@ def test_each_thruster_is_its_force_at_its_valve(valve):
     rel = np.abs(dqd_model - dqd_mock).max() / np.abs(dqd_mock).max()
     assert rel < 1e-9, f"valve {valve}: velocity change differs by {rel:.2e} relative"
     assert tr.impulse_Ns == pytest.approx(v.force * plant.dt, rel=1e-12)
+
+
+def test_mjcf_is_built_from_the_config_alone():
+    """Every dimension comes from the config: change one and the model follows."""
+    cfg = with_overrides(CFG, robot={"m0": 15.5, "arm2": {"l1": 0.27}},
+                         table={"size": [3.0, 2.0]})
+    m = mjcf.build_model(cfg)
+    ix = mjcf.ModelIndex.of(m)
+    assert m.body_mass[ix.body["base"]] == 15.5
+    assert m.body_pos[ix.body["link2p"]][0] == 0.27
+    assert m.opt.timestep == 1.0 / cfg.rates.physics
+    assert m.geom_size[ix.geom["table"]][:2].tolist() == [1.5, 1.0]
+    # the table edges bound the table exactly
+    xp = ix.geom["edge_xp"]
+    assert m.geom_pos[xp][0] - m.geom_size[xp][0] == pytest.approx(1.5, abs=1e-15)
+    for mk in cfg.markers.marker:
+        site = ix.site[f"marker{mk.id}"]
+        assert m.site_pos[site].tolist() == [*mk.position, mk.height]
+        body = {"table": "world", "base": "base", "object": "object"}[mk.body]
+        assert m.site_bodyid[site] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+    tilted = mjcf.build_model(cfg, Imperfections(tilt=math.asin(1e-4), tilt_direction=0.5))
+    np.testing.assert_allclose(tilted.opt.gravity,
+                               [mjcf.G0 * 1e-4 * math.cos(0.5), mjcf.G0 * 1e-4 * math.sin(0.5), 0],
+                               rtol=1e-12)

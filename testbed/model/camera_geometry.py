@@ -86,10 +86,11 @@ class CameraGeometry:
         img, _ = cv2.projectPoints(p, self.rvec, self.t, self.K, self.dist)
         return img.reshape(-1, 2)
 
-    def project_at(self, xy: np.ndarray, height: float) -> np.ndarray:
-        """Pixels (N, 2) of table points (N, 2) lying on the plane z = height."""
+    def project_at(self, xy: np.ndarray, height: float | np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of table points (N, 2) on the plane z = height (a height per point or one)."""
         xy = np.asarray(xy, float).reshape(-1, 2)
-        return self.project(np.column_stack((xy, np.full(len(xy), float(height)))))
+        z = np.broadcast_to(np.asarray(height, float), (len(xy),))
+        return self.project(np.column_stack((xy, z)))
 
     def project_normalized(self, xn: np.ndarray) -> np.ndarray:
         """Pixels of undistorted normalized coordinates (N, 2): distortion then K."""
@@ -112,23 +113,31 @@ class CameraGeometry:
         """H_h: table (x, y, 1) on the plane z = height → undistorted normalized (x, y, 1)."""
         return np.column_stack((self.R[:, 0], self.R[:, 1], height * self.R[:, 2] + self.t))
 
-    def normalized_to_plane(self, xn: np.ndarray, height: float) -> np.ndarray:
-        """Table points (N, 2) on z = height seen at normalized coordinates (N, 2)."""
-        xn = np.asarray(xn, float).reshape(-1, 2)
-        Hinv = np.linalg.inv(self.plane_homography(height))
-        h = xn @ Hinv[:, :2].T + Hinv[:, 2]
-        return h[:, :2] / h[:, 2:3]
+    def normalized_to_plane(self, xn: np.ndarray, height: float | np.ndarray) -> np.ndarray:
+        """Table points (N, 2) on z = height (one, or one per point) seen at normalized coordinates.
 
-    def backproject(self, pixels: np.ndarray, height: float) -> np.ndarray:
+        The ray through the optical centre C along Rᵀ (x, y, 1) meets the plane
+        z = h at C + s Rᵀ (x, y, 1), s = (h - C_z) / (Rᵀ (x, y, 1))_z: the same
+        map as H_h⁻¹ (`plane_homography`), with a height per point.
+        """
+        xn = np.asarray(xn, float).reshape(-1, 2)
+        d = xn @ self.R[:2, :] + self.R[2, :]  # Rᵀ (x, y, 1) for every point, (N, 3)
+        C = self.center
+        s = (np.asarray(height, float) - C[2]) / d[:, 2]
+        return C[:2] + s[:, None] * d[:, :2]
+
+    def backproject(self, pixels: np.ndarray, height: float | np.ndarray) -> np.ndarray:
         """Table points (N, 2) on the plane z = height seen at pixels (N, 2)."""
         return self.normalized_to_plane(self.normalize(pixels), height)
 
-    def pixel_jacobian(self, xy: np.ndarray, height: float, step: float = 1e-4) -> np.ndarray:
+    def pixel_jacobian(self, xy: np.ndarray, height: float | np.ndarray, step: float = 1e-4
+                       ) -> np.ndarray:
         """d pixel / d (x, y) of table points on z = height, (N, 2, 2), by central differences."""
         xy = np.asarray(xy, float).reshape(-1, 2)
         n = len(xy)
+        z = np.tile(np.broadcast_to(np.asarray(height, float), (n,)), 4)
         pts = np.concatenate((xy + [step, 0.0], xy - [step, 0.0], xy + [0.0, step], xy - [0.0, step]))
-        px = self.project_at(pts, height).reshape(4, n, 2)
+        px = self.project_at(pts, z).reshape(4, n, 2)
         J = np.empty((n, 2, 2))
         J[:, :, 0] = (px[0] - px[1]) / (2 * step)
         J[:, :, 1] = (px[2] - px[3]) / (2 * step)

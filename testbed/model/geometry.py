@@ -48,41 +48,78 @@ ARM_MEMBERS = (("link1", "link2", "joint1", "joint2"), ("link1p", "link2p", "joi
 
 
 # -- exact distance primitives ------------------------------------------------
-def segment_distance(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Distance between segments [p1, q1] and [p2, q2], broadcast over leading axes.
+def _ps_cross(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance from p to segment [a, b], cross((b − a), (p − a))) for (N, 2) arrays."""
+    d = b - a
+    r = p - a
+    dx, dy, rx, ry = d[:, 0], d[:, 1], r[:, 0], r[:, 1]
+    t = np.clip((rx * dx + ry * dy) / np.maximum(dx * dx + dy * dy, _EPS), 0.0, 1.0)
+    return np.hypot(rx - t * dx, ry - t * dy), dx * ry - dy * rx
 
-    A segment whose end points coincide is a point. Closest-point parameters
-    follow Ericson, Real-Time Collision Detection §5.1.9, branch-free.
-    """
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = np.einsum("...i,...i", d1, d1)
-    e = np.einsum("...i,...i", d2, d2)
-    f = np.einsum("...i,...i", d2, r)
-    c = np.einsum("...i,...i", d1, r)
-    b = np.einsum("...i,...i", d1, d2)
-    a_ok, e_ok = a > _EPS, e > _EPS
-    a_s, e_s = np.where(a_ok, a, 1.0), np.where(e_ok, e, 1.0)
-    den = a * e - b * b
-    den_ok = den > _EPS * np.maximum(a * e, _EPS)
-    s = np.where(den_ok, np.clip((b * f - c * e) / np.where(den_ok, den, 1.0), 0.0, 1.0), 0.0)
-    t = (b * s + f) / e_s
-    s = np.where(t < 0.0, np.clip(-c / a_s, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a_s, 0.0, 1.0), s))
-    t = np.clip(t, 0.0, 1.0)
-    # Degenerate segments (points).
-    s = np.where(e_ok, s, np.clip(-c / a_s, 0.0, 1.0))
-    t = np.where(e_ok, t, 0.0)
-    s = np.where(a_ok, s, 0.0)
-    t = np.where(a_ok, t, np.where(e_ok, np.clip(f / e_s, 0.0, 1.0), 0.0))
-    diff = p1 + s[..., None] * d1 - p2 - t[..., None] * d2
-    return np.sqrt(np.einsum("...i,...i", diff, diff))
+
+def _ss_combine(dist: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    """Segment-segment distances from the 4 end-point queries of each pair, laid out
+    (p1 vs s2, q1 vs s2, p2 vs s1, q2 vs s1) per pair: 0 if they cross properly,
+    else the least end-point distance (the closest pair of two non-crossing
+    segments always involves an end point; touching gives 0 there)."""
+    d = dist.reshape(-1, 4).min(axis=1)
+    c = cross.reshape(-1, 4)
+    return np.where((c[:, 0] * c[:, 1] < 0.0) & (c[:, 2] * c[:, 3] < 0.0), 0.0, d)
+
+
+def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points p to segments [a, b] (a == b is a point), broadcast over (..., 2)."""
+    p, a, b = np.broadcast_arrays(np.asarray(p, float), np.asarray(a, float), np.asarray(b, float))
+    shape = p.shape[:-1]
+    return _ps_cross(p.reshape(-1, 2), a.reshape(-1, 2), b.reshape(-1, 2))[0].reshape(shape)
+
+
+def segment_distance(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Distance between segments [p1, q1] and [p2, q2], broadcast over (..., 2)."""
+    arrs = np.broadcast_arrays(*(np.asarray(x, float) for x in (p1, q1, p2, q2)))
+    shape = arrs[0].shape[:-1]
+    p1, q1, p2, q2 = (x.reshape(-1, 1, 2) for x in arrs)
+    pts = np.concatenate((p1, q1, p2, q2), axis=1).reshape(-1, 2)
+    a = np.concatenate((p2, p2, p1, p1), axis=1).reshape(-1, 2)
+    b = np.concatenate((q2, q2, q1, q1), axis=1).reshape(-1, 2)
+    return _ss_combine(*_ps_cross(pts, a, b)).reshape(shape)
 
 
 def inside_convex(points: np.ndarray, verts: np.ndarray) -> np.ndarray:
     """Whether each point lies in the closed convex polygon `verts` (CCW), (...,) bool."""
-    e = np.roll(verts, -1, axis=0) - verts  # (n, 2)
+    e = np.concatenate((verts[1:], verts[:1])) - verts  # (n, 2) edge vectors
     rel = points[..., None, :] - verts  # (..., n, 2)
     cross = e[:, 0] * rel[..., 1] - e[:, 1] * rel[..., 0]
-    return np.all(cross >= 0.0, axis=-1)
+    return (cross >= 0.0).all(axis=-1)
+
+
+class _Batch:
+    """Many segment-segment and point-segment distances over one table of points,
+    reduced to per-group minima in a fixed number of numpy calls (the clearance
+    set is evaluated at the control rate)."""
+
+    def __init__(self, segseg: list[tuple[int, int, int, int, int]],
+                 ptseg: list[tuple[int, int, int, int]], n_groups: int):
+        ss = np.array(segseg, dtype=int).reshape(-1, 5)
+        ps = np.array(ptseg, dtype=int).reshape(-1, 4)
+        p1, q1, p2, q2 = ss[:, 0], ss[:, 1], ss[:, 2], ss[:, 3]
+        self.n_ss = len(ss)
+        # the 4 end-point queries of each segment pair (see _ss_combine), then the point queries
+        self.ip = np.concatenate((np.stack((p1, q1, p2, q2), axis=1).ravel(), ps[:, 0]))
+        self.ia = np.concatenate((np.stack((p2, p2, p1, p1), axis=1).ravel(), ps[:, 1]))
+        self.ib = np.concatenate((np.stack((q2, q2, q1, q1), axis=1).ravel(), ps[:, 2]))
+        groups = np.concatenate((ss[:, 4], ps[:, 3]))
+        self.order = np.argsort(groups, kind="stable")
+        g = groups[self.order]
+        if not np.array_equal(np.unique(g), np.arange(n_groups)):
+            raise ValueError("every group needs at least one pair")
+        self.starts = np.searchsorted(g, np.arange(n_groups))
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        dist, cross = _ps_cross(P[self.ip], P[self.ia], P[self.ib])
+        k = 4 * self.n_ss
+        allp = np.concatenate((_ss_combine(dist[:k], cross[:k]), dist[k:]))
+        return np.minimum.reduceat(allp[self.order], self.starts)
 
 
 @dataclass(frozen=True)
@@ -298,7 +335,6 @@ class RobotGeometry:
         self.grip_body = np.array(o.gripping_points, float)
         self.approach_body = np.array(o.approach, float)
         self.angle_margin = math.radians(cfg.limits.angle_margin_deg)
-        self._build_pairs()
 
     # -- frames ---------------------------------------------------------------
     @staticmethod
@@ -330,22 +366,28 @@ class RobotGeometry:
     def _points(self, q: np.ndarray) -> np.ndarray:
         """Table-frame points used by the members, (10, 2):
         0-5 joint_points (O, elbow, EE, O', elbow', EE'), 6-7 link-2 ends short of
-        the jaws, 8-9 link-1 centre-line starts outside the housings."""
-        P = self.model.joint_points(q)
-        u2 = P[2] - P[1]
-        u2p = P[5] - P[4]
-        u1 = P[1] - P[0]
-        u1p = P[4] - P[3]
+        the jaws (the tip of length `tip_length` excluded), 8-9 link-1 centre-line
+        starts outside the joint housings."""
         p = self.params
-        tip = self.tip_length
-        rho = self.joint_radius
-        extra = np.array([
-            P[2] - u2 * (min(tip, p.l2) / p.l2),
-            P[5] - u2p * (min(tip, p.l2p) / p.l2p),
-            P[0] + u1 * (min(rho, p.l1) / p.l1),
-            P[3] + u1p * (min(rho, p.l1p) / p.l1p),
+        t0, X, Y = float(q[4]), float(q[5]), float(q[6])
+        a1, a12 = t0 + q[0], t0 + q[0] + q[1]
+        b1, b12 = t0 + q[2], t0 + q[2] + q[3]
+        c0, s0 = math.cos(t0), math.sin(t0)
+        c1, s1, c12, s12 = math.cos(a1), math.sin(a1), math.cos(a12), math.sin(a12)
+        d1, e1, d12, e12 = math.cos(b1), math.sin(b1), math.cos(b12), math.sin(b12)
+        ox, oy = X + p.w * c0, Y + p.w * s0
+        ex, ey = X + p.l1 * c1, Y + p.l1 * s1
+        fx, fy = ox + p.l1p * d1, oy + p.l1p * e1
+        tip, tipp, rho, rhop = self.tip_length, self.tip_length, self.joint_radius, self.joint_radius
+        tip, tipp = min(tip, p.l2), min(tipp, p.l2p)
+        rho, rhop = min(rho, p.l1), min(rhop, p.l1p)
+        return np.array([
+            (X, Y), (ex, ey), (ex + p.l2 * c12, ey + p.l2 * s12),
+            (ox, oy), (fx, fy), (fx + p.l2p * d12, fy + p.l2p * e12),
+            (ex + (p.l2 - tip) * c12, ey + (p.l2 - tip) * s12),
+            (fx + (p.l2p - tipp) * d12, fy + (p.l2p - tipp) * e12),
+            (X + rho * c1, Y + rho * s1), (ox + rhop * d1, oy + rhop * e1),
         ])
-        return np.vstack((P, extra))
 
     def shapes(self, q, layer: float = 0.0, exclude_tips: bool = False) -> dict[str, Shape]:
         """Every robot member as an exact rounded convex shape (table frame)."""
@@ -374,87 +416,106 @@ class RobotGeometry:
         return shapely.union_all(list(self.parts(q, layer).values()))
 
     # -- clearances (vectorised) ----------------------------------------------
-    def _build_pairs(self) -> None:
-        # Points table per evaluation: 0-9 robot points (see _points), 10-13 base corners.
-        # Robot capsules vs a convex polygon: member segment index pairs.
-        self._caps = {
-            False: np.array([[0, 1], [1, 2], [3, 4], [4, 5], [0, 0], [1, 1], [3, 3], [4, 4]]),
-            True: np.array([[0, 1], [1, 6], [3, 4], [4, 7], [0, 0], [1, 1], [3, 3], [4, 4]]),
-        }
-        self._cap_names = ("link1", "link2", "link1p", "link2p", "joint1", "joint2", "joint1p", "joint2p")
-        self._cap_is_joint = np.array([False] * 4 + [True] * 4)
-        base_edges = np.array([[10, 11], [11, 12], [12, 13], [13, 10]])
-        self._base_edges = base_edges
-        # Arm-arm: members of arm 1 (link1, link2, joint1, joint2) vs arm 2.
-        arm1 = np.array([[0, 1], [1, 2], [0, 0], [1, 1]])
-        arm2 = np.array([[3, 4], [4, 5], [3, 3], [4, 4]])
-        ia, ib = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
-        self._aa_a, self._aa_b = arm1[ia.ravel()], arm2[ib.ravel()]
-        rad = np.array([1, 1, 0, 0])  # 1 link, 0 joint
-        self._aa_kind = rad[ia.ravel()] + 2 * rad[ib.ravel()]
-        # Link-base: per arm (link2, elbow, link1 centre line beyond housing) × 4 base edges.
-        lb = np.array([[1, 2], [1, 1], [8, 1], [4, 5], [4, 4], [9, 4]])
-        self._lb_seg = np.repeat(lb, 4, axis=0)
-        self._lb_edge = np.tile(base_edges, (6, 1))
-        self._lb_pts = np.array([[1, 2], [1, 1], [8, 1], [4, 5], [4, 4], [9, 4]])  # end points per member
+    # Points table per evaluation: 0-9 robot points (see _points), 10-13 base
+    # corners, 14.. the vertices of the convex polygon (the rod, or a swept rod).
+    _MEMBERS = ("link1", "link2", "link1p", "link2p", "joint1", "joint2", "joint1p", "joint2p", "base")
 
-    def _table_points(self, q: np.ndarray) -> np.ndarray:
-        return np.vstack((self._points(q), self.base_vertices(q)))
+    def _batch(self, n: int, exclude_tips: bool, full: bool) -> _Batch:
+        key = (n, exclude_tips, full)
+        cache = self.__dict__.setdefault("_batches", {})
+        if key in cache:
+            return cache[key]
+        e1, e2 = (6, 7) if exclude_tips else (2, 5)
+        links = [(0, 1), (1, e1), (3, 4), (4, e2)]
+        joints = [0, 1, 3, 4]
+        poly = [(14 + i, 14 + (i + 1) % n) for i in range(n)]
+        base = [(10, 11), (11, 12), (12, 13), (13, 10)]
+        ss: list[tuple[int, int, int, int, int]] = []
+        ps: list[tuple[int, int, int, int]] = []
+        for g, (i, j) in enumerate(links):
+            ss += [(i, j, a, b, g) for a, b in poly]
+        for g, k in enumerate(joints):
+            ps += [(k, a, b, 4 + g) for a, b in poly]
+        ss += [(i, j, a, b, 8) for i, j in base for a, b in poly]
+        if full:
+            full_links = [(0, 1), (1, 2), (3, 4), (4, 5)]
+            for i, j in full_links[:2]:
+                ss += [(i, j, a, b, 9) for a, b in full_links[2:]]
+                ps += [(k, i, j, 10) for k in joints[2:]]
+            for i, j in full_links[2:]:
+                ps += [(k, i, j, 10) for k in joints[:2]]
+            ps += [(k, m, m, 11) for k in joints[:2] for m in joints[2:]]
+            for arm, (el, ee, l1s) in enumerate(((1, 2, 8), (4, 5, 9))):
+                g0 = 12 + 3 * arm
+                ss += [(el, ee, a, b, g0) for a, b in base]
+                ps += [(el, a, b, g0 + 1) for a, b in base]
+                ss += [(l1s, el, a, b, g0 + 2) for a, b in base]
+        batch = _Batch(ss, ps, 18 if full else 9)
+        cache[key] = batch
+        return batch
+
+    def _table_points(self, q: np.ndarray, verts: np.ndarray) -> np.ndarray:
+        R = rot(q[4])
+        B = self.base_body @ R.T + q[5:7]
+        return np.vstack((self._points(q), B, verts))
+
+    def _polygon_gaps(self, P: np.ndarray, d: list[float], n: int, layer: float,
+                      exclude_tips: bool) -> list[float]:
+        """Gaps of the 9 members (order `_MEMBERS`) to the convex polygon P[14:14+n]."""
+        e1, e2 = (6, 7) if exclude_tips else (2, 5)
+        verts = P[14:14 + n]
+        i0, i1, i2, i3, i4, i5, *corners = inside_convex(P[[0, 1, e1, 3, 4, e2, 10, 11, 12, 13]], verts).tolist()
+        base_hit = any(corners) or bool(inside_convex(verts, P[10:14]).any())
+        hit = (i0 or i1, i1 or i2, i3 or i4, i4 or i5, i0, i1, i3, i4, base_hit)
+        rl, rj = self.link_radius + layer, self.joint_radius + layer
+        rad = (rl, rl, rl, rl, rj, rj, rj, rj, layer)
+        return [0.0 if h else max(0.0, x - r) for h, x, r in zip(hit, d[:9], rad, strict=True)]
 
     def polygon_clearance(self, q, verts: np.ndarray, layer: float = 0.0,
-                          exclude_tips: bool = False, P: np.ndarray | None = None) -> tuple[float, str]:
-        """(gap, member) between the robot (grown by `layer`) and a convex polygon (CCW verts)."""
+                          exclude_tips: bool = False) -> tuple[float, str]:
+        """(gap, member): the robot (grown by `layer`) vs a convex polygon (verts CCW)."""
         q = np.asarray(q, float)
-        if P is None:
-            P = self._table_points(q)
         verts = np.asarray(verts, float)
-        caps = self._caps[exclude_tips]
-        ve, ve2 = verts, np.roll(verts, -1, axis=0)
-        # capsule cores vs polygon edges: (8, n)
-        d = segment_distance(P[caps[:, 0]][:, None], P[caps[:, 1]][:, None], ve[None], ve2[None]).min(axis=1)
-        inside = inside_convex(P[caps.ravel()], verts).reshape(-1, 2).any(axis=1)
-        d = np.where(inside, 0.0, d)
-        rad = np.where(self._cap_is_joint, self.joint_radius, self.link_radius) + layer
-        gaps = np.maximum(0.0, d - rad)
-        # base vs polygon
-        B = P[10:14]
-        if inside_convex(B, verts).any() or inside_convex(verts, B).any():
-            db = 0.0
-        else:
-            db = float(segment_distance(B[:, None], np.roll(B, -1, axis=0)[:, None], ve[None], ve2[None]).min())
-        gb = max(0.0, db - layer)
-        k = int(np.argmin(gaps))
-        if gb < gaps[k]:
-            return gb, "base"
-        return float(gaps[k]), self._cap_names[k]
+        P = self._table_points(q, verts)
+        d = self._batch(len(verts), exclude_tips, False)(P).tolist()
+        g = self._polygon_gaps(P, d, len(verts), layer, exclude_tips)
+        k = min(range(9), key=g.__getitem__)
+        return g[k], self._MEMBERS[k]
 
     def clearances(self, q, obj_pose: Pose, layer: float = 0.0, exclude_tips: bool = False) -> Clearances:
-        """All clearances of requirement (a), grown by the boundary layer `layer`."""
+        """All clearances of requirement (a), every robot member grown by `layer`."""
         q = np.asarray(q, float)
-        P = self._table_points(q)
-        ro, closest = self.polygon_clearance(q, self.object_vertices(obj_pose), layer, exclude_tips, P)
-        aa, lb = self._self_clearances(P, layer)
-        return Clearances(ro, aa, lb, closest, min(ro, aa, lb[0], lb[1]))
+        verts = self.object_vertices(obj_pose)
+        P = self._table_points(q, verts)
+        d = self._batch(4, exclude_tips, True)(P).tolist()
+        g = self._polygon_gaps(P, d, 4, layer, exclude_tips)
+        k = min(range(9), key=g.__getitem__)
+        aa, lb = self._self_gaps(P, d, layer)
+        return Clearances(g[k], aa, lb, self._MEMBERS[k], min(g[k], aa, lb[0], lb[1]))
 
-    def _self_clearances(self, P: np.ndarray, layer: float) -> tuple[float, tuple[float, float]]:
-        a, b = self._aa_a, self._aa_b
-        d = segment_distance(P[a[:, 0]], P[a[:, 1]], P[b[:, 0]], P[b[:, 1]])
+    def _self_gaps(self, P: np.ndarray, d: list[float], layer: float) -> tuple[float, tuple[float, float]]:
         rl, rj = self.link_radius, self.joint_radius
-        ra = np.where(self._aa_kind % 2 == 1, rl, rj)
-        rb = np.where(self._aa_kind >= 2, rl, rj)
-        aa = float(np.maximum(0.0, d - ra - rb - 2.0 * layer).min())
-        s, e = self._lb_seg, self._lb_edge
-        dl = segment_distance(P[s[:, 0]], P[s[:, 1]], P[e[:, 0]], P[e[:, 1]]).reshape(6, 4).min(axis=1)
-        inside = inside_convex(P[self._lb_pts.ravel()], P[10:14]).reshape(6, 2).any(axis=1)
-        dl = np.where(inside, 0.0, dl)
-        # Link 2 and the elbow carry their radius and two layers (theirs and the
-        # base's). Link 1 is rooted on the base (see c2_bounds): only its centre
-        # line outside the housing entering the base counts, as a contact (0).
-        sub = np.array([rl + 2 * layer, rj + 2 * layer, 0.0] * 2)
-        g = np.maximum(0.0, dl - sub)
-        arm1 = 0.0 if g[2] <= 0.0 else float(g[:2].min())
-        arm2 = 0.0 if g[5] <= 0.0 else float(g[3:5].min())
-        return aa, (arm1, arm2)
+        aa = max(0.0, min(d[9] - 2 * rl, d[10] - rl - rj, d[11] - 2 * rj) - 2.0 * layer)
+        ins = inside_convex(P[[1, 2, 8, 4, 5, 9]], P[10:14]).tolist()
+        lb = []
+        for i in (0, 3):
+            dl2, del_, dl1 = d[12 + i], d[13 + i], d[14 + i]
+            if ins[i] or ins[i + 2] or dl1 <= 0.0:
+                # Link 1 is rooted on the base (see c2_bounds): only its centre line
+                # outside the housing entering the base counts, as a contact.
+                lb.append(0.0)
+                continue
+            if ins[i + 1]:
+                dl2 = 0.0
+            # Link 2 and the elbow carry their radius and two layers (theirs and the base's).
+            lb.append(max(0.0, min(dl2 - rl, del_ - rj) - 2.0 * layer))
+        return aa, (lb[0], lb[1])
+
+    def self_clearances(self, q, layer: float = 0.0) -> tuple[float, tuple[float, float]]:
+        """(arm_arm, link_base) of `clearances` without an object."""
+        q = np.asarray(q, float)
+        P = self._table_points(q, self.object_body)  # any 4-gon: the self groups ignore it
+        return self._self_gaps(P, self._batch(4, False, True)(P).tolist(), layer)
 
     # -- predicates (i)-(iii) of requirement (a) ------------------------------
     def robot_object_collision(self, q, obj_pose: Pose, layer: float = 0.0,
@@ -464,13 +525,12 @@ class RobotGeometry:
 
     def arm_arm_collision(self, q, layer: float = 0.0) -> bool:
         """(ii): a member of arm 1 meets a member of arm 2 (both grown by `layer`)."""
-        return self._self_clearances(self._table_points(np.asarray(q, float)), layer)[0] <= 0.0
+        return self.self_clearances(q, layer)[0] <= 0.0
 
     def link_base_collision(self, q, layer: float = 0.0) -> bool:
         """(iii): a second link or elbow joint (grown by `layer`) meets the base (grown by
         `layer`), or a first link's centre line outside its housing enters the base."""
-        lb = self._self_clearances(self._table_points(np.asarray(q, float)), layer)[1]
-        return min(lb) <= 0.0
+        return min(self.self_clearances(q, layer)[1]) <= 0.0
 
     # -- convex hull co(Σ_R) --------------------------------------------------
     def skeleton(self, q) -> tuple[Polygon, tuple[LineString, LineString]]:
@@ -494,30 +554,37 @@ class RobotGeometry:
         # Split the boundary at every robot vertex lying on it, so each edge is wholly
         # one kind (e.g. an end-effector collinear with its elbow and the other arm's).
         cand = np.vstack((B, P))
+        a, ab = ring, np.roll(ring, -1, axis=0) - ring
+        L = np.hypot(ab[:, 0], ab[:, 1])
+        rel = cand[None] - a[:, None]  # (m, 10, 2)
+        t = (rel[..., 0] * ab[:, None, 0] + rel[..., 1] * ab[:, None, 1]) / (L * L)[:, None]
+        off = np.abs(ab[:, None, 0] * rel[..., 1] - ab[:, None, 1] * rel[..., 0]) / L[:, None]
+        on = (t > 1e-12) & (t < 1 - 1e-12) & (off < _ON)
         verts: list[np.ndarray] = []
         for i in range(len(ring)):
-            a, b = ring[i], ring[(i + 1) % len(ring)]
-            ab = b - a
-            L2 = float(ab @ ab)
-            on = []
-            for c in cand:
-                t = float((c - a) @ ab) / L2
-                if 1e-12 < t < 1 - 1e-12 and abs(ab[0] * (c - a)[1] - ab[1] * (c - a)[0]) / math.sqrt(L2) < _ON:
-                    on.append((t, c))
-            verts.append(a)
-            verts.extend(c for _, c in sorted(on, key=lambda x: x[0]))
+            verts.append(ring[i])
+            idx = np.flatnonzero(on[i])
+            verts.extend(cand[idx[np.argsort(t[i, idx])]])
+        V = np.array(verts)
+        W = np.roll(V, -1, axis=0)
+        keep = np.hypot(*(W - V).T) >= _ON
+        V, W = V[keep], W[keep]
+        names = tuple(pieces)
+        S = np.array([pieces[n][0] for n in names])
+        T = np.array([pieces[n][1] for n in names])
+        dv = point_segment_distance(V[:, None], S[None], T[None])
+        dw = point_segment_distance(W[:, None], S[None], T[None])
+        both = np.maximum(dv, dw) < _ON  # (E, 8)
         edges = []
-        for i in range(len(verts)):
-            a, b = verts[i], verts[(i + 1) % len(verts)]
-            if math.dist(a, b) < _ON:
-                continue
-            kind, member = "exit", ""
-            for name, (s, e) in pieces.items():
-                d = segment_distance(np.array([a, b]), np.array([a, b]), s, e)
-                if d.max() < _ON:
-                    kind, member = ("base" if name.startswith("base") else "link"), name
-                    break
-            edges.append(HullEdge((float(a[0]), float(a[1])), (float(b[0]), float(b[1])), kind, member))
+        for k in range(len(V)):
+            hit = np.flatnonzero(both[k])
+            if len(hit):
+                name = names[hit[0]]
+                kind, member = ("base" if name.startswith("base") else "link"), name
+            else:
+                kind, member = "exit", ""
+            edges.append(HullEdge((float(V[k, 0]), float(V[k, 1])), (float(W[k, 0]), float(W[k, 1])),
+                                  kind, member))
         return Hull(hull, tuple(edges))
 
     def domains(self, q, hull: Hull | None = None) -> list[Polygon]:
@@ -532,7 +599,7 @@ class RobotGeometry:
     # -- swept region Γ(r_co) -------------------------------------------------
     def swept_region(self, q, layer: float = 0.0) -> Disc:
         """Γ(r_co): a disc about the base centroid containing the robot for every
-        admissible angle set Ω with the centroid fixed.
+        admissible angle set Ω with the centroid fixed (radius `swept_radius`).
 
         Superset: a base point is at a fixed distance from the centroid under any
         base rotation, at most the farthest corner; a point of arm 1 is within
@@ -542,21 +609,25 @@ class RobotGeometry:
         max(r_link, r_joint − l2) of c; likewise arm 2 from O'. Each bound holds
         for all θ0, θ1, θ2, θ1', θ2', hence for Ω_ad; `layer` grows every member.
         """
+        cen = self.centroid(q)
+        return Disc((float(cen[0]), float(cen[1])), self.swept_radius(layer))
+
+    def swept_radius(self, layer: float = 0.0) -> float:
+        """Radius of Γ about the base centroid (see `swept_region`)."""
         p = self.params
         c = self.centroid_body
         rl, rj = self.link_radius, self.joint_radius
         r_base = float(np.max(np.linalg.norm(self.base_body - c, axis=1)))
         r1 = float(np.linalg.norm(c)) + max(p.l1 + p.l2 + rl, p.l1 + rj, rj)
         r2 = float(np.linalg.norm(c - [p.w, 0.0])) + max(p.l1p + p.l2p + rl, p.l1p + rj, rj)
-        cen = self.centroid(q)
-        return Disc((float(cen[0]), float(cen[1])), max(r_base, r1, r2) + layer)
+        return max(r_base, r1, r2) + layer
 
     def locked_radius(self, q, layer: float = 0.0) -> float:
         """Farthest point of the robot from the base centroid for these joints (exact):
         the disc a rotation in place with locked joints sweeps."""
         q = np.asarray(q, float)
         c = self.centroid(q)
-        P = self._table_points(q)
+        P = self._table_points(q, np.empty((0, 2)))
         r = [float(np.max(np.linalg.norm(P[10:14] - c, axis=1))) + layer]
         r.append(float(np.max(np.linalg.norm(P[[0, 1, 3, 4]] - c, axis=1))) + self.joint_radius + layer)
         r.append(float(np.max(np.linalg.norm(P[[2, 5]] - c, axis=1))) + self.link_radius + layer)

@@ -1,0 +1,211 @@
+"""`testbed calibrate intrinsics|table` and `testbed vision`: the camera from the command line.
+
+Registered on `testbed.cli.main.app` when imported (testbed.cli.commands
+imports this module). Errors end in one line and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import typer
+
+from testbed.cli.main import app, console, err_console, fail, load_or_fail
+from testbed.drivers.camera import CameraError, FrameSource, open_source
+from testbed.estimation.calibration import (
+    CalibrationError,
+    calibrate_intrinsics,
+    calibrate_table,
+    charuco_board,
+    parse_board,
+)
+from testbed.estimation.camera_model import (
+    CalibrationFileError,
+    camera_model,
+    read_extrinsics,
+    read_intrinsics,
+    write_extrinsics,
+    write_intrinsics,
+)
+from testbed.estimation.markers import MarkerDetector, dictionary_by_name
+from testbed.estimation.vision import VisionPipeline, observation_to_json
+
+calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
+                            help="Camera calibration: intrinsics from ChArUco photos, pose from the table markers.")
+app.add_typer(calibrate_app, name="calibrate")
+
+
+def _check_dictionary(name: str) -> None:
+    try:
+        dictionary_by_name(name)
+    except ValueError as e:
+        fail(str(e))
+
+
+def _read_images(paths: list[Path]) -> list[tuple[str, np.ndarray | None]]:
+    out = []
+    for p in paths:
+        if not p.is_file():
+            fail(f"{p}: no such file")
+        out.append((str(p), cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)))
+    return out
+
+
+@calibrate_app.command("intrinsics")
+def intrinsics_cmd(
+    images: list[Path] = typer.Argument(..., help="photos of the ChArUco board (3 or more views)"),
+    board: str = typer.Option("5x7", help="squares along x, then y, as OpenCV's CharucoBoard takes them"),
+    square: float = typer.Option(0.040, help="square side, m"),
+    marker: float = typer.Option(0.020, help="marker side, m"),
+    dictionary: str = typer.Option("DICT_6X6_250", help="OpenCV dictionary of the board's markers"),
+    legacy: bool = typer.Option(False, help="boards printed by OpenCV < 4.6 with an even number of rows"),
+    out: Path = typer.Option(..., "--out", help="JSON file to write"),
+) -> None:
+    """Intrinsic calibration from ChArUco photos: writes camera_matrix, dist_coeffs, image_size, rms_px."""
+    _check_dictionary(dictionary)
+    try:
+        b = charuco_board(parse_board(board), square, marker, dictionary, legacy)
+        cal = calibrate_intrinsics(_read_images(images), b)
+    except CalibrationError as e:
+        fail(str(e))
+    write_intrinsics(out, cal.camera_matrix, cal.dist_coeffs, cal.image_size, cal.rms_px,
+                     board={"squares": list(parse_board(board)), "square": square, "marker": marker,
+                            "dictionary": dictionary},
+                     images=cal.per_image)
+    K = cal.camera_matrix
+    console.print(f"{len([p for p in cal.per_image if 'rms_px' in p])} of {len(images)} images used; "
+                  f"fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px; "
+                  f"rms {cal.rms_px:.3f} px → {out}")
+    for p in cal.per_image:
+        if "skipped" in p:
+            err_console.print(f"skipped {p['image']}: {p['skipped']}", highlight=False)
+
+
+@calibrate_app.command("table")
+def table_cmd(
+    images: list[Path] = typer.Argument(..., help="images from the mounted camera showing the table markers"),
+    intrinsics: Path = typer.Option(None, help="intrinsics JSON (default: the config's camera)"),
+    config: Path = typer.Option(None, help="testbed TOML (default: the embedded one)"),
+    dictionary: str = typer.Option(None, help="marker dictionary (default: the config's)"),
+    out: Path = typer.Option(..., "--out", help="JSON file to write"),
+) -> None:
+    """Camera pose in the table frame from the fixed table markers: writes R, t and the position."""
+    cfg = load_or_fail(config)
+    if dictionary:
+        _check_dictionary(dictionary)
+    try:
+        if intrinsics is not None:
+            K, dist, _ = read_intrinsics(intrinsics)
+        else:
+            cam = camera_model(cfg, config.parent if config else None)
+            K, dist = cam.K, cam.dist
+        imgs = []
+        for name, im in _read_images(images):
+            if im is None:
+                fail(f"{name}: cannot decode the image (corrupt or not an image)")
+            imgs.append(im)
+        cal = calibrate_table(imgs, K, dist, cfg, dictionary)
+    except (CalibrationError, CalibrationFileError) as e:
+        fail(str(e))
+    write_extrinsics(out, cal.R, cal.t, cal.rms_px, marker_ids=cal.marker_ids, images=cal.images)
+    C = -cal.R.T @ cal.t
+    console.print(f"camera at ({C[0]:.4f}, {C[1]:.4f}, {C[2]:.4f}) m from markers {cal.marker_ids}, "
+                  f"rms {cal.rms_px:.3f} px → {out}")
+
+
+def _frame_json(source: str, result) -> str:
+    doc = {"source": source, "frame": result.frame, "t": result.t,
+           "markers": [{"id": m.id, "corners": np.round(m.corners, 4).tolist()} for m in result.markers],
+           "observations": [observation_to_json(o) for o in result.observations]}
+    if result.reason:
+        doc["reason"] = result.reason
+    return json.dumps(doc)
+
+
+class _MarkersOnly:
+    """For images that are not the configured camera's: markers, no observations."""
+
+    def __init__(self, dictionary: str):
+        self.detector = MarkerDetector(dictionary, track=False)
+
+    def process(self, frame):
+        from testbed.estimation.vision import VisionResult
+
+        if frame.image is None:
+            return VisionResult(frame.index, frame.t, frame.source, [], [], "corrupt")
+        if frame.image.size == 0:
+            return VisionResult(frame.index, frame.t, frame.source, [], [], "empty")
+        return VisionResult(frame.index, frame.t, frame.source, self.detector.detect(frame.image), [])
+
+
+@app.command("vision")
+def vision_cmd(
+    source: str = typer.Option(..., "--source", help="device index or /dev/videoN, GStreamer pipeline, "
+                                                      "video file, image file or folder"),
+    dictionary: str = typer.Option(None, help="marker dictionary (default: the config's)"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON line per frame on stdout"),
+    config: Path = typer.Option(None, help="testbed TOML (default: the embedded one)"),
+    intrinsics: Path = typer.Option(None, help="intrinsics JSON (overrides the config's)"),
+    extrinsics: Path = typer.Option(None, help="camera pose JSON (overrides the config's)"),
+    frames: int = typer.Option(0, help="stop after this many frames (0: until the source ends)"),
+    fps: float = typer.Option(None, help="frame rate of an image folder (default 1) or a video"),
+) -> None:
+    """Run the vision pipeline on a camera, a video, an image or a folder of images."""
+    cfg = load_or_fail(config)
+    name = dictionary or cfg.markers.dictionary
+    _check_dictionary(name)
+    try:
+        cam = camera_model(cfg, config.parent if config else None)
+        if intrinsics is not None:
+            K, dist, size = read_intrinsics(intrinsics)
+            cam = cam.replace(K=K, dist=dist, size=size)
+        if extrinsics is not None:
+            R, t = read_extrinsics(extrinsics)
+            cam = cam.replace(R=R, t=t)
+    except CalibrationFileError as e:
+        fail(str(e))
+    try:
+        src: FrameSource = open_source(source, fps=fps, latency=cfg.camera.latency)
+    except CameraError as e:
+        fail(str(e))
+    pipeline = None
+    n = 0
+    try:
+        while not frames or n < frames:
+            frame = src.read()
+            if frame is None:
+                if src.exhausted:
+                    break
+                time.sleep(0.001)  # a live camera between frames (the CLI, not the control loop)
+                continue
+            if pipeline is None:
+                pipeline = VisionPipeline(cfg, cam, dictionary=name)
+                img = frame.image
+                if img is not None and img.ndim >= 2 and (img.shape[1], img.shape[0]) != cam.size:
+                    err_console.print(f"note: {img.shape[1]}x{img.shape[0]} images are not the configured "
+                                      f"camera's {cam.size[0]}x{cam.size[1]}: markers only, no "
+                                      f"observations (give --intrinsics and --extrinsics)", highlight=False)
+                    pipeline = _MarkersOnly(name)
+            result = pipeline.process(frame)
+            n += 1
+            if as_json:
+                sys.stdout.write(_frame_json(frame.source or source, result) + "\n")
+                sys.stdout.flush()
+            else:
+                ids = [m.id for m in result.markers]
+                obs = ", ".join(f"{o.body} ({o.pose[0]:+.4f}, {o.pose[1]:+.4f}) m {np.degrees(o.pose[2]):+.3f}°"
+                                for o in result.observations if hasattr(o, "body"))
+                console.print(f"frame {result.frame} t={result.t:.3f} s markers {ids} "
+                              f"{obs or ''}{' ' + result.reason if result.reason else ''}", highlight=False)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        src.close()
+    counters = getattr(pipeline, "counters", None)
+    if counters and not as_json:
+        console.print("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(counters.items())))

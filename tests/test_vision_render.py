@@ -1,0 +1,132 @@
+"""The mock camera: geometry of what it draws, occlusion, blur, noise, drops, timing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from testbed.config import default_config, with_overrides
+from testbed.estimation.markers import MarkerDetector
+from testbed.estimation.vision import square_corners
+from testbed.mocksim.camera import MockCamera
+from testbed.model import body_to_table
+from testbed.model.camera_geometry import CameraGeometry, FrameSource
+
+CFG = default_config()
+Q = np.array([math.radians(70), math.radians(40), math.radians(110), math.radians(-40), 0.4, -0.6, -0.3])
+OBJ = np.array([0.7, 0.6, -0.5])
+
+
+@pytest.fixture(scope="module")
+def still() -> MockCamera:
+    return MockCamera(CFG, seed=3, noise=False, blur=False, drops=False)
+
+
+def _truth(cfg, marker_id: int, q: np.ndarray, obj: np.ndarray, geom: CameraGeometry) -> np.ndarray:
+    m = next(m for m in cfg.markers.marker if m.id == marker_id)
+    pose = {"base": np.array([q[5], q[6], q[4]]), "object": obj, "table": np.zeros(3)}[m.body]
+    return geom.project_at(body_to_table(pose, np.asarray(m.position) + square_corners(m.size)), m.height)
+
+
+def test_markers_are_drawn_where_the_camera_model_projects_them(still):
+    img = still.render_image(Q, OBJ)
+    dets = MarkerDetector(CFG.markers.dictionary, track=False, camera=still.geometry).detect(img)
+    assert sorted(d.id for d in dets) == sorted(m.id for m in CFG.markers.marker)
+    err = np.concatenate([d.corners - _truth(CFG, d.id, Q, OBJ, still.geometry) for d in dets])
+    assert np.sqrt(np.mean(err**2)) < 0.08  # px, all ten markers, distortion included
+    assert np.abs(err).max() < 0.3
+
+
+def test_image_is_not_mirrored(still):
+    g = still.geometry
+    centre = g.project_at([[0.0, 0.0]], 0.0)[0]
+    px_x = g.project_at([[0.5, 0.0]], 0.0)[0]
+    px_y = g.project_at([[0.0, 0.5]], 0.0)[0]
+    assert px_x[0] > centre[0] + 100 and abs(px_x[1] - centre[1]) < 1e-6  # table +x → image right
+    assert px_y[1] < centre[1] - 100 and abs(px_y[0] - centre[0]) < 1e-6  # table +y → image up
+    # Handedness: a marker's printed corners stay clockwise in the image.
+    c = _truth(CFG, 20, Q, OBJ, g)
+    e1, e2 = c[1] - c[0], c[2] - c[1]
+    assert e1[0] * e2[1] - e1[1] * e2[0] > 0
+
+
+def test_backprojection_inverts_projection_at_every_height():
+    g = CameraGeometry.from_config(with_overrides(CFG, camera={"yaw_deg": 17.0, "position": [0.3, -0.2]}).camera)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([-1.5, -1.1], [1.5, 1.1], (50, 2))
+    h = rng.uniform(0.0, 0.3, 50)
+    assert np.allclose(g.backproject(g.project_at(xy, h), h), xy, atol=1e-7)
+    H = g.plane_homography(0.25)
+    p = np.column_stack((xy, np.ones(50))) @ H.T
+    assert np.allclose(p[:, :2] / p[:, 2:], g.normalize(g.project_at(xy, 0.25)), atol=1e-9)
+
+
+def test_an_arm_over_an_object_marker_hides_it(still):
+    # Arm 1 straight out along +e_y over marker 10 (object frame (-0.12, 0)).
+    q = np.array([math.pi / 2, 0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0])
+    obj = np.array([0.12, 0.35, 0.0])
+    ids = {d.id for d in MarkerDetector(CFG.markers.dictionary, track=False).detect(still.render_image(q, obj))}
+    assert 11 in ids and 10 not in ids
+    # The same scene with the arm swung away shows both.
+    q2 = q.copy()
+    q2[0] = math.radians(150)
+    ids2 = {d.id for d in MarkerDetector(CFG.markers.dictionary, track=False).detect(still.render_image(q2, obj))}
+    assert {10, 11} <= ids2
+
+
+def test_motion_blur_smears_along_the_velocity_and_keeps_the_mid_exposure_pose():
+    cam = MockCamera(with_overrides(CFG, camera={"exposure": 0.02}), seed=1, noise=False, drops=False)
+    qd = np.array([0, 0, 0, 0, 0.0, 0.25, 0.0])  # 0.25 m/s along x: 5 mm ≈ 1.7 px over 20 ms
+    sharp = cam.render_image(Q, OBJ).astype(float)
+    moving = cam.render_image(Q, OBJ, qd).astype(float)
+    assert np.abs(moving - sharp).max() > 20  # edges smeared (a sharp edge would differ by ~0)
+    dets = {d.id: d for d in MarkerDetector(CFG.markers.dictionary, track=False,
+                                            camera=cam.geometry).detect(moving.astype(np.uint8))}
+    err = np.concatenate([dets[i].corners - _truth(CFG, i, Q, OBJ, cam.geometry) for i in (0, 1, 2, 3)])
+    assert np.abs(err.mean(axis=0)).max() < 0.05  # symmetric blur: centred on the mid-exposure pose
+    # On the moving marker, edges across the motion (image x) soften, the others do not.
+    c = _truth(CFG, 0, Q, OBJ, cam.geometry)
+    (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int) - 4, np.ceil(c.max(axis=0)).astype(int) + 4
+    def grad(img, axis):
+        return np.abs(np.diff(img[y0:y1, x0:x1], axis=axis)).max()
+    assert grad(moving, 1) < 0.8 * grad(sharp, 1)
+    assert grad(moving, 0) > 0.5 * grad(sharp, 0)
+
+
+def test_sensor_noise_has_the_configured_sigma():
+    cam = MockCamera(CFG, seed=1, blur=False, drops=False)
+    a, b = (cam.render_image(Q, OBJ).astype(float) for _ in range(2))  # same scene, new noise
+    d = (a - b)[100:300, 300:600]  # a table patch
+    assert abs(d.std() / math.sqrt(2) - CFG.camera.pixel_noise) < 0.15
+
+
+def test_drops_are_seeded_and_near_the_configured_rate():
+    cfg = with_overrides(CFG, camera={"drop_rate": 0.2})
+    runs = []
+    for _ in range(2):
+        cam = MockCamera(cfg, seed=5, noise=False, blur=False)
+        cam.render_image = lambda *a, **k: np.zeros((1, 1), np.uint8)  # timing only, skip drawing
+        runs.append([cam.render(i / 60, Q, OBJ) is None for i in range(400)])
+    assert runs[0] == runs[1]
+    assert 0.15 < np.mean(runs[0]) < 0.25
+
+
+def test_frames_carry_capture_time_and_arrive_after_the_latency():
+    now = [0.0]
+    cam = MockCamera(CFG, seed=0, drops=False, clock=lambda: now[0])
+    assert isinstance(cam, FrameSource)
+    f = cam.render(1.0, Q, OBJ)
+    assert f.index == 0 and f.t == 1.0 and f.t_available == pytest.approx(1.0 + CFG.camera.latency)
+    assert f.image.shape == (CFG.camera.height, CFG.camera.width) and f.image.dtype == np.uint8
+    now[0] = 1.0 + CFG.camera.latency / 2
+    assert cam.read() is None
+    now[0] = 1.0 + CFG.camera.latency
+    assert cam.read() is f and cam.read() is None
+
+
+def test_same_seed_same_images():
+    a = MockCamera(CFG, seed=9).render(0.0, Q, OBJ, np.full(7, 0.05))
+    b = MockCamera(CFG, seed=9).render(0.0, Q, OBJ, np.full(7, 0.05))
+    assert np.array_equal(a.image, b.image)
