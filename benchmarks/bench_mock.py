@@ -18,7 +18,7 @@ import time
 import mujoco
 import numpy as np
 
-from testbed.config import default_config
+from testbed.config import default_config, with_overrides
 from testbed.mocksim import mjcf
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
@@ -53,8 +53,9 @@ def bare(seconds: float, repeats: int, integrator: str = "RK4", contact: bool = 
     return seconds / _best(run, repeats)
 
 
-def plant_rtf(seconds: float, repeats: int, imp: Imperfections | None, valves: bool) -> float:
-    plant = MockPlant(CFG, seed=1, imperfections=imp)
+def plant_rtf(seconds: float, repeats: int, imp: Imperfections | None, valves: bool,
+              cfg=CFG) -> float:
+    plant = MockPlant(cfg, seed=1, imperfections=imp)
     tick = 1.0 / CFG.rates.joint_loop
     period = CFG.thrusters.pwm_period
     ticks = round(seconds / tick)
@@ -90,6 +91,8 @@ def main() -> None:
          plant_rtf(s, r, Imperfections.none(), False)),
         ("MockPlant ideal, joints + valves at 10 Hz", plant_rtf(s, r, Imperfections.none(), True)),
         ("MockPlant all imperfections, joints + valves", plant_rtf(s, r, None, True)),
+        ("  same at rates.physics = 500 Hz (a lab's choice)",
+         plant_rtf(s, r, None, True, with_overrides(CFG, rates={"physics": 500.0}))),
     ]
     for name, rtf in rows:
         print(f"  {name:<55s} {rtf:8.1f}x real time  ({rtf / base:5.2f} x baseline)")

@@ -16,7 +16,8 @@ still, and the one thrust acts on) rather than O.
 
 Gains come from stated bandwidths: base loops place a triple pole at −ω
 ((s + ω)³: Kp = 3ω², Kd = 3ω, Ki = ω³), the integral rejecting the constant
-disturbance of the table tilt; joint loops are critically damped PD at ω_j.
+disturbance of the table tilt; joint loops likewise ((s + ω_j)³), their integral overcoming the joints'
+Coulomb friction so a locked joint holds its angle to a fraction of a degree.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ class Gains:
     ki_r: float
     kp_j: float
     kd_j: float
+    ki_j: float = 0.0
 
     @classmethod
     def from_bandwidths(cls, translation: float, rotation: float, joint: float,
@@ -63,7 +65,7 @@ class Gains:
         wt, wr, wj = translation, rotation, joint
         return cls(kp_t=3 * wt**2, kd_t=3 * wt, ki_t=wt**3,
                    kp_r=3 * wr**2, kd_r=3 * wr, ki_r=wr**3,
-                   kp_j=wj**2, kd_j=2 * damping * wj)
+                   kp_j=3 * wj**2, kd_j=3 * wj, ki_j=wj**3)
 
 
 @dataclass(frozen=True)
@@ -78,15 +80,18 @@ class Payload:
 class ComputedTorqueLaw:
     """u from a Setpoint and the state; stepped with explicit times, no I/O."""
 
-    def __init__(self, params: RobotParams, gains: Gains, integral_limit: float = 0.05):
+    def __init__(self, params: RobotParams, gains: Gains, integral_limit: float = 0.05,
+                 joint_deadband: float = 3e-4):
         self.model = DualArmModel(params)
         self.params = params
         self.gains = gains
         self.c_body = np.array([params.x_co, params.y_co])
         self.payload: Payload | None = None
         self.integral_limit = integral_limit
+        self.joint_deadband = joint_deadband
         self._int_p = np.zeros(2)
         self._int_th = 0.0
+        self._int_j = np.zeros(4)
         self._M: np.ndarray | None = None
         self._b = np.zeros(7)
         self._Binv = np.eye(7)
@@ -94,6 +99,7 @@ class ComputedTorqueLaw:
     def reset_integrators(self) -> None:
         self._int_p[:] = 0.0
         self._int_th = 0.0
+        self._int_j[:] = 0.0
 
     def centroid(self, q: np.ndarray) -> np.ndarray:
         return q[X0:] + rot(q[TH0]) @ self.c_body
@@ -104,7 +110,8 @@ class ComputedTorqueLaw:
     def desired_acceleration(self, q: np.ndarray, qd: np.ndarray, sp: Setpoint) -> np.ndarray:
         g = self.gains
         qdd = np.zeros(7)
-        qdd[:4] = sp.joints_acc + g.kp_j * (sp.joints - q[:4]) + g.kd_j * (sp.joints_rate - qd[:4])
+        qdd[:4] = (sp.joints_acc + g.kp_j * (sp.joints - q[:4]) + g.kd_j * (sp.joints_rate - qd[:4])
+                   + g.ki_j * self._int_j)
         e_th = wrap(sp.theta0 - q[TH0])
         a0 = sp.theta0_acc + g.kp_r * e_th + g.kd_r * (sp.theta0_rate - qd[TH0]) + g.ki_r * self._int_th
         e_p = sp.centroid - self.centroid(q)
@@ -121,6 +128,12 @@ class ComputedTorqueLaw:
         lim = self.integral_limit
         self._int_p = np.clip(self._int_p + dt * (sp.centroid - self.centroid(q)), -lim, lim)
         self._int_th = float(np.clip(self._int_th + dt * wrap(sp.theta0 - q[TH0]), -lim, lim))
+        # The joint integral only works outside a small deadband: inside it a
+        # joint stuck on its Coulomb friction is where it should be, and
+        # integrating on would wind up and break it loose again (hunting).
+        e_j = sp.joints - q[:4]
+        e_j = np.where(np.abs(e_j) > self.joint_deadband, e_j, 0.0)
+        self._int_j = np.clip(self._int_j + dt * e_j, -lim, lim)
 
     def update_model(self, q: np.ndarray, qd: np.ndarray) -> None:
         """Evaluate M, bias and B⁻¹ at the state (with the payload, if any).
@@ -150,7 +163,16 @@ class ComputedTorqueLaw:
         if fresh or self._M is None:
             self.update_model(q, qd)
         qdd = self.desired_acceleration(q, qd, sp)
-        return self._Binv @ (self._M @ qdd + self._b)
+        u = self._Binv @ (self._M @ qdd + self._b)
+        # The base wrench sees the joints' *reference* accelerations, not their
+        # feedback corrections: those are for the fast joint loop to realise,
+        # and a joint held back by friction does not push on the base as the
+        # correction predicts — feeding it to the thrusters would excite the
+        # slow base loop (seen as a base oscillation with joint stick-slip).
+        qdd_b = qdd.copy()
+        qdd_b[:4] = sp.joints_acc
+        u[4:] = (self._Binv @ (self._M @ qdd_b + self._b))[4:]
+        return u
 
     def _payload_terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mass-matrix and bias terms of a body fixed in C_B at r_body."""

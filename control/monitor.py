@@ -38,10 +38,15 @@ class RequirementsMonitor:
         self._step = ""
         self._floor = 0.0
         self._best: np.ndarray | None = None
+        self._start: np.ndarray | None = None
         self.min_clearance = math.inf
 
     def begin_approach(self, t: float, state: RobotState) -> None:
-        self._best = self.grip_errors(state)
+        """Start of P2. The monotone window [t', t1] of (b) opens once the
+        closing is under way (‖Δp‖ 1 mm below its start): before that the base
+        is still picking up the speed of a drifting object."""
+        self._start = self.grip_errors(state)
+        self._best = None
 
     def grip_errors(self, state: RobotState) -> np.ndarray:
         """‖Δp_i‖: each end-effector to its gripping point (arm 1 takes the one
@@ -77,8 +82,12 @@ class RequirementsMonitor:
         if c.min < self._floor:
             return Reason.CLEARANCE, (f"{step}: clearance {c.min * 1e3:.1f} mm below "
                                  f"{self._floor * 1e3:.1f} mm ({c.closest})")
-        if approach and self._best is not None:
+        if approach and self._start is not None:
             err = self.grip_errors(state)
+            if self._best is None:
+                if np.all(err < self._start - 0.001):
+                    self._best = err
+                return None
             if np.any(err > self._best + self.noise_floor):
                 i = int(np.argmax(err - self._best))
                 return Reason.NON_MONOTONE, (f"end-effector {i + 1}: ‖Δp‖ grew from {self._best[i] * 1e3:.2f} "

@@ -300,35 +300,48 @@ def _plan_translation(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, eps_A
 
 # -- Case 4: joint-angle changes ------------------------------------------------------
 def _joint_candidates(j0: np.ndarray, bounds: JointBounds) -> list[np.ndarray]:
-    """Target settings (θ1, θ2, θ1', θ2'), smallest change first.
+    """Target settings (θ1, θ2, θ1', θ2'): the opening moves first, then a grid by size.
 
-    Per arm: θ1 kept or rotated outward (away from the other arm: +θ1 for
-    arm 1, −θ1' for arm 2) by 15°-60°, or inward by 15°, clipped into C2; θ2
-    kept, straightened (0), halved, or set to ±45°/±90°.
+    Opening moves (what widens the pocket a rod sits in): both arms rotated
+    outward (away from each other: +θ1 for arm 1, −θ1' for arm 2) by 0-45°,
+    with the links 2 kept, half or fully straightened. Then, per arm, θ1 kept,
+    outward by 15°-60° or inward by 15°, × θ2 kept, halved, 0 or ±45°/±90°,
+    smallest largest change first. Everything clipped into C2.
     """
-    def arm(t1: float, t2: float, out: float, lo_hi: tuple[float, float]) -> list[tuple[float, float]]:
-        lo, hi = lo_hi
-        m = math.radians(0.5)
-        t1n = lo + (t1 - lo) % (2 * math.pi)
-        opts1 = {t1n}
-        for deg in (15, 30, 45, 60, -15):
-            opts1.add(min(hi - m, max(lo + m, t1n + out * math.radians(deg))))
-        lim = bounds.theta2_max - m
-        opts2 = {t2, 0.0, 0.5 * t2}
-        opts2.update(math.radians(a) for a in (-90, -45, 45, 90))
-        opts2 = {max(-lim, min(lim, v)) for v in opts2}
-        return [(a, b) for a in sorted(opts1) for b in sorted(opts2)]
+    m = math.radians(0.5)
+    lim = bounds.theta2_max - m
 
-    a1 = arm(j0[0], j0[1], +1.0, bounds.theta1)
-    a2 = arm(j0[2], j0[3], -1.0, bounds.theta1p)
-    out = []
-    for t1, t2 in a1:
-        for t1p, t2p in a2:
-            j = np.array([t1, t2, t1p, t2p])
-            if np.allclose(j, j0):
-                continue
-            out.append(j)
-    out.sort(key=lambda j: (float(np.max(np.abs(j - j0))), float(np.sum(np.abs(j - j0)))))
+    def c1(t: float, lo_hi: tuple[float, float]) -> float:
+        lo, hi = lo_hi
+        return min(hi - m, max(lo + m, lo + (t - lo) % (2 * math.pi)))
+
+    def c2(t: float) -> float:
+        return max(-lim, min(lim, t))
+
+    def setting(d1: float, d1p: float, t2: float, t2p: float) -> np.ndarray:
+        return np.array([c1(j0[0] + d1, bounds.theta1), c2(t2), c1(j0[2] - d1p, bounds.theta1p), c2(t2p)])
+
+    first = []
+    for deg in (0, 15, 30, 45):
+        a = math.radians(deg)
+        for f in (1.0, 0.5, 0.0):
+            first.append(setting(a, a, f * j0[1], f * j0[3]))
+    rest = []
+    d1s = [math.radians(d) for d in (0, 15, 30, 45, 60, -15)]
+    t2s = [math.radians(d) for d in (-90, -45, 45, 90)]
+    arm1 = [(d, t) for d in d1s for t in [j0[1], 0.5 * j0[1], 0.0, *t2s]]
+    arm2 = [(d, t) for d in d1s for t in [j0[3], 0.5 * j0[3], 0.0, *t2s]]
+    for d1, t2 in arm1:
+        for d1p, t2p in arm2:
+            rest.append(setting(d1, d1p, t2, t2p))
+    rest.sort(key=lambda j: (float(np.max(np.abs(j - j0))), float(np.sum(np.abs(j - j0)))))
+    out, seen = [], set()
+    for j in first + rest:
+        key = tuple(np.round(j, 9))
+        if key in seen or np.allclose(j, j0):
+            continue
+        seen.add(key)
+        out.append(j)
     return out
 
 
@@ -376,7 +389,13 @@ def _check_joint_path(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, waypo
 
 
 def _domains_grow(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, samples: list[np.ndarray]) -> bool:
-    """D_j ⊂ D_{j+1} along the joint path (every 3rd sample) while the rod is inside co(Σ_R)."""
+    """D_j ⊂ D_{j+1} along the joint path (every 3rd sample) while the rod is inside co(Σ_R).
+
+    Read as: D_j ⊂ D_{j+1} ∪ (the plane minus co_{j+1}). Whatever D loses may only leave
+    the hull (the pocket opens to the outside, as when straight arms tilt out
+    and their tips drop), never become robot or part of another pocket; the
+    literal inclusion would refuse such plainly opening moves.
+    """
     poly = Polygon(obj)
     prev = None
     for j in samples[::3] + [samples[-1]]:
@@ -386,7 +405,7 @@ def _domains_grow(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, samples: 
             break  # the rod is no longer inside: D is no longer defined
         faces = geom.domains(qq, hull)
         D = max(faces, key=lambda f: f.intersection(poly).area)
-        if prev is not None and prev.difference(D).area > 1e-6:
+        if prev is not None and prev.difference(D).intersection(hull.polygon).area > 1e-6:
             return False
         prev = D
     return True

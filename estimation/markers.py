@@ -208,7 +208,8 @@ class MarkerDetector:
 
     # -- detection ------------------------------------------------------------
     def detect_region(self, gray: np.ndarray, box: tuple[int, int, int, int] | None = None,
-                      side: float | None = None) -> list[MarkerDetection]:
+                      side: float | None = None, windows: tuple[int, int] | None = None
+                      ) -> list[MarkerDetection]:
         """Markers inside box (x0, y0, x1, y1) (the whole image when None), in image pixels.
 
         In a box around markers of known size (`side`, px, the smallest there)
@@ -218,7 +219,7 @@ class MarkerDetector:
         and thresholds once, with a window of about a third of the side (one
         fixed window misses either the small or the large markers). Without
         `side` (a tile of the rolling search) it uses OpenCV's three windows and
-        a full frame's smallest perimeter.
+        a full frame's smallest perimeter; `windows` (smallest, largest) forces them.
         """
         if box is None:
             x0 = y0 = 0
@@ -229,12 +230,13 @@ class MarkerDetector:
             crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
             p = self._roi_params
             if side is None:
-                p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax = 3, 23
                 min_perimeter = self._full_min_perimeter_rate * max(gray.shape[:2])
+                windows = windows or (3, 23)
             else:
                 win = int(np.clip(round(side / 3.0), 3, 23)) | 1
-                p.adaptiveThreshWinSizeMin = p.adaptiveThreshWinSizeMax = win
+                windows = windows or (win, win)
                 min_perimeter = 2.0 * side
+            p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax = windows
             p.minMarkerPerimeterRate = min(min_perimeter / max(crop.shape[:2]), 4.0)
             self._roi_detector.setDetectorParameters(p)
             detector = self._roi_detector
@@ -257,8 +259,13 @@ class MarkerDetector:
             found = []
             # The tile is searched on its own (not merged): merging it with a
             # tracked box would make one large region and cost more than both.
-            for box, side in self._boxes(gray.shape):
-                found.extend(self.detect_region(gray, box, side))
+            for box, side, ids in self._boxes(gray.shape):
+                got = self.detect_region(gray, box, side)
+                if not ids <= {d.id for d in got}:
+                    # One threshold window can miss a marker (a cell pattern that
+                    # thresholds badly at that scale): search again with OpenCV's three.
+                    got = self.detect_region(gray, box, side, windows=(3, 23))
+                found.extend(got)
             if self._missing():
                 found.extend(self.detect_region(gray, self._next_tile(gray.shape)))
         found = self._unique(found)
@@ -270,12 +277,12 @@ class MarkerDetector:
         return found
 
     # -- tracking -------------------------------------------------------------
-    def _boxes(self, shape: tuple[int, ...]) -> list[tuple[tuple[int, int, int, int], float]]:
+    def _boxes(self, shape: tuple[int, ...]) -> list[tuple[tuple[int, int, int, int], float, set[int]]]:
         """Search boxes round the predicted markers (overlapping ones merged), each with the
-        side (px) of the smallest marker predicted in it."""
+        side (px) of the smallest marker predicted in it and the ids expected there."""
         h, w = shape[:2]
-        boxes, perims = [], []
-        for tr in self._tracks.values():
+        boxes, perims, ids = [], [], []
+        for i, tr in self._tracks.items():
             gap = self._count - tr.last
             c = tr.corners + tr.velocity * gap
             side = float(np.max(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
@@ -286,11 +293,12 @@ class MarkerDetector:
             if box[2] - box[0] > 8 and box[3] - box[1] > 8:
                 boxes.append(box)
                 perims.append(side)
+                ids.append(i)
         out = []
         for box in _merge(boxes):
-            inside = [p for b, p in zip(boxes, perims, strict=True)
+            inside = [k for k, b in enumerate(boxes)
                       if b[0] >= box[0] and b[1] >= box[1] and b[2] <= box[2] and b[3] <= box[3]]
-            out.append((box, min(inside, default=8.0)))
+            out.append((box, min((perims[k] for k in inside), default=8.0), {ids[k] for k in inside}))
         return out
 
     def _missing(self) -> bool:

@@ -35,6 +35,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from testbed.estimation.markers import MarkerDetection, MarkerDetector
@@ -49,8 +50,8 @@ from testbed.model.frames import body_to_table, rot, wrap
 # tests/test_vision_pipeline.py); a lab re-measures it on its own camera (the
 # spread of the poses of static markers). The effective σ is what reaches the
 # pose: it leaves out error modes that only scale a marker about its centre.
-CORNER_SIGMA_PX = 0.0154
-CORNER_SIGMA_EXPONENT = 0.88
+CORNER_SIGMA_PX = 0.0164
+CORNER_SIGMA_EXPONENT = 0.75
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
 
 Observation = PoseObservation | GripPointsObservation
@@ -184,10 +185,11 @@ class VisionPipeline:
             return VisionResult(frame.index, frame.t, frame.source, [], [], problem)
         try:
             dets = self.detector.detect(frame.image)
-        except Exception as e:  # noqa: BLE001 - OpenCV errors on odd input must not stop the loop
-            self.counters["detector_error"] += 1
-            return VisionResult(frame.index, frame.t, frame.source, [], [], f"detector_error: {e}")
-        obs, rejected = self.observe(dets, frame.t)
+            obs, rejected = self.observe(dets, frame.t)
+        except (cv2.error, np.linalg.LinAlgError, ValueError) as e:
+            # Odd input OpenCV or the fit cannot handle must not stop the loop.
+            self.counters["pipeline_error"] += 1
+            return VisionResult(frame.index, frame.t, frame.source, [], [], f"pipeline_error: {e}")
         reason = None
         if not dets:
             reason = "no_markers"

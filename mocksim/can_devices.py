@@ -292,6 +292,7 @@ class MockCanNetwork:
         self.t = 0.0
         self.frames_rx = 0
         self.frames_tx = 0
+        self.frames_malformed = 0
         if drive_gains is None:
             drive_gains = [position_gains(J, drive_bandwidth) for J in effective_joint_inertia(cfg)]
         self.drives = [MockDrive(cfg.drive_for(j), i, self.network, kp=drive_gains[i][0],
@@ -321,7 +322,10 @@ class MockCanNetwork:
         self.frames_rx += 1
         if msg.is_error_frame or msg.is_remote_frame or self.faults.rx_blocked():
             return
-        self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        try:
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        except Exception:  # a device ignores a malformed frame (canopen's own listener does too)
+            self.frames_malformed += 1
 
     def step(self, t: float) -> None:
         """One lockstep step at time t: frames in, drives on SYNC, plant torques, frames out."""

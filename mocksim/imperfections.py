@@ -7,7 +7,7 @@ seed gives one table, bit for bit:
 
 | imperfection | draw |
 | --- | --- |
-| table tilt | sin(tilt) = 1e-4 · U(0.2, 1) (i.e. ≤ 1e-4 g in plane), direction U(-π, π] |
+| table tilt | sin(tilt) = 2e-5 · U(0.2, 1), direction U(-π, π] (a granite table levelled to ~20 µrad; DESIGN's ≤ 1e-4 g is the bound, `tilt_g` in a scenario sets any value up to it) |
 | air-film drag | linear viscous, each × U(0.5, 1.5): base 0.03 N s/m, 0.002 N m s/rad; |
 |  | object 0.01 N s/m, 1e-4 N m s/rad |
 | centroid offset | each component U(-5, 5) mm, in C_B |
@@ -16,10 +16,11 @@ seed gives one table, bit for bit:
 | joint friction | Coulomb, the drives' `friction` of the config |
 | gas mass | the base loses the mass of the gas it expels |
 
-Why these drag numbers: an air film of viscosity 1.8e-5 Pa s, ~10 µm thick,
-under ~0.015 m² of pads shears at μA/h ≈ 0.03 N s/m; the angular value is that
-times the pads' squared radius (~0.07 m²). Time constants are minutes, as on a
-real table.
+The drag acts as damping on the planar joints (through O for the base, through
+the rod centre for the object). Why these numbers: an air film of viscosity
+1.8e-5 Pa s, ~10 µm thick, under ~0.015 m² of pads shears at μA/h ≈ 0.03 N s/m;
+the angular value is that times the pads' squared radius (~0.07 m²). Time
+constants are minutes, as on a real table.
 """
 
 from __future__ import annotations
@@ -36,13 +37,17 @@ from testbed.config import JOINT_NAMES, TestbedConfig, default_config
 _STREAM = 0x1A1B_7E57
 DRAG_BASE = (0.03, 0.002)  # N s/m, N m s/rad
 DRAG_OBJECT = (0.01, 1e-4)
-MAX_TILT = 1e-4  # sin(tilt): in-plane gravity ≤ 1e-4 g
+MAX_TILT = 1e-4  # sin(tilt): in-plane gravity ≤ 1e-4 g (DESIGN §4 bound)
+# Default draws: a well-levelled table. At the bound the free rod would slide
+# ½·1e-3 m/s²·t², metres over a mission, off any 4 × 3 m table.
+DEFAULT_TILT = 2e-5
 MAX_CENTROID_OFFSET = 0.005  # m
 THRUST_SCATTER = 0.10
 DELAY_SCATTER = 0.25
 
 
-_PAIRS = ("drag_base", "drag_object", "centroid_offset", "joint_friction")
+# Tuple fields whose length is fixed (the per-valve ones follow the config).
+_FIXED_LENGTH = ("drag_base", "drag_object", "centroid_offset", "joint_friction")
 
 
 def _check_names(where: str, names) -> None:
@@ -79,7 +84,7 @@ class Imperfections:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM]))
         n = len(cfg.thrusters.valve)
         # Fixed draw order: adding a field at the end keeps earlier draws unchanged.
-        tilt = math.asin(MAX_TILT * rng.uniform(0.2, 1.0))
+        tilt = math.asin(DEFAULT_TILT * rng.uniform(0.2, 1.0))
         tilt_dir = float(rng.uniform(-math.pi, math.pi))
         db = tuple(float(v * rng.uniform(0.5, 1.5)) for v in DRAG_BASE)
         do = tuple(float(v * rng.uniform(0.5, 1.5)) for v in DRAG_OBJECT)
@@ -121,13 +126,13 @@ class Imperfections:
                     out[k] = v
                 elif isinstance(cur, tuple):
                     out[k] = tuple(float(x) for x in v)
-                    if k in _PAIRS and len(out[k]) != len(cur):
+                    if k in _FIXED_LENGTH and len(out[k]) != len(cur):
                         raise TypeError
                 else:
                     out[k] = float(v)
             except (TypeError, ValueError):
                 kind = ("true/false" if isinstance(cur, bool) else
-                        f"a list of {len(cur)} numbers" if k in _PAIRS else
+                        f"a list of {len(cur)} numbers" if k in _FIXED_LENGTH else
                         "a list of numbers" if isinstance(cur, tuple) else "a number")
                 raise ValueError(f"disturbances.{k}: must be {kind}, got {v!r}") from None
         return replace(self, **out)

@@ -240,6 +240,7 @@ class MockPlant:
         mjcf.set_state(m, d, q, qd, object_pose, np.zeros(3))
         self._n = 0
         self._bank.reset()
+        self._fault_end: dict[int, float] = {}  # valve -> time its injected fault clears
         self._thrusting = False  # mj_resetData zeroed ctrl and qfrc_applied
         self._impulse = 0.0
         self._update_gas_mass()
@@ -303,20 +304,35 @@ class MockPlant:
                 self._set_holding(arm, False)
 
     def inject(self, fault: str, **params) -> None:
-        """Fault injection: "valve_stuck_open" / "valve_stuck_closed" / "valve_ok" (valve=i)."""
+        """Fault injection from now on: "valve_stuck_open" / "valve_stuck_closed" /
+        "valve_ok" with valve=<index or thrusters.valve name>, optional duration=<s>
+        (the fault clears itself after it; absent: until changed)."""
         if fault not in FAULTS:
             raise ValueError(f"inject: unknown fault {fault!r}; known: {', '.join(FAULTS)}")
-        valve = params.get("valve")
-        if isinstance(valve, np.integer):
-            valve = int(valve)
-        if not isinstance(valve, int) or isinstance(valve, bool) or not 0 <= valve < self._bank.n:
-            raise ValueError(f"inject {fault}: valve must be an index 0..{self._bank.n - 1}, "
-                             f"got {valve!r}")
-        extra = set(params) - {"valve"}
+        extra = set(params) - {"valve", "duration"}
         if extra:
             raise ValueError(f"inject {fault}: unknown parameter(s) {sorted(extra)}")
+        valve = params.get("valve")
+        names = [v.name for v in self.cfg.thrusters.valve]
+        if isinstance(valve, str) and valve in names:
+            valve = names.index(valve)
+        elif isinstance(valve, np.integer):
+            valve = int(valve)
+        if not isinstance(valve, int) or isinstance(valve, bool) or not 0 <= valve < self._bank.n:
+            raise ValueError(f"inject {fault}: valve must be an index 0..{self._bank.n - 1} or a "
+                             f"name ({', '.join(names)}), got {valve!r}")
+        duration = params.get("duration")
+        if duration is not None and (isinstance(duration, bool)
+                                     or not isinstance(duration, int | float)
+                                     or not duration >= 0 or not math.isfinite(duration)):
+            raise ValueError(f"inject {fault}: duration must be a number of seconds >= 0, "
+                             f"got {duration!r}")
         state = {"valve_stuck_open": STUCK_OPEN, "valve_stuck_closed": STUCK_CLOSED}.get(fault)
         self._bank.stick(valve, state)
+        if duration is None or state is None:
+            self._fault_end.pop(valve, None)
+        else:
+            self._fault_end[valve] = self.t + float(duration)
 
     # -- outputs ----------------------------------------------------------------
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -387,6 +403,9 @@ class MockPlant:
             for g in self._grippers:
                 if g.closing_done is not None:
                     k = min(k, max(1, math.ceil((g.closing_done - t) / dt - 1e-9)))
+            self._expire_faults()
+            for t_end in self._fault_end.values():
+                k = min(k, max(1, math.ceil((t_end - t) / dt - 1e-9)))
             if bank.idle:
                 thrust_sum = 0.0
                 if self._thrusting:  # all valves shut: zero wrench, once
@@ -436,6 +455,13 @@ class MockPlant:
             if self.t >= self._next_table_check - 1e-12:
                 self._check_table()
         self._finish_closing()
+        self._expire_faults()
+
+    def _expire_faults(self) -> None:
+        for valve, t_end in list(self._fault_end.items()):
+            if self.t >= t_end - 1e-9:
+                self._bank.stick(valve, None)
+                del self._fault_end[valve]
 
     def _probe(self) -> bool:
         """Collision detection at the current state with every geom's margin at PROBE_MARGIN.

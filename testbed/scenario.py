@@ -397,7 +397,7 @@ _BUILTIN_SPECS: dict[str, tuple[tuple[float, float], tuple[float, ...], Vec3, Ve
     # Fig. 4c: in the pocket between the upright arms; exits straight back through E.
     "case3": ((-0.20, 0.25), (90, 0, 90, 0), (0.25, 0.20, 0.0), (0.80, -0.35, math.pi), 3),
     # Fig. 4d: in the pocket, closed by links 2 pointing inward: E is 0.1 m for a 0.4 m rod.
-    "case4": ((-0.20, 0.25), (90, -80, 90, 80), (0.25, 0.15, 0.0), (0.80, -0.35, math.pi), 4),
+    "case4": ((-0.10, 0.25), (90, -80, 90, 80), (0.25, 0.15, 0.0), (0.80, -0.35, math.pi), 4),
     # Case 4 with the pocket leaning in: the rod is within the boundary layer of link 1',
     # so no arm may move (requirement (a) with the layer): the planner must say infeasible.
     "case4_infeasible": ((-0.20, 0.25), (85, -75, 95, 75), (0.25, 0.15, 0.0), (0.80, -0.35, math.pi), 4),

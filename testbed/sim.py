@@ -53,7 +53,7 @@ def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
 
 
 def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> MockPlant:
-    imp = Imperfections.default(opts.seed) if opts.imperfections else Imperfections.none()
+    imp = Imperfections.default(opts.seed, cfg) if opts.imperfections else Imperfections.none()
     if scenario.disturbances:
         imp = imp.with_overrides(**scenario.disturbances)
     plant = MockPlant(cfg, seed=opts.seed, imperfections=imp)

@@ -234,3 +234,28 @@ def test_an_imu_id_on_a_drive_cob_id_is_refused(cfg):
     with pytest.raises(ValueError, match=r"can ids used twice: 0x182 \(theta2 TPDO1 and a DBC "
                                          r"frame\); change imu.can_id"):
         CanNodes(bad, bus=None)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(
+    st.sampled_from([0x181, 0x182, 0x281, 0x283, 0x701, 0x084, 0x581, 0x180, 0x290, 0x010])
+    | st.integers(0, 0x7FF),
+    st.binary(max_size=8)), min_size=1, max_size=12))
+def test_random_frames_on_a_running_bus_never_crash_the_loop(cfg, frames):
+    r = Rig(cfg)
+    try:
+        r.start()
+        r.run(0.02)
+        evil = r.factory()
+        for can_id, data in frames:
+            evil.send(can.Message(arbitration_id=can_id, data=data, timestamp=r.t))
+        evil.shutdown()
+        for _ in range(3):
+            m = r.cycle()
+            assert np.all(np.abs(m.joints.torque) <= 15.0)
+            assert all(abs(g.rate) <= 10.0 for g in m.gyro)
+        h = r.nodes.health()
+        assert h.bus.state == "active"
+    finally:
+        r.close()

@@ -151,10 +151,19 @@ def test_stuck_open_and_stuck_closed_valves():
     plant.set_valve_command(plant.t, on)
     plant.step(0.2)
     assert plant.truth().impulse_Ns == pytest.approx(0.5 * FORCE, rel=1e-12)
+    # by name, for a while (a scenario's [[faults]] entry)
+    plant.inject("valve_stuck_open", valve="RR_y", duration=0.3)
+    plant.step(0.2)
+    assert plant.valve_open_mask() == 1 << 7
+    plant.step(0.1)
+    assert plant.valve_open_mask() == 0
+    assert plant.truth().impulse_Ns == pytest.approx(0.8 * FORCE, rel=1e-12)
     with pytest.raises(ValueError, match=r"inject: unknown fault 'valve_on_fire'"):
         plant.inject("valve_on_fire", valve=1)
-    with pytest.raises(ValueError, match=r"valve must be an index 0\.\.7, got 9"):
+    with pytest.raises(ValueError, match=r"valve must be an index 0\.\.7 or a name \(FL_x, "):
         plant.inject("valve_stuck_open", valve=9)
+    with pytest.raises(ValueError, match=r"duration must be a number of seconds >= 0, got -1"):
+        plant.inject("valve_stuck_open", valve=2, duration=-1)
 
 
 # -- table tilt -------------------------------------------------------------------

@@ -133,7 +133,8 @@ class Shape:
 
 def shape_distance(a: Shape, b: Shape) -> float:
     """Gap between two rounded convex shapes; 0 exactly on contact or overlap; symmetric."""
-    return max(0.0, _core_distance(np.asarray(a.core, float), np.asarray(b.core, float)) - a.radius - b.radius)
+    d = _core_distance(np.asarray(a.core, float), np.asarray(b.core, float))
+    return max(0.0, d - (a.radius + b.radius))
 
 
 def _edges(core: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -266,7 +267,7 @@ def paper_c2_angles(l1: float, l2: float, h: float) -> tuple[float, float]:
     from a base edge, at which a reach of l2 from the elbow just touches the
     base corner at distance h from the joint along that edge. Its law-of-cosines
     form is cos θ̌ = (l1² + h² − l2²)/(2 l1 h), the "corner regime" of
-    `RobotGeometry.c2_bounds`.
+    `elbow_bound`.
 
     Where they apply to this base (derived in `c2_bounds`, with l2 replaced by
     the effective reach R = max(l2 + link_radius, joint_radius) + 2 layer and
@@ -290,28 +291,30 @@ def paper_c2_angles(l1: float, l2: float, h: float) -> tuple[float, float]:
     return math.acos(l2 / l1), 2.0 * math.atan2(gamma, s - l2)
 
 
-def _side_bound(l1: float, reach: float, d: float, housing: float) -> float:
-    """Smallest angle φ (from a base edge, positive away from the base) at which
-    nothing of the arm can touch the base on that side, for any θ2.
+def elbow_bound(l1: float, reach: float, d: float) -> float:
+    """Smallest angle φ (from a base edge through the joint, positive away from the
+    base) at which a reach `reach` from the elbow cannot touch the base on that side.
 
-    The elbow is at l1 (cos φ, sin φ) from the joint, the corner at (d, 0).
-    Its distance to the base grows monotonically with φ on (−π/2, π/2]:
-    horizontal gap l1 cos φ − d below the edge line, the distance to the corner
-    while beyond it, the height l1 sin φ above the edge. Setting it to `reach`
-    gives the three regimes (θ̂-type, θ̌-type corner, elbow height). Link 1's
-    centre line beyond the housing radius stays off the base for φ ≥ 0 when
-    d > housing (it would cross the corner region below the line).
+    The elbow is at l1 (cos φ, sin φ) from the joint, the base corner at (d, 0).
+    Its distance to the base grows monotonically with φ on (−π/2, π/2]: the
+    horizontal gap l1 cos φ − d below the edge line (beside the base), the
+    distance to the corner while beyond it, the height l1 sin φ above the edge.
+    Setting it to `reach` gives the three regimes (θ̂-type, θ̌-type corner,
+    elbow height) of `paper_c2_angles`. inf: no angle is safe.
     """
     if reach >= l1:
-        return math.inf  # the elbow is always within reach of the front edge
+        return math.inf
     if reach < l1 - d:
-        phi = -math.acos((d + reach) / l1)
-    elif reach < math.sqrt(max(0.0, l1 * l1 - d * d)):
-        phi = math.acos((l1 * l1 + d * d - reach * reach) / (2.0 * d * l1))
-    else:
-        phi = math.asin(reach / l1)
-    link1 = 0.0 if d > housing else -math.acos(max(-1.0, min(1.0, d / housing)))
-    return max(phi, link1)
+        return -math.acos(min(1.0, (d + reach) / l1))
+    if reach < math.sqrt(max(0.0, l1 * l1 - d * d)):
+        return math.acos(max(-1.0, min(1.0, (l1 * l1 + d * d - reach * reach) / (2.0 * d * l1))))
+    return math.asin(reach / l1)
+
+
+def link1_bound(d: float, housing: float) -> float:
+    """Smallest φ at which link 1's centre line beyond the housing radius stays off the base:
+    φ ≥ 0 when the corner is farther than the housing, else it may dip to −acos(d/housing)."""
+    return 0.0 if d > housing else -math.acos(max(-1.0, min(1.0, d / housing)))
 
 
 # -- the robot ----------------------------------------------------------------
@@ -500,7 +503,7 @@ class RobotGeometry:
         lb = []
         for i in (0, 3):
             dl2, del_, dl1 = d[12 + i], d[13 + i], d[14 + i]
-            if ins[i] or ins[i + 2] or dl1 <= 0.0:
+            if ins[i] or ins[i + 2] or dl1 <= 1e-12:
                 # Link 1 is rooted on the base (see c2_bounds): only its centre line
                 # outside the housing entering the base counts, as a contact.
                 lb.append(0.0)
@@ -642,7 +645,7 @@ class RobotGeometry:
         sweeps the disc of radius l2 + r_link about the elbow (the elbow disc has
         radius r_joint), and the base grows by the layer too, so with
         R = max(l2 + r_link, r_joint) + 2 layer nothing can touch the base iff
-        dist(elbow, base) > R; `_side_bound` solves this in closed form per side
+        dist(elbow, base) > R; `elbow_bound` solves this in closed form per side
         (the base corner on that side at distance d from the joint: 0.05 m
         toward −e_x, 0.55 m toward +e_x for arm 1). Ignoring the small
         forbidden wedge |θ2| ≥ π − ε̄ only makes the bound conservative. Link 1
@@ -660,8 +663,8 @@ class RobotGeometry:
 
         def arm(l1: float, l2: float, xj: float) -> tuple[float, float]:
             reach = max(l2 + rl, rj) + 2.0 * layer
-            lo = _side_bound(l1, reach, x1 - xj, rj)  # toward +e_x
-            hi = math.pi - _side_bound(l1, reach, xj - x0, rj)  # toward −e_x
+            lo = max(elbow_bound(l1, reach, x1 - xj), link1_bound(x1 - xj, rj))  # toward +e_x
+            hi = math.pi - max(elbow_bound(l1, reach, xj - x0), link1_bound(xj - x0, rj))  # toward −e_x
             return lo + eps, hi - eps
 
         return JointBounds(arm(p.l1, p.l2, 0.0), arm(p.l1p, p.l2p, p.w), math.pi - eps)

@@ -1,0 +1,137 @@
+"""Vision pipeline speed and accuracy: ROI tracking against plain full-frame detection.
+
+    .venv/bin/python benchmarks/bench_vision.py [--frames 300] [--sizes 1280x1024,2048x1536]
+
+For each image size, renders one sequence with the mock camera (the robot
+translating at the base speed limit, turning at the rate limit, arms moving;
+noise and blur on), then on ONE core (cv2.setNumThreads(1)) times per frame
+
+- tracking: `VisionPipeline.process` (ROI tracking, edge refinement, rigid
+  fits and covariances: everything up to the observations), and
+- baseline: plain full-frame `cv2.aruco.ArucoDetector.detectMarkers` with
+  OpenCV's default parameters (detection only, no poses),
+
+and prints frames per second, latency p50/p99 and their ratio; then the
+accuracy of both against the truth (base position and attitude, gripping
+points), the baseline's corners going through the same fits. Targets at
+1280×1024: ≥ 120 fps tracking, ≥ 5× the baseline, same or better accuracy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import cv2
+import numpy as np
+
+from testbed.config import default_config, with_overrides
+from testbed.estimation.markers import MarkerDetection
+from testbed.estimation.vision import VisionPipeline
+from testbed.messages import GripPointsObservation, PoseObservation
+from testbed.mocksim.camera import MockCamera
+from testbed.model import body_to_table, wrap
+
+
+def camera_config(width: int, height: int):
+    """The default camera with the same field of view at another resolution."""
+    base = default_config()
+    s = width / base.camera.width
+    return with_overrides(base, camera={"width": width, "height": height, "fx": base.camera.fx * s,
+                                        "fy": base.camera.fy * s, "cx": (width - 1) / 2,
+                                        "cy": (height - 1) / 2})
+
+
+def trajectory(cfg, n: int):
+    """Truth of n frames at the camera rate: base at the speed and turn-rate limits."""
+    fps = cfg.camera.fps
+    v, w = cfg.limits.base_speed, math.radians(cfg.limits.base_rate_deg)
+    q0 = np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.9, -0.3])
+    qd = np.array([0.4, -0.3, -0.3, 0.3, w, v * 0.8, v * 0.6])
+    obj0, ov = np.array([0.9, 0.8, 0.3]), np.array([-0.02, 0.01, 0.05])
+    return [(i / fps, q0 + qd * i / fps, qd, obj0 + ov * i / fps, ov) for i in range(n)]
+
+
+def errors(results, truth, cfg) -> dict:
+    grip = np.asarray(cfg.object.gripping_points)
+    pos, att, gp = [], [], []
+    for obs, (_, q, _, obj, _) in zip(results, truth, strict=True):
+        for o in obs:
+            if isinstance(o, PoseObservation) and o.body == "base":
+                pos.append(np.linalg.norm(o.pose[:2] - q[5:]))
+                att.append(wrap(o.pose[2] - q[4]))
+            elif isinstance(o, GripPointsObservation):
+                gp.extend(np.linalg.norm(o.points - body_to_table(obj, grip), axis=1))
+    rms = lambda x: math.sqrt(np.mean(np.square(x))) if len(x) else float("nan")  # noqa: E731
+    return {"base_mm": 1e3 * rms(pos), "att_deg": math.degrees(rms(att)), "grip_mm": 1e3 * rms(gp),
+            "n_base": len(pos), "n_grip": len(gp) // 2}
+
+
+def run(width: int, height: int, n: int) -> dict:
+    cfg = camera_config(width, height)
+    cam = MockCamera(cfg, seed=1, drops=False)
+    truth = trajectory(cfg, n)
+    t0 = time.perf_counter()
+    frames = [cam.render(t, q, obj, qd, ov) for t, q, qd, obj, ov in truth]
+    render_s = time.perf_counter() - t0
+
+    pipe = VisionPipeline(cfg, track=True)
+    lat_t, obs_t = [], []
+    for f in frames:
+        t0 = time.perf_counter()
+        r = pipe.process(f)
+        lat_t.append(time.perf_counter() - t0)
+        obs_t.append(r.observations)
+
+    plain = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
+        getattr(cv2.aruco, cfg.markers.dictionary)))
+    lat_b, dets_b = [], []
+    for f in frames:
+        t0 = time.perf_counter()
+        corners, ids, _ = plain.detectMarkers(f.image)
+        lat_b.append(time.perf_counter() - t0)
+        dets_b.append([] if ids is None else [MarkerDetection(int(i), c.reshape(4, 2).astype(float))
+                                              for c, i in zip(corners, ids.ravel(), strict=True)])
+    # The baseline's corners through the same fits (not timed: detection is its cost).
+    fit = VisionPipeline(cfg, track=False)
+    obs_b = [fit.observe(d, f.t)[0] for d, f in zip(dets_b, frames, strict=True)]
+
+    # The first tracked frame is a full detection; report it apart from the steady state.
+    lt, lb = np.array(lat_t[1:]) * 1e3, np.array(lat_b) * 1e3
+    return {"size": f"{width}x{height}", "render_ms": 1e3 * render_s / n,
+            "track": {"fps": 1e3 / lt.mean(), "p50": np.percentile(lt, 50), "p99": np.percentile(lt, 99),
+                      "first_ms": lat_t[0] * 1e3, "full_frames": pipe.detector.full_frames,
+                      **errors(obs_t, truth, cfg)},
+            "baseline": {"fps": 1e3 / lb.mean(), "p50": np.percentile(lb, 50), "p99": np.percentile(lb, 99),
+                         **errors(obs_b, truth, cfg)},
+            "counters": dict(pipe.counters)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--sizes", default="1280x1024,2048x1536")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)  # the one-core figure
+    print(f"OpenCV {cv2.__version__}, {args.frames} frames per size, one thread")
+    for size in args.sizes.split(","):
+        w, h = (int(v) for v in size.split("x"))
+        r = run(w, h, args.frames)
+        t, b = r["track"], r["baseline"]
+        print(f"\n{r['size']}  (render {r['render_ms']:.0f} ms/frame, not timed)")
+        print(f"  {'':10} {'fps':>8} {'p50 ms':>8} {'p99 ms':>8} {'base mm':>9} {'att deg':>9} "
+              f"{'grip mm':>9} {'frames':>7}")
+        for name, x in (("tracking", t), ("full-frame", b)):
+            print(f"  {name:10} {x['fps']:8.1f} {x['p50']:8.2f} {x['p99']:8.2f} {x['base_mm']:9.4f} "
+                  f"{x['att_deg']:9.5f} {x['grip_mm']:9.4f} {x['n_base']:7d}")
+        print(f"  speed-up {t['fps'] / b['fps']:.1f}x (p50 {b['p50'] / t['p50']:.1f}x); first frame "
+              f"{t['first_ms']:.1f} ms (full detection), full frames {t['full_frames']}; "
+              f"rejections {r['counters'] or 'none'}")
+        if r["size"] == "1280x1024":
+            ok = t["fps"] >= 120 and t["fps"] >= 5 * b["fps"] and t["base_mm"] <= b["base_mm"] * 1.05
+            print(f"  targets (>= 120 fps, >= 5x, accuracy no worse): {'met' if ok else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()
