@@ -327,13 +327,19 @@ class Supervisor:
         o = self.cfg.object
         self.payload = Payload(o.mass, o.inertia, self._grasp_obj_body[:2].copy())
         close_time = self.cfg.grippers.close_time
-        steps = [Step(Phase.P3_TASK, "grasp", lambda t0, s: Hold("grasp", self._pose_now(s), t0,
-                                                                  dwell=close_time, timeout=2.0),
-                      grippers=(True, True), wait_grippers="holding")]
+        # While the grippers close or open the step waits on them, not on a tight
+        # settle: the closed chain through the rod shifts the locked joints by a
+        # fraction of a degree when it forms and when it is released.
+        loose = Tolerances(position=0.005, speed=0.005, angle=math.radians(0.5), rate=math.radians(1.0),
+                           joint=math.radians(2.0), joint_rate=math.radians(10.0))
+
+        def gripper_hold(name: str) -> Callable[[float, RobotState], Maneuver]:
+            return lambda t0, s: Hold(name, self._pose_now(s), t0, tol=loose, dwell=close_time, timeout=5.0)
+
+        steps = [Step(Phase.P3_TASK, "grasp", gripper_hold("grasp"), grippers=(True, True), wait_grippers="holding")]
         steps += self._carry_steps(state)
-        steps.append(Step(Phase.P3_TASK, "release", lambda t0, s: Hold("release", self._pose_now(s), t0,
-                                                                        dwell=close_time, timeout=2.0),
-                          grippers=(False, False), wait_grippers="open"))
+        steps.append(Step(Phase.P3_TASK, "release", gripper_hold("release"), grippers=(False, False),
+                          wait_grippers="open"))
         steps.append(Step(Phase.P3_TASK, "back_away", self._build_back_away))
         self._steps = steps
 

@@ -82,6 +82,11 @@ class MissionScore:
             v_g = truth.object_vel[:2] + truth.object_vel[2] * np.array([-r[1], r[0]])
             speeds.append(float(np.linalg.norm(v_ee - v_g)))
         e = np.array(self.approach_errors) if self.approach_errors else np.zeros((0, 2))
+        # The window [t', t1] of requirement (b): from when the closing is under
+        # way (both errors 1 mm below their start) to the grasp.
+        if len(e):
+            under_way = np.flatnonzero(np.all(e < e[0] - 0.001, axis=1))
+            e = e[under_way[0]:] if len(under_way) else e[:0]
         rises = np.diff(e, axis=0) if len(e) > 1 else np.zeros((0, 2))
         max_rise = float(rises.max()) if rises.size else 0.0
         self.grasp = {

@@ -537,10 +537,16 @@ class RobotGeometry:
 
     # -- convex hull co(Σ_R) --------------------------------------------------
     def skeleton(self, q) -> tuple[Polygon, tuple[LineString, LineString]]:
-        """The Fig. 3 robot: base rectangle and the two arms as polylines O-elbow-EE."""
+        """The Fig. 3 robot: base rectangle and the two arms as polylines O-elbow-EE.
+
+        O and O' are vertices of the base ring (front edge), so the arms meet the
+        base exactly and `domains` splits co(Σ_R) at them.
+        """
         q = np.asarray(q, float)
         P = self.model.joint_points(q)
-        return Polygon(self.base_vertices(q)), (LineString(P[:3]), LineString(P[3:]))
+        B = self.base_vertices(q)
+        ring = np.vstack((B[:3], P[3], P[0], B[3]))  # rear-left, rear-right, front-right, O', O, front-left
+        return Polygon(ring), (LineString(P[:3]), LineString(P[3:]))
 
     def convex_hull(self, q) -> Hull:
         q = np.asarray(q, float)
@@ -594,7 +600,10 @@ class RobotGeometry:
         """The closed domains D of co(Σ_R) outside the Fig. 3 robot (paper Case 3)."""
         hull = hull or self.convex_hull(q)
         base, (a1, a2) = self.skeleton(q)
-        lines = shapely.union_all([hull.polygon.exterior, base.exterior, a1, a2])
+        ring = hull.polygon.exterior
+        # Tips on the hull boundary to rounding: snap so the arms node with it.
+        a1, a2 = shapely.snap(a1, ring, 1e-9), shapely.snap(a2, ring, 1e-9)
+        lines = shapely.union_all([ring, base.exterior, a1, a2])
         faces = shapely.get_parts(shapely.polygonize(shapely.get_parts(lines)))
         inner = base.buffer(-1e-9)
         return [f for f in faces if f.area > 1e-12 and not inner.contains(f.representative_point())]
