@@ -210,6 +210,7 @@ class ApproachObject(Maneuver):
 
     def __post_init__(self) -> None:
         self._prof = Approach(self.distance, self.v_cruise, self.v_end, self.a_max, self.creep)
+        self._offset: tuple[np.ndarray, float] | None = None
 
     @property
     def duration(self) -> float:
@@ -222,8 +223,18 @@ class ApproachObject(Maneuver):
         goal_c, goal_th, n_o, goal_vel = self.goal_fn(state)
         s = self._prof.at(t - self.t0)
         back = self.distance - s.s
-        return Setpoint(joints=self.start.joints, centroid=goal_c - back * n_o,
-                        centroid_vel=goal_vel + s.v * n_o, centroid_acc=s.a * n_o, theta0=goal_th)
+        if self._offset is None:
+            # Where the base actually starts, relative to the line: the residual
+            # (the object drifted during the alignment) is taken out in
+            # proportion to progress, so the path stays a straight line in the
+            # object's frame and the reference never jumps.
+            self._offset = (self.start.centroid - (goal_c - back * n_o), wrap(self.start.theta0 - goal_th))
+        frac = 1.0 - s.s / self.distance if self.distance > 0 else 0.0
+        off_c, off_th = self._offset
+        rate = s.v / self.distance if self.distance > 0 else 0.0
+        return Setpoint(joints=self.start.joints, centroid=goal_c - back * n_o + frac * off_c,
+                        centroid_vel=goal_vel + s.v * n_o - rate * off_c, centroid_acc=s.a * n_o,
+                        theta0=goal_th + frac * off_th, theta0_rate=-rate * off_th)
 
 
 def centroid_of(q: np.ndarray, c_body: np.ndarray) -> np.ndarray:

@@ -97,11 +97,7 @@ class MockCamera:
         self.base_top = max((m.height for m in self._markers["base"]), default=0.25)
         self.object_top = max((m.height for m in self._markers["object"]), default=0.08)
         self._offsets = _rotated_grid(SUPERSAMPLE)
-        w, h = self.geometry.size
-        self._norm = self.geometry.normalized_grid().astype(np.float64)
-        # d(normalized)/d(pixel) along u and v, for samples between pixel centres.
-        self._du = np.gradient(self._norm, axis=1)
-        self._dv = np.gradient(self._norm, axis=0)
+        self._norm, self._du, self._dv = _lens_maps(self.geometry)
         # The lens' point-spread function (Gaussian, px): a real image is never
         # sharper than this, and sub-pixel edge location relies on it being smooth.
         self.psf_sigma = float(psf_sigma)
@@ -318,6 +314,28 @@ class MockCamera:
             self._draw_patch(img, (0, 0), self._textures[m.id], (m.position[0], m.position[1], 0.0),
                              m.size, m.height)
         return img
+
+
+_LENS_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _lens_maps(geometry: CameraGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undistorted normalized coordinates of every pixel and their derivatives along u, v.
+
+    Undistorting a whole frame to convergence takes most of a second, and
+    every camera with the same intrinsics shares the result (read-only), so
+    it is kept for the last two lenses asked for.
+    """
+    key = geometry.K.tobytes() + np.asarray(geometry.dist, float).tobytes() + bytes(str(geometry.size), "ascii")
+    if key not in _LENS_CACHE:
+        norm = geometry.normalized_grid().astype(np.float64)
+        maps = (norm, np.gradient(norm, axis=1), np.gradient(norm, axis=0))
+        for m in maps:
+            m.flags.writeable = False
+        if len(_LENS_CACHE) >= 2:
+            _LENS_CACHE.pop(next(iter(_LENS_CACHE)))
+        _LENS_CACHE[key] = maps
+    return _LENS_CACHE[key]
 
 
 def _densify(poly: np.ndarray, per_edge: int = 16) -> np.ndarray:

@@ -7,7 +7,7 @@ seed gives one table, bit for bit:
 
 | imperfection | draw |
 | --- | --- |
-| table tilt | sin(tilt) = 2e-5 · U(0.2, 1), direction U(-π, π] (a granite table levelled to ~20 µrad; DESIGN's ≤ 1e-4 g is the bound, `tilt_g` in a scenario sets any value up to it) |
+| table tilt | sin(tilt) = 5e-6 · U(0.2, 1), direction U(-π, π] (a granite table levelled to ~5 µrad; DESIGN's ≤ 1e-4 g is the bound, `tilt_g` in a scenario sets any value up to it) |
 | air-film drag | linear viscous, each × U(0.5, 1.5): base 0.03 N s/m, 0.002 N m s/rad; |
 |  | object 0.01 N s/m, 1e-4 N m s/rad |
 | centroid offset | each component U(-5, 5) mm, in C_B |
@@ -40,7 +40,7 @@ DRAG_OBJECT = (0.01, 1e-4)
 MAX_TILT = 1e-4  # sin(tilt): in-plane gravity ≤ 1e-4 g (DESIGN §4 bound)
 # Default draws: a well-levelled table. At the bound the free rod would slide
 # ½·1e-3 m/s²·t², metres over a mission, off any 4 × 3 m table.
-DEFAULT_TILT = 2e-5
+DEFAULT_TILT = 5e-6
 MAX_CENTROID_OFFSET = 0.005  # m
 THRUST_SCATTER = 0.10
 DELAY_SCATTER = 0.25

@@ -44,7 +44,6 @@ _EPS = 1e-15
 _ON = 1e-9  # m: "lies on" tolerance for hull labelling
 
 PART_NAMES = ("base", "link1", "link2", "link1p", "link2p", "joint1", "joint2", "joint1p", "joint2p")
-ARM_MEMBERS = (("link1", "link2", "joint1", "joint2"), ("link1p", "link2p", "joint1p", "joint2p"))
 
 
 # -- exact distance primitives ------------------------------------------------
