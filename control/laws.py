@@ -95,6 +95,7 @@ class ComputedTorqueLaw:
         self._M: np.ndarray | None = None
         self._b = np.zeros(7)
         self._Binv = np.eye(7)
+        self._qdd_base = np.zeros(3)
 
     def reset_integrators(self) -> None:
         self._int_p[:] = 0.0
@@ -107,11 +108,15 @@ class ComputedTorqueLaw:
     def centroid_velocity(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         return qd[X0:] + qd[TH0] * (rot(q[TH0]) @ _J @ self.c_body)
 
+    def joint_acceleration(self, qj: np.ndarray, qjd: np.ndarray, ref: np.ndarray, ref_rate: np.ndarray,
+                           ref_acc: np.ndarray) -> np.ndarray:
+        g = self.gains
+        return ref_acc + g.kp_j * (ref - qj) + g.kd_j * (ref_rate - qjd) + g.ki_j * self._int_j
+
     def desired_acceleration(self, q: np.ndarray, qd: np.ndarray, sp: Setpoint) -> np.ndarray:
         g = self.gains
         qdd = np.zeros(7)
-        qdd[:4] = (sp.joints_acc + g.kp_j * (sp.joints - q[:4]) + g.kd_j * (sp.joints_rate - qd[:4])
-                   + g.ki_j * self._int_j)
+        qdd[:4] = self.joint_acceleration(q[:4], qd[:4], sp.joints, sp.joints_rate, sp.joints_acc)
         e_th = wrap(sp.theta0 - q[TH0])
         a0 = sp.theta0_acc + g.kp_r * e_th + g.kd_r * (sp.theta0_rate - qd[TH0]) + g.ki_r * self._int_th
         e_p = sp.centroid - self.centroid(q)
@@ -163,6 +168,7 @@ class ComputedTorqueLaw:
         if fresh or self._M is None:
             self.update_model(q, qd)
         qdd = self.desired_acceleration(q, qd, sp)
+        self._qdd_base = qdd[4:].copy()
         u = self._Binv @ (self._M @ qdd + self._b)
         # The base wrench sees the joints' *reference* accelerations, not their
         # feedback corrections: those are for the fast joint loop to realise,
@@ -173,6 +179,20 @@ class ComputedTorqueLaw:
         qdd_b[:4] = sp.joints_acc
         u[4:] = (self._Binv @ (self._M @ qdd_b + self._b))[4:]
         return u
+
+    def joint_torques(self, qj: np.ndarray, qjd: np.ndarray, sp: Setpoint, dt: float) -> np.ndarray:
+        """Joint torques at the joint-loop rate between two `command` calls.
+
+        The joint reference is carried forward from the last setpoint by its
+        rate and acceleration (dt after it); the model terms and the base's
+        desired acceleration are those of the last `command`. Since B's joint
+        block is the identity, τ = M_jj q̈_j + M_jb q̈_b + bias_j.
+        """
+        ref = sp.joints + dt * sp.joints_rate + 0.5 * dt * dt * sp.joints_acc
+        rate = sp.joints_rate + dt * sp.joints_acc
+        qdd_j = self.joint_acceleration(qj, qjd, ref, rate, sp.joints_acc)
+        M = self._M
+        return M[:4, :4] @ qdd_j + M[:4, 4:] @ self._qdd_base + self._b[:4]
 
     def _payload_terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mass-matrix and bias terms of a body fixed in C_B at r_body."""

@@ -124,7 +124,10 @@ class MockCamera:
     # -- rendering ------------------------------------------------------------
     def render(self, t: float, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,
                object_vel: np.ndarray | None = None) -> Frame | None:
-        """The frame captured at t (mid-exposure) of robot q (7,) and object pose (x, y, θ)."""
+        """The frame captured at t (mid-exposure) of robot q (7,) and object pose (x, y, θ).
+
+        A dropped frame (None) still uses its index, so a consumer sees the gap.
+        """
         index = self._index
         self._index += 1
         if self.drop_rate > 0 and self._rng.random() < self.drop_rate:
@@ -169,7 +172,8 @@ class MockCamera:
             img[y0:y1, x0:x1] = self._psf(acc / len(poses))
         if self.noise_sigma > 0:
             img += self._rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise_sigma)
-        return cv2.convertScaleAbs(img)  # rounds and saturates to 0..255 (values are >= 0 here)
+        np.maximum(img, 0.0, out=img)
+        return cv2.convertScaleAbs(img)  # rounds and saturates to 0..255
 
     def _psf(self, img: np.ndarray) -> np.ndarray:
         if self.psf_sigma <= 0:

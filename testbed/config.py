@@ -264,7 +264,7 @@ def _key(loc: tuple[int | str, ...]) -> str:
     return out
 
 
-def _pydantic_problems(err: ValidationError) -> list[Problem]:
+def pydantic_problems(err: ValidationError) -> list[Problem]:
     problems = []
     for e in err.errors(include_url=False):
         kind = e["type"]
@@ -375,7 +375,7 @@ def parse_config(data: dict, source: str = "<config>") -> TestbedConfig:
     try:
         cfg = TestbedConfig.model_validate(data)
     except ValidationError as err:
-        problems = _pydantic_problems(err)
+        problems = pydantic_problems(err)
         seen = {x.key for x in problems}
         robot = data.get("robot") if isinstance(data, dict) else None
         if isinstance(robot, dict):

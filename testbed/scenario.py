@@ -49,7 +49,7 @@ from testbed.config import (
     ConfigError,
     Problem,
     TestbedConfig,
-    _pydantic_problems,
+    pydantic_problems,
     default_config,
     read_toml,
 )
@@ -285,7 +285,7 @@ def parse_scenario(data: dict, cfg: TestbedConfig, source: str = "<scenario>", n
     try:
         f = _File.model_validate(data)
     except ValidationError as err:
-        raise ScenarioError(source, _pydantic_problems(err)) from None
+        raise ScenarioError(source, pydantic_problems(err)) from None
     scn = Scenario(
         name=f.name or name, robot_pose=tuple(f.robot.pose), joints=tuple(f.robot.joints),
         object_pose=tuple(f.object.pose), target_pose=tuple(f.target.pose),

@@ -93,16 +93,19 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     k = 0
     state = truth_state(plant.truth())
     sup.start(plant.t, state)
+    sp = sup.setpoint(plant.t, state)
+    t_sp = plant.t
     while True:
-        truth = plant.truth()
-        state = truth_state(truth)
-        t = truth.t
+        t = plant.t
         if k % n_sup == 0:
+            truth = plant.truth()
+            state = truth_state(truth)
             closed, holding = plant.gripper_state()
             status = sup.step(t, state, GripperState(t, closed, holding))
             law.payload = sup.payload
-            law.update_model(state.q, state.qd)
-            sp = sup.setpoint(t, state)
+            sp, t_sp = sup.setpoint(t, state), t
+            u = law.command(state.q, state.qd, sp)
+            wrench = u[4:]
             law.integrate(state.q, sp, dt * n_sup)
             score.on_events(status.events)
             for e in status.events:
@@ -119,17 +122,17 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
                     plant.set_gripper(arm, grippers_cmd[arm])
             if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
                 end_t = t
-        sp = sup.setpoint(t, state)
-        u = law.command(state.q, state.qd, sp, fresh=False)
-        plant.set_joint_torques(np.clip(u[:4], -max_tau, max_tau))
-        if k % n_sup == 0:
-            wrench = u[4:]
+            tau = u[:4]
+        else:
+            pos, vel = plant.joint_state()
+            tau = law.joint_torques(pos, vel, sp, t - t_sp)
+        plant.set_joint_torques(np.clip(tau, -max_tau, max_tau))
         if k % n_valve == 0:
-            a = alloc.allocate(np.array([wrench[1], wrench[2]]), float(wrench[0]))
             if end_t is not None:
                 modulator.reset()
                 plant.set_valve_command(t, np.zeros(len(cfg.thrusters.valve)))
             else:
+                a = alloc.allocate(np.array([wrench[1], wrench[2]]), float(wrench[0]))
                 plant.set_valve_command(t, modulator.update(t, a.thrusts).on_times)
         plant.step(dt)
         k += 1

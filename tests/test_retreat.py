@@ -168,7 +168,7 @@ def test_projection_condition_on_a_simple_edge():
     assert projection_ok(pts, e, v).tolist() == [True, False, False, True, False]
 
 
-@settings(derandomize=True, database=None, deadline=None, max_examples=6)
+@settings(derandomize=True, database=None, deadline=None, max_examples=10)
 @given(st.integers(0, 10_000))
 def test_random_scenarios_are_feasible_and_solved(cfg, geom, seed):
     scn = random_scenario(seed, cfg)
