@@ -269,20 +269,33 @@ class Supervisor:
         return c_goal - back * n_o, back
 
     def _build_pre_approach_path(self, t0: float, state: RobotState) -> Maneuver:
+        """Straight legs (heading held, joints locked) to the pre-approach point.
+
+        Tried in order: along n_o then lateral; lateral then along; and, when the
+        robot is on the far side of the rod, a detour: sideways clear of the
+        rod's band, along past it, and back. The first whose sampled sweep keeps
+        the boundary layer and whose legs stay on the table is used.
+        """
         c_pre, _ = self._pre_approach(state)
         start = self._pose_now(state)
         n_o = self.geom.approach_direction(state.object_pose)
         lat = np.array([n_o[1], -n_o[0]])
         c = start.centroid
-        # Candidates: along n_o then lateral, lateral then along. The first whose
-        # sampled sweep keeps the boundary layer is used; the last leg is queued.
-        along_pt = c + ((c_pre - c) @ n_o) * n_o
-        lat_pt = c + ((c_pre - c) @ lat) * lat
-        for first in (along_pt, lat_pt):
-            if self._path_clear(state, [c, first, c_pre]):
-                self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "translate_lateral",
-                                           lambda t1, s, g=c_pre: self._translate(t1, s, "translate", g)))
-                return self._translate(t0, state, "translate", first, start)
+        candidates = [[c + ((c_pre - c) @ n_o) * n_o, c_pre], [c + ((c_pre - c) @ lat) * lat, c_pre]]
+        mid = np.mean(self.geom.grip_points(state.object_pose), axis=0)
+        escape = self.geom.locked_radius(state.q, self.layer) + 0.5 * self.cfg.object.length + self.cfg.control.eps_A
+        for side in sorted((1.0, -1.0), key=lambda sd: abs((c - mid) @ lat - sd * escape)):
+            p1 = c + (side * escape - (c - mid) @ lat) * lat
+            p2 = p1 + ((c_pre - p1) @ n_o) * n_o
+            candidates.append([p1, p2, c_pre])
+        reach = self.geom.locked_radius(state.q, 0.0)
+        for legs in candidates:
+            pts = [c, *legs]
+            if all(self._disc_on_table(p, reach) for p in pts) and self._path_clear(state, pts):
+                for i, goal in enumerate(legs[1:]):
+                    self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
+                                               lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
+                return self._translate(t0, state, "translate", legs[0], start)
         self.abort(t0, Reason.NO_SAFE_PATH, "no collision-free straight-line path to the pre-approach point")
         return Hold("abort", start, t0)
 

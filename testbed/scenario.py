@@ -373,6 +373,19 @@ def room_problems(scn: Scenario, cfg: TestbedConfig, geom: RobotGeometry | None 
         ex = _excess(c[None], geom.locked_radius(qe), box)
         if ex > 0:
             out.append(f"retreat end: the rotation disc is {ex * 1e3:.0f} mm too close to the edge")
+    # The supervisor starts the approach from where Γ lies wholly in front of the
+    # gripping face, ε_A clear, plus the run-up (control/supervisor.py `_pre_approach`).
+    ctl = cfg.control
+    pre = (geom.swept_radius(ctl.boundary_layer) + ctl.eps_A + ctl.approach_standoff
+           - (NOMINAL_REACH - float(geom.centroid_body[1])))
+    x, y, th = scn.object_pose
+    n_o = rot(th) @ geom.approach_body
+    th0 = math.atan2(n_o[1], n_o[0]) - 0.5 * math.pi
+    mid = np.array([x, y]) + rot(th) @ geom.grip_body.mean(axis=0)
+    c_pre = mid + rot(th0) @ (geom.centroid_body - [0.5 * geom.params.w, NOMINAL_REACH]) - max(pre, 0.0) * n_o
+    ex = _excess(c_pre[None], geom.swept_radius(0.0), box)
+    if ex > 0:
+        out.append(f"pre-approach: the robot's swept disc is {ex * 1e3:.0f} mm too close to the edge")
     for what, pose, back in (("grasp", scn.object_pose, 0.0), ("target", scn.target_pose, 0.0),
                              ("back-away", scn.target_pose, BACK_AWAY)):
         c, r = composite_disc(geom, pose, back)

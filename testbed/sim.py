@@ -23,11 +23,11 @@ from testbed.control.laws import ComputedTorqueLaw, Gains
 from testbed.control.modulation import SigmaDeltaModulator
 from testbed.control.phases import Phase
 from testbed.control.supervisor import Supervisor
-from testbed.messages import GripperState, RobotState
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
+from testbed.plant_io import BusIO, TruthIO
 from testbed.scenario import Scenario
 from testbed.scoring import MissionScore
 
@@ -36,6 +36,8 @@ from testbed.scoring import MissionScore
 class RunOptions:
     seed: int = 0
     estimator: str = "truth"  # "truth" (issue 4) or "ekf" (full stack)
+    io: str = "bus"  # "bus": every device exchange in CAN frames; "truth": direct calls
+    can_log: str | None = None  # write every CAN frame here (.log, .blf, .asc)
     imperfections: bool = True
     model_error: float = 0.0  # controller's masses/inertias drawn within ±this (relative)
     max_time: float = 900.0  # s of simulated time
@@ -61,11 +63,6 @@ def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> Mock
     return plant
 
 
-def truth_state(truth) -> RobotState:
-    return RobotState(t=truth.t, q=truth.q, qd=truth.qd, object_pose=truth.object_pose,
-                      object_vel=truth.object_vel, grasped=all(truth.grasped), source="truth")
-
-
 def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None) -> dict:
     """Run one mission to its end; return the result dictionary of DESIGN §6."""
     opts = opts or RunOptions(seed=scenario.seed or 0)
@@ -82,65 +79,80 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     plant = make_plant(cfg, scenario, opts)
     score = MissionScore(cfg, geom)
 
+    io = BusIO(cfg, plant, opts.seed, opts.can_log) if opts.io == "bus" else TruthIO(cfg, plant)
+    try:
+        _loop(cfg, opts, io, plant, sup, law, alloc, modulator, score, target)
+    finally:
+        io.close()
+    return _result(cfg, scenario, opts, sup, plant, score, time.perf_counter() - wall0)
+
+
+def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Supervisor, law: ComputedTorqueLaw,
+          alloc: ThrusterAllocator, modulator: SigmaDeltaModulator, score: MissionScore, target: np.ndarray) -> None:
     rates = cfg.rates
     dt = 1.0 / rates.joint_loop
     n_sup = round(rates.joint_loop / rates.supervisor)
     n_valve = round(rates.joint_loop * cfg.thrusters.pwm_period)
-    max_tau = np.array([cfg.drive_for(j).max_torque for j in ("theta1", "theta2", "theta1p", "theta2p")])
+    n_valves = len(cfg.thrusters.valve)
     grippers_cmd = (False, False)
     end_t: float | None = None
     wrench = np.zeros(3)
     k = 0
-    state = truth_state(plant.truth())
+    io.start(plant.t)
+    # Orderly start-up: hold the joints' present angles until every device reports.
+    while not io.ready(plant.t):
+        if plant.t > 2.0:
+            raise RuntimeError("start-up: the devices did not report within 2 s")
+        io.send_joints(plant.t, np.zeros(4))
+        io.after_tick(plant.t)
+        plant.step(dt)
+    state = io.state(plant.t)
     sup.start(plant.t, state)
     sp = sup.setpoint(plant.t, state)
     t_sp = plant.t
     while True:
         t = plant.t
         if k % n_sup == 0:
-            truth = plant.truth()
-            state = truth_state(truth)
-            closed, holding = plant.gripper_state()
-            status = sup.step(t, state, GripperState(t, closed, holding))
+            state = io.state(t)
+            status = sup.step(t, state, io.grippers(t))
             law.payload = sup.payload
             sp, t_sp = sup.setpoint(t, state), t
             u = law.command(state.q, state.qd, sp)
             wrench = u[4:]
             law.integrate(state.q, sp, dt * n_sup)
+            truth = plant.truth()
             score.on_events(status.events)
             for e in status.events:
                 if e.kind == "grasp" and e.reason.startswith("contact"):
                     score.on_grasp(truth)
                 if e.kind == "step" and e.reason == "release":
                     score.on_release(truth, target)
-            approaching = sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION
-            if sup.phase in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION):
-                score.tick(truth, approaching=approaching)
+            if score.grasp is None:  # before the grasp, whatever the phase
+                score.tick(truth, approaching=sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION)
             if status.grippers != grippers_cmd:
                 grippers_cmd = status.grippers
-                for arm in (0, 1):
-                    plant.set_gripper(arm, grippers_cmd[arm])
+                io.send_grippers(t, grippers_cmd)
             if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
                 end_t = t
             tau = u[:4]
         else:
-            pos, vel = plant.joint_state()
+            pos, vel = io.joints(t)
             tau = law.joint_torques(pos, vel, sp, t - t_sp)
-        plant.set_joint_torques(np.clip(tau, -max_tau, max_tau))
+        io.send_joints(t, tau)
         if k % n_valve == 0:
             if end_t is not None:
                 modulator.reset()
-                plant.set_valve_command(t, np.zeros(len(cfg.thrusters.valve)))
+                io.send_valves(t, np.zeros(n_valves))
             else:
                 a = alloc.allocate(np.array([wrench[1], wrench[2]]), float(wrench[0]))
-                plant.set_valve_command(t, modulator.update(t, a.thrusts).on_times)
+                io.send_valves(t, modulator.update(t, a.thrusts).on_times)
+        io.after_tick(t)
         plant.step(dt)
         k += 1
         if end_t is not None and plant.t >= end_t + opts.settle_after_end:
             break
         if plant.t >= opts.max_time:
             break
-    return _result(cfg, scenario, opts, sup, plant, score, time.perf_counter() - wall0)
 
 
 def _result(cfg, scenario: Scenario, opts: RunOptions, sup: Supervisor, plant: MockPlant,
@@ -168,5 +180,7 @@ def _result(cfg, scenario: Scenario, opts: RunOptions, sup: Supervisor, plant: M
         "realtime_factor": float(truth.t / wall) if wall > 0 else None,
         "log": None,
         "estimator": opts.estimator,
+        "io": opts.io,
+        "can_log": opts.can_log,
         "estimation_error": score.estimation_error() if opts.estimator == "ekf" else None,
     }

@@ -13,7 +13,8 @@ from testbed.cli.main import app, console, fail, load_or_fail
 
 
 def print_summary(res: dict) -> None:
-    t = Table(title=f"mission '{res['scenario']}' (seed {res['seed']}, state: {res['estimator']})")
+    t = Table(title=f"mission '{res['scenario']}' (seed {res['seed']}, state: {res['estimator']}, "
+                    f"devices: {res.get('io', 'bus')})")
     t.add_column("item")
     t.add_column("value")
     t.add_row("outcome", f"{res['outcome']} — {res['reason']}")
@@ -44,7 +45,10 @@ def sim(
     scenario: str = typer.Option("default", "--scenario", "-s", help="NAME (default, case1..case4), FILE or random:SEED"),
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
     seed: int = typer.Option(None, "--seed", help="seed of the mock's imperfections (default: the scenario's)"),
-    truth: bool = typer.Option(False, "--truth", help="controller state from the mock's truth (controller work)"),
+    truth: bool = typer.Option(False, "--truth", help="state from the mock's truth and direct calls, no bus "
+                                                      "(controller work)"),
+    can_log: Path = typer.Option(None, "--can-log", help="log every CAN frame here; format by suffix: .log "
+                                                         "(candump), .blf, .asc"),
     ideal: bool = typer.Option(False, "--ideal", help="switch every mock imperfection off"),
     model_error: float = typer.Option(0.0, "--model-error", help="controller mass/inertia error, e.g. 0.1 = ±10 %"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
@@ -59,8 +63,14 @@ def sim(
         scen = load_scenario(scenario, cfg)
     except ScenarioError as e:
         fail(str(e))
+    if can_log is not None:
+        if truth:
+            fail("--can-log needs the bus: drop --truth")
+        if can_log.suffix.lower() not in (".log", ".blf", ".asc"):
+            fail(f"--can-log {can_log}: unknown log format {can_log.suffix!r}; use .log, .blf or .asc")
     opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth",
-                      imperfections=not ideal, model_error=model_error, max_time=max_time)
+                      imperfections=not ideal, model_error=model_error, max_time=max_time,
+                      io="truth" if truth else "bus", can_log=str(can_log) if can_log else None)
     res = run_mission(cfg, scen, opts)
     print_summary(res)
     if json_path is not None:
