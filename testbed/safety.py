@@ -519,9 +519,18 @@ class SafetySupervisor:
         """During the burn: drop every accelerating valve, end every on-time at the burn's end."""
         st = inp.state
         assert st is not None and self._brake is not None
-        v_body = rot(float(st.q[4])).T @ self.centroid_velocity(st)
+        v = self.centroid_velocity(st)
+        v_body, w = rot(float(st.q[4])).T @ v, float(st.qd[4])
+        B = self.valve_wrench
+        # Keep a valve only if it pushes against a motion still being braked and
+        # adds to none (a sideways valve would start a new motion).
+        opposes = np.zeros(self.n_valves, bool)
+        if np.hypot(*v) > self.stop_speed:
+            opposes |= (B[:2].T @ v_body) < -1e-12
+        if abs(w) > self.stop_rate:
+            opposes |= B[2] * w < -1e-12
         on = np.asarray(cmd.on_times, float).copy()
-        on[self._accelerating_valves(v_body, float(st.qd[4]))] = 0.0
+        on[~opposes | self._accelerating_valves(v_body, w)] = 0.0
         on = np.minimum(on, max(0.0, self._brake.t_end - cmd.t))
         on[on < self.min_on_time] = 0.0
         return ValveCommand(cmd.t, on, cmd.period)

@@ -9,7 +9,6 @@ no collision and no table violation.
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 
@@ -19,6 +18,8 @@ from testbed.config import default_config
 from testbed.scenario import load_scenario
 from testbed.sim import RunOptions, run_mission
 
+from mission_checks import assert_placed_within_limits
+
 CFG = default_config()
 
 
@@ -26,21 +27,6 @@ def _run(spec: str, imperfections: bool, model_error: float, seed: int | None = 
     scen = load_scenario(spec, CFG)
     return run_mission(CFG, scen, RunOptions(seed=scen.seed if seed is None else seed, io="truth",
                                              imperfections=imperfections, model_error=model_error))
-
-
-def assert_placed_within_limits(r: dict) -> None:
-    assert r["outcome"] == "placed", (r["outcome"], r["reason"])
-    assert r["success"] is True
-    assert r["collisions"] == 0 and r["table_violations"] == 0
-    g = r["grasp"]
-    assert max(g["position_error_m"]) <= 0.003
-    assert g["heading_error_rad"] <= math.radians(0.5)
-    assert max(g["contact_speed_mps"]) <= 0.005
-    assert g["monotone"] is True
-    p = r["placement"]
-    assert p["position_error_m"] <= 0.005 and p["orientation_error_rad"] <= math.radians(1.0)
-    assert r["min_clearance_m"] > 0.0
-    assert [ph["name"] for ph in r["phases"]][:4] == ["alignment", "acquisition", "task", "done"]
 
 
 @pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])

@@ -1,0 +1,793 @@
+"""The mission EKF: encoders, gyro and (late) vision fused into the robot and object state.
+
+A plain object stepped with explicit times and inputs (DESIGN §5), no I/O and
+no ground truth. Per control tick: `predict(t)` to the tick time, then
+`update_joints` / `update_gyro` with that tick's measurements; vision
+observations go to `update_vision` whenever they arrive, stamped with their
+CAPTURE time, and are fused there (see "Late vision" below). The commands
+actually applied go in through `apply_valve_command` and
+`set_joint_torques` (or the measured torques of `update_joints`).
+
+State (23, estimation/ekf_models.py): q and q̇ of DESIGN §3 (joints, θ0,
+X0, Y0), the gyro bias, a constant base disturbance acceleration d (table
+frame: the table tilt, which accelerates every body on the table alike), and
+the object's pose (rod centre, long-axis angle) and velocity.
+
+Process model (paper (14)-(19) through `DualArmModel`): q̈ = M⁻¹ (Q(u) − bias)
++ (0, …, d), where a uniform in-plane gravity d acts on (X0, Y0) only:
+Σ m_b J_bᵀ d = M[:, X0:Y0] d, so M⁻¹ of it is d on X0, Y0 exactly. Q(u) holds
+the joint torques (measured, minus the drives' configured Coulomb friction)
+and the valve forces: each valve's force × its open time within the step
+(ValveSchedule: on-times with the open/close delays), body-frame force at
+the valve position, i.e. moment about O on θ0 and R(θ0) f on (X0, Y0). M and
+bias are evaluated once per predict (about 30 µs); the step is
+q⁺ = q + q̇ dt + ½ q̈ dt², q̇⁺ = q̇ + q̇̈ dt.
+
+Jacobian: the kinematic part is exact; of ∂q̈/∂x only what matters is kept,
+analytically: ∂q̈/∂d, and ∂q̈_XY/∂θ0 = J (q̈_XY − d) (the dynamics are
+invariant under rotating the whole robot about O, and the bias does not
+depend on Ẋ0, Ẏ0, so turning θ0 turns the translational acceleration). The
+dropped terms ∂q̈/∂(joint angles, rates) scale with the torques and rates
+(< 1 N m, < 1 rad/s) times estimation errors of ~1e-5 rad and ~1e-4 rad/s,
+below 1e-4 m/s², which the process noise dominates.
+
+Process noise: generalized-force noise (joint torques: friction, torque
+resolution; base: air-film drag), plus thrust scatter proportional to each
+open valve's force (±10 % per valve, correlated over a PWM period), mapped
+through M⁻¹ to accelerations; random walks on the gyro bias (Gauss-Markov
+from cfg.imu.bias_instability over its correlation time) and on d; white
+acceleration on the free object (its drag).
+
+Late vision (captured 20-50 ms before it arrives): fused at its capture time
+by linearized re-propagation. A ring (`tuning.history`, 0.5 s) keeps, for
+every tick, the posterior state and covariance and the error-transition
+A_k = Π(I − K H) F from that tick to the next (the predict Jacobians and the
+updates made since). A measurement captured at t_c is fused against the
+record nearest t_c (its own small offset extrapolated with the velocities):
+δ = K y, ΔP = K S Kᵀ at t_c, then carried to every later record and to now
+with Φ = Π A_k: x += Φ δ, P −= Φ ΔP Φᵀ (Larsen et al. 1998, "Incorporation
+of time delayed measurements in a discrete-time Kalman filter"). That is the
+first-order equivalent of restoring the state at t_c and re-running every
+predict and update since with the stored inputs, at a fraction of the cost
+(one 23×23 product per record instead of a dynamics evaluation and all the
+updates again), which is what keeps a vision tick below the real-time budget
+(benchmarks/bench_ekf.py).
+
+Object: free, it moves at constant velocity under d. `set_grasped(t, True)`
+stores its body-frame offset from the base and from then on it is the
+composite's: its pose is the attached pose of the base (x_o = g(x_base), the
+covariance projected accordingly every step), the dynamics use the base plus
+the rod (composite_params), and an object observation corrects the base.
+`set_grasped(t, False)` frees it again.
+
+Supervision: χ² gating of every update (gate probability
+`tuning.gate_probability`; rejected updates are counted and not fused), NIS
+per sensor (mean and exponentially weighted), divergence (non-finite state,
+covariance blow-up, a run of consecutive gating rejects of one sensor, or a
+persistent NIS excess) latches `diverged` with a reason. Initialization
+waits for a consistent fix: a base and an object observation of the same
+frame, with sane covariances, a valid joint measurement close to it, and a
+previous fix within `tuning.init_window` that agrees with it within the
+speed limits (one bad frame cannot initialize the filter); the velocities
+come from the two fixes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.messages import (
+    GripPointsObservation,
+    GyroMeasurement,
+    JointCommand,
+    JointMeasurement,
+    PoseObservation,
+    RobotState,
+    ValveCommand,
+)
+from testbed.model import DualArmModel, RobotParams
+from testbed.model.frames import wrap
+
+from . import ekf_models as em
+from .ekf_models import (
+    BASE_POSE,
+    BIAS,
+    DIST,
+    JOINT_RATES,
+    JOINTS,
+    NX,
+    OBJ,
+    OBJ_POSE,
+    OBJ_TH,
+    OBJD,
+    QD,
+    TH0,
+    TH0D,
+    X0,
+    X0D,
+    Y0,
+    Y0D,
+    Q,
+)
+
+SENSORS = ("joints", "gyro", "vision_base", "vision_object")
+_EYE = np.eye(NX)
+
+
+@dataclass(frozen=True)
+class EkfTuning:
+    """Noise levels and supervision thresholds (SI). Defaults suit the default testbed."""
+
+    joint_torque_psd: float = 2.0e-5  # N² m² s: friction and torque-resolution error per joint
+    base_force_psd: float = 4.0e-5  # N² s: air-film drag and other unmodelled base forces
+    base_torque_psd: float = 4.0e-6  # N² m² s
+    thrust_scatter: float = 0.10  # relative force error of a valve (mock ±10 %)
+    thrust_correlation: float = 0.1  # s: a valve's force error lasts a PWM period at least
+    disturbance_rw: float = 1.0e-9  # (m/s²)²/s random walk of d (drag varies with speed)
+    object_accel_psd: float = 1.0e-8  # (m/s²)² s, free object (drag)
+    object_alpha_psd: float = 1.0e-7  # (rad/s²)² s
+    gyro_bias_tau: float = 100.0  # s, correlation time of the bias instability
+    joint_velocity_sigma: float = 2.0e-5  # rad/s, drive velocity (beyond quantization)
+    grasp_sigma: float = 2.0e-4  # m, compliance of the grasp (object obs while attached)
+    friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
+    max_step: float = 0.005  # s, longest single propagation step
+    history: float = 0.5  # s of state history for late measurements
+    direct_tolerance: float = 5e-4  # s: a measurement this close to now is fused now
+    gate_probability: float = 0.9995  # χ² gate
+    max_consecutive_rejects: tuple[tuple[str, int], ...] = (
+        ("joints", 25), ("gyro", 40), ("vision_base", 12), ("vision_object", 12))
+    nis_alpha: float = 0.02  # EWMA weight of the recent NIS
+    nis_limit: float = 3.0  # recent NIS / dof above this (after nis_min_samples) diverges
+    nis_min_samples: int = 100
+    max_position_std: float = 0.02  # m, base position std beyond this is a blow-up
+    max_attitude_std: float = math.radians(3.0)
+    init_max_position_std: float = 0.002  # m, a fix this uncertain does not initialize
+    init_max_angle_std: float = math.radians(0.5)
+    init_window: float = 0.25  # s, two fixes this close in time make a consistent pair
+    init_joint_age: float = 0.1  # s
+    init_dist_sigma: float = 3.0e-4  # m/s², prior on d
+
+
+@dataclass(frozen=True)
+class EkfHealth:
+    """What the supervisor and telemetry need to trust (or not) the estimate."""
+
+    t: float
+    initialized: bool
+    diverged: bool
+    reason: str | None
+    accepted: dict[str, int]
+    rejected: dict[str, int]
+    dropped: dict[str, int]  # not fused for other reasons: before init, too old, duplicate
+    nis_mean: dict[str, float]  # mean NIS of the accepted updates (dof: nis_dof)
+    nis_recent: dict[str, float]  # EWMA of the NIS
+    nis_dof: dict[str, float]  # mean measurement dimension per sensor
+    last_update: dict[str, float | None]  # capture time of the last accepted update
+
+
+class _Core(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear state prediction supplied by the caller."""
+
+    def predict_x(self, u=0):
+        # filterpy's documented extension point: the caller computed f(x, u).
+        self.x = u
+
+
+@dataclass
+class _Record:
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+    A: np.ndarray | None = None  # error transition to the next record (None: to now)
+
+
+@dataclass
+class _SensorStats:
+    accepted: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    consecutive: int = 0
+    nis_sum: float = 0.0
+    dof_sum: float = 0.0
+    nis_recent: float | None = None
+    last: float | None = None
+
+
+@dataclass
+class _Fix:
+    t: float
+    base: PoseObservation | None = None
+    obj: tuple[np.ndarray, np.ndarray] | None = None  # pose, cov
+
+
+@dataclass
+class _Grasp:
+    offset: np.ndarray  # (x, y, φ) of the object in C_B
+    model: DualArmModel = field(repr=False)
+
+
+class MissionEKF:
+    """Base, arms, gyro bias, table tilt and the object, from encoders, gyro and vision."""
+
+    def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None,
+                 tuning: EkfTuning | None = None):
+        self.cfg = cfg
+        self.params = params or RobotParams.from_config(cfg)
+        self.tuning = tn = tuning or EkfTuning()
+        self.model_free = DualArmModel(self.params)
+        self.valves = ValveSchedule = em.ValveSchedule(cfg, keep=max(1.0, 2 * tn.history))
+        del ValveSchedule
+        self._p0 = float(cfg.thrusters.supply_pressure)
+        self._pressure_scale = 1.0
+        drives = [cfg.drive_for(j) for j in JOINT_NAMES]
+        quantum = np.array([2.0 * math.pi / (d.gear_ratio * d.encoder_counts) for d in drives])
+        self._sigma_joint = quantum / math.sqrt(12.0)  # uniform quantization error
+        self._sigma_joint_rate = np.hypot(quantum / math.sqrt(12.0), tn.joint_velocity_sigma)
+        self._friction = np.array([d.friction for d in drives])
+        imu = cfg.imu
+        # A rate noise density N (rad/s/√Hz) sampled at fs: σ = N √fs per sample.
+        self._sigma_gyro = math.radians(imu.noise_density_deg) * math.sqrt(imu.rate)
+        self._bias_sigma = math.radians(imu.bias_instability_deg_h) / 3600.0
+        self._bias_q = 2.0 * self._bias_sigma ** 2 / tn.gyro_bias_tau  # (rad/s)²/s
+        o = cfg.object
+        self._grip_body = np.asarray(o.gripping_points, float)
+        self._obj_mass, self._obj_inertia = float(o.mass), float(o.inertia)
+        self._gate = {k: float(chi2.ppf(tn.gate_probability, k)) for k in range(1, 9)}
+        self._max_rejects = dict(tn.max_consecutive_rejects)
+        lim = cfg.limits
+        self._v_max = float(lim.base_speed)
+        self._w_max = math.radians(lim.base_rate_deg)
+        self._wj_max = math.radians(lim.joint_speed_deg)
+        self.reset()
+
+    # -- lifecycle ------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to uninitialized (keeps the inputs applied so far)."""
+        self.core = _Core(NX, 1)
+        self.core.x = np.zeros(NX)
+        self.core.P = np.eye(NX)
+        self.t = -math.inf  # time of the estimate (−inf until initialized)
+        self._t_now = -math.inf  # latest tick time asked for
+        self.initialized = False
+        self.diverged = False
+        self.reason: str | None = None
+        self._ring: deque[_Record] = deque()
+        self._A_cur = _EYE.copy()
+        self._stats = {s: _SensorStats() for s in SENSORS}
+        self._tau = np.zeros(4)
+        self._last_joint: JointMeasurement | None = None
+        self._fixes: dict[float, _Fix] = {}
+        self._prev_fix: _Fix | None = None
+        self._grasp: _Grasp | None = None
+        self._last_obj_t: float | None = None
+
+    @property
+    def grasped(self) -> bool:
+        return self._grasp is not None
+
+    # -- inputs ---------------------------------------------------------------
+    def apply_valve_command(self, cmd: ValveCommand) -> None:
+        """The valve on-times actually sent for the PWM period starting at cmd.t."""
+        self.valves.command(cmd)
+
+    def set_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        """Joint torques applied from t on (held), N m. `update_joints` replaces them with the
+        drives' measured torques."""
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (4,) or not np.all(np.isfinite(tau)):
+            raise ValueError(f"set_joint_torques: tau must be 4 finite numbers, got {tau!r}")
+        if t > self.t and self.initialized:
+            self.predict(t)
+        self._tau = tau.copy()
+
+    def apply_joint_command(self, cmd: JointCommand) -> None:
+        self.set_joint_torques(cmd.t, cmd.torque)
+
+    def set_supply_pressure(self, pressure: float) -> None:
+        """Valve board's supply pressure (Pa): the thrust scales with it."""
+        if not (pressure >= 0 and math.isfinite(pressure)):
+            raise ValueError(f"set_supply_pressure: pressure must be finite and >= 0 Pa, "
+                             f"got {pressure!r}")
+        self._pressure_scale = pressure / self._p0
+
+    # -- prediction -----------------------------------------------------------
+    def predict(self, t: float) -> None:
+        """Propagate the estimate to time t (a tick time). Earlier times are ignored."""
+        if not math.isfinite(t):
+            raise ValueError(f"predict: t must be finite, got {t!r}")
+        self._t_now = max(self._t_now, t)
+        if not self.initialized or t <= self.t:
+            return
+        if self._ring:
+            self._ring[-1].A = self._A_cur
+        self._ring.append(_Record(self.t, self.core.x.copy(), self.core.P.copy()))
+        while len(self._ring) > 1 and self._ring[0].t < t - self.tuning.history:
+            self._ring.popleft()
+        total = t - self.t
+        n = max(1, math.ceil(total / self.tuning.max_step - 1e-9))
+        A = None
+        for k in range(n):
+            ta = self.t + total * k / n
+            tb = self.t + total * (k + 1) / n if k < n - 1 else t
+            F = self._step(ta, tb)
+            A = F if A is None else F @ A
+        self._A_cur = A
+        self.t = t
+        self._check_health()
+
+    def _accel(self, x: np.ndarray, ta: float, tb: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q̈, M⁻¹ and the thrust's generalized-force rms (7,) over [ta, tb)."""
+        q, qd = x[Q], x[QD]
+        model = self._grasp.model if self._grasp else self.model_free
+        M = model.mass_matrix(q)
+        b = model.bias(q, qd)
+        dt = tb - ta
+        open_t = self.valves.open_time(ta, tb) * self._pressure_scale
+        W = self.valves.wrench
+        wb = W @ open_t / dt  # mean body wrench (fx, fy, m_O) over the step
+        th = q[TH0]
+        c, s = math.cos(th), math.sin(th)
+        gen = np.zeros(7)
+        gen[:4] = self._tau - self._friction * np.tanh(qd[:4] / self.tuning.friction_rate)
+        gen[TH0] = wb[2]
+        gen[X0] = c * wb[0] - s * wb[1]
+        gen[Y0] = s * wb[0] + c * wb[1]
+        Minv = np.linalg.inv(M)
+        a = Minv @ (gen - b)
+        a[X0] += x[15]
+        a[Y0] += x[16]
+        # Thrust scatter: var of each valve's force × its open fraction, mapped to Q.
+        frac = open_t / dt
+        wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)  # (3,) body, per-valve indep.
+        return a, Minv, wvar
+
+    def _step(self, ta: float, tb: float) -> np.ndarray:
+        """One propagation step; returns its error-transition F (23×23)."""
+        tn = self.tuning
+        dt = tb - ta
+        x = self.core.x
+        a, Minv, wvar = self._accel(x, ta, tb)
+        xn = x.copy()
+        xn[Q] += x[QD] * dt + 0.5 * a * dt * dt
+        xn[QD] += a * dt
+        d = x[DIST]
+        if self._grasp is None:
+            xn[OBJ] += x[OBJD] * dt
+            xn[17:19] += 0.5 * d * dt * dt
+            xn[20:22] += d * dt
+        F = _EYE.copy()
+        h2 = 0.5 * dt * dt
+        F[Q, QD] = np.eye(7) * dt
+        # ∂q̈_XY/∂θ0 = J (q̈_XY − d); ∂q̈_XY/∂d = I.
+        dxy = np.array([-(a[Y0] - d[1]), a[X0] - d[0]])
+        F[X0:Y0 + 1, TH0] += h2 * dxy
+        F[X0D:Y0D + 1, TH0] += dt * dxy
+        F[X0:Y0 + 1, DIST] = np.eye(2) * h2
+        F[X0D:Y0D + 1, DIST] = np.eye(2) * dt
+        F[OBJ, OBJD] = np.eye(3) * dt
+        F[17:19, DIST] = np.eye(2) * h2
+        F[20:22, DIST] = np.eye(2) * dt
+        # Process noise: generalized-force noise through M⁻¹ (white over the step), the
+        # thrust scatter with its correlation time.
+        Sq = np.empty(7)
+        Sq[:4] = tn.joint_torque_psd
+        Sq[TH0] = tn.base_torque_psd + wvar[2] * tn.thrust_correlation
+        Sq[X0] = Sq[Y0] = tn.base_force_psd + max(wvar[0], wvar[1]) * tn.thrust_correlation
+        Qc = (Minv * Sq) @ Minv
+        Qd = np.zeros((NX, NX))
+        Qd[Q, Q] = Qc * (dt ** 3 / 3.0)
+        Qd[Q, QD] = Qd[QD, Q] = Qc * h2
+        Qd[QD, QD] = Qc * dt
+        Qd[BIAS, BIAS] = self._bias_q * dt
+        Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
+        if self._grasp is None:
+            for i, psd in ((17, tn.object_accel_psd), (18, tn.object_accel_psd),
+                           (19, tn.object_alpha_psd)):
+                Qd[i, i] = psd * dt ** 3 / 3.0
+                Qd[i, i + 3] = Qd[i + 3, i] = psd * h2
+                Qd[i + 3, i + 3] = psd * dt
+        core = self.core
+        core.F, core.Q = F, Qd
+        core.predict(u=xn)
+        if self._grasp is not None:
+            T = self._attach()
+            F = T @ F
+        return F
+
+    # -- grasp ----------------------------------------------------------------
+    def _attach(self) -> np.ndarray:
+        """Put the object on the base (x_o = g(x_base)) and project P; returns the projection."""
+        x, P = self.core.x, self.core.P
+        pose, G = em.attached_pose(x[BASE_POSE], self._grasp.offset)
+        T = _EYE.copy()
+        T[OBJ] = 0.0
+        T[np.ix_(OBJ_POSE, BASE_POSE)] = G
+        # Velocity: v_o = v_O + θ̇0 J (p_o − O), ω_o = θ̇0 (linearized in θ̇0 and the rates).
+        r = pose[:2] - x[[X0, Y0]]
+        w = x[TH0D]
+        T[OBJD] = 0.0
+        T[20, X0D] = T[21, Y0D] = T[22, TH0D] = 1.0
+        T[20, TH0D], T[21, TH0D] = -r[1], r[0]
+        T[20, TH0], T[21, TH0] = -w * r[0], -w * r[1]
+        x[OBJ] = pose
+        x[OBJD] = (x[X0D] - w * r[1], x[Y0D] + w * r[0], w)
+        self.core.P = T @ P @ T.T
+        return T
+
+    def set_grasped(self, t: float, grasped: bool) -> None:
+        """The grippers hold the rod (True: composite from now on) or let it go (False)."""
+        if not self.initialized:
+            return
+        if t > self.t:
+            self.predict(t)
+        x = self.core.x
+        if grasped and self._grasp is None:
+            th = x[TH0]
+            c, s = math.cos(th), math.sin(th)
+            d = x[17:19] - x[[X0, Y0]]
+            offset = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], x[OBJ_TH] - th])
+            params = em.composite_params(self.params, self._obj_mass, self._obj_inertia, offset)
+            self._grasp = _Grasp(offset, DualArmModel(params))
+            self._A_cur = self._attach() @ self._A_cur
+        elif not grasped and self._grasp is not None:
+            self._grasp = None
+            # Letting go nudges the rod: some velocity uncertainty (1 mm/s, 0.1°/s).
+            self.core.P[20, 20] += 1e-6
+            self.core.P[21, 21] += 1e-6
+            self.core.P[22, 22] += math.radians(0.1) ** 2
+
+    # -- measurements ---------------------------------------------------------
+    def update_joints(self, m: JointMeasurement) -> bool:
+        """Encoders (angles, rates) of the valid joints; their torques become the input."""
+        valid = np.asarray(m.valid, dtype=bool)
+        if valid.all() and np.all(np.isfinite(m.torque)):
+            self._tau = np.asarray(m.torque, dtype=float).copy()
+        if valid.all():
+            self._last_joint = m
+        if not self.initialized:
+            self._stats["joints"].dropped += 1
+            return False
+        idx = np.flatnonzero(valid & np.isfinite(m.position) & np.isfinite(m.velocity))
+        if idx.size == 0:
+            return False
+        z = np.concatenate((np.asarray(m.position, float)[idx], np.asarray(m.velocity, float)[idx]))
+        R = np.diag(np.concatenate((self._sigma_joint[idx], self._sigma_joint_rate[idx])) ** 2)
+        k = idx.size
+
+        def model(x, dt):
+            h = np.concatenate((x[idx] + x[7 + idx] * dt, x[7 + idx]))
+            H = np.zeros((2 * k, NX))
+            H[np.arange(k), idx] = 1.0
+            H[np.arange(k), 7 + idx] = dt
+            H[k + np.arange(k), 7 + idx] = 1.0
+            return h, H
+
+        return self._fuse("joints", m.t, z, R, model, ())
+
+    def update_gyro(self, m: GyroMeasurement) -> bool:
+        if not self.initialized:
+            self._stats["gyro"].dropped += 1
+            return False
+        if m.status != 0 or not math.isfinite(m.rate):
+            self._stats["gyro"].dropped += 1
+            return False
+        H = np.zeros((1, NX))
+        H[0, TH0D] = H[0, BIAS] = 1.0
+
+        def model(x, dt):
+            return np.array([x[TH0D] + x[BIAS]]), H
+
+        return self._fuse("gyro", m.t, np.array([m.rate]), np.array([[self._sigma_gyro ** 2]]),
+                          model, ())
+
+    def update_vision(self, obs: PoseObservation | GripPointsObservation) -> bool:
+        """A vision observation, fused at its capture time obs.t. True if fused."""
+        if isinstance(obs, GripPointsObservation):
+            if self._last_obj_t is not None and abs(obs.t - self._last_obj_t) < 1e-9:
+                # Same frame as an object pose already used: the same fit, not new information.
+                self._stats["vision_object"].dropped += 1
+                return False
+            pose, cov = em.pose_from_points(obs.points, self._grip_body, obs.cov)
+            return self._object_obs(obs.t, pose, cov)
+        if not isinstance(obs, PoseObservation):
+            raise TypeError(f"update_vision: expected a PoseObservation or "
+                            f"GripPointsObservation, got {type(obs).__name__}")
+        pose = np.asarray(obs.pose, float)
+        cov = np.asarray(obs.cov, float)
+        if obs.body == "object":
+            return self._object_obs(obs.t, pose, cov)
+        if obs.body != "base":
+            raise ValueError(f"update_vision: PoseObservation.body must be 'base' or 'object', "
+                             f"got {obs.body!r}")
+        if not self.initialized:
+            self._fix(obs.t).base = obs
+            self._try_init(obs.t)
+            return False
+        if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
+            self._stats["vision_base"].dropped += 1
+            return False
+        return self._fuse("vision_base", obs.t, pose, cov, _pose_model(BASE_POSE), (2,))
+
+    def _object_obs(self, t: float, pose: np.ndarray, cov: np.ndarray) -> bool:
+        if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
+            self._stats["vision_object"].dropped += 1
+            return False
+        self._last_obj_t = t
+        if not self.initialized:
+            self._fix(t).obj = (pose, cov)
+            self._try_init(t)
+            return False
+        if self._grasp is not None:
+            cov = cov + np.diag([self.tuning.grasp_sigma ** 2] * 2 + [0.0])
+        return self._fuse("vision_object", t, pose, cov, _pose_model(OBJ_POSE), (2,))
+
+    # -- the update itself ----------------------------------------------------
+    def _fuse(self, sensor: str, t: float, z: np.ndarray, R: np.ndarray, model,
+              angles: tuple[int, ...]) -> bool:
+        st = self._stats[sensor]
+        tn = self.tuning
+        if not math.isfinite(t):
+            st.dropped += 1
+            return False
+        if t > self.t + tn.direct_tolerance and t - self.t <= tn.history:
+            self.predict(t)
+        if t >= self.t - tn.direct_tolerance or not self._ring:
+            rec = None
+            x, P = self.core.x, self.core.P
+            dt = t - self.t
+        else:
+            if t < self._ring[0].t - tn.max_step:
+                st.dropped += 1  # older than the history
+                return False
+            times = [r.t for r in self._ring] + [self.t]
+            j = int(np.argmin(np.abs(np.asarray(times) - t)))
+            if j == len(self._ring):
+                rec, x, P, dt = None, self.core.x, self.core.P, t - self.t
+            else:
+                rec = j
+                x, P, dt = self._ring[j].x, self._ring[j].P, t - self._ring[j].t
+        h, H = model(x, dt)
+        y = z - h
+        for i in angles:
+            y[i] = wrap(y[i])
+        PHt = P @ H.T
+        S = H @ PHt + R
+        try:
+            Si = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            st.dropped += 1
+            return False
+        nis = float(y @ Si @ y)
+        dof = len(z)
+        if not math.isfinite(nis) or nis > self._gate[dof]:
+            st.rejected += 1
+            st.consecutive += 1
+            if st.consecutive >= self._max_rejects.get(sensor, 10 ** 9):
+                self._diverge(f"{sensor}: {st.consecutive} consecutive updates rejected by the "
+                              f"χ² gate")
+            return False
+        st.accepted += 1
+        st.consecutive = 0
+        st.nis_sum += nis
+        st.dof_sum += dof
+        st.nis_recent = nis if st.nis_recent is None else \
+            st.nis_recent + tn.nis_alpha * (nis - st.nis_recent)
+        st.last = t if st.last is None else max(st.last, t)
+        if rec is None:
+            core = self.core
+            core.update(z, lambda _x: H, lambda _x: h, R=R, residual=lambda _a, _b: y)
+            self._A_cur = (_EYE - core.K @ H) @ self._A_cur
+            if self._grasp is not None:
+                self._A_cur = self._attach() @ self._A_cur
+        else:
+            K = PHt @ Si
+            self._correct_from(rec, K @ y, K @ S @ K.T)
+        if (st.accepted >= tn.nis_min_samples and st.nis_recent is not None
+                and st.nis_recent > tn.nis_limit * dof):
+            self._diverge(f"{sensor}: recent NIS {st.nis_recent:.1f} exceeds "
+                          f"{tn.nis_limit:g} × its {dof} dof")
+        self._check_health()
+        return True
+
+    def _correct_from(self, j: int, dx: np.ndarray, dP: np.ndarray) -> None:
+        """Apply a correction made at record j to it, every later record and now."""
+        ring = self._ring
+        Phi = None
+        for k in range(j, len(ring)):
+            r = ring[k]
+            if Phi is None:
+                r.x = r.x + dx
+                r.P = r.P - dP
+            else:
+                r.x = r.x + Phi @ dx
+                r.P = r.P - Phi @ dP @ Phi.T
+            A = r.A if r.A is not None else self._A_cur
+            Phi = A if Phi is None else A @ Phi
+        core = self.core
+        core.x = core.x + Phi @ dx
+        P = core.P - Phi @ dP @ Phi.T
+        core.P = 0.5 * (P + P.T)
+        if self._grasp is not None:
+            self._attach()
+
+    # -- initialization -------------------------------------------------------
+    def _fix(self, t: float) -> _Fix:
+        for k, f in self._fixes.items():
+            if abs(k - t) < 1e-6:
+                return f
+        f = self._fixes[t] = _Fix(t)
+        return f
+
+    def _fix_ok(self, f: _Fix) -> bool:
+        tn = self.tuning
+        for cov in (np.asarray(f.base.cov, float), f.obj[1]):
+            if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+                return False
+            ev = np.linalg.eigvalsh(0.5 * (cov + cov.T))
+            if ev.min() <= 0:
+                return False
+            d = np.diag(cov)
+            if max(d[0], d[1]) > tn.init_max_position_std ** 2 or d[2] > tn.init_max_angle_std ** 2:
+                return False
+        return bool(np.all(np.isfinite(f.base.pose)) and np.all(np.isfinite(f.obj[0])))
+
+    def _try_init(self, t: float) -> None:
+        f = self._fix(t)
+        # Forget fixes that can no longer pair up.
+        for k in [k for k in self._fixes if k < t - self.tuning.init_window]:
+            del self._fixes[k]
+        if f.base is None or f.obj is None:
+            return
+        del self._fixes[min(self._fixes, key=lambda k: abs(k - t))]
+        if not self._fix_ok(f):
+            return
+        prev, self._prev_fix = self._prev_fix, f
+        j = self._last_joint
+        if prev is None or j is None or abs(j.t - f.t) > self.tuning.init_joint_age:
+            return
+        dt = f.t - prev.t
+        if not 1e-4 < dt <= self.tuning.init_window:
+            return
+        pb, cb = np.asarray(f.base.pose, float), np.asarray(f.base.cov, float)
+        pb0, cb0 = np.asarray(prev.base.pose, float), np.asarray(prev.base.cov, float)
+        po, co = f.obj
+        po0, co0 = prev.obj
+        db = pb - pb0
+        db[2] = wrap(db[2])
+        do = po - po0
+        do[2] = wrap(do[2])
+        # Consistent: both bodies moved no more than the speed limits allow (plus 6 σ).
+        for dpose, c1, c2 in ((db, cb, cb0), (do, co, co0)):
+            sig = np.sqrt(np.diag(c1) + np.diag(c2))
+            if (math.hypot(dpose[0], dpose[1]) > self._v_max * dt + 6 * max(sig[0], sig[1])
+                    or abs(dpose[2]) > self._w_max * dt + 6 * sig[2]):
+                return
+        self._initialize(f, db / dt, (cb + cb0) / dt ** 2, do / dt, (co + co0) / dt ** 2, j)
+
+    def _initialize(self, f: _Fix, vb, cvb, vo, cvo, j: JointMeasurement) -> None:
+        tn = self.tuning
+        x = np.zeros(NX)
+        P = np.zeros((NX, NX))
+        dtj = f.t - j.t
+        x[JOINTS] = np.asarray(j.position, float) + np.asarray(j.velocity, float) * dtj
+        x[JOINT_RATES] = j.velocity
+        P[JOINTS, JOINTS] = np.diag(self._sigma_joint ** 2 + (self._wj_max * 0.01 * abs(dtj)) ** 2)
+        P[JOINT_RATES, JOINT_RATES] = np.diag(self._sigma_joint_rate ** 2 + 1e-6)
+        x[BASE_POSE] = f.base.pose
+        P[np.ix_(BASE_POSE, BASE_POSE)] = f.base.cov
+        x[[X0D, Y0D, TH0D]] = vb
+        # Speed may have changed between the fixes: add a margin of the limits' 5 %.
+        P[np.ix_([X0D, Y0D, TH0D], [X0D, Y0D, TH0D])] = cvb + np.diag(
+            [(0.05 * self._v_max) ** 2] * 2 + [(0.05 * self._w_max) ** 2]) * 0.01
+        x[OBJ] = f.obj[0]
+        P[OBJ, OBJ] = f.obj[1]
+        x[OBJD] = vo
+        P[OBJD, OBJD] = cvo + np.diag([(0.05 * self._v_max) ** 2] * 2
+                                      + [(0.05 * self._w_max) ** 2]) * 0.01
+        P[BIAS, BIAS] = self._bias_sigma ** 2
+        P[15, 15] = P[16, 16] = tn.init_dist_sigma ** 2
+        self.core.x = x
+        self.core.P = 0.5 * (P + P.T)
+        self.t = f.t
+        self.initialized = True
+        self._ring.clear()
+        self._A_cur = _EYE.copy()
+        self._fixes.clear()
+        self._stats["vision_base"].accepted += 1
+        self._stats["vision_object"].accepted += 1
+        self._stats["vision_base"].last = self._stats["vision_object"].last = f.t
+        if self._t_now > self.t:
+            self.predict(self._t_now)
+
+    # -- supervision ----------------------------------------------------------
+    def _diverge(self, reason: str) -> None:
+        if not self.diverged:
+            self.diverged = True
+            self.reason = reason
+
+    def _check_health(self) -> None:
+        if self.diverged:
+            return
+        x, P = self.core.x, self.core.P
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            self._diverge("numerical: non-finite state or covariance")
+            return
+        d = np.diag(P)
+        if d.min() < -1e-12:
+            self._diverge("numerical: negative variance")
+            return
+        pos = math.sqrt(max(d[X0], d[Y0], 0.0))
+        att = math.sqrt(max(d[TH0], 0.0))
+        tn = self.tuning
+        if pos > tn.max_position_std:
+            self._diverge(f"covariance: base position std {pos * 1e3:.1f} mm exceeds "
+                          f"{tn.max_position_std * 1e3:.1f} mm")
+        elif att > tn.max_attitude_std:
+            self._diverge(f"covariance: base attitude std {math.degrees(att):.2f}° exceeds "
+                          f"{math.degrees(tn.max_attitude_std):.2f}°")
+
+    # -- outputs --------------------------------------------------------------
+    def state(self, t: float | None = None) -> RobotState:
+        """The estimate as a RobotState (source "ekf"), extrapolated at constant velocity to t
+        (t None: the estimate's own time). The filter itself is not advanced."""
+        x = self.core.x
+        dt = 0.0 if t is None or not self.initialized else t - self.t
+        q = x[Q] + x[QD] * dt
+        q[TH0] = wrap(q[TH0])
+        op = x[OBJ] + x[OBJD] * dt
+        op[2] = wrap(op[2])
+        return RobotState(t=self.t if t is None else t, q=q, qd=x[QD].copy(), object_pose=op,
+                          object_vel=x[OBJD].copy(), grasped=self.grasped, source="ekf")
+
+    def covariance(self) -> np.ndarray:
+        return self.core.P.copy()
+
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.core.P), 0.0, None))
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.core.x.copy()
+
+    def health(self) -> EkfHealth:
+        st = self._stats
+        return EkfHealth(
+            t=self.t, initialized=self.initialized, diverged=self.diverged, reason=self.reason,
+            accepted={k: v.accepted for k, v in st.items()},
+            rejected={k: v.rejected for k, v in st.items()},
+            dropped={k: v.dropped for k, v in st.items()},
+            nis_mean={k: v.nis_sum / v.accepted if v.accepted else math.nan
+                      for k, v in st.items()},
+            nis_recent={k: math.nan if v.nis_recent is None else v.nis_recent
+                        for k, v in st.items()},
+            nis_dof={k: v.dof_sum / v.accepted if v.accepted else math.nan
+                     for k, v in st.items()},
+            last_update={k: v.last for k, v in st.items()})
+
+
+def _finite(*arrays) -> bool:
+    return all(np.all(np.isfinite(a)) for a in arrays)
+
+
+def _pose_model(rows: list[int]):
+    """h(x, dt) = pose extrapolated by its velocity over dt, for a pose at state `rows`."""
+    vel = [r + 7 for r in rows] if rows[0] < 7 else [r + 3 for r in rows]
+
+    def model(x, dt):
+        H = np.zeros((3, NX))
+        H[[0, 1, 2], rows] = 1.0
+        H[[0, 1, 2], vel] = dt
+        return x[rows] + x[vel] * dt, H
+
+    return model
+
+
+__all__ = ["EkfHealth", "EkfTuning", "MissionEKF", "SENSORS", "replace"]

@@ -1,0 +1,53 @@
+"""Issue 5: missions through CAN frames (CiA 402 drives, valve board, IMU, grippers).
+
+The real drivers talk to the mock's devices on python-can's virtual bus; the
+base and object poses still come from truth until the estimator (issue 7).
+"""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from testbed.config import default_config
+from testbed.drivers.canio import load_dbc
+from testbed.scenario import load_scenario
+from testbed.sim import RunOptions, run_mission
+
+from mission_checks import assert_placed_within_limits
+
+CFG = default_config()
+
+
+@pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])
+def test_builtin_cases_placed_through_the_bus(case):
+    scen = load_scenario(case, CFG)
+    r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", imperfections=True, model_error=0.1))
+    assert r["io"] == "bus"
+    assert_placed_within_limits(r)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
+    path = tmp_path / f"run{suffix}"
+    scen = load_scenario("default", CFG)
+    r = run_mission(CFG, scen, RunOptions(seed=0, io="bus", can_log=str(path), max_time=3.0))
+    assert r["can_log"] == str(path) and path.stat().st_size > 0
+    db = load_dbc(CFG)
+    dbc_ids = {m.frame_id: m for m in db.messages}
+    frames = list(can.LogReader(str(path)))
+    assert len(frames) > 3 * 250  # SYNC + PDOs at 250 Hz for 3 s at least
+    sync = [f for f in frames if f.arbitration_id == 0x080]
+    assert 0.9 * 3 * 250 <= len(sync) <= 3 * 250 + 10
+    tpdo1 = {f.arbitration_id for f in frames if 0x181 <= f.arbitration_id <= 0x184}
+    assert tpdo1 == {0x181, 0x182, 0x183, 0x184}  # every drive answered the SYNCs
+    decoded = {}
+    for f in frames:
+        m = dbc_ids.get(f.arbitration_id)
+        if m is not None:
+            decoded.setdefault(m.name, m.decode(f.data))
+    assert {"VALVE_CMD", "IMU_RATE"} <= set(decoded)
+    # time stamps are on the run's (virtual) clock: from 0 to the mission's end
+    ts = [f.timestamp for f in frames]
+    assert min(ts) >= 0.0 and max(ts) <= r["sim_time_s"] + 0.01
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
