@@ -393,7 +393,8 @@ class Supervisor:
         return max(self.geom.swept_radius(0.0), rod)
 
     def _disc_on_table(self, c: np.ndarray, r: float) -> bool:
-        hx, hy = self.cfg.table.size[0] / 2 - self.cfg.table.keep_out, self.cfg.table.size[1] / 2 - self.cfg.table.keep_out
+        keep = self.cfg.table.keep_out
+        hx, hy = self.cfg.table.size[0] / 2 - keep, self.cfg.table.size[1] / 2 - keep
         return bool(abs(c[0]) + r <= hx and abs(c[1]) + r <= hy)
 
     def _build_back_away(self, t0: float, state: RobotState) -> Maneuver:

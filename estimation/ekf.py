@@ -76,7 +76,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -139,7 +139,10 @@ class EkfTuning:
     friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
     max_step: float = 0.005  # s, longest single propagation step
     history: float = 0.5  # s of state history for late measurements
-    direct_tolerance: float = 5e-4  # s: a measurement this close to now is fused now
+    # s: a measurement this close to now is fused now (extrapolated by the velocities),
+    # older ones at their time in the history. The gyro rate changes < 1e-4 rad/s in 5 ms.
+    direct_tolerance: tuple[tuple[str, float], ...] = (
+        ("joints", 5e-4), ("gyro", 5e-3), ("vision_base", 5e-4), ("vision_object", 5e-4))
     gate_probability: float = 0.9995  # χ² gate
     max_consecutive_rejects: tuple[tuple[str, int], ...] = (
         ("joints", 25), ("gyro", 40), ("vision_base", 12), ("vision_object", 12))
@@ -222,8 +225,7 @@ class MissionEKF:
         self.params = params or RobotParams.from_config(cfg)
         self.tuning = tn = tuning or EkfTuning()
         self.model_free = DualArmModel(self.params)
-        self.valves = ValveSchedule = em.ValveSchedule(cfg, keep=max(1.0, 2 * tn.history))
-        del ValveSchedule
+        self.valves = em.ValveSchedule(cfg, keep=max(1.0, 2 * tn.history))
         self._p0 = float(cfg.thrusters.supply_pressure)
         self._pressure_scale = 1.0
         drives = [cfg.drive_for(j) for j in JOINT_NAMES]
@@ -241,6 +243,7 @@ class MissionEKF:
         self._obj_mass, self._obj_inertia = float(o.mass), float(o.inertia)
         self._gate = {k: float(chi2.ppf(tn.gate_probability, k)) for k in range(1, 9)}
         self._max_rejects = dict(tn.max_consecutive_rejects)
+        self._direct_tol = dict(tn.direct_tolerance)
         lim = cfg.limits
         self._v_max = float(lim.base_speed)
         self._w_max = math.radians(lim.base_rate_deg)
@@ -537,9 +540,10 @@ class MissionEKF:
         if not math.isfinite(t):
             st.dropped += 1
             return False
-        if t > self.t + tn.direct_tolerance and t - self.t <= tn.history:
+        tol = self._direct_tol[sensor]
+        if t > self.t + tol and t - self.t <= tn.history:
             self.predict(t)
-        if t >= self.t - tn.direct_tolerance or not self._ring:
+        if t >= self.t - tol or not self._ring:
             rec = None
             x, P = self.core.x, self.core.P
             dt = t - self.t
@@ -790,4 +794,4 @@ def _pose_model(rows: list[int]):
     return model
 
 
-__all__ = ["EkfHealth", "EkfTuning", "MissionEKF", "SENSORS", "replace"]
+__all__ = ["EkfHealth", "EkfTuning", "MissionEKF", "SENSORS"]

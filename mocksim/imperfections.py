@@ -7,7 +7,8 @@ seed gives one table, bit for bit:
 
 | imperfection | draw |
 | --- | --- |
-| table tilt | sin(tilt) = 5e-6 · U(0.2, 1), direction U(-π, π] (a granite table levelled to ~5 µrad; DESIGN's ≤ 1e-4 g is the bound, `tilt_g` in a scenario sets any value up to it) |
+| table tilt | sin(tilt) = 5e-6 · U(0.2, 1), direction U(-π, π]: a table levelled to ~5 µrad |
+|  | (DESIGN's ≤ 1e-4 g is the bound; a scenario's `tilt_g` sets any value up to it) |
 | air-film drag | linear viscous, each × U(0.5, 1.5): base 0.03 N s/m, 0.002 N m s/rad; |
 |  | object 0.01 N s/m, 1e-4 N m s/rad |
 | centroid offset | each component U(-5, 5) mm, in C_B |

@@ -49,8 +49,8 @@ from testbed.config import (
     ConfigError,
     Problem,
     TestbedConfig,
-    pydantic_problems,
     default_config,
+    pydantic_problems,
     read_toml,
 )
 from testbed.model.frames import body_to_table, rot, wrap

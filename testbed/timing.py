@@ -28,6 +28,9 @@ import numpy as np
 from testbed.config import ConfigError, Problem, TestbedConfig
 
 Clock = Callable[[], float]
+# Durations are differences of clock readings: one exactly at the budget must
+# not count as an overrun because of the subtraction's rounding.
+_EPS = 1e-12
 
 
 # -- histogram ------------------------------------------------------------------
@@ -135,7 +138,7 @@ class TickTimer:
         """Account one tick of duration dt; True if it overran."""
         self.last = dt
         self.histogram.add(dt)
-        over = dt > self.budget
+        over = dt > self.budget + _EPS
         if over:
             self.overruns_in_row += 1
             self.overruns_total += 1

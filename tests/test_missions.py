@@ -13,12 +13,11 @@ import subprocess
 import sys
 
 import pytest
+from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
 from testbed.scenario import load_scenario
 from testbed.sim import RunOptions, run_mission
-
-from mission_checks import assert_placed_within_limits
 
 CFG = default_config()
 

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import can
 import pytest
+from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
 from testbed.drivers.canio import load_dbc
 from testbed.scenario import load_scenario
 from testbed.sim import RunOptions, run_mission
-
-from mission_checks import assert_placed_within_limits
 
 CFG = default_config()
 
@@ -50,4 +49,4 @@ def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
     # time stamps are on the run's (virtual) clock: from 0 to the mission's end
     ts = [f.timestamp for f in frames]
     assert min(ts) >= 0.0 and max(ts) <= r["sim_time_s"] + 0.01
-    assert all(b >= a for a, b in zip(ts, ts[1:]))
+    assert all(b >= a for a, b in zip(ts, ts[1:], strict=False))

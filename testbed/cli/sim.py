@@ -42,7 +42,8 @@ def print_summary(res: dict) -> None:
 
 @app.command("sim")
 def sim(
-    scenario: str = typer.Option("default", "--scenario", "-s", help="NAME (default, case1..case4), FILE or random:SEED"),
+    scenario: str = typer.Option("default", "--scenario", "-s",
+                                 help="NAME (default, case1..case4), FILE or random:SEED"),
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
     seed: int = typer.Option(None, "--seed", help="seed of the mock's imperfections (default: the scenario's)"),
     truth: bool = typer.Option(False, "--truth", help="state from the mock's truth and direct calls, no bus "
