@@ -156,7 +156,7 @@ class ComputedTorqueLaw:
             M = M + Mp
             b = b + bp
         self._M, self._b = M, b
-        self._Binv = np.linalg.inv(self.model.force_map(q))
+        self._Binv = self.model.force_map_inverse(q)
 
     def command(self, q: np.ndarray, qd: np.ndarray, sp: Setpoint, fresh: bool = True) -> np.ndarray:
         """u = B⁻¹ (M q̈_des + bias): (τ1, τ2, τ1', τ2', τc, fcx, fcy).

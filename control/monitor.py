@@ -40,6 +40,7 @@ class RequirementsMonitor:
         self._best: np.ndarray | None = None
         self._start: np.ndarray | None = None
         self.min_clearance = math.inf
+        self.last_clearance: tuple[float, object] | None = None  # (t, Clearances) of the last check
 
     def begin_approach(self, t: float, state: RobotState) -> None:
         """Start of P2. The monotone window [t', t1] of (b) opens once the
@@ -75,6 +76,7 @@ class RequirementsMonitor:
             return None
         approach = step == "approach"
         c = self.geom.clearances(state.q, state.object_pose, 0.0, exclude_tips=approach)
+        self.last_clearance = (t, c)
         self.min_clearance = min(self.min_clearance, c.min)
         if step != self._step:
             self._step = step

@@ -720,23 +720,22 @@ class MissionEKF:
     def _check_health(self) -> None:
         if self.diverged:
             return
-        x, P = self.core.x, self.core.P
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+        P = self.core.P
+        # One reduction each: a NaN or inf anywhere propagates into the sums.
+        if not (math.isfinite(float(self.core.x.sum())) and math.isfinite(float(P.sum()))):
             self._diverge("numerical: non-finite state or covariance")
             return
-        d = np.diag(P)
-        if d.min() < -1e-12:
-            self._diverge("numerical: negative variance")
-            return
-        pos = math.sqrt(max(d[X0], d[Y0], 0.0))
-        att = math.sqrt(max(d[TH0], 0.0))
+        vx, vy, va = P[X0, X0], P[Y0, Y0], P[TH0, TH0]
         tn = self.tuning
-        if pos > tn.max_position_std:
+        if min(vx, vy, va) < 0.0:
+            self._diverge("numerical: negative base pose variance")
+        elif max(vx, vy) > tn.max_position_std ** 2:
+            pos = math.sqrt(max(vx, vy))
             self._diverge(f"covariance: base position std {pos * 1e3:.1f} mm exceeds "
                           f"{tn.max_position_std * 1e3:.1f} mm")
-        elif att > tn.max_attitude_std:
-            self._diverge(f"covariance: base attitude std {math.degrees(att):.2f}° exceeds "
-                          f"{math.degrees(tn.max_attitude_std):.2f}°")
+        elif va > tn.max_attitude_std ** 2:
+            self._diverge(f"covariance: base attitude std {math.degrees(math.sqrt(va)):.2f}° "
+                          f"exceeds {math.degrees(tn.max_attitude_std):.2f}°")
 
     # -- outputs --------------------------------------------------------------
     def state(self, t: float | None = None) -> RobotState:

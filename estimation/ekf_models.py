@@ -86,7 +86,9 @@ class ValveSchedule:
         self.wrench = valve_wrench_matrix(cfg)  # (3, n) at full force
         self.forces = np.array([v.force for v in t.valve])
         self.keep = float(keep)
-        self._cmds: list[list] = []  # [t, coil_off (n,), open_start (n,), open_end (n,)]
+        # [t, coil_off (n,), open_start (n,), open_end (n,), earliest start, latest end]
+        self._cmds: list[list] = []
+        self._zeros = np.zeros(self.n)
 
     def reset(self) -> None:
         self._cmds = []
@@ -118,16 +120,28 @@ class ValveSchedule:
             prev[3] = np.minimum(prev[3], new_end)
             prev[1] = np.minimum(prev[1], t0)
             start = np.maximum(start, np.where(np.isfinite(prev[3]), prev[3], start))
-        self._cmds.append([t0, coil_off, start, end])
+            prev[4], prev[5] = _span(prev[2], prev[3])
+        self._cmds.append([t0, coil_off, start, end, *_span(start, end)])
         while len(self._cmds) > 1 and self._cmds[0][0] < t0 - self.keep:
             self._cmds.pop(0)
 
     def open_time(self, ta: float, tb: float) -> np.ndarray:
         """(n,) seconds each valve is open within [ta, tb)."""
-        out = np.zeros(self.n)
-        for _, _, s, e in self._cmds:
-            out += np.clip(np.minimum(e, tb) - np.maximum(s, ta), 0.0, None)
-        return out
+        out = None
+        for _, _, s, e, smin, emax in self._cmds:
+            if emax <= ta or smin >= tb:
+                continue  # nothing open in this command's windows then (the usual case)
+            o = np.clip(np.minimum(e, tb) - np.maximum(s, ta), 0.0, None)
+            out = o if out is None else out + o
+        return self._zeros if out is None else out
+
+
+def _span(start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
+    """(earliest start, latest end) of the non-empty windows; (inf, -inf) if none."""
+    ok = end > start
+    if not ok.any():
+        return math.inf, -math.inf
+    return float(start[ok].min()), float(end[ok].max())
 
 
 def composite_params(params: RobotParams, mass: float, inertia: float,

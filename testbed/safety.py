@@ -13,8 +13,10 @@ output is the safe state:
 - valves closed (zero on-times, sent at once: `send_valves_now`), or, when the
   estimate is trusted and the base is moving, a braking burn: a wrench
   opposing the estimated centroid velocity and base rate, bounded in
-  magnitude (the thrusters' guaranteed force, `brake_force`, `brake_torque`)
-  and in duration (`brake_limit`), then zero;
+  magnitude (`brake_force`: the force the thrusters guarantee in every
+  direction, derated; `brake_torque`) and in duration (`brake_time_factor` ×
+  the nominal stopping time, at most `max_brake_time`), then zero; no burn
+  for the reasons in `NO_BRAKE_REASONS`;
 - joints holding position (`JointMode.HOLD` at the positions of the trip
   time; `quick_stop` on a drive fault or a lost heartbeat);
 - grippers unchanged: the last allowed gripper command is repeated, so a
@@ -289,6 +291,21 @@ class SafetySupervisor:
             pts.append(self.geom.object_vertices(state.object_pose))
         return np.vstack(pts)
 
+    def arms_admissible(self, q: np.ndarray) -> bool:
+        """C2: inside the closed-form bounds (cheap, conservative), or else the exact
+        test: |θ2|, |θ2'| < π − ε̄ and no link 2 / elbow meets the base, nor a link-1
+        centre line outside its housing. The exact part is RobotGeometry.arm_admissible
+        evaluated on the vectorised clearances (about 60 µs instead of 360 µs of
+        shapely; tests check they agree)."""
+        q = np.asarray(q, float)
+        if self.c2.contains(q[:4]):
+            return True
+        lim = math.pi - self.geom.angle_margin
+        if not (abs(math.remainder(q[1], 2 * math.pi)) < lim
+                and abs(math.remainder(q[3], 2 * math.pi)) < lim):
+            return False
+        return min(self.geom.self_clearances(q, 0.0)[1]) > 0.0
+
     # -- trip conditions --------------------------------------------------------
     def _ages(self, t: float) -> dict[str, float]:
         return {k: (math.inf if v is None else t - v) for k, v in self._last_valid.items()}
@@ -305,9 +322,11 @@ class SafetySupervisor:
         for name, reason in (("joints", TripReason.STALE_JOINTS), ("gyro", TripReason.STALE_GYRO),
                              ("vision", TripReason.STALE_VISION)):
             if ages[name] > self.stale_limits[name] + _TIME_EPS:
-                d = {"sensor": name, "age_s": ages[name], "limit_s": self.stale_limits[name]}
-                if name == "joints":
-                    d["cycles"] = ages[name] / self.joint_period
+                age = ages[name]
+                d = {"sensor": name, "age_s": age if math.isfinite(age) else None,
+                     "never_seen": not math.isfinite(age), "limit_s": self.stale_limits[name]}
+                if name == "joints" and math.isfinite(age):
+                    d["cycles"] = age / self.joint_period
                 out[reason] = d
         if inp.drive_faults:
             out[TripReason.DRIVE_FAULT] = {"faults": dict(inp.drive_faults)}
@@ -353,9 +372,7 @@ class SafetySupervisor:
                                         "stopping_distance_m": d_stop, "speed_mps": speed,
                                         "excess_m": float(excess.max())}
         q = np.asarray(st.q, float)
-        # c2_bounds is a conservative closed form (cheap); only outside it is the
-        # exact test of the actual parts needed.
-        if not self.c2.contains(q[:4]) and not self.geom.arm_admissible(q):
+        if not self.arms_admissible(q):
             out[TripReason.JOINT_LIMIT] = {"joints_rad": q[:4].tolist(),
                                            "problems": self.c2.problems(q[:4])}
         return out
@@ -474,36 +491,36 @@ class SafetySupervisor:
         was_braking = self._brake is not None
         wrench = self._brake_wrench(t, inp)
         braking = wrench is not None
-        if braking:
-            valves = None
-            send_now = False
-            if proposed.valves is not None:
-                valves = self._gate_brake_valves(t, inp, proposed.valves)
-                send_now = first
-        else:
+        if not braking:
             wrench = BaseWrench(t, np.zeros(2), 0.0)
-            # Close at once on the trip and when a burn ends; afterwards only
-            # answer proposed valve commands (with zeros).
-            send_now = first or was_braking or self.state is SafetyState.DISARMED
-            valves = self._zero_valves(t) if (send_now or proposed.valves is not None) else None
+        # Close at once on the trip (the PWM period under way may hold accelerating
+        # pulses; a burn's valves follow at the next valve slot) and when a burn
+        # ends; otherwise answer proposed valve commands only.
+        send_now = first or (was_braking and not braking) or self.state is SafetyState.DISARMED
+        if proposed.valves is not None and not (first and not braking):
+            valves = self._safe_valves(inp, proposed.valves)
+        else:
+            valves = self._zero_valves(t) if send_now else None
         gripper = None if self._gripper is None else GripperCommand(t, self._gripper)
-        if self.state is SafetyState.TRIPPED and not braking and self._t_safe is None:
-            self._t_safe = t
+        if self.state is SafetyState.TRIPPED:
             for rec in self.active.values():
-                if rec.t_safe is None:
+                rec.braking = rec.braking or braking or was_braking
+                if not braking and rec.t_safe is None:
                     rec.t_safe = t
-                    rec.braking = was_braking or rec.braking
-        elif braking:
-            for rec in self.active.values():
-                rec.braking = True
-        elif self.state is SafetyState.TRIPPED:
-            for rec in self.active.values():  # a later trip, already in the safe state
-                if rec.t_safe is None:
-                    rec.t_safe = t
+            if not braking and self._t_safe is None:
+                self._t_safe = t
         self._limited = ()
         return SafetyOutput(t, self.state, self._hold_command(t, inp), wrench, valves, gripper,
                             quick_stop=quick, send_valves_now=send_now, braking=braking,
                             events=events)
+
+    def _motion(self, inp: SafetyInputs) -> tuple[np.ndarray, float, float] | None:
+        """(centroid velocity in body components, its norm, base rate), from a trusted estimate."""
+        st = inp.state
+        if st is None or not inp.estimate_trusted:
+            return None
+        v = self.centroid_velocity(st)
+        return rot(float(st.q[4])).T @ v, float(np.hypot(*v)), float(st.qd[4])
 
     def _accelerating_valves(self, v_body: np.ndarray | None, w: float | None) -> np.ndarray:
         """Mask of the valves whose thrust adds to the body velocity (or to the rate)."""
@@ -515,25 +532,57 @@ class SafetySupervisor:
             mask |= B[2] * w > 1e-12
         return mask
 
-    def _gate_brake_valves(self, t: float, inp: SafetyInputs, cmd: ValveCommand) -> ValveCommand:
-        """During the burn: drop every accelerating valve, end every on-time at the burn's end."""
-        st = inp.state
-        assert st is not None and self._brake is not None
-        v = self.centroid_velocity(st)
-        v_body, w = rot(float(st.q[4])).T @ v, float(st.qd[4])
-        B = self.valve_wrench
-        # Keep a valve only if it pushes against a motion still being braked and
-        # adds to none (a sideways valve would start a new motion).
-        opposes = np.zeros(self.n_valves, bool)
-        if np.hypot(*v) > self.stop_speed:
-            opposes |= (B[:2].T @ v_body) < -1e-12
-        if abs(w) > self.stop_rate:
-            opposes |= B[2] * w < -1e-12
-        on = np.asarray(cmd.on_times, float).copy()
-        on[~opposes | self._accelerating_valves(v_body, w)] = 0.0
-        on = np.minimum(on, max(0.0, self._brake.t_end - cmd.t))
-        on[on < self.min_on_time] = 0.0
+    def _safe_valves(self, inp: SafetyInputs, cmd: ValveCommand) -> ValveCommand:
+        """Tripped or disarmed: zero on-times, or during the burn only the valves that
+        push against a motion still being braked and add to none (a sideways valve
+        would start a new motion), each ending by the burn's time bound."""
+        on = np.zeros(self.n_valves)
+        m = self._motion(inp)
+        if self._brake is not None and m is not None:
+            v_body, speed, w = m
+            B = self.valve_wrench
+            opposes = np.zeros(self.n_valves, bool)
+            if speed > self.stop_speed:
+                opposes |= (B[:2].T @ v_body) < -1e-12
+            if abs(w) > self.stop_rate:
+                opposes |= B[2] * w < -1e-12
+            keep = opposes & ~self._accelerating_valves(v_body, w)
+            on = np.where(keep, np.asarray(cmd.on_times, float), 0.0)
+            on = np.minimum(on, max(0.0, self._brake.t_end - cmd.t))
+            on[on < self.min_on_time] = 0.0
         return ValveCommand(cmd.t, on, cmd.period)
+
+    def _armed_valves(self, inp: SafetyInputs, cmd: ValveCommand) -> tuple[ValveCommand, bool]:
+        """Armed: near the speed (rate) limit, remove every valve that accelerates."""
+        m = self._motion(inp)
+        if m is None:
+            return cmd, False
+        v_body, speed, w = m
+        over_v, over_w = self._over_soft(speed, w)
+        if not (over_v or over_w):
+            return cmd, False
+        on = np.asarray(cmd.on_times, float).copy()
+        mask = self._accelerating_valves(v_body if over_v else None, w if over_w else None) & (on > 0)
+        if not np.any(mask):
+            return cmd, False
+        on[mask] = 0.0
+        return ValveCommand(cmd.t, on, cmd.period), True
+
+    def _over_soft(self, speed: float, w: float) -> tuple[bool, bool]:
+        return (speed > 0.0 and speed >= self.speed_soft * self.speed_limit,
+                w != 0.0 and abs(w) >= self.speed_soft * self.rate_limit)
+
+    def filter_valves(self, t: float, cmd: ValveCommand) -> ValveCommand:
+        """The valve stage alone (after allocation and modulation of `step`'s wrench),
+        on the inputs of the last `step`: zeros or the burn's valves when tripped or
+        disarmed, accelerating valves removed near the speed limit when armed."""
+        if self.state in (SafetyState.TRIPPED, SafetyState.DISARMED):
+            return self._safe_valves(self._inputs, cmd)
+        out, limited = self._armed_valves(self._inputs, cmd)
+        if limited and "valves" not in self._limited:
+            self._limited = (*self._limited, "valves")
+            self.state = SafetyState.LIMITING
+        return out
 
     # -- limits while armed -----------------------------------------------------------
     def _limit(self, t: float, inp: SafetyInputs, p: ProposedActuation) -> SafetyOutput:
@@ -546,36 +595,28 @@ class SafetySupervisor:
                 limited.append("joint_torque")
                 joints = replace(joints, torque=clipped)
         wrench, valves = p.wrench, p.valves
-        st = inp.state
-        if st is not None and inp.estimate_trusted and (wrench is not None or valves is not None):
-            v = self.centroid_velocity(st)
-            speed, w = float(np.hypot(*v)), float(st.qd[4])
-            v_body = rot(float(st.q[4])).T @ v
-            over_v = speed >= self.speed_soft * self.speed_limit and speed > 0.0
-            over_w = abs(w) >= self.speed_soft * self.rate_limit and w != 0.0
-            if wrench is not None:
-                f, tau = np.asarray(wrench.force, float), float(wrench.torque)
-                if over_v:
-                    u = v_body / speed
-                    along = float(f @ u)
-                    if along > 0.0:  # remove the accelerating component only
-                        f = f - along * u
-                        limited.append("base_speed")
-                if over_w and tau * w > 0.0:
-                    tau = 0.0
-                    limited.append("base_rate")
-                wrench = BaseWrench(wrench.t, f, tau)
-            if valves is not None and (over_v or over_w):
-                on = np.asarray(valves.on_times, float).copy()
-                mask = self._accelerating_valves(v_body if over_v else None,
-                                                 w if over_w else None) & (on > 0.0)
-                if np.any(mask):
-                    on[mask] = 0.0
-                    limited.append("valves")
-                    valves = ValveCommand(valves.t, on, valves.period)
+        m = self._motion(inp)
+        if wrench is not None and m is not None:
+            v_body, speed, w = m
+            over_v, over_w = self._over_soft(speed, w)
+            f, tau = np.asarray(wrench.force, float), float(wrench.torque)
+            if over_v:
+                u = v_body / speed
+                along = float(f @ u)
+                if along > 0.0:  # remove the accelerating component only
+                    f = f - along * u
+                    limited.append("base_speed")
+            if over_w and tau * w > 0.0:
+                tau = 0.0
+                limited.append("base_rate")
+            wrench = BaseWrench(wrench.t, f, tau)
+        if valves is not None:
+            valves, lim_v = self._armed_valves(inp, valves)
+            if lim_v:
+                limited.append("valves")
         if p.gripper is not None:
             self._gripper = tuple(bool(c) for c in p.gripper.close)  # type: ignore[assignment]
-        self._limited = tuple(dict.fromkeys(limited))
+        self._limited = tuple(limited)
         self.state = SafetyState.LIMITING if limited else SafetyState.ARMED
         return SafetyOutput(t, self.state, joints, wrench, valves, p.gripper,
                             limited=self._limited)

@@ -59,10 +59,11 @@ class MissionScore:
             g = g[::-1]
         return ee - g
 
-    def tick(self, truth, approaching: bool) -> None:
+    def tick(self, truth, approaching: bool, clearances=None) -> None:
         """Per supervisor tick before the grasp: clearance (tips excepted in the
-        final approach) and the approach errors."""
-        c = self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
+        final approach) and the approach errors. `clearances`: the same figures
+        already computed on this very truth state (truth mode), to reuse."""
+        c = clearances or self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
         self.min_clearance = min(self.min_clearance, c.min)
         if approaching:
             self.approach_errors.append(np.linalg.norm(self.grip_errors(truth.q, truth.object_pose), axis=1))

@@ -128,7 +128,10 @@ def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Super
                 if e.kind == "step" and e.reason == "release":
                     score.on_release(truth, target)
             if score.grasp is None:  # before the grasp, whatever the phase
-                score.tick(truth, approaching=sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION)
+                last = sup.monitor.last_clearance
+                same = io.name == "truth" and last is not None and last[0] == t  # state is this truth
+                score.tick(truth, approaching=sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION,
+                           clearances=last[1] if same else None)
             if status.grippers != grippers_cmd:
                 grippers_cmd = status.grippers
                 io.send_grippers(t, grippers_cmd)

@@ -75,3 +75,8 @@ def test_jacobian_matches_finite_differences(model):
             num = np.column_stack([(model.end_effectors(q + h * e)[arm] - model.end_effectors(q - h * e)[arm]) / (2 * h)
                                    for e in np.eye(7)])
             np.testing.assert_allclose(J, num, atol=1e-7)
+
+
+def test_force_map_inverse(model):
+    for q, _, _ in _states(20):
+        np.testing.assert_allclose(model.force_map_inverse(q) @ model.force_map(q), np.eye(7), atol=1e-14)

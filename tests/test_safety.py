@@ -335,9 +335,10 @@ def test_braking_is_time_bounded(make):
 
 
 def test_no_burn_on_bus_off_and_burn_cut_by_it(make):
-    s = make()
-    out = s.step(T, inputs(state=state(vc=(0.05, 0.0), sup=s), bus_off=True), ProposedActuation())
-    assert not out.braking and np.all(out.valves.on_times == 0.0)
+    for kw in ({"bus_off": True}, {"estop_hardware": True}):
+        s = make()
+        out = s.step(T, inputs(state=state(vc=(0.05, 0.0), sup=s), **kw), ProposedActuation())
+        assert not out.braking and np.all(out.valves.on_times == 0.0) and out.send_valves_now
     s = make()
     assert s.step(T, inputs(state=state(vc=(0.05, 0.0), sup=s), estop_operator=True),
                   ProposedActuation()).braking
@@ -415,3 +416,35 @@ def test_status_for_telemetry(make):
     st = s.status()
     assert st.state == "tripped" and st.active == (TripReason.HEARTBEAT_LOST,)
     assert st.t_trip == T and st.t_safe == T and st.error_passive and st.trips_total == 1
+
+
+def test_filter_valves_is_the_valve_stage_of_the_last_step(make):
+    s = make()
+    st = state(vc=(0.095, 0.0), sup=s)  # near the limit, moving +e_x (θ0 = 0)
+    s.step(T, inputs(state=st), wrench((0.0, 0.0)))
+    cmd = ValveCommand(T, np.full(8, 0.03), 0.1)
+    out = s.filter_valves(T, cmd)
+    pushes_x = s.valve_wrench[0]
+    np.testing.assert_array_equal(out.on_times, np.where(pushes_x > 0, 0.0, 0.03))
+    assert s.status().state is SafetyState.LIMITING and "valves" in s.status().limited
+    # the trip tick of a burn closes the period under way; the burn's valves follow
+    trip = s.step(T + 0.02, inputs(T + 0.02, state=st, estop_operator=True), wrench((0.1, 0.0)))
+    assert trip.braking and trip.send_valves_now and np.all(trip.valves.on_times == 0.0)
+    burn = s.filter_valves(T + 0.1, ValveCommand(T + 0.1, np.full(8, 0.03), 0.1))
+    np.testing.assert_array_equal(burn.on_times, np.where(pushes_x < 0, 0.03, 0.0))
+    s2 = make()
+    s2.step(T, inputs(bus_off=True), ProposedActuation())
+    assert np.all(s2.filter_valves(T, cmd).on_times == 0.0)
+
+
+def test_joint_limit_check_agrees_with_exact_c2(make, geom):
+    """The supervisor's fast C2 test equals RobotGeometry.arm_admissible (shapely)."""
+    s = make()
+    rng = np.random.default_rng(7)
+    n_out = 0
+    for _ in range(300):
+        q = np.r_[rng.uniform(-math.pi, math.pi, 4), rng.uniform(-3, 3), rng.uniform(-1, 1, 2)]
+        exact = geom.arm_admissible(q)
+        assert s.arms_admissible(q) is exact, q
+        n_out += not exact
+    assert 50 < n_out < 250  # both sides sampled

@@ -128,6 +128,18 @@ class DualArmModel:
         B[X0:, X0:] = ((c0, -s0), (s0, c0))
         return B
 
+    def force_map_inverse(self, q: np.ndarray) -> np.ndarray:
+        """B(q)⁻¹ in closed form: u = B⁻¹ Q (the base block [[1, kᵀ], [0, R]] inverts
+        to [[1, −kᵀRᵀ], [0, Rᵀ]] with k = (−y_co, x_co))."""
+        p = self.params
+        c0, s0 = math.cos(q[TH0]), math.sin(q[TH0])
+        Bi = np.eye(N)
+        Bi[X0:, X0:] = ((c0, s0), (-s0, c0))
+        kx, ky = -p.y_co, p.x_co
+        Bi[TH0, X0] = -(c0 * kx - s0 * ky)  # −(R k)ᵀ
+        Bi[TH0, Y0] = -(s0 * kx + c0 * ky)
+        return Bi
+
     def generalized_force(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self.force_map(q) @ np.asarray(u, dtype=float)
 

@@ -1,0 +1,369 @@
+"""Telemetry over zenoh: payload schemas, rates, the contract seen from another process,
+port conflicts, command queryables, liveliness, and the lab config's access control.
+
+Every session is loopback-only with multicast scouting off, on a free port, and closed.
+Waits are bounded (queues, events, process timeouts), never bare sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import threading
+from contextlib import contextmanager
+
+import jsonschema
+import numpy as np
+import pytest
+
+from testbed.commands import COMMANDS, Command, CommandReply, accept, refuse
+from testbed.control.laws import Setpoint
+from testbed.messages import (
+    BaseWrench,
+    Event,
+    GripperCommand,
+    GripperState,
+    GripPointsObservation,
+    GyroMeasurement,
+    JointCommand,
+    JointMeasurement,
+    JointMode,
+    PoseObservation,
+    RobotState,
+    ValveCommand,
+    ValveState,
+)
+from testbed.telemetry import (
+    TOPICS,
+    ChangeFilter,
+    RateLimiter,
+    Telemetry,
+    commands_payload,
+    config_payload,
+    encode,
+    errors_payload,
+    event_payload,
+    free_port,
+    grippers_payload,
+    gyro_payload,
+    health_payload,
+    joints_payload,
+    key,
+    lab_config_path,
+    load_schema,
+    loopback,
+    observation_payload,
+    open_session,
+    phase_payload,
+    query_json,
+    schema_names,
+    send_command,
+    setpoint_payload,
+    state_payload,
+    status_payload,
+    valves_payload,
+    zenoh_config,
+)
+
+WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
+
+
+def sample_payloads(t: float, phase: str = "alignment") -> dict[str, dict]:
+    """One payload per topic, built from testbed.messages records."""
+    st = RobotState(t=t, q=np.arange(7.0), qd=np.zeros(7), object_pose=np.array([1.0, 0.5, 0.2]),
+                    object_vel=np.zeros(3), source="ekf")
+    return {
+        "state": state_payload(st),
+        "truth": state_payload(RobotState(t=t, q=np.zeros(7), qd=np.zeros(7), object_pose=np.zeros(3),
+                                          object_vel=np.zeros(3))),
+        "measurements/joints": joints_payload(JointMeasurement(t, np.zeros(4), np.zeros(4),
+                                                               np.array([0.1, np.nan, 0, 0]))),
+        "measurements/gyro": gyro_payload(GyroMeasurement(t, 0.01, counter=3)),
+        "measurements/valves": valves_payload(ValveState(t, 6e5, 0b1010_0001)),
+        "measurements/grippers": grippers_payload(GripperState(t, (True, False), (False, False))),
+        "vision/observations": observation_payload(PoseObservation(t, "base", np.array([0.1, 0.2, 0.3]),
+                                                                   np.eye(3) * 1e-6, 4)),
+        "control/phase": phase_payload(t, phase, "translate", "start"),
+        "control/setpoint": setpoint_payload(t, Setpoint(joints=np.zeros(4))),
+        "control/commands": commands_payload(
+            t, JointCommand(t, JointMode.TORQUE, np.ones(4)), BaseWrench(t, np.array([0.1, 0.0]), 0.01),
+            ValveCommand(t, np.zeros(8), 0.1), GripperCommand(t, (False, True))),
+        "control/errors": errors_payload(t, {"centroid_m": 0.002, "theta0_rad": float("inf")}),
+        "health": health_payload(t, "runtime", "ok", loop_period_s=0.004, loop_max_s=0.0051, overruns=0,
+                                 checks={"can": True, "gyro_age_s": 0.004}),
+        "events": event_payload(Event(t, "phase", "aligned", {"err": np.float64(0.001), "x": np.ones(2)})),
+    }
+
+
+def validate(payload: dict, allowed: tuple[str, ...] | None = None) -> None:
+    assert allowed is None or payload["schema"] in allowed
+    jsonschema.Draft202012Validator(load_schema(payload["schema"])).validate(payload)
+
+
+# -- payloads, schemas, rates (no network) -----------------------------------------
+def test_every_schema_is_valid_and_every_payload_matches_it(cfg):
+    for name in schema_names():
+        jsonschema.Draft202012Validator.check_schema(load_schema(name))
+    for rel, p in sample_payloads(1.5).items():
+        validate(json.loads(encode(p)), TOPICS[rel])
+    grip = observation_payload(GripPointsObservation(2.0, np.zeros((2, 2)), np.array([0.0, 1.0]), np.eye(4)))
+    validate(grip, TOPICS["vision/observations"])
+    validate(config_payload(0.0, cfg))
+    validate(status_payload(0.0, "dualarm", "runtime", "idle", "init", {"seed": 3}))
+    validate(commands_payload(0.0))  # nothing sent this tick
+
+
+def test_non_finite_numbers_become_null():
+    p = sample_payloads(0.0)
+    assert json.loads(encode(p["measurements/joints"]))["torque"] == [0.1, None, 0.0, 0.0]
+    assert json.loads(encode(p["control/errors"]))["errors"] == {"centroid_m": 0.002, "theta0_rad": None}
+    assert json.loads(encode({"schema": "x", "t": 0.0, "detail": {"a": float("nan")}}))["detail"] == {"a": None}
+
+
+def test_rate_limiter_takes_every_fifth_tick_of_a_250_hz_loop():
+    lim = RateLimiter(50.0)
+    admitted = [k for k in range(250) if lim.admit(sum([0.004] * k))]
+    assert admitted == list(range(0, 250, 5))
+    lim = RateLimiter(1.0)
+    assert [lim.admit(t) for t in (0.0, 0.5, 0.999999999, 5.0, 5.5, 6.0)] == [True, False, True, True, False,
+                                                                              True]
+
+
+def test_change_filter_ignores_time():
+    f = ChangeFilter()
+    a, b = phase_payload(0.0, "alignment"), phase_payload(0.5, "alignment")
+    assert [f.admit(a), f.admit(b), f.admit(phase_payload(0.6, "acquisition"))] == [True, False, True]
+
+
+def test_configs_never_scout_by_multicast(cfg):
+    conf = zenoh_config(cfg.zenoh)
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    lab = zenoh_config(cfg.zenoh.model_copy(update={"acl_file": str(lab_config_path())}))
+    assert json.loads(lab.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(lab.get_json("access_control/enabled")) is True
+
+
+# -- sessions ----------------------------------------------------------------------
+@contextmanager
+def session(zc):
+    s = open_session(zc, log=lambda line: None)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def node_cfg(cfg, port, **extra):
+    return cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": [], **extra})
+
+
+def client_cfg(cfg, port, **extra):
+    return cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], **extra})
+
+
+_SUBSCRIBER = textwrap.dedent("""
+    import json, sys, zenoh
+    endpoint, robot, n_keys = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    got = {}
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber("testbed/**")
+        print("ready", flush=True)
+        for sample in sub:  # the subscriber's own channel: no callback, no zenoh call inside one
+            got.setdefault(str(sample.key_expr), json.loads(sample.payload.to_bytes()))
+            if len(got) == n_keys:
+                break
+        tokens = [str(r.ok.key_expr) for r in s.liveliness().get(f"testbed/{robot}/alive/**", timeout=5)
+                  if r.ok is not None]
+    print(json.dumps({"samples": got, "alive": tokens}), flush=True)
+""")
+
+
+def test_another_process_receives_every_key_valid_against_its_schema(cfg):
+    port = free_port()
+    with session(node_cfg(cfg, port)) as s:
+        tel = Telemetry(s, cfg, node="runtime")
+        proc = subprocess.Popen([sys.executable, "-c", _SUBSCRIBER, loopback(port), cfg.robot.name,
+                                 str(len(TOPICS))], stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            # publish rounds until the other process has every key; t advances 1 s per
+            # round so each rate limiter (50 Hz, 1 Hz, on change) admits one sample
+            for k in range(int(WAIT / 0.02)):
+                for rel, p in sample_payloads(float(k), ("alignment", "acquisition")[k % 2]).items():
+                    assert tel.publish(rel, p)
+                try:
+                    proc.wait(timeout=0.02)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+            out, _ = proc.communicate(timeout=WAIT)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        tel.close()
+    result = json.loads(out.splitlines()[-1])
+    assert sorted(result["samples"]) == sorted(key(cfg.robot.name, rel) for rel in TOPICS)
+    for rel in TOPICS:
+        validate(result["samples"][key(cfg.robot.name, rel)], TOPICS[rel])
+    assert result["alive"] == [f"testbed/{cfg.robot.name}/alive/runtime"]
+
+
+def test_rates_are_applied_to_publishing(cfg):
+    port = free_port()
+    with session(node_cfg(cfg, port)) as s:
+        tel = Telemetry(s, cfg)
+        for k in range(250):  # one second of a 250 Hz loop
+            t = k * 0.004
+            p = sample_payloads(t, "alignment" if k < 100 else "acquisition")
+            for rel in ("state", "health", "control/phase"):
+                tel.publish(rel, p[rel])
+        tel.close()
+    assert tel.stats.per_topic == {"state": 50, "health": 1, "control/phase": 2}
+
+
+def _receive_one(sub, pub_session, rel_key):
+    """Publish on pub_session until sub has a sample (subscriptions take a moment to propagate)."""
+    for _ in range(int(WAIT / 0.02)):
+        pub_session.put(rel_key, b"{}")
+        sample = sub.try_recv()
+        if sample is not None:
+            return sample
+        threading.Event().wait(0.02)
+    return None
+
+
+@pytest.mark.parametrize("policy", ["join", "no-listen"])
+def test_taken_listen_port_says_so_in_one_line_and_goes_on(cfg, policy):
+    port = free_port()
+    lines: list[str] = []
+    with session(node_cfg(cfg, port)) as first:
+        second = open_session(node_cfg(cfg, port), on_port_taken=policy, log=lines.append)
+        try:
+            if policy == "join":
+                assert lines == [f"zenoh: listen endpoint tcp/127.0.0.1:{port} is taken (another run?); "
+                                 f"connecting to tcp/127.0.0.1:{port} instead"]
+                # it joined the holder of the port: data flows between the two runs
+                sub = second.declare_subscriber("testbed/other/**")
+                assert _receive_one(sub, first, "testbed/other/state") is not None
+            else:
+                assert lines == [f"zenoh: listen endpoint tcp/127.0.0.1:{port} is taken (another run?); "
+                                 "going on without it"]
+                assert not second.is_closed()
+        finally:
+            second.close()
+
+
+class CommandNode:
+    """A stand-in runtime: handlers record commands; a thread calls poll() like a loop."""
+
+    def __init__(self, session, cfg):
+        self.seen: list[Command] = []
+        self.state = "idle"
+        self.tel = Telemetry(session, cfg, node="runtime")
+
+        def handler(cmd: Command) -> CommandReply:
+            self.seen.append(cmd)
+            if cmd.name == "start" and self.state != "idle":
+                return refuse("start", f"cannot start while {self.state}")
+            self.state = {"start": "running", "abort": "aborted", "estop": "estop"}.get(cmd.name, self.state)
+            return accept(cmd.name)
+
+        self.tel.serve({c: handler for c in COMMANDS},
+                       status=lambda: status_payload(1.0, cfg.robot.name, "runtime", self.state),
+                       clock=lambda: 1.0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self):
+        while not self._stop.is_set():
+            self.tel.poll()
+            self._stop.wait(0.002)  # the supervisor tick
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=WAIT)
+        self.tel.close()
+
+
+def test_command_queryables_reply_accepted_or_refused(cfg):
+    port = free_port()
+    robot = cfg.robot.name
+    with session(node_cfg(cfg, port)) as s, session(client_cfg(cfg, port)) as c:
+        node = CommandNode(s, cfg)
+        try:
+            # the first query may race the queryable's declaration reaching the client
+            for _ in range(int(WAIT / 0.1)):
+                st = query_json(c, robot, "status", timeout=0.1)
+                if st is not None:
+                    break
+            validate(st)
+            assert st["state"] == "idle"
+            assert send_command(c, robot, "target", {"x": 1.0, "y": -0.5, "theta": 0.25}) == accept("target")
+            assert send_command(c, robot, "target", {"x": 9.0, "y": 0, "theta": 0}) == refuse(
+                "target", "target: (9.000, 0.000) m is off the table's usable area |x| <= 1.900, |y| <= 1.400 m")
+            assert send_command(c, robot, "start") == accept("start")
+            assert send_command(c, robot, "start") == refuse("start", "cannot start while running")
+            assert send_command(c, robot, "estop", {"reason": "hand in the way"}) == accept("estop")
+            # a malformed payload straight from zenoh: a refusal reply, and the node goes on
+            replies = [json.loads(r.ok.payload.to_bytes())
+                       for r in c.get(key(robot, "cmd/abort"), payload=b"{oops", timeout=WAIT)]
+            assert [(r["accepted"], r["reason"][:20]) for r in replies] == [(False, "payload is not JSON:")]
+            validate(replies[0])
+            conf = query_json(c, robot, "config")
+            validate(conf)
+            assert conf["config"]["table"]["size"] == [4.0, 3.0]
+            assert [(x.name, x.target) for x in node.seen] == [
+                ("target", (1.0, -0.5, 0.25)), ("start", None), ("start", None), ("estop", None)]
+            assert node.state == "estop"
+        finally:
+            node.close()
+
+
+def test_send_command_without_a_node_is_a_refusal(cfg):
+    port = free_port()
+    with session(node_cfg(cfg, port)) as c:
+        reply = send_command(c, "nobody", "start", timeout=0.2)
+    assert reply == refuse("start", "no reply from testbed/nobody/cmd/start within 0.2 s "
+                                    "(no node serving it, or not authorized)")
+
+
+def test_lab_config_viewer_cannot_command_operator_can(cfg, tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("operator:op-secret\nviewer:view-secret\n")
+    port = free_port()
+    robot = cfg.robot.name
+    lab = str(lab_config_path())
+    as_user = {name: client_cfg(cfg, port, user=name, password=pw)
+               for name, pw in (("operator", "op-secret"), ("viewer", "view-secret"), ("intruder", "x"))}
+    node_s = open_session(node_cfg(cfg, port, acl_file=lab), users_file=users)
+    try:
+        node = CommandNode(node_s, cfg)
+        try:
+            with session(as_user["operator"]) as op, session(as_user["viewer"]) as viewer, \
+                    session(as_user["intruder"]) as intruder:
+                for _ in range(int(WAIT / 0.1)):  # wait for the queryables to be visible
+                    if query_json(viewer, robot, "status", timeout=0.1) is not None:
+                        break
+                assert query_json(viewer, robot, "status")["state"] == "idle"  # viewers may read
+                for cmd, body in (("start", None), ("abort", None), ("target", {"x": 0, "y": 0, "theta": 0})):
+                    assert not send_command(viewer, robot, cmd, body, timeout=0.5).accepted
+                    assert not send_command(intruder, robot, cmd, body, timeout=0.5).accepted
+                assert query_json(intruder, robot, "status", timeout=0.5) is None
+                assert node.seen == []  # nothing reached the runtime
+                assert send_command(op, robot, "start") == accept("start")
+                assert send_command(op, robot, "estop") == accept("estop")
+                assert [x.name for x in node.seen] == ["start", "estop"]
+        finally:
+            node.close()
+    finally:
+        node_s.close()
