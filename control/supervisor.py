@@ -104,6 +104,7 @@ class Supervisor:
         self._maneuver: Maneuver | None = None
         self._resume_phase: Phase | None = None
         self._grasp_obj_body: np.ndarray | None = None  # rod pose in C_B at grasp
+        self._hold_pose: Pose | None = None  # where HOLD / ABORT / DONE keep the robot
 
     # -- public API -----------------------------------------------------------
     def start(self, t: float, state: RobotState) -> None:
@@ -145,8 +146,6 @@ class Supervisor:
             p = self._hold_pose
             return Setpoint(joints=p.joints, centroid=p.centroid, theta0=p.theta0)
         return self._maneuver.setpoint(t, state)
-
-    _hold_pose: Pose | None = None
 
     def step(self, t: float, state: RobotState, grippers: GripperState | None = None) -> SupervisorStatus:
         """One supervisor tick: monitor requirements (a)-(c), advance the plan."""
