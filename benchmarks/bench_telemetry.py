@@ -7,14 +7,14 @@ Prints, each with a baseline measured in the same run and their ratio:
 - publish cost per 250 Hz tick (µs): building the payloads of a tick from
   testbed.messages records and `Telemetry.publish` on every topic (rate limits
   as configured: state and friends at 50 Hz, health 1 Hz, phase on change), with
-  a subscriber process... no: a subscriber *session* on loopback taking them;
-  baseline: building and JSON-encoding the same payloads with no zenoh;
+  a subscriber session on loopback taking them; baseline: the same building,
+  rate limiting and JSON encoding with no zenoh (the ratio is zenoh's share);
 - end-to-end latency publish -> subscriber (another session over loopback TCP),
-  p50/p99 (µs), one sample in flight at a time; baseline: the same bytes echoed
-  through a plain loopback TCP socket pair;
+  p50/p99 (µs), one sample in flight at a time; baseline: the same bytes sent one
+  way through a plain loopback TCP socket pair (TCP_NODELAY);
 - recording cost per tick (µs): every topic at the full loop rate plus 10 raw
-  CAN frames per tick into an MCAP (lz4, 32 KiB chunks); baseline: encoding the
-  same payloads only.
+  CAN frames per tick into an MCAP (lz4, 32 KiB chunks); baseline: building and
+  encoding the same payloads and frames, no file.
 Best of `repeats` for costs, so other load on the machine inflates only the spread.
 """
 
@@ -45,7 +45,12 @@ from testbed.messages import (
 )
 from testbed.recording import Recorder
 from testbed.telemetry import (
+    EVERY,
+    ON_CHANGE,
+    ChangeFilter,
+    RateLimiter,
     Telemetry,
+    can_frame_payload,
     commands_payload,
     encode,
     errors_payload,
@@ -59,6 +64,7 @@ from testbed.telemetry import (
     phase_payload,
     setpoint_payload,
     state_payload,
+    topic_rates,
     valves_payload,
 )
 
@@ -80,7 +86,7 @@ def tick_payloads(k: int) -> dict[str, dict]:
         "control/setpoint": setpoint_payload(t, Setpoint(joints=q[:4])),
         "control/commands": commands_payload(t, JointCommand(t, JointMode.TORQUE, q[:4]),
                                              BaseWrench(t, q[:2], float(q[2])),
-                                             ValveCommand(t, np.abs(q[:8] if q.size >= 8 else np.r_[q, q][:8]), 0.1)),
+                                             ValveCommand(t, np.abs(np.r_[q, q][:8]), 0.1)),
         "control/errors": errors_payload(t, {"centroid_m": float(q[0]), "theta0_rad": float(q[1])}),
         "health": health_payload(t, "runtime", "ok", loop_period_s=DT, loop_max_s=DT, overruns=0),
     }
@@ -101,10 +107,15 @@ def bench_publish(ticks: int, repeats: int) -> tuple[float, float]:
                     tel.publish(rel, p)
             best_pub = min(best_pub, (time.perf_counter() - t0) / ticks)
             tel.close()
+            # the same work without zenoh: same rate limits, encode what they admit
+            limits = {rel: ChangeFilter() if r == ON_CHANGE else RateLimiter(float(r))
+                      for rel, r in topic_rates(CFG).items() if r != EVERY}
             t0 = time.perf_counter()
             for k in range(ticks):
-                for p in tick_payloads(k).values():
-                    encode(p)
+                for rel, p in tick_payloads(k).items():
+                    lim = limits[rel]
+                    if lim.admit(p) if isinstance(lim, ChangeFilter) else lim.admit(p["t"]):
+                        encode(p)
             best_base = min(best_base, (time.perf_counter() - t0) / ticks)
             while sub.try_recv() is not None:  # drain
                 pass
@@ -119,10 +130,8 @@ def bench_latency(n: int) -> tuple[list[float], list[float]]:
     node = open_session(CFG.zenoh.model_copy(update={"listen": [loopback(port)]}))
     sub_s = open_session(CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]}))
     try:
-        sub = sub_s.declare_subscriber("testbed/bench/state")
-        tel = Telemetry(node, default_config().model_copy(
-            update={"robot": CFG.robot.model_copy(update={"name": "bench"})}), node="bench",
-            rates={"state": "every"})
+        sub = sub_s.declare_subscriber(f"testbed/{CFG.robot.name}/state")
+        tel = Telemetry(node, CFG, node="bench", rates={"state": "every"})
         data = tick_payloads(0)["state"]
         # wait (bounded) until the subscription reached the publisher
         for _ in range(500):
@@ -181,6 +190,8 @@ def bench_recording(ticks: int, repeats: int) -> tuple[float, float, int]:
             for k in range(ticks):
                 for p in tick_payloads(k).values():
                     encode(p)
+                for i, f in enumerate(frames):
+                    encode(can_frame_payload(k * DT, 0x180 + i, f))
             best_base = min(best_base, (time.perf_counter() - t0) / ticks)
     return best_rec * 1e6, best_base * 1e6, size
 
@@ -197,14 +208,14 @@ def main() -> None:
     a = ap.parse_args()
     budget = DT * 1e6
     pub, base = bench_publish(a.ticks, a.repeats)
-    print(f"publish per tick        {pub:8.1f} µs   baseline (build+encode, no zenoh) {base:8.1f} µs   "
+    print(f"publish per tick        {pub:8.1f} µs   baseline (same, no zenoh)         {base:8.1f} µs   "
           f"ratio {pub / base:5.2f}   ({100 * pub / budget:.1f} % of the {budget:.0f} µs tick)")
     lat, lbase = bench_latency(a.samples)
     print(f"latency to subscriber   p50 {pct(lat, 50):7.1f} µs  p99 {pct(lat, 99):7.1f} µs   "
           f"baseline (raw loopback TCP) p50 {pct(lbase, 50):6.1f} µs  p99 {pct(lbase, 99):6.1f} µs   "
           f"ratio p50 {statistics.median(lat) / statistics.median(lbase):5.1f}")
     rec, rbase, size = bench_recording(a.ticks, a.repeats)
-    print(f"recording per tick      {rec:8.1f} µs   baseline (encode only)            {rbase:8.1f} µs   "
+    print(f"recording per tick      {rec:8.1f} µs   baseline (same, no file)          {rbase:8.1f} µs   "
           f"ratio {rec / rbase:5.2f}   ({100 * rec / budget:.1f} % of the tick; "
           f"{size / a.ticks:.0f} B/tick on disk, lz4)")
 

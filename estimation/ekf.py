@@ -125,18 +125,19 @@ _EYE = np.eye(NX)
 class EkfTuning:
     """Noise levels and supervision thresholds (SI). Defaults suit the default testbed."""
 
-    joint_torque_psd: float = 2.0e-5  # N² m² s: friction and torque-resolution error per joint
-    base_force_psd: float = 4.0e-5  # N² s: air-film drag and other unmodelled base forces
-    base_torque_psd: float = 4.0e-6  # N² m² s
+    joint_torque_psd: float = 2.0e-8  # N² m² s: friction and torque-resolution error per joint
+    base_force_psd: float = 4.0e-6  # N² s: air-film drag and other unmodelled base forces
+    base_torque_psd: float = 1.0e-7  # N² m² s
     thrust_scatter: float = 0.10  # relative force error of a valve (mock ±10 %)
     thrust_correlation: float = 0.1  # s: a valve's force error lasts a PWM period at least
     disturbance_rw: float = 1.0e-9  # (m/s²)²/s random walk of d (drag varies with speed)
-    object_accel_psd: float = 1.0e-8  # (m/s²)² s, free object (drag)
-    object_alpha_psd: float = 1.0e-7  # (rad/s²)² s
+    object_accel_psd: float = 3.0e-10  # (m/s²)² s, free object (drag)
+    object_alpha_psd: float = 3.0e-9  # (rad/s²)² s
     gyro_bias_tau: float = 100.0  # s, correlation time of the bias instability
     joint_velocity_sigma: float = 2.0e-5  # rad/s, drive velocity (beyond quantization)
     grasp_sigma: float = 2.0e-4  # m, compliance of the grasp (object obs while attached)
     friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
+    stiction_time: float = 0.02  # s: near zero speed the friction is unknown for about this long
     max_step: float = 0.005  # s, longest single propagation step
     history: float = 0.5  # s of state history for late measurements
     # s: a measurement this close to now is fused now (extrapolated by the velocities),
@@ -155,6 +156,7 @@ class EkfTuning:
     init_max_angle_std: float = math.radians(0.5)
     init_window: float = 0.25  # s, two fixes this close in time make a consistent pair
     init_joint_age: float = 0.1  # s
+    init_joint_accel: float = 5.0  # rad/s², bound used to age a joint sample to the fix time
     init_dist_sigma: float = 3.0e-4  # m/s², prior on d
 
 
@@ -244,6 +246,10 @@ class MissionEKF:
         self._gate = {k: float(chi2.ppf(tn.gate_probability, k)) for k in range(1, 9)}
         self._max_rejects = dict(tn.max_consecutive_rejects)
         self._direct_tol = dict(tn.direct_tolerance)
+        self._tmpl: dict = {}
+        self._Sq = np.array([tn.joint_torque_psd] * 4
+                            + [tn.base_torque_psd, tn.base_force_psd, tn.base_force_psd])
+        self._Hj: dict = {}
         lim = cfg.limits
         self._v_max = float(lim.base_speed)
         self._w_max = math.radians(lim.base_rate_deg)
@@ -265,7 +271,7 @@ class MissionEKF:
         self._A_cur = _EYE.copy()
         self._stats = {s: _SensorStats() for s in SENSORS}
         self._tau = np.zeros(4)
-        self._last_joint: JointMeasurement | None = None
+        self._joint_buf: deque[JointMeasurement] = deque(maxlen=128)
         self._fixes: dict[float, _Fix] = {}
         self._prev_fix: _Fix | None = None
         self._grasp: _Grasp | None = None
@@ -339,7 +345,8 @@ class MissionEKF:
         th = q[TH0]
         c, s = math.cos(th), math.sin(th)
         gen = np.zeros(7)
-        gen[:4] = self._tau - self._friction * np.tanh(qd[:4] / self.tuning.friction_rate)
+        self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
+        gen[:4] = self._tau - self._friction * self._tanh_q
         gen[TH0] = wb[2]
         gen[X0] = c * wb[0] - s * wb[1]
         gen[Y0] = s * wb[0] + c * wb[1]
@@ -352,57 +359,74 @@ class MissionEKF:
         wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)  # (3,) body, per-valve indep.
         return a, Minv, wvar
 
+    def _templates(self, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+        """F and the constant part of Q for a step of dt (cached: the tick is fixed)."""
+        key = (round(dt, 9), self._grasp is not None)
+        hit = self._tmpl.get(key)
+        if hit is not None:
+            return hit
+        tn = self.tuning
+        h2, h3 = 0.5 * dt * dt, dt ** 3 / 3.0
+        F = _EYE.copy()
+        F[Q, QD] = np.eye(7) * dt
+        F[X0:Y0 + 1, DIST] = np.eye(2) * h2
+        F[X0D:Y0D + 1, DIST] = np.eye(2) * dt
+        F[OBJ, OBJD] = np.eye(3) * dt
+        F[17:19, DIST] = np.eye(2) * h2
+        F[20:22, DIST] = np.eye(2) * dt
+        Qd = np.zeros((NX, NX))
+        Qd[BIAS, BIAS] = self._bias_q * dt
+        Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
+        if self._grasp is None:
+            for i, psd in ((17, tn.object_accel_psd), (18, tn.object_accel_psd),
+                           (19, tn.object_alpha_psd)):
+                Qd[i, i] = psd * h3
+                Qd[i, i + 3] = Qd[i + 3, i] = psd * h2
+                Qd[i + 3, i + 3] = psd * dt
+        if len(self._tmpl) > 8:
+            self._tmpl.clear()
+        hit = self._tmpl[key] = (F, Qd, (h3, h2, dt))
+        return hit
+
     def _step(self, ta: float, tb: float) -> np.ndarray:
         """One propagation step; returns its error-transition F (23×23)."""
         tn = self.tuning
         dt = tb - ta
         x = self.core.x
         a, Minv, wvar = self._accel(x, ta, tb)
+        Ft, Qt, (c3, c2, c1) = self._templates(dt)
         xn = x.copy()
-        xn[Q] += x[QD] * dt + 0.5 * a * dt * dt
+        xn[Q] += x[QD] * dt + a * c2
         xn[QD] += a * dt
         d = x[DIST]
         if self._grasp is None:
             xn[OBJ] += x[OBJD] * dt
-            xn[17:19] += 0.5 * d * dt * dt
+            xn[17:19] += d * c2
             xn[20:22] += d * dt
-        F = _EYE.copy()
-        h2 = 0.5 * dt * dt
-        F[Q, QD] = np.eye(7) * dt
-        # ∂q̈_XY/∂θ0 = J (q̈_XY − d); ∂q̈_XY/∂d = I.
-        dxy = np.array([-(a[Y0] - d[1]), a[X0] - d[0]])
-        F[X0:Y0 + 1, TH0] += h2 * dxy
-        F[X0D:Y0D + 1, TH0] += dt * dxy
-        F[X0:Y0 + 1, DIST] = np.eye(2) * h2
-        F[X0D:Y0D + 1, DIST] = np.eye(2) * dt
-        F[OBJ, OBJD] = np.eye(3) * dt
-        F[17:19, DIST] = np.eye(2) * h2
-        F[20:22, DIST] = np.eye(2) * dt
+        F = Ft.copy()
+        # ∂q̈_XY/∂θ0 = J (q̈_XY − d) (rotation invariance about O); ∂q̈_XY/∂d = I (template).
+        gx, gy = -(a[Y0] - d[1]), a[X0] - d[0]
+        F[X0, TH0], F[Y0, TH0] = c2 * gx, c2 * gy
+        F[X0D, TH0], F[Y0D, TH0] = dt * gx, dt * gy
         # Process noise: generalized-force noise through M⁻¹ (white over the step), the
         # thrust scatter with its correlation time.
-        Sq = np.empty(7)
-        Sq[:4] = tn.joint_torque_psd
-        Sq[TH0] = tn.base_torque_psd + wvar[2] * tn.thrust_correlation
-        Sq[X0] = Sq[Y0] = tn.base_force_psd + max(wvar[0], wvar[1]) * tn.thrust_correlation
+        Sq = self._Sq.copy()
+        # Near zero speed the dry friction is anywhere in ±friction (stiction): its full range.
+        sech2 = 1.0 - self._tanh_q ** 2
+        Sq[:4] += self._friction ** 2 * tn.stiction_time * sech2
+        Sq[TH0] += wvar[2] * tn.thrust_correlation
+        Sq[X0] += max(wvar[0], wvar[1]) * tn.thrust_correlation
+        Sq[Y0] = Sq[X0]
         Qc = (Minv * Sq) @ Minv
-        Qd = np.zeros((NX, NX))
-        Qd[Q, Q] = Qc * (dt ** 3 / 3.0)
-        Qd[Q, QD] = Qd[QD, Q] = Qc * h2
-        Qd[QD, QD] = Qc * dt
-        Qd[BIAS, BIAS] = self._bias_q * dt
-        Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
-        if self._grasp is None:
-            for i, psd in ((17, tn.object_accel_psd), (18, tn.object_accel_psd),
-                           (19, tn.object_alpha_psd)):
-                Qd[i, i] = psd * dt ** 3 / 3.0
-                Qd[i, i + 3] = Qd[i + 3, i] = psd * h2
-                Qd[i + 3, i + 3] = psd * dt
+        Qd = Qt.copy()
+        Qd[Q, Q] = Qc * c3
+        Qd[Q, QD] = Qd[QD, Q] = Qc * c2
+        Qd[QD, QD] = Qc * c1
         core = self.core
         core.F, core.Q = F, Qd
         core.predict(u=xn)
         if self._grasp is not None:
-            T = self._attach()
-            F = T @ F
+            F = self._attach() @ F
         return F
 
     # -- grasp ----------------------------------------------------------------
@@ -453,8 +477,8 @@ class MissionEKF:
         valid = np.asarray(m.valid, dtype=bool)
         if valid.all() and np.all(np.isfinite(m.torque)):
             self._tau = np.asarray(m.torque, dtype=float).copy()
-        if valid.all():
-            self._last_joint = m
+        if valid.all() and not self.initialized:
+            self._joint_buf.append(m)  # initialization picks the one nearest the fix
         if not self.initialized:
             self._stats["joints"].dropped += 1
             return False
@@ -462,16 +486,26 @@ class MissionEKF:
         if idx.size == 0:
             return False
         z = np.concatenate((np.asarray(m.position, float)[idx], np.asarray(m.velocity, float)[idx]))
-        R = np.diag(np.concatenate((self._sigma_joint[idx], self._sigma_joint_rate[idx])) ** 2)
-        k = idx.size
+        key = idx.tobytes()
+        cached = self._Hj.get(key)
+        if cached is None:
+            k = idx.size
+            H0 = np.zeros((2 * k, NX))
+            H0[np.arange(k), idx] = 1.0
+            H0[k + np.arange(k), 7 + idx] = 1.0
+            Hdt = np.zeros((2 * k, NX))
+            Hdt[np.arange(k), 7 + idx] = 1.0
+            R = np.diag(np.concatenate((self._sigma_joint[idx], self._sigma_joint_rate[idx])) ** 2)
+            rows = np.concatenate((idx, 7 + idx))
+            cached = self._Hj[key] = (H0, Hdt, R, rows)
+        H0, Hdt, R, rows = cached
 
         def model(x, dt):
-            h = np.concatenate((x[idx] + x[7 + idx] * dt, x[7 + idx]))
-            H = np.zeros((2 * k, NX))
-            H[np.arange(k), idx] = 1.0
-            H[np.arange(k), 7 + idx] = dt
-            H[k + np.arange(k), 7 + idx] = 1.0
-            return h, H
+            h = x[rows]
+            if dt == 0.0:
+                return h, H0
+            h[:idx.size] += x[7 + idx] * dt
+            return h, H0 + Hdt * dt
 
         return self._fuse("joints", m.t, z, R, model, ())
 
@@ -551,9 +585,8 @@ class MissionEKF:
             if t < self._ring[0].t - tn.max_step:
                 st.dropped += 1  # older than the history
                 return False
-            times = [r.t for r in self._ring] + [self.t]
-            j = int(np.argmin(np.abs(np.asarray(times) - t)))
-            if j == len(self._ring):
+            j = self._nearest_record(t)
+            if j is None:
                 rec, x, P, dt = None, self.core.x, self.core.P, t - self.t
             else:
                 rec = j
@@ -585,15 +618,18 @@ class MissionEKF:
         st.nis_recent = nis if st.nis_recent is None else \
             st.nis_recent + tn.nis_alpha * (nis - st.nis_recent)
         st.last = t if st.last is None else max(st.last, t)
+        K = PHt @ Si
+        dx = K @ y
         if rec is None:
             core = self.core
-            core.update(z, lambda _x: H, lambda _x: h, R=R, residual=lambda _a, _b: y)
-            self._A_cur = (_EYE - core.K @ H) @ self._A_cur
+            core.x = core.x + dx
+            P = core.P - K @ PHt.T  # K S Kᵀ = K (P Hᵀ)ᵀ: the optimal-gain reduction
+            core.P = 0.5 * (P + P.T)
+            self._A_cur = self._A_cur - K @ (H @ self._A_cur)  # (I − K H) A
             if self._grasp is not None:
                 self._A_cur = self._attach() @ self._A_cur
         else:
-            K = PHt @ Si
-            self._correct_from(rec, K @ y, K @ S @ K.T)
+            self._correct_from(rec, dx, K, PHt)
         if (st.accepted >= tn.nis_min_samples and st.nis_recent is not None
                 and st.nis_recent > tn.nis_limit * dof):
             self._diverge(f"{sensor}: recent NIS {st.nis_recent:.1f} exceeds "
@@ -601,23 +637,32 @@ class MissionEKF:
         self._check_health()
         return True
 
-    def _correct_from(self, j: int, dx: np.ndarray, dP: np.ndarray) -> None:
-        """Apply a correction made at record j to it, every later record and now."""
+    def _nearest_record(self, t: float) -> int | None:
+        """Index of the history record nearest t, or None when now is nearer."""
         ring = self._ring
-        Phi = None
+        nxt, nxt_j = self.t, None
+        for j in range(len(ring) - 1, -1, -1):  # late data is recent: search from the end
+            tj = ring[j].t
+            if tj <= t:
+                return nxt_j if nxt - t < t - tj else j
+            nxt, nxt_j = tj, j
+        return 0
+
+    def _correct_from(self, j: int, dx: np.ndarray, K: np.ndarray, PHt: np.ndarray) -> None:
+        """Apply a correction made at record j (δ = dx, ΔP = K (P Hᵀ)ᵀ) to it, every later
+        record and now, carried by the stored transitions: δ ← A δ, ΔP ← A ΔP Aᵀ (kept as
+        its rank-m factors A K, A P Hᵀ, so each record costs a few 23×m products)."""
+        ring = self._ring
+        U, V = K, PHt
         for k in range(j, len(ring)):
             r = ring[k]
-            if Phi is None:
-                r.x = r.x + dx
-                r.P = r.P - dP
-            else:
-                r.x = r.x + Phi @ dx
-                r.P = r.P - Phi @ dP @ Phi.T
+            r.x = r.x + dx
+            r.P = r.P - U @ V.T
             A = r.A if r.A is not None else self._A_cur
-            Phi = A if Phi is None else A @ Phi
+            dx, U, V = A @ dx, A @ U, A @ V
         core = self.core
-        core.x = core.x + Phi @ dx
-        P = core.P - Phi @ dP @ Phi.T
+        core.x = core.x + dx
+        P = core.P - U @ V.T
         core.P = 0.5 * (P + P.T)
         if self._grasp is not None:
             self._attach()
@@ -654,7 +699,7 @@ class MissionEKF:
         if not self._fix_ok(f):
             return
         prev, self._prev_fix = self._prev_fix, f
-        j = self._last_joint
+        j = min(self._joint_buf, key=lambda m: abs(m.t - f.t), default=None)
         if prev is None or j is None or abs(j.t - f.t) > self.tuning.init_joint_age:
             return
         dt = f.t - prev.t
@@ -683,8 +728,10 @@ class MissionEKF:
         dtj = f.t - j.t
         x[JOINTS] = np.asarray(j.position, float) + np.asarray(j.velocity, float) * dtj
         x[JOINT_RATES] = j.velocity
-        P[JOINTS, JOINTS] = np.diag(self._sigma_joint ** 2 + (self._wj_max * 0.01 * abs(dtj)) ** 2)
-        P[JOINT_RATES, JOINT_RATES] = np.diag(self._sigma_joint_rate ** 2 + 1e-6)
+        # The joints accelerate up to ~tn.init_joint_accel between the sample and the fix.
+        acc = tn.init_joint_accel
+        P[JOINTS, JOINTS] = np.diag(self._sigma_joint ** 2 + (0.5 * acc * dtj * dtj) ** 2)
+        P[JOINT_RATES, JOINT_RATES] = np.diag(self._sigma_joint_rate ** 2 + (acc * dtj) ** 2)
         x[BASE_POSE] = f.base.pose
         P[np.ix_(BASE_POSE, BASE_POSE)] = f.base.cov
         x[[X0D, Y0D, TH0D]] = vb
@@ -705,6 +752,7 @@ class MissionEKF:
         self._ring.clear()
         self._A_cur = _EYE.copy()
         self._fixes.clear()
+        self._joint_buf.clear()
         self._stats["vision_base"].accepted += 1
         self._stats["vision_object"].accepted += 1
         self._stats["vision_base"].last = self._stats["vision_object"].last = f.t

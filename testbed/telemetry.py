@@ -275,6 +275,72 @@ def encode(payload: Mapping) -> bytes:
                           separators=(",", ":"), allow_nan=False).encode()
 
 
+# -- payloads back to records (replay, remote vision) -----------------------------
+def _a(x: list | None) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in x] if x and not isinstance(x[0], list)
+                    else [[np.nan if v is None else v for v in r] for r in (x or [])], dtype=float)
+
+
+def _ff(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+def record_from_payload(p: Mapping) -> object:
+    """The testbed.messages record a payload was built from (exact floats: JSON keeps
+    the shortest repr, which round-trips); KeyError for payloads with no record."""
+    schema, t = p["schema"], float(p["t"])
+    if schema == "testbed.state":
+        return RobotState(t, _a(p["q"]), _a(p["qd"]), _a(p["object_pose"]), _a(p["object_vel"]),
+                          bool(p["grasped"]), p["source"])
+    if schema == "testbed.joints":
+        return JointMeasurement(t, _a(p["position"]), _a(p["velocity"]), _a(p["torque"]),
+                                np.array(p["valid"], dtype=bool))
+    if schema == "testbed.gyro":
+        return GyroMeasurement(t, _ff(p["rate"]), _ff(p["temperature"]), int(p["counter"]), int(p["status"]))
+    if schema == "testbed.valves":
+        return ValveState(t, _ff(p["supply_pressure"]), int(p["open_mask"]), int(p["counter"]),
+                          bool(p["watchdog_tripped"]))
+    if schema == "testbed.grippers":
+        return GripperState(t, tuple(p["closed"]), tuple(p["holding"]))
+    if schema == "testbed.pose_observation":
+        return PoseObservation(t, p["body"], _a(p["pose"]), _a(p["cov"]), int(p["n_markers"]))
+    if schema == "testbed.grip_points_observation":
+        return GripPointsObservation(t, _a(p["points"]), _a(p["approach"]), _a(p["cov"]))
+    if schema == "testbed.event":
+        return Event(t, p["kind"], p["reason"], dict(p["detail"]))
+    raise KeyError(f"no record type for payload schema {schema!r}")
+
+
+class Inbox:
+    """A subscription whose samples wait in a bounded ring inside zenoh (oldest dropped,
+    zenoh never blocked, no Python callback) until the loop drains them: e.g. the
+    runtime taking `vision/observations` from a vision node on another machine.
+    """
+
+    def __init__(self, session: zenoh.Session, robot: str, rel: str, capacity: int = 64):
+        self._sub = session.declare_subscriber(key(robot, rel), zenoh.handlers.RingChannel(capacity))
+        self.malformed = 0
+
+    def drain(self, max_items: int = 1000) -> list:
+        """Records received since the last call (decoded; malformed samples counted, skipped)."""
+        out = []
+        while len(out) < max_items:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            try:
+                out.append(record_from_payload(json.loads(sample.payload.to_bytes())))
+            except (ValueError, KeyError, TypeError, IndexError):
+                self.malformed += 1
+        return out
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass
+
+
 # -- rate limiting --------------------------------------------------------------
 class RateLimiter:
     """Admits samples at most `rate_hz` per second of *run* time (the payload's t),
@@ -319,6 +385,7 @@ class ChangeFilter:
 
 # -- session --------------------------------------------------------------------
 LAB_CONFIG = "zenoh_lab.json5"
+DROP_WAIT_US = 100  # µs
 
 
 def lab_config_path() -> Path:
@@ -359,6 +426,11 @@ def zenoh_config(zc: ZenohConfig, *, listen: list[str] | None = None, connect: l
     conf.insert_json5("mode", json.dumps(mode))
     # never scout by multicast: it would reach every host on the LAN (DESIGN §8)
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # a DROP put waits this long for room in a full queue before dropping (zenoh's
+    # defaults, 1 ms and 50 ms for fragmented samples, would eat a 4 ms tick)
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop",
+                      json.dumps({"wait_before_drop": DROP_WAIT_US,
+                                  "max_wait_before_drop_fragments": 4 * DROP_WAIT_US}))
     conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen if listen is None else listen)
                                                      if mode != "client" else []))
     conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect if connect is None else connect)))
@@ -460,6 +532,7 @@ class Telemetry:
         self._handlers: Mapping[str, Handler] = {}
         self._status: Callable[[], dict] | None = None
         self._clock: Callable[[], float] = lambda: 0.0
+        self._closed = False
 
     def due(self, rel: str, t: float) -> bool:
         """Whether a rate-limited topic would take a sample at t (build it only then)."""
@@ -505,10 +578,22 @@ class Telemetry:
                 if query is None:
                     break
                 with query:
-                    query.reply(key(self.robot, rel), encode(self._answer(rel, query)),
-                                encoding=zenoh.Encoding.APPLICATION_JSON)
+                    self._reply(rel, query)
                 n += 1
         return n
+
+    def _reply(self, rel: str, query: zenoh.Query) -> None:
+        try:
+            body = encode(self._answer(rel, query))
+        except Exception as e:  # a status provider's bug must not stop the control loop
+            body, err = None, f"{rel} failed: {type(e).__name__}: {e}"
+        try:
+            if body is not None:
+                query.reply(key(self.robot, rel), body, encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                query.reply_err(err.encode())
+        except zenoh.ZError:  # the querier is gone or the session is closing
+            self.stats.failed += 1
 
     def _answer(self, rel: str, query: zenoh.Query) -> dict:
         t = self._clock()
@@ -520,13 +605,16 @@ class Telemetry:
         return dispatch(rel.removeprefix("cmd/"), payload, self._handlers, self.cfg.table).payload(t)
 
     def close(self) -> None:
-        """Undeclare everything this node declared (the session stays open)."""
-        for q in self._queryables.values():
-            q.undeclare()
+        """Undeclare everything this node declared (the session stays open); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for entity in [*self._queryables.values(), *self._pubs.values(), self._token]:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:  # the session was closed first
+                pass
         self._queryables.clear()
-        for p in self._pubs.values():
-            p.undeclare()
-        self._token.undeclare()
 
 
 # -- client side ----------------------------------------------------------------

@@ -43,7 +43,7 @@ TICK = 1.0 / CFG.rates.estimator
 MS = 0.001
 BASE_SIGMA = (3e-5, math.radians(0.003))
 OBJ_SIGMA = (4e-5, math.radians(0.015))
-Q0 = np.array([1.2, -0.6, 1.9, 0.6, 0.3, -0.3, -0.2])
+Q0 = np.array([1.9, 0.5, 1.2, -0.5, 0.3, -0.3, -0.2])  # arms apart, clear of the base
 OBJ0 = np.array([0.7, 0.7, 0.2])
 
 
@@ -189,10 +189,10 @@ def replay(run: Run, ekf: MissionEKF, *, at_arrival: bool = False, corrupt=None,
             ekf.apply_valve_command(run.valves[ci])
             ci += 1
         ekf.predict(t)
+        ekf.update_joints(run.joints[k])
         while gi < len(run.gyro) and run.gyro[gi].t <= t + 1e-9:
             ekf.update_gyro(run.gyro[gi])
             gi += 1
-        ekf.update_joints(run.joints[k])
         while vi < len(vis) and vis[vi][0] <= t + 1e-9:
             for o in vis[vi][1]:
                 if corrupt is not None:

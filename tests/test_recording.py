@@ -74,14 +74,14 @@ def test_file_is_standard_mcap_chunked_and_compressed(tmp_path):
 
 
 _WRITER = textwrap.dedent("""
-    import sys
+    import os, sys
     import numpy as np
     from testbed.messages import RobotState
     from testbed.recording import open_run_recording
     from testbed.telemetry import state_payload
     rec = open_run_recording(sys.argv[1], config_toml="", scenario="default", seed=1, chunk_size=4096)
     i = 0
-    while rec._f.tell() < 60_000 or rec._pos != rec._f.tell():
+    while os.path.getsize(sys.argv[1]) < 60_000:  # what has reached the OS
         rec.write("state", state_payload(RobotState(t=i * 0.004, q=np.full(7, float(i)), qd=np.zeros(7),
                   object_pose=np.zeros(3), object_vel=np.zeros(3))))
         i += 1

@@ -8,10 +8,13 @@ Waits are bounded (queues, events, process timeouts), never bare sleeps.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
 import threading
+import time
 from contextlib import contextmanager
 
 import jsonschema
@@ -38,6 +41,7 @@ from testbed.messages import (
 from testbed.telemetry import (
     TOPICS,
     ChangeFilter,
+    Inbox,
     RateLimiter,
     Telemetry,
     commands_payload,
@@ -58,6 +62,7 @@ from testbed.telemetry import (
     open_session,
     phase_payload,
     query_json,
+    record_from_payload,
     schema_names,
     send_command,
     setpoint_payload,
@@ -67,6 +72,9 @@ from testbed.telemetry import (
     zenoh_config,
 )
 
+BUILDERS = {"testbed.state": state_payload, "testbed.joints": joints_payload, "testbed.gyro": gyro_payload,
+            "testbed.valves": valves_payload, "testbed.grippers": grippers_payload,
+            "testbed.pose_observation": observation_payload}
 WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 
 
@@ -120,6 +128,18 @@ def test_non_finite_numbers_become_null():
     assert json.loads(encode(p["measurements/joints"]))["torque"] == [0.1, None, 0.0, 0.0]
     assert json.loads(encode(p["control/errors"]))["errors"] == {"centroid_m": 0.002, "theta0_rad": None}
     assert json.loads(encode({"schema": "x", "t": 0.0, "detail": {"a": float("nan")}}))["detail"] == {"a": None}
+
+
+def test_payloads_give_back_their_records_exactly():
+    p = sample_payloads(0.123456789)
+    for rel in ("state", "measurements/joints", "measurements/gyro", "measurements/valves",
+                "measurements/grippers", "vision/observations"):
+        wire = json.loads(encode(p[rel]))
+        assert json.loads(encode(BUILDERS[wire["schema"]](record_from_payload(wire)))) == wire, rel
+    st = record_from_payload(json.loads(encode(p["state"])))
+    assert st.object_pose.tolist() == [1.0, 0.5, 0.2] and st.source == "ekf" and st.t == 0.123456789
+    with pytest.raises(KeyError, match="no record type for payload schema 'testbed.health'"):
+        record_from_payload(p["health"])
 
 
 def test_rate_limiter_takes_every_fifth_tick_of_a_250_hz_loop():
@@ -225,9 +245,105 @@ def test_rates_are_applied_to_publishing(cfg):
             t = k * 0.004
             p = sample_payloads(t, "alignment" if k < 100 else "acquisition")
             for rel in ("state", "health", "control/phase"):
-                tel.publish(rel, p[rel])
+                due = tel.due(rel, t)
+                assert tel.publish(rel, p[rel]) == due or rel == "control/phase"
         tel.close()
     assert tel.stats.per_topic == {"state": 50, "health": 1, "control/phase": 2}
+
+
+_STALLED = textwrap.dedent("""
+    import json, sys, zenoh
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber("testbed/**")
+        print("ready", flush=True)
+        sys.stdin.read()
+""")
+
+
+def test_a_stalled_subscriber_never_blocks_publishing(cfg):
+    """A subscriber that stops reading (SIGSTOP) fills the TCP buffers; puts then drop
+    instead of waiting (congestion control BLOCK would hold one put for 5 s)."""
+    port = free_port()
+    with session(node_cfg(cfg, port)) as s:
+        tel = Telemetry(s, cfg, rates={"state": "every"})
+        proc = subprocess.Popen([sys.executable, "-c", _STALLED, loopback(port)], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            pub = tel._pubs["state"]
+            for _ in range(int(WAIT / 0.01)):  # bounded: until the subscription is known here
+                if pub.matching_status.matching:
+                    break
+                threading.Event().wait(0.01)
+            assert pub.matching_status.matching
+            os.kill(proc.pid, signal.SIGSTOP)
+            big = {"schema": "testbed.state", "t": 0.0, "pad": "x" * 8000}
+            worst, t0 = 0.0, time.perf_counter()
+            for i in range(3000):  # 24 MB, far more than the socket buffers hold
+                big["t"] = float(i)
+                a = time.perf_counter()
+                assert tel.publish("state", big)
+                worst = max(worst, time.perf_counter() - a)
+            total = time.perf_counter() - t0
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=WAIT)
+        tel.close()
+    assert total < 3.0 and worst < 1.0, (total, worst)
+
+
+def test_a_failing_status_provider_gives_an_error_reply(cfg):
+    port = free_port()
+    with session(node_cfg(cfg, port)) as s, session(client_cfg(cfg, port)) as c:
+        tel = Telemetry(s, cfg)
+
+        def broken():
+            raise KeyError("phase")
+        tel.serve({}, status=broken, clock=lambda: 0.0)
+        stop = threading.Event()
+
+        def loop():
+            while not stop.is_set():
+                tel.poll()
+                stop.wait(0.002)
+        th = threading.Thread(target=loop, daemon=True)
+        th.start()
+        try:
+            errs = []
+            for _ in range(int(WAIT / 0.1)):
+                errs = [r.err.payload.to_string() for r in c.get(key(cfg.robot.name, "status"), timeout=0.1)
+                        if r.err is not None]
+                if errs:
+                    break
+            assert errs == ["status failed: KeyError: 'phase'"]
+            assert send_command(c, cfg.robot.name, "estop") == refuse("estop", "estop is not available in this node")
+        finally:
+            stop.set()
+            th.join(timeout=WAIT)
+            tel.close()
+
+
+def test_observations_from_a_remote_vision_node_keep_their_capture_time(cfg):
+    port = free_port()
+    with session(node_cfg(cfg, port)) as runtime_s, session(client_cfg(cfg, port)) as vision_s:
+        inbox = Inbox(runtime_s, cfg.robot.name, "vision/observations")
+        vision = Telemetry(vision_s, cfg, node="vision", rates={"vision/observations": "every"})
+        obs = PoseObservation(12.3456, "object", np.array([0.4, -0.2, 1.0]), np.eye(3) * 1e-6, 2)
+        got: list = []
+        for _ in range(int(WAIT / 0.02)):  # until the subscription has propagated
+            vision.publish("vision/observations", observation_payload(obs))
+            got = inbox.drain()
+            if got:
+                break
+            threading.Event().wait(0.02)
+        vision.close()
+        inbox.close()
+    assert got and got[0].t == 12.3456 and got[0].body == "object"
+    assert got[0].pose.tolist() == [0.4, -0.2, 1.0] and inbox.malformed == 0
 
 
 def _receive_one(sub, pub_session, rel_key):
@@ -339,12 +455,13 @@ def test_send_command_without_a_node_is_a_refusal(cfg):
 
 def test_lab_config_viewer_cannot_command_operator_can(cfg, tmp_path):
     users = tmp_path / "users.txt"
-    users.write_text("operator:op-secret\nviewer:view-secret\n")
+    users.write_text("operator:op-secret\nviewer:view-secret\nnode:node-secret\n")
     port = free_port()
     robot = cfg.robot.name
     lab = str(lab_config_path())
     as_user = {name: client_cfg(cfg, port, user=name, password=pw)
-               for name, pw in (("operator", "op-secret"), ("viewer", "view-secret"), ("intruder", "x"))}
+               for name, pw in (("operator", "op-secret"), ("viewer", "view-secret"), ("node", "node-secret"),
+                               ("intruder", "x"))}
     node_s = open_session(node_cfg(cfg, port, acl_file=lab), users_file=users)
     try:
         node = CommandNode(node_s, cfg)
@@ -363,6 +480,35 @@ def test_lab_config_viewer_cannot_command_operator_can(cfg, tmp_path):
                 assert send_command(op, robot, "start") == accept("start")
                 assert send_command(op, robot, "estop") == accept("estop")
                 assert [x.name for x in node.seen] == ["start", "estop"]
+
+                # viewers receive telemetry ...
+                sub = viewer.declare_subscriber(key(robot, "state"))
+                got = None
+                for k in range(int(WAIT / 0.02)):
+                    node.tel.publish("state", sample_payloads(float(k))["state"])
+                    got = sub.try_recv()
+                    if got is not None:
+                        break
+                    threading.Event().wait(0.02)
+                assert got is not None
+                # ... but cannot inject any: their puts are dropped at the node, a node account's are not
+                inbox = Inbox(node_s, robot, "vision/observations")
+                with session(as_user["node"]) as vision:
+                    obs = observation_payload(PoseObservation(1.0, "base", np.zeros(3), np.eye(3), 4))
+                    for _ in range(int(WAIT / 0.02)):
+                        vision.put(key(robot, "vision/observations"), encode(obs))
+                        if inbox.drain():
+                            break
+                        threading.Event().wait(0.02)
+                    else:
+                        pytest.fail("a node account's observation never arrived")
+                fake = observation_payload(PoseObservation(99.0, "base", np.zeros(3), np.eye(3), 4))
+                for _ in range(10):  # 0.2 s of attempts; an allowed one arrives in ~1 ms
+                    viewer.put(key(robot, "vision/observations"), encode(fake))
+                    op.put(key(robot, "vision/observations"), encode(fake))
+                    threading.Event().wait(0.02)
+                assert [o.t for o in inbox.drain() if o.t == 99.0] == []
+                inbox.close()
         finally:
             node.close()
     finally:

@@ -1,0 +1,86 @@
+"""Sensor fusion for the mission loop: vision pipeline + EKF behind one small interface.
+
+`SensorFusion` owns the `VisionPipeline` and the `MissionEKF` (both plain
+cores, stepped with explicit times) and is fed per tick with what the
+devices delivered: the drives' joint sample, the gyro samples, the camera
+frames that have become available (each carrying its capture time, so the
+EKF fuses it in the past), and the commands actually sent (valve on-times,
+joint torques). The same object serves the mock and the physical testbed:
+only the frame source and the bus differ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from testbed.config import TestbedConfig
+from testbed.estimation.ekf import EkfHealth, MissionEKF
+from testbed.estimation.vision import VisionPipeline
+from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
+from testbed.model import RobotParams
+from testbed.model.camera_geometry import Frame
+
+
+@dataclass
+class FusionCounters:
+    frames: int = 0
+    observations: int = 0
+    frames_without_observation: dict[str, int] = field(default_factory=dict)
+    t_last_vision: float | None = None  # capture time of the last frame that gave an observation
+
+
+class SensorFusion:
+    def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None):
+        self.cfg = cfg
+        self.pipeline = VisionPipeline(cfg)
+        self.ekf = MissionEKF(cfg, params)
+        self.counters = FusionCounters()
+        self._t_joints = -1.0
+
+    @property
+    def ready(self) -> bool:
+        """Initialized from a consistent vision fix and not diverged."""
+        return self.ekf.initialized and not self.ekf.diverged
+
+    def on_joints(self, m: JointMeasurement) -> None:
+        if m.t != self._t_joints:  # the drives sample once per SYNC
+            self._t_joints = m.t
+            self.ekf.update_joints(m)
+
+    def on_gyro(self, samples: list[GyroMeasurement]) -> None:
+        for g in samples:
+            self.ekf.update_gyro(g)
+
+    def on_frame(self, frame: Frame) -> None:
+        """Run the pipeline on a frame; fuse what it saw at the frame's capture time."""
+        res = self.pipeline.process(frame)
+        c = self.counters
+        c.frames += 1
+        if not res.observations:
+            key = res.reason or "none"
+            c.frames_without_observation[key] = c.frames_without_observation.get(key, 0) + 1
+            return
+        c.observations += len(res.observations)
+        c.t_last_vision = res.t
+        for obs in res.observations:
+            self.ekf.update_vision(obs)
+
+    def on_valves(self, cmd: ValveCommand) -> None:
+        self.ekf.apply_valve_command(cmd)
+
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        self.ekf.set_joint_torques(t, tau)
+
+    def on_grasp(self, t: float, grasped: bool) -> None:
+        self.ekf.set_grasped(t, grasped)
+
+    def predict(self, t: float) -> None:
+        self.ekf.predict(t)
+
+    def state(self, t: float) -> RobotState:
+        return self.ekf.state(t)
+
+    def health(self) -> EkfHealth:
+        return self.ekf.health()
