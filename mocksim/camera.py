@@ -11,24 +11,45 @@ the highest one it crosses):
           object's top, so an arm passing over an object marker hides it)
     base: walls, then its top at the base markers' height, its markers
 
-Markers are rendered perspective-correct *through the lens*: every pixel of
-a marker's box is supersampled, each sample undistorted (a precomputed
-per-pixel map of undistorted normalized coordinates and its gradient) and
-mapped onto the marker's plane with the plane homography of
-`testbed.model.camera_geometry`, then the marker's cell is looked up. So
-corners land exactly where the camera model says, distortion included.
-Silhouettes are anti-aliased polygons (their edges are not measured).
+How a frame is made (`render_image`, ~2-3 ms at 1280×1024 on one core):
 
-Motion blur averages sub-frames over the exposure from the true velocities;
-sensor noise is Gaussian in grey levels; frames are dropped at random with
-cfg.camera.drop_rate (seeded); every frame carries its capture time
-(mid-exposure) and its availability time (capture + cfg.camera.latency).
+- The static scene (table texture and table markers, through the lens' PSF)
+  is rendered once, at construction, and kept as 1/16-grey fixed point.
+- Each moving body is a *layer* (premultiplied grey P and coverage A, float32)
+  drawn only inside its own bounding box, at the mid-exposure pose:
+  silhouettes are anti-aliased polygons (their edges are not measured);
+  markers are sampled perspective-correct *through the lens*: the undistorted
+  normalized coordinates of the box's pixels (a per-pixel map computed once)
+  go through one projective map (plane homography of
+  `testbed.model.camera_geometry`, then the marker's pose and print scale)
+  into a high-resolution print of the marker (8 texels per pixel), which
+  cv2.remap samples. The print is pre-filtered with the pixel's footprint
+  (a Gaussian with the variance of the 1-px box), so a pixel holds the mean
+  of the print over its area, as with supersampling, and corners land
+  exactly where the camera model says, distortion included.
+- Every layer is then filtered with its own kernel: the lens PSF (Gaussian,
+  `psf_sigma` px) convolved with the straight segment the layer's image
+  moves along during the exposure (motion blur along the true velocity,
+  centred on the mid-exposure pose), and laid over the frame in painter's
+  order. Within one exposure a body turns by < 0.1° at the rate limits, so
+  one translation per body is exact to well below 0.1 px of blur length.
+- Sensor noise (`_NoiseBank`) and rounding to 8 bits happen in one pass.
+
+`render_reference` is the former full-frame renderer (sub-frames averaged
+over the exposure, 16 supersamples per marker pixel, float noise over the
+whole frame, ~15-25× slower). It draws the same scene and is kept as the
+reference the fast path is tested and benchmarked against.
+
+Frames are dropped at random with cfg.camera.drop_rate (seeded); every frame
+carries its capture time (mid-exposure) and its availability time (capture
++ cfg.camera.latency). Same seed, same calls → the same frames bit for bit.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,8 +63,11 @@ INK, PAPER = 25.0, 225.0
 TABLE_GREY, OBJECT_TOP, OBJECT_WALL = 120.0, 165.0, 140.0
 BASE_TOP, BASE_WALL, ARM_GREY, JOINT_GREY = 85.0, 65.0, 50.0, 40.0
 QUIET_CELLS = 1.5  # white margin around every printed marker, in cells
-SUPERSAMPLE = 4  # samples per pixel along each axis (on a rotated grid)
+SUPERSAMPLE = 4  # reference renderer: samples per pixel along each axis (on a rotated grid)
+TEXELS_PER_PIXEL = 8  # resolution of the marker prints the fast path samples
 _SUB = 8  # fixed-point bits of polygon vertices given to cv2.fillPoly
+_FIX = 16  # the frame is assembled in int16 at 1/16 grey level (4 fractional bits)
+_CIRCLE = 48  # joint housings: vertices of the polygon
 
 
 def _rotated_grid(n: int) -> np.ndarray:
@@ -60,6 +84,117 @@ def _rotated_grid(n: int) -> np.ndarray:
     pu, pv = c * u - s * v, s * u + c * v
     # Fold back into the pixel (a torus) so the samples stay uniform over it.
     return np.column_stack(((pu.ravel() + 0.5) % 1.0 - 0.5, (pv.ravel() + 0.5) % 1.0 - 0.5))
+
+
+# -- the scene as drawn -------------------------------------------------------------
+@dataclass(frozen=True)
+class _Polygon:
+    px: np.ndarray  # (N, 2) outline in image pixels
+    value: float  # grey level
+
+
+@dataclass(frozen=True)
+class _Patch:
+    """A printed marker with its white margin, lying on the plane z = height."""
+
+    id: int
+    pose: tuple[float, float, float]  # centre (table x, y) and the print's rotation
+    size: float  # side of the black square, m
+    height: float
+    px: np.ndarray  # (N, 2) outline of the margin in image pixels (for bounds)
+
+
+@dataclass(frozen=True)
+class _Layer:
+    """One moving body's drawing (painter's order) and where it is in the image."""
+
+    items: tuple[_Polygon | _Patch, ...]
+    lo: np.ndarray  # (2,) pixel bounds of everything drawn
+    hi: np.ndarray
+
+
+def _layer(items: list) -> _Layer:
+    pts = np.concatenate([it.px for it in items])
+    return _Layer(tuple(items), pts.min(axis=0), pts.max(axis=0))
+
+
+# -- marker prints ------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Print:
+    """A marker's print as premultiplied grey and coverage, pre-filtered for its pixel size."""
+
+    P: np.ndarray  # (n, n) float32, grey × coverage
+    A: np.ndarray  # (n, n) float32, coverage
+    texels_per_cell: int
+    margin: int  # transparent texels around the white margin
+
+
+def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
+    """The print of one marker (`bits` cells×cells, 0/255) seen at `cell_px` pixels per cell.
+
+    Cell edges fall on texel edges (T even, so the 1.5-cell margin is whole
+    texels). The Gaussian pre-filter has the variance of a 1-px box (1/12 px²)
+    in texels: sampling it at a pixel centre gives the pixel's mean over its
+    area (to the box's small kurtosis, far below the PSF that follows), with
+    no quantization of the edge positions.
+    """
+    T = 2 * math.ceil(TEXELS_PER_PIXEL * cell_px / 2)
+    sigma = T / cell_px / math.sqrt(12.0)
+    margin = int(math.ceil(4 * sigma)) + 2
+    q = int(QUIET_CELLS * T)
+    cells = bits.shape[0]
+    code = np.where(np.kron(bits > 127, np.ones((T, T), bool)), PAPER, INK).astype(np.float32)
+    n = cells * T + 2 * q + 2 * margin
+    P = np.zeros((n, n), np.float32)
+    A = np.zeros((n, n), np.float32)
+    P[margin:n - margin, margin:n - margin] = PAPER
+    A[margin:n - margin, margin:n - margin] = 1.0
+    P[margin + q:margin + q + cells * T, margin + q:margin + q + cells * T] = code
+    blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    return _Print(blur(P), blur(A), T, margin)
+
+
+# -- sensor noise -------------------------------------------------------------------
+class _NoiseBank:
+    """Per-frame Gaussian sensor noise from a seeded bank, added while rounding to 8 bits.
+
+    The bank holds `FRAMES` fields of i.i.d. N(0, σ²/2) samples (in 1/16 grey,
+    int16), each `PAD` px larger than the image both ways. A frame's noise is
+    the sum of two windows of two *different* fields, each at a random offset
+    and with a random sign, drawn from the camera's seeded generator:
+
+    - per pixel, the noise is the sum of two independent N(0, σ²/2) draws,
+      i.e. N(0, σ²) (quantized to 1/16 grey: + 2·(1/16)²/12 grey², nil);
+      the final rounding to integers adds 1/12 grey² as it does in any
+      camera, so the 8-bit frame's per-pixel σ is √(σ² + 1/12) (2.02 for 2.0);
+    - neighbouring pixels are independent (i.i.d. fields);
+    - two frames are independent unless they draw the same field, offset and
+      sign for a component (chance 1 / (2·FRAMES·(PAD+1)²) ≈ 3e-5 per pair,
+      and then only that half of the variance is shared);
+    - the same seed gives the same sequence of noise, bit for bit.
+    """
+
+    FRAMES = 4
+    PAD = 64
+
+    def __init__(self, size: tuple[int, int], sigma: float, seed: int):
+        w, h = size
+        rng = np.random.default_rng([seed, 0x6E6F697365])
+        s = sigma * _FIX / math.sqrt(2.0)
+        self.fields = [np.rint(rng.standard_normal((h + self.PAD, w + self.PAD), np.float32) * np.float32(s))
+                       .astype(np.int16) for _ in range(self.FRAMES)]
+        self.size = size
+
+    def apply(self, frame16: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """uint8 of round(frame16 / 16 + noise), saturated to 0..255 (frame16 is not modified)."""
+        w, h = self.size
+        k1, dk, x1, y1, x2, y2, s1, s2 = rng.integers(0, [self.FRAMES, self.FRAMES - 1, self.PAD + 1,
+                                                          self.PAD + 1, self.PAD + 1, self.PAD + 1, 2, 2])
+        k2 = (k1 + 1 + dk) % self.FRAMES  # never the same field twice in one frame
+        a = self.fields[k1][y1:y1 + h, x1:x1 + w]
+        b = self.fields[k2][y2:y2 + h, x2:x2 + w]
+        t = cv2.add(frame16, a) if s1 else cv2.subtract(frame16, a)
+        return cv2.addWeighted(t, 1.0 / _FIX, b, (1.0 if s2 else -1.0) / _FIX, 0.0, dtype=cv2.CV_8U)
 
 
 class MockCamera:
@@ -91,18 +226,36 @@ class MockCamera:
         self.dropped = 0
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.markers.dictionary))
         self._cells = dictionary.markerSize + 2  # data bits plus a one-cell black border
-        self._textures = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, self._cells, borderBits=1)
-                          .astype(np.float32) / 255.0 for m in cfg.markers.marker}
+        bits = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, self._cells, borderBits=1)
+                for m in cfg.markers.marker}
+        self._textures = {i: b.astype(np.float32) / 255.0 for i, b in bits.items()}  # reference path
         self._markers = {b: cfg.markers_on(b) for b in ("base", "object", "table")}
         self.base_top = max((m.height for m in self._markers["base"]), default=0.25)
         self.object_top = max((m.height for m in self._markers["object"]), default=0.08)
         self._offsets = _rotated_grid(SUPERSAMPLE)
-        self._norm, self._du, self._dv = _lens_maps(self.geometry)
+        self._norm = _lens_map(self.geometry)
+        g = self.geometry
+        focal = (g.K[0, 0] + g.K[1, 1]) / 2
+        self._prints = {m.id: _make_print(bits[m.id], focal * m.size / self._cells / (g.center[2] - m.height))
+                        for m in cfg.markers.marker}
+        self._hinv: dict[float, np.ndarray] = {}
+        # Body-frame outlines, densified once (straight table edges bend with the lens).
+        (xa, xb), (ya, yb) = cfg.base.x_range, cfg.base.y_range
+        self._base_shape = _densify(np.array([[xa, ya], [xb, ya], [xb, yb], [xa, yb]]))
+        a, b = cfg.object.length / 2, cfg.object.width / 2
+        self._rod_shape = _densify(np.array([[-a, -b], [a, -b], [a, b], [-a, b]]))
+        half = 0.5 + QUIET_CELLS / self._cells
+        self._patch_shape = _densify(np.array([[-half, -half], [half, -half], [half, half], [-half, half]]), 8)
+        ang = np.arange(_CIRCLE) * (2 * math.pi / _CIRCLE)
+        self._circle = np.column_stack((np.cos(ang), np.sin(ang))) * cfg.base.joint_radius
         # The lens' point-spread function (Gaussian, px): a real image is never
         # sharper than this, and sub-pixel edge location relies on it being smooth.
         self.psf_sigma = float(psf_sigma)
         self._sharp = self._render_table(seed)
         self._background = self._psf(self._sharp)
+        self._canvas = self._background.copy()  # work frame: the background outside this frame's layers
+        self._bg16 = np.rint(self._background * _FIX).astype(np.int16)
+        self._noise = _NoiseBank(g.size, self.noise_sigma, seed) if self.noise_sigma > 0 else None
 
     # -- FrameSource ----------------------------------------------------------
     def read(self) -> Frame | None:
@@ -141,35 +294,57 @@ class MockCamera:
     def render_image(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,
                      object_vel: np.ndarray | None = None) -> np.ndarray:
         """The 8-bit grey image of the scene (noise and blur as configured), no drop."""
-        q = np.asarray(q, float)
-        obj = np.asarray(object_pose, float)
-        qd = np.zeros(7) if qd is None else np.asarray(qd, float)
-        ov = np.zeros(3) if object_vel is None else np.asarray(object_vel, float)
-        # Sub-frames spread over the exposure: enough that a marker corner moves
-        # less than ~0.2 px between two of them.
+        q, obj, qd, ov = _state(q, object_pose, qd, object_vel)
+        layers = self._scene(q, obj)
+        motion = self._motion(q, obj, qd, ov)
+        frame16 = self._bg16.copy()
+        rois = [r for layer, d in zip(layers, motion, strict=True) if (r := self._lay(layer, d)) is not None]
+        for y0, y1, x0, x1 in rois:  # after all layers: overlapping boxes hold the final composite
+            frame16[y0:y1, x0:x1] = np.rint(self._canvas[y0:y1, x0:x1] * np.float32(_FIX))
+        for y0, y1, x0, x1 in rois:
+            self._canvas[y0:y1, x0:x1] = self._background[y0:y1, x0:x1]
+        if self._noise is None:
+            return cv2.convertScaleAbs(frame16, alpha=1.0 / _FIX)  # ≥ 0 everywhere: rounds to 0..255
+        return self._noise.apply(frame16, self._rng)
+
+    def render_reference(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,
+                         object_vel: np.ndarray | None = None) -> np.ndarray:
+        """The same image by the former full-frame method: the reference for tests and benchmarks.
+
+        Sub-frames over the exposure (enough that a point moves < 0.2 px between
+        two) drawn with 16 supersamples per marker pixel and averaged, the PSF
+        over the bounding box of everything that moves, float Gaussian noise
+        over the whole frame from the camera's generator.
+        """
+        q, obj, qd, ov = _state(q, object_pose, qd, object_vel)
         poses = [(q, obj)]
         if self.exposure > 0 and (np.any(qd) or np.any(ov)):
-            a = self._outline(q, obj)
-            b = self._outline(q + qd * self.exposure, obj + ov * self.exposure)
-            travel = float(np.max(np.linalg.norm(a - b, axis=1)))
+            a, b = self._anchors(q, obj, qd, ov)
+            travel = max(float(np.max(np.linalg.norm(pb - pa, axis=1))) for pa, pb in zip(a, b, strict=True))
             k = int(min(9, max(1, math.ceil(travel / 0.2) + 1)))
             if k > 1:
                 s = (np.arange(k) / (k - 1) - 0.5) * self.exposure
                 poses = [(q + qd * si, obj + ov * si) for si in s]
+        scenes = [self._scene(qq, oo) for qq, oo in poses]
         img = self._background.copy()
-        pts = np.concatenate([self._outline(qq, oo) for qq, oo in poses])
         w, h = self.geometry.size
         pad = 3 + int(math.ceil(3 * self.psf_sigma))
-        x0, y0 = np.floor(pts.min(axis=0)).astype(int) - pad
-        x1, y1 = np.ceil(pts.max(axis=0)).astype(int) + pad + 1
+        lo = np.min([la.lo for sc in scenes for la in sc], axis=0)
+        hi = np.max([la.hi for sc in scenes for la in sc], axis=0)
+        x0, y0 = np.floor(lo).astype(int) - pad
+        x1, y1 = np.ceil(hi).astype(int) + pad + 1
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1 > x0 and y1 > y0:
             acc = np.zeros((y1 - y0, x1 - x0), np.float32)
-            for qq, oo in poses:
+            for sc in scenes:
                 roi = self._sharp[y0:y1, x0:x1].copy()
-                self._draw_scene(roi, (x0, y0), qq, oo)
+                for item in (it for layer in sc for it in layer.items):
+                    if isinstance(item, _Polygon):
+                        _fill_pixels(roi, (x0, y0), item.px, item.value)
+                    else:
+                        self._supersample_patch(roi, (x0, y0), item)
                 acc += roi
-            img[y0:y1, x0:x1] = self._psf(acc / len(poses))
+            img[y0:y1, x0:x1] = self._psf(acc / len(scenes))
         if self.noise_sigma > 0:
             img += self._rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.noise_sigma)
         np.maximum(img, 0.0, out=img)
@@ -181,83 +356,183 @@ class MockCamera:
         return cv2.GaussianBlur(img, (0, 0), self.psf_sigma, borderType=cv2.BORDER_REPLICATE)
 
     # -- scene ----------------------------------------------------------------
-    def _base_pose(self, q: np.ndarray) -> np.ndarray:
-        return np.array([q[5], q[6], q[4]])
+    def _scene(self, q: np.ndarray, obj: np.ndarray) -> list[_Layer]:
+        """The moving bodies at one pose, as layers in painter's order: object, arm 1, arm 2, base.
 
-    def _base_corners(self) -> np.ndarray:
-        (xa, xb), (ya, yb) = self.cfg.base.x_range, self.cfg.base.y_range
-        return np.array([[xa, ya], [xb, ya], [xb, yb], [xa, yb]])
+        All outlines go through the lens in one projection call.
+        """
+        base_pose = np.array([q[5], q[6], q[4]])
+        joints = self.model.joint_points(q)
+        d = joints[[1, 2, 4, 5]] - joints[[0, 1, 3, 4]]  # the four links
+        n = np.column_stack((-d[:, 1], d[:, 0])) / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+        n *= self.cfg.base.link_radius
+        a, b = joints[[0, 1, 3, 4]], joints[[1, 2, 4, 5]]
+        links = np.stack((a + n, b + n, b - n, a - n), axis=1)  # (4, 4, 2)
+        s = np.arange(16)[:, None] / 16
+        links = (links[:, :, None] + s * (np.roll(links, -1, axis=1) - links)[:, :, None]).reshape(4, -1, 2)
+        circles = joints[[0, 1, 3, 4], None] + self._circle  # (4, C, 2)
+        groups: list[tuple[np.ndarray, float]] = []
+        bodies = (("object", obj, self._rod_shape, self.object_top), ("base", base_pose, self._base_shape,
+                                                                       self.base_top))
+        for _, pose, shape, top in bodies:
+            outline = body_to_table(pose, shape)
+            groups += [(outline, 0.0), (outline, top)]
+        for body, pose, _, _ in bodies:
+            for m in self._markers[body]:
+                groups.append((body_to_table(pose, m.position + self._patch_shape * m.size), m.height))
+        groups += [(p, self.arm_height) for p in links] + [(c, self.arm_height) for c in circles]
+        px = iter(_project_groups(self.geometry, groups))
+        boxes = {}
+        for body, _, _, _ in bodies:
+            low, high = next(px), next(px)
+            hull = cv2.convexHull(np.concatenate((low, high)).astype(np.float32)).reshape(-1, 2).astype(float)
+            wall, face = (OBJECT_WALL, OBJECT_TOP) if body == "object" else (BASE_WALL, BASE_TOP)
+            boxes[body] = [_Polygon(hull, wall), _Polygon(high, face)]
+        for body, pose, _, _ in bodies:
+            for m in self._markers[body]:
+                c = body_to_table(pose, m.position)
+                boxes[body].append(_Patch(m.id, (c[0], c[1], pose[2]), m.size, m.height, next(px)))
+        link_px, circle_px = [next(px) for _ in range(4)], [next(px) for _ in range(4)]
+        arms = [[_Polygon(link_px[i], ARM_GREY) for i in (2 * k, 2 * k + 1)]
+                + [_Polygon(circle_px[i], JOINT_GREY) for i in (2 * k, 2 * k + 1)] for k in (0, 1)]
+        return [_layer(boxes["object"]), _layer(arms[0]), _layer(arms[1]), _layer(boxes["base"])]
 
-    def _object_corners(self) -> np.ndarray:
-        a, b = self.cfg.object.length / 2, self.cfg.object.width / 2
-        return np.array([[-a, -b], [a, -b], [a, b], [-a, b]])
+    def _anchors(self, q, obj, qd, ov) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Pixels of each layer's key points at the start and at the end of the exposure.
 
-    def _outline(self, q: np.ndarray, obj: np.ndarray) -> np.ndarray:
-        """Pixels bounding everything that moves: base and object boxes, arm tips."""
-        base = body_to_table(self._base_pose(q), self._base_corners())
-        rod = body_to_table(obj, self._object_corners())
-        r = self.cfg.base.joint_radius + self.cfg.base.link_radius
-        arm = self.model.joint_points(q)
-        arm = np.concatenate([arm + [dx, dy] for dx in (-r, r) for dy in (-r, r)])
-        g = self.geometry
-        return np.concatenate((g.project_at(base, 0.0), g.project_at(base, self.base_top),
-                               g.project_at(rod, 0.0), g.project_at(rod, self.object_top),
-                               g.project_at(arm, self.arm_height)))
+        Object and base: the corners of their tops (where their markers are);
+        each arm: its joint points.
+        """
+        out = []
+        for sgn in (-0.5, 0.5):
+            qq, oo = q + qd * (sgn * self.exposure), obj + ov * (sgn * self.exposure)
+            joints = self.model.joint_points(qq)
+            groups = [(body_to_table(oo, self._rod_shape[::16]), self.object_top),
+                      (joints[:3], self.arm_height), (joints[3:], self.arm_height),
+                      (body_to_table((qq[5], qq[6], qq[4]), self._base_shape[::16]), self.base_top)]
+            out.append(_project_groups(self.geometry, groups))
+        return out[0], out[1]
 
-    def _draw_scene(self, roi: np.ndarray, off: tuple[int, int], q: np.ndarray, obj: np.ndarray) -> None:
-        rod = body_to_table(obj, self._object_corners())
-        self._fill_box(roi, off, rod, self.object_top, OBJECT_WALL, OBJECT_TOP)
-        for m in self._markers["object"]:
-            self._draw_marker(roi, off, m, obj)
-        self._draw_arms(roi, off, q)
-        base_pose = self._base_pose(q)
-        base = body_to_table(base_pose, self._base_corners())
-        self._fill_box(roi, off, base, self.base_top, BASE_WALL, BASE_TOP)
-        for m in self._markers["base"]:
-            self._draw_marker(roi, off, m, base_pose)
+    def _motion(self, q, obj, qd, ov) -> list[np.ndarray]:
+        """Each layer's image displacement over the exposure, px (mean over its key points)."""
+        if self.exposure <= 0 or not (np.any(qd) or np.any(ov)):
+            return [np.zeros(2)] * 4
+        a, b = self._anchors(q, obj, qd, ov)
+        return [np.mean(pb - pa, axis=0) for pa, pb in zip(a, b, strict=True)]
 
-    def _draw_arms(self, roi: np.ndarray, off: tuple[int, int], q: np.ndarray) -> None:
-        rl, rj = self.cfg.base.link_radius, self.cfg.base.joint_radius
-        for a, b in self.model.link_segments(q):
-            d = b - a
-            n = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-12) * rl
-            self._fill_polygon(roi, off, np.array([a + n, b + n, b - n, a - n]), self.arm_height, ARM_GREY)
-        ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
-        circle = np.column_stack((np.cos(ang), np.sin(ang))) * rj
-        for p in self.model.joint_points(q)[[0, 1, 3, 4]]:
-            self._fill_polygon(roi, off, p + circle, self.arm_height, JOINT_GREY)
-
-    def _fill_box(self, roi, off, corners: np.ndarray, top: float, wall: float, face: float) -> None:
-        g = self.geometry
-        # Walls: the hull of the top and bottom outlines (the visible sides).
-        pts = np.concatenate((g.project_at(_densify(corners), 0.0), g.project_at(_densify(corners), top)))
-        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2)
-        self._fill_pixels(roi, off, hull, wall)
-        self._fill_polygon(roi, off, corners, top, face)
-
-    def _fill_polygon(self, roi, off, poly: np.ndarray, height: float, value: float) -> None:
-        self._fill_pixels(roi, off, self.geometry.project_at(_densify(poly), height), value)
+    # -- fast path: layers --------------------------------------------------------
+    def _lay(self, layer: _Layer, d: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Draw one layer in its box, blur it (PSF ⊛ motion d) and lay it over the work frame."""
+        kernel = _blur_kernel(self.psf_sigma, d)
+        r = kernel.shape[0] // 2 if kernel is not None else 0
+        w, h = self.geometry.size
+        x0, y0 = np.floor(layer.lo).astype(int) - r - 3
+        x1, y1 = np.ceil(layer.hi).astype(int) + r + 4
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        P = np.zeros((y1 - y0, x1 - x0), np.float32)
+        A = np.zeros_like(P)
+        for item in layer.items:
+            if isinstance(item, _Polygon):
+                self._paint_polygon(P, A, (x0, y0), item)
+            else:
+                self._paint_patch(P, A, (x0, y0), item)
+        if kernel is None and self.psf_sigma > 0:  # at rest: the separable PSF alone
+            P, A = self._psf(P), self._psf(A)
+        elif kernel is not None:
+            P = cv2.filter2D(P, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+            A = cv2.filter2D(A, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        c = self._canvas[y0:y1, x0:x1]
+        c *= 1.0 - A
+        c += P
+        return y0, y1, x0, x1
 
     @staticmethod
-    def _fill_pixels(roi: np.ndarray, off: tuple[int, int], px: np.ndarray, value: float) -> None:
-        mask = np.zeros(roi.shape, np.uint8)
-        pts = np.rint((px - off) * (1 << _SUB)).astype(np.int32)
-        cv2.fillPoly(mask, [pts], 255, cv2.LINE_AA, _SUB)
-        a = mask.astype(np.float32) / 255.0
-        roi *= 1.0 - a
-        roi += a * np.float32(value)
+    def _paint_polygon(P: np.ndarray, A: np.ndarray, off: tuple[int, int], poly: _Polygon) -> None:
+        hgt, wid = P.shape
+        px = poly.px - off
+        bx0, by0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - 1, 0)
+        bx1, by1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 2, (wid, hgt))
+        if bx1 <= bx0 or by1 <= by0:
+            return
+        a = _coverage((by1 - by0, bx1 - bx0), px - (bx0, by0))
+        b = 1.0 - a
+        p, al = P[by0:by1, bx0:bx1], A[by0:by1, bx0:bx1]
+        p *= b
+        p += a * np.float32(poly.value)
+        al *= b
+        al += a
 
-    def _draw_marker(self, img: np.ndarray, off: tuple[int, int], m, body_pose: np.ndarray) -> None:
-        """A printed marker (with its white margin) on the plane z = m.height, supersampled."""
-        c = body_to_table(body_pose, m.position)
-        self._draw_patch(img, off, self._textures[m.id], (c[0], c[1], body_pose[2]), m.size, m.height)
+    def _paint_patch(self, P: np.ndarray, A: np.ndarray, off: tuple[int, int], patch: _Patch) -> None:
+        """A marker's print over the layer: one projective map per pixel, then the pre-filtered print."""
+        hgt, wid = P.shape
+        px = patch.px - off
+        bx0, by0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - 2, 0)
+        bx1, by1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 3, (wid, hgt))
+        if bx1 <= bx0 or by1 <= by0:
+            return
+        sp, sa = self._sample_print(patch, (off[0] + bx0, off[1] + by0), (by1 - by0, bx1 - bx0))
+        b = 1.0 - sa
+        p, al = P[by0:by1, bx0:bx1], A[by0:by1, bx0:bx1]
+        p *= b
+        p += sp
+        al *= b
+        al += sa
 
-    def _draw_patch(self, img: np.ndarray, off: tuple[int, int], texture: np.ndarray,
-                    pose: tuple[float, float, float], size: float, height: float) -> None:
+    def _sample_print(self, patch: _Patch, origin: tuple[int, int], shape: tuple[int, int]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """(grey × coverage, coverage) of a marker's print at the pixels of a box of the image."""
+        pr = self._prints[patch.id]
+        if patch.height not in self._hinv:
+            self._hinv[patch.height] = np.linalg.inv(self.geometry.plane_homography(patch.height))
+        cx, cy, th = patch.pose
+        c, s = math.cos(th), math.sin(th)
+        # Table point on the marker's plane → print texel (the map's pixel-centre
+        # convention: texel i's centre is at i). Print columns run along the
+        # marker's x, rows downwards in the print, i.e. along the body's -y
+        # (the print is read from above, unmirrored).
+        k = self._cells * pr.texels_per_cell / patch.size
+        o = pr.margin + (self._cells / 2 + QUIET_CELLS) * pr.texels_per_cell - 0.5
+        to_print = np.array([[k * c, k * s, o - k * (c * cx + s * cy)],
+                             [k * s, -k * c, o - k * (s * cx - c * cy)], [0.0, 0.0, 1.0]])
+        x0, y0 = origin
+        h, w = shape
+        m = cv2.perspectiveTransform(self._norm[y0:y0 + h, x0:x0 + w], to_print @ self._hinv[patch.height])
+        return (cv2.remap(pr.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                cv2.remap(pr.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+
+    def _render_table(self, seed: int) -> np.ndarray:
+        """Sharp background: granite texture on z = 0 and the fixed table markers."""
+        w, h = self.geometry.size
+        xy = cv2.perspectiveTransform(self._norm, np.linalg.inv(self.geometry.plane_homography(0.0)))
+        x, y = xy[..., 0], xy[..., 1]
+        rng = np.random.default_rng(seed + 7919)
+        tex = np.zeros((h, w), np.float32)
+        for _ in range(10):
+            k = 2 * math.pi / rng.uniform(0.01, 0.25)
+            a = rng.uniform(0, 2 * math.pi)
+            tex += np.cos(np.float32(k * math.cos(a)) * x + np.float32(k * math.sin(a)) * y
+                          + np.float32(rng.uniform(0, 6.3)))
+        img = np.float32(TABLE_GREY) + np.float32(3.0) * tex
+        for m in self._markers["table"]:
+            px = self.geometry.project_at(m.position + self._patch_shape * m.size, m.height)
+            patch = _Patch(m.id, (m.position[0], m.position[1], 0.0), m.size, m.height, px)
+            x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - 2, 0)
+            x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 3, (w, h))
+            if x1 > x0 and y1 > y0:
+                sp, sa = self._sample_print(patch, (x0, y0), (y1 - y0, x1 - x0))
+                region = img[y0:y1, x0:x1]
+                region *= 1.0 - sa
+                region += sp
+        return img
+
+    # -- reference path: supersampled markers ----------------------------------
+    def _supersample_patch(self, img: np.ndarray, off: tuple[int, int], patch: _Patch) -> None:
+        """A marker over `img` (a box at `off`), each pixel the mean of 16 exact samples through the lens."""
         cells = self._cells
-        half = size / 2 * (1 + 2 * QUIET_CELLS / cells)
-        sq = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-        px = self.geometry.project_at(body_to_table(pose, _densify(sq, 8)), height) - off
+        texture = self._textures[patch.id]
+        px = patch.px - off
         hgt, wid = img.shape
         x0, y0 = np.floor(px.min(axis=0)).astype(int) - 1
         x1, y1 = np.ceil(px.max(axis=0)).astype(int) + 2
@@ -268,17 +543,15 @@ class MockCamera:
         gx1, gy1 = x1 + off[0], y1 + off[1]
         # Exact mapping at the pixel centres (and one beyond, for the local
         # derivatives): normalized image → the marker's plane → its own frame.
-        n = self._norm[max(gy0 - 1, 0):gy1 + 1, max(gx0 - 1, 0):gx1 + 1]
-        Hinv = np.linalg.inv(self.geometry.plane_homography(height))
+        n = self._norm[max(gy0 - 1, 0):gy1 + 1, max(gx0 - 1, 0):gx1 + 1].astype(np.float64)
+        Hinv = np.linalg.inv(self.geometry.plane_homography(patch.height))
         hx = Hinv[0, 0] * n[..., 0] + Hinv[0, 1] * n[..., 1] + Hinv[0, 2]
         hy = Hinv[1, 0] * n[..., 0] + Hinv[1, 1] * n[..., 1] + Hinv[1, 2]
         hw = Hinv[2, 0] * n[..., 0] + Hinv[2, 1] * n[..., 1] + Hinv[2, 2]
-        cth, sth = math.cos(pose[2]), math.sin(pose[2])
-        dx, dy = hx / hw - pose[0], hy / hw - pose[1]
-        # Cells: column along the marker's x, row downwards in the printed image,
-        # which is along the body's -y (the print is read from above, unmirrored).
-        col = ((cth * dx + sth * dy) / size + 0.5) * cells
-        row = ((sth * dx - cth * dy) / size + 0.5) * cells
+        cth, sth = math.cos(patch.pose[2]), math.sin(patch.pose[2])
+        dx, dy = hx / hw - patch.pose[0], hy / hw - patch.pose[1]
+        col = ((cth * dx + sth * dy) / patch.size + 0.5) * cells
+        row = ((sth * dx - cth * dy) / patch.size + 0.5) * cells
         # Within a pixel the mapping is affine to well below 1e-4 px: samples
         # off the centre use the centre's value plus the local derivatives.
         cu, cv = np.gradient(col, axis=1), np.gradient(col, axis=0)
@@ -302,29 +575,64 @@ class MockCamera:
         region *= 1.0 - cov
         region += paint
 
-    def _render_table(self, seed: int) -> np.ndarray:
-        """Background: granite texture on z = 0 and the fixed table markers."""
-        g = self.geometry
-        w, h = g.size
-        xy = g.normalized_to_plane(self._norm.reshape(-1, 2), 0.0).reshape(h, w, 2)
-        rng = np.random.default_rng(seed + 7919)
-        tex = np.zeros((h, w), np.float64)
-        for _ in range(10):
-            k = 2 * math.pi / rng.uniform(0.01, 0.25)
-            a = rng.uniform(0, 2 * math.pi)
-            tex += np.cos(k * (xy[..., 0] * math.cos(a) + xy[..., 1] * math.sin(a)) + rng.uniform(0, 6.3))
-        img = (TABLE_GREY + 3.0 * tex).astype(np.float32)
-        for m in self._markers["table"]:
-            self._draw_patch(img, (0, 0), self._textures[m.id], (m.position[0], m.position[1], 0.0),
-                             m.size, m.height)
-        return img
+
+def _state(q, object_pose, qd, object_vel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    q = np.asarray(q, float)
+    obj = np.asarray(object_pose, float)
+    qd = np.zeros(7) if qd is None else np.asarray(qd, float)
+    ov = np.zeros(3) if object_vel is None else np.asarray(object_vel, float)
+    return q, obj, qd, ov
 
 
-_LENS_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+def _project_groups(geometry: CameraGeometry, groups: list[tuple[np.ndarray, float]]) -> list[np.ndarray]:
+    """Pixels of several point sets (table xy (N, 2) on the plane z = h), in one projection call."""
+    xy = np.concatenate([g for g, _ in groups])
+    z = np.concatenate([np.full(len(g), h) for g, h in groups])
+    px = geometry.project(np.column_stack((xy, z)))
+    return np.split(px, np.cumsum([len(g) for g, _ in groups])[:-1])
 
 
-def _lens_maps(geometry: CameraGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Undistorted normalized coordinates of every pixel and their derivatives along u, v.
+def _coverage(shape: tuple[int, int], px: np.ndarray) -> np.ndarray:
+    """Anti-aliased coverage (0..1, float32) of a polygon (pixels relative to the box) in a box."""
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillPoly(mask, [np.rint(px * (1 << _SUB)).astype(np.int32)], 255, cv2.LINE_AA, _SUB)
+    return mask.astype(np.float32) * np.float32(1 / 255)
+
+
+def _fill_pixels(roi: np.ndarray, off: tuple[int, int], px: np.ndarray, value: float) -> None:
+    a = _coverage(roi.shape, px - off)
+    roi *= 1.0 - a
+    roi += a * np.float32(value)
+
+
+def _blur_kernel(sigma: float, d: np.ndarray) -> np.ndarray | None:
+    """2-D kernel: Gaussian PSF (σ px) convolved with the segment [-d/2, d/2]; None when d is nil.
+
+    The segment is integrated by the midpoint rule with samples 0.05 px apart;
+    each sample is the PSF centred there and sampled at the pixel offsets
+    (normalized, as cv2.GaussianBlur's kernel is). With σ = 0 the PSF is the
+    linear-interpolation tent, so the kernel is the segment alone.
+    """
+    length = float(np.hypot(*d))
+    if length < 1e-3:
+        return None
+    reach = max(abs(d[0]), abs(d[1])) / 2
+    r = int(math.ceil(3.5 * sigma + reach)) if sigma > 0 else int(math.ceil(reach)) + 1
+    n = max(2, math.ceil(length / 0.05))
+    s = (np.arange(n) + 0.5) / n - 0.5
+    x = np.arange(-r, r + 1)
+    def profile(c):  # (n, 2r+1) weights of the samples at offsets c
+        u = x[None, :] - c[:, None]
+        w = np.exp(-0.5 * (u / sigma) ** 2) if sigma > 0 else np.maximum(0.0, 1.0 - np.abs(u))
+        return w / w.sum(axis=1, keepdims=True)
+    return np.einsum("ni,nj->ij", profile(s * d[1]), profile(s * d[0])).astype(np.float32) / n
+
+
+_LENS_CACHE: dict[bytes, np.ndarray] = {}
+
+
+def _lens_map(geometry: CameraGeometry) -> np.ndarray:
+    """Undistorted normalized coordinates of every pixel centre, (height, width, 2) float32.
 
     Undistorting a whole frame to convergence takes most of a second, and
     every camera with the same intrinsics shares the result (read-only), so
@@ -332,13 +640,11 @@ def _lens_maps(geometry: CameraGeometry) -> tuple[np.ndarray, np.ndarray, np.nda
     """
     key = geometry.K.tobytes() + np.asarray(geometry.dist, float).tobytes() + bytes(str(geometry.size), "ascii")
     if key not in _LENS_CACHE:
-        norm = geometry.normalized_grid().astype(np.float64)
-        maps = (norm, np.gradient(norm, axis=1), np.gradient(norm, axis=0))
-        for m in maps:
-            m.flags.writeable = False
+        norm = np.ascontiguousarray(geometry.normalized_grid(), np.float32)
+        norm.flags.writeable = False
         if len(_LENS_CACHE) >= 2:
             _LENS_CACHE.pop(next(iter(_LENS_CACHE)))
-        _LENS_CACHE[key] = maps
+        _LENS_CACHE[key] = norm
     return _LENS_CACHE[key]
 
 

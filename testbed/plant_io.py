@@ -26,8 +26,10 @@ from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.od import Mode
 from testbed.messages import GripperCommand, GripperState, JointCommand, JointMode, RobotState, ValveCommand
+from testbed.mocksim.camera import MockCamera
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.plant import MockPlant
+from testbed.model.camera_geometry import Frame
 
 _channels = itertools.count()
 
@@ -88,9 +90,16 @@ class BusIO:
 
     name = "bus"
 
-    def __init__(self, cfg: TestbedConfig, plant: MockPlant, seed: int = 0, can_log: str | Path | None = None):
+    def __init__(self, cfg: TestbedConfig, plant: MockPlant, seed: int = 0, can_log: str | Path | None = None,
+                 camera: bool = False):
         self.cfg = cfg
         self.plant = plant
+        # The overhead camera: frames rendered from truth at the frame times and
+        # delivered after their latency (DESIGN §5, determinism).
+        self.camera = MockCamera(cfg, seed) if camera else None
+        self._frame_period = 1.0 / cfg.camera.fps
+        self._next_frame = 0.0
+        self._frames: list[Frame] = []
         channel = f"testbed-sim-{os.getpid()}-{next(_channels)}"
 
         def factory() -> can.BusABC:
@@ -153,8 +162,25 @@ class BusIO:
     def send_grippers(self, t: float, close: tuple[bool, bool]) -> None:
         self.nodes.send_grippers(GripperCommand(t=t, close=close))
 
+    def measurements(self, t: float) -> CanMeasurements:
+        return self._poll(t)
+
+    def frames(self, t: float) -> list[Frame]:
+        """Camera frames that have become available by t (capture time in each)."""
+        ready, later = [], []
+        for f in self._frames:
+            (ready if (f.t_available if f.t_available is not None else f.t) <= t + 1e-12 else later).append(f)
+        self._frames = later
+        return ready
+
     def after_tick(self, t: float) -> None:
         self.mock.step(t)
+        if self.camera is not None and t >= self._next_frame - 1e-9:
+            self._next_frame += self._frame_period
+            tr = self.plant.truth()
+            frame = self.camera.render(t, tr.q, tr.object_pose, tr.qd, tr.object_vel)
+            if frame is not None:
+                self._frames.append(frame)
 
     def health(self) -> dict:
         h = self.nodes.health()

@@ -23,6 +23,8 @@ from testbed.control.laws import ComputedTorqueLaw, Gains
 from testbed.control.modulation import SigmaDeltaModulator
 from testbed.control.phases import Phase
 from testbed.control.supervisor import Supervisor
+from testbed.fusion import SensorFusion
+from testbed.messages import ValveCommand
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams
@@ -79,16 +81,21 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     plant = make_plant(cfg, scenario, opts)
     score = MissionScore(cfg, geom)
 
-    io = BusIO(cfg, plant, opts.seed, opts.can_log) if opts.io == "bus" else TruthIO(cfg, plant)
+    full = opts.estimator == "ekf"
+    if full and opts.io != "bus":
+        raise ValueError("the EKF needs the sensors: estimator 'ekf' runs with io 'bus'")
+    io = BusIO(cfg, plant, opts.seed, opts.can_log, camera=full) if opts.io == "bus" else TruthIO(cfg, plant)
+    fusion = SensorFusion(cfg, params) if full else None
     try:
-        _loop(cfg, opts, io, plant, sup, law, alloc, modulator, score, target)
+        _loop(cfg, opts, io, plant, sup, law, alloc, modulator, score, target, fusion)
     finally:
         io.close()
     return _result(cfg, scenario, opts, sup, plant, score, time.perf_counter() - wall0)
 
 
 def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Supervisor, law: ComputedTorqueLaw,
-          alloc: ThrusterAllocator, modulator: SigmaDeltaModulator, score: MissionScore, target: np.ndarray) -> None:
+          alloc: ThrusterAllocator, modulator: SigmaDeltaModulator, score: MissionScore, target: np.ndarray,
+          fusion: SensorFusion | None = None) -> None:
     rates = cfg.rates
     dt = 1.0 / rates.joint_loop
     n_sup = round(rates.joint_loop / rates.supervisor)
@@ -99,21 +106,36 @@ def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Super
     wrench = np.zeros(3)
     k = 0
     io.start(plant.t)
-    # Orderly start-up: hold the joints' present angles until every device reports.
-    while not io.ready(plant.t):
-        if plant.t > 2.0:
-            raise RuntimeError("start-up: the devices did not report within 2 s")
+
+    def sense(t: float):
+        if fusion is None:
+            return io.state(t)
+        m = io.measurements(t)
+        fusion.on_joints(m.joints)
+        fusion.on_gyro(m.gyro)
+        for f in io.frames(t):
+            fusion.on_frame(f)
+        fusion.predict(t)
+        return fusion.state(t)
+
+    # Orderly start-up: joints unloaded until every device reports and, on
+    # sensors, until the estimator has its first consistent vision fix.
+    while not (io.ready(plant.t) and (fusion is None or fusion.ready)):
+        if plant.t > 3.0:
+            raise RuntimeError("start-up: the devices did not report (or no vision fix) within 3 s")
+        sense(plant.t)
         io.send_joints(plant.t, np.zeros(4))
         io.after_tick(plant.t)
         plant.step(dt)
-    state = io.state(plant.t)
+    state = sense(plant.t)
     sup.start(plant.t, state)
     sp = sup.setpoint(plant.t, state)
     t_sp = plant.t
     while True:
         t = plant.t
+        state = sense(t) if fusion is not None else state
         if k % n_sup == 0:
-            state = io.state(t)
+            state = state if fusion is not None else io.state(t)
             status = sup.step(t, state, io.grippers(t))
             law.payload = sup.payload
             sp, t_sp = sup.setpoint(t, state), t
@@ -127,6 +149,13 @@ def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Super
                     score.on_grasp(truth)
                 if e.kind == "step" and e.reason == "release":
                     score.on_release(truth, target)
+                if fusion is not None and e.kind == "grasp" and e.reason == "both grippers holding":
+                    fusion.on_grasp(t, True)
+                if fusion is not None and e.kind == "phase" and e.reason == "placed":
+                    fusion.on_grasp(t, False)
+            if fusion is not None:
+                score.on_estimate(state.q, state.object_pose, truth,
+                                  approaching=sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION)
             if score.grasp is None:  # before the grasp, whatever the phase
                 last = sup.monitor.last_clearance
                 same = io.name == "truth" and last is not None and last[0] == t  # state is this truth
@@ -139,16 +168,23 @@ def _loop(cfg: TestbedConfig, opts: RunOptions, io, plant: MockPlant, sup: Super
                 end_t = t
             tau = u[:4]
         else:
-            pos, vel = io.joints(t)
+            pos, vel = (state.q[:4], state.qd[:4]) if fusion is not None else io.joints(t)
             tau = law.joint_torques(pos, vel, sp, t - t_sp)
         io.send_joints(t, tau)
+        if fusion is not None:
+            fusion.on_joint_torques(t, np.asarray(tau, float))
         if k % n_valve == 0:
             if end_t is not None:
                 modulator.reset()
                 io.send_valves(t, np.zeros(n_valves))
+                if fusion is not None:
+                    fusion.on_valves(ValveCommand(t, np.zeros(n_valves), cfg.thrusters.pwm_period))
             else:
                 a = alloc.allocate(np.array([wrench[1], wrench[2]]), float(wrench[0]))
-                io.send_valves(t, modulator.update(t, a.thrusts).on_times)
+                cmd = modulator.update(t, a.thrusts)
+                io.send_valves(t, cmd.on_times)
+                if fusion is not None:
+                    fusion.on_valves(cmd)
         io.after_tick(t)
         plant.step(dt)
         k += 1

@@ -140,7 +140,8 @@ def simulate(seed: int, duration: float = 12.0, latency: tuple[float, float] = (
             obs = [PoseObservation(t, "base", zb, cb, 4), PoseObservation(t, "object", zo, co, 2),
                    GripPointsObservation(t, body_to_table(zo, grip), rot(zo[2]) @ [0, 1],
                                          G @ co @ G.T)]
-            arrival = t + rng.uniform(*latency)
+            # A pipeline delivers in capture order, each frame 25-50 ms after its capture.
+            arrival = max(t + rng.uniform(*latency), run.vision[-1][0] if run.vision else 0.0)
             run.vision.append((arrival, obs))
         while round(frame / cfg.camera.fps / MS) <= i:
             frame += 1
@@ -224,3 +225,258 @@ def replay(run: Run, ekf: MissionEKF, *, at_arrival: bool = False, corrupt=None,
 
 def nees(err: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.einsum("ni,nij,nj->n", err, np.linalg.inv(P), err)
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def _grasp_hook(run: Run, release: float | None = None):
+    def hook(t: float, ekf: MissionEKF) -> None:
+        if run.grasp_t is not None and t >= run.grasp_t and not ekf.grasped and \
+                (release is None or t < release):
+            ekf.set_grasped(t, True)
+        if release is not None and t >= release and ekf.grasped:
+            ekf.set_grasped(t, False)
+    return hook
+
+
+# -- process-model pieces -------------------------------------------------------
+def test_valve_schedule_applies_delays_and_keeps_full_periods_open():
+    vs = ValveSchedule(CFG)
+    od, cd = CFG.thrusters.open_delay, CFG.thrusters.close_delay
+    on = np.zeros(8)
+    on[0], on[1], on[2] = 0.040, 0.100, 0.0005  # a pulse, a full period, one too short to open
+    vs.command(ValveCommand(0.0, on, 0.1))
+    on2 = np.zeros(8)
+    on2[1] = 0.100  # valve 1 stays on: no edge at 0.1 s, so no delay either
+    vs.command(ValveCommand(0.1, on2, 0.1))
+    vs.command(ValveCommand(0.2, np.zeros(8), 0.1))
+    total = vs.open_time(0.0, 0.5)
+    assert total[0] == pytest.approx(0.040 + cd - od, abs=1e-12)
+    assert total[1] == pytest.approx(0.200 + cd - od, abs=1e-12)
+    assert total[2] == 0.0
+    assert np.all(total[3:] == 0.0)
+    # Split into ticks, the open time adds up to the same.
+    ticks = sum(vs.open_time(k * TICK, (k + 1) * TICK) for k in range(round(0.5 / TICK)))
+    np.testing.assert_allclose(ticks, total, atol=1e-12)
+    assert vs.open_time(0.0, od)[0] == 0.0  # nothing before the valve opens
+
+
+def test_valve_command_with_wrong_shape_is_a_clear_error():
+    ekf = MissionEKF(CFG)
+    with pytest.raises(ValueError, match=r"on_times: expected shape \(8,\), got \(3,\)"):
+        ekf.apply_valve_command(ValveCommand(0.0, np.zeros(3), 0.1))
+    with pytest.raises(ValueError, match="on_times: must be finite and >= 0 s"):
+        ekf.apply_valve_command(ValveCommand(0.0, -np.ones(8), 0.1))
+
+
+def test_grip_points_map_back_to_the_pose_fit_exactly():
+    rng = np.random.default_rng(3)
+    grip = np.asarray(CFG.object.gripping_points, float)
+    for _ in range(20):
+        pose = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-math.pi, math.pi)])
+        L = rng.normal(size=(3, 3)) * 1e-4
+        cov = L @ L.T + np.eye(3) * 1e-12
+        G = np.zeros((4, 3))
+        for k, g in enumerate(grip):
+            G[2 * k:2 * k + 2, :2] = np.eye(2)
+            G[2 * k:2 * k + 2, 2] = rot(pose[2]) @ np.array([-g[1], g[0]])
+        p, c = pose_from_points(body_to_table(pose, grip), grip, G @ cov @ G.T)
+        np.testing.assert_allclose(p[:2], pose[:2], atol=1e-12)
+        assert wrap(p[2] - pose[2]) == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(c, cov, rtol=1e-9, atol=1e-20)
+
+
+def test_bad_inputs_are_clear_errors():
+    ekf = MissionEKF(CFG)
+    with pytest.raises(ValueError, match="predict: t must be finite"):
+        ekf.predict(math.nan)
+    with pytest.raises(ValueError, match="PoseObservation.body must be 'base' or 'object', got 'table'"):
+        ekf.update_vision(PoseObservation(0.0, "table", np.zeros(3), np.eye(3)))
+    with pytest.raises(TypeError, match="expected a PoseObservation or GripPointsObservation"):
+        ekf.update_vision(GyroMeasurement(0.0, 0.1))
+    with pytest.raises(ValueError, match="set_joint_torques: tau must be 4 finite numbers"):
+        ekf.set_joint_torques(0.0, np.zeros(3))
+
+
+# -- accuracy and consistency ---------------------------------------------------
+SEEDS = (1, 2, 3, 4, 5)
+
+
+@lru_cache(maxsize=8)
+def reference(seed: int) -> tuple[Run, MissionEKF, dict]:
+    """The default filter on one seed's run (cached: several tests score it)."""
+    run = simulate(seed)
+    ekf = MissionEKF(CFG)
+    return run, ekf, replay(run, ekf)
+
+
+def test_accuracy_and_consistency_over_seeds():
+    """Errors far inside the issue's limits; average NEES and NIS inside their 95 % bounds."""
+    results = [reference(s) for s in SEEDS]
+    _accuracy(results)
+    _nees_bounds(results)
+    _nis_bounds(results)
+
+
+def _accuracy(results):
+    for run, ekf, r in results:
+        h = ekf.health()
+        assert h.initialized and not h.diverged, (run.seed, h.reason)
+        m = r["t"] > 0.5
+        e = r["err"][m]
+        pos = math.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1)))
+        att = _rms(e[:, 2])
+        grip = _rms(r["grip_err"][m])
+        assert pos <= 1e-3 and att <= math.radians(0.1) and grip <= 1e-3, (run.seed, pos, att, grip)
+        # Far better than required: the figures the report quotes.
+        assert pos < 1e-4 and grip < 1e-4
+
+
+def _nees_bounds(results):
+    n = len(results)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    for key, cov in (("err", "P"), ("obj_err", "Po")):
+        per_run = []
+        for _, _, r in results:
+            t = r["t"]
+            pick = [int(np.argmin(np.abs(t - tk))) for tk in np.arange(1.0, 12.0, 0.25)]
+            per_run.append(nees(r[key][pick], r[cov][pick]))
+        avg = np.mean(per_run, axis=0)  # average NEES over the runs, per instant
+        inside = np.mean((avg >= lo) & (avg <= hi))
+        assert inside >= 0.9, (key, inside, avg.round(2).tolist())
+        assert lo <= avg.mean() <= hi, (key, avg.mean())
+
+
+def _nis_bounds(results):
+    for sensor in ("vision_base", "vision_object", "gyro"):
+        count = sum(ekf.health().accepted[sensor] for _, ekf, _ in results)
+        total = sum(ekf.health().nis_mean[sensor] * ekf.health().accepted[sensor]
+                    for _, ekf, _ in results)
+        dof = results[0][1].health().nis_dof[sensor]
+        lo, hi = chi2.ppf([0.025, 0.975], count * dof) / count
+        assert lo <= total / count <= hi, (sensor, total / count, lo, hi)
+
+
+# -- late vision ------------------------------------------------------------------
+def test_late_vision_fused_at_capture_time_beats_fusing_it_on_arrival():
+    run, ekf, r = reference(1)
+    late = MissionEKF(CFG, tuning=EkfTuning(max_consecutive_rejects=()))
+    r2 = replay(run, late, at_arrival=True)
+    m, m2 = r["t"] > 0.5, r2["t"] > 0.5
+    at_capture = math.sqrt(np.mean(np.sum(r["err"][m][:, :2] ** 2, axis=1)))
+    at_arrival = math.sqrt(np.mean(np.sum(r2["err"][m2][:, :2] ** 2, axis=1)))
+    assert at_arrival > 3 * at_capture, (at_capture, at_arrival)
+    h = late.health()
+    assert h.nis_mean["vision_base"] > 2 * ekf.health().nis_mean["vision_base"]
+
+
+# -- supervision ------------------------------------------------------------------
+def test_chi2_gate_rejects_an_outlier():
+    run, ref, _ = reference(1)
+    hit = {}
+
+    def corrupt(o):
+        if isinstance(o, PoseObservation) and o.body == "base" and abs(o.t - 6.0) < 0.008 \
+                and not hit:
+            hit["t"] = o.t
+            return replace(o, pose=o.pose + np.array([0.003, 0.0, 0.0]))
+        return o
+
+    ekf = MissionEKF(CFG)
+    r = replay(run, ekf, corrupt=corrupt)
+    h = ekf.health()
+    assert hit and h.rejected["vision_base"] == ref.health().rejected["vision_base"] + 1
+    assert not h.diverged
+    near = np.abs(r["t"] - hit["t"]) < 0.2
+    assert np.abs(r["err"][near][:, 0]).max() < 2e-4  # the 3 mm outlier left no mark
+
+
+def test_persistent_vision_corruption_is_detected_as_divergence():
+    run = simulate(1)
+
+    def corrupt(o):
+        if isinstance(o, PoseObservation) and o.body == "base" and o.t >= 6.0:
+            return replace(o, pose=o.pose + np.array([0.0, 0.002, 0.0]))
+        return o
+
+    seen = {}
+
+    def on_tick(t, ekf):
+        if ekf.diverged and "t" not in seen:
+            seen["t"] = t
+
+    ekf = MissionEKF(CFG)
+    replay(run, ekf, corrupt=corrupt, until=8.0, on_tick=on_tick)
+    h = ekf.health()
+    assert h.diverged
+    assert h.reason == "vision_base: 12 consecutive updates rejected by the χ² gate"
+    assert 6.0 < seen["t"] < 6.0 + 0.3
+
+
+def test_initialization_waits_for_a_consistent_fix():
+    run = simulate(1)
+
+    def corrupt(o):
+        if o.t < 0.3 and not (isinstance(o, PoseObservation) and o.body == "base"):
+            return None  # base only: no fix
+        if 0.3 <= o.t < 0.5 and isinstance(o, PoseObservation) and o.body == "object":
+            k = round(o.t * CFG.camera.fps)
+            return replace(o, pose=o.pose + np.array([0.05 * (-1) ** k, 0.0, 0.0]))  # jumps
+        return o
+
+    first = {}
+
+    def on_tick(t, ekf):
+        if ekf.initialized and "t" not in first:
+            first["t"] = t
+            first["health"] = ekf.health()
+
+    ekf = MissionEKF(CFG)
+    r = replay(run, ekf, corrupt=corrupt, until=2.0, on_tick=on_tick)
+    assert 0.5 < first["t"] < 0.6  # two good frames after the jumps stop, plus latency
+    assert first["health"].accepted["vision_object"] >= 1
+    assert np.abs(r["err"][0, :2]).max() < 2e-4 and np.abs(r["obj_err"][0, :2]).max() < 1e-3
+    assert not ekf.diverged
+
+
+def test_nothing_is_fused_before_initialization():
+    ekf = MissionEKF(CFG)
+    run = simulate(1)
+    ekf.predict(0.1)
+    assert not ekf.update_joints(run.joints[25])
+    assert not ekf.update_gyro(run.gyro[20])
+    h = ekf.health()
+    assert not h.initialized and h.dropped["joints"] == 1 and h.dropped["gyro"] == 1
+    assert ekf.state().source == "ekf"
+
+
+# -- grasp --------------------------------------------------------------------------
+def test_grasp_makes_the_object_ride_on_the_base():
+    run = simulate(7, 6.0, grasp=True)
+    assert run.grasp_t is not None
+    release = 5.0
+    ekf = MissionEKF(CFG)
+    offsets = []
+
+    def on_tick(t, e):
+        _grasp_hook(run, release)(t, e)
+        if e.grasped:
+            x = e.x
+            d = rot(x[4]).T @ (x[17:19] - x[5:7])
+            offsets.append([*d, wrap(x[19] - x[4])])
+
+    r = replay(run, ekf, on_tick=on_tick)
+    h = ekf.health()
+    assert not h.diverged, h.reason
+    assert h.rejected["vision_object"] == 0 and h.rejected["vision_base"] == 0
+    assert 1.0 < h.nis_mean["vision_object"] < 4.0  # < 3: the grasp compliance allowed for
+    offsets = np.array(offsets)
+    assert np.ptp(offsets, axis=0).max() < 1e-9  # the rod stays where it was grasped
+    att = (r["t"] > run.grasp_t) & (r["t"] < release)
+    moved = np.linalg.norm(run.truth[4.9][0][5:7] - run.truth[round(run.grasp_t, 6)][0][5:7])
+    assert moved > 0.01  # the composite was pushed around
+    assert np.abs(r["grip_err"][att]).max() < 1e-3
+    assert _rms(r["grip_err"][att]) < 2e-4
+    assert not ekf.grasped and ekf.state().grasped is False
