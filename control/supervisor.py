@@ -287,10 +287,12 @@ class Supervisor:
             p1 = c + (side * escape - (c - mid) @ lat) * lat
             p2 = p1 + ((c_pre - p1) @ n_o) * n_o
             candidates.append([p1, p2, c_pre])
-        reach = self.geom.locked_radius(state.q, 0.0)
         for legs in candidates:
             pts = [c, *legs]
-            if all(self._disc_on_table(p, reach) for p in pts) and self._path_clear(state, pts):
+            # Translations keep the heading, so the footprint (not the rotation
+            # disc) must stay on the table; the table's allowed area is convex,
+            # so checking the corners of the path is enough.
+            if all(self._footprint_on_table(state.q, p) for p in pts) and self._path_clear(state, pts):
                 for i, goal in enumerate(legs[1:]):
                     self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
                                                lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
@@ -390,6 +392,16 @@ class Supervisor:
         o = self.cfg.object
         rod = np.hypot(o.length / 2, o.width / 2) + np.linalg.norm(ob[:2] - self.c_body)
         return max(self.geom.swept_radius(0.0), rod)
+
+    def _footprint_on_table(self, q: np.ndarray, centroid: np.ndarray) -> bool:
+        """The robot (locked joints, present heading) with its centroid at `centroid`
+        stays inside the table minus the keep-out margin."""
+        q = q.copy()
+        q[5:7] = centroid - rot(q[4]) @ self.c_body
+        pts = np.vstack((self.geom.base_vertices(q), self.geom.model.joint_points(q)))
+        keep = self.cfg.table.keep_out + self.geom.joint_radius
+        hx, hy = self.cfg.table.size[0] / 2 - keep, self.cfg.table.size[1] / 2 - keep
+        return bool(np.all(np.abs(pts[:, 0]) <= hx) and np.all(np.abs(pts[:, 1]) <= hy))
 
     def _disc_on_table(self, c: np.ndarray, r: float) -> bool:
         keep = self.cfg.table.keep_out

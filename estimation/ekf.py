@@ -38,20 +38,35 @@ through M⁻¹ to accelerations; random walks on the gyro bias (Gauss-Markov
 from cfg.imu.bias_instability over its correlation time) and on d; white
 acceleration on the free object (its drag).
 
+filterpy: `filterpy.kalman.ExtendedKalmanFilter` holds x and P and does the
+covariance propagation (its `predict` with F and Q set per step, the
+nonlinear state prediction supplied through its documented `predict_x`
+extension point). The updates are written out here because every one must
+be gated on its own innovation first and also feeds the history's
+transition (I − K H) and the late-measurement correction below; they use
+the optimal-gain form P − K S Kᵀ = P − K (P Hᵀ)ᵀ, symmetrized (filterpy's
+`update` recomputes S and a Joseph form: about 80 µs for the encoder
+update against about 35 µs for the whole gated update here, gating and
+history included, for gains that are optimal anyway).
+
 Late vision (captured 20-50 ms before it arrives): fused at its capture time
-by linearized re-propagation. A ring (`tuning.history`, 0.5 s) keeps, for
-every tick, the posterior state and covariance and the error-transition
-A_k = Π(I − K H) F from that tick to the next (the predict Jacobians and the
-updates made since). A measurement captured at t_c is fused against the
-record nearest t_c (its own small offset extrapolated with the velocities):
+by linearized re-propagation. A ring (`tuning.history`, 0.5 s) keeps, every
+`tuning.record_period` (every other 250 Hz tick), the posterior state and
+covariance and the error-transition A_k = Π(I − K H) F from that record to
+the next (the predict Jacobians and the updates made since). A measurement
+captured at t_c is fused against the record nearest t_c (its own small offset
+extrapolated with the velocities):
 δ = K y, ΔP = K S Kᵀ at t_c, then carried to every later record and to now
 with Φ = Π A_k: x += Φ δ, P −= Φ ΔP Φᵀ (Larsen et al. 1998, "Incorporation
 of time delayed measurements in a discrete-time Kalman filter"). That is the
 first-order equivalent of restoring the state at t_c and re-running every
 predict and update since with the stored inputs, at a fraction of the cost
-(one 23×23 product per record instead of a dynamics evaluation and all the
-updates again), which is what keeps a vision tick below the real-time budget
-(benchmarks/bench_ekf.py).
+(one 23×(2m+1) product per record instead of a dynamics evaluation and all
+the updates again), which is what keeps a vision tick within the real-time budget
+(benchmarks/bench_ekf.py). The observations of one frame are best passed
+together (`update_vision(result.observations)`): each is gated on its own,
+the accepted ones are fused as one stacked measurement, one pass over the
+history for the frame.
 
 Object: free, it moves at constant velocity under d. `set_grasped(t, True)`
 stores its body-frame offset from the base and from then on it is the
@@ -76,6 +91,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,6 +135,7 @@ from .ekf_models import (
 
 SENSORS = ("joints", "gyro", "vision_base", "vision_object")
 _EYE = np.eye(NX)
+_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -140,6 +157,11 @@ class EkfTuning:
     stiction_time: float = 0.02  # s: near zero speed the friction is unknown for about this long
     max_step: float = 0.005  # s, longest single propagation step
     history: float = 0.5  # s of state history for late measurements
+    # s between history records: a late measurement is fused at the nearest one, its offset
+    # (≤ half this) extrapolated with the velocities (accelerations of ~0.03 m/s² make that
+    # < 1e-6 m); fewer records, fewer products per late correction.
+    record_period: float = 0.0079
+    max_gap: float = 1.0  # s: a measurement stamped further ahead of the estimate is dropped
     # s: a measurement this close to now is fused now (extrapolated by the velocities),
     # older ones at their time in the history. The gyro rate changes < 1e-4 rad/s in 5 ms.
     direct_tolerance: tuple[tuple[str, float], ...] = (
@@ -185,12 +207,15 @@ class _Core(ExtendedKalmanFilter):
         self.x = u
 
 
-@dataclass
-class _Record:
-    t: float
-    x: np.ndarray
-    P: np.ndarray
-    A: np.ndarray | None = None  # error transition to the next record (None: to now)
+@dataclass(frozen=True)
+class _Item:
+    """One measurement to fuse: z ≈ h(x, dt) with h, H = model(x, dt), noise R."""
+
+    sensor: str
+    z: np.ndarray
+    R: np.ndarray
+    model: object
+    angles: tuple[int, ...]
 
 
 @dataclass
@@ -250,15 +275,19 @@ class MissionEKF:
         self._Sq = np.array([tn.joint_torque_psd] * 4
                             + [tn.base_torque_psd, tn.base_force_psd, tn.base_force_psd])
         self._Hj: dict = {}
+        self._all_joints = np.arange(4)
+        self._base_model = _pose_model(BASE_POSE)
+        self._object_model = _pose_model(OBJ_POSE)
+        self._cap = 1024  # records; the history is pruned by time long before (125 at 250 Hz)
         lim = cfg.limits
         self._v_max = float(lim.base_speed)
         self._w_max = math.radians(lim.base_rate_deg)
-        self._wj_max = math.radians(lim.joint_speed_deg)
         self.reset()
 
     # -- lifecycle ------------------------------------------------------------
     def reset(self) -> None:
-        """Back to uninitialized (keeps the inputs applied so far)."""
+        """Back to uninitialized; the next consistent fix initializes again (valve commands
+        applied so far are kept)."""
         self.core = _Core(NX, 1)
         self.core.x = np.zeros(NX)
         self.core.P = np.eye(NX)
@@ -267,7 +296,16 @@ class MissionEKF:
         self.initialized = False
         self.diverged = False
         self.reason: str | None = None
-        self._ring: deque[_Record] = deque()
+        # History ring (see "Late vision"): per record its time, posterior x and P, and A, the
+        # error transition to the next record (the live _A_cur for the newest). Preallocated
+        # and circular, so a late correction updates all later records in two batched ops.
+        cap = self._cap
+        self._rt = np.zeros(cap)
+        self._rx = np.zeros((cap, NX))
+        self._rP = np.zeros((cap, NX, NX))
+        self._rA = np.zeros((cap, NX, NX))
+        self._rhead = 0
+        self._rlen = 0
         self._A_cur = _EYE.copy()
         self._stats = {s: _SensorStats() for s in SENSORS}
         self._tau = np.zeros(4)
@@ -314,11 +352,13 @@ class MissionEKF:
         self._t_now = max(self._t_now, t)
         if not self.initialized or t <= self.t:
             return
-        if self._ring:
-            self._ring[-1].A = self._A_cur
-        self._ring.append(_Record(self.t, self.core.x.copy(), self.core.P.copy()))
-        while len(self._ring) > 1 and self._ring[0].t < t - self.tuning.history:
-            self._ring.popleft()
+        # A record every tuning.record_period: a late measurement is fused at the record
+        # nearest its capture time, extrapolated over the few ms left by the velocities.
+        n_rec = self._rlen
+        push = not n_rec or \
+            self.t - self._rt[(self._rhead + n_rec - 1) % self._cap] >= self.tuning.record_period
+        if push:
+            self._push_record(t)
         total = t - self.t
         n = max(1, math.ceil(total / self.tuning.max_step - 1e-9))
         A = None
@@ -327,7 +367,7 @@ class MissionEKF:
             tb = self.t + total * (k + 1) / n if k < n - 1 else t
             F = self._step(ta, tb)
             A = F if A is None else F @ A
-        self._A_cur = A
+        self._A_cur = A if push else A @ self._A_cur
         self.t = t
         self._check_health()
 
@@ -339,24 +379,26 @@ class MissionEKF:
         M = model.mass_matrix(q)
         b = model.bias(q, qd)
         dt = tb - ta
-        open_t = self.valves.open_time(ta, tb) * self._pressure_scale
-        W = self.valves.wrench
-        wb = W @ open_t / dt  # mean body wrench (fx, fy, m_O) over the step
-        th = q[TH0]
-        c, s = math.cos(th), math.sin(th)
         gen = np.zeros(7)
         self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
         gen[:4] = self._tau - self._friction * self._tanh_q
-        gen[TH0] = wb[2]
-        gen[X0] = c * wb[0] - s * wb[1]
-        gen[Y0] = s * wb[0] + c * wb[1]
+        open_t = self.valves.open_time(ta, tb)
+        if open_t.any():
+            frac = open_t * (self._pressure_scale / dt)
+            W = self.valves.wrench
+            wb = W @ frac  # mean body wrench (fx, fy, moment about O) over the step
+            c, s = math.cos(q[TH0]), math.sin(q[TH0])
+            gen[TH0] = wb[2]
+            gen[X0] = c * wb[0] - s * wb[1]
+            gen[Y0] = s * wb[0] + c * wb[1]
+            # Thrust scatter: each valve's force error × its open fraction, independent valves.
+            wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)
+        else:
+            wvar = _ZERO3
         Minv = np.linalg.inv(M)
         a = Minv @ (gen - b)
         a[X0] += x[15]
         a[Y0] += x[16]
-        # Thrust scatter: var of each valve's force × its open fraction, mapped to Q.
-        frac = open_t / dt
-        wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)  # (3,) body, per-valve indep.
         return a, Minv, wvar
 
     def _templates(self, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
@@ -450,7 +492,10 @@ class MissionEKF:
         return T
 
     def set_grasped(self, t: float, grasped: bool) -> None:
-        """The grippers hold the rod (True: composite from now on) or let it go (False)."""
+        """The grippers hold the rod (True: composite from now on) or let it go (False).
+
+        Ignored before initialization (the fix sees the rod where it is, held or not).
+        """
         if not self.initialized:
             return
         if t > self.t:
@@ -475,17 +520,26 @@ class MissionEKF:
     def update_joints(self, m: JointMeasurement) -> bool:
         """Encoders (angles, rates) of the valid joints; their torques become the input."""
         valid = np.asarray(m.valid, dtype=bool)
-        if valid.all() and np.all(np.isfinite(m.torque)):
-            self._tau = np.asarray(m.torque, dtype=float).copy()
-        if valid.all() and not self.initialized:
-            self._joint_buf.append(m)  # initialization picks the one nearest the fix
+        pos = np.asarray(m.position, dtype=float)
+        vel = np.asarray(m.velocity, dtype=float)
+        tau = np.asarray(m.torque, dtype=float)
+        if pos.shape != (4,) or vel.shape != (4,) or tau.shape != (4,) or valid.shape != (4,):
+            raise ValueError(f"update_joints: position, velocity, torque and valid must have 4 "
+                             f"entries, got {pos.shape}, {vel.shape}, {tau.shape}, {valid.shape}")
+        ok = valid & np.isfinite(pos) & np.isfinite(vel)
+        all_ok = bool(ok.all())
+        if all_ok and math.isfinite(float(tau.sum())):
+            self._tau = tau.copy()
         if not self.initialized:
+            if all_ok:
+                self._joint_buf.append(m)  # initialization picks the one nearest the fix
             self._stats["joints"].dropped += 1
             return False
-        idx = np.flatnonzero(valid & np.isfinite(m.position) & np.isfinite(m.velocity))
+        idx = self._all_joints if all_ok else np.flatnonzero(ok)
         if idx.size == 0:
+            self._stats["joints"].dropped += 1
             return False
-        z = np.concatenate((np.asarray(m.position, float)[idx], np.asarray(m.velocity, float)[idx]))
+        z = np.concatenate((pos[idx], vel[idx]))
         key = idx.tobytes()
         cached = self._Hj.get(key)
         if cached is None:
@@ -525,99 +579,201 @@ class MissionEKF:
         return self._fuse("gyro", m.t, np.array([m.rate]), np.array([[self._sigma_gyro ** 2]]),
                           model, ())
 
-    def update_vision(self, obs: PoseObservation | GripPointsObservation) -> bool:
-        """A vision observation, fused at its capture time obs.t. True if fused."""
+    def update_vision(self, obs: PoseObservation | GripPointsObservation
+                      | Sequence[PoseObservation | GripPointsObservation]) -> bool | list[bool]:
+        """Vision observation(s), fused at their capture time obs.t. True where fused.
+
+        Pass a frame's observations together (VisionResult.observations) to fuse them in one
+        correction; a GripPointsObservation of a frame whose object pose is also given is the
+        same fit and is skipped.
+        """
+        if isinstance(obs, PoseObservation | GripPointsObservation):
+            return self._vision([obs])[0]
+        if not isinstance(obs, list | tuple):
+            raise TypeError(f"update_vision: expected a PoseObservation or "
+                            f"GripPointsObservation (or a list of them), got {type(obs).__name__}")
+        return self._vision(list(obs))
+
+    def _vision(self, observations: list) -> list[bool]:
+        out = [False] * len(observations)
+        groups: dict[float, list[tuple[int, _Item]]] = {}
+        for i, obs in enumerate(observations):
+            item = self._vision_item(obs)
+            if item is None:
+                continue
+            if not self.initialized:
+                continue
+            groups.setdefault(float(obs.t), []).append((i, item))
+        for t, members in groups.items():
+            for (i, _), ok in zip(members, self._fuse_many(t, [m[1] for m in members]),
+                                  strict=True):
+                out[i] = ok
+        return out
+
+    def _vision_item(self, obs) -> _Item | None:
+        """The measurement of one observation (None: not fused, e.g. before initialization)."""
         if isinstance(obs, GripPointsObservation):
             if self._last_obj_t is not None and abs(obs.t - self._last_obj_t) < 1e-9:
-                # Same frame as an object pose already used: the same fit, not new information.
+                # Same frame as an object pose already used: the same fit, no new information
+                # (VisionPipeline sends both); not counted as dropped.
+                return None
+            pts, cov = np.asarray(obs.points, float), np.asarray(obs.cov, float)
+            if pts.shape != (2, 2) or cov.shape != (4, 4) or not _finite(pts, cov):
                 self._stats["vision_object"].dropped += 1
-                return False
-            pose, cov = em.pose_from_points(obs.points, self._grip_body, obs.cov)
-            return self._object_obs(obs.t, pose, cov)
+                return None
+            pose, cov = em.pose_from_points(pts, self._grip_body, cov)
+            return self._object_item(obs.t, pose, cov)
         if not isinstance(obs, PoseObservation):
             raise TypeError(f"update_vision: expected a PoseObservation or "
                             f"GripPointsObservation, got {type(obs).__name__}")
         pose = np.asarray(obs.pose, float)
         cov = np.asarray(obs.cov, float)
         if obs.body == "object":
-            return self._object_obs(obs.t, pose, cov)
+            return self._object_item(obs.t, pose, cov)
         if obs.body != "base":
             raise ValueError(f"update_vision: PoseObservation.body must be 'base' or 'object', "
                              f"got {obs.body!r}")
+        if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
+            self._stats["vision_base"].dropped += 1
+            return None
         if not self.initialized:
             self._fix(obs.t).base = obs
             self._try_init(obs.t)
-            return False
-        if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
-            self._stats["vision_base"].dropped += 1
-            return False
-        return self._fuse("vision_base", obs.t, pose, cov, _pose_model(BASE_POSE), (2,))
+            return None
+        return _Item("vision_base", pose, cov, self._base_model, (2,))
 
-    def _object_obs(self, t: float, pose: np.ndarray, cov: np.ndarray) -> bool:
+    def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray) -> _Item | None:
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             self._stats["vision_object"].dropped += 1
-            return False
+            return None
         self._last_obj_t = t
         if not self.initialized:
             self._fix(t).obj = (pose, cov)
             self._try_init(t)
-            return False
+            return None
         if self._grasp is not None:
             cov = cov + np.diag([self.tuning.grasp_sigma ** 2] * 2 + [0.0])
-        return self._fuse("vision_object", t, pose, cov, _pose_model(OBJ_POSE), (2,))
+        return _Item("vision_object", pose, cov, self._object_model, (2,))
 
     # -- the update itself ----------------------------------------------------
     def _fuse(self, sensor: str, t: float, z: np.ndarray, R: np.ndarray, model,
               angles: tuple[int, ...]) -> bool:
-        st = self._stats[sensor]
+        return self._fuse_many(t, [_Item(sensor, z, R, model, angles)])[0]
+
+    def _fuse_many(self, t: float, items: list[_Item]) -> list[bool]:
+        """Gate each item (its own NIS against the prior at t), then fuse the accepted ones
+        together: one correction, so one pass over the history for a whole vision frame."""
         tn = self.tuning
+        n = len(items)
         if not math.isfinite(t):
-            st.dropped += 1
-            return False
-        tol = self._direct_tol[sensor]
-        if t > self.t + tol and t - self.t <= tn.history:
+            for it in items:
+                self._stats[it.sensor].dropped += 1
+            return [False] * n
+        tol = min(self._direct_tol[it.sensor] for it in items)
+        if t > self.t + tol:
+            if t - self.t > tn.max_gap:  # a time stamp this far ahead is not believed
+                for it in items:
+                    self._stats[it.sensor].dropped += 1
+                return [False] * n
             self.predict(t)
-        if t >= self.t - tol or not self._ring:
-            rec = None
-            x, P = self.core.x, self.core.P
-            dt = t - self.t
+        rec = None
+        x, P, dt = self.core.x, self.core.P, t - self.t
+        if t < self.t - tol and self._rlen:
+            if t < self._rt[self._rhead] - tn.max_step:
+                for it in items:
+                    self._stats[it.sensor].dropped += 1  # older than the history
+                return [False] * n
+            rec = self._nearest_record(t)
+            if rec is not None:
+                sl = (self._rhead + rec) % self._cap
+                x, P, dt = self._rx[sl], self._rP[sl], t - self._rt[sl]
+        # One stacked H P Hᵀ for all items; each is gated on its own diagonal block
+        # (its marginal innovation covariance), the accepted ones are fused together.
+        hs, Hs, sizes = [], [], []
+        for it in items:
+            h, H = it.model(x, dt)
+            hs.append(it.z - h)
+            Hs.append(H)
+            sizes.append(len(h))
+        if n == 1:
+            y, H, R = hs[0], Hs[0], items[0].R
         else:
-            if t < self._ring[0].t - tn.max_step:
-                st.dropped += 1  # older than the history
-                return False
-            j = self._nearest_record(t)
-            if j is None:
-                rec, x, P, dt = None, self.core.x, self.core.P, t - self.t
-            else:
-                rec = j
-                x, P, dt = self._ring[j].x, self._ring[j].P, t - self._ring[j].t
-        h, H = model(x, dt)
-        y = z - h
-        for i in angles:
-            y[i] = wrap(y[i])
+            y, H = np.concatenate(hs), np.vstack(Hs)
+            R = np.zeros((len(y), len(y)))
+        k = 0
+        for it, m in zip(items, sizes, strict=True):
+            for a in it.angles:
+                y[k + a] = wrap(y[k + a])
+            if n > 1:
+                R[k:k + m, k:k + m] = it.R
+            k += m
         PHt = P @ H.T
         S = H @ PHt + R
-        try:
-            Si = np.linalg.inv(S)
-        except np.linalg.LinAlgError:
-            st.dropped += 1
-            return False
-        nis = float(y @ Si @ y)
-        dof = len(z)
-        if not math.isfinite(nis) or nis > self._gate[dof]:
-            st.rejected += 1
-            st.consecutive += 1
-            if st.consecutive >= self._max_rejects.get(sensor, 10 ** 9):
-                self._diverge(f"{sensor}: {st.consecutive} consecutive updates rejected by the "
-                              f"χ² gate")
-            return False
-        st.accepted += 1
-        st.consecutive = 0
-        st.nis_sum += nis
-        st.dof_sum += dof
-        st.nis_recent = nis if st.nis_recent is None else \
-            st.nis_recent + tn.nis_alpha * (nis - st.nis_recent)
-        st.last = t if st.last is None else max(st.last, t)
+        ok = [False] * n
+        keep = []
+        batch = None
+        if n > 1 and min(sizes) == max(sizes) > 1:
+            # All blocks alike (a vision frame): every marginal NIS in one batched solve.
+            m = sizes[0]
+            blocks = np.stack([S[i * m:(i + 1) * m, i * m:(i + 1) * m] for i in range(n)])
+            try:
+                batch = np.einsum("ni,ni->n", y.reshape(n, m),
+                                  np.linalg.solve(blocks, y.reshape(n, m, 1))[:, :, 0])
+            except np.linalg.LinAlgError:
+                batch = None
+        k = 0
+        for i, (it, m) in enumerate(zip(items, sizes, strict=True)):
+            st = self._stats[it.sensor]
+            Sb, yb = S[k:k + m, k:k + m], y[k:k + m]
+            k += m
+            Si = None
+            if batch is not None:
+                nis = float(batch[i])
+            elif m == 1:
+                nis = float(yb[0] * yb[0] / Sb[0, 0]) if Sb[0, 0] > 0 else math.nan
+            elif n == 1:  # one item: its inverse is the update's too
+                try:
+                    Si = np.linalg.inv(S)
+                    nis = float(yb @ Si @ yb)
+                except np.linalg.LinAlgError:
+                    nis = math.nan
+            else:
+                try:
+                    nis = float(yb @ np.linalg.solve(Sb, yb))
+                except np.linalg.LinAlgError:
+                    nis = math.nan
+            if not math.isfinite(nis) or nis > self._gate[m]:
+                st.rejected += 1
+                st.consecutive += 1
+                if st.consecutive >= self._max_rejects.get(it.sensor, 10 ** 9):
+                    self._diverge(f"{it.sensor}: {st.consecutive} consecutive updates rejected "
+                                  f"by the χ² gate")
+                continue
+            ok[i] = True
+            keep.extend(range(k - m, k))
+            st.accepted += 1
+            st.consecutive = 0
+            st.nis_sum += nis
+            st.dof_sum += m
+            st.nis_recent = nis if st.nis_recent is None else \
+                st.nis_recent + tn.nis_alpha * (nis - st.nis_recent)
+            st.last = t if st.last is None else max(st.last, t)
+            if st.accepted >= tn.nis_min_samples and st.nis_recent > tn.nis_limit * m:
+                self._diverge(f"{it.sensor}: recent NIS {st.nis_recent:.1f} exceeds "
+                              f"{tn.nis_limit:g} × its {m} dof")
+        if not keep:
+            return ok
+        if len(keep) < len(y):
+            y, H, PHt, S = y[keep], H[keep], PHt[:, keep], S[np.ix_(keep, keep)]
+        if len(y) == 1:
+            Si = 1.0 / S
+        elif n == 1 and Si is not None:
+            pass
+        else:
+            try:
+                Si = np.linalg.inv(S)
+            except np.linalg.LinAlgError:
+                return [False] * n
         K = PHt @ Si
         dx = K @ y
         if rec is None:
@@ -630,19 +786,32 @@ class MissionEKF:
                 self._A_cur = self._attach() @ self._A_cur
         else:
             self._correct_from(rec, dx, K, PHt)
-        if (st.accepted >= tn.nis_min_samples and st.nis_recent is not None
-                and st.nis_recent > tn.nis_limit * dof):
-            self._diverge(f"{sensor}: recent NIS {st.nis_recent:.1f} exceeds "
-                          f"{tn.nis_limit:g} × its {dof} dof")
-        self._check_health()
-        return True
+        # (Health is checked once per predict: an update only shrinks the covariance.)
+        return ok
+
+    def _push_record(self, t_next: float) -> None:
+        """Store the current posterior as the newest record (before predicting to t_next)."""
+        cap, head, n = self._cap, self._rhead, self._rlen
+        if n:
+            self._rA[(head + n - 1) % cap] = self._A_cur
+        if n == cap:
+            head, n = (head + 1) % cap, n - 1
+        sl = (head + n) % cap
+        self._rt[sl] = self.t
+        self._rx[sl] = self.core.x
+        self._rP[sl] = self.core.P
+        n += 1
+        limit = t_next - self.tuning.history
+        while n > 1 and self._rt[head] < limit:
+            head, n = (head + 1) % cap, n - 1
+        self._rhead, self._rlen = head, n
 
     def _nearest_record(self, t: float) -> int | None:
-        """Index of the history record nearest t, or None when now is nearer."""
-        ring = self._ring
+        """Index (0 = oldest) of the history record nearest t, or None when now is nearer."""
+        rt, cap, head = self._rt, self._cap, self._rhead
         nxt, nxt_j = self.t, None
-        for j in range(len(ring) - 1, -1, -1):  # late data is recent: search from the end
-            tj = ring[j].t
+        for j in range(self._rlen - 1, -1, -1):  # late data is recent: search from the end
+            tj = rt[(head + j) % cap]
             if tj <= t:
                 return nxt_j if nxt - t < t - tj else j
             nxt, nxt_j = tj, j
@@ -650,19 +819,23 @@ class MissionEKF:
 
     def _correct_from(self, j: int, dx: np.ndarray, K: np.ndarray, PHt: np.ndarray) -> None:
         """Apply a correction made at record j (δ = dx, ΔP = K (P Hᵀ)ᵀ) to it, every later
-        record and now, carried by the stored transitions: δ ← A δ, ΔP ← A ΔP Aᵀ (kept as
-        its rank-m factors A K, A P Hᵀ, so each record costs a few 23×m products)."""
-        ring = self._ring
-        U, V = K, PHt
-        for k in range(j, len(ring)):
-            r = ring[k]
-            r.x = r.x + dx
-            r.P = r.P - U @ V.T
-            A = r.A if r.A is not None else self._A_cur
-            dx, U, V = A @ dx, A @ U, A @ V
+        record and now, carried by the stored transitions: δ ← A δ, ΔP ← A ΔP Aᵀ, the latter
+        kept as its rank-m factors (A K, A P Hᵀ): one 23×(2m+1) product per record, then
+        the records' x and P in one batched update each."""
+        m = K.shape[1]
+        W = np.hstack((dx[:, None], K, PHt))
+        slots = (self._rhead + np.arange(j, self._rlen)) % self._cap
+        Ws = np.empty((len(slots), NX, W.shape[1]))
+        last = len(slots) - 1
+        rA = self._rA
+        for i, sl in enumerate(slots):
+            Ws[i] = W
+            W = (rA[sl] if i < last else self._A_cur) @ W
+        self._rx[slots] += Ws[:, :, 0]
+        self._rP[slots] -= Ws[:, :, 1:1 + m] @ Ws[:, :, 1 + m:].transpose(0, 2, 1)
         core = self.core
-        core.x = core.x + dx
-        P = core.P - U @ V.T
+        core.x = core.x + W[:, 0]
+        P = core.P - W[:, 1:1 + m] @ W[:, 1 + m:].T
         core.P = 0.5 * (P + P.T)
         if self._grasp is not None:
             self._attach()
@@ -749,7 +922,7 @@ class MissionEKF:
         self.core.P = 0.5 * (P + P.T)
         self.t = f.t
         self.initialized = True
-        self._ring.clear()
+        self._rhead = self._rlen = 0
         self._A_cur = _EYE.copy()
         self._fixes.clear()
         self._joint_buf.clear()
@@ -825,18 +998,22 @@ class MissionEKF:
 
 
 def _finite(*arrays) -> bool:
-    return all(np.all(np.isfinite(a)) for a in arrays)
+    # A NaN or inf anywhere makes the sum non-finite (one reduction per array).
+    return all(math.isfinite(float(np.sum(a))) for a in arrays)
 
 
 def _pose_model(rows: list[int]):
     """h(x, dt) = pose extrapolated by its velocity over dt, for a pose at state `rows`."""
     vel = [r + 7 for r in rows] if rows[0] < 7 else [r + 3 for r in rows]
+    H0 = np.zeros((3, NX))
+    H0[[0, 1, 2], rows] = 1.0
+    Hv = np.zeros((3, NX))
+    Hv[[0, 1, 2], vel] = 1.0
 
     def model(x, dt):
-        H = np.zeros((3, NX))
-        H[[0, 1, 2], rows] = 1.0
-        H[[0, 1, 2], vel] = dt
-        return x[rows] + x[vel] * dt, H
+        if dt == 0.0:
+            return x[rows], H0
+        return x[rows] + x[vel] * dt, H0 + Hv * dt
 
     return model
 

@@ -126,9 +126,15 @@ class ValveSchedule:
             self._cmds.pop(0)
 
     def open_time(self, ta: float, tb: float) -> np.ndarray:
-        """(n,) seconds each valve is open within [ta, tb)."""
+        """(n,) seconds each valve is open within [ta, tb). Time only moves forward here
+        (the filter predicts forward; late measurements are fused without re-predicting),
+        so commands whose windows closed before ta are forgotten (the last one is kept for
+        the no-gap continuation of full periods)."""
+        cmds = self._cmds
+        while len(cmds) > 1 and cmds[0][5] <= ta:
+            cmds.pop(0)
         out = None
-        for _, _, s, e, smin, emax in self._cmds:
+        for _, _, s, e, smin, emax in cmds:
             if emax <= ta or smin >= tb:
                 continue  # nothing open in this command's windows then (the usual case)
             o = np.clip(np.minimum(e, tb) - np.maximum(s, ta), 0.0, None)

@@ -14,7 +14,7 @@ the highest one it crosses):
 How a frame is made (`render_image`, ~2-3 ms at 1280×1024 on one core):
 
 - The static scene (table texture and table markers, through the lens' PSF)
-  is rendered once, at construction, and kept as 1/16-grey fixed point.
+  is rendered once, at construction, and kept as 1/64-grey fixed point.
 - Each moving body is a *layer* (premultiplied grey P and coverage A, float32)
   drawn only inside its own bounding box, at the mid-exposure pose:
   silhouettes are anti-aliased polygons (their edges are not measured);
@@ -64,9 +64,9 @@ TABLE_GREY, OBJECT_TOP, OBJECT_WALL = 120.0, 165.0, 140.0
 BASE_TOP, BASE_WALL, ARM_GREY, JOINT_GREY = 85.0, 65.0, 50.0, 40.0
 QUIET_CELLS = 1.5  # white margin around every printed marker, in cells
 SUPERSAMPLE = 4  # reference renderer: samples per pixel along each axis (on a rotated grid)
-TEXELS_PER_PIXEL = 8  # resolution of the marker prints the fast path samples
+TEXELS_PER_PIXEL = 4  # resolution of the marker prints the fast path samples
 _SUB = 8  # fixed-point bits of polygon vertices given to cv2.fillPoly
-_FIX = 16  # the frame is assembled in int16 at 1/16 grey level (4 fractional bits)
+_FIX = 64  # the frame is assembled in int16 at 1/64 grey level (6 fractional bits)
 _CIRCLE = 48  # joint housings: vertices of the polygon
 
 
@@ -106,16 +106,22 @@ class _Patch:
 
 @dataclass(frozen=True)
 class _Layer:
-    """One moving body's drawing (painter's order) and where it is in the image."""
+    """One moving body's drawing (painter's order: polygons first) and where it is in the image."""
 
     items: tuple[_Polygon | _Patch, ...]
     lo: np.ndarray  # (2,) pixel bounds of everything drawn
     hi: np.ndarray
+    motion: np.ndarray  # (2,) image displacement over the exposure, px (mean over its key points)
+    travel: float  # the largest displacement of one of its key points, px
 
 
-def _layer(items: list) -> _Layer:
+def _layer(items: list, start: np.ndarray | None, end: np.ndarray | None) -> _Layer:
     pts = np.concatenate([it.px for it in items])
-    return _Layer(tuple(items), pts.min(axis=0), pts.max(axis=0))
+    if start is None:
+        motion, travel = np.zeros(2), 0.0
+    else:
+        motion, travel = np.mean(end - start, axis=0), float(np.max(np.linalg.norm(end - start, axis=1)))
+    return _Layer(tuple(items), pts.min(axis=0), pts.max(axis=0), motion, travel)
 
 
 # -- marker prints ------------------------------------------------------------------
@@ -150,7 +156,19 @@ def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     P[margin:n - margin, margin:n - margin] = PAPER
     A[margin:n - margin, margin:n - margin] = 1.0
     P[margin + q:margin + q + cells * T, margin + q:margin + q + cells * T] = code
-    blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    import os
+    if os.environ.get("PF") == "fbox" or (os.environ.get("PF") == "hyb" and cell_px < 3):
+        wfp = T / cell_px  # footprint in texels
+        r = int(math.ceil(wfp / 2 + 0.5))
+        xk = np.arange(-r, r + 1)
+        kk = np.clip(np.minimum(xk + 0.5, wfp / 2) - np.maximum(xk - 0.5, -wfp / 2), 0, None)
+        kk = (kk / kk.sum()).astype(np.float32)
+        blur = lambda im: cv2.sepFilter2D(im, -1, kk, kk, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    elif os.environ.get("PF") == "box":
+        k = max(1, round(T / cell_px))
+        blur = lambda im: cv2.blur(im, (k, k), borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    else:
+        blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma * float(os.environ.get("PFS", "1")) / (2 if os.environ.get("SSH") and cell_px < 3 else int(os.environ.get("SS", "1"))), borderType=cv2.BORDER_CONSTANT)  # noqa: E731
     return _Print(blur(P), blur(A), T, margin)
 
 
@@ -158,43 +176,53 @@ def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
 class _NoiseBank:
     """Per-frame Gaussian sensor noise from a seeded bank, added while rounding to 8 bits.
 
-    The bank holds `FRAMES` fields of i.i.d. N(0, σ²/2) samples (in 1/16 grey,
-    int16), each `PAD` px larger than the image both ways. A frame's noise is
-    the sum of two windows of two *different* fields, each at a random offset
-    and with a random sign, drawn from the camera's seeded generator:
+    The bank holds `FRAMES` fields of i.i.d. N(0, σ²) samples (in 1/64 grey,
+    int16), each `PAD` px larger than the image both ways, drawn once from a
+    generator seeded with the camera's seed. A frame's noise is a window of
+    one field at a random offset, with a random sign, both drawn per frame
+    from the camera's seeded generator. So:
 
-    - per pixel, the noise is the sum of two independent N(0, σ²/2) draws,
-      i.e. N(0, σ²) (quantized to 1/16 grey: + 2·(1/16)²/12 grey², nil);
-      the final rounding to integers adds 1/12 grey² as it does in any
-      camera, so the 8-bit frame's per-pixel σ is √(σ² + 1/12) (2.02 for 2.0);
+    - per pixel the noise is N(0, σ²) (quantized to 1/64 grey: + (1/64)²/12
+      grey², nil); the rounding to integers adds 1/12 grey² as in any camera,
+      so the 8-bit frame's per-pixel σ is √(σ² + 1/12) (2.02 for 2.0), as before;
     - neighbouring pixels are independent (i.i.d. fields);
-    - two frames are independent unless they draw the same field, offset and
-      sign for a component (chance 1 / (2·FRAMES·(PAD+1)²) ≈ 3e-5 per pair,
-      and then only that half of the variance is shared);
+    - a pixel's noise in two frames is independent unless both draw the same
+      field, offset and sign (chance 1 / (2·FRAMES·(PAD+1)²) ≈ 8e-6 per pair
+      of frames); otherwise it comes from different samples of the bank;
     - the same seed gives the same sequence of noise, bit for bit.
+
+    What it does not model: the noise fields of two frames are, with chance
+    1/FRAMES, shifted copies of one another (a correlation at one image lag
+    that no per-pixel or per-frame statistic sees). One pass over the frame
+    (noise, rounding, saturation together) is what makes this ~40× cheaper
+    than drawing 1.3 M Gaussian samples per frame.
     """
 
     FRAMES = 4
-    PAD = 64
+    PAD = 128
 
     def __init__(self, size: tuple[int, int], sigma: float, seed: int):
         w, h = size
         rng = np.random.default_rng([seed, 0x6E6F697365])
-        s = sigma * _FIX / math.sqrt(2.0)
-        self.fields = [np.rint(rng.standard_normal((h + self.PAD, w + self.PAD), np.float32) * np.float32(s))
+        s = np.float32(sigma * _FIX)
+        self.fields = [np.rint(rng.standard_normal((h + self.PAD, w + self.PAD), np.float32) * s)
                        .astype(np.int16) for _ in range(self.FRAMES)]
         self.size = size
 
-    def apply(self, frame16: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """uint8 of round(frame16 / 16 + noise), saturated to 0..255 (frame16 is not modified)."""
+    def apply(self, static16: np.ndarray, boxes: list, rng: np.random.Generator) -> np.ndarray:
+        """uint8 of round(image / 64 + noise), saturated to 0..255.
+
+        The image (1/64 grey, int16) is `static16` with `boxes` ((y0, y1, x0, x1),
+        int16 box) over it; `static16` is not modified.
+        """
         w, h = self.size
-        k1, dk, x1, y1, x2, y2, s1, s2 = rng.integers(0, [self.FRAMES, self.FRAMES - 1, self.PAD + 1,
-                                                          self.PAD + 1, self.PAD + 1, self.PAD + 1, 2, 2])
-        k2 = (k1 + 1 + dk) % self.FRAMES  # never the same field twice in one frame
-        a = self.fields[k1][y1:y1 + h, x1:x1 + w]
-        b = self.fields[k2][y2:y2 + h, x2:x2 + w]
-        t = cv2.add(frame16, a) if s1 else cv2.subtract(frame16, a)
-        return cv2.addWeighted(t, 1.0 / _FIX, b, (1.0 if s2 else -1.0) / _FIX, 0.0, dtype=cv2.CV_8U)
+        k, x, y, sign = rng.integers(0, [self.FRAMES, self.PAD + 1, self.PAD + 1, 2])
+        noise = self.fields[k][y:y + h, x:x + w]
+        beta = (1.0 if sign else -1.0) / _FIX
+        out = cv2.addWeighted(static16, 1.0 / _FIX, noise, beta, 0.0, dtype=cv2.CV_8U)
+        for (r0, r1, c0, c1), box in boxes:
+            out[r0:r1, c0:c1] = cv2.addWeighted(box, 1.0 / _FIX, noise[r0:r1, c0:c1], beta, 0.0, dtype=cv2.CV_8U)
+        return out
 
 
 class MockCamera:
@@ -246,6 +274,8 @@ class MockCamera:
         self._rod_shape = _densify(np.array([[-a, -b], [a, -b], [a, b], [-a, b]]))
         half = 0.5 + QUIET_CELLS / self._cells
         self._patch_shape = _densify(np.array([[-half, -half], [half, -half], [half, half], [-half, half]]), 8)
+        self._patches = {b: np.array([m.position + self._patch_shape * m.size for m in ms]).reshape(-1, len(
+            self._patch_shape), 2) for b, ms in self._markers.items()}
         ang = np.arange(_CIRCLE) * (2 * math.pi / _CIRCLE)
         self._circle = np.column_stack((np.cos(ang), np.sin(ang))) * cfg.base.joint_radius
         # The lens' point-spread function (Gaussian, px): a real image is never
@@ -255,6 +285,7 @@ class MockCamera:
         self._background = self._psf(self._sharp)
         self._canvas = self._background.copy()  # work frame: the background outside this frame's layers
         self._bg16 = np.rint(self._background * _FIX).astype(np.int16)
+        self._bg8 = cv2.convertScaleAbs(self._bg16, alpha=1.0 / _FIX)
         self._noise = _NoiseBank(g.size, self.noise_sigma, seed) if self.noise_sigma > 0 else None
 
     # -- FrameSource ----------------------------------------------------------
@@ -294,18 +325,18 @@ class MockCamera:
     def render_image(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,
                      object_vel: np.ndarray | None = None) -> np.ndarray:
         """The 8-bit grey image of the scene (noise and blur as configured), no drop."""
-        q, obj, qd, ov = _state(q, object_pose, qd, object_vel)
-        layers = self._scene(q, obj)
-        motion = self._motion(q, obj, qd, ov)
-        frame16 = self._bg16.copy()
-        rois = [r for layer, d in zip(layers, motion, strict=True) if (r := self._lay(layer, d)) is not None]
-        for y0, y1, x0, x1 in rois:  # after all layers: overlapping boxes hold the final composite
-            frame16[y0:y1, x0:x1] = np.rint(self._canvas[y0:y1, x0:x1] * np.float32(_FIX))
+        rois = [r for layer in self._scene(*_state(q, object_pose, qd, object_vel)) if (r := self._lay(layer))]
+        # The layers' boxes in fixed point (after all layers: where boxes overlap
+        # they hold the final composite), then the work frame back to the background.
+        boxes = [(r, np.rint(self._canvas[r[0]:r[1], r[2]:r[3]] * np.float32(_FIX)).astype(np.int16)) for r in rois]
         for y0, y1, x0, x1 in rois:
             self._canvas[y0:y1, x0:x1] = self._background[y0:y1, x0:x1]
-        if self._noise is None:
-            return cv2.convertScaleAbs(frame16, alpha=1.0 / _FIX)  # ≥ 0 everywhere: rounds to 0..255
-        return self._noise.apply(frame16, self._rng)
+        if self._noise is not None:
+            return self._noise.apply(self._bg16, boxes, self._rng)
+        out = self._bg8.copy()
+        for (y0, y1, x0, x1), box in boxes:
+            out[y0:y1, x0:x1] = cv2.convertScaleAbs(box, alpha=1.0 / _FIX)  # ≥ 0: rounds to 0..255
+        return out
 
     def render_reference(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,
                          object_vel: np.ndarray | None = None) -> np.ndarray:
@@ -318,13 +349,11 @@ class MockCamera:
         """
         q, obj, qd, ov = _state(q, object_pose, qd, object_vel)
         poses = [(q, obj)]
-        if self.exposure > 0 and (np.any(qd) or np.any(ov)):
-            a, b = self._anchors(q, obj, qd, ov)
-            travel = max(float(np.max(np.linalg.norm(pb - pa, axis=1))) for pa, pb in zip(a, b, strict=True))
-            k = int(min(9, max(1, math.ceil(travel / 0.2) + 1)))
-            if k > 1:
-                s = (np.arange(k) / (k - 1) - 0.5) * self.exposure
-                poses = [(q + qd * si, obj + ov * si) for si in s]
+        travel = max(layer.travel for layer in self._scene(q, obj, qd, ov))
+        k = int(min(9, max(1, math.ceil(travel / 0.2) + 1))) if travel > 0 else 1
+        if k > 1:
+            s = (np.arange(k) / (k - 1) - 0.5) * self.exposure
+            poses = [(q + qd * si, obj + ov * si) for si in s]
         scenes = [self._scene(qq, oo) for qq, oo in poses]
         img = self._background.copy()
         w, h = self.geometry.size
@@ -356,10 +385,14 @@ class MockCamera:
         return cv2.GaussianBlur(img, (0, 0), self.psf_sigma, borderType=cv2.BORDER_REPLICATE)
 
     # -- scene ----------------------------------------------------------------
-    def _scene(self, q: np.ndarray, obj: np.ndarray) -> list[_Layer]:
+    def _scene(self, q: np.ndarray, obj: np.ndarray, qd: np.ndarray | None = None,
+               ov: np.ndarray | None = None) -> list[_Layer]:
         """The moving bodies at one pose, as layers in painter's order: object, arm 1, arm 2, base.
 
-        All outlines go through the lens in one projection call.
+        With velocities (and an exposure), each layer also gets its image motion
+        over the exposure, from key points at its start and end: the corners of
+        the object's and the base's tops (where their markers are), each arm's
+        joint points. All points go through the lens in one projection call.
         """
         base_pose = np.array([q[5], q[6], q[4]])
         joints = self.model.joint_points(q)
@@ -378,9 +411,17 @@ class MockCamera:
             outline = body_to_table(pose, shape)
             groups += [(outline, 0.0), (outline, top)]
         for body, pose, _, _ in bodies:
-            for m in self._markers[body]:
-                groups.append((body_to_table(pose, m.position + self._patch_shape * m.size), m.height))
+            outlines = body_to_table(pose, self._patches[body])
+            groups += [(o, m.height) for o, m in zip(outlines, self._markers[body], strict=True)]
         groups += [(p, self.arm_height) for p in links] + [(c, self.arm_height) for c in circles]
+        moving = qd is not None and self.exposure > 0 and (np.any(qd) or np.any(ov))
+        if moving:
+            for sgn in (-0.5, 0.5):
+                qq, oo = q + qd * (sgn * self.exposure), obj + ov * (sgn * self.exposure)
+                jj = self.model.joint_points(qq)
+                groups += [(body_to_table(oo, self._rod_shape[::16]), self.object_top),
+                           (jj[:3], self.arm_height), (jj[3:], self.arm_height),
+                           (body_to_table((qq[5], qq[6], qq[4]), self._base_shape[::16]), self.base_top)]
         px = iter(_project_groups(self.geometry, groups))
         boxes = {}
         for body, _, _, _ in bodies:
@@ -389,41 +430,20 @@ class MockCamera:
             wall, face = (OBJECT_WALL, OBJECT_TOP) if body == "object" else (BASE_WALL, BASE_TOP)
             boxes[body] = [_Polygon(hull, wall), _Polygon(high, face)]
         for body, pose, _, _ in bodies:
-            for m in self._markers[body]:
-                c = body_to_table(pose, m.position)
-                boxes[body].append(_Patch(m.id, (c[0], c[1], pose[2]), m.size, m.height, next(px)))
+            centres = body_to_table(pose, [m.position for m in self._markers[body]]).reshape(-1, 2)
+            boxes[body] += [_Patch(m.id, (c[0], c[1], pose[2]), m.size, m.height, next(px))
+                            for m, c in zip(self._markers[body], centres, strict=True)]
         link_px, circle_px = [next(px) for _ in range(4)], [next(px) for _ in range(4)]
         arms = [[_Polygon(link_px[i], ARM_GREY) for i in (2 * k, 2 * k + 1)]
                 + [_Polygon(circle_px[i], JOINT_GREY) for i in (2 * k, 2 * k + 1)] for k in (0, 1)]
-        return [_layer(boxes["object"]), _layer(arms[0]), _layer(arms[1]), _layer(boxes["base"])]
-
-    def _anchors(self, q, obj, qd, ov) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Pixels of each layer's key points at the start and at the end of the exposure.
-
-        Object and base: the corners of their tops (where their markers are);
-        each arm: its joint points.
-        """
-        out = []
-        for sgn in (-0.5, 0.5):
-            qq, oo = q + qd * (sgn * self.exposure), obj + ov * (sgn * self.exposure)
-            joints = self.model.joint_points(qq)
-            groups = [(body_to_table(oo, self._rod_shape[::16]), self.object_top),
-                      (joints[:3], self.arm_height), (joints[3:], self.arm_height),
-                      (body_to_table((qq[5], qq[6], qq[4]), self._base_shape[::16]), self.base_top)]
-            out.append(_project_groups(self.geometry, groups))
-        return out[0], out[1]
-
-    def _motion(self, q, obj, qd, ov) -> list[np.ndarray]:
-        """Each layer's image displacement over the exposure, px (mean over its key points)."""
-        if self.exposure <= 0 or not (np.any(qd) or np.any(ov)):
-            return [np.zeros(2)] * 4
-        a, b = self._anchors(q, obj, qd, ov)
-        return [np.mean(pb - pa, axis=0) for pa, pb in zip(a, b, strict=True)]
+        start, end = ([next(px) for _ in range(4)] for _ in range(2)) if moving else ([None] * 4, [None] * 4)
+        items = [boxes["object"], arms[0], arms[1], boxes["base"]]
+        return [_layer(*a) for a in zip(items, start, end, strict=True)]
 
     # -- fast path: layers --------------------------------------------------------
-    def _lay(self, layer: _Layer, d: np.ndarray) -> tuple[int, int, int, int] | None:
-        """Draw one layer in its box, blur it (PSF ⊛ motion d) and lay it over the work frame."""
-        kernel = _blur_kernel(self.psf_sigma, d)
+    def _lay(self, layer: _Layer) -> tuple[int, int, int, int] | None:
+        """Draw one layer in its box, blur it (PSF ⊛ its motion) and lay it over the work frame."""
+        kernel = _blur_kernel(self.psf_sigma, layer.motion)
         r = kernel.shape[0] // 2 if kernel is not None else 0
         w, h = self.geometry.size
         x0, y0 = np.floor(layer.lo).astype(int) - r - 3
@@ -431,12 +451,21 @@ class MockCamera:
         x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1 <= x0 or y1 <= y0:
             return None
-        P = np.zeros((y1 - y0, x1 - x0), np.float32)
-        A = np.zeros_like(P)
+        # Silhouettes straight into 8-bit grey × coverage and coverage: OpenCV's
+        # anti-aliased fill blends over what is there, old·(1-α) + colour·α,
+        # which is the painter's "over" of premultiplied layers.
+        P8 = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        A8 = np.zeros_like(P8)
         for item in layer.items:
             if isinstance(item, _Polygon):
-                self._paint_polygon(P, A, (x0, y0), item)
-            else:
+                pts = [np.rint((item.px - (x0, y0)) * (1 << _SUB)).astype(np.int32)]
+                cv2.fillPoly(P8, pts, round(item.value), cv2.LINE_AA, _SUB)
+                cv2.fillPoly(A8, pts, 255, cv2.LINE_AA, _SUB)
+        P = P8.astype(np.float32)
+        A = A8.astype(np.float32)
+        A *= np.float32(1 / 255)
+        for item in layer.items:
+            if isinstance(item, _Patch):
                 self._paint_patch(P, A, (x0, y0), item)
         if kernel is None and self.psf_sigma > 0:  # at rest: the separable PSF alone
             P, A = self._psf(P), self._psf(A)
@@ -447,22 +476,6 @@ class MockCamera:
         c *= 1.0 - A
         c += P
         return y0, y1, x0, x1
-
-    @staticmethod
-    def _paint_polygon(P: np.ndarray, A: np.ndarray, off: tuple[int, int], poly: _Polygon) -> None:
-        hgt, wid = P.shape
-        px = poly.px - off
-        bx0, by0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - 1, 0)
-        bx1, by1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 2, (wid, hgt))
-        if bx1 <= bx0 or by1 <= by0:
-            return
-        a = _coverage((by1 - by0, bx1 - bx0), px - (bx0, by0))
-        b = 1.0 - a
-        p, al = P[by0:by1, bx0:bx1], A[by0:by1, bx0:bx1]
-        p *= b
-        p += a * np.float32(poly.value)
-        al *= b
-        al += a
 
     def _paint_patch(self, P: np.ndarray, A: np.ndarray, off: tuple[int, int], patch: _Patch) -> None:
         """A marker's print over the layer: one projective map per pixel, then the pre-filtered print."""
@@ -499,8 +512,22 @@ class MockCamera:
         x0, y0 = origin
         h, w = shape
         m = cv2.perspectiveTransform(self._norm[y0:y0 + h, x0:x0 + w], to_print @ self._hinv[patch.height])
-        return (cv2.remap(pr.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-                cv2.remap(pr.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        import os
+        SS = int(os.environ.get("SS", "1"))
+        if os.environ.get("SSH") and pr.texels_per_cell < 4 * 3:
+            SS = 2
+        if SS == 1:
+            return (cv2.remap(pr.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                    cv2.remap(pr.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        ju = (m[:, -1] - m[:, 0]).mean(axis=0) / max(w - 1, 1)
+        jv = (m[-1] - m[0]).mean(axis=0) / max(h - 1, 1)
+        offs = _rotated_grid(SS)
+        P = 0; A = 0
+        for ou, ov in offs:
+            mm = m + (ou * ju + ov * jv).astype(np.float32)
+            P = P + cv2.remap(pr.P, mm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            A = A + cv2.remap(pr.A, mm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return P / len(offs), A / len(offs)
 
     def _render_table(self, seed: int) -> np.ndarray:
         """Sharp background: granite texture on z = 0 and the fixed table markers."""
@@ -592,15 +619,11 @@ def _project_groups(geometry: CameraGeometry, groups: list[tuple[np.ndarray, flo
     return np.split(px, np.cumsum([len(g) for g, _ in groups])[:-1])
 
 
-def _coverage(shape: tuple[int, int], px: np.ndarray) -> np.ndarray:
-    """Anti-aliased coverage (0..1, float32) of a polygon (pixels relative to the box) in a box."""
-    mask = np.zeros(shape, np.uint8)
-    cv2.fillPoly(mask, [np.rint(px * (1 << _SUB)).astype(np.int32)], 255, cv2.LINE_AA, _SUB)
-    return mask.astype(np.float32) * np.float32(1 / 255)
-
-
 def _fill_pixels(roi: np.ndarray, off: tuple[int, int], px: np.ndarray, value: float) -> None:
-    a = _coverage(roi.shape, px - off)
+    """A polygon (image pixels) over a float box at `off`: anti-aliased coverage, then blended."""
+    mask = np.zeros(roi.shape, np.uint8)
+    cv2.fillPoly(mask, [np.rint((px - off) * (1 << _SUB)).astype(np.int32)], 255, cv2.LINE_AA, _SUB)
+    a = mask.astype(np.float32) / 255.0
     roi *= 1.0 - a
     roi += a * np.float32(value)
 
@@ -617,7 +640,7 @@ def _blur_kernel(sigma: float, d: np.ndarray) -> np.ndarray | None:
     if length < 1e-3:
         return None
     reach = max(abs(d[0]), abs(d[1])) / 2
-    r = int(math.ceil(3.5 * sigma + reach)) if sigma > 0 else int(math.ceil(reach)) + 1
+    r = int(math.ceil(3 * sigma + reach)) if sigma > 0 else int(math.ceil(reach)) + 1
     n = max(2, math.ceil(length / 0.05))
     s = (np.arange(n) + 0.5) / n - 0.5
     x = np.arange(-r, r + 1)

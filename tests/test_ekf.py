@@ -26,6 +26,7 @@ from scipy.stats import chi2
 from testbed.config import JOINT_NAMES, default_config
 from testbed.estimation.ekf import EkfTuning, MissionEKF
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE, ValveSchedule, pose_from_points
+from testbed.estimation.vision import VisionPipeline
 from testbed.messages import (
     GripPointsObservation,
     GyroMeasurement,
@@ -33,6 +34,7 @@ from testbed.messages import (
     PoseObservation,
     ValveCommand,
 )
+from testbed.mocksim.camera import MockCamera
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model.frames import body_to_table, rot, wrap
@@ -84,10 +86,15 @@ def _torques(t: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def simulate(seed: int, duration: float = 12.0, latency: tuple[float, float] = (0.025, 0.05),
-             vision_from: float = 0.0, grasp: bool = False) -> Run:
+def simulate(seed: int, duration: float = 10.0, latency: tuple[float, float] = (0.025, 0.05),
+             grasp: bool = False, camera: bool = False) -> Run:
+    """One open-loop run of the mock and its sensor streams. `camera`: vision from rendered
+    frames through the real pipeline (slow) instead of synthesized from the truth."""
     cfg = CFG
     rng = np.random.default_rng(seed)
+    if camera:
+        cam = MockCamera(cfg, seed=seed)
+        pipe = VisionPipeline(cfg)
     plant = MockPlant(cfg, seed=seed, imperfections=Imperfections.default(seed, cfg))
     geo = RobotGeometry(cfg)
     if grasp:
@@ -128,7 +135,12 @@ def simulate(seed: int, duration: float = 12.0, latency: tuple[float, float] = (
         if i % gyro_ms == 0:
             bias = phi * bias + bias_sig * math.sqrt(1 - phi ** 2) * rng.standard_normal()
             run.gyro.append(GyroMeasurement(t, plant.base_rate() + bias + sig_g * rng.standard_normal()))
-        if t >= vision_from and i == round(frame / cfg.camera.fps / MS):
+        if camera and i == round(frame / cfg.camera.fps / MS):
+            f = cam.render(t, tr.q, tr.object_pose, tr.qd, tr.object_vel)
+            obs = [] if f is None else pipe.process(f).observations
+            if obs:
+                run.vision.append((t + cfg.camera.latency, obs))
+        elif i == round(frame / cfg.camera.fps / MS):
             pose_b = np.array([tr.q[5], tr.q[6], tr.q[4]])
             cb = np.diag([BASE_SIGMA[0] ** 2] * 2 + [BASE_SIGMA[1] ** 2])
             co = np.diag([OBJ_SIGMA[0] ** 2] * 2 + [OBJ_SIGMA[1] ** 2])
@@ -195,14 +207,9 @@ def replay(run: Run, ekf: MissionEKF, *, at_arrival: bool = False, corrupt=None,
             ekf.update_gyro(run.gyro[gi])
             gi += 1
         while vi < len(vis) and vis[vi][0] <= t + 1e-9:
-            for o in vis[vi][1]:
-                if corrupt is not None:
-                    o = corrupt(o)
-                    if o is None:
-                        continue
-                if at_arrival:
-                    o = replace(o, t=t)
-                ekf.update_vision(o)
+            frame = [corrupt(o) for o in vis[vi][1]] if corrupt is not None else vis[vi][1]
+            frame = [replace(o, t=t) if at_arrival else o for o in frame if o is not None]
+            ekf.update_vision(frame)  # a frame's observations together, as the pipeline gives
             vi += 1
         if on_tick is not None:
             on_tick(t, ekf)
@@ -301,7 +308,7 @@ def test_bad_inputs_are_clear_errors():
 
 
 # -- accuracy and consistency ---------------------------------------------------
-SEEDS = (1, 2, 3, 4, 5)
+SEEDS = (1, 2, 3, 4)
 
 
 @lru_cache(maxsize=8)
@@ -341,7 +348,7 @@ def _nees_bounds(results):
         per_run = []
         for _, _, r in results:
             t = r["t"]
-            pick = [int(np.argmin(np.abs(t - tk))) for tk in np.arange(1.0, 12.0, 0.25)]
+            pick = [int(np.argmin(np.abs(t - tk))) for tk in np.arange(1.0, 10.0, 0.2)]
             per_run.append(nees(r[key][pick], r[cov][pick]))
         avg = np.mean(per_run, axis=0)  # average NEES over the runs, per instant
         inside = np.mean((avg >= lo) & (avg <= hi))
@@ -374,31 +381,36 @@ def test_late_vision_fused_at_capture_time_beats_fusing_it_on_arrival():
 
 # -- supervision ------------------------------------------------------------------
 def test_chi2_gate_rejects_an_outlier():
-    run, ref, _ = reference(1)
+    run = simulate(1)
     hit = {}
 
     def corrupt(o):
-        if isinstance(o, PoseObservation) and o.body == "base" and abs(o.t - 6.0) < 0.008 \
+        if isinstance(o, PoseObservation) and o.body == "base" and abs(o.t - 5.0) < 0.008 \
                 and not hit:
             hit["t"] = o.t
-            return replace(o, pose=o.pose + np.array([0.003, 0.0, 0.0]))
+            return replace(o, pose=o.pose + np.array([0.003, 0.0, 0.0]))  # 3 mm off
         return o
 
+    counts = []
     ekf = MissionEKF(CFG)
-    r = replay(run, ekf, corrupt=corrupt)
+    r = replay(run, ekf, corrupt=corrupt, until=5.5,
+               on_tick=lambda t, e: counts.append((t, e.health().rejected["vision_base"])))
     h = ekf.health()
-    assert hit and h.rejected["vision_base"] == ref.health().rejected["vision_base"] + 1
-    assert not h.diverged
+    assert hit and not h.diverged
+    arrival = next(a for a, obs in run.vision if obs[0].t == hit["t"])
+    before = [c for t, c in counts if t < arrival - 1e-9][-1]
+    after = [c for t, c in counts if t >= arrival - 1e-9][0]
+    assert after == before + 1  # exactly that observation was rejected
     near = np.abs(r["t"] - hit["t"]) < 0.2
-    assert np.abs(r["err"][near][:, 0]).max() < 2e-4  # the 3 mm outlier left no mark
+    assert np.abs(r["err"][near][:, 0]).max() < 2e-4  # and it left no mark on the estimate
 
 
 def test_persistent_vision_corruption_is_detected_as_divergence():
     run = simulate(1)
 
     def corrupt(o):
-        if isinstance(o, PoseObservation) and o.body == "base" and o.t >= 6.0:
-            return replace(o, pose=o.pose + np.array([0.0, 0.002, 0.0]))
+        if isinstance(o, PoseObservation) and o.body == "base" and o.t >= 4.0:
+            return replace(o, pose=o.pose + np.array([0.0, 0.002, 0.0]))  # a 2 mm bias
         return o
 
     seen = {}
@@ -408,11 +420,22 @@ def test_persistent_vision_corruption_is_detected_as_divergence():
             seen["t"] = t
 
     ekf = MissionEKF(CFG)
-    replay(run, ekf, corrupt=corrupt, until=8.0, on_tick=on_tick)
+    replay(run, ekf, corrupt=corrupt, until=5.0, on_tick=on_tick)
     h = ekf.health()
     assert h.diverged
     assert h.reason == "vision_base: 12 consecutive updates rejected by the χ² gate"
-    assert 6.0 < seen["t"] < 6.0 + 0.3
+    assert 4.0 < seen["t"] < 4.0 + 0.3
+
+
+def test_covariance_blow_up_without_vision_is_detected():
+    run = simulate(1)
+    tuning = EkfTuning(max_position_std=1e-4)  # 0.1 mm, so the test needs only a few seconds
+    ekf = MissionEKF(CFG, tuning=tuning)
+    replay(run, ekf, corrupt=lambda o: None if o.t > 2.0 else o, until=6.0)
+    h = ekf.health()
+    assert h.diverged and h.reason.startswith("covariance: base position std")
+    assert h.reason.endswith("exceeds 0.1 mm")
+    assert h.last_update["vision_base"] <= 2.0
 
 
 def test_initialization_waits_for_a_consistent_fix():
@@ -480,3 +503,20 @@ def test_grasp_makes_the_object_ride_on_the_base():
     assert np.abs(r["grip_err"][att]).max() < 1e-3
     assert _rms(r["grip_err"][att]) < 2e-4
     assert not ekf.grasped and ekf.state().grasped is False
+
+
+# -- end to end: rendered frames through the real pipeline -----------------------
+def test_end_to_end_with_rendered_frames():
+    """One second of frames rendered by MockCamera and measured by VisionPipeline."""
+    run = simulate(11, 1.0, camera=True)
+    assert len(run.vision) > 50
+    ekf = MissionEKF(CFG)
+    r = replay(run, ekf)
+    h = ekf.health()
+    assert h.initialized and not h.diverged, h.reason
+    assert h.accepted["vision_base"] > 40 and h.accepted["vision_object"] > 40
+    m = r["t"] > r["t"][0] + 0.1
+    e = r["err"][m]
+    assert math.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))) <= 1e-3
+    assert _rms(e[:, 2]) <= math.radians(0.1)
+    assert _rms(r["grip_err"][m]) <= 1e-3

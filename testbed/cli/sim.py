@@ -50,6 +50,8 @@ def sim(
                                                       "(controller work)"),
     can_log: Path = typer.Option(None, "--can-log", help="log every CAN frame here; format by suffix: .log "
                                                          "(candump), .blf, .asc"),
+    full_stack: bool = typer.Option(False, "--full-stack", help="state from the EKF on encoders, IMU and the "
+                                                                "rendered camera (work in progress, issue 7)"),
     ideal: bool = typer.Option(False, "--ideal", help="switch every mock imperfection off"),
     model_error: float = typer.Option(0.0, "--model-error", help="controller mass/inertia error, e.g. 0.1 = ±10 %"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
@@ -69,7 +71,9 @@ def sim(
             fail("--can-log needs the bus: drop --truth")
         if can_log.suffix.lower() not in (".log", ".blf", ".asc"):
             fail(f"--can-log {can_log}: unknown log format {can_log.suffix!r}; use .log, .blf or .asc")
-    opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth",
+    if full_stack and truth:
+        fail("--full-stack and --truth exclude each other")
+    opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="ekf" if full_stack else "truth",
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth else "bus", can_log=str(can_log) if can_log else None)
     res = run_mission(cfg, scen, opts)

@@ -1,0 +1,161 @@
+"""µs per EKF tick at 250 Hz (predict + encoder + gyro + late vision), against a baseline.
+
+    .venv/bin/python benchmarks/bench_ekf.py [--seconds 20] [--seed 1]
+
+A MockPlant (imperfections on) is driven open-loop by valve pulses and joint
+torques; the sensor streams are recorded first (encoders at 250 Hz, gyro at
+200 Hz, vision synthesized from the truth at 60 fps with the pipeline's
+typical covariances, 25-50 ms late), then replayed into MissionEKF tick by
+tick in the order the runtime would: predict to the tick, joints, gyro
+samples since the last tick, vision observations that arrived. Only the
+filter calls are timed.
+
+Target (issue 7): estimator + supervisor + safety tick p99 ≤ 1 ms, so the
+EKF tick should stay well below (aim p99 ≤ 0.5 ms). Baseline, measured in
+the same run: a plain filterpy KalmanFilter of the same size (23 states,
+8 measurements) with a constant F, one predict and one update per tick —
+the floor of any filterpy-based filter of this size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from testbed.config import JOINT_NAMES, default_config
+from testbed.estimation.ekf import MissionEKF
+from testbed.messages import (
+    GyroMeasurement,
+    JointMeasurement,
+    PoseObservation,
+    ValveCommand,
+)
+from testbed.mocksim.imperfections import Imperfections
+from testbed.mocksim.plant import MockPlant
+
+BASE_COV = np.diag([3e-5 ** 2, 3e-5 ** 2, math.radians(0.003) ** 2])
+OBJ_COV = np.diag([4e-5 ** 2, 4e-5 ** 2, math.radians(0.015) ** 2])
+
+
+def record(cfg, seed: int, seconds: float):
+    """Sensor streams of an open-loop run: ticks, joints, gyro, valves, (arrival, obs)."""
+    rng = np.random.default_rng(seed)
+    plant = MockPlant(cfg, seed=seed, imperfections=Imperfections.default(seed, cfg))
+    plant.reset(np.array([1.9, 0.5, 1.2, -0.5, 0.3, -0.3, -0.2]), np.array([0.7, 0.7, 0.2]))
+    drives = [cfg.drive_for(j) for j in JOINT_NAMES]
+    quantum = np.array([2 * math.pi / (d.gear_ratio * d.encoder_counts) for d in drives])
+    sig_g = math.radians(cfg.imu.noise_density_deg) * math.sqrt(cfg.imu.rate)
+    tick = 1.0 / cfg.rates.estimator
+    ticks, joints, gyro, valves, vision = [], [], [], [], []
+    n = round(seconds / 0.001)
+    next_frame, last_arrival = 0.0, 0.0
+    w = np.array([0.9, 1.3, 1.1, 0.7]) * math.pi
+    for i in range(n + 1):
+        t = i * 0.001
+        if i % 100 == 0:
+            on = np.zeros(8)
+            k = i // 100
+            if k % 20 in (1, 2):
+                on[[0, 4] if (k // 20) % 2 == 0 else [2, 6]] = 0.03
+            if k % 40 == 10:
+                on[[0, 6]] = 0.02
+            plant.set_valve_command(t, on)
+            valves.append(ValveCommand(t, on, 0.1))
+        tr = plant.truth()
+        if i % round(tick / 0.001) == 0:
+            tau = np.array([0.04, 0.02, -0.04, 0.02]) * np.cos(w * t)
+            plant.set_joint_torques(tau)
+            th, om = plant.joint_state()
+            ticks.append(t)
+            joints.append(JointMeasurement(t, np.round(th / quantum) * quantum,
+                                           np.round(om / quantum) * quantum, tau))
+        if i % 5 == 0:
+            gyro.append(GyroMeasurement(t, plant.base_rate() + sig_g * rng.standard_normal()))
+        if t >= next_frame - 1e-9:
+            next_frame += 1.0 / cfg.camera.fps
+            zb = np.array([tr.q[5], tr.q[6], tr.q[4]]) + rng.multivariate_normal(np.zeros(3), BASE_COV)
+            zo = tr.object_pose + rng.multivariate_normal(np.zeros(3), OBJ_COV)
+            last_arrival = max(t + rng.uniform(0.025, 0.05), last_arrival)
+            vision.append((last_arrival, [PoseObservation(t, "base", zb, BASE_COV, 4),
+                                          PoseObservation(t, "object", zo, OBJ_COV, 2)]))
+        plant.step(0.001)
+    return ticks, joints, gyro, valves, vision
+
+
+def time_ekf(cfg, streams) -> tuple[np.ndarray, np.ndarray, MissionEKF]:
+    ticks, joints, gyro, valves, vision = streams
+    ekf = MissionEKF(cfg)
+    per_tick, vision_tick = [], []
+    vi = gi = ci = 0
+    clock = time.perf_counter
+    for k, t in enumerate(ticks):
+        t0 = clock()
+        while ci < len(valves) and valves[ci].t <= t + 1e-9:
+            ekf.apply_valve_command(valves[ci])
+            ci += 1
+        ekf.predict(t)
+        ekf.update_joints(joints[k])
+        while gi < len(gyro) and gyro[gi].t <= t + 1e-9:
+            ekf.update_gyro(gyro[gi])
+            gi += 1
+        had_vision = False
+        while vi < len(vision) and vision[vi][0] <= t + 1e-9:
+            ekf.update_vision(vision[vi][1])  # one frame's observations together
+            vi += 1
+            had_vision = True
+        dt = (clock() - t0) * 1e6
+        if ekf.initialized and k > 250:  # after init and a second of warm-up
+            per_tick.append(dt)
+            if had_vision:
+                vision_tick.append(dt)
+    return np.array(per_tick), np.array(vision_tick), ekf
+
+
+def time_baseline(n: int) -> np.ndarray:
+    kf = KalmanFilter(dim_x=23, dim_z=8)
+    kf.F = np.eye(23) + np.diag(np.full(22, 0.004), 1)
+    kf.Q = np.eye(23) * 1e-9
+    kf.H = np.zeros((8, 23))
+    kf.H[np.arange(8), np.arange(8)] = 1.0
+    kf.R = np.eye(8) * 1e-10
+    z = np.zeros(8)
+    out = np.empty(n)
+    clock = time.perf_counter
+    for i in range(n):
+        t0 = clock()
+        kf.predict()
+        kf.update(z)
+        out[i] = (clock() - t0) * 1e6
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    cfg = default_config()
+    streams = record(cfg, args.seed, args.seconds)
+    ekf_t, vis_t, ekf = time_ekf(cfg, streams)
+    base = time_baseline(len(ekf_t))
+    h = ekf.health()
+    p = np.percentile
+    print(f"EKF tick (predict + joints + gyro + vision) over {len(ekf_t)} ticks at 250 Hz:")
+    print(f"  all ticks     p50 {p(ekf_t, 50):7.1f} µs   p99 {p(ekf_t, 99):7.1f} µs   "
+          f"max {ekf_t.max():7.1f} µs")
+    print(f"  vision ticks  p50 {p(vis_t, 50):7.1f} µs   p99 {p(vis_t, 99):7.1f} µs   "
+          f"({len(vis_t)} ticks with a late frame, 2 observations each)")
+    print("baseline: filterpy KalmanFilter 23x8, constant F, predict + update")
+    print(f"  p50 {p(base, 50):7.1f} µs   p99 {p(base, 99):7.1f} µs")
+    print(f"ratio EKF / baseline: p50 {p(ekf_t, 50) / p(base, 50):.1f}x   "
+          f"p99 {p(ekf_t, 99) / p(base, 99):.1f}x")
+    print(f"target: EKF tick p99 <= 500 µs: {'met' if p(ekf_t, 99) <= 500 else 'NOT met'}")
+    print(f"filter health: diverged={h.diverged} rejected={h.rejected}")
+
+
+if __name__ == "__main__":
+    main()
