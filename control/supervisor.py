@@ -203,7 +203,7 @@ class Supervisor:
                               lambda t0, s, d=d: self._translate(t0, s, "retreat", self._pose_now(s).centroid + d)))
         steps.append(Step(Phase.P1_ALIGNMENT, "rotate", self._build_align_rotation))
         steps.append(Step(Phase.P1_ALIGNMENT, "translate", self._build_pre_approach_path))
-        steps.append(Step(Phase.P1_ALIGNMENT, "preset", self._joint_move_builder(grasp.joints)))
+        steps.append(Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
         steps.append(Step(Phase.P2_ACQUISITION, "approach", self._build_approach))
         self._steps = steps
 
@@ -247,6 +247,23 @@ class Supervisor:
                              rate_max=self.joint_rate, acc_max=self.joint_rate)
         return build
 
+    def _build_preset(self, t0: float, state: RobotState) -> Maneuver:
+        """Arm preset (base held) where Γ is ε_A clear of the rod. A rod that
+        drifted closer since the plan first sends the robot straight back along
+        −n_o by the shortfall; the preset follows from there."""
+        disc = self.geom.swept_region(state.q, self.layer)
+        gap = disc.distance(self.geom.object_polygon(state.object_pose)) - self.cfg.control.eps_A
+        n_o = self.geom.approach_direction(state.object_pose)
+        closing = max(0.0, -float(np.asarray(state.object_vel[:2]) @ n_o))  # rod drifting toward us
+        preset_time = self._joint_move_builder(self.grasp_cfg.joints)(t0, state).duration
+        need = closing * preset_time  # what the rod covers while the arms move
+        if gap < need - 0.002:
+            self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
+            # back by the shortfall plus what the rod covers during this move (~10 s)
+            back = self._pose_now(state).centroid + (gap - need - closing * 10.0 - 0.01) * n_o
+            return self._translate(t0, state, "standoff", back)
+        return self._joint_move_builder(self.grasp_cfg.joints)(t0, state)
+
     def _build_align_rotation(self, t0: float, state: RobotState) -> Maneuver:
         return Rotate("rotate", self._pose_now(state), t0, goal_theta=self._aligned_theta(state),
                       rate_max=self.rate_max, acc_max=self.alpha_max)
@@ -282,9 +299,15 @@ class Supervisor:
         c = start.centroid
         candidates = [[c + ((c_pre - c) @ n_o) * n_o, c_pre], [c + ((c_pre - c) @ lat) * lat, c_pre]]
         mid = np.mean(self.geom.grip_points(state.object_pose), axis=0)
-        escape = self.geom.locked_radius(state.q, self.layer) + 0.5 * self.cfg.object.length + self.cfg.control.eps_A
-        for side in sorted((1.0, -1.0), key=lambda sd: abs((c - mid) @ lat - sd * escape)):
-            p1 = c + (side * escape - (c - mid) @ lat) * lat
+        # Sideways far enough that the robot's own lateral extent (locked joints,
+        # present heading) clears the rod's band along n_o by the layer and ε_A.
+        q = state.q
+        pts = np.vstack((self.geom.base_vertices(q), self.geom.model.joint_points(q))) - c
+        lat_ext = pts @ lat
+        clear = 0.5 * self.cfg.object.length + self.layer + self.cfg.control.eps_A + self.geom.joint_radius
+        for side in sorted((1.0, -1.0), key=lambda sd: -sd * ((c - mid) @ lat)):
+            offset = clear - lat_ext.min() if side > 0 else -clear - lat_ext.max()
+            p1 = c + (offset - (c - mid) @ lat) * lat
             p2 = p1 + ((c_pre - p1) @ n_o) * n_o
             candidates.append([p1, p2, c_pre])
         for legs in candidates:
@@ -293,9 +316,13 @@ class Supervisor:
             # disc) must stay on the table; the table's allowed area is convex,
             # so checking the corners of the path is enough.
             if all(self._footprint_on_table(state.q, p) for p in pts) and self._path_clear(state, pts):
-                for i, goal in enumerate(legs[1:]):
+                for i, goal in enumerate(legs[1:-1]):
                     self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
                                                lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
+                if len(legs) > 1:  # the last leg aims at where the pre-approach point is by then
+                    self._steps.insert(len(legs) - 2, Step(
+                        Phase.P1_ALIGNMENT, f"translate_{len(legs)}",
+                        lambda t1, s: self._translate(t1, s, "translate", self._pre_approach(s)[0])))
                 return self._translate(t0, state, "translate", legs[0], start)
         self.abort(t0, Reason.NO_SAFE_PATH, "no collision-free straight-line path to the pre-approach point")
         return Hold("abort", start, t0)

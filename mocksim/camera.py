@@ -11,7 +11,8 @@ the highest one it crosses):
           object's top, so an arm passing over an object marker hides it)
     base: walls, then its top at the base markers' height, its markers
 
-How a frame is made (`render_image`, ~2-3 ms at 1280×1024 on one core):
+How a frame is made (`render_image`, ~3 ms at 1280×1024 on one core; see
+benchmarks/bench_render.py):
 
 - The static scene (table texture and table markers, through the lens' PSF)
   is rendered once, at construction, and kept as 1/64-grey fixed point.
@@ -22,23 +23,29 @@ How a frame is made (`render_image`, ~2-3 ms at 1280×1024 on one core):
   normalized coordinates of the box's pixels (a per-pixel map computed once)
   go through one projective map (plane homography of
   `testbed.model.camera_geometry`, then the marker's pose and print scale)
-  into a high-resolution print of the marker (8 texels per pixel), which
-  cv2.remap samples. The print is pre-filtered with the pixel's footprint
-  (a Gaussian with the variance of the 1-px box), so a pixel holds the mean
-  of the print over its area, as with supersampling, and corners land
-  exactly where the camera model says, distortion included.
+  into a high-resolution print of the marker (~4 texels per pixel), which
+  cv2.remap samples bilinearly. The print is pre-filtered with the pixel's
+  footprint (a Gaussian with the variance of the 1-px box, see
+  FOOTPRINT_BOX_SHARE), so a pixel holds the mean of the print over its
+  area, as with supersampling, and corners land exactly where the camera
+  model says, distortion included.
 - Every layer is then filtered with its own kernel: the lens PSF (Gaussian,
   `psf_sigma` px) convolved with the straight segment the layer's image
   moves along during the exposure (motion blur along the true velocity,
-  centred on the mid-exposure pose), and laid over the frame in painter's
-  order. Within one exposure a body turns by < 0.1° at the rate limits, so
-  one translation per body is exact to well below 0.1 px of blur length.
-- Sensor noise (`_NoiseBank`) and rounding to 8 bits happen in one pass.
+  centred on the mid-exposure pose; each body's motion is the mean image
+  displacement of its key points), and laid over the frame in painter's
+  order (so an arm laid after the object hides the object's markers).
+  Within one 4 ms exposure a body turns by < 0.1° at the rate limits, so the
+  blur of a rigid body varies across it by < 0.1 px (an arm's, root to
+  tip, by < 0.5 px; arms are not measured).
+- Sensor noise (`_NoiseBank`: seeded bank, random window and sign per
+  frame) and rounding to 8 bits happen in one pass over the frame.
 
 `render_reference` is the former full-frame renderer (sub-frames averaged
 over the exposure, 16 supersamples per marker pixel, float noise over the
-whole frame, ~15-25× slower). It draws the same scene and is kept as the
-reference the fast path is tested and benchmarked against.
+whole frame, 15-30× slower). It draws the same scene (same polygons, same
+painter's order) and is kept only as the reference the fast path is tested
+and benchmarked against.
 
 Frames are dropped at random with cfg.camera.drop_rate (seeded); every frame
 carries its capture time (mid-exposure) and its availability time (capture
@@ -68,6 +75,13 @@ TEXELS_PER_PIXEL = 4  # resolution of the marker prints the fast path samples
 _SUB = 8  # fixed-point bits of polygon vertices given to cv2.fillPoly
 _FIX = 64  # the frame is assembled in int16 at 1/64 grey level (6 fractional bits)
 _CIRCLE = 48  # joint housings: vertices of the polygon
+# Share of the exact (orientation-averaged) box profile in the pixel footprint,
+# the rest its Gaussian of equal variance. The pipeline's corner-noise model
+# (estimation/vision.py) was fitted on frames of the former supersampling
+# renderer, whose aliasing added error; with the exact box (1.0) markers come
+# out more accurate than that model expects (pose NEES ≈ 1.5-1.7 instead of 3
+# and 2). The Gaussian (0.0) keeps today's accuracy figures and NEES.
+FOOTPRINT_BOX_SHARE = 0.0
 
 
 def _rotated_grid(n: int) -> np.ndarray:
@@ -135,18 +149,42 @@ class _Print:
     margin: int  # transparent texels around the white margin
 
 
+def _footprint(width: float) -> np.ndarray:
+    """1-D taps (odd length, sum 1) of a pixel's footprint `width` texels wide, over texel bins.
+
+    A pixel is a square `width` texels wide in the print. Across a straight
+    cell edge at angle θ to it, its profile is box(w cos θ) ⊛ box(w sin θ);
+    the Gaussian of the same variance (w²/12) stands for the mean over θ,
+    mixed with the θ-mean of the true profiles by `FOOTPRINT_BOX_SHARE`.
+    """
+    sigma = width / math.sqrt(12.0)
+    r = int(math.ceil(max(4 * sigma, 0.75 * width + 1)))
+    fine = 64  # sub-texel steps
+    u = (np.arange(-(2 * r + 1) * fine // 2, (2 * r + 1) * fine // 2) + 0.5) / fine
+    box = np.zeros_like(u)
+    for th in np.linspace(0.0, math.pi / 4, 33):
+        a, b = width * math.cos(th), width * math.sin(th)
+        k = (np.abs(u) <= a / 2).astype(float)
+        if b * fine >= 1:
+            k = np.convolve(k, (np.abs(u) <= b / 2).astype(float), mode="same")
+        box += k / k.sum()
+    box = box.reshape(2 * r + 1, fine).sum(axis=1)
+    gauss = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    taps = FOOTPRINT_BOX_SHARE * box / box.sum() + (1 - FOOTPRINT_BOX_SHARE) * gauss / gauss.sum()
+    return taps.astype(np.float32)
+
+
 def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     """The print of one marker (`bits` cells×cells, 0/255) seen at `cell_px` pixels per cell.
 
     Cell edges fall on texel edges (T even, so the 1.5-cell margin is whole
-    texels). The Gaussian pre-filter has the variance of a 1-px box (1/12 px²)
-    in texels: sampling it at a pixel centre gives the pixel's mean over its
-    area (to the box's small kurtosis, far below the PSF that follows), with
-    no quantization of the edge positions.
+    texels). The print is pre-filtered with the pixel's footprint
+    (`_footprint`), so sampling it at a pixel centre gives the pixel's mean
+    over its area, with no quantization of the edge positions.
     """
     T = 2 * math.ceil(TEXELS_PER_PIXEL * cell_px / 2)
-    sigma = T / cell_px / math.sqrt(12.0)
-    margin = int(math.ceil(4 * sigma)) + 2
+    taps = _footprint(T / cell_px)
+    margin = len(taps) // 2 + 2
     q = int(QUIET_CELLS * T)
     cells = bits.shape[0]
     code = np.where(np.kron(bits > 127, np.ones((T, T), bool)), PAPER, INK).astype(np.float32)
@@ -156,19 +194,7 @@ def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     P[margin:n - margin, margin:n - margin] = PAPER
     A[margin:n - margin, margin:n - margin] = 1.0
     P[margin + q:margin + q + cells * T, margin + q:margin + q + cells * T] = code
-    import os
-    if os.environ.get("PF") == "fbox" or (os.environ.get("PF") == "hyb" and cell_px < 3):
-        wfp = T / cell_px  # footprint in texels
-        r = int(math.ceil(wfp / 2 + 0.5))
-        xk = np.arange(-r, r + 1)
-        kk = np.clip(np.minimum(xk + 0.5, wfp / 2) - np.maximum(xk - 0.5, -wfp / 2), 0, None)
-        kk = (kk / kk.sum()).astype(np.float32)
-        blur = lambda im: cv2.sepFilter2D(im, -1, kk, kk, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
-    elif os.environ.get("PF") == "box":
-        k = max(1, round(T / cell_px))
-        blur = lambda im: cv2.blur(im, (k, k), borderType=cv2.BORDER_CONSTANT)  # noqa: E731
-    else:
-        blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma * float(os.environ.get("PFS", "1")) / (2 if os.environ.get("SSH") and cell_px < 3 else int(os.environ.get("SS", "1"))), borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    blur = lambda im: cv2.sepFilter2D(im, -1, taps, taps, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
     return _Print(blur(P), blur(A), T, margin)
 
 
@@ -512,22 +538,9 @@ class MockCamera:
         x0, y0 = origin
         h, w = shape
         m = cv2.perspectiveTransform(self._norm[y0:y0 + h, x0:x0 + w], to_print @ self._hinv[patch.height])
-        import os
-        SS = int(os.environ.get("SS", "1"))
-        if os.environ.get("SSH") and pr.texels_per_cell < 4 * 3:
-            SS = 2
-        if SS == 1:
-            return (cv2.remap(pr.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-                    cv2.remap(pr.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
-        ju = (m[:, -1] - m[:, 0]).mean(axis=0) / max(w - 1, 1)
-        jv = (m[-1] - m[0]).mean(axis=0) / max(h - 1, 1)
-        offs = _rotated_grid(SS)
-        P = 0; A = 0
-        for ou, ov in offs:
-            mm = m + (ou * ju + ov * jv).astype(np.float32)
-            P = P + cv2.remap(pr.P, mm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            A = A + cv2.remap(pr.A, mm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        return P / len(offs), A / len(offs)
+        # Two one-channel remaps cost less than one two-channel remap.
+        return (cv2.remap(pr.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                cv2.remap(pr.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
 
     def _render_table(self, seed: int) -> np.ndarray:
         """Sharp background: granite texture on z = 0 and the fixed table markers."""

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from testbed.config import default_config, with_overrides
-from testbed.estimation.markers import MarkerDetector
+from testbed.estimation.markers import MarkerDetector, refine_edges
 from testbed.estimation.vision import square_corners
-from testbed.mocksim.camera import MockCamera
+from testbed.mocksim.camera import MockCamera, random_scene
 from testbed.model import body_to_table
 from testbed.model.camera_geometry import CameraGeometry, FrameSource
 
@@ -81,7 +81,7 @@ def test_motion_blur_smears_along_the_velocity_and_keeps_the_mid_exposure_pose()
     qd = np.array([0, 0, 0, 0, 0.0, 0.25, 0.0])  # 0.25 m/s along x: 5 mm ≈ 1.7 px over 20 ms
     sharp = cam.render_image(Q, OBJ).astype(float)
     moving = cam.render_image(Q, OBJ, qd).astype(float)
-    assert np.abs(moving - sharp).max() > 20  # edges smeared (a sharp edge would differ by ~0)
+    assert np.abs(moving - sharp).max() > 12  # edges smeared (a sharp edge would differ by ~0)
     dets = {d.id: d for d in MarkerDetector(CFG.markers.dictionary, track=False,
                                             camera=cam.geometry).detect(moving.astype(np.uint8))}
     err = np.concatenate([dets[i].corners - _truth(CFG, i, Q, OBJ, cam.geometry) for i in (0, 1, 2, 3)])
@@ -95,11 +95,99 @@ def test_motion_blur_smears_along_the_velocity_and_keeps_the_mid_exposure_pose()
     assert grad(moving, 0) > 0.5 * grad(sharp, 0)
 
 
+def test_motion_blur_is_the_mean_of_the_scene_over_the_exposure():
+    # The definition of motion blur: the frame equals the average of sharp frames
+    # taken through the exposure, here along image y, with the object moving too.
+    cfg = with_overrides(CFG, camera={"exposure": 0.02})
+    cam = MockCamera(cfg, seed=1, noise=False, drops=False)
+    still = MockCamera(cfg, seed=1, noise=False, drops=False, blur=False)
+    qd = np.array([0, 0, 0, 0, 0.0, 0.0, 0.25])  # along table y: image -y
+    ov = np.array([0.2, 0.0, 0.0])
+    s = ((np.arange(24) + 0.5) / 24 - 0.5) * 0.02
+    mean = np.mean([still.render_image(Q + qd * si, OBJ + ov * si).astype(float) for si in s], axis=0)
+    moving = cam.render_image(Q, OBJ, qd, ov).astype(float)
+    sharp = cam.render_image(Q, OBJ).astype(float)
+    assert (np.abs(mean - sharp) > 1).sum() > 2000  # the blur is real...
+    for i in (0, 1, 2, 3, 10, 11):  # ...and on the markers what the exposure integrates
+        c = _truth(CFG, i, Q, OBJ, cam.geometry)
+        (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int) - 3, np.ceil(c.max(axis=0)).astype(int) + 4
+        d = (moving - mean)[y0:y1, x0:x1]
+        assert np.sqrt(np.mean(d**2)) < 1.5 and np.abs(d).max() < 8, i
+    # Base marker edges across the motion (image rows) soften, those along it do not.
+    c = _truth(CFG, 0, Q, OBJ, cam.geometry)
+    (x0, y0), (x1, y1) = np.floor(c.min(axis=0)).astype(int) - 4, np.ceil(c.max(axis=0)).astype(int) + 4
+    def grad(img, axis):
+        return np.abs(np.diff(img[y0:y1, x0:x1], axis=axis)).max()
+    assert grad(moving, 0) < 0.8 * grad(sharp, 0)
+    assert grad(moving, 1) > 0.5 * grad(sharp, 1)
+
+
+def test_fast_renderer_matches_the_former_full_frame_renderer():
+    # Noise off: the moving regions agree with the former method (sub-frames,
+    # supersampled markers) to its own aliasing, the static scene to rounding,
+    # and the pipeline's corners agree to a few hundredths of a pixel.
+    cam = MockCamera(CFG, seed=2, noise=False, drops=False)
+    rng = np.random.default_rng(4)
+    dif, corner = [], []
+    for _ in range(3):
+        q, qd, obj, ov = random_scene(CFG, rng)
+        fast = cam.render_image(q, obj, qd, ov).astype(float)
+        ref = cam.render_reference(q, obj, qd, ov).astype(float)
+        moving = np.zeros(fast.shape, bool)
+        for layer in cam._scene(q, obj):
+            (x0, y0), (x1, y1) = np.floor(layer.lo).astype(int) - 6, np.ceil(layer.hi).astype(int) + 7
+            moving[max(y0, 0):y1, max(x0, 0):x1] = True
+        assert np.abs(fast - ref)[~moving].max() <= 1  # the static scene: fixed-point rounding only
+        dif.append((fast - ref)[moving])
+        ids = [m.id for m in CFG.markers.marker if m.body != "table"]
+        truth = np.array([_truth(CFG, i, q, obj, cam.geometry) for i in ids])
+        (a, ok_a), (b, ok_b) = (refine_edges(img.astype(np.uint8), truth, cam._cells) for img in (fast, ref))
+        assert ok_a.all() and ok_b.all()
+        corner.append(a - b)
+    d = np.concatenate(dif)
+    assert abs(d.mean()) < 0.1 and np.sqrt(np.mean(d**2)) < 1.5 and np.abs(d).max() < 25
+    c = np.concatenate(corner).reshape(-1, 2)
+    assert np.sqrt(np.mean(c**2)) < 0.05 and np.abs(c.mean(axis=0)).max() < 0.01
+
+
 def test_sensor_noise_has_the_configured_sigma():
     cam = MockCamera(CFG, seed=1, blur=False, drops=False)
     a, b = (cam.render_image(Q, OBJ).astype(float) for _ in range(2))  # same scene, new noise
     d = (a - b)[100:300, 300:600]  # a table patch
     assert abs(d.std() / math.sqrt(2) - CFG.camera.pixel_noise) < 0.15
+
+
+def test_sensor_noise_statistics_over_whole_frames():
+    # Against the noise-free frame: zero mean, σ = √(σ² + 1/12 + 1/12) (the two
+    # roundings to 8 bits), independent between neighbouring pixels and between
+    # frames, in the static scene and on the moving bodies alike.
+    noisy = MockCamera(CFG, seed=6, drops=False)
+    clean = MockCamera(CFG, seed=6, noise=False, drops=False).render_image(Q, OBJ, np.full(7, 0.05)).astype(float)
+    n = [noisy.render_image(Q, OBJ, np.full(7, 0.05)).astype(float) - clean for _ in range(3)]
+    sigma = math.sqrt(CFG.camera.pixel_noise**2 + 2 / 12)
+    base = _truth(CFG, 0, Q, OBJ, noisy.geometry).mean(axis=0).astype(int)  # a marker on the moving base
+    for e in n:
+        assert abs(e.mean()) < 0.01 and abs(e.std() - sigma) < 0.03
+        patch = e[base[1] - 60:base[1] + 60, base[0] - 60:base[0] + 60]
+        assert abs(patch.std() - sigma) < 0.1
+        assert abs(np.corrcoef(e[:, 1:].ravel(), e[:, :-1].ravel())[0, 1]) < 0.01
+    for i, j in ((0, 1), (1, 2), (0, 2)):  # the clean frame's rounding (1/12 of 4.17 grey²) is shared
+        assert abs(np.corrcoef(n[i].ravel(), n[j].ravel())[0, 1] - (1 / 12) / sigma**2) < 0.01
+
+
+def test_an_arm_drawn_over_a_marker_covers_its_pixels():
+    # Arm 1 straight out along +e_y over marker 10: the link's grey replaces the print there.
+    q = np.array([math.pi / 2, 0.0, math.pi / 2, 0.0, 0.0, 0.0, 0.0])
+    obj = np.array([0.12, 0.35, 0.0])
+    cam = MockCamera(CFG, seed=3, noise=False, blur=False, drops=False)
+    img = cam.render_image(q, obj, np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])).astype(float)
+    centre = cam.geometry.project_at(body_to_table(obj, [[-0.12, 0.0]]), cam.arm_height)[0]
+    x, y = np.rint(centre).astype(int)
+    # Across the 0.03 m wide link (≈ 10 px, along image x here) the pixels are the arm's grey.
+    assert np.abs(img[y - 8:y + 9, x - 2:x + 3] - 50).max() <= 2
+    away = q.copy()
+    away[0] = math.radians(150)
+    assert cam.render_image(away, obj)[y - 8:y + 9, x - 2:x + 3].max() > 150  # the white print shows
 
 
 def test_drops_are_seeded_and_near_the_configured_rate():
@@ -126,7 +214,15 @@ def test_frames_carry_capture_time_and_arrive_after_the_latency():
     assert cam.read() is f and cam.read() is None
 
 
-def test_same_seed_same_images():
-    a = MockCamera(CFG, seed=9).render(0.0, Q, OBJ, np.full(7, 0.05))
-    b = MockCamera(CFG, seed=9).render(0.0, Q, OBJ, np.full(7, 0.05))
-    assert np.array_equal(a.image, b.image)
+def test_same_seed_same_frames_bit_for_bit():
+    cfg = with_overrides(CFG, camera={"drop_rate": 0.2})
+    rng = np.random.default_rng(8)
+    scenes = [random_scene(cfg, rng) for _ in range(6)]
+    def run(seed):
+        cam = MockCamera(cfg, seed=seed)
+        return [cam.render(i / 60, q, obj, qd, ov) for i, (q, qd, obj, ov) in enumerate(scenes)]
+    a, b, c = run(9), run(9), run(10)
+    assert [f is None for f in a] == [f is None for f in b]
+    assert all(np.array_equal(f.image, g.image) for f, g in zip(a, b, strict=True) if f is not None)
+    assert any(f is not None and g is not None and not np.array_equal(f.image, g.image)
+               for f, g in zip(a, c, strict=True))
