@@ -25,10 +25,9 @@ benchmarks/bench_render.py):
   `testbed.model.camera_geometry`, then the marker's pose and print scale)
   into a high-resolution print of the marker (~4 texels per pixel), which
   cv2.remap samples bilinearly. The print is pre-filtered with the pixel's
-  footprint (a Gaussian with the variance of the 1-px box, see
-  FOOTPRINT_BOX_SHARE), so a pixel holds the mean of the print over its
-  area, as with supersampling, and corners land exactly where the camera
-  model says, distortion included.
+  footprint (a Gaussian with the variance of the 1-px box), so a pixel
+  holds about the mean of the print over its area, as with supersampling,
+  and corners land where the camera model says, distortion included.
 - Every layer is then filtered with its own kernel: the lens PSF (Gaussian,
   `psf_sigma` px) convolved with the straight segment the layer's image
   moves along during the exposure (motion blur along the true velocity,
@@ -75,13 +74,6 @@ TEXELS_PER_PIXEL = 4  # resolution of the marker prints the fast path samples
 _SUB = 8  # fixed-point bits of polygon vertices given to cv2.fillPoly
 _FIX = 64  # the frame is assembled in int16 at 1/64 grey level (6 fractional bits)
 _CIRCLE = 48  # joint housings: vertices of the polygon
-# Share of the exact (orientation-averaged) box profile in the pixel footprint,
-# the rest its Gaussian of equal variance. The pipeline's corner-noise model
-# (estimation/vision.py) was fitted on frames of the former supersampling
-# renderer, whose aliasing added error; with the exact box (1.0) markers come
-# out more accurate than that model expects (pose NEES ≈ 1.5-1.7 instead of 3
-# and 2). The Gaussian (0.0) keeps today's accuracy figures and NEES.
-FOOTPRINT_BOX_SHARE = 0.0
 
 
 def _rotated_grid(n: int) -> np.ndarray:
@@ -149,42 +141,22 @@ class _Print:
     margin: int  # transparent texels around the white margin
 
 
-def _footprint(width: float) -> np.ndarray:
-    """1-D taps (odd length, sum 1) of a pixel's footprint `width` texels wide, over texel bins.
-
-    A pixel is a square `width` texels wide in the print. Across a straight
-    cell edge at angle θ to it, its profile is box(w cos θ) ⊛ box(w sin θ);
-    the Gaussian of the same variance (w²/12) stands for the mean over θ,
-    mixed with the θ-mean of the true profiles by `FOOTPRINT_BOX_SHARE`.
-    """
-    sigma = width / math.sqrt(12.0)
-    r = int(math.ceil(max(4 * sigma, 0.75 * width + 1)))
-    fine = 64  # sub-texel steps
-    u = (np.arange(-(2 * r + 1) * fine // 2, (2 * r + 1) * fine // 2) + 0.5) / fine
-    box = np.zeros_like(u)
-    for th in np.linspace(0.0, math.pi / 4, 33):
-        a, b = width * math.cos(th), width * math.sin(th)
-        k = (np.abs(u) <= a / 2).astype(float)
-        if b * fine >= 1:
-            k = np.convolve(k, (np.abs(u) <= b / 2).astype(float), mode="same")
-        box += k / k.sum()
-    box = box.reshape(2 * r + 1, fine).sum(axis=1)
-    gauss = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    taps = FOOTPRINT_BOX_SHARE * box / box.sum() + (1 - FOOTPRINT_BOX_SHARE) * gauss / gauss.sum()
-    return taps.astype(np.float32)
-
-
 def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     """The print of one marker (`bits` cells×cells, 0/255) seen at `cell_px` pixels per cell.
 
     Cell edges fall on texel edges (T even, so the 1.5-cell margin is whole
-    texels). The print is pre-filtered with the pixel's footprint
-    (`_footprint`), so sampling it at a pixel centre gives the pixel's mean
-    over its area, with no quantization of the edge positions.
+    texels). The print is pre-filtered with the pixel's footprint: a Gaussian
+    with the variance of the 1-px box (1/12 px²), in texels. Sampling it at a
+    pixel centre gives about the pixel's mean over its area, with no
+    quantization of the edge positions. (The exact footprint, a box turned
+    with the marker, renders markers more accurately than the pipeline's
+    corner-noise model expects: that model was fitted on the former
+    supersampling renderer, whose aliasing added error; the Gaussian keeps
+    the pipeline's accuracy figures and NEES where they were.)
     """
     T = 2 * math.ceil(TEXELS_PER_PIXEL * cell_px / 2)
-    taps = _footprint(T / cell_px)
-    margin = len(taps) // 2 + 2
+    sigma = T / cell_px / math.sqrt(12.0)
+    margin = int(math.ceil(4 * sigma)) + 2
     q = int(QUIET_CELLS * T)
     cells = bits.shape[0]
     code = np.where(np.kron(bits > 127, np.ones((T, T), bool)), PAPER, INK).astype(np.float32)
@@ -194,7 +166,7 @@ def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     P[margin:n - margin, margin:n - margin] = PAPER
     A[margin:n - margin, margin:n - margin] = 1.0
     P[margin + q:margin + q + cells * T, margin + q:margin + q + cells * T] = code
-    blur = lambda im: cv2.sepFilter2D(im, -1, taps, taps, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
     return _Print(blur(P), blur(A), T, margin)
 
 

@@ -381,11 +381,15 @@ def room_problems(scn: Scenario, cfg: TestbedConfig, geom: RobotGeometry | None 
     x, y, th = scn.object_pose
     n_o = rot(th) @ geom.approach_body
     th0 = math.atan2(n_o[1], n_o[0]) - 0.5 * math.pi
-    mid = np.array([x, y]) + rot(th) @ geom.grip_body.mean(axis=0)
-    c_pre = mid + rot(th0) @ (geom.centroid_body - [0.5 * geom.params.w, NOMINAL_REACH]) - max(pre, 0.0) * n_o
-    ex = _excess(c_pre[None], geom.swept_radius(0.0), box)
+    grip = np.array([x, y]) + geom.grip_body @ rot(th).T
+    mid = grip.mean(axis=0)
+    shift = -max(pre, 0.0) * n_o
+    # The robot there, heading aligned: its base and (nominal) end-effectors.
+    O = mid + rot(th0) @ (-np.array([0.5 * geom.params.w, NOMINAL_REACH])) + shift
+    base = O + geom.base_body @ rot(th0).T
+    ex = max(_excess(base, 0.0, box), _excess(grip + shift, geom.link_radius, box))
     if ex > 0:
-        out.append(f"pre-approach: the robot's swept disc is {ex * 1e3:.0f} mm too close to the edge")
+        out.append(f"pre-approach: the robot is {ex * 1e3:.0f} mm too close to the edge")
     for what, pose, back in (("grasp", scn.object_pose, 0.0), ("target", scn.target_pose, 0.0),
                              ("back-away", scn.target_pose, BACK_AWAY)):
         c, r = composite_disc(geom, pose, back)
