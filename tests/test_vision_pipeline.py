@@ -85,14 +85,8 @@ def _check_accuracy(a: dict, n: int) -> None:
         assert 0.90 <= np.mean(x <= chi2.ppf(0.95, dof)) <= 0.99, key
 
 
-def test_accuracy_and_consistency_on_150_random_frames(camera):
-    a = _accuracy(camera, 150, seed=1)
-    print({k: v for k, v in a.items() if not isinstance(v, np.ndarray)})
-    _check_accuracy(a, 150)
-
-
-@pytest.mark.slow
 def test_accuracy_and_consistency_on_1000_random_frames(camera):
+    # The sample: 1,000 random poses (about 17 s with the ROI renderer).
     a = _accuracy(camera, 1000, seed=2)
     print(f"base {a['pos_rms'] * 1e3:.4f} mm, {math.degrees(a['att_rms']):.5f} deg; grip "
           f"{a['grip_rms'] * 1e3:.4f} mm; mean NEES base {a['nees_base'].mean():.3f} (3), grip "
