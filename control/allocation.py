@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from testbed.config import ConfigError, Problem, TestbedConfig
+from testbed.model.thrusters import effectiveness_matrix
 
 # Above this many (basis, bound pattern) pairs the vectorised enumeration stops
 # paying off against HiGHS; 8 valves give a few hundred at most.
@@ -104,14 +105,6 @@ class WrenchLimits:
     @property
     def torque(self) -> float:
         return min(self.torque_pos, self.torque_neg)
-
-
-def effectiveness_matrix(positions: np.ndarray, directions: np.ndarray,
-                         centroid: np.ndarray) -> np.ndarray:
-    """B (3 × n): unit thrust of valve i gives the wrench (d_x, d_y, (r - c) × d) at c."""
-    r = np.asarray(positions, dtype=float) - np.asarray(centroid, dtype=float)
-    d = np.asarray(directions, dtype=float)
-    return np.vstack([d[:, 0], d[:, 1], r[:, 0] * d[:, 1] - r[:, 1] * d[:, 0]])
 
 
 def min_gas_lp(B: np.ndarray, limits: np.ndarray, wrench: np.ndarray) -> np.ndarray | None:

@@ -27,6 +27,7 @@ import numpy as np
 from testbed.config import TestbedConfig
 from testbed.messages import ValveCommand
 from testbed.model import RobotParams
+from testbed.model.thrusters import effectiveness_matrix
 
 # -- state layout (n = 23) ------------------------------------------------------
 # q and q̇ in the order of DESIGN §3 (θ1, θ2, θ1', θ2', θ0, X0, Y0), so the
@@ -60,13 +61,10 @@ def valve_wrench_matrix(cfg: TestbedConfig) -> np.ndarray:
     the model's coordinates is the moment about O (DualArmModel.force_map);
     so the mapping does not depend on the (uncertain) centroid at all.
     """
-    cols = []
-    for v in cfg.thrusters.valve:
-        (px, py), (dx, dy) = v.position, v.direction
-        n = math.hypot(dx, dy)
-        dx, dy = dx / n, dy / n
-        cols.append((v.force * dx, v.force * dy, v.force * (px * dy - py * dx)))
-    return np.array(cols).T
+    valves = cfg.thrusters.valve
+    B = effectiveness_matrix(np.array([v.position for v in valves]), np.array([v.direction for v in valves]),
+                             np.zeros(2))
+    return B * np.array([v.force for v in valves])
 
 
 class ValveSchedule:
