@@ -186,10 +186,7 @@ class Supervisor:
         if not plan.feasible:
             self.abort(t, Reason.INFEASIBLE, plan.reason)
             return
-        grasp = grasp_configuration(
-            self.params, self._grip_spacing(state), cfg.object.length,
-            lambda j: self.geom.arm_admissible(np.concatenate((j, [0.0, 0.0, 0.0])), self.layer),
-            cfg.base.link_radius, self.layer, math.radians(1.0), cfg.grippers.length)
+        grasp = self._grasp_configuration(state)
         if grasp is None:
             self.abort(t, Reason.NO_GRASP_CONFIGURATION, "no grasp configuration inside C2")
             return
@@ -206,6 +203,13 @@ class Supervisor:
         steps.append(Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
         steps.append(Step(Phase.P2_ACQUISITION, "approach", self._build_approach))
         self._steps = steps
+
+    def _grasp_configuration(self, state: RobotState) -> GraspConfig | None:
+        cfg = self.cfg
+        return grasp_configuration(
+            self.params, self._grip_spacing(state), cfg.object.length,
+            lambda j: self.geom.arm_admissible(np.concatenate((j, [0.0, 0.0, 0.0])), self.layer),
+            cfg.base.link_radius, self.layer, math.radians(1.0), cfg.grippers.length)
 
     def _grip_spacing(self, state: RobotState) -> float:
         g = self.geom.grip_points(state.object_pose)
@@ -284,8 +288,8 @@ class Supervisor:
         back = max(back, 0.0) + self.cfg.control.approach_standoff
         return c_goal - back * n_o, back
 
-    def _build_pre_approach_path(self, t0: float, state: RobotState) -> Maneuver:
-        """Straight legs (heading held, joints locked) to the pre-approach point.
+    def alignment_legs(self, state: RobotState) -> list[np.ndarray] | None:
+        """Straight legs (heading held, joints locked) to the pre-approach point, or None.
 
         Tried in order: along n_o then lateral; lateral then along; and, when the
         robot is on the far side of the rod, a detour: sideways clear of the
@@ -293,10 +297,9 @@ class Supervisor:
         the boundary layer and whose legs stay on the table is used.
         """
         c_pre, _ = self._pre_approach(state)
-        start = self._pose_now(state)
         n_o = self.geom.approach_direction(state.object_pose)
         lat = np.array([n_o[1], -n_o[0]])
-        c = start.centroid
+        c = self._pose_now(state).centroid
         candidates = [[c + ((c_pre - c) @ n_o) * n_o, c_pre], [c + ((c_pre - c) @ lat) * lat, c_pre]]
         mid = np.mean(self.geom.grip_points(state.object_pose), axis=0)
         # Sideways far enough that the robot's own lateral extent (locked joints,
@@ -316,16 +319,38 @@ class Supervisor:
             # disc) must stay on the table; the table's allowed area is convex,
             # so checking the corners of the path is enough.
             if all(self._footprint_on_table(state.q, p) for p in pts) and self._path_clear(state, pts):
-                for i, goal in enumerate(legs[1:-1]):
-                    self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
-                                               lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
-                if len(legs) > 1:  # the last leg aims at where the pre-approach point is by then
-                    self._steps.insert(len(legs) - 2, Step(
-                        Phase.P1_ALIGNMENT, f"translate_{len(legs)}",
-                        lambda t1, s: self._translate(t1, s, "translate", self._pre_approach(s)[0])))
-                return self._translate(t0, state, "translate", legs[0], start)
-        self.abort(t0, Reason.NO_SAFE_PATH, "no collision-free straight-line path to the pre-approach point")
-        return Hold("abort", start, t0)
+                return legs
+        return None
+
+    def alignment_feasible(self, q_after_retreat: np.ndarray, object_pose: np.ndarray) -> bool:
+        """Whether P1 finds its straight-line legs after the retreat and the alignment
+        rotation (for scenario draws: a feasible scenario is one the plan can fly)."""
+        st = RobotState(t=0.0, q=np.asarray(q_after_retreat, float), qd=np.zeros(7),
+                        object_pose=np.asarray(object_pose, float), object_vel=np.zeros(3))
+        if self.grasp_cfg is None:
+            self.grasp_cfg = self._grasp_configuration(st)
+            if self.grasp_cfg is None:
+                return False
+        q = st.q.copy()
+        c = q[5:7] + rot(q[4]) @ self.c_body
+        q[4] = self._aligned_theta(st)
+        q[5:7] = c - rot(q[4]) @ self.c_body
+        return self.alignment_legs(RobotState(0.0, q, st.qd, st.object_pose, st.object_vel)) is not None
+
+    def _build_pre_approach_path(self, t0: float, state: RobotState) -> Maneuver:
+        start = self._pose_now(state)
+        legs = self.alignment_legs(state)
+        if legs is None:
+            self.abort(t0, Reason.NO_SAFE_PATH, "no collision-free straight-line path to the pre-approach point")
+            return Hold("abort", start, t0)
+        for i, goal in enumerate(legs[1:-1]):
+            self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
+                                       lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
+        if len(legs) > 1:  # the last leg aims at where the pre-approach point is by then
+            self._steps.insert(len(legs) - 2, Step(
+                Phase.P1_ALIGNMENT, f"translate_{len(legs)}",
+                lambda t1, s: self._translate(t1, s, "translate", self._pre_approach(s)[0])))
+        return self._translate(t0, state, "translate", legs[0], start)
 
     def _path_clear(self, state: RobotState, points: list[np.ndarray]) -> bool:
         q = state.q.copy()

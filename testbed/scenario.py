@@ -368,6 +368,11 @@ def room_problems(scn: Scenario, cfg: TestbedConfig, geom: RobotGeometry | None 
         out.append(f"start: {member} {ex * 1e3:.0f} mm too close to the edge")
     plan = plan or plan_retreat(geom, q, scn.object_pose, cfg.control.eps_A, cfg.control.boundary_layer)
     if plan.feasible:
+        from testbed.control.supervisor import Supervisor  # noqa: PLC0415 - composition-level check
+
+        if not Supervisor(cfg, geom.params, np.asarray(scn.target_pose, float), geom).alignment_feasible(
+                plan.final_q, scn.object_pose):
+            out.append("alignment: no straight-line path on the table to the pre-approach point")
         qe = np.asarray(plan.final_q, float)
         c = geom.centroid(qe)
         ex = _excess(c[None], geom.locked_radius(qe), box)
