@@ -25,18 +25,9 @@ import time
 
 import cv2
 import numpy as np
+from bench_vision import camera_config  # same field of view at another resolution (one definition)
 
-from testbed.config import default_config, with_overrides
 from testbed.mocksim.camera import MockCamera, random_scene
-
-
-def camera_config(width: int, height: int):
-    """The default camera with the same field of view at another resolution."""
-    base = default_config()
-    s = width / base.camera.width
-    return with_overrides(base, camera={"width": width, "height": height, "fx": base.camera.fx * s,
-                                        "fy": base.camera.fy * s, "cx": (width - 1) / 2,
-                                        "cy": (height - 1) / 2})
 
 
 def run(width: int, height: int, n: int, n_reference: int) -> dict:
