@@ -262,10 +262,15 @@ class Supervisor:
         preset_time = self._joint_move_builder(self.grasp_cfg.joints)(t0, state).duration
         need = closing * preset_time  # what the rod covers while the arms move
         if gap < need - 0.002:
-            self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
             # back by the shortfall plus what the rod covers during this move (~10 s)
             back = self._pose_now(state).centroid + (gap - need - closing * 10.0 - 0.01) * n_o
-            return self._translate(t0, state, "standoff", back)
+            if self._footprint_on_table(state.q, back):
+                self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
+                return self._translate(t0, state, "standoff", back)
+            if gap < -0.002:  # no room to back off, and Γ already meets the ε_A margin
+                self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifted within ε_A of Γ and the table "
+                                                    "leaves no room to back off")
+                return Hold("abort", self._pose_now(state), t0)
         return self._joint_move_builder(self.grasp_cfg.joints)(t0, state)
 
     def _build_align_rotation(self, t0: float, state: RobotState) -> Maneuver:
