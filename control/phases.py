@@ -35,4 +35,3 @@ class Reason(Enum):
     OPERATOR_ABORT = "operator_abort"
     OPERATOR_HOLD = "operator_hold"
     RESUME = "resume"
-    SAFETY = "safety_trip"

@@ -8,6 +8,7 @@ import pytest
 
 from testbed.config import default_config, default_toml_text
 from testbed.model import DualArmModel, RobotParams
+from testbed.model.geometry import RobotGeometry
 
 
 @pytest.fixture(scope="session")
@@ -23,6 +24,11 @@ def params():
 @pytest.fixture(scope="session")
 def model(params):
     return DualArmModel(params)
+
+
+@pytest.fixture(scope="session")
+def geom(cfg):
+    return RobotGeometry(cfg)
 
 
 @pytest.fixture

@@ -12,7 +12,6 @@ from shapely.geometry import LineString, Point, Polygon
 
 from testbed.model.frames import rot
 from testbed.model.geometry import (
-    RobotGeometry,
     Shape,
     elbow_bound,
     paper_c2_angles,
@@ -23,11 +22,6 @@ from testbed.model.geometry import (
 D = math.radians
 UPRIGHT = [D(90), 0.0, D(90), 0.0]
 DET = settings(derandomize=True, database=None, deadline=None)  # deterministic runs
-
-
-@pytest.fixture(scope="module")
-def geom(cfg):
-    return RobotGeometry(cfg)
 
 
 def q_of(joints, th0=0.0, X=0.0, Y=0.0) -> np.ndarray:

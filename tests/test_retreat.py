@@ -25,11 +25,6 @@ D = math.radians
 
 
 @pytest.fixture(scope="module")
-def geom(cfg):
-    return RobotGeometry(cfg)
-
-
-@pytest.fixture(scope="module")
 def plans(cfg, geom):
     out = {}
     for name in ("default", "case1", "case2", "case3", "case4", "case4_infeasible"):

@@ -11,7 +11,6 @@ import pytest
 
 from testbed.messages import BaseWrench, GripperCommand, JointCommand, JointMode, RobotState, ValveCommand
 from testbed.model import rot
-from testbed.model.geometry import RobotGeometry
 from testbed.safety import (
     ProposedActuation,
     SafetyInputs,
@@ -23,11 +22,6 @@ from testbed.safety import (
 Q0 = np.array([math.pi / 2, 0.3, math.pi / 2, -0.3, 0.0, 0.0, 0.0])
 D = 1e-6  # the step across each threshold
 T = 10.0  # the test time
-
-
-@pytest.fixture(scope="module")
-def geom(cfg):
-    return RobotGeometry(cfg)
 
 
 @pytest.fixture

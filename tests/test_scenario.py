@@ -10,7 +10,6 @@ import pytest
 import tomli_w
 
 from testbed.control.retreat import classify_case
-from testbed.model.geometry import RobotGeometry
 from testbed.scenario import (
     BUILTINS,
     FAULT_KINDS,
@@ -21,11 +20,6 @@ from testbed.scenario import (
 )
 
 D = math.radians
-
-
-@pytest.fixture(scope="module")
-def geom(cfg):
-    return RobotGeometry(cfg)
 
 
 def good_doc() -> dict:
