@@ -31,7 +31,7 @@ def _one(args: tuple[int, float, bool]) -> dict:
     cfg = default_config()
     scen = load_scenario(f"random:{seed}", cfg)
     try:
-        return run_mission(cfg, scen, RunOptions(seed=seed, io="truth", imperfections=imperfections,
+        return run_mission(cfg, scen, RunOptions(seed=seed, io="truth", estimator="truth", imperfections=imperfections,
                                                  model_error=model_error))
     except Exception as e:  # a crash is a failure to report, not a reason to lose the run
         return {"seed": seed, "outcome": "exception", "reason": repr(e), "success": False}

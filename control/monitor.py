@@ -42,6 +42,12 @@ class RequirementsMonitor:
         self.min_clearance = math.inf
         self.last_clearance: tuple[float, object] | None = None  # (t, Clearances) of the last check
 
+    @property
+    def floor(self) -> float:
+        """The clearance floor of the current step (m): the layer, or less where a step
+        started closer (see `check`)."""
+        return self._floor if self._floor > 0 else self.layer
+
     def begin_approach(self, t: float, state: RobotState) -> None:
         """Start of P2. The monotone window [t', t1] of (b) opens once the
         closing is under way (‖Δp‖ 1 mm below its start): before that the base

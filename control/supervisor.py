@@ -113,12 +113,16 @@ class Supervisor:
         self._transition(t, Phase.P1_ALIGNMENT, Reason.START, "alignment")
         self._plan_alignment(t, state)
 
-    def abort(self, t: float, reason: Reason = Reason.OPERATOR_ABORT, detail: str = "") -> None:
+    def abort(self, t: float, reason: Reason | str = Reason.OPERATOR_ABORT, detail: str = "") -> None:
+        """End the mission now. `reason` is a Reason, or the typed reason of a stage outside
+        control (a safety trip: "drive_fault", "estop_operator", ...), which becomes the
+        mission's reason as it is."""
         if self.phase in (Phase.DONE, Phase.ABORT):
             return
         self.outcome = "infeasible" if reason in (Reason.INFEASIBLE, Reason.NO_GRASP_CONFIGURATION,
                                                   Reason.NO_SAFE_PATH) else "aborted"
-        self._transition(t, Phase.ABORT, reason, detail or reason.value)
+        text = reason.value if isinstance(reason, Reason) else str(reason)
+        self._transition(t, Phase.ABORT, reason, detail or text)
         self._steps.clear()
         self._current = None
 
@@ -510,11 +514,11 @@ class Supervisor:
         if step.name == "release":
             self.payload = None
 
-    def _transition(self, t: float, phase: Phase, reason: Reason, detail: str) -> None:
+    def _transition(self, t: float, phase: Phase, reason: Reason | str, detail: str) -> None:
         old = self.phase
         self.phase = phase
-        self.reason = reason.value
-        self._event(t, "phase", reason.value, {"from": old.value, "to": phase.value, "detail": detail})
+        self.reason = reason.value if isinstance(reason, Reason) else str(reason)
+        self._event(t, "phase", self.reason, {"from": old.value, "to": phase.value, "detail": detail})
 
     def _event(self, t: float, kind: str, reason: str, detail: dict) -> None:
         self._pending.append(Event(t, kind, reason, detail))

@@ -152,7 +152,21 @@ class EkfTuning:
     object_alpha_psd: float = 3.0e-9  # (rad/s²)² s
     gyro_bias_tau: float = 100.0  # s, correlation time of the bias instability
     joint_velocity_sigma: float = 2.0e-5  # rad/s, drive velocity (beyond quantization)
-    grasp_sigma: float = 2.0e-4  # m, compliance of the grasp (object obs while attached)
+    # Compliance of the grasp (object observations while attached): the rod settles in the
+    # jaws after the offset is frozen, and the grippers over the rod's ends pull its markers'
+    # edges (0.2-0.7 mm on the mock); the base's own markers keep the composite's pose.
+    grasp_sigma: float = 1.0e-3  # m
+    grasp_angle_sigma: float = math.radians(0.2)  # rad
+    # Vision error floor, added to every pose observation's covariance (per axis, for a pose
+    # from ONE marker; n markers: / √n). The pipeline's covariance is its per-frame noise,
+    # but a marker's corners also carry errors that persist from frame to frame: the
+    # sub-pixel bias of a marker sliding across the pixel grid (pixel locking, ~0.05-0.1 mm
+    # at 30 mm/s on the default camera) and, near the grasp, an arm's edge beside a marker
+    # pulling its corner refinement (0.3 mm with 2 rod markers, up to 1 mm with 1). Fused
+    # at 60 Hz as white noise they made the filter overconfident: its gate rejected good
+    # frames once the base moved and most rod frames in the approach (issue 7 closed loop).
+    vision_marker_floor: float = 4.0e-4  # m
+    vision_angle_floor: float = math.radians(0.006)  # rad
     friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
     stiction_time: float = 0.02  # s: near zero speed the friction is unknown for about this long
     max_step: float = 0.005  # s, longest single propagation step
@@ -277,6 +291,8 @@ class MissionEKF:
         self._Hj: dict = {}
         self._all_joints = np.arange(4)
         self._base_model = _pose_model(BASE_POSE)
+        self._floors = {n: np.diag([tn.vision_marker_floor ** 2 / n] * 2 + [tn.vision_angle_floor ** 2 / n])
+                        for n in range(1, 9)}
         self._object_model = _pose_model(OBJ_POSE)
         self._cap = 1024  # records; the history is pruned by time long before (125 at 250 Hz)
         lim = cfg.limits
@@ -511,10 +527,15 @@ class MissionEKF:
             self._A_cur = self._attach() @ self._A_cur
         elif not grasped and self._grasp is not None:
             self._grasp = None
-            # Letting go nudges the rod: some velocity uncertainty (1 mm/s, 0.1°/s).
-            self.core.P[20, 20] += 1e-6
-            self.core.P[21, 21] += 1e-6
-            self.core.P[22, 22] += math.radians(0.1) ** 2
+            # While attached the rod was only known to the grasp's compliance; letting go
+            # also nudges it: some velocity uncertainty (1 mm/s, 0.1°/s).
+            P, tn = self.core.P, self.tuning
+            P[17, 17] += tn.grasp_sigma ** 2
+            P[18, 18] += tn.grasp_sigma ** 2
+            P[19, 19] += tn.grasp_angle_sigma ** 2
+            P[20, 20] += 1e-6
+            P[21, 21] += 1e-6
+            P[22, 22] += math.radians(0.1) ** 2
 
     # -- measurements ---------------------------------------------------------
     def update_joints(self, m: JointMeasurement) -> bool:
@@ -622,12 +643,13 @@ class MissionEKF:
                 self._stats["vision_object"].dropped += 1
                 return None
             pose, cov = em.pose_from_points(pts, self._grip_body, cov)
-            return self._object_item(obs.t, pose, cov)
+            return self._object_item(obs.t, pose, cov + self._floor(1))
         if not isinstance(obs, PoseObservation):
             raise TypeError(f"update_vision: expected a PoseObservation or "
                             f"GripPointsObservation, got {type(obs).__name__}")
         pose = np.asarray(obs.pose, float)
         cov = np.asarray(obs.cov, float)
+        cov = cov + self._floor(obs.n_markers)
         if obs.body == "object":
             return self._object_item(obs.t, pose, cov)
         if obs.body != "base":
@@ -642,6 +664,9 @@ class MissionEKF:
             return None
         return _Item("vision_base", pose, cov, self._base_model, (2,))
 
+    def _floor(self, n_markers: int) -> np.ndarray:
+        return self._floors[min(max(int(n_markers), 1), 8)]
+
     def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray) -> _Item | None:
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             self._stats["vision_object"].dropped += 1
@@ -652,7 +677,7 @@ class MissionEKF:
             self._try_init(t)
             return None
         if self._grasp is not None:
-            cov = cov + np.diag([self.tuning.grasp_sigma ** 2] * 2 + [0.0])
+            cov = cov + np.diag([self.tuning.grasp_sigma ** 2] * 2 + [self.tuning.grasp_angle_sigma ** 2])
         return _Item("vision_object", pose, cov, self._object_model, (2,))
 
     # -- the update itself ----------------------------------------------------

@@ -27,6 +27,9 @@ import numpy as np
 class MarkerDetection:
     id: int
     corners: np.ndarray  # (4, 2) pixels, OpenCV order
+    # Something lies across the marker's edges or its quiet zone (an arm passing over it):
+    # its corners are biased, so the pipeline does not use it (see `refine_edges`).
+    occluded: bool = False
 
 
 def dictionary_by_name(name: str) -> cv2.aruco.Dictionary:
@@ -79,14 +82,22 @@ _PROFILES = 12  # profiles across each edge
 _SAMPLES = 17  # samples along each profile, over ±0.6 cell
 _ITERATIONS = 3  # re-centring passes of the profiles on the edge
 _REACH = 0.6  # half-length of a profile, in cells (less than the one-cell border)
+# A profile end this far (fraction of the edge's contrast) from its edge's ink or paper level
+# means something else lies there; the noise is ~2 % of the contrast at the default camera.
+_INTRUSION = 0.25
 
 
 def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corners of markers (M, 4, 2) re-located from their four outer edges.
 
-    Returns (corners (M, 4, 2), ok (M,)); where ok is False the input corners
-    are returned unchanged.
+    Returns (corners (M, 4, 2), ok (M,), clear (M,)); where ok is False the
+    input corners are returned unchanged (and `clear` is False: OpenCV's own
+    corners are off by 0.1-0.4 px). `clear` is also False where some profile
+    does not run from ink to paper like the rest of its edge (an arm or
+    another body over the edge or the quiet zone beside it): such a marker is
+    still detected, but its edge positions are pulled by up to a pixel (0.3-1 mm
+    on the rod's markers during the grasp), so it must not be fused.
 
     OpenCV's corner refinement (cornerSubPix) looks at a few pixels round each
     corner and is biased by ~0.1-0.4 px on markers of a few pixels per cell
@@ -130,6 +141,10 @@ def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
         n = (v - ink) / np.where(contrast > 0, contrast, 1.0)
         area = np.sum((n[..., 1:] + n[..., :-1]) * 0.5 * dd, axis=-1)
         shift = np.clip(shift + a[:, None, None] - area, -a[:, None, None], a[:, None, None])
+    # Each profile's own ends against its edge's levels (quiet zone and border intact).
+    rel_out = (v[..., -2:].mean(axis=-1) - ink[..., 0]) / np.where(contrast > 0, contrast, 1.0)[..., 0]
+    rel_in = (v[..., :2].mean(axis=-1) - ink[..., 0]) / np.where(contrast > 0, contrast, 1.0)[..., 0]
+    clear = np.all((rel_out > 1.0 - _INTRUSION) & (rel_in < _INTRUSION), axis=(1, 2))
     edge = base + shift[..., None] * normal[:, :, None, :]  # (M, 4, k, 2)
     und = camera.normalize(edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
     # Total least squares line per edge: centroid and principal direction
@@ -149,7 +164,7 @@ def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
     px = camera.project_normalized(out.reshape(-1, 2)).reshape(M, 4, 2) if camera is not None else out
     moved = np.linalg.norm(px - c, axis=2).max(axis=1)
     ok &= np.all(np.isfinite(px), axis=(1, 2)) & (moved <= np.maximum(2.0, 0.8 * cell))
-    return np.where(ok[:, None, None], px, c), ok
+    return np.where(ok[:, None, None], px, c), ok, clear & ok
 
 
 def _to_gray(image: np.ndarray) -> np.ndarray:
@@ -270,8 +285,8 @@ class MarkerDetector:
                 found.extend(self.detect_region(gray, self._next_tile(gray.shape)))
         found = self._unique(found)
         if self.edges and found:
-            px, _ = refine_edges(gray, np.array([f.corners for f in found]), self.cells, self.camera)
-            found = [MarkerDetection(f.id, p) for f, p in zip(found, px, strict=True)]
+            px, _, clear = refine_edges(gray, np.array([f.corners for f in found]), self.cells, self.camera)
+            found = [MarkerDetection(f.id, p, not c) for f, p, c in zip(found, px, clear, strict=True)]
         if self.track:
             self._update(found)
         return found

@@ -202,10 +202,12 @@ class VisionPipeline:
         good: dict[str, list[tuple]] = {"base": [], "object": [], "table": []}
         known = []
         for d in dets:
-            if d.id in self.markers:
-                known.append(d)
-            else:
+            if d.id not in self.markers:
                 rejected[d.id] = "unknown_id"
+            elif d.occluded:
+                rejected[d.id] = "occluded"
+            else:
+                known.append(d)
         if known:
             # All corners of the frame at once: undistort, onto each marker's
             # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).

@@ -250,6 +250,10 @@ class MockCamera:
         self._index = 0
         self._pending: Frame | None = None
         self.dropped = 0
+        # Fault injection: markers covered (their ids; the body's face shows instead) and a dark
+        # camera (lens capped, lights off: every pixel black).
+        self.hidden: set[int] = set()
+        self.dark = False
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.markers.dictionary))
         self._cells = dictionary.markerSize + 2  # data bits plus a one-cell black border
         bits = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, self._cells, borderBits=1)
@@ -315,7 +319,10 @@ class MockCamera:
         if self.drop_rate > 0 and self._rng.random() < self.drop_rate:
             self.dropped += 1
             return None
-        image = self.render_image(q, object_pose, qd, object_vel)
+        if self.dark:
+            image = np.zeros(self.geometry.size[::-1], np.uint8)
+        else:
+            image = self.render_image(q, object_pose, qd, object_vel)
         frame = Frame(index, float(t), image, self.name, float(t) + self.latency)
         self._pending = frame
         return frame
@@ -463,7 +470,7 @@ class MockCamera:
         A = A8.astype(np.float32)
         A *= np.float32(1 / 255)
         for item in layer.items:
-            if isinstance(item, _Patch):
+            if isinstance(item, _Patch) and item.id not in self.hidden:
                 self._paint_patch(P, A, (x0, y0), item)
         if kernel is None and self.psf_sigma > 0:  # at rest: the separable PSF alone
             P, A = self._psf(P), self._psf(A)

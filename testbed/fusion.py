@@ -17,7 +17,7 @@ import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.estimation.ekf import EkfHealth, MissionEKF
-from testbed.estimation.vision import VisionPipeline
+from testbed.estimation.vision import VisionPipeline, VisionResult
 from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
 from testbed.model import RobotParams
 from testbed.model.camera_geometry import Frame
@@ -55,7 +55,10 @@ class SensorFusion:
 
     def on_frame(self, frame: Frame) -> None:
         """Run the pipeline on a frame; fuse what it saw at the frame's capture time."""
-        res = self.pipeline.process(frame)
+        self.on_result(self.pipeline.process(frame))
+
+    def on_result(self, res: VisionResult) -> None:
+        """Fuse a frame's vision result (from this pipeline or a vision thread/node)."""
         c = self.counters
         c.frames += 1
         if not res.observations:
@@ -64,8 +67,7 @@ class SensorFusion:
             return
         c.observations += len(res.observations)
         c.t_last_vision = res.t
-        for obs in res.observations:
-            self.ekf.update_vision(obs)
+        self.ekf.update_vision(list(res.observations))  # one frame: one stacked correction
 
     def on_valves(self, cmd: ValveCommand) -> None:
         self.ekf.apply_valve_command(cmd)
@@ -84,3 +86,51 @@ class SensorFusion:
 
     def health(self) -> EkfHealth:
         return self.ekf.health()
+
+
+class FusedState:
+    """The loop's state source on sensors: the EKF fed with what `io` delivered this tick.
+
+    `io` gives `measurements(t)` (the CAN poll: joints, gyro samples) and `frames(t)`
+    (camera frames available by t, each with its capture time) or, with a vision
+    thread or a remote vision node, `vision_results(t)`.
+    """
+
+    def __init__(self, fusion: SensorFusion, io):
+        self.fusion = fusion
+        self.io = io
+
+    def sense(self, t: float) -> RobotState:
+        f = self.fusion
+        m = self.io.measurements(t)
+        f.on_joints(m.joints)
+        f.on_gyro(m.gyro)
+        results = getattr(self.io, "vision_results", None)
+        if results is not None:
+            for res in results(t):
+                f.on_result(res)
+        else:
+            for frame in self.io.frames(t):
+                f.on_frame(frame)
+        f.predict(t)
+        return f.state(t)
+
+    @property
+    def ready(self) -> bool:
+        return self.fusion.ready
+
+    @property
+    def trusted(self) -> bool:
+        return self.fusion.ready
+
+    def t_vision(self) -> float | None:
+        return self.fusion.counters.t_last_vision
+
+    def on_valves(self, cmd: ValveCommand) -> None:
+        self.fusion.on_valves(cmd)
+
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        self.fusion.on_joint_torques(t, tau)
+
+    def on_grasp(self, t: float, grasped: bool) -> None:
+        self.fusion.on_grasp(t, grasped)

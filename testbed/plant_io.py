@@ -21,17 +21,77 @@ from pathlib import Path
 import can
 import numpy as np
 
-from testbed.config import TestbedConfig
-from testbed.drivers.bus import CanBus, VirtualClock
-from testbed.drivers.canio import CanMeasurements, CanNodes
+from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.drivers.bus import BUS_OFF, FAILED, PASSIVE, CanBus, VirtualClock
+from testbed.drivers.canio import CanHealth, CanMeasurements, CanNodes
 from testbed.drivers.od import Mode
-from testbed.messages import GripperCommand, GripperState, JointCommand, JointMode, RobotState, ValveCommand
+from testbed.estimation.vision import VisionPipeline
+from testbed.messages import (
+    GripperCommand,
+    GripperState,
+    JointCommand,
+    JointMode,
+    RobotState,
+    ValveCommand,
+    ValveState,
+)
 from testbed.mocksim.camera import MockCamera
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.plant import MockPlant
 from testbed.model.camera_geometry import Frame
 
 _channels = itertools.count()
+
+
+class ValveWatch:
+    """Which valves the board reports open although no command opens them (stuck open).
+
+    The board's status (VALVE_STATUS, every 20 ms) carries the valves actually open; a
+    valve may be open from its period's start + open delay to start + on-time + close delay
+    (plus one status period of slack for the frame's own age). Open outside that window
+    in `confirm` status frames in a row: stuck.
+    """
+
+    def __init__(self, cfg: TestbedConfig, confirm: int = 3, slack: float = 0.02):
+        th = cfg.thrusters
+        self.names = [v.name for v in th.valve]
+        self.period, self.confirm, self.slack = th.pwm_period, confirm, slack
+        self.delay = th.open_delay + th.close_delay
+        self._cmds: list[ValveCommand] = []
+        self._count = np.zeros(len(self.names), int)
+        self._last_status: float | None = None
+
+    def command(self, cmd: ValveCommand) -> None:
+        self._cmds = [c for c in self._cmds if c.t > cmd.t - 2 * self.period] + [cmd]
+
+    def _allowed(self, t: float) -> np.ndarray:
+        ok = np.zeros(len(self.names), bool)
+        for c in self._cmds:
+            if c.t - self.slack <= t < c.t + self.period + self.slack:
+                ok |= t <= c.t + np.asarray(c.on_times, float) + self.delay + self.slack
+        return ok
+
+    def stuck(self, status: ValveState | None) -> tuple[str, ...]:
+        if status is not None and status.t != self._last_status:
+            self._last_status = status.t
+            mask = np.array([(status.open_mask >> i) & 1 for i in range(len(self.names))], bool)
+            bad = mask & ~self._allowed(status.t)
+            self._count = np.where(bad, self._count + 1, 0)
+        return tuple(n for n, c in zip(self.names, self._count, strict=True) if c >= self.confirm)
+
+
+def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t: float) -> dict:
+    """The safety stage's view of the CAN devices (drives, IMU, e-stop node, valve board)."""
+    faults = {JOINT_NAMES[i]: str(f) for i, f in enumerate(h.drives.active_faults) if f is not None}
+    lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
+    g = m.latest_gyro
+    return {"t_joints": m.joints.t if bool(np.all(m.joints.valid)) else None,
+            "t_gyro": None if g is None else g.t,
+            "drive_faults": faults, "heartbeat_lost": lost,
+            "bus_off": h.bus.state in (BUS_OFF, FAILED), "error_passive": h.bus.state == PASSIVE,
+            "estop_hardware": bool(m.estop is not None and m.estop.pressed),
+            "estop_hardware_stale": bool(h.estop_stale),
+            "valves_stuck": valves.stuck(m.valves)}
 
 
 def truth_state(truth) -> RobotState:
@@ -48,12 +108,20 @@ class TruthIO:
         self.cfg = cfg
         self.plant = plant
         self._max_tau = np.array([cfg.drive_for(j).max_torque for j in ("theta1", "theta2", "theta1p", "theta2p")])
+        self._hold: np.ndarray | None = None
 
     def start(self, t: float) -> None:
         pass
 
     def ready(self, t: float) -> bool:
         return True
+
+    def now(self) -> float:
+        return self.plant.t
+
+    def advance(self, t_next: float) -> None:
+        """The plant steps to the next tick (lockstep on the virtual clock)."""
+        self.plant.step(t_next - self.plant.t)
 
     def state(self, t: float) -> RobotState:
         return truth_state(self.plant.truth())
@@ -65,21 +133,33 @@ class TruthIO:
         closed, holding = self.plant.gripper_state()
         return GripperState(t, closed, holding)
 
-    def send_joints(self, t: float, tau: np.ndarray) -> None:
+    def send_joint(self, cmd: JointCommand) -> None:
+        if cmd.mode is JointMode.HOLD:  # no drive here to hold: a stiff PD on the truth
+            pos, vel = self.plant.joint_state()
+            ref = pos if cmd.position is None else np.asarray(cmd.position, float)
+            self._hold = ref if self._hold is None else self._hold
+            tau = 20.0 * (self._hold - pos) - 2.0 * vel
+        else:
+            self._hold = None
+            tau = np.asarray(cmd.torque, float)
         self.plant.set_joint_torques(np.clip(tau, -self._max_tau, self._max_tau))
 
-    def send_valves(self, t: float, on_times: np.ndarray) -> None:
-        self.plant.set_valve_command(t, on_times)
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self.plant.set_valve_command(cmd.t, np.asarray(cmd.on_times, float))
 
-    def send_grippers(self, t: float, close: tuple[bool, bool]) -> None:
+    def send_grippers(self, cmd: GripperCommand) -> None:
         for arm in (0, 1):
-            self.plant.set_gripper(arm, close[arm])
+            self.plant.set_gripper(arm, cmd.close[arm])
 
-    def after_tick(self, t: float) -> None:
+    def quick_stop(self) -> None:
         pass
 
-    def health(self) -> dict:
-        return {}
+    def safety_inputs(self, t: float) -> dict:
+        """Direct calls: every sensor is fresh and no device can fail."""
+        return {"t_joints": t, "t_gyro": t}
+
+    def t_vision(self) -> float | None:
+        return self.plant.t
 
     def close(self) -> None:
         pass
@@ -97,6 +177,8 @@ class BusIO:
         # The overhead camera: frames rendered from truth at the frame times and
         # delivered after their latency (DESIGN §5, determinism).
         self.camera = MockCamera(cfg, seed) if camera else None
+        self.pipeline = VisionPipeline(cfg) if camera else None
+        self._results: list = []
         self._frame_period = 1.0 / cfg.camera.fps
         self._next_frame = 0.0
         self._frames: list[Frame] = []
@@ -112,10 +194,38 @@ class BusIO:
         self._polled_at = -1.0
         self._gyro = 0.0
         self._gyro_seen = False
+        self._valves = ValveWatch(cfg)
 
     def start(self, t: float) -> None:
         self.clock.t = t
         self.nodes.start(t, mode=Mode.CST, peer=self.mock.service)
+
+    def now(self) -> float:
+        return self.plant.t
+
+    def advance(self, t_next: float) -> None:
+        """The mock's devices answer (frames on the virtual bus), the camera exposes, then the
+        plant steps to the next tick: lockstep on the virtual clock (DESIGN §5, determinism)."""
+        t = self.plant.t
+        self.mock.step(t)
+        if self.camera is not None and t >= self._next_frame - 1e-9:
+            self._next_frame += self._frame_period
+            tr = self.plant.truth()
+            frame = self.camera.render(t, tr.q, tr.object_pose, tr.qd, tr.object_vel)
+            if frame is not None:
+                self._frames.append(frame)
+        # The vision thread's work, between ticks (as on hardware, outside the control tick):
+        # every frame available by the next tick is processed now and its result handed over
+        # at its availability time.
+        for f in self.frames(t_next):
+            self._results.append((f.t_available if f.t_available is not None else f.t, self.pipeline.process(f)))
+        self.plant.step(t_next - t)
+
+    def vision_results(self, t: float) -> list:
+        """Vision results of the frames available by t (each keeps its capture time)."""
+        ready = [r for ta, r in self._results if ta <= t + 1e-12]
+        self._results = [(ta, r) for ta, r in self._results if ta > t + 1e-12]
+        return ready
 
     def _poll(self, t: float) -> CanMeasurements:
         if self._polled_at != t:
@@ -134,6 +244,8 @@ class BusIO:
         return bool(np.all(m.joints.valid) and self.nodes.drives.health(t).all_enabled and self._gyro_seen)
 
     def state(self, t: float) -> RobotState:
+        """Truth-estimator mode on the bus: joints from the drives, base rate from the IMU, the
+        base and object poses from the mock's truth (the controller-development mode)."""
         m = self._poll(t)
         truth = self.plant.truth()
         q = truth.q.copy()
@@ -144,23 +256,25 @@ class BusIO:
         return RobotState(t=t, q=q, qd=qd, object_pose=truth.object_pose, object_vel=truth.object_vel,
                           grasped=all(truth.grasped), source="bus+truth")
 
-    def joints(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        m = self._poll(t)
-        return m.joints.position, m.joints.velocity
+    def t_vision(self) -> float | None:
+        return self.plant.t  # truth-estimator mode: the poses are always fresh
 
     def grippers(self, t: float) -> GripperState:
         m = self._poll(t)
         return m.grippers if m.grippers is not None else GripperState(t, (False, False), (False, False))
 
-    def send_joints(self, t: float, tau: np.ndarray) -> None:
-        self.nodes.send_joint(JointCommand(t=t, mode=JointMode.TORQUE, torque=np.asarray(tau, float)))
+    def send_joint(self, cmd: JointCommand) -> None:
+        self.nodes.send_joint(cmd)
 
-    def send_valves(self, t: float, on_times: np.ndarray) -> None:
-        self.nodes.send_valves(ValveCommand(t=t, on_times=np.asarray(on_times, float),
-                                            period=self.cfg.thrusters.pwm_period))
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self._valves.command(cmd)
+        self.nodes.send_valves(cmd)
 
-    def send_grippers(self, t: float, close: tuple[bool, bool]) -> None:
-        self.nodes.send_grippers(GripperCommand(t=t, close=close))
+    def send_grippers(self, cmd: GripperCommand) -> None:
+        self.nodes.send_grippers(cmd)
+
+    def quick_stop(self) -> None:
+        self.nodes.quick_stop()
 
     def measurements(self, t: float) -> CanMeasurements:
         return self._poll(t)
@@ -173,21 +287,39 @@ class BusIO:
         self._frames = later
         return ready
 
-    def after_tick(self, t: float) -> None:
-        self.mock.step(t)
-        if self.camera is not None and t >= self._next_frame - 1e-9:
-            self._next_frame += self._frame_period
-            tr = self.plant.truth()
-            frame = self.camera.render(t, tr.q, tr.object_pose, tr.qd, tr.object_vel)
-            if frame is not None:
-                self._frames.append(frame)
+    def safety_inputs(self, t: float) -> dict:
+        return device_safety_inputs(self._poll(t), self.nodes.health(), self._valves, t)
 
     def health(self) -> dict:
         h = self.nodes.health()
-        return {"bad_frames": h.bad_total, "bus_load": h.bus.load if hasattr(h.bus, "load") else None,
-                "missed_tpdo": dict(h.drives.missed_tpdo) if isinstance(h.drives.missed_tpdo, dict)
-                else h.drives.missed_tpdo}
+        return {"bad_frames": h.bad_total, "bus_load": h.bus.load, "bus_state": h.bus.state,
+                "missed_tpdo": list(h.drives.missed_tpdo)}
 
     def close(self) -> None:
         self.nodes.close()
         self.mock.close()
+
+
+class TruthSource:
+    """The loop's state source in truth mode (issue 4): `io.state(t)`, always trusted."""
+
+    def __init__(self, io: TruthIO | BusIO):
+        self.io = io
+
+    def sense(self, t: float) -> RobotState:
+        return self.io.state(t)
+
+    ready = True
+    trusted = True
+
+    def t_vision(self) -> float | None:
+        return self.io.t_vision()
+
+    def on_valves(self, cmd: ValveCommand) -> None:
+        pass
+
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        pass
+
+    def on_grasp(self, t: float, grasped: bool) -> None:
+        pass

@@ -83,6 +83,7 @@ class TripReason(StrEnum):
     CLEARANCE = "clearance"
     NON_MONOTONE = "non_monotone"
     ESTIMATOR = "estimator"
+    VALVE_STUCK = "valve_stuck"
 
 
 # Reasons under which a braking burn is not attempted: the valves may be
@@ -91,7 +92,7 @@ class TripReason(StrEnum):
 # loop cannot time a burn (overrun storm). Valves close instead.
 NO_BRAKE_REASONS = frozenset({
     TripReason.ESTOP_HARDWARE, TripReason.BUS_OFF, TripReason.ESTIMATOR,
-    TripReason.STALE_GYRO, TripReason.STALE_VISION, TripReason.OVERRUN,
+    TripReason.STALE_GYRO, TripReason.STALE_VISION, TripReason.OVERRUN, TripReason.VALVE_STUCK,
 })
 QUICK_STOP_REASONS = frozenset({TripReason.DRIVE_FAULT, TripReason.HEARTBEAT_LOST})
 
@@ -121,6 +122,9 @@ class SafetyInputs:
     drive_faults: dict[str, str] = field(default_factory=dict)  # joint -> what (str(DriveFault))
     heartbeat_lost: tuple[str, ...] = ()  # joints (nodes) whose heartbeat is lost
     bus_off: bool = False
+    # Valves the board reports open with no command opening them: nothing here can close
+    # them (no supply shut-off on the board), so every other valve closes and the drives hold.
+    valves_stuck: tuple[str, ...] = ()
     error_passive: bool = False  # reported, not a trip
     estop_operator: bool = False  # operator command (cmd/estop), latched by the caller until released
     estop_hardware: bool = False  # the e-stop chain frame says pressed
@@ -334,6 +338,8 @@ class SafetySupervisor:
             out[TripReason.HEARTBEAT_LOST] = {"nodes": list(inp.heartbeat_lost)}
         if inp.bus_off:
             out[TripReason.BUS_OFF] = {"error_passive": inp.error_passive}
+        if inp.valves_stuck:
+            out[TripReason.VALVE_STUCK] = {"valves": list(inp.valves_stuck)}
         if inp.overruns_in_row > self.overrun_budget:
             out[TripReason.OVERRUN] = {"in_row": inp.overruns_in_row, "total": inp.overruns_total,
                                        "budget": self.overrun_budget}
@@ -650,6 +656,11 @@ class SafetySupervisor:
         """Back to the safe-state output without a trip (orderly shutdown)."""
         self._brake = None
         self.state = SafetyState.DISARMED
+
+    @property
+    def braking(self) -> bool:
+        """A braking burn is under way (the safe state is not reached yet)."""
+        return self._brake is not None
 
     def status(self) -> SafetyStatus:
         blocking = tuple(r for r in self.blocking() if r in self.active) if self.active else ()

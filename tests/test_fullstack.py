@@ -1,13 +1,17 @@
-"""The full stack in the loop (issue 7, in progress): drivers on the bus, the
-rendered camera, the vision pipeline and the EKF give the controller its state.
+"""The full stack in the loop (issue 7): drivers on the bus, the rendered camera, the vision
+pipeline and the EKF give the controller its state; the runtime loop with the safety stage
+between control and actuation. Truth only scores.
 
-A short run only (the full-stack missions are long): the estimator starts from
-its first consistent vision fix and tracks the truth within the issue's limits.
+CI runs the default mission and a short tracking check; the built-in cases and the random
+draws (about 100 s wall each here) are `slow` (benchmarks/montecarlo_fullstack.py runs them).
 """
 
 from __future__ import annotations
 
 import math
+
+import pytest
+from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
 from testbed.scenario import load_scenario
@@ -18,10 +22,33 @@ CFG = default_config()
 
 def test_full_stack_estimate_tracks_truth_during_the_alignment():
     scen = load_scenario("default", CFG)
-    r = run_mission(CFG, scen, RunOptions(seed=3, io="bus", estimator="ekf", max_time=4.0))
-    assert r["estimator"] == "ekf" and r["outcome"] == "timeout"  # cut short on purpose
-    assert r["collisions"] == 0
+    r = run_mission(CFG, scen, RunOptions(seed=3, max_time=4.0))
+    assert r["estimator"] == "ekf" and r["io"] == "bus" and r["outcome"] == "timeout"  # cut short on purpose
+    assert r["collisions"] == 0 and r["safety_trips"] == []
     e = r["estimation_error"]
     assert e["base_position_rms_m"] <= 0.001
     assert e["base_attitude_rms_rad"] <= math.radians(0.1)
     assert [p["name"] for p in r["phases"]][0] == "alignment"
+    assert r["estimator_health"]["diverged"] is False
+
+
+def _full_stack_mission(name: str) -> dict:
+    scen = load_scenario(name, CFG)
+    r = run_mission(CFG, scen, RunOptions(seed=scen.seed or 0, model_error=0.1))
+    assert r["estimator"] == "ekf"
+    assert_placed_within_limits(r)
+    e = r["estimation_error"]
+    assert e["base_position_rms_m"] <= 0.001 and e["base_attitude_rms_rad"] <= math.radians(0.1)
+    assert e["grip_points_rms_m"] <= 0.001
+    assert r["safety_trips"] == []
+    return r
+
+
+def test_default_mission_placed_on_the_full_stack():
+    _full_stack_mission("default")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["case1", "case2", "case3", "case4"] + [f"random:{s}" for s in range(20)])
+def test_missions_placed_on_the_full_stack(name):
+    _full_stack_mission(name)

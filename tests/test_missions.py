@@ -24,7 +24,7 @@ CFG = default_config()
 
 def _run(spec: str, imperfections: bool, model_error: float, seed: int | None = None) -> dict:
     scen = load_scenario(spec, CFG)
-    return run_mission(CFG, scen, RunOptions(seed=scen.seed if seed is None else seed, io="truth",
+    return run_mission(CFG, scen, RunOptions(seed=scen.seed if seed is None else seed, io="truth", estimator="truth",
                                              imperfections=imperfections, model_error=model_error))
 
 

@@ -21,7 +21,8 @@ CFG = default_config()
 @pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])
 def test_builtin_cases_placed_through_the_bus(case):
     scen = load_scenario(case, CFG)
-    r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", imperfections=True, model_error=0.1))
+    r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
+                                          model_error=0.1))
     assert r["io"] == "bus"
     assert_placed_within_limits(r)
 
@@ -30,7 +31,7 @@ def test_builtin_cases_placed_through_the_bus(case):
 def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
     path = tmp_path / f"run{suffix}"
     scen = load_scenario("default", CFG)
-    r = run_mission(CFG, scen, RunOptions(seed=0, io="bus", can_log=str(path), max_time=3.0))
+    r = run_mission(CFG, scen, RunOptions(seed=0, io="bus", estimator="truth", can_log=str(path), max_time=3.0))
     assert r["can_log"] == str(path) and path.stat().st_size > 0
     db = load_dbc(CFG)
     dbc_ids = {m.frame_id: m for m in db.messages}

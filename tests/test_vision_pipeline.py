@@ -224,7 +224,7 @@ def test_real_photograph_markers_with_subpixel_corners():
     assert frac.mean() > 0.1  # not on the integer grid
     diff = np.concatenate([np.abs(d.corners - refd[d.id]) for d in found])
     assert np.median(diff) < 0.3 and diff.max() < 1.5  # OpenCV's sub-pixel corners agree
-    again, ok = refine_edges(img, corners, det.cells)
+    again, ok, _ = refine_edges(img, corners, det.cells)
     assert ok.all() and np.abs(again - corners).max() < 0.05  # a fixed point: converged
 
 

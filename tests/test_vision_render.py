@@ -141,7 +141,7 @@ def test_fast_renderer_matches_the_former_full_frame_renderer():
         dif.append((fast - ref)[moving])
         ids = [m.id for m in CFG.markers.marker if m.body != "table"]
         truth = np.array([_truth(CFG, i, q, obj, cam.geometry) for i in ids])
-        (a, ok_a), (b, ok_b) = (refine_edges(img.astype(np.uint8), truth, cam._cells) for img in (fast, ref))
+        (a, ok_a, _), (b, ok_b, _) = (refine_edges(img.astype(np.uint8), truth, cam._cells) for img in (fast, ref))
         assert ok_a.all() and ok_b.all()
         corner.append(a - b)
     d = np.concatenate(dif)

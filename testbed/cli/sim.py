@@ -35,6 +35,19 @@ def print_summary(res: dict) -> None:
     t.add_row("min clearance (before grasp)", "n/a" if mc is None else f"{mc * 1e3:.1f} mm")
     t.add_row("collisions / table violations", f"{res['collisions']} / {res['table_violations']}")
     t.add_row("gas used", f"{res['fuel_Ns']:.2f} N s")
+    e = res.get("estimation_error")
+    if e:
+        t.add_row("estimation error (RMS)", f"base {e['base_position_rms_m'] * 1e3:.3f} mm, "
+                                            f"{math.degrees(e['base_attitude_rms_rad']):.4f}°; grip points "
+                                            f"{(e['grip_points_rms_m'] or 0) * 1e3:.3f} mm")
+    for trip in res.get("safety_trips") or []:
+        tts = trip["time_to_safe_s"]
+        t.add_row("safety trip", f"{trip['reason']} at {trip['t_detect']:.3f} s, safe "
+                                 + ("not reached" if tts is None else f"{tts * 1e3:.0f} ms later"))
+    tm = res.get("timing")
+    if tm and tm.get("count"):
+        t.add_row("controller tick", f"p50 {tm['p50_s'] * 1e3:.2f} ms, p99 {tm['p99_s'] * 1e3:.2f} ms, "
+                                     f"max {tm['max_s'] * 1e3:.2f} ms")
     t.add_row("time", f"{res['sim_time_s']:.1f} s simulated in {res['wall_time_s']:.2f} s "
                       f"(real-time factor {res['realtime_factor']:.1f}×)")
     console.print(t)
@@ -46,12 +59,11 @@ def sim(
                                  help="NAME (default, case1..case4), FILE or random:SEED"),
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
     seed: int = typer.Option(None, "--seed", help="seed of the mock's imperfections (default: the scenario's)"),
-    truth: bool = typer.Option(False, "--truth", help="state from the mock's truth and direct calls, no bus "
-                                                      "(controller work)"),
+    truth: bool = typer.Option(False, "--truth", help="state from the mock's truth, by direct calls (controller "
+                                                      "work; with --bus through the CAN devices)"),
+    bus: bool = typer.Option(False, "--bus", help="with --truth: the devices on the CAN bus, poses from truth"),
     can_log: Path = typer.Option(None, "--can-log", help="log every CAN frame here; format by suffix: .log "
                                                          "(candump), .blf, .asc"),
-    full_stack: bool = typer.Option(False, "--full-stack", help="state from the EKF on encoders, IMU and the "
-                                                                "rendered camera (work in progress, issue 7)"),
     ideal: bool = typer.Option(False, "--ideal", help="switch every mock imperfection off"),
     model_error: float = typer.Option(0.0, "--model-error", help="controller mass/inertia error, e.g. 0.1 = ±10 %"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
@@ -66,16 +78,18 @@ def sim(
         scen = load_scenario(scenario, cfg)
     except ScenarioError as e:
         fail(str(e))
+    if bus and not truth:
+        fail("--bus goes with --truth (the full stack always runs on the bus)")
     if can_log is not None:
-        if truth:
-            fail("--can-log needs the bus: drop --truth")
+        if truth and not bus:
+            fail("--can-log needs the bus: drop --truth or add --bus")
         if can_log.suffix.lower() not in (".log", ".blf", ".asc"):
             fail(f"--can-log {can_log}: unknown log format {can_log.suffix!r}; use .log, .blf or .asc")
-    if full_stack and truth:
-        fail("--full-stack and --truth exclude each other")
-    opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="ekf" if full_stack else "truth",
+    if scen.faults and truth and not bus:
+        fail(f"scenario {scen.name!r} injects device faults: they need the bus (drop --truth or add --bus)")
+    opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth" if truth else "ekf",
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
-                      io="truth" if truth else "bus", can_log=str(can_log) if can_log else None)
+                      io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None)
     res = run_mission(cfg, scen, opts)
     print_summary(res)
     if json_path is not None:

@@ -1,0 +1,161 @@
+"""The physical testbed behind the loop's interface (`testbed run`, issue 7).
+
+Same drivers as on the mock (`CanNodes`: CiA 402 drives, DBC nodes), but on
+the configured python-can interface (`cfg.can`: socketcan, pcan, kvaser, ...)
+with a Notifier thread feeding the receive queue, stamped on the monotonic
+clock; the overhead camera grabs in its own thread (`drivers.camera`), and
+the vision pipeline runs in another (`VisionThread`), so a frame's 4-13 ms of
+processing never sits inside a 4 ms control tick. Results keep their capture
+time; the EKF fuses them in the past.
+
+Time: `now()` is the monotonic clock since start; `advance(t_next)` sleeps
+until that deadline (sleep, then a short spin). A tick that ends after its
+deadline is late: the loop's deadline monitor counts it.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+from testbed.config import TestbedConfig
+from testbed.drivers.bus import CanBus
+from testbed.drivers.camera import open_source
+from testbed.drivers.canio import CanMeasurements, CanNodes
+from testbed.drivers.od import Mode
+from testbed.estimation.vision import VisionPipeline, VisionResult
+from testbed.messages import GripperCommand, GripperState, JointCommand, ValveCommand
+from testbed.model.camera_geometry import FrameSource
+from testbed.plant_io import ValveWatch, device_safety_inputs
+from testbed.timing import sleep_until
+
+
+class VisionThread:
+    """Frames from a FrameSource through the pipeline in a thread; results to a bounded queue.
+
+    The newest frame wins: the source keeps only the latest, and a full queue drops its
+    oldest result (a stale pose is worth less than the next one), counted in `dropped`.
+    """
+
+    def __init__(self, cfg: TestbedConfig, source: FrameSource, *, maxsize: int = 8):
+        self.pipeline = VisionPipeline(cfg)
+        self.source = source
+        self.results: queue.Queue[VisionResult] = queue.Queue(maxsize)
+        self.dropped = 0
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="vision", daemon=True)
+
+    def start(self) -> VisionThread:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frame = self.source.read()
+                if frame is None:
+                    self._stop.wait(0.001)
+                    continue
+                res = self.pipeline.process(frame)
+                try:
+                    self.results.put_nowait(res)
+                except queue.Full:
+                    self.results.get_nowait()
+                    self.dropped += 1
+                    self.results.put_nowait(res)
+        except BaseException as e:  # noqa: BLE001 - reported to the loop (stale vision trips)
+            self.error = e
+
+    def take(self) -> list[VisionResult]:
+        out = []
+        while True:
+            try:
+                out.append(self.results.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.source.close()
+
+
+class HardwareIO:
+    """The real bus and camera on the monotonic clock; the loop's `LoopIO`."""
+
+    name = "hardware"
+
+    def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
+                 monotonic=time.monotonic):
+        self.cfg = cfg
+        self._mono = monotonic
+        self._t0 = monotonic()
+        self.clock = lambda: self._mono() - self._t0
+        bus = CanBus.from_config(cfg, self.clock, use_notifier=True, log_path=can_log)
+        self.nodes = CanNodes(cfg, bus, clock=self.clock)
+        # The camera stamps its frames on the run's clock (drivers.camera maps the device's
+        # own stamps onto it), so vision results need no shifting.
+        c = cfg.camera
+        try:
+            source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure, clock=self.clock)
+        except Exception:
+            self.nodes.close()
+            raise
+        self.vision = VisionThread(cfg, source).start()
+        self._valves = ValveWatch(cfg)
+        self._meas: CanMeasurements | None = None
+        self._polled_at: float | None = None
+        self.late = 0  # ticks that ended after their deadline
+
+    def start(self, t: float) -> None:
+        self.nodes.start(t, mode=Mode.CST)
+
+    def now(self) -> float:
+        return self.clock()
+
+    def advance(self, t_next: float) -> None:
+        deadline = int((t_next + self._t0) * 1e9)
+        lateness = sleep_until(deadline, lambda: int(self._mono() * 1e9))
+        if lateness > 0:
+            self.late += 1
+
+    def measurements(self, t: float) -> CanMeasurements:
+        if self._polled_at != t:
+            self._meas = self.nodes.poll(t)
+            self._polled_at = t
+        return self._meas
+
+    def vision_results(self, t: float) -> list[VisionResult]:
+        return self.vision.take()
+
+    def ready(self, t: float) -> bool:
+        m = self.measurements(t)
+        return bool(m.joints.valid.all() and self.nodes.drives.health(t).all_enabled and m.latest_gyro is not None)
+
+    def grippers(self, t: float) -> GripperState:
+        m = self.measurements(t)
+        return m.grippers if m.grippers is not None else GripperState(t, (False, False), (False, False))
+
+    def send_joint(self, cmd: JointCommand) -> None:
+        self.nodes.send_joint(cmd)
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self._valves.command(cmd)
+        self.nodes.send_valves(cmd)
+
+    def send_grippers(self, cmd: GripperCommand) -> None:
+        self.nodes.send_grippers(cmd)
+
+    def quick_stop(self) -> None:
+        self.nodes.quick_stop()
+
+    def safety_inputs(self, t: float) -> dict:
+        return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
+
+    def close(self) -> None:
+        try:
+            self.vision.close()
+        finally:
+            self.nodes.close()

@@ -1,0 +1,359 @@
+"""The real-time loop (issue 7): one loop for the physical testbed and the mock.
+
+Per tick of the joint loop (cfg.rates.joint_loop, 250 Hz), DESIGN §5:
+
+    measurements in (SYNC → TPDOs, gyro, valve board, grippers, e-stop)
+    → estimator: predict to the tick time, fuse them (vision in the past)
+    → supervisor and base control (50 Hz): phase, maneuver, setpoint, wrench
+    → joint torques (computed torque, every tick)
+    → safety supervisor: may only remove or limit actuation (DESIGN §7)
+    → allocation and modulation of the wrench (valve slots, 10 Hz)
+    → commands out (RPDOs + SYNC, valve frame, grippers) → observers.
+
+The loop owns no clock of its own: `io.advance(t_next)` is where time passes
+(on the mock, the plant steps in lockstep on the virtual clock; on hardware,
+the loop sleeps until the next deadline on the monotonic clock). Tick work
+is timed with `wall` (perf_counter by default) into a `TickTimer`: the
+histogram and overrun counts are the deadline monitor. On the mock the wall
+time of a tick is reported but does not trip safety (a shared CI machine's
+wall time is not the controller's); `tick_load` injects the tick times of a
+fault (the overrun storm), which do. On hardware the measured ones do.
+
+Orderly start-up: bus up and drives enabled (`io.start`), then every device
+reporting and the estimator initialized from its first consistent vision
+fix, then the safety stage armed, then the supervisor starts. Orderly
+shutdown, on completion, a trip, an operator abort, Ctrl-C, SIGTERM or an
+exception: valves closed (sent at once), drives holding position, the
+settle time observed, then `io.close()` by the caller (logs closed).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from testbed.config import TestbedConfig
+from testbed.control.allocation import ThrusterAllocator
+from testbed.control.laws import ComputedTorqueLaw, Gains
+from testbed.control.modulation import SigmaDeltaModulator
+from testbed.control.phases import Phase, Reason
+from testbed.control.supervisor import Supervisor, SupervisorStatus
+from testbed.messages import (
+    BaseWrench,
+    Event,
+    GripperCommand,
+    GripperState,
+    JointCommand,
+    JointMode,
+    RobotState,
+    ValveCommand,
+)
+from testbed.model import RobotParams
+from testbed.model.geometry import RobotGeometry
+from testbed.safety import ProposedActuation, SafetyInputs, SafetyOutput, SafetyState, SafetySupervisor
+from testbed.timing import FixedRateScheduler, TickTimer
+
+
+class LoopIO(Protocol):
+    """What the loop needs of the testbed (plant_io.BusIO / TruthIO, hardware.HardwareIO)."""
+
+    name: str
+
+    def start(self, t: float) -> None: ...
+    def ready(self, t: float) -> bool: ...
+    def now(self) -> float: ...
+    def advance(self, t_next: float) -> None: ...
+    def grippers(self, t: float) -> GripperState: ...
+    def send_joint(self, cmd: JointCommand) -> None: ...
+    def send_valves(self, cmd: ValveCommand) -> None: ...
+    def send_grippers(self, cmd: GripperCommand) -> None: ...
+    def quick_stop(self) -> None: ...
+    def safety_inputs(self, t: float) -> dict: ...
+
+
+class StateSource(Protocol):
+    """The controller's state: the EKF on sensors (fusion.SensorFusion), or the mock's truth."""
+
+    def sense(self, t: float) -> RobotState: ...
+    @property
+    def ready(self) -> bool: ...
+    @property
+    def trusted(self) -> bool: ...
+    def t_vision(self) -> float | None: ...
+    def on_valves(self, cmd: ValveCommand) -> None: ...
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None: ...
+    def on_grasp(self, t: float, grasped: bool) -> None: ...
+
+
+class Observer(Protocol):
+    """Takes a copy of each supervisor tick (scoring, telemetry, recording)."""
+
+    def on_supervisor(self, t: float, state: RobotState, status: SupervisorStatus, sup: Supervisor) -> None: ...
+
+
+@dataclass
+class RunEnd:
+    """How the loop ended; the result JSON is built from this and the observers."""
+
+    outcome: str  # placed / aborted / infeasible / timeout
+    reason: str
+    t_end: float | None  # mission end (DONE / ABORT), None: timeout
+    t_stop: float  # the loop stopped (after the settle time)
+    timing: dict  # TickStats.as_dict() of the controller's tick
+    trips: list[dict] = field(default_factory=list)  # safety trips: reason, detect, safe, detail
+    events: list[Event] = field(default_factory=list)
+
+
+@dataclass
+class Controller:
+    """The controller cores of one mission (plain objects, stepped by the loop)."""
+
+    supervisor: Supervisor
+    law: ComputedTorqueLaw
+    allocator: ThrusterAllocator
+    modulator: SigmaDeltaModulator
+
+
+def build_controller(cfg: TestbedConfig, params: RobotParams, target: np.ndarray,
+                     geom: RobotGeometry | None = None) -> Controller:
+    """The controller cores for one mission to `target` (x, y, θ of the rod), from the config."""
+    c = cfg.control
+    law = ComputedTorqueLaw(params, Gains.from_bandwidths(c.translation_bandwidth, c.rotation_bandwidth,
+                                                          c.joint_bandwidth, c.damping))
+    return Controller(Supervisor(cfg, params, np.asarray(target, float), geom or RobotGeometry(cfg)), law,
+                      ThrusterAllocator(cfg, centroid=(params.x_co, params.y_co)), SigmaDeltaModulator(cfg))
+
+
+class StartupError(RuntimeError):
+    """Start-up did not complete (devices silent, no vision fix, safety not armable)."""
+
+
+class Runtime:
+    """The fixed-rate loop: drivers → estimator → supervisor → safety → actuation."""
+
+    def __init__(self, cfg: TestbedConfig, io: LoopIO, source: StateSource, ctl: Controller,
+                 safety: SafetySupervisor, *, observers: list | None = None,
+                 wall: Callable[[], float] = time.perf_counter, measured_overruns_trip: bool = False,
+                 tick_load: Callable[[float], float] | None = None,
+                 on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0):
+        self.cfg, self.io, self.source, self.ctl, self.safety = cfg, io, source, ctl, safety
+        self.observers = list(observers or [])
+        self.sched = FixedRateScheduler.from_config(cfg)
+        self.dt = self.sched.period
+        self.timer = TickTimer(self.dt, clock=wall)
+        self.wall = wall
+        self.measured_overruns_trip = measured_overruns_trip
+        self.tick_load = tick_load
+        self.on_tick = on_tick  # (t, phase name) each tick: the mock's fault schedule
+        self.startup_timeout = startup_timeout
+        self.n_valves = len(cfg.thrusters.valve)
+        self.estop_requested = False  # operator e-stop (cmd/estop), latched
+        self.abort_requested: str | None = None
+        self.stop_requested: str | None = None  # Ctrl-C / SIGTERM: "sigint" / "sigterm"
+        self.events: list[Event] = []
+        self._overruns_in_row = 0
+        self._overruns_total = 0
+        self._grippers_cmd: tuple[bool, bool] = (False, False)
+        self._wrench = BaseWrench(0.0, np.zeros(2), 0.0)
+        self._u = np.zeros(7)
+
+    # -- start-up ---------------------------------------------------------------------------
+    def start_up(self) -> float:
+        """Bus, drives, devices, estimator, safety armed; returns the time the mission starts."""
+        io, t0 = self.io, self.io.now()
+        io.start(t0)
+        zero = JointCommand(t0, JointMode.TORQUE, np.zeros(4))
+        while True:
+            t = io.now()
+            self.source.sense(t)
+            inputs = self._safety_inputs(t, None)
+            self.safety.step(t, inputs, ProposedActuation())
+            if io.ready(t) and self.source.ready and self.safety.arm(t):
+                return t
+            if t - t0 > self.startup_timeout:
+                why = ("devices not reporting" if not io.ready(t) else
+                       "no consistent vision fix (estimator not initialized)" if not self.source.ready else
+                       "safety not armable: " + ", ".join(r.value for r in self.safety.blocking()))
+                raise StartupError(f"start-up did not complete within {self.startup_timeout:g} s: {why}")
+            io.send_joint(JointCommand(t, JointMode.TORQUE, zero.torque))
+            io.advance(t + self.dt)
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self, max_time: float, settle_after_end: float = 1.0) -> RunEnd:
+        try:
+            t_start = self.start_up()
+        except StartupError as e:
+            self._shutdown(self.io.now())
+            return RunEnd("aborted", "startup", None, self.io.now(), self.timer.stats().as_dict(),
+                          events=[Event(self.io.now(), "safety", "startup", {"error": str(e)})])
+        sup = self.ctl.supervisor
+        state = self.source.sense(t_start)
+        sup.start(t_start, state)
+        self._sp = sup.setpoint(t_start, state)
+        self._t_sp = t_start
+        end_t: float | None = None
+        k = 0
+        t = t_start
+        try:
+            while True:
+                t = self.io.now()
+                self.timer.start()
+                self._tick(k, t)
+                dt_tick = self.timer.stop()
+                self._account_overrun(t, dt_tick)
+                if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
+                    end_t = t
+                # After the end: the settle time, and any braking burn to its (bounded) end.
+                if end_t is not None and t >= end_t + settle_after_end - 1e-9 and not self.safety.braking:
+                    break
+                if t - t_start >= max_time and end_t is None:
+                    break
+                if self.stop_requested and end_t is None:
+                    sup.abort(t, Reason.OPERATOR_ABORT, self.stop_requested)
+                k += 1
+                self.io.advance(t + self.dt)
+        except BaseException as e:  # Ctrl-C or a bug: leave the testbed safe, then re-raise
+            self._shutdown(self.io.now())
+            if isinstance(e, KeyboardInterrupt):
+                sup.abort(t, Reason.OPERATOR_ABORT, "sigint")
+                return self._end(end_t, t)
+            raise
+        self._shutdown(t)
+        return self._end(end_t, t)
+
+    def _end(self, end_t: float | None, t: float) -> RunEnd:
+        sup = self.ctl.supervisor
+        trips = [{"reason": r.reason.value, "t_detect": r.t_detect, "t_safe": r.t_safe,
+                  "time_to_safe_s": r.time_to_safe, "braking": r.braking,
+                  "detail": _jsonable(r.detail)} for r in self.safety.history]
+        return RunEnd(sup.outcome or "timeout", sup.reason if sup.outcome else "timeout", end_t, t,
+                      self.timer.stats().as_dict(), trips, self.events)
+
+    def _tick(self, k: int, t: float) -> None:
+        sched, ctl, sup = self.sched, self.ctl, self.ctl.supervisor
+        state = self.source.sense(t)
+        if self.on_tick is not None:
+            self.on_tick(t, sup.phase.value)
+        if self.abort_requested and sup.phase not in (Phase.DONE, Phase.ABORT):
+            sup.abort(t, Reason.OPERATOR_ABORT, self.abort_requested)
+        gripper = None
+        if sched.is_due("supervisor", k):
+            status = sup.step(t, state, self.io.grippers(t))
+            ctl.law.payload = sup.payload
+            self._sp, self._t_sp = sup.setpoint(t, state), t
+            self._u = ctl.law.command(state.q, state.qd, self._sp)
+            ctl.law.integrate(state.q, self._sp, self.dt * self.sched.divisors["supervisor"])
+            self._wrench = BaseWrench(t, self._u[5:7].copy(), float(self._u[4]))
+            for e in status.events:
+                if e.kind == "grasp" and e.reason == "both grippers holding":
+                    self.source.on_grasp(t, True)
+                if e.kind == "phase" and e.reason == "placed":
+                    self.source.on_grasp(t, False)
+            self.events.extend(status.events)
+            for obs in self.observers:
+                obs.on_supervisor(t, state, status, sup)
+            if status.grippers != self._grippers_cmd:
+                self._grippers_cmd = status.grippers
+                gripper = GripperCommand(t, status.grippers)
+            tau = self._u[:4]
+        else:
+            tau = ctl.law.joint_torques(state.q[:4], state.qd[:4], self._sp, t - self._t_sp)
+        ending = sup.phase in (Phase.DONE, Phase.ABORT)
+        proposed = ProposedActuation(
+            joints=JointCommand(t, JointMode.TORQUE, np.asarray(tau, float)),
+            wrench=BaseWrench(t, np.zeros(2), 0.0) if ending else self._wrench,
+            gripper=gripper)
+        out = self.safety.step(t, self._safety_inputs(t, state), proposed)
+        self._act(k, t, out, ending)
+
+    def _act(self, k: int, t: float, out: SafetyOutput, ending: bool) -> None:
+        io, sup = self.io, self.ctl.supervisor
+        if out.events:
+            self.events.extend(out.events)
+            if sup.phase not in (Phase.DONE, Phase.ABORT):
+                first = out.events[0]
+                sup.abort(t, first.reason, f"safety: {first.reason}")
+        if out.quick_stop:
+            io.quick_stop()
+        if out.joints is not None:
+            io.send_joint(out.joints)
+            self.source.on_joint_torques(t, np.asarray(out.joints.torque, float)
+                                         if out.joints.mode is JointMode.TORQUE else np.zeros(4))
+        if out.gripper is not None:
+            io.send_grippers(out.gripper)
+        valve_slot = self.sched.is_due("valves", k)
+        if valve_slot or out.send_valves_now:
+            if out.state in (SafetyState.TRIPPED, SafetyState.DISARMED) and not out.braking or ending:
+                self.ctl.modulator.reset()
+                cmd = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
+            elif valve_slot:
+                w = out.wrench if out.wrench is not None else self._wrench
+                a = self.ctl.allocator.allocate(np.asarray(w.force, float), float(w.torque))
+                cmd = self.safety.filter_valves(t, self.ctl.modulator.update(t, a.thrusts))
+            else:
+                cmd = None
+            if cmd is not None:
+                io.send_valves(cmd)
+                self.source.on_valves(cmd)
+
+    def _account_overrun(self, t: float, measured: float) -> None:
+        load = self.tick_load(t) if self.tick_load is not None else 0.0
+        budget = self.timer.budget
+        over = (self.measured_overruns_trip and measured > budget) or load > budget
+        if load > 0:
+            self.timer.record(load)  # the injected tick time is what the deadline monitor sees
+        self._overruns_in_row = self._overruns_in_row + 1 if over else 0
+        self._overruns_total += int(over)
+
+    # -- safety inputs ----------------------------------------------------------------------
+    def _safety_inputs(self, t: float, state: RobotState | None) -> SafetyInputs:
+        dev = self.io.safety_inputs(t)
+        sup = self.ctl.supervisor
+        mon = sup.monitor
+        last = mon.last_clearance
+        before_grasp = sup.phase in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION)
+        return SafetyInputs(
+            t_vision=self.source.t_vision(),
+            estop_operator=self.estop_requested,
+            overruns_in_row=self._overruns_in_row, overruns_total=self._overruns_total,
+            state=state, estimate_trusted=self.source.trusted,
+            phase=sup.phase.value, grasped=bool(state.grasped) if state is not None else False,
+            # The requirements monitor owns the clearance floor of each step (a retreat starts
+            # closer than the layer); the safety stage trips on the same floor.
+            clearance=last[1].min if (before_grasp and last is not None) else None,
+            boundary_layer=mon.floor if before_grasp else None,
+            **dev)
+
+    # -- shutdown ---------------------------------------------------------------------------
+    def _shutdown(self, t: float) -> None:
+        """Valves closed at once, drives holding; never raises (the caller closes the io)."""
+        try:
+            self.ctl.modulator.reset()
+            self.io.send_valves(ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period))
+            self.io.send_joint(JointCommand(t, JointMode.HOLD, np.zeros(4), None))
+            self.safety.disarm(t)
+        except Exception as e:  # noqa: BLE001 - shutdown must finish; the fault is in the events
+            self.events.append(Event(t, "safety", "shutdown_error", {"error": repr(e)}))
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {str(k): _jsonable(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_jsonable(v) for v in d]
+    if isinstance(d, np.ndarray):
+        return d.tolist()
+    if isinstance(d, float) and not math.isfinite(d):
+        return None
+    if isinstance(d, np.floating | np.integer):
+        return d.item()
+    return d
+
+
+__all__ = ["Controller", "LoopIO", "Observer", "RunEnd", "Runtime", "StartupError",
+           "StateSource"]
