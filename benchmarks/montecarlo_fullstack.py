@@ -53,6 +53,13 @@ def main() -> None:
         pe = [r["placement"]["position_error_m"] for r in placed]
         print(f"grasp error p50 {np.percentile(ge, 50) * 1e3:.2f} / max {max(ge) * 1e3:.2f} mm; "
               f"placement p50 {np.percentile(pe, 50) * 1e3:.2f} / max {max(pe) * 1e3:.2f} mm")
+    nb = [r["estimation_consistency"]["base_pose_nees_mean"] for r in results if r.get("estimation_consistency")]
+    no = [r["estimation_consistency"]["object_pose_nees_mean"] for r in results
+          if r.get("estimation_consistency") and r["estimation_consistency"]["object_pose_nees_mean"] is not None]
+    nis = {k: np.mean([r["estimator_health"]["nis_mean"][k] for r in results if r.get("estimator_health")])
+           for k in ("joints", "gyro", "vision_base", "vision_object")}
+    print(f"NEES mean over runs (3 dof): base pose {np.mean(nb):.2f}, object pose {np.mean(no):.2f}; "
+          f"NIS mean: " + ", ".join(f"{k} {v:.2f}" for k, v in nis.items()) + " (dof: joints 8, gyro 1, vision 3)")
     print("not placed:", [r["name"] for r in results if r["outcome"] != "placed"])
     if a.out:
         with open(a.out, "w") as f:

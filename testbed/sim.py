@@ -23,6 +23,7 @@ import numpy as np
 from testbed.config import TestbedConfig
 from testbed.control.phases import Phase
 from testbed.control.supervisor import Supervisor
+from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE
 from testbed.fault_schedule import FaultSchedule
 from testbed.fusion import FusedState, SensorFusion
 from testbed.mocksim.imperfections import Imperfections
@@ -100,6 +101,7 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         h = fusion.health()
         res["estimator_health"] = {"diverged": h.diverged, "reason": h.reason, "accepted": h.accepted,
                                    "rejected": h.rejected, "nis_mean": h.nis_mean, "nis_dof": h.nis_dof}
+        res["estimation_consistency"] = scorer.consistency()
     res["faults"] = [{"t": e.t, "kind": e.reason, "injected": e.detail.get("injected")}
                      for e in (faults.events if faults is not None else [])]
     return res
@@ -111,6 +113,7 @@ class _Scorer:
     def __init__(self, score: MissionScore, plant: MockPlant, target: np.ndarray, io_name: str,
                  fusion: SensorFusion | None):
         self.score, self.plant, self.target, self.io_name, self.fusion = score, plant, target, io_name, fusion
+        self.nees: dict[str, list[float]] = {"base_pose": [], "object_pose": []}
 
     def on_supervisor(self, t: float, state, status, sup: Supervisor) -> None:
         score, truth = self.score, self.plant.truth()
@@ -123,10 +126,29 @@ class _Scorer:
         approaching = sup.step_name == "approach" and sup.phase is Phase.P2_ACQUISITION
         if self.fusion is not None:
             score.on_estimate(state.q, state.object_pose, truth, approaching=approaching)
+            self._consistency(state, truth)
         if score.grasp is None:  # before the grasp, whatever the phase
             last = sup.monitor.last_clearance
             same = self.io_name == "truth" and last is not None and last[0] == t  # state is this truth
             score.tick(truth, approaching=approaching, clearances=last[1] if same else None)
+
+    def _consistency(self, state, truth) -> None:
+        """NEES of the base pose and (until the grasp) the object pose against truth."""
+        ekf = self.fusion.ekf
+        if not ekf.initialized:
+            return
+        P = ekf.covariance()
+        est_b, tru_b = state.q[[5, 6, 4]], truth.q[[5, 6, 4]]
+        pairs = [("base_pose", est_b - tru_b, P[np.ix_(BASE_POSE, BASE_POSE)])]
+        if not ekf.grasped:
+            pairs.append(("object_pose", state.object_pose - truth.object_pose, P[np.ix_(OBJ_POSE, OBJ_POSE)]))
+        for key, e, C in pairs:
+            e[2] = math.remainder(e[2], 2 * math.pi)
+            self.nees[key].append(float(e @ np.linalg.solve(C, e)))
+
+    def consistency(self) -> dict:
+        return {f"{k}_nees_mean": float(np.mean(v)) if v else None for k, v in self.nees.items()} | {
+            "samples": {k: len(v) for k, v in self.nees.items()}, "dof": 3}
 
 
 def _result(cfg, scenario: Scenario, opts: RunOptions, end: RunEnd, plant: MockPlant,
