@@ -138,12 +138,13 @@ def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
         paper = v[..., -2:].mean(axis=(2, 3))[..., None, None]
         contrast = paper - ink
         ok &= np.all(contrast[..., 0, 0] >= 10, axis=1)
-        n = (v - ink) / np.where(contrast > 0, contrast, 1.0)
+        scale = np.where(contrast > 0, contrast, 1.0)
+        n = (v - ink) / scale
         area = np.sum((n[..., 1:] + n[..., :-1]) * 0.5 * dd, axis=-1)
         shift = np.clip(shift + a[:, None, None] - area, -a[:, None, None], a[:, None, None])
     # Each profile's own ends against its edge's levels (quiet zone and border intact).
-    rel_out = (v[..., -2:].mean(axis=-1) - ink[..., 0]) / np.where(contrast > 0, contrast, 1.0)[..., 0]
-    rel_in = (v[..., :2].mean(axis=-1) - ink[..., 0]) / np.where(contrast > 0, contrast, 1.0)[..., 0]
+    rel_out = (v[..., -2:].mean(axis=-1) - ink[..., 0]) / scale[..., 0]
+    rel_in = (v[..., :2].mean(axis=-1) - ink[..., 0]) / scale[..., 0]
     clear = np.all((rel_out > 1.0 - _INTRUSION) & (rel_in < _INTRUSION), axis=(1, 2))
     edge = base + shift[..., None] * normal[:, :, None, :]  # (M, 4, k, 2)
     und = camera.normalize(edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge

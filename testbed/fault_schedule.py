@@ -87,36 +87,20 @@ class FaultSchedule:
         return None if d is None else float(d)
 
     def _joint(self, f: Fault) -> str | int:
-        j = f.params.get("joint", JOINT_NAMES[0])
-        return j
+        return f.params.get("joint", JOINT_NAMES[0])
+
+    def _valve(self, f: Fault) -> int:
+        names = [v.name for v in self.cfg.thrusters.valve]
+        return names.index(f.params["valve"]) if "valve" in f.params else 0
 
     def _start(self, t: float, f: Fault) -> None:
-        io, p = self.io, f.params
-        mock = io.mock.faults
+        p, mock, k = f.params, self.io.mock.faults, f.kind
         d = self._duration(f)
-        k = f.kind
-        if k == "estop":
-            mock.estop(True)
-        elif k == "drive_fault":
+        if k == "drive_fault":
             mock.drive_fault(self._joint(f), int(p.get("code", 0x2310)))
-        elif k == "drive_silent":
-            mock.drive_silent(self._joint(f), True)
-        elif k == "imu_silent":
-            mock.imu_silent(True)
-        elif k == "camera_dark":
-            io.camera.dark = True
-        elif k == "markers_occluded":
-            ids = p.get("ids")
-            io.camera.hidden = set(ids) if ids else {m.id for m in self.cfg.markers.marker}
         elif k == "bus_off":
-            d = 0.5 if d is None else d
-            mock.bus_off(d)
-        elif k in ("valve_stuck_open", "valve_stuck_closed"):
-            names = [v.name for v in self.cfg.thrusters.valve]
-            valve = names.index(p["valve"]) if "valve" in p else 0
-            io.plant.inject(k, valve=valve)
-        elif k == "valve_board_ignore":
-            mock.valve_ignore(True)
+            mock.bus_off(0.5 if d is None else d)
+            d = None  # the mock ends its bus-off itself
         elif k == "frame_drop":
             mock.drop(p.get("ids"), int(p.get("count", 1)), float(p.get("probability", 1.0)))
         elif k == "frame_corrupt":
@@ -125,25 +109,31 @@ class FaultSchedule:
         elif k == "overrun_storm":
             self._storm = (t, float(p.get("extra", 0.010)), int(p.get("count", 50)))
             self._storm_ticks = 0
+        else:
+            self._set(f, True)
         self.events.append(Event(t, "fault", k, {"injected": True, **{str(a): b for a, b in p.items()}}))
-        if d is not None and k != "bus_off":
+        if d is not None:
             self.active.append(_Active(f, t, t + d))
 
     def _stop(self, t: float, f: Fault) -> None:
+        self._set(f, False)
+        self.events.append(Event(t, "fault", f.kind, {"injected": False}))
+
+    def _set(self, f: Fault, on: bool) -> None:
+        """The faults that hold a state: on at their start, off at their end."""
         io, mock, k = self.io, self.io.mock.faults, f.kind
         if k == "estop":
-            mock.estop(False)
+            mock.estop(on)
         elif k == "drive_silent":
-            mock.drive_silent(self._joint(f), False)
+            mock.drive_silent(self._joint(f), on)
         elif k == "imu_silent":
-            mock.imu_silent(False)
+            mock.imu_silent(on)
         elif k == "camera_dark":
-            io.camera.dark = False
+            io.camera.dark = on
         elif k == "markers_occluded":
-            io.camera.hidden = set()
+            ids = f.params.get("ids") or [m.id for m in self.cfg.markers.marker]
+            io.camera.hidden = set(ids) if on else set()
         elif k in ("valve_stuck_open", "valve_stuck_closed"):
-            names = [v.name for v in self.cfg.thrusters.valve]
-            io.plant.inject("valve_ok", valve=names.index(f.params["valve"]) if "valve" in f.params else 0)
+            io.plant.inject(k if on else "valve_ok", valve=self._valve(f))
         elif k == "valve_board_ignore":
-            mock.valve_ignore(False)
-        self.events.append(Event(t, "fault", k, {"injected": False}))
+            mock.valve_ignore(on)

@@ -1,12 +1,12 @@
-"""Sensor fusion for the mission loop: vision pipeline + EKF behind one small interface.
+"""Sensor fusion for the mission loop: the EKF behind one small interface.
 
-`SensorFusion` owns the `VisionPipeline` and the `MissionEKF` (both plain
-cores, stepped with explicit times) and is fed per tick with what the
-devices delivered: the drives' joint sample, the gyro samples, the camera
-frames that have become available (each carrying its capture time, so the
-EKF fuses it in the past), and the commands actually sent (valve on-times,
-joint torques). The same object serves the mock and the physical testbed:
-only the frame source and the bus differ.
+`SensorFusion` owns the `MissionEKF` (a plain core, stepped with explicit
+times) and is fed per tick with what the devices delivered: the drives'
+joint sample, the gyro samples, the vision results that have become
+available (each carrying its capture time, so the EKF fuses it in the past),
+and the commands actually sent (valve on-times, joint torques). The vision
+pipeline runs where the frames are (a thread on hardware, between ticks on
+the mock, another machine over zenoh), so the same object serves all of them.
 """
 
 from __future__ import annotations
@@ -17,10 +17,9 @@ import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.estimation.ekf import EkfHealth, MissionEKF
-from testbed.estimation.vision import VisionPipeline, VisionResult
+from testbed.estimation.vision import VisionResult
 from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
 from testbed.model import RobotParams
-from testbed.model.camera_geometry import Frame
 
 
 @dataclass
@@ -34,7 +33,6 @@ class FusionCounters:
 class SensorFusion:
     def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None):
         self.cfg = cfg
-        self.pipeline = VisionPipeline(cfg)
         self.ekf = MissionEKF(cfg, params)
         self.counters = FusionCounters()
         self._t_joints = -1.0
@@ -53,12 +51,8 @@ class SensorFusion:
         for g in samples:
             self.ekf.update_gyro(g)
 
-    def on_frame(self, frame: Frame) -> None:
-        """Run the pipeline on a frame; fuse what it saw at the frame's capture time."""
-        self.on_result(self.pipeline.process(frame))
-
     def on_result(self, res: VisionResult) -> None:
-        """Fuse a frame's vision result (from this pipeline or a vision thread/node)."""
+        """Fuse a frame's vision result at the frame's capture time."""
         c = self.counters
         c.frames += 1
         if not res.observations:
@@ -91,9 +85,8 @@ class SensorFusion:
 class FusedState:
     """The loop's state source on sensors: the EKF fed with what `io` delivered this tick.
 
-    `io` gives `measurements(t)` (the CAN poll: joints, gyro samples) and `frames(t)`
-    (camera frames available by t, each with its capture time) or, with a vision
-    thread or a remote vision node, `vision_results(t)`.
+    `io` gives `measurements(t)` (the CAN poll: joints, gyro samples) and
+    `vision_results(t)` (the results available by t, each with its capture time).
     """
 
     def __init__(self, fusion: SensorFusion, io):
@@ -105,13 +98,8 @@ class FusedState:
         m = self.io.measurements(t)
         f.on_joints(m.joints)
         f.on_gyro(m.gyro)
-        results = getattr(self.io, "vision_results", None)
-        if results is not None:
-            for res in results(t):
-                f.on_result(res)
-        else:
-            for frame in self.io.frames(t):
-                f.on_frame(frame)
+        for res in self.io.vision_results(t):
+            f.on_result(res)
         f.predict(t)
         return f.state(t)
 

@@ -22,12 +22,11 @@ import time
 from testbed.config import TestbedConfig
 from testbed.drivers.bus import CanBus
 from testbed.drivers.camera import open_source
-from testbed.drivers.canio import CanMeasurements, CanNodes
+from testbed.drivers.canio import CanNodes
 from testbed.drivers.od import Mode
 from testbed.estimation.vision import VisionPipeline, VisionResult
-from testbed.messages import GripperCommand, GripperState, JointCommand, ValveCommand
 from testbed.model.camera_geometry import FrameSource
-from testbed.plant_io import ValveWatch, device_safety_inputs
+from testbed.plant_io import CanLoopIO
 from testbed.timing import sleep_until
 
 
@@ -82,19 +81,18 @@ class VisionThread:
         self.source.close()
 
 
-class HardwareIO:
+class HardwareIO(CanLoopIO):
     """The real bus and camera on the monotonic clock; the loop's `LoopIO`."""
 
     name = "hardware"
 
     def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
                  monotonic=time.monotonic):
-        self.cfg = cfg
         self._mono = monotonic
         self._t0 = monotonic()
         self.clock = lambda: self._mono() - self._t0
         bus = CanBus.from_config(cfg, self.clock, use_notifier=True, log_path=can_log)
-        self.nodes = CanNodes(cfg, bus, clock=self.clock)
+        super().__init__(cfg, CanNodes(cfg, bus, clock=self.clock))
         # The camera stamps its frames on the run's clock (drivers.camera maps the device's
         # own stamps onto it), so vision results need no shifting.
         c = cfg.camera
@@ -104,9 +102,6 @@ class HardwareIO:
             self.nodes.close()
             raise
         self.vision = VisionThread(cfg, source).start()
-        self._valves = ValveWatch(cfg)
-        self._meas: CanMeasurements | None = None
-        self._polled_at: float | None = None
         self.late = 0  # ticks that ended after their deadline
 
     def start(self, t: float) -> None:
@@ -121,38 +116,8 @@ class HardwareIO:
         if lateness > 0:
             self.late += 1
 
-    def measurements(self, t: float) -> CanMeasurements:
-        if self._polled_at != t:
-            self._meas = self.nodes.poll(t)
-            self._polled_at = t
-        return self._meas
-
     def vision_results(self, t: float) -> list[VisionResult]:
         return self.vision.take()
-
-    def ready(self, t: float) -> bool:
-        m = self.measurements(t)
-        return bool(m.joints.valid.all() and self.nodes.drives.health(t).all_enabled and m.latest_gyro is not None)
-
-    def grippers(self, t: float) -> GripperState:
-        m = self.measurements(t)
-        return m.grippers if m.grippers is not None else GripperState(t, (False, False), (False, False))
-
-    def send_joint(self, cmd: JointCommand) -> None:
-        self.nodes.send_joint(cmd)
-
-    def send_valves(self, cmd: ValveCommand) -> None:
-        self._valves.command(cmd)
-        self.nodes.send_valves(cmd)
-
-    def send_grippers(self, cmd: GripperCommand) -> None:
-        self.nodes.send_grippers(cmd)
-
-    def quick_stop(self) -> None:
-        self.nodes.quick_stop()
-
-    def safety_inputs(self, t: float) -> dict:
-        return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
 
     def close(self) -> None:
         try:

@@ -165,14 +165,66 @@ class TruthIO:
         pass
 
 
-class BusIO:
+class CanLoopIO:
+    """The loop's devices on CAN, the same on the mock and on the physical testbed: one poll
+    of the bus per tick, the commands out, and the safety stage's view of the devices."""
+
+    def __init__(self, cfg: TestbedConfig, nodes: CanNodes):
+        self.cfg = cfg
+        self.nodes = nodes
+        self._valves = ValveWatch(cfg)
+        self._meas: CanMeasurements | None = None
+        self._polled_at: float | None = None
+        self._gyro = 0.0
+        self._gyro_seen = False
+
+    def _poll_nodes(self, t: float) -> CanMeasurements:
+        return self.nodes.poll(t)
+
+    def measurements(self, t: float) -> CanMeasurements:
+        """This tick's frames (the bus is read once per tick time)."""
+        if self._polled_at != t:
+            self._meas = self._poll_nodes(t)
+            self._polled_at = t
+            g = self._meas.latest_gyro
+            if g is not None:
+                self._gyro = g.rate
+                self._gyro_seen = True
+        return self._meas
+
+    def ready(self, t: float) -> bool:
+        """Start-up done: every drive enabled and reporting, the IMU heard from."""
+        m = self.measurements(t)
+        return bool(np.all(m.joints.valid) and self.nodes.drives.health(t).all_enabled and self._gyro_seen)
+
+    def grippers(self, t: float) -> GripperState:
+        m = self.measurements(t)
+        return m.grippers if m.grippers is not None else GripperState(t, (False, False), (False, False))
+
+    def send_joint(self, cmd: JointCommand) -> None:
+        self.nodes.send_joint(cmd)
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self._valves.command(cmd)
+        self.nodes.send_valves(cmd)
+
+    def send_grippers(self, cmd: GripperCommand) -> None:
+        self.nodes.send_grippers(cmd)
+
+    def quick_stop(self) -> None:
+        self.nodes.quick_stop()
+
+    def safety_inputs(self, t: float) -> dict:
+        return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
+
+
+class BusIO(CanLoopIO):
     """The real drivers against the mock's CAN devices, in lockstep."""
 
     name = "bus"
 
     def __init__(self, cfg: TestbedConfig, plant: MockPlant, seed: int = 0, can_log: str | Path | None = None,
                  camera: bool = False):
-        self.cfg = cfg
         self.plant = plant
         # The overhead camera: frames rendered from truth at the frame times and
         # delivered after their latency (DESIGN §5, determinism).
@@ -189,12 +241,7 @@ class BusIO:
 
         self.mock = MockCanNetwork(cfg, factory, plant, seed)
         self.clock = VirtualClock()
-        self.nodes = CanNodes(cfg, CanBus(factory, cfg.can.bitrate, self.clock, log_path=can_log))
-        self._meas: CanMeasurements | None = None
-        self._polled_at = -1.0
-        self._gyro = 0.0
-        self._gyro_seen = False
-        self._valves = ValveWatch(cfg)
+        super().__init__(cfg, CanNodes(cfg, CanBus(factory, cfg.can.bitrate, self.clock, log_path=can_log)))
 
     def start(self, t: float) -> None:
         self.clock.t = t
@@ -217,7 +264,7 @@ class BusIO:
         # The vision thread's work, between ticks (as on hardware, outside the control tick):
         # every frame available by the next tick is processed now and its result handed over
         # at its availability time.
-        for f in self.frames(t_next):
+        for f in self._take_frames(t_next):
             self._results.append((f.t_available if f.t_available is not None else f.t, self.pipeline.process(f)))
         self.plant.step(t_next - t)
 
@@ -227,26 +274,14 @@ class BusIO:
         self._results = [(ta, r) for ta, r in self._results if ta > t + 1e-12]
         return ready
 
-    def _poll(self, t: float) -> CanMeasurements:
-        if self._polled_at != t:
-            self.clock.t = t
-            self._meas = self.nodes.poll(t)
-            self._polled_at = t
-            g = self._meas.latest_gyro
-            if g is not None:
-                self._gyro = g.rate
-                self._gyro_seen = True
-        return self._meas
-
-    def ready(self, t: float) -> bool:
-        """Start-up done: every drive enabled and reporting, the IMU heard from."""
-        m = self._poll(t)
-        return bool(np.all(m.joints.valid) and self.nodes.drives.health(t).all_enabled and self._gyro_seen)
+    def _poll_nodes(self, t: float) -> CanMeasurements:
+        self.clock.t = t
+        return self.nodes.poll(t)
 
     def state(self, t: float) -> RobotState:
         """Truth-estimator mode on the bus: joints from the drives, base rate from the IMU, the
         base and object poses from the mock's truth (the controller-development mode)."""
-        m = self._poll(t)
+        m = self.measurements(t)
         truth = self.plant.truth()
         q = truth.q.copy()
         qd = truth.qd.copy()
@@ -259,36 +294,13 @@ class BusIO:
     def t_vision(self) -> float | None:
         return self.plant.t  # truth-estimator mode: the poses are always fresh
 
-    def grippers(self, t: float) -> GripperState:
-        m = self._poll(t)
-        return m.grippers if m.grippers is not None else GripperState(t, (False, False), (False, False))
-
-    def send_joint(self, cmd: JointCommand) -> None:
-        self.nodes.send_joint(cmd)
-
-    def send_valves(self, cmd: ValveCommand) -> None:
-        self._valves.command(cmd)
-        self.nodes.send_valves(cmd)
-
-    def send_grippers(self, cmd: GripperCommand) -> None:
-        self.nodes.send_grippers(cmd)
-
-    def quick_stop(self) -> None:
-        self.nodes.quick_stop()
-
-    def measurements(self, t: float) -> CanMeasurements:
-        return self._poll(t)
-
-    def frames(self, t: float) -> list[Frame]:
+    def _take_frames(self, t: float) -> list[Frame]:
         """Camera frames that have become available by t (capture time in each)."""
         ready, later = [], []
         for f in self._frames:
             (ready if (f.t_available if f.t_available is not None else f.t) <= t + 1e-12 else later).append(f)
         self._frames = later
         return ready
-
-    def safety_inputs(self, t: float) -> dict:
-        return device_safety_inputs(self._poll(t), self.nodes.health(), self._valves, t)
 
     def health(self) -> dict:
         h = self.nodes.health()

@@ -29,7 +29,6 @@ settle time observed, then `io.close()` by the caller (logs closed).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,6 +42,7 @@ from testbed.control.laws import ComputedTorqueLaw, Gains
 from testbed.control.modulation import SigmaDeltaModulator
 from testbed.control.phases import Phase, Reason
 from testbed.control.supervisor import Supervisor, SupervisorStatus
+from testbed.json_payload import plain
 from testbed.messages import (
     BaseWrench,
     Event,
@@ -167,7 +167,6 @@ class Runtime:
         """Bus, drives, devices, estimator, safety armed; returns the time the mission starts."""
         io, t0 = self.io, self.io.now()
         io.start(t0)
-        zero = JointCommand(t0, JointMode.TORQUE, np.zeros(4))
         while True:
             t = io.now()
             self.source.sense(t)
@@ -180,7 +179,7 @@ class Runtime:
                        "no consistent vision fix (estimator not initialized)" if not self.source.ready else
                        "safety not armable: " + ", ".join(r.value for r in self.safety.blocking()))
                 raise StartupError(f"start-up did not complete within {self.startup_timeout:g} s: {why}")
-            io.send_joint(JointCommand(t, JointMode.TORQUE, zero.torque))
+            io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
 
     # -- the loop ---------------------------------------------------------------------------
@@ -230,7 +229,7 @@ class Runtime:
         sup = self.ctl.supervisor
         trips = [{"reason": r.reason.value, "t_detect": r.t_detect, "t_safe": r.t_safe,
                   "time_to_safe_s": r.time_to_safe, "braking": r.braking,
-                  "detail": _jsonable(r.detail)} for r in self.safety.history]
+                  "detail": plain(r.detail)} for r in self.safety.history]
         return RunEnd(sup.outcome or "timeout", sup.reason if sup.outcome else "timeout", end_t, t,
                       self.timer.stats().as_dict(), trips, self.events)
 
@@ -302,11 +301,11 @@ class Runtime:
                 self.source.on_valves(cmd)
 
     def _account_overrun(self, t: float, measured: float) -> None:
+        """Overruns as the safety stage counts them: the measured tick on hardware, the
+        injected tick time of a fault on the mock (the histogram keeps the measured one)."""
         load = self.tick_load(t) if self.tick_load is not None else 0.0
-        budget = self.timer.budget
-        over = (self.measured_overruns_trip and measured > budget) or load > budget
-        if load > 0:
-            self.timer.record(load)  # the injected tick time is what the deadline monitor sees
+        tick = max(measured, load) if self.measured_overruns_trip else load
+        over = tick > self.timer.budget
         self._overruns_in_row = self._overruns_in_row + 1 if over else 0
         self._overruns_total += int(over)
 
@@ -339,20 +338,6 @@ class Runtime:
             self.safety.disarm(t)
         except Exception as e:  # noqa: BLE001 - shutdown must finish; the fault is in the events
             self.events.append(Event(t, "safety", "shutdown_error", {"error": repr(e)}))
-
-
-def _jsonable(d):
-    if isinstance(d, dict):
-        return {str(k): _jsonable(v) for k, v in d.items()}
-    if isinstance(d, list | tuple):
-        return [_jsonable(v) for v in d]
-    if isinstance(d, np.ndarray):
-        return d.tolist()
-    if isinstance(d, float) and not math.isfinite(d):
-        return None
-    if isinstance(d, np.floating | np.integer):
-        return d.item()
-    return d
 
 
 __all__ = ["Controller", "LoopIO", "Observer", "RunEnd", "Runtime", "StartupError",

@@ -27,6 +27,7 @@ import zenoh
 
 from testbed.commands import COMMANDS, CommandReply, Handler, dispatch
 from testbed.config import TestbedConfig, ZenohConfig
+from testbed.json_payload import encode, finite_list
 from testbed.messages import (
     BaseWrench,
     Event,
@@ -113,13 +114,6 @@ def _f(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _v(a: np.ndarray | Iterable[float]) -> list:
-    a = np.asarray(a, dtype=float)
-    if a.ndim > 1:
-        return [_v(r) for r in a]
-    return [x if math.isfinite(x) else None for x in a.tolist()]
-
-
 def _b(a: Iterable[bool]) -> list[bool]:
     return [bool(x) for x in a]
 
@@ -135,13 +129,13 @@ def _head(schema: str, t: float) -> dict:
 def state_payload(s: RobotState) -> dict:
     """`state` (and `truth` in the mock) from a RobotState."""
     return _head("testbed.state", s.t) | {
-        "source": s.source, "q": _v(s.q), "qd": _v(s.qd), "object_pose": _v(s.object_pose),
-        "object_vel": _v(s.object_vel), "grasped": bool(s.grasped)}
+        "source": s.source, "q": finite_list(s.q), "qd": finite_list(s.qd), "object_pose": finite_list(s.object_pose),
+        "object_vel": finite_list(s.object_vel), "grasped": bool(s.grasped)}
 
 
 def joints_payload(m: JointMeasurement) -> dict:
     return _head("testbed.joints", m.t) | {
-        "position": _v(m.position), "velocity": _v(m.velocity), "torque": _v(m.torque),
+        "position": finite_list(m.position), "velocity": finite_list(m.velocity), "torque": finite_list(m.torque),
         "valid": _b(m.valid)}
 
 
@@ -163,12 +157,12 @@ def grippers_payload(m: GripperState) -> dict:
 
 def pose_observation_payload(o: PoseObservation) -> dict:
     return _head("testbed.pose_observation", o.t) | {
-        "body": o.body, "pose": _v(o.pose), "cov": _v(o.cov), "n_markers": int(o.n_markers)}
+        "body": o.body, "pose": finite_list(o.pose), "cov": finite_list(o.cov), "n_markers": int(o.n_markers)}
 
 
 def grip_points_payload(o: GripPointsObservation) -> dict:
     return _head("testbed.grip_points_observation", o.t) | {
-        "points": _v(o.points), "approach": _v(o.approach), "cov": _v(o.cov)}
+        "points": finite_list(o.points), "approach": finite_list(o.approach), "cov": finite_list(o.cov)}
 
 
 def observation_payload(o: PoseObservation | GripPointsObservation) -> dict:
@@ -184,8 +178,9 @@ def phase_payload(t: float, phase: object, step: str = "", reason: object = "") 
 def setpoint_payload(t: float, sp) -> dict:
     """`control/setpoint` from a testbed.control.laws.Setpoint (duck-typed)."""
     return _head("testbed.setpoint", t) | {
-        "joints": _v(sp.joints), "joints_rate": _v(sp.joints_rate), "centroid": _v(sp.centroid),
-        "centroid_vel": _v(sp.centroid_vel), "theta0": _f(sp.theta0), "theta0_rate": _f(sp.theta0_rate)}
+        "joints": finite_list(sp.joints), "joints_rate": finite_list(sp.joints_rate),
+        "centroid": finite_list(sp.centroid), "centroid_vel": finite_list(sp.centroid_vel),
+        "theta0": _f(sp.theta0), "theta0_rate": _f(sp.theta0_rate)}
 
 
 def commands_payload(t: float, joints: JointCommand | None = None, wrench: BaseWrench | None = None,
@@ -193,11 +188,11 @@ def commands_payload(t: float, joints: JointCommand | None = None, wrench: BaseW
     """`control/commands`: what was sent this tick; parts not sent are null."""
     return _head("testbed.commands", t) | {
         "joint_mode": joints.mode.value if joints else None,
-        "joint_torque": _v(joints.torque) if joints else None,
-        "joint_position": _v(joints.position) if joints and joints.position is not None else None,
-        "base_force": _v(wrench.force) if wrench else None,
+        "joint_torque": finite_list(joints.torque) if joints else None,
+        "joint_position": finite_list(joints.position) if joints and joints.position is not None else None,
+        "base_force": finite_list(wrench.force) if wrench else None,
         "base_torque": _f(wrench.torque) if wrench else None,
-        "valve_on_times": _v(valves.on_times) if valves else None,
+        "valve_on_times": finite_list(valves.on_times) if valves else None,
         "valve_period": _f(valves.period) if valves else None,
         "grippers_close": _b(grippers.close) if grippers else None}
 
@@ -244,35 +239,6 @@ def can_frame_payload(t: float, arbitration_id: int, data: bytes, *, is_extended
     return _head("testbed.can_frame", t) | {
         "bus": bus, "id": int(arbitration_id), "is_extended": bool(is_extended), "dlc": len(data),
         "data": data.hex(), "is_rx": bool(is_rx)}
-
-
-def _default(o: object):
-    if isinstance(o, np.ndarray):
-        return _v(o) if o.dtype.kind == "f" else o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Enum):
-        return o.value
-    return str(o)
-
-
-def _finite(o: object) -> object:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    return o
-
-
-def encode(payload: Mapping) -> bytes:
-    """Strict JSON bytes (no NaN: they become null, as the schemas allow)."""
-    try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_default).encode()
-    except ValueError:  # a NaN slipped through a free-form field (detail, checks)
-        return json.dumps(_finite(json.loads(json.dumps(payload, default=_default))),
-                          separators=(",", ":"), allow_nan=False).encode()
 
 
 # -- payloads back to records (replay, remote vision) -----------------------------

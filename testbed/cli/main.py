@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -38,6 +39,25 @@ def load_or_fail(path: Path | None) -> TestbedConfig:
         err_console.print(f"{len(e.problems)} problem(s) in {e.source}", highlight=False, markup=False,
                           soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+CAN_LOG_SUFFIXES = (".log", ".blf", ".asc")  # python-can writers: candump, Vector BLF, ASC
+
+
+def check_can_log(path: Path | None) -> None:
+    """A `--can-log` path with a format python-can writes, or a one-line failure."""
+    if path is not None and path.suffix.lower() not in CAN_LOG_SUFFIXES:
+        fail(f"--can-log {path}: unknown log format {path.suffix!r}; use .log, .blf or .asc")
+
+
+def write_json(path: Path | None, doc: dict) -> None:
+    """Write a result JSON (nothing when path is None), or a one-line failure."""
+    if path is None:
+        return
+    try:
+        path.write_text(json.dumps(doc, indent=2))
+    except OSError as e:
+        fail(f"{path}: cannot write: {e.strerror}")
 
 
 def config_summary(cfg: TestbedConfig) -> Table:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import signal
 from pathlib import Path
 
 import typer
 
-from testbed.cli.main import app, console, fail, load_or_fail
+from testbed.cli.main import app, check_can_log, console, fail, load_or_fail, write_json
 
 
 @app.command("run")
@@ -34,8 +33,7 @@ def run(
     from testbed.safety import SafetySupervisor
 
     cfg = load_or_fail(config)
-    if can_log is not None and can_log.suffix.lower() not in (".log", ".blf", ".asc"):
-        fail(f"--can-log {can_log}: unknown log format {can_log.suffix!r}; use .log, .blf or .asc")
+    check_can_log(can_log)
     try:
         io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None)
     except (can.CanError, OSError, ValueError, ImportError) as e:
@@ -60,10 +58,6 @@ def run(
            "late_ticks": io.late, "safety_trips": end.trips, "estimator": "ekf", "io": "hardware"}
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
                   f"{end.timing.get('overruns_total', 0)} overruns, {io.late} late ticks)")
-    if json_path is not None:
-        try:
-            json_path.write_text(json.dumps(res, indent=2))
-        except OSError as e:
-            fail(f"{json_path}: cannot write: {e.strerror}")
+    write_json(json_path, res)
     if end.outcome != "placed":
         raise typer.Exit(3)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import typer
 from rich.table import Table
 
-from testbed.cli.main import app, console, fail, load_or_fail
+from testbed.cli.main import app, check_can_log, console, fail, load_or_fail, write_json
 
 
 def print_summary(res: dict) -> None:
@@ -80,11 +79,9 @@ def sim(
         fail(str(e))
     if bus and not truth:
         fail("--bus goes with --truth (the full stack always runs on the bus)")
-    if can_log is not None:
-        if truth and not bus:
-            fail("--can-log needs the bus: drop --truth or add --bus")
-        if can_log.suffix.lower() not in (".log", ".blf", ".asc"):
-            fail(f"--can-log {can_log}: unknown log format {can_log.suffix!r}; use .log, .blf or .asc")
+    if can_log is not None and truth and not bus:
+        fail("--can-log needs the bus: drop --truth or add --bus")
+    check_can_log(can_log)
     if scen.faults and truth and not bus:
         fail(f"scenario {scen.name!r} injects device faults: they need the bus (drop --truth or add --bus)")
     opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth" if truth else "ekf",
@@ -92,10 +89,6 @@ def sim(
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None)
     res = run_mission(cfg, scen, opts)
     print_summary(res)
-    if json_path is not None:
-        try:
-            json_path.write_text(json.dumps(res, indent=2))
-        except OSError as e:
-            fail(f"{json_path}: cannot write: {e.strerror}")
+    write_json(json_path, res)
     if res["outcome"] != "placed":
         raise typer.Exit(3)
