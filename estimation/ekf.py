@@ -147,6 +147,8 @@ class EkfTuning:
     base_torque_psd: float = 1.0e-7  # N² m² s
     thrust_scatter: float = 0.10  # relative force error of a valve (mock ±10 %)
     thrust_correlation: float = 0.1  # s: a valve's force error lasts a PWM period at least
+    model_uncertainty: float = 0.10  # relative error of the model's masses and inertias (±10 %)
+    model_correlation: float = 0.5  # s
     disturbance_rw: float = 1.0e-9  # (m/s²)²/s random walk of d (drag varies with speed)
     object_accel_psd: float = 3.0e-10  # (m/s²)² s, free object (drag)
     object_alpha_psd: float = 3.0e-9  # (rad/s²)² s
@@ -165,8 +167,11 @@ class EkfTuning:
     # pulling its corner refinement (0.3 mm with 2 rod markers, up to 1 mm with 1). Fused
     # at 60 Hz as white noise they made the filter overconfident: its gate rejected good
     # frames once the base moved and most rod frames in the approach (issue 7 closed loop).
+    # The attitude floor: with the base at some poses (case1) the four base markers' pose
+    # is off by 0.013° RMS for seconds (5σ of the pipeline's own covariance); the gyro
+    # carries the attitude between frames, so a loose floor costs little.
     vision_marker_floor: float = 4.0e-4  # m
-    vision_angle_floor: float = math.radians(0.006)  # rad
+    vision_angle_floor: float = math.radians(0.03)  # rad
     friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
     stiction_time: float = 0.02  # s: near zero speed the friction is unknown for about this long
     max_step: float = 0.005  # s, longest single propagation step
@@ -412,7 +417,8 @@ class MissionEKF:
         else:
             wvar = _ZERO3
         Minv = np.linalg.inv(M)
-        a = Minv @ (gen - b)
+        self._inertial = gen - b  # M q̈ without d: what an inertia error scales
+        a = Minv @ self._inertial
         a[X0] += x[15]
         a[Y0] += x[16]
         return a, Minv, wvar
@@ -475,6 +481,11 @@ class MissionEKF:
         Sq[TH0] += wvar[2] * tn.thrust_correlation
         Sq[X0] += max(wvar[0], wvar[1]) * tn.thrust_correlation
         Sq[Y0] = Sq[X0]
+        # The model's masses and inertias are known to `model_uncertainty` (relative): the
+        # generalized forces they turn into accelerations carry that error, correlated over
+        # a maneuver's accelerations (model_correlation).
+        if tn.model_uncertainty > 0:
+            Sq += (tn.model_uncertainty * self._inertial) ** 2 * tn.model_correlation
         Qc = (Minv * Sq) @ Minv
         Qd = Qt.copy()
         Qd[Q, Q] = Qc * c3

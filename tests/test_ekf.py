@@ -271,7 +271,7 @@ def test_valve_schedule_applies_delays_and_keeps_full_periods_open():
 
 
 def test_valve_command_with_wrong_shape_is_a_clear_error():
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     with pytest.raises(ValueError, match=r"on_times: expected shape \(8,\), got \(3,\)"):
         ekf.apply_valve_command(ValveCommand(0.0, np.zeros(3), 0.1))
     with pytest.raises(ValueError, match="on_times: must be finite and >= 0 s"):
@@ -296,7 +296,7 @@ def test_grip_points_map_back_to_the_pose_fit_exactly():
 
 
 def test_bad_inputs_are_clear_errors():
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     with pytest.raises(ValueError, match="predict: t must be finite"):
         ekf.predict(math.nan)
     with pytest.raises(ValueError, match="PoseObservation.body must be 'base' or 'object', got 'table'"):
@@ -311,17 +311,18 @@ def test_bad_inputs_are_clear_errors():
 SEEDS = (1, 2, 3, 4)
 
 
-WHITE_VISION = EkfTuning(vision_marker_floor=0.0, vision_angle_floor=0.0, grasp_sigma=2e-4, grasp_angle_sigma=0.0)
+# The synthetic runs here have white vision noise of exactly its covariance, an exact model and
+# a rigid grasp: the filter's allowances for the rendered camera, a ±10 % model and a settling
+# grasp are off, so consistency is tested against the noise the data really have.
+SYNTHETIC = EkfTuning(vision_marker_floor=0.0, vision_angle_floor=0.0, grasp_sigma=2e-4, grasp_angle_sigma=0.0,
+                      model_uncertainty=0.0)
 
 
 @lru_cache(maxsize=8)
 def reference(seed: int) -> tuple[Run, MissionEKF, dict]:
-    """The default filter on one seed's run (cached: several tests score it). These synthetic
-    observations are white with exactly their covariance, so the vision floor (for the
-    frame-to-frame correlated errors of real and rendered images) is off: consistency is
-    tested against the noise the observations really have."""
+    """The filter on one seed's synthetic run (cached: several tests score it)."""
     run = simulate(seed)
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     return run, ekf, replay(run, ekf)
 
 
@@ -375,7 +376,7 @@ def _nis_bounds(results):
 # -- late vision ------------------------------------------------------------------
 def test_late_vision_fused_at_capture_time_beats_fusing_it_on_arrival():
     run, ekf, r = reference(1)
-    late = MissionEKF(CFG, tuning=replace(WHITE_VISION, max_consecutive_rejects=()))
+    late = MissionEKF(CFG, tuning=replace(SYNTHETIC, max_consecutive_rejects=()))
     r2 = replay(run, late, at_arrival=True)
     m, m2 = r["t"] > 0.5, r2["t"] > 0.5
     at_capture = math.sqrt(np.mean(np.sum(r["err"][m][:, :2] ** 2, axis=1)))
@@ -398,7 +399,7 @@ def test_chi2_gate_rejects_an_outlier():
         return o
 
     counts = []
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     r = replay(run, ekf, corrupt=corrupt, until=5.5,
                on_tick=lambda t, e: counts.append((t, e.health().rejected["vision_base"])))
     h = ekf.health()
@@ -425,7 +426,7 @@ def test_persistent_vision_corruption_is_detected_as_divergence():
         if ekf.diverged and "t" not in seen:
             seen["t"] = t
 
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     replay(run, ekf, corrupt=corrupt, until=5.0, on_tick=on_tick)
     h = ekf.health()
     assert h.diverged
@@ -435,7 +436,7 @@ def test_persistent_vision_corruption_is_detected_as_divergence():
 
 def test_covariance_blow_up_without_vision_is_detected():
     run = simulate(1)
-    tuning = replace(WHITE_VISION, max_position_std=1e-4)  # 0.1 mm, so the test needs only a few seconds
+    tuning = replace(SYNTHETIC, max_position_std=1e-4)  # 0.1 mm, so the test needs only a few seconds
     ekf = MissionEKF(CFG, tuning=tuning)
     replay(run, ekf, corrupt=lambda o: None if o.t > 2.0 else o, until=6.0)
     h = ekf.health()
@@ -462,7 +463,7 @@ def test_initialization_waits_for_a_consistent_fix():
             first["t"] = t
             first["health"] = ekf.health()
 
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     r = replay(run, ekf, corrupt=corrupt, until=2.0, on_tick=on_tick)
     assert 0.5 < first["t"] < 0.6  # two good frames after the jumps stop, plus latency
     assert first["health"].accepted["vision_object"] >= 1
@@ -471,7 +472,7 @@ def test_initialization_waits_for_a_consistent_fix():
 
 
 def test_nothing_is_fused_before_initialization():
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     run = simulate(1)
     ekf.predict(0.1)
     assert not ekf.update_joints(run.joints[25])
@@ -486,7 +487,7 @@ def test_grasp_makes_the_object_ride_on_the_base():
     run = simulate(7, 6.0, grasp=True)
     assert run.grasp_t is not None
     release = 5.0
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     offsets = []
 
     def on_tick(t, e):
@@ -516,7 +517,7 @@ def test_end_to_end_with_rendered_frames():
     """One second of frames rendered by MockCamera and measured by VisionPipeline."""
     run = simulate(11, 1.0, camera=True)
     assert len(run.vision) > 50
-    ekf = MissionEKF(CFG, tuning=WHITE_VISION)
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
     r = replay(run, ekf)
     h = ekf.health()
     assert h.initialized and not h.diverged, h.reason
