@@ -1,10 +1,12 @@
-"""The real-time loop's tick on the full stack (issue 7): p50/p99 of the controller's work per
-250 Hz tick (CAN poll, estimator, supervisor 1 in 5, computed torque, safety, allocation and
-commands out; not the mock and not the vision pipeline, which on hardware runs in its own
-thread), deadline overruns (tick > 4 ms), and the full-stack real-time factor; the
-truth-state loop in the same run is the baseline.
+"""The real-time loop on the full stack (issue 7): per 250 Hz tick, the estimator (bus poll and
+EKF), control (supervisor 1 tick in 5, computed torque), safety and actuation (allocation,
+modulation, frames out), p50/p99, with the estimator+control+safety sum; deadline overruns
+(tick > 4 ms) over full missions back to back until `--minutes` of loop time; and the
+full-stack real-time factor. Not timed: the mock and the vision pipeline (a thread on
+hardware, run between ticks on the mock). Baseline in the same run: the truth-state loop
+(direct calls, no bus, no estimator) on the first mission.
 
-    .venv/bin/python benchmarks/bench_loop.py [--seconds 60] [--scenario default]
+    .venv/bin/python benchmarks/bench_loop.py [--minutes 10]
 """
 
 from __future__ import annotations
@@ -16,26 +18,39 @@ from testbed.scenario import load_scenario
 from testbed.sim import RunOptions, run_mission
 
 
+def _line(name: str, r: dict) -> str:
+    tm = r["timing"]
+    st = tm["stages"]
+    parts = "  ".join(f"{k} {v['p50_s'] * 1e3:.3f}/{v['p99_s'] * 1e3:.3f}" for k, v in st.items())
+    return (f"{name:22s} {r['outcome']:8s} ticks {tm['count']:6d}  tick p50/p99 {tm['p50_s'] * 1e3:.3f}/"
+            f"{tm['p99_s'] * 1e3:.3f} ms  overruns {tm['overruns_total']}  RTF {r['realtime_factor']:.2f}x\n"
+            f"{'':22s} stages p50/p99 ms: {parts}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--scenario", default="default")
+    ap.add_argument("--minutes", type=float, default=10.0)
     a = ap.parse_args()
     cfg = default_config()
-    scen = load_scenario(a.scenario, cfg)
-    rows = {}
-    for name, opts in (("full stack (bus, camera, vision, EKF)", RunOptions(seed=1, max_time=a.seconds)),
-                       ("truth state, direct calls (baseline)", RunOptions(seed=1, io="truth", estimator="truth",
-                                                                            max_time=a.seconds))):
-        r = run_mission(cfg, scen, opts)
-        rows[name] = r
-        tm = r["timing"]
-        print(f"{name:40s} tick p50 {tm['p50_s'] * 1e3:6.3f} ms  p99 {tm['p99_s'] * 1e3:6.3f} ms  "
-              f"max {tm['max_s'] * 1e3:6.2f} ms  overruns {tm['overruns_total']} of {tm['count']}  "
-              f"real-time factor {r['realtime_factor']:.2f}x")
-    full, base = rows.values()
-    print(f"ratio full/baseline: tick p99 {full['timing']['p99_s'] / base['timing']['p99_s']:.2f}, "
-          f"real-time factor {full['realtime_factor'] / base['realtime_factor']:.3f}")
+    names = ["default"] + [f"random:{s}" for s in range(100)]
+    total, overruns, ticks, runs = 0.0, 0, 0, []
+    for name in names:
+        scen = load_scenario(name, cfg)
+        r = run_mission(cfg, scen, RunOptions(seed=scen.seed or 0))
+        runs.append(r)
+        print(_line(name, r), flush=True)
+        total += r["sim_time_s"]
+        overruns += r["timing"]["overruns_total"]
+        ticks += r["timing"]["count"]
+        if total >= 60 * a.minutes:
+            break
+    scen = load_scenario("default", cfg)
+    base = run_mission(cfg, scen, RunOptions(seed=0, io="truth", estimator="truth"))
+    print(_line("baseline: truth loop", base))
+    f = runs[0]
+    print(f"{len(runs)} full-stack missions, {total / 60:.1f} min of loop time, {ticks} ticks: {overruns} overruns")
+    print(f"ratio full/baseline (default mission): tick p99 {f['timing']['p99_s'] / base['timing']['p99_s']:.2f}, "
+          f"real-time factor {f['realtime_factor'] / base['realtime_factor']:.3f}")
 
 
 if __name__ == "__main__":

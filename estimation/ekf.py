@@ -216,6 +216,7 @@ class EkfHealth:
     nis_recent: dict[str, float]  # EWMA of the NIS
     nis_dof: dict[str, float]  # mean measurement dimension per sensor
     last_update: dict[str, float | None]  # capture time of the last accepted update
+    object_reacquired: int = 0  # times the free rod's estimate was restarted from vision
 
 
 class _Core(ExtendedKalmanFilter):
@@ -335,6 +336,9 @@ class MissionEKF:
         self._prev_fix: _Fix | None = None
         self._grasp: _Grasp | None = None
         self._last_obj_t: float | None = None
+        self.object_reacquired = 0
+        self._lost_object: _Item | None = None
+        self._object_rejects: list[_Item] = []
 
     @property
     def grasped(self) -> bool:
@@ -640,6 +644,9 @@ class MissionEKF:
             for (i, _), ok in zip(members, self._fuse_many(t, [m[1] for m in members]),
                                   strict=True):
                 out[i] = ok
+        if self._lost_object is not None:
+            self._reacquire_object(self._lost_object)
+            self._lost_object = None
         return out
 
     def _vision_item(self, obs) -> _Item | None:
@@ -781,7 +788,9 @@ class MissionEKF:
             if not math.isfinite(nis) or nis > self._gate[m]:
                 st.rejected += 1
                 st.consecutive += 1
-                if st.consecutive >= self._max_rejects.get(it.sensor, 10 ** 9):
+                if it.sensor == "vision_object" and self._grasp is None:
+                    self._rejected_object(it)
+                elif st.consecutive >= self._max_rejects.get(it.sensor, 10 ** 9):
                     self._diverge(f"{it.sensor}: {st.consecutive} consecutive updates rejected "
                                   f"by the χ² gate")
                 continue
@@ -789,14 +798,19 @@ class MissionEKF:
             keep.extend(range(k - m, k))
             st.accepted += 1
             st.consecutive = 0
+            if it.sensor == "vision_object":
+                self._object_rejects.clear()
             st.nis_sum += nis
             st.dof_sum += m
             st.nis_recent = nis if st.nis_recent is None else \
                 st.nis_recent + tn.nis_alpha * (nis - st.nis_recent)
             st.last = t if st.last is None else max(st.last, t)
             if st.accepted >= tn.nis_min_samples and st.nis_recent > tn.nis_limit * m:
-                self._diverge(f"{it.sensor}: recent NIS {st.nis_recent:.1f} exceeds "
-                              f"{tn.nis_limit:g} × its {m} dof")
+                if it.sensor == "vision_object" and self._grasp is None:
+                    self._lost_object = it
+                else:
+                    self._diverge(f"{it.sensor}: recent NIS {st.nis_recent:.1f} exceeds "
+                                  f"{tn.nis_limit:g} × its {m} dof")
         if not keep:
             return ok
         if len(keep) < len(y):
@@ -969,6 +983,44 @@ class MissionEKF:
             self.predict(self._t_now)
 
     # -- supervision ----------------------------------------------------------
+    def _rejected_object(self, item: _Item) -> None:
+        """A gated view of the free rod. A run of them that agree with one another is a rod
+        that moved (nudged, sliding): restart its estimate there. Views that disagree among
+        themselves are bad views (an arm over a marker during the approach, 0.3-1 mm off):
+        the estimate coasts on, and the filter is not declared diverged for them."""
+        runs = self._object_rejects
+        runs.append(item)
+        n = self._max_rejects.get("vision_object", 12)
+        if len(runs) < n:
+            return
+        del runs[:-n]
+        z = np.array([r.z for r in runs])
+        sd = np.sqrt(np.max([np.diag(r.R) for r in runs], axis=0))
+        spread = np.abs(z - z.mean(axis=0))
+        spread[:, 2] = np.abs(np.remainder(z[:, 2] - z[-1, 2] + math.pi, 2 * math.pi) - math.pi)
+        if np.all(spread <= 3.0 * sd):
+            self._lost_object = runs[-1]  # restarted once this frame is fused
+            runs.clear()
+
+    def _reacquire_object(self, item: _Item) -> None:
+        """The free rod's estimate disagrees with a run of its observations: the rod alone is
+        lost (the base is not), so restart it from the latest observation instead of
+        declaring the filter diverged; the history is cleared (its object states are stale)."""
+        x, P = self.core.x, self.core.P
+        x[OBJ] = item.z
+        x[OBJD] = 0.0
+        P[OBJ, :] = 0.0
+        P[:, OBJ] = 0.0
+        P[np.ix_(OBJ_POSE, OBJ_POSE)] = item.R
+        P[20, 20] = P[21, 21] = 1e-6  # (1 mm/s)²
+        P[22, 22] = math.radians(0.1) ** 2
+        self._rlen = 0
+        self._A_cur = _EYE.copy()
+        st = self._stats["vision_object"]
+        st.consecutive = 0
+        st.nis_recent = None
+        self.object_reacquired += 1
+
     def _diverge(self, reason: str) -> None:
         if not self.diverged:
             self.diverged = True
@@ -1030,7 +1082,7 @@ class MissionEKF:
                         for k, v in st.items()},
             nis_dof={k: v.dof_sum / v.accepted if v.accepted else math.nan
                      for k, v in st.items()},
-            last_update={k: v.last for k, v in st.items()})
+            last_update={k: v.last for k, v in st.items()}, object_reacquired=self.object_reacquired)
 
 
 def _finite(*arrays) -> bool:

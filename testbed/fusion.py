@@ -11,15 +11,18 @@ the mock, another machine over zenoh), so the same object serves all of them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.estimation.ekf import EkfHealth, MissionEKF
 from testbed.estimation.vision import VisionResult
-from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
-from testbed.model import RobotParams
+from testbed.messages import GyroMeasurement, JointMeasurement, PoseObservation, RobotState, ValveCommand
+from testbed.model import DualArmModel, RobotParams
+from testbed.model.frames import body_to_table
+from testbed.model.geometry import point_segment_distance
 
 
 @dataclass
@@ -34,8 +37,19 @@ class SensorFusion:
     def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None):
         self.cfg = cfg
         self.ekf = MissionEKF(cfg, params)
+        self.model = DualArmModel(self.ekf.params)
         self.counters = FusionCounters()
         self._t_joints = -1.0
+        # An arm over or beside a rod marker pulls its corners by 0.3-1 mm (the gripping
+        # points are 4 cm from the rod's markers): the rod is not observed while an arm is
+        # within a marker's half-diagonal + the link's half-width + 3 cm (perspective of the
+        # arms 4 cm above the markers, blur, the quiet zone) of one of its markers. The rod
+        # is on its air bearing meanwhile; the EKF carries it (and, once grasped, the base).
+        ms = cfg.markers_on("object")
+        self._rod_markers = np.array([m.position for m in ms], float).reshape(-1, 2)
+        self._near_arms = (max((m.size for m in ms), default=0.0) * math.sqrt(0.5)
+                           + cfg.base.link_radius + 0.03)
+        self._gripper = float(cfg.grippers.length)
 
     @property
     def ready(self) -> bool:
@@ -51,9 +65,26 @@ class SensorFusion:
         for g in samples:
             self.ekf.update_gyro(g)
 
+    def arms_over_rod(self) -> bool:
+        """An arm (links, grippers) near one of the rod's markers, on the current estimate."""
+        if not self.ekf.initialized or not len(self._rod_markers):
+            return False
+        st = self.ekf.state()
+        seg = self.model.link_segments(st.q)
+        d = seg[[1, 3], 1] - seg[[1, 3], 0]
+        tips = seg[[1, 3], 1] + d / np.linalg.norm(d, axis=1, keepdims=True) * self._gripper
+        seg = np.concatenate((seg, np.stack((seg[[1, 3], 1], tips), axis=1)))
+        p = body_to_table(st.object_pose, self._rod_markers)
+        return bool(np.min(point_segment_distance(p[:, None], seg[None, :, 0], seg[None, :, 1])) < self._near_arms)
+
     def on_result(self, res: VisionResult) -> None:
         """Fuse a frame's vision result at the frame's capture time."""
         c = self.counters
+        if res.observations and self.arms_over_rod():
+            kept = [o for o in res.observations if isinstance(o, PoseObservation) and o.body == "base"]
+            c.frames_without_observation["rod_under_arms"] = (
+                c.frames_without_observation.get("rod_under_arms", 0) + int(len(kept) < len(res.observations)))
+            res = replace(res, observations=kept)
         c.frames += 1
         if not res.observations:
             key = res.reason or "none"

@@ -56,7 +56,10 @@ from testbed.messages import (
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.safety import ProposedActuation, SafetyInputs, SafetyOutput, SafetyState, SafetySupervisor
-from testbed.timing import FixedRateScheduler, TickTimer
+from testbed.timing import FixedRateScheduler, TickHistogram, TickTimer
+
+# The parts of a tick timed on their own (the deadline monitor times the whole tick).
+STAGES = ("estimator", "control", "safety", "actuation", "estimator+control+safety")
 
 
 class LoopIO(Protocol):
@@ -161,6 +164,8 @@ class Runtime:
         self._grippers_cmd: tuple[bool, bool] = (False, False)
         self._wrench = BaseWrench(0.0, np.zeros(2), 0.0)
         self._u = np.zeros(7)
+        self._observe: tuple | None = None
+        self.stages = {name: TickHistogram() for name in STAGES}
 
     # -- start-up ---------------------------------------------------------------------------
     def start_up(self) -> float:
@@ -188,7 +193,7 @@ class Runtime:
             t_start = self.start_up()
         except StartupError as e:
             self._shutdown(self.io.now())
-            return RunEnd("aborted", "startup", None, self.io.now(), self.timer.stats().as_dict(),
+            return RunEnd("aborted", "startup", None, self.io.now(), self.timing(),
                           events=[Event(self.io.now(), "safety", "startup", {"error": str(e)})])
         sup = self.ctl.supervisor
         state = self.source.sense(t_start)
@@ -205,6 +210,10 @@ class Runtime:
                 self._tick(k, t)
                 dt_tick = self.timer.stop()
                 self._account_overrun(t, dt_tick)
+                if self._observe is not None:  # a copy for scoring, after the timed tick
+                    for obs in self.observers:
+                        obs.on_supervisor(*self._observe, sup)
+                    self._observe = None
                 if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
                     end_t = t
                 # After the end: the settle time, and any braking burn to its (bounded) end.
@@ -231,11 +240,20 @@ class Runtime:
                   "time_to_safe_s": r.time_to_safe, "braking": r.braking,
                   "detail": plain(r.detail)} for r in self.safety.history]
         return RunEnd(sup.outcome or "timeout", sup.reason if sup.outcome else "timeout", end_t, t,
-                      self.timer.stats().as_dict(), trips, self.events)
+                      self.timing(), trips, self.events)
+
+    def timing(self) -> dict:
+        """The tick's TickStats and each stage's p50 / p99 / max (s)."""
+        out = self.timer.stats().as_dict()
+        out["stages"] = {name: {"p50_s": s.p50, "p99_s": s.p99, "max_s": s.max}
+                         for name, h in self.stages.items() if (s := h.stats()).count}
+        return out
 
     def _tick(self, k: int, t: float) -> None:
         sched, ctl, sup = self.sched, self.ctl, self.ctl.supervisor
+        w0 = self.wall()
         state = self.source.sense(t)
+        w1 = self.wall()
         if self.on_tick is not None:
             self.on_tick(t, sup.phase.value)
         if self.abort_requested and sup.phase not in (Phase.DONE, Phase.ABORT):
@@ -254,8 +272,8 @@ class Runtime:
                 if e.kind == "phase" and e.reason == "placed":
                     self.source.on_grasp(t, False)
             self.events.extend(status.events)
-            for obs in self.observers:
-                obs.on_supervisor(t, state, status, sup)
+            if self.observers:
+                self._observe = (t, state, status)
             if status.grippers != self._grippers_cmd:
                 self._grippers_cmd = status.grippers
                 gripper = GripperCommand(t, status.grippers)
@@ -267,8 +285,16 @@ class Runtime:
             joints=JointCommand(t, JointMode.TORQUE, np.asarray(tau, float)),
             wrench=BaseWrench(t, np.zeros(2), 0.0) if ending else self._wrench,
             gripper=gripper)
+        w2 = self.wall()
         out = self.safety.step(t, self._safety_inputs(t, state), proposed)
+        w3 = self.wall()
         self._act(k, t, out, ending)
+        st = self.stages
+        st["estimator"].add(w1 - w0)  # the bus poll and the EKF
+        st["control"].add(w2 - w1)
+        st["safety"].add(w3 - w2)
+        st["actuation"].add(self.wall() - w3)
+        st["estimator+control+safety"].add(w3 - w0)
 
     def _act(self, k: int, t: float, out: SafetyOutput, ending: bool) -> None:
         io, sup = self.io, self.ctl.supervisor

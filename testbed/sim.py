@@ -100,7 +100,9 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     if fusion is not None:
         h = fusion.health()
         res["estimator_health"] = {"diverged": h.diverged, "reason": h.reason, "accepted": h.accepted,
-                                   "rejected": h.rejected, "nis_mean": h.nis_mean, "nis_dof": h.nis_dof}
+                                   "rejected": h.rejected, "nis_mean": h.nis_mean, "nis_dof": h.nis_dof,
+                                   "object_reacquired": h.object_reacquired,
+                                   "frames_without_observation": dict(fusion.counters.frames_without_observation)}
         res["estimation_consistency"] = scorer.consistency()
     res["faults"] = [{"t": e.t, "kind": e.reason, "injected": e.detail.get("injected")}
                      for e in (faults.events if faults is not None else [])]

@@ -434,6 +434,31 @@ def test_persistent_vision_corruption_is_detected_as_divergence():
     assert 4.0 < seen["t"] < 4.0 + 0.3
 
 
+def test_a_rod_that_jumps_is_reacquired_not_a_divergence():
+    """The free rod seen 3 mm away from t = 4 s on (nudged): its estimate restarts from vision
+    after a run of gated frames, the base stays trusted."""
+    run = simulate(1)
+    shift = np.array([0.003, 0.0])
+
+    def corrupt(o):
+        if o.t < 4.0:
+            return o
+        if isinstance(o, PoseObservation) and o.body == "object":
+            return replace(o, pose=o.pose + np.array([*shift, 0.0]))
+        if isinstance(o, GripPointsObservation):
+            return replace(o, points=o.points + shift)
+        return o
+
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
+    rows = replay(run, ekf, corrupt=corrupt, until=6.0)
+    h = ekf.health()
+    assert not h.diverged, h.reason
+    assert h.object_reacquired == 1
+    late = rows["t"] > 5.0
+    assert np.all(np.abs(rows["obj_err"][late][:, 0] - shift[0]) < 3e-4)
+    assert _rms(np.linalg.norm(rows["err"][late][:, :2], axis=1)) < 2e-4
+
+
 def test_covariance_blow_up_without_vision_is_detected():
     run = simulate(1)
     tuning = replace(SYNTHETIC, max_position_std=1e-4)  # 0.1 mm, so the test needs only a few seconds
