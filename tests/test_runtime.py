@@ -1,0 +1,67 @@
+"""The runtime loop (testbed.runtime): orderly stop and start-up failure, on the mock's truth
+(direct calls, fast); the full stack goes through the same loop (test_fullstack, test_faults)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from testbed.config import default_config
+from testbed.messages import ValveCommand
+from testbed.model import RobotParams
+from testbed.model.geometry import RobotGeometry
+from testbed.plant_io import TruthIO, TruthSource
+from testbed.runtime import Runtime, build_controller
+from testbed.safety import SafetySupervisor
+from testbed.scenario import load_scenario
+from testbed.sim import RunOptions, make_plant
+
+CFG = default_config()
+
+
+class _RecordingIO(TruthIO):
+    def __init__(self, cfg, plant):
+        super().__init__(cfg, plant)
+        self.valves: list[ValveCommand] = []
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self.valves.append(cmd)
+        super().send_valves(cmd)
+
+
+def _runtime(source_ready: bool = True) -> tuple[Runtime, _RecordingIO]:
+    scen = load_scenario("default", CFG)
+    plant = make_plant(CFG, scen, RunOptions(seed=1, io="truth", estimator="truth"))
+    io = _RecordingIO(CFG, plant)
+    source = TruthSource(io)
+    if not source_ready:
+        source.ready = False
+    params = RobotParams.from_config(CFG)
+    geom = RobotGeometry(CFG)
+    rt = Runtime(CFG, io, source, build_controller(CFG, params, np.asarray(scen.target_pose), geom),
+                 SafetySupervisor(CFG, params, geometry=geom))
+    return rt, io
+
+
+def test_a_stop_request_ends_the_mission_with_valves_closed_and_drives_holding():
+    rt, io = _runtime()
+
+    def stop_at_5s(t: float, phase: str) -> None:
+        if t >= 5.0:
+            rt.stop_requested = "sigterm"
+
+    rt.on_tick = stop_at_5s
+    end = rt.run(max_time=60.0)
+    assert (end.outcome, end.reason) == ("aborted", "operator_abort")
+    assert 5.0 <= end.t_end <= 5.0 + 2 * rt.dt
+    assert end.t_stop >= end.t_end + 1.0  # the settle time was observed
+    assert np.all(io.valves[-1].on_times == 0.0)
+    assert io._hold is not None  # the last joint command was HOLD
+
+
+def test_start_up_that_never_gets_a_vision_fix_ends_aborted_and_says_why():
+    rt, io = _runtime(source_ready=False)
+    end = rt.run(max_time=60.0)
+    assert (end.outcome, end.reason) == ("aborted", "startup")
+    assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: no consistent vision fix "
+                                              "(estimator not initialized)")
+    assert np.all(io.valves[-1].on_times == 0.0)
