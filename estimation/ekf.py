@@ -150,8 +150,16 @@ class EkfTuning:
     model_uncertainty: float = 0.10  # relative error of the model's masses and inertias (±10 %)
     model_correlation: float = 0.5  # s
     disturbance_rw: float = 1.0e-9  # (m/s²)²/s random walk of d (drag varies with speed)
-    object_accel_psd: float = 3.0e-10  # (m/s²)² s, free object (drag)
-    object_alpha_psd: float = 3.0e-9  # (rad/s²)² s
+    # Free object: drag and tilt, and also the persistent error of its two markers (pixel
+    # locking: 0.03 mm, 0.01° for seconds on a still rod). With less, 60 Hz views of a still
+    # rod average that error down and the rod's NEES was 4-13 for seconds (issue 7 NEES).
+    object_accel_psd: float = 1.0e-9  # (m/s²)² s
+    object_alpha_psd: float = 3.0e-8  # (rad/s²)² s
+    # While the jaws are around the rod (the fusion stops observing it then, its markers'
+    # edges are pulled) the rod can be nudged by a gripper before the grasp closes: the
+    # free-object noise for that time (0.5 mm, 0.1° in 2 s of coasting).
+    object_contact_accel_psd: float = 1.0e-7  # (m/s²)² s
+    object_contact_alpha_psd: float = 1.0e-6  # (rad/s²)² s
     gyro_bias_tau: float = 100.0  # s, correlation time of the bias instability
     joint_velocity_sigma: float = 2.0e-5  # rad/s, drive velocity (beyond quantization)
     # Compliance of the grasp (object observations while attached): the rod settles in the
@@ -170,7 +178,7 @@ class EkfTuning:
     # The attitude floor: with the base at some poses (case1) the four base markers' pose
     # is off by 0.013° RMS for seconds (5σ of the pipeline's own covariance); the gyro
     # carries the attitude between frames, so a loose floor costs little.
-    vision_marker_floor: float = 4.0e-4  # m
+    vision_marker_floor: float = 2.5e-4  # m
     vision_angle_floor: float = math.radians(0.03)  # rad
     friction_rate: float = 0.01  # rad/s, smoothing of the Coulomb friction sign
     stiction_time: float = 0.02  # s: near zero speed the friction is unknown for about this long
@@ -292,6 +300,7 @@ class MissionEKF:
         self._max_rejects = dict(tn.max_consecutive_rejects)
         self._direct_tol = dict(tn.direct_tolerance)
         self._tmpl: dict = {}
+        self._object_contact = False
         self._Sq = np.array([tn.joint_torque_psd] * 4
                             + [tn.base_torque_psd, tn.base_force_psd, tn.base_force_psd])
         self._Hj: dict = {}
@@ -429,7 +438,7 @@ class MissionEKF:
 
     def _templates(self, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
         """F and the constant part of Q for a step of dt (cached: the tick is fixed)."""
-        key = (round(dt, 9), self._grasp is not None)
+        key = (round(dt, 9), self._grasp is not None, self._object_contact)
         hit = self._tmpl.get(key)
         if hit is not None:
             return hit
@@ -446,8 +455,9 @@ class MissionEKF:
         Qd[BIAS, BIAS] = self._bias_q * dt
         Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
         if self._grasp is None:
-            for i, psd in ((17, tn.object_accel_psd), (18, tn.object_accel_psd),
-                           (19, tn.object_alpha_psd)):
+            acc, alpha = ((tn.object_contact_accel_psd, tn.object_contact_alpha_psd) if self._object_contact
+                          else (tn.object_accel_psd, tn.object_alpha_psd))
+            for i, psd in ((17, acc), (18, acc), (19, alpha)):
                 Qd[i, i] = psd * h3
                 Qd[i, i + 3] = Qd[i + 3, i] = psd * h2
                 Qd[i + 3, i + 3] = psd * dt
@@ -521,6 +531,10 @@ class MissionEKF:
         x[OBJD] = (x[X0D] - w * r[1], x[Y0D] + w * r[0], w)
         self.core.P = T @ P @ T.T
         return T
+
+    def set_object_contact(self, possible: bool) -> None:
+        """Grippers around the free rod (True): it may be nudged, its process noise is larger."""
+        self._object_contact = bool(possible)
 
     def set_grasped(self, t: float, grasped: bool) -> None:
         """The grippers hold the rod (True: composite from now on) or let it go (False).

@@ -80,7 +80,9 @@ class SensorFusion:
     def on_result(self, res: VisionResult) -> None:
         """Fuse a frame's vision result at the frame's capture time."""
         c = self.counters
-        if res.observations and self.arms_over_rod():
+        near = self.arms_over_rod()
+        self.ekf.set_object_contact(near)
+        if res.observations and near:
             kept = [o for o in res.observations if isinstance(o, PoseObservation) and o.body == "base"]
             c.frames_without_observation["rod_under_arms"] = (
                 c.frames_without_observation.get("rod_under_arms", 0) + int(len(kept) < len(res.observations)))

@@ -552,3 +552,22 @@ def test_end_to_end_with_rendered_frames():
     assert math.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))) <= 1e-3
     assert _rms(e[:, 2]) <= math.radians(0.1)
     assert _rms(r["grip_err"][m]) <= 1e-3
+
+
+def test_a_rod_in_the_jaws_coasts_with_the_contact_noise():
+    """Grippers around the free rod: its pose uncertainty grows as the contact PSD says."""
+    run = simulate(1)
+    grown = {}
+    for contact in (False, True):
+        ekf = MissionEKF(CFG, tuning=SYNTHETIC)
+        replay(run, ekf, until=2.0)
+        assert ekf.initialized and not ekf.grasped
+        ekf.set_object_contact(contact)
+        var0 = np.diag(ekf.covariance())[OBJ_POSE].copy()
+        ekf.predict(ekf.t + 1.0)
+        grown[contact] = np.diag(ekf.covariance())[OBJ_POSE] - var0
+    tn = SYNTHETIC
+    # A random walk in acceleration: variance grows by psd·t³/3 (plus the velocity term's share).
+    assert grown[True][0] >= tn.object_contact_accel_psd / 3.0 * 0.99
+    assert grown[True][2] >= tn.object_contact_alpha_psd / 3.0 * 0.99
+    assert grown[False][0] < tn.object_contact_accel_psd / 3.0 * 0.2

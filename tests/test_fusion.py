@@ -21,9 +21,13 @@ class _Ekf:
         self.params = fusion.ekf.params
         self._state = RobotState(0.0, q, np.zeros(7), obj, np.zeros(3), False, "test")
         self.fused: list = []
+        self.contact: bool | None = None
 
     def state(self, t=None) -> RobotState:
         return self._state
+
+    def set_object_contact(self, possible: bool) -> None:
+        self.contact = possible
 
     def update_vision(self, obs) -> list[bool]:
         self.fused.append(list(obs))
@@ -56,6 +60,7 @@ def test_the_rod_is_not_fused_while_an_arm_is_over_its_marker():
     f.on_result(_frame())
     assert [o.body for o in ekf.fused[-1]] == ["base"]
     assert f.counters.frames_without_observation["rod_under_arms"] == 1
+    assert ekf.contact is True  # the rod coasts with the contact process noise
 
 
 def test_the_rod_is_fused_when_the_arms_are_clear_of_its_markers():
@@ -63,3 +68,4 @@ def test_the_rod_is_fused_when_the_arms_are_clear_of_its_markers():
     assert not f.arms_over_rod()
     f.on_result(_frame())
     assert [o.body for o in ekf.fused[-1]] == ["base", "object"]
+    assert ekf.contact is False
