@@ -65,6 +65,11 @@ class RequirementsMonitor:
             g = g[::-1]
         return np.linalg.norm(ee - g, axis=1)
 
+    def heading_error(self, state: RobotState) -> float:
+        """‖Δn‖: the base heading n_R against the rod's approach direction (rad)."""
+        n_o = self.geom.approach_direction(state.object_pose)
+        return abs(wrap(state.q[4] + math.pi / 2 - math.atan2(n_o[1], n_o[0])))
+
     def relative_speeds(self, state: RobotState) -> np.ndarray:
         out = np.zeros(2)
         ov = np.asarray(state.object_vel, float)
@@ -105,8 +110,7 @@ class RequirementsMonitor:
             near = err < 0.01
             if np.any(v[near] > self.v_contact):
                 return Reason.SPEED_BOUND, f"relative speed {v.max() * 1e3:.1f} mm/s within the gripping range"
-            n_o = self.geom.approach_direction(state.object_pose)
-            dn = abs(wrap(state.q[4] + math.pi / 2 - math.atan2(n_o[1], n_o[0])))
+            dn = self.heading_error(state)
             if dn > 2 * self.eps_n:
                 return Reason.NON_MONOTONE, f"heading error ‖Δn‖ = {math.degrees(dn):.2f}° during the approach"
         return None

@@ -174,13 +174,14 @@ class CanBus:
         self._window_bits = 0
         self._next_state_poll = -float("inf")
         self._lock = threading.Lock()  # send path only: SDO start-up may come from a thread
-        self._logger: can.Listener | None = None
+        # Every frame in and out goes to these (a CAN log file, the run's recording).
+        self._listeners: list[can.Listener] = []
         if log_path is not None:
             path = Path(log_path)
             if path.suffix.lower() not in LOG_SUFFIXES:
                 raise ValueError(f"CAN log {str(path)!r}: unsupported suffix {path.suffix!r}, "
                                  f"use one of {', '.join(LOG_SUFFIXES)}")
-            self._logger = can.Logger(str(path))
+            self._listeners.append(can.Logger(str(path)))
         self._buffer = _Buffer(clock)
         self._notifier: can.Notifier | None = None
         if use_notifier:
@@ -199,6 +200,11 @@ class CanBus:
         if use_notifier is None:
             use_notifier = c.interface != "virtual"
         return cls(factory, c.bitrate, clock, use_notifier=use_notifier, **kw)
+
+    def add_listener(self, listener: can.Listener) -> None:
+        """`listener.on_message_received` gets every frame sent and received (in the loop's
+        thread, stamped with the run's clock when sent); stopped when the bus closes."""
+        self._listeners.append(listener)
 
     # -- sending -------------------------------------------------------------------
     def send_frame(self, can_id: int, data: bytes | bytearray | list[int] = b"") -> bool:
@@ -235,8 +241,8 @@ class CanBus:
                     return False
         h.tx_frames += 1
         self._account(msg)
-        if self._logger is not None:
-            self._logger.on_message_received(msg)
+        for lst in self._listeners:
+            lst.on_message_received(msg)
         return True
 
     # -- receiving ------------------------------------------------------------------
@@ -266,8 +272,8 @@ class CanBus:
 
     def _take(self, msg: can.Message, out: list[can.Message]) -> None:
         self._account(msg)
-        if self._logger is not None:
-            self._logger.on_message_received(msg)
+        for lst in self._listeners:
+            lst.on_message_received(msg)
         if msg.is_error_frame:
             self._on_error_frame(msg)
             return
@@ -383,9 +389,9 @@ class CanBus:
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
             self._notifier = None
-        if self._logger is not None:
-            self._logger.stop()
-            self._logger = None
+        for lst in self._listeners:
+            lst.stop()
+        self._listeners.clear()
         self.bus.shutdown()
 
 

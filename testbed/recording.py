@@ -104,11 +104,13 @@ class Recorder:
             self._channels[topic] = cid
         return cid
 
-    def write(self, topic: str, payload: Mapping, *, data: bytes | None = None) -> None:
+    def write(self, topic: str, payload: Mapping, *, data: bytes | None = None,
+              log_time: float | None = None) -> None:
         """Record a payload on `topic` (e.g. "state", "measurements/joints"); `data` is its
-        encoding if the caller already has it (from publishing)."""
+        encoding if the caller already has it (from publishing); the log time is the
+        payload's `t` unless given (a vision result is logged when it arrived)."""
         cid = self._channel(topic, payload["schema"])
-        t = float(payload["t"])
+        t = float(payload["t"] if log_time is None else log_time)
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
         ns = _ns(t)
@@ -117,9 +119,10 @@ class Recorder:
         self._after_write(t)
 
     def write_can_frame(self, t: float, arbitration_id: int, data: bytes, *,
-                        is_extended: bool = False, bus: str = "can0", is_rx: bool = True) -> None:
+                        is_extended: bool = False, bus: str = "can0", is_rx: bool = True,
+                        is_error: bool = False) -> None:
         self.write(CAN_TOPIC, can_frame_payload(t, arbitration_id, data, is_extended=is_extended,
-                                                bus=bus, is_rx=is_rx))
+                                                bus=bus, is_rx=is_rx, is_error=is_error))
 
     def _after_write(self, t: float) -> None:
         pos = self._f.tell()

@@ -143,7 +143,8 @@ class Runtime:
                  safety: SafetySupervisor, *, observers: list | None = None,
                  wall: Callable[[], float] = time.perf_counter, measured_overruns_trip: bool = False,
                  tick_load: Callable[[float], float] | None = None,
-                 on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0):
+                 on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0,
+                 wait_for_start: bool = False):
         self.cfg, self.io, self.source, self.ctl, self.safety = cfg, io, source, ctl, safety
         self.observers = list(observers or [])
         self.sched = FixedRateScheduler.from_config(cfg)
@@ -155,6 +156,11 @@ class Runtime:
         self.on_tick = on_tick  # (t, phase name) each tick: the mock's fault schedule
         self.startup_timeout = startup_timeout
         self.n_valves = len(cfg.thrusters.valve)
+        self.wait_for_start = wait_for_start  # armed, then wait for an operator's cmd/start
+        self.start_requested = False
+        # starting (bus, drives, estimator, arming) → waiting (for cmd/start) → running →
+        # stopping (mission over: settle, braking) → ended; the status queryable reports it.
+        self.state = "starting"
         self.estop_requested = False  # operator e-stop (cmd/estop), latched
         self.abort_requested: str | None = None
         self.stop_requested: str | None = None  # Ctrl-C / SIGTERM: "sigint" / "sigterm"
@@ -178,7 +184,7 @@ class Runtime:
             inputs = self._safety_inputs(t, None)
             self.safety.step(t, inputs, ProposedActuation())
             if io.ready(t) and self.source.ready and self.safety.arm(t):
-                return t
+                return self._wait_for_start(t) if self.wait_for_start else t
             if t - t0 > self.startup_timeout:
                 why = ("devices not reporting" if not io.ready(t) else
                        "no consistent vision fix (estimator not initialized)" if not self.source.ready else
@@ -187,12 +193,53 @@ class Runtime:
             io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
 
+    def _wait_for_start(self, t: float) -> float:
+        """Armed and holding until an operator's start (or abort, e-stop, stop request)."""
+        self.state = "waiting"
+        io = self.io
+        while not self.start_requested:
+            if self.estop_requested or self.abort_requested or self.stop_requested:
+                what = "e-stop" if self.estop_requested else "abort" if self.abort_requested else "stop request"
+                raise StartupError(f"{what} while waiting for the operator's start")
+            io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
+            io.advance(t + self.dt)
+            t = io.now()
+            self.source.sense(t)
+            self.safety.step(t, self._safety_inputs(t, None), ProposedActuation())
+        return t
+
+    @property
+    def wrench(self) -> BaseWrench:
+        """The base wrench the controller wants (before the safety stage)."""
+        return self._wrench
+
+    @property
+    def setpoint(self):
+        return self._sp
+
+    def health_checks(self, t: float) -> dict:
+        """The devices and the estimator as the health topic shows them (1 Hz: not in the tick)."""
+        dev = self.io.safety_inputs(t)
+        out = {"safety": self.safety.state.value, "estimate_trusted": bool(self.source.trusted),
+               "bus_off": bool(dev.get("bus_off")), "estop_hardware": bool(dev.get("estop_hardware")),
+               "drive_faults": ", ".join(dev.get("drive_faults", {})) or None,
+               "heartbeat_lost": ", ".join(dev.get("heartbeat_lost", ())) or None,
+               "joints_age_s": None if dev.get("t_joints") is None else t - dev["t_joints"],
+               "gyro_age_s": None if dev.get("t_gyro") is None else t - dev["t_gyro"],
+               "vision_age_s": None if self.source.t_vision() is None else t - self.source.t_vision()}
+        h = getattr(self.io, "health", None)
+        if callable(h):
+            out.update({k: v if isinstance(v, (bool, int, float, str)) or v is None else str(v)
+                        for k, v in h().items()})
+        return out
+
     # -- the loop ---------------------------------------------------------------------------
     def run(self, max_time: float, settle_after_end: float = 1.0) -> RunEnd:
         try:
             t_start = self.start_up()
         except StartupError as e:
             self._shutdown(self.io.now())
+            self.state = "ended"
             return RunEnd("aborted", "startup", None, self.io.now(), self.timing(),
                           events=[Event(self.io.now(), "safety", "startup", {"error": str(e)})])
         sup = self.ctl.supervisor
@@ -200,6 +247,7 @@ class Runtime:
         sup.start(t_start, state)
         self._sp = sup.setpoint(t_start, state)
         self._t_sp = t_start
+        self.state = "running"
         end_t: float | None = None
         k = 0
         t = t_start
@@ -216,6 +264,7 @@ class Runtime:
                     self._observe = None
                 if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
                     end_t = t
+                    self.state = "stopping"
                 # After the end: the settle time, and any braking burn to its (bounded) end.
                 if end_t is not None and t >= end_t + settle_after_end - 1e-9 and not self.safety.braking:
                     break
@@ -235,6 +284,7 @@ class Runtime:
         return self._end(end_t, t)
 
     def _end(self, end_t: float | None, t: float) -> RunEnd:
+        self.state = "ended"
         sup = self.ctl.supervisor
         trips = [{"reason": r.reason.value, "t_detect": r.t_detect, "t_safe": r.t_safe,
                   "time_to_safe_s": r.time_to_safe, "braking": r.braking,

@@ -14,11 +14,13 @@ Rates (cfg.rates): joint loop 250 Hz (torques), supervisor and base control
 
 from __future__ import annotations
 
+import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
+import tomli_w
 
 from testbed.config import TestbedConfig
 from testbed.control.phases import Phase
@@ -26,15 +28,19 @@ from testbed.control.supervisor import Supervisor
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE
 from testbed.fault_schedule import FaultSchedule
 from testbed.fusion import FusedState, SensorFusion
+from testbed.json_payload import plain
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.plant_io import BusIO, TruthIO, TruthSource
+from testbed.plant_io import BusIO, TruthIO, TruthSource, truth_state
+from testbed.recording import open_run_recording
+from testbed.run_tap import RunTap
 from testbed.runtime import RunEnd, Runtime, build_controller
 from testbed.safety import SafetySupervisor
 from testbed.scenario import Scenario
 from testbed.scoring import MissionScore
+from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,10 @@ class RunOptions:
     model_error: float = 0.0  # controller's masses/inertias drawn within ±this (relative)
     max_time: float = 900.0  # s of simulated time
     settle_after_end: float = 1.0  # s simulated after DONE/ABORT (safe state observed)
+    record: str | None = None  # write the run's MCAP here (DESIGN §6 "Recording")
+    telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
+    zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
+    wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
 
 
 def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
@@ -66,6 +76,33 @@ def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> Mock
     plant = MockPlant(cfg, seed=opts.seed, imperfections=imp)
     plant.reset(scenario.q0(), np.asarray(scenario.object_pose, float))
     return plant
+
+
+def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: RobotParams,
+             plant: MockPlant, io) -> RunTap:
+    """Telemetry (a zenoh session from cfg.zenoh) and/or the MCAP recording of this run.
+
+    The recording's metadata is what a replay needs to rebuild the run's controller:
+    the config, the scenario, the seed, the options and the controller's model.
+    """
+    rec = None
+    if opts.record:
+        rec = open_run_recording(
+            opts.record, config_toml=tomli_w.dumps(cfg.model_dump(mode="json", exclude_none=True)),
+            scenario=scenario.name, seed=opts.seed,
+            extra={"scenario_json": json.dumps(plain(scenario.to_dict())),
+                   "options_json": json.dumps(plain(asdict(opts))),
+                   "controller_params_json": json.dumps(plain(asdict(params))),
+                   "source": "mock", "io": io.name})
+    session = telemetry = None
+    if opts.telemetry:
+        session = open_session(cfg.zenoh, listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None)
+        telemetry = Telemetry(session, cfg, node="runtime", rates={k: EVERY for k in TOPICS})
+    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, session=session, truth=lambda: truth_state(plant.truth()))
+    nodes = getattr(io, "nodes", None)
+    if nodes is not None and rec is not None:
+        nodes.bus.add_listener(tap.can_listener(nodes.bus.clock))
+    return tap
 
 
 def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None) -> dict:
@@ -89,14 +126,31 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     source = FusedState(fusion, io) if fusion is not None else TruthSource(io)
     faults = FaultSchedule(cfg, scenario.faults, io) if scenario.faults else None
     scorer = _Scorer(score, plant, target, io.name, fusion)
-    runtime = Runtime(cfg, io, source, controller, SafetySupervisor(cfg, params, geometry=geom),
-                      observers=[scorer], tick_load=faults.tick_load if faults is not None else None,
-                      on_tick=faults.tick if faults is not None else None)
+    tap = open_tap(cfg, scenario, opts, params, plant, io) if (opts.record or opts.telemetry) else None
+    loop_io = tap.wrap(io) if tap is not None else io
+    if fusion is not None:
+        source = FusedState(fusion, loop_io)
+    runtime = Runtime(cfg, loop_io, source, controller, SafetySupervisor(cfg, params, geometry=geom),
+                      observers=[scorer] + ([tap] if tap is not None else []),
+                      tick_load=faults.tick_load if faults is not None else None,
+                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start)
+    if tap is not None:
+        tap.bind(runtime)
     try:
         end = runtime.run(opts.max_time, opts.settle_after_end)
+    except BaseException:
+        if tap is not None:
+            tap.close()
+        raise
     finally:
         io.close()
     res = _result(cfg, scenario, opts, end, plant, score, time.perf_counter() - wall0)
+    res["log"] = opts.record
+    res["operator_commands"] = [{"t": e.t, "command": e.reason} | dict(e.detail)
+                                for e in end.events if e.kind == "operator"]
+    if tap is not None:
+        tap.finish(end, res)
+        tap.close()
     if fusion is not None:
         h = fusion.health()
         res["estimator_health"] = {"diverged": h.diverged, "reason": h.reason, "accepted": h.accepted,

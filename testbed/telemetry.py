@@ -233,12 +233,20 @@ def config_payload(t: float, cfg: TestbedConfig) -> dict:
 
 
 def can_frame_payload(t: float, arbitration_id: int, data: bytes, *, is_extended: bool = False,
-                      bus: str = "can0", is_rx: bool = True) -> dict:
-    """A raw CAN frame (recording channel `can/frames`)."""
+                      bus: str = "can0", is_rx: bool = True, is_error: bool = False) -> dict:
+    """A raw CAN frame (recording channel `can/frames`); `is_error` only when it is one."""
     data = bytes(data)
     return _head("testbed.can_frame", t) | {
         "bus": bus, "id": int(arbitration_id), "is_extended": bool(is_extended), "dlc": len(data),
-        "data": data.hex(), "is_rx": bool(is_rx)}
+        "data": data.hex(), "is_rx": bool(is_rx)} | ({"is_error": True} if is_error else {})
+
+
+def vision_result_payload(res, t_arrival: float) -> dict:
+    """A frame's testbed.estimation.vision.VisionResult as handed to the estimator at
+    `t_arrival` (recording channel `vision/results`: replay feeds it back then)."""
+    return _head("testbed.vision_result", res.t) | {
+        "t_arrival": float(t_arrival), "frame": int(res.frame), "source": str(res.source),
+        "reason": res.reason or "", "observations": [observation_payload(o) for o in res.observations]}
 
 
 # -- payloads back to records (replay, remote vision) -----------------------------
@@ -274,6 +282,10 @@ def record_from_payload(p: Mapping) -> object:
         return GripPointsObservation(t, _a(p["points"]), _a(p["approach"]), _a(p["cov"]))
     if schema == "testbed.event":
         return Event(t, p["kind"], p["reason"], dict(p["detail"]))
+    if schema == "testbed.vision_result":
+        from testbed.estimation.vision import VisionResult
+        return VisionResult(int(p["frame"]), t, p["source"], [],
+                            [record_from_payload(o) for o in p["observations"]], p["reason"] or None)
     raise KeyError(f"no record type for payload schema {schema!r}")
 
 

@@ -52,6 +52,23 @@ def print_summary(res: dict) -> None:
     console.print(t)
 
 
+def default_recording_path(scenario: str) -> Path:
+    """runs/<UTC time>-<scenario>.mcap in the working directory."""
+    import datetime as dt
+
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{stamp}-{scenario.replace(':', '-').replace('/', '_')}.mcap"
+
+
+def check_recording_path(path: Path) -> None:
+    if path.suffix != ".mcap":
+        fail(f"recording {str(path)!r}: the file name must end in .mcap")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        fail(f"recording {str(path)!r}: cannot create its folder: {e.strerror}")
+
+
 @app.command("sim")
 def sim(
     scenario: str = typer.Option("default", "--scenario", "-s",
@@ -67,6 +84,13 @@ def sim(
     model_error: float = typer.Option(0.0, "--model-error", help="controller mass/inertia error, e.g. 0.1 = ±10 %"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
     max_time: float = typer.Option(900.0, "--max-time", help="simulated seconds before 'timeout'"),
+    record: Path = typer.Option(None, "--record", help="the run's MCAP (default runs/<time>-<scenario>.mcap)"),
+    no_record: bool = typer.Option(False, "--no-record", help="write no recording"),
+    telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry",
+                                   help="publish on zenoh and serve config/status/cmd/* ([zenoh] of the config)"),
+    listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
+                                                      "(overrides the config's)"),
+    wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
     from testbed.scenario import ScenarioError, load_scenario
@@ -84,10 +108,22 @@ def sim(
     check_can_log(can_log)
     if scen.faults and truth and not bus:
         fail(f"scenario {scen.name!r} injects device faults: they need the bus (drop --truth or add --bus)")
+    if record is not None and no_record:
+        fail("--record and --no-record contradict each other")
+    if listen is not None and not listen.startswith("tcp/"):
+        fail(f"--listen {listen!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7448")
+    log = None if no_record else str(record if record is not None else default_recording_path(scen.name))
+    if log is not None:
+        check_recording_path(Path(log))
     opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth" if truth else "ekf",
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
-                      io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None)
-    res = run_mission(cfg, scen, opts)
+                      io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
+                      record=log, telemetry=telemetry, wait_for_start=wait_start,
+                      zenoh_listen=(listen,) if listen else None)
+    try:
+        res = run_mission(cfg, scen, opts)
+    except (ValueError, OSError) as e:  # zenoh endpoint, recording file
+        fail(str(e))
     print_summary(res)
     write_json(json_path, res)
     if res["outcome"] != "placed":

@@ -1,0 +1,379 @@
+"""`testbed replay RUN.mcap`: a recorded run through the estimator and the controller again.
+
+Closed-loop replay (the default, PX4's replay on logs): the recording's raw CAN frames
+go into the real drivers through a `ReplayBus`, its vision results reach the EKF at the
+tick they reached it in the run, its operator commands act at the tick they acted, and
+the same Runtime (drivers → EKF → supervisor → safety → allocation) runs on a virtual
+clock as fast as it can, on the recorded tick times. Every tick's commands are compared
+with the recorded `control/commands` payloads, byte for byte of their JSON (floats keep
+their shortest repr, so equal JSON is equal float64): an unchanged build replays
+identically; a changed controller shows where its commands first differ.
+
+`republish` plays the telemetry topics back on zenoh at `speed` × real time for the
+dashboards; `into_mock` sends the recorded commands into the mock testbed (real drivers,
+mock devices, same seed and scenario) and compares the trajectory it gives with the
+recorded estimates.
+
+Not reproduced: an injected tick-time overrun storm (the mock's fault schedule loads
+the tick, not the data) and anything the loop read from the wall clock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import tomllib
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from testbed.config import TestbedConfig, parse_config
+from testbed.drivers.bus import CanBus
+from testbed.drivers.canio import CanNodes
+from testbed.drivers.od import Mode
+from testbed.fusion import FusedState, SensorFusion
+from testbed.json_payload import encode
+from testbed.messages import GripperCommand, JointCommand, JointMode, ValveCommand
+from testbed.model import RobotParams
+from testbed.model.geometry import RobotGeometry
+from testbed.plant_io import CanLoopIO
+from testbed.recording import CAN_TOPIC, Recording, RecordingError, read_recording
+from testbed.replay_bus import RecordedFrame, ReplayBus
+from testbed.run_tap import VISION_RESULTS
+from testbed.runtime import Runtime, build_controller
+from testbed.safety import SafetySupervisor
+from testbed.scenario import Scenario, parse_scenario
+from testbed.telemetry import commands_payload, key, record_from_payload
+
+MAX_DIFFERENCES = 20  # kept in the report (all are counted)
+
+
+class ReplayError(Exception):
+    """The file cannot be replayed (not a run recording, no loop data); the message says why."""
+
+
+@dataclass
+class RunRecord:
+    """What a replay needs from a recording, decoded."""
+
+    path: Path
+    cfg: TestbedConfig
+    scenario: Scenario
+    options: dict
+    params: RobotParams
+    frames: list[RecordedFrame]
+    vision: list[tuple[float, object]]  # (arrival time, VisionResult)
+    commands: list[dict]  # control/commands payloads, one per tick, in order
+    operator: list[dict]  # operator events (start, abort, estop, target)
+    result: dict | None  # the run's result JSON (None: the run did not finish writing)
+    damage: str | None  # where a truncated or damaged file stopped
+
+
+def load_run(path: str | Path) -> RunRecord:
+    """Decode a run's MCAP (tolerant: a truncated file gives what it holds up to its damage)."""
+    rec = read_recording(path, tolerant=True)
+    run = rec.run
+    missing = [k for k in ("config_toml", "scenario_json", "options_json", "controller_params_json") if k not in run]
+    if missing:
+        raise ReplayError(f"{path}: not a replayable run recording (no {', '.join(missing)} in its 'run' "
+                          "metadata; recorded by `testbed sim` with --record?)")
+    try:
+        cfg = parse_config(tomllib.loads(run["config_toml"]), source=f"{path}: run metadata config_toml")
+        scenario = parse_scenario(json.loads(run["scenario_json"]), cfg, source=f"{path}: scenario_json")
+        options = json.loads(run["options_json"])
+        params = RobotParams(**json.loads(run["controller_params_json"]))
+    except (ValueError, TypeError) as e:
+        raise ReplayError(f"{path}: run metadata: {e}") from None
+    frames: list[RecordedFrame] = []
+    vision: list[tuple[float, object]] = []
+    commands: list[dict] = []
+    operator: list[dict] = []
+    for m in _messages(rec, (CAN_TOPIC, VISION_RESULTS, "control/commands", "events")):
+        d = m.data
+        if m.topic == CAN_TOPIC:
+            try:
+                f = RecordedFrame.from_payload(d)
+            except ValueError as e:
+                raise ReplayError(f"{path}: {e}") from None
+            frames.append(replace(f, t=m.t, stamp=f.t))  # delivered at the tick the master saw it
+        elif m.topic == VISION_RESULTS:
+            vision.append((float(d["t_arrival"]), record_from_payload(d)))
+        elif m.topic == "control/commands":
+            commands.append(d)
+        elif d.get("kind") == "operator":
+            operator.append(d)
+    if not commands:
+        raise ReplayError(f"{path}: no control/commands in the recording: nothing to replay")
+    result = json.loads(rec.metadata["result"]["json"]) if "result" in rec.metadata else None
+    damage = f"offset {rec.damage.offset}: {rec.damage.problem}" if rec.damage else None
+    return RunRecord(Path(path), cfg, scenario, options, params, frames, vision, commands, operator, result, damage)
+
+
+def _messages(rec: Recording, topics):
+    try:
+        yield from rec.messages(topics)
+    except RecordingError as e:
+        raise ReplayError(str(e)) from None
+
+
+class EndOfRecording(Exception):
+    """The recorded ticks ran out (a truncated file, or a replay that runs longer)."""
+
+
+class ReplayIO(CanLoopIO):
+    """The loop's io on a recording: frames from a ReplayBus, vision results at their
+    recorded arrival, the recorded tick times; every tick's commands compared."""
+
+    name = "replay"
+
+    def __init__(self, run: RunRecord):
+        self.run = run
+        self._ticks = deque(float(c["t"]) for c in run.commands)
+        self._recorded = deque(run.commands)
+        self._t = self._ticks[0]
+        self.replay_bus = ReplayBus(run.frames, lambda: self._t)
+        super().__init__(run.cfg, CanNodes(run.cfg, CanBus(self.replay_bus, run.cfg.can.bitrate, lambda: self._t)))
+        self._vision = deque(run.vision)
+        self._operator = deque(run.operator)
+        self._sent: dict = {}
+        self.runtime: Runtime | None = None
+        self.ticks = 0
+        self.differing = 0
+        self.differences: list[dict] = []
+
+    def start(self, t: float) -> None:
+        # The master's start-up SDO exchange, request by request from the recording.
+        self.nodes.start(t, mode=Mode.CST, peer=lambda: None)
+
+    def now(self) -> float:
+        return self._t
+
+    def vision_results(self, t: float) -> list:
+        out = []
+        while self._vision and self._vision[0][0] <= t:
+            out.append(self._vision.popleft()[1])
+        return out
+
+    def send_joint(self, cmd: JointCommand) -> None:
+        self._sent["joints"] = cmd
+        super().send_joint(cmd)
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self._sent["valves"] = cmd
+        super().send_valves(cmd)
+
+    def send_grippers(self, cmd: GripperCommand) -> None:
+        self._sent["grippers"] = cmd
+        super().send_grippers(cmd)
+
+    def advance(self, t_next: float) -> None:
+        t = self._t
+        self._compare(t)
+        self._apply_operator(t)
+        self._ticks.popleft()
+        if not self._ticks:
+            raise EndOfRecording(f"the recording's ticks end at t = {t:.3f} s")
+        self._t = self._ticks[0]
+
+    def finish(self) -> None:
+        """The loop ended: its last tick (and the shutdown's commands) against the recording's;
+        recorded ticks left over mean the replayed loop ended earlier."""
+        self._compare(self._t)
+        left = len(self._recorded)
+        if left:
+            self.differing += left
+            self.differences.append({"t": self._t, "fields": {"ticks": {"recorded": self.ticks + left,
+                                                                         "replayed": self.ticks}}})
+
+    def _compare(self, t: float) -> None:
+        rt = self.runtime
+        mine = commands_payload(t, self._sent.get("joints"), rt.wrench if rt else None,
+                                self._sent.get("valves"), self._sent.get("grippers"))
+        self._sent = {}
+        rec = self._recorded.popleft() if self._recorded else None
+        self.ticks += 1
+        if rec is not None and encode(mine) == encode(rec):
+            return
+        self.differing += 1
+        if len(self.differences) < MAX_DIFFERENCES:
+            fields = [k for k in mine if rec is None or mine.get(k) != rec.get(k)]
+            self.differences.append({"t": t, "fields": {k: {"recorded": None if rec is None else rec.get(k),
+                                                           "replayed": mine.get(k)} for k in fields}})
+
+    def _apply_operator(self, t: float) -> None:
+        """Operator commands act where they acted: polled at the end of the tick at t."""
+        rt = self.runtime
+        while self._operator and float(self._operator[0]["t"]) <= t:
+            e = self._operator.popleft()
+            what, d = e["reason"], e.get("detail", {})
+            if what == "estop":
+                rt.estop_requested = True
+            elif what == "abort":
+                rt.abort_requested = d.get("note") or "operator"
+            elif what == "start":
+                rt.start_requested = True
+            elif what == "target" and d.get("target") is not None:
+                rt.ctl.supervisor.target = np.asarray(d["target"], float)
+            rt.events.append(record_from_payload(e))
+
+    def close(self) -> None:
+        self.nodes.close()
+
+
+@dataclass
+class ReplaySummary:
+    path: str
+    ticks: int
+    differing_ticks: int
+    differences: list[dict]
+    can: dict
+    outcome: str
+    reason: str
+    recorded_outcome: str | None
+    recorded_reason: str | None
+    sim_time_s: float
+    wall_time_s: float
+    end: str  # "loop ended" / why it stopped early
+    damage: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def identical(self) -> bool:
+        return (self.differing_ticks == 0 and self.can.get("identical", False)
+                and self.outcome == self.recorded_outcome and self.reason == self.recorded_reason)
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in vars(self).items()} | {"identical": self.identical}
+
+
+def replay(path: str | Path) -> ReplaySummary:
+    """Closed-loop replay of a recorded mock run; see the module docstring."""
+    wall0 = time.perf_counter()
+    run = load_run(path)
+    cfg, opts = run.cfg, run.options
+    geom = RobotGeometry(cfg)
+    target = np.asarray(run.scenario.target_pose, float)
+    io = ReplayIO(run)
+    fusion = SensorFusion(cfg, run.params)
+    runtime = Runtime(cfg, io, FusedState(fusion, io), build_controller(cfg, run.params, target, geom),
+                      SafetySupervisor(cfg, run.params, geometry=geom),
+                      wait_for_start=bool(opts.get("wait_for_start", False)))
+    io.runtime = runtime
+    why = "loop ended"
+    outcome = reason = None
+    try:
+        end = runtime.run(float(opts.get("max_time", 900.0)), float(opts.get("settle_after_end", 1.0)))
+        io.finish()
+        outcome, reason = end.outcome, end.reason
+        t_end = end.t_stop
+    except EndOfRecording as e:
+        why = str(e)
+        sup = runtime.ctl.supervisor
+        outcome, reason = sup.outcome or "incomplete", sup.reason if sup.outcome else "end of recording"
+        t_end = io.now()
+    finally:
+        io.close()
+    rec = run.result or {}
+    can_rep = io.replay_bus.report()
+    can_doc = {k: getattr(can_rep, k) for k in can_rep.__dataclass_fields__} | {
+        "differences": [str(d) for d in can_rep.differences]}
+    return ReplaySummary(str(path), io.ticks, io.differing, io.differences, can_doc,
+                        outcome, reason, rec.get("outcome"), rec.get("reason"),
+                        t_end - run.commands[0]["t"], time.perf_counter() - wall0, why, run.damage)
+
+
+# -- republishing for dashboards -----------------------------------------------------------
+REPLAY_ONLY = (CAN_TOPIC, VISION_RESULTS)  # recording channels that are not telemetry
+
+
+def republish(path: str | Path, session, speed: float = 1.0, *,
+              sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.perf_counter) -> dict:
+    """Put the recorded telemetry on zenoh (testbed/<robot>/<topic>) at `speed` × real time;
+    returns counts. The keys and payloads are the live ones, so a dashboard cannot tell."""
+    if not (speed > 0 and math.isfinite(speed)):
+        raise ValueError(f"speed must be a positive number, got {speed}")
+    rec = read_recording(path, tolerant=True)
+    cfg = parse_config(tomllib.loads(rec.run["config_toml"])) if "config_toml" in rec.run else None
+    robot = cfg.robot.name if cfg is not None else "dualarm"
+    topics = [t for t in rec.topics if t not in REPLAY_ONLY]
+    token = session.liveliness().declare_token(key(robot, "alive/replay"))
+    pubs = {t: session.declare_publisher(key(robot, t)) for t in topics}
+    sent, t0_log, t0_wall = 0, None, clock()
+    try:
+        for m in _messages(rec, topics):
+            tl = m.log_time_ns * 1e-9
+            if t0_log is None:
+                t0_log = tl
+            lag = (tl - t0_log) / speed - (clock() - t0_wall)
+            if lag > 0.002:
+                sleep(lag)
+            pubs[m.topic].put(encode(m.data))
+            sent += 1
+    finally:
+        for p in pubs.values():
+            p.undeclare()
+        token.undeclare()
+    return {"messages": sent, "topics": len(topics), "wall_s": clock() - t0_wall,
+            "damage": None if rec.damage is None else rec.damage.offset}
+
+
+# -- recorded commands into the mock --------------------------------------------------------
+def into_mock(path: str | Path) -> dict:
+    """Send the recorded commands, tick by tick, through the real drivers into a mock testbed
+    built like the run's (scenario, seed, imperfections); compare its trajectory with the
+    recorded estimates (base position and attitude, at the recorded state samples)."""
+    from testbed.plant_io import BusIO
+    from testbed.sim import RunOptions, make_plant
+
+    run = load_run(path)
+    cfg = run.cfg
+    o = run.options
+    opts = RunOptions(seed=int(o.get("seed", 0)), imperfections=bool(o.get("imperfections", True)))
+    plant = make_plant(cfg, run.scenario, opts)
+    io = BusIO(cfg, plant, opts.seed)
+    rec = read_recording(path, tolerant=True)
+    est = {round(float(m.data["t"]), 6): m.data for m in _messages(rec, "state")}
+    errs, angs = [], []
+    try:
+        io.start(io.now())
+        for c in run.commands:
+            t = float(c["t"])
+            io.measurements(t)
+            for cmd in _commands_from(c, t):
+                (io.send_joint if isinstance(cmd, JointCommand) else
+                 io.send_valves if isinstance(cmd, ValveCommand) else io.send_grippers)(cmd)
+            s = est.get(round(t, 6))
+            if s is not None:
+                tr = plant.truth()
+                q = np.asarray(s["q"], float)
+                errs.append(math.hypot(q[5] - tr.q[5], q[6] - tr.q[6]))
+                angs.append(abs(math.remainder(q[4] - tr.q[4], 2 * math.pi)))
+            io.advance(t + 1.0 / cfg.rates.joint_loop)
+    finally:
+        io.close()
+    e, a = np.asarray(errs), np.asarray(angs)
+    return {"ticks": len(run.commands), "samples": int(e.size),
+            "base_position_rms_m": float(np.sqrt(np.mean(e ** 2))) if e.size else None,
+            "base_position_max_m": float(e.max()) if e.size else None,
+            "base_attitude_max_rad": float(a.max()) if a.size else None}
+
+
+def _commands_from(c: dict, t: float) -> list:
+    out: list = []
+    if c.get("joint_mode") is not None:
+        pos = c.get("joint_position")
+        out.append(JointCommand(t, JointMode(c["joint_mode"]), np.asarray(c["joint_torque"], float),
+                                None if pos is None else np.asarray(pos, float)))
+    if c.get("valve_on_times") is not None:
+        out.append(ValveCommand(t, np.asarray(c["valve_on_times"], float), float(c["valve_period"])))
+    if c.get("grippers_close") is not None:
+        out.append(GripperCommand(t, tuple(bool(x) for x in c["grippers_close"])))
+    return out
+
+
+__all__ = ["EndOfRecording", "ReplayError", "ReplayIO", "ReplaySummary", "RunRecord", "into_mock", "load_run",
+           "replay", "republish"]

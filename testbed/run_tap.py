@@ -1,0 +1,384 @@
+"""A copy of every run for the zenoh telemetry and the MCAP recording (DESIGN §5: "telemetry
+and recorder take a copy"; §6 key tree), and the operator's commands into the loop.
+
+The tap sits in the composition layer around the unchanged cores:
+
+- `tap.wrap(io)` gives the loop's io with what passes through copied: the CAN poll's
+  measurements, each vision result as it is handed to the estimator (with its arrival
+  time: replay feeds it back then), and the commands sent in each tick;
+- the tap is a runtime Observer: state, phase, setpoint, tracking errors, events and
+  health at the supervisor ticks, after the timed tick;
+- `tap.can_listener(clock)` is a python-can Listener for the master's CanBus: every raw
+  frame in and out, stamped with the run clock when the master saw it (replay's input);
+- `tap.bind(runtime)` serves the `config`, `status` and `cmd/*` queryables; queries are
+  answered between ticks (`Telemetry.poll` in `advance`), so an e-stop is acted on at the
+  next tick.
+
+Both sinks get one stream: topics at their configured rates (state 50 Hz, health 1 Hz,
+phase on change, events and observations as they come); the recording also keeps, at the
+full loop rate, `control/commands`, `vision/results` and `can/frames`, which a replay
+needs. Publishing never blocks (Telemetry drops when no one keeps up); nothing here raises
+into the loop: a sink that fails is counted and dropped (`sink_errors`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING
+
+import can
+import numpy as np
+
+from testbed.commands import Command, CommandReply, accept, refuse
+from testbed.config import TestbedConfig
+from testbed.json_payload import encode
+from testbed.messages import Event, GripperCommand, JointCommand, RobotState, ValveCommand
+from testbed.recording import CAN_TOPIC, Recorder
+from testbed.telemetry import (
+    EVERY,
+    ON_CHANGE,
+    TOPICS,
+    ChangeFilter,
+    RateLimiter,
+    Telemetry,
+    can_frame_payload,
+    commands_payload,
+    errors_payload,
+    event_payload,
+    grippers_payload,
+    gyro_payload,
+    health_payload,
+    joints_payload,
+    observation_payload,
+    phase_payload,
+    setpoint_payload,
+    state_payload,
+    status_payload,
+    topic_rates,
+    valves_payload,
+    vision_result_payload,
+)
+
+if TYPE_CHECKING:
+    from testbed.control.supervisor import Supervisor, SupervisorStatus
+    from testbed.runtime import Runtime
+
+VISION_RESULTS = "vision/results"  # recording only: what the estimator was handed, and when
+FULL_RATE_IN_RECORDING = ("control/commands",)
+
+
+class RunTap:
+    """Telemetry and recording of one run; see the module docstring."""
+
+    def __init__(self, cfg: TestbedConfig, *, telemetry: Telemetry | None = None,
+                 recorder: Recorder | None = None, truth: Callable[[], RobotState] | None = None,
+                 node: str = "runtime", session=None):
+        self.cfg = cfg
+        self.telemetry = telemetry
+        self.recorder = recorder
+        self.truth = truth  # the mock's truth (published on `truth`, never fed back)
+        self.node = node
+        self.session = session  # closed with the tap when the tap opened it
+        self._n_events = 0
+        self._io: TapIO | None = None
+        self.runtime: Runtime | None = None
+        self.sink_errors: dict[str, int] = {}
+        self._limits: dict[str, RateLimiter | ChangeFilter | None] = {
+            rel: ChangeFilter() if r == ON_CHANGE else None if r == EVERY else RateLimiter(float(r))
+            for rel, r in topic_rates(cfg).items()}
+        self._sent: dict[str, object] = {}
+        self._t_tick: float | None = None
+        self._force = np.array([v.force for v in cfg.thrusters.valve])
+        self.gas_Ns = 0.0  # impulse commanded so far (on-times × thrust): "gas used"
+        self._frames = 0
+        self._camera_window: tuple[float, int] = (0.0, 0)
+        self.camera_fps = 0.0
+
+    # -- sinks --------------------------------------------------------------------------------
+    def _due(self, rel: str, t: float) -> bool:
+        lim = self._limits.get(rel)
+        return not isinstance(lim, RateLimiter) or lim.would_admit(t)
+
+    def emit(self, rel: str, payload: Mapping, *, record: bool = False) -> None:
+        """Send `payload` on topic `rel` if its rate admits it (`record`: the recording
+        keeps it whatever the rate)."""
+        lim = self._limits.get(rel)
+        admitted = not ((isinstance(lim, RateLimiter) and not lim.admit(payload["t"]))
+                        or (isinstance(lim, ChangeFilter) and not lim.admit(payload)))
+        if admitted and self.telemetry is not None:
+            try:
+                self.telemetry.publish(rel, payload)
+            except Exception as e:  # noqa: BLE001 - telemetry never stops the loop
+                self._sink_error("telemetry", e)
+        if (admitted or record) and self.recorder is not None:
+            self._record(rel, payload)
+
+    def _record(self, rel: str, payload: Mapping, log_time: float | None = None) -> None:
+        try:
+            self.recorder.write(rel, payload, log_time=log_time)
+        except Exception as e:  # noqa: BLE001 - a full disk ends the recording, not the run
+            self._sink_error("recorder", e)
+            self.recorder = None
+
+    def _sink_error(self, sink: str, e: Exception) -> None:
+        key = f"{sink}: {type(e).__name__}"
+        self.sink_errors[key] = self.sink_errors.get(key, 0) + 1
+
+    # -- the loop's io ----------------------------------------------------------------------------
+    def wrap(self, io):
+        """The loop's io with the tap in its path (give it to the Runtime and the state source)."""
+        self._io = TapIO(io, self)
+        return self._io
+
+    def can_listener(self, clock: Callable[[], float], bus: str = "can0") -> can.Listener:
+        return _CanTap(self, clock, bus)
+
+    def on_measurements(self, m) -> None:
+        t = m.t
+        self._t_tick = t
+        if self._due("measurements/joints", t):
+            self.emit("measurements/joints", joints_payload(m.joints))
+        for g in m.gyro:
+            if self._due("measurements/gyro", g.t):
+                self.emit("measurements/gyro", gyro_payload(g))
+        if m.valves is not None and self._due("measurements/valves", t):
+            self.emit("measurements/valves", valves_payload(m.valves))
+        if m.grippers is not None and self._due("measurements/grippers", t):
+            self.emit("measurements/grippers", grippers_payload(m.grippers))
+
+    def on_vision_result(self, t_arrival: float, res) -> None:
+        n0, k = self._camera_window
+        if t_arrival - n0 >= 1.0:
+            self.camera_fps = k / (t_arrival - n0) if k else 0.0
+            self._camera_window = (t_arrival, 1)
+        else:
+            self._camera_window = (n0, k + 1)
+        if self.recorder is not None:
+            self._record(VISION_RESULTS, vision_result_payload(res, t_arrival), log_time=t_arrival)
+        for o in res.observations:
+            self.emit("vision/observations", observation_payload(o))
+
+    def on_tick_end(self, t: float, sent: dict) -> None:
+        """The commands of the tick at t (what went out; null parts were not sent)."""
+        v: ValveCommand | None = sent.get("valves")
+        if v is not None:
+            self.gas_Ns += float(np.dot(np.asarray(v.on_times, float), self._force))
+        if sent or self.recorder is not None:
+            w = self.runtime.wrench if self.runtime is not None else None
+            self.emit("control/commands", commands_payload(t, sent.get("joints"), w, v, sent.get("grippers")),
+                      record=True)
+        self._flush_events()
+        if self.telemetry is not None:
+            try:
+                self.telemetry.poll()
+            except Exception as e:  # noqa: BLE001
+                self._sink_error("telemetry", e)
+
+    def _flush_events(self, events: list[Event] | None = None) -> None:
+        """The loop's events (supervisor, safety, operator) not sent yet, in order."""
+        if events is None:
+            events = self.runtime.events if self.runtime is not None else []
+        for e in events[self._n_events:]:
+            self.event(e)
+        self._n_events = len(events)
+
+    def finish(self, end, result: Mapping | None = None) -> None:
+        """The run is over: the last tick's commands (with the shutdown's), the last events, and
+        the result as the recording's "result" record."""
+        if self._io is not None:
+            self._io.flush()
+        self._flush_events()
+        if self.runtime is None or end.events is not self.runtime.events:  # start-up failed
+            for e in end.events:
+                self.event(e)
+        if self.recorder is not None and result is not None:
+            try:
+                self.recorder.add_metadata("result", {"json": encode(dict(result)).decode()})
+            except Exception as e:  # noqa: BLE001
+                self._sink_error("recorder", e)
+
+    def close(self) -> None:
+        """Undeclare the telemetry, close its session and the recording; idempotent."""
+        if self.telemetry is not None:
+            self.telemetry.close()
+            if self.session is not None:
+                self.session.close()
+            self.telemetry = None
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+
+    # -- observer (supervisor ticks) -------------------------------------------------------------
+    def on_supervisor(self, t: float, state: RobotState, status: SupervisorStatus, sup: Supervisor) -> None:
+        self.emit("control/phase", phase_payload(t, status.phase, status.step, status.reason))
+        if self._due("state", t):
+            self.emit("state", state_payload(state))
+        if self.truth is not None and self._due("truth", t):
+            self.emit("truth", state_payload(self.truth()))
+        if self._due("control/setpoint", t) and self.runtime is not None:
+            self.emit("control/setpoint", setpoint_payload(t, self.runtime.setpoint))
+        if self._due("control/errors", t):
+            self.emit("control/errors", errors_payload(t, self.errors(state, sup)))
+        if self._due("health", t):
+            self.emit("health", self.health(t))
+
+    def event(self, e: Event) -> None:
+        self.emit("events", event_payload(e))
+
+    def errors(self, state: RobotState, sup: Supervisor) -> dict[str, float]:
+        """What the dashboard plots: Δp of each end-effector, Δn, base speed, clearance, gas."""
+        mon = sup.monitor
+        dp = mon.grip_errors(state) if not state.grasped else (math.nan, math.nan)
+        last = mon.last_clearance
+        return {"dp1_m": float(dp[0]), "dp2_m": float(dp[1]),
+                "dn_rad": mon.heading_error(state) if not state.grasped else math.nan,
+                "base_speed_mps": float(np.hypot(state.qd[5], state.qd[6])),
+                "base_rate_radps": float(state.qd[4]),
+                "clearance_m": float(last[1].min) if last is not None and not state.grasped else math.nan,
+                "gas_Ns": self.gas_Ns}
+
+    def health(self, t: float) -> dict:
+        rt = self.runtime
+        checks: dict[str, bool | float | str | None] = {"camera_fps": self.camera_fps}
+        status, period, worst, overruns = "ok", math.nan, math.nan, 0
+        if rt is not None:
+            st = rt.timer.stats()
+            period, worst, overruns = st.p99, st.max, st.overruns_total
+            checks.update(rt.health_checks(t))
+            if rt.safety.active:
+                status = "fault"
+            elif overruns or self.sink_errors:
+                status = "degraded"
+        dropped = self.telemetry.stats.failed if self.telemetry is not None else 0
+        return health_payload(t, self.node, status, loop_period_s=period, loop_max_s=worst,
+                              overruns=overruns, telemetry_dropped=dropped, checks=checks)
+
+    # -- queryables --------------------------------------------------------------------------------
+    def bind(self, runtime: Runtime) -> None:
+        """The runtime this tap observes; serves config/status/cmd/* if there is telemetry."""
+        self.runtime = runtime
+        if self.telemetry is not None:
+            self.telemetry.serve({"start": self._start, "abort": self._abort, "estop": self._estop,
+                                  "target": self._target}, self.status, runtime.io.now)
+
+    def status(self) -> dict:
+        rt = self.runtime
+        t = rt.io.now() if rt is not None else 0.0
+        if rt is None:
+            return status_payload(t, self.cfg.robot.name, self.node, "idle")
+        sup = rt.ctl.supervisor
+        return status_payload(t, self.cfg.robot.name, self.node, rt.state, sup.phase,
+                              {"step": sup.step_name, "target": [float(x) for x in sup.target],
+                               "safety": rt.safety.state.value, "gas_Ns": self.gas_Ns})
+
+    def _operator(self, cmd: Command, what: str) -> Event:
+        rt = self.runtime
+        detail = {"command": cmd.name, "note": cmd.note}
+        if cmd.target is not None:
+            detail["target"] = [float(x) for x in cmd.target]
+        e = Event(rt.io.now(), "operator", what, detail)
+        rt.events.append(e)  # sent with the tick's other events
+        return e
+
+    def _estop(self, cmd: Command) -> CommandReply:
+        self.runtime.estop_requested = True  # latched; the safety stage trips at the next tick
+        self._operator(cmd, "estop")
+        return accept("estop", "e-stop latched: valves closed, drives holding")
+
+    def _abort(self, cmd: Command) -> CommandReply:
+        rt = self.runtime
+        if rt.state in ("ended", "stopping"):
+            return refuse("abort", f"the mission has {rt.state}")
+        rt.abort_requested = cmd.note or "operator"
+        self._operator(cmd, "abort")
+        return accept("abort", "aborting: safe state, then stop")
+
+    def _start(self, cmd: Command) -> CommandReply:
+        rt = self.runtime
+        if rt.state != "waiting":
+            return refuse("start", f"not waiting for a start (runtime is {rt.state})")
+        rt.start_requested = True
+        self._operator(cmd, "start")
+        return accept("start", "mission starting")
+
+    def _target(self, cmd: Command) -> CommandReply:
+        rt = self.runtime
+        if rt.state not in ("starting", "waiting"):
+            return refuse("target", f"the target is set before the start (runtime is {rt.state})")
+        rt.ctl.supervisor.target = np.asarray(cmd.target, float)
+        self._operator(cmd, "target")
+        x, y, th = cmd.target
+        return accept("target", f"target set to x {x:.3f} m, y {y:.3f} m, θ {math.degrees(th):.1f}°")
+
+
+class TapIO:
+    """The loop's io with the tap in its path; everything else is the io's own."""
+
+    def __init__(self, io, tap: RunTap):
+        self._io = io
+        self._tap = tap
+        self._sent: dict[str, object] = {}
+        self._t_meas: float | None = None
+
+    def __getattr__(self, name: str):
+        return getattr(self._io, name)
+
+    def measurements(self, t: float):
+        m = self._io.measurements(t)
+        if m.t != self._t_meas:
+            self._t_meas = m.t
+            self._tap.on_measurements(m)
+        return m
+
+    def vision_results(self, t: float) -> list:
+        out = self._io.vision_results(t)
+        for res in out:
+            self._tap.on_vision_result(t, res)
+        return out
+
+    def send_joint(self, cmd: JointCommand) -> None:
+        self._sent["joints"] = cmd
+        self._io.send_joint(cmd)
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        self._sent["valves"] = cmd
+        self._io.send_valves(cmd)
+
+    def send_grippers(self, cmd: GripperCommand) -> None:
+        self._sent["grippers"] = cmd
+        self._io.send_grippers(cmd)
+
+    def flush(self) -> None:
+        """The tick's commands to the tap (the loop's last tick has no advance after it)."""
+        self._tap.on_tick_end(self._io.now(), self._sent)
+        self._sent = {}
+
+    def advance(self, t_next: float) -> None:
+        self.flush()
+        self._io.advance(t_next)
+
+
+class _CanTap(can.Listener):
+    """Raw frames of the master's bus into the recording (`can/frames`)."""
+
+    def __init__(self, tap: RunTap, clock: Callable[[], float], bus: str):
+        self.tap, self.clock, self.bus = tap, clock, bus
+
+    def on_message_received(self, msg: can.Message) -> None:
+        tap = self.tap
+        if tap.recorder is None:
+            return
+        # payload t: the frame's own stamp (what the drivers read); log time: when the master
+        # saw it (replay delivers it at that tick)
+        t = self.clock()
+        tap._record(CAN_TOPIC, can_frame_payload(msg.timestamp, msg.arbitration_id, bytes(msg.data),
+                                                 is_extended=msg.is_extended_id, bus=self.bus,
+                                                 is_rx=bool(msg.is_rx), is_error=bool(msg.is_error_frame)),
+                    log_time=t)
+
+    def stop(self) -> None:
+        pass
+
+
+__all__ = ["RunTap", "TapIO", "TOPICS", "VISION_RESULTS"]

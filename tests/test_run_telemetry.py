@@ -1,0 +1,178 @@
+"""A running mock mission on zenoh (issue 8): the telemetry contract seen from another
+process, and operator commands (with the lab config's access control) acting on the loop.
+
+Loopback only, multicast scouting off, free ports; waits are bounded by process timeouts
+and the mission's own end, never bare sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import threading
+
+import pytest
+
+from testbed.commands import accept
+from testbed.config import default_config, with_overrides
+from testbed.scenario import load_scenario
+from testbed.sim import RunOptions, run_mission
+from testbed.telemetry import (
+    TOPICS,
+    free_port,
+    lab_config_path,
+    loopback,
+    open_session,
+    query_json,
+    send_command,
+    topic_rates,
+)
+
+CFG = default_config()
+ROBOT = CFG.robot.name
+SIM_S = 6.0  # s of mission, full stack: start-up, alignment under way
+
+# A subscriber in its own process and session: it listens (so the mission connects to it
+# whenever it starts), validates every payload against its schema, counts samples and the
+# span of their t per key, and ends when the runtime's liveliness token goes away.
+_SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time, zenoh, jsonschema
+    from testbed.telemetry import load_schema
+    endpoint, robot = sys.argv[1], sys.argv[2]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/endpoints", "[]")
+    stats, bad, alive = {}, [], []
+    validators = {}
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber(f"testbed/{robot}/**")
+        live = s.liveliness().declare_subscriber(f"testbed/{robot}/alive/**")
+        print("ready", flush=True)
+        while True:
+            sample = sub.try_recv()
+            if sample is not None:
+                p = json.loads(sample.payload.to_bytes())
+                k = str(sample.key_expr)
+                v = validators.get(p.get("schema"))
+                if v is None:
+                    v = validators[p.get("schema")] = jsonschema.Draft202012Validator(load_schema(p["schema"]))
+                errs = [e.message for e in v.iter_errors(p)]
+                if errs:
+                    bad.append([k, errs[0]])
+                st = stats.setdefault(k, {"n": 0, "t0": p["t"], "t1": p["t"], "schemas": []})
+                st["n"] += 1
+                st["t1"] = p["t"]
+                if p["schema"] not in st["schemas"]:
+                    st["schemas"].append(p["schema"])
+                continue
+            tok = live.try_recv()
+            if tok is not None:
+                alive.append([str(tok.key_expr), str(tok.kind)])
+                if str(tok.kind) == "SampleKind.DELETE" and str(tok.key_expr).endswith("alive/runtime"):
+                    break
+                continue
+            time.sleep(0.001)  # both channels empty: poll again (zenoh fills them in its threads)
+    print(json.dumps({"stats": stats, "bad": bad, "alive": alive}), flush=True)
+""")
+
+
+def _connected(port: int, **zenoh):
+    return with_overrides(CFG, zenoh={"listen": [], "connect": [loopback(port)], **zenoh})
+
+
+def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_schema():
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", _SUBSCRIBER, loopback(port), ROBOT],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        res = run_mission(_connected(port), load_scenario("default", CFG),
+                          RunOptions(seed=0, max_time=SIM_S, telemetry=True))
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    got = json.loads(out.splitlines()[-1])
+    assert res["outcome"] == "timeout"
+    assert got["bad"] == []
+    stats = {k.removeprefix(f"testbed/{ROBOT}/"): v for k, v in got["stats"].items()}
+    assert set(stats) == set(TOPICS)  # every key of DESIGN §6, the mock's truth included
+    rates = topic_rates(CFG)
+    for rel, st in stats.items():
+        assert set(st["schemas"]) <= set(TOPICS[rel])
+        rate = rates[rel]
+        if isinstance(rate, float):
+            span = st["t1"] - st["t0"]
+            # a rate-limited topic: one sample per period over the run (the first and last
+            # periods may be cut), none lost on loopback
+            assert span > 0.6 * SIM_S if rate >= 1 else True
+            assert abs(st["n"] - (span * rate + 1)) <= 0.02 * span * rate + 2, (rel, st)
+    assert stats["vision/observations"]["n"] > 100  # every observation (60 Hz frames)
+    assert stats["control/phase"]["n"] >= 1
+    assert [a for a in got["alive"] if a[0].endswith("alive/runtime")][-1][1] == "SampleKind.DELETE"
+
+
+@pytest.fixture
+def lab(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("operator:op-secret\nviewer:view-secret\n")
+    users.chmod(0o600)
+    return users
+
+
+def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_command(lab):
+    port = free_port()
+    node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": [], "acl_file": str(lab_config_path())})
+    replies: dict[str, object] = {}
+
+    def client(user: str, password: str):
+        zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client",
+                                          "user": user, "password": password})
+        return open_session(zc, log=lambda line: None)
+
+    def operator() -> None:
+        # waits on the node's status, then: a viewer tries to abort and re-target, the operator e-stops
+        with client("viewer", "view-secret") as viewer, client("operator", "op-secret") as op:
+            for _ in range(2000):
+                st = query_json(viewer, ROBOT, "status", timeout=0.5)
+                if st is not None and st["state"] == "running" and st["t"] > 2.0:
+                    break
+            replies["status"] = st
+            replies["viewer_abort"] = send_command(viewer, ROBOT, "abort", {"reason": "viewer"}, timeout=0.5)
+            replies["viewer_target"] = send_command(viewer, ROBOT, "target", {"x": 0, "y": 0, "theta": 0},
+                                                    timeout=0.5)
+            replies["estop"] = send_command(op, ROBOT, "estop", {"reason": "test"}, timeout=5)
+
+    th = threading.Thread(target=operator, daemon=True)
+    original = open_session
+
+    def node_session(zc, **kw):  # the mission's session checks the lab accounts
+        return original(zc, users_file=lab, **kw)
+
+    import testbed.sim as sim
+
+    sim.open_session, saved = node_session, sim.open_session
+    try:
+        th.start()
+        res = run_mission(node, load_scenario("default", CFG),
+                          RunOptions(seed=0, estimator="truth", io="bus", max_time=120.0, telemetry=True))
+    finally:
+        sim.open_session = saved
+    th.join(timeout=30)
+    assert replies["status"]["state"] == "running"
+    assert not replies["viewer_abort"].accepted and "no reply" in replies["viewer_abort"].reason
+    assert not replies["viewer_target"].accepted
+    assert replies["estop"] == accept("estop", "e-stop latched: valves closed, drives holding")
+    assert res["outcome"] == "aborted"
+    trip = [x for x in res["safety_trips"] if x["reason"] == "estop_operator"]
+    assert trip, res["safety_trips"]
+    (cmd,) = [c for c in res["operator_commands"] if c["command"] == "estop"]
+    assert cmd["t"] >= replies["status"]["t"]
+    dt = 1.0 / CFG.rates.joint_loop
+    assert 0 < trip[0]["t_detect"] - cmd["t"] <= dt + 1e-9  # acted on at the next tick
+    assert [c["command"] for c in res["operator_commands"]] == ["estop"]  # the viewer's never arrived
