@@ -87,7 +87,7 @@ class HardwareIO(CanLoopIO):
     name = "hardware"
 
     def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
-                 monotonic=time.monotonic):
+                 monotonic=time.monotonic, session=None):
         self._mono = monotonic
         self._t0 = monotonic()
         self.clock = lambda: self._mono() - self._t0
@@ -96,12 +96,20 @@ class HardwareIO(CanLoopIO):
         # The camera stamps its frames on the run's clock (drivers.camera maps the device's
         # own stamps onto it), so vision results need no shifting.
         c = cfg.camera
-        try:
-            source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure, clock=self.clock)
-        except Exception:
-            self.nodes.close()
-            raise
-        self.vision = VisionThread(cfg, source).start()
+        if camera == "remote":  # observations from `testbed vision --publish` over zenoh
+            if session is None:
+                self.nodes.close()
+                raise ValueError("--camera remote needs a zenoh session")
+            from testbed.remote_vision import RemoteVision
+
+            self.vision = RemoteVision(session, cfg.robot.name)
+        else:
+            try:
+                source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure, clock=self.clock)
+            except Exception:
+                self.nodes.close()
+                raise
+            self.vision = VisionThread(cfg, source).start()
         self.late = 0  # ticks that ended after their deadline
 
     def start(self, t: float) -> None:

@@ -135,17 +135,18 @@ class RunTap:
         return _CanTap(self, clock, bus)
 
     def on_measurements(self, m) -> None:
+        """This tick's CAN measurements; each device's state only when it is a new one."""
         t = m.t
         self._t_tick = t
-        if self._due("measurements/joints", t):
-            self.emit("measurements/joints", joints_payload(m.joints))
+        for rel, rec, build in (("measurements/joints", m.joints, joints_payload),
+                                ("measurements/valves", m.valves, valves_payload),
+                                ("measurements/grippers", m.grippers, grippers_payload)):
+            if rec is not None and rec.t != self._sent.get(rel) and self._due(rel, t):
+                self._sent[rel] = rec.t
+                self.emit(rel, build(rec))
         for g in m.gyro:
             if self._due("measurements/gyro", g.t):
                 self.emit("measurements/gyro", gyro_payload(g))
-        if m.valves is not None and self._due("measurements/valves", t):
-            self.emit("measurements/valves", valves_payload(m.valves))
-        if m.grippers is not None and self._due("measurements/grippers", t):
-            self.emit("measurements/grippers", grippers_payload(m.grippers))
 
     def on_vision_result(self, t_arrival: float, res) -> None:
         n0, k = self._camera_window

@@ -14,6 +14,7 @@ import textwrap
 import threading
 
 import pytest
+import zenoh
 
 from testbed.commands import accept
 from testbed.config import default_config, with_overrides
@@ -108,10 +109,15 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
         rate = rates[rel]
         if isinstance(rate, float):
             span = st["t1"] - st["t0"]
-            # a rate-limited topic: one sample per period over the run (the first and last
-            # periods may be cut), none lost on loopback
-            assert span > 0.6 * SIM_S if rate >= 1 else True
-            assert abs(st["n"] - (span * rate + 1)) <= 0.02 * span * rate + 2, (rel, st)
+            assert span > 0.6 * SIM_S
+            expected = span * rate + 1  # one sample per period (the first and last may be cut)
+            assert st["n"] <= expected + 1, (rel, st)  # never above the configured rate
+            # At its rate: a device's status only when it is new (the mock's bus drops 1 % of
+            # the frames; the grippers report at 20 Hz, below the topic's rate). The publisher
+            # drops rather than block the loop, so a subscriber sharing 2 busy cores may miss
+            # a few: 90 %.
+            low = min(0.9 * expected, 19.0 * span) if rel.startswith("measurements/") else 0.9 * expected
+            assert st["n"] >= low - 2, (rel, st)
     assert stats["vision/observations"]["n"] > 100  # every observation (60 Hz frames)
     assert stats["control/phase"]["n"] >= 1
     assert [a for a in got["alive"] if a[0].endswith("alive/runtime")][-1][1] == "SampleKind.DELETE"
@@ -133,7 +139,12 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     def client(user: str, password: str):
         zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client",
                                           "user": user, "password": password})
-        return open_session(zc, log=lambda line: None)
+        for _ in range(600):  # the mission's node listens once its start-up opened the session
+            try:
+                return open_session(zc, log=lambda line: None)
+            except zenoh.ZError:
+                threading.Event().wait(0.05)
+        raise AssertionError("the mission's node never listened")
 
     def operator() -> None:
         # waits on the node's status, then: a viewer tries to abort and re-target, the operator e-stops
@@ -176,3 +187,35 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     dt = 1.0 / CFG.rates.joint_loop
     assert 0 < trip[0]["t_detect"] - cmd["t"] <= dt + 1e-9  # acted on at the next tick
     assert [c["command"] for c in res["operator_commands"]] == ["estop"]  # the viewer's never arrived
+
+
+def test_remote_vision_groups_a_frames_observations_by_capture_time():
+    import numpy as np
+
+    from testbed.messages import PoseObservation
+    from testbed.remote_vision import RemoteVision
+    from testbed.telemetry import EVERY, Telemetry, observation_payload
+
+    port = free_port()
+    zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
+    client = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]})
+    with open_session(zc, log=lambda line: None) as runtime_s, open_session(client, log=lambda line: None) as cam_s:
+        remote = RemoteVision(runtime_s, ROBOT)
+        tel = Telemetry(cam_s, CFG, node="vision", rates={"vision/observations": EVERY})
+        frames = {1.234567891: ("base", "object"), 1.251234567: ("base",)}
+        got = []
+        for _ in range(400):  # until the subscription is routed (ms on loopback)
+            for t, bodies in frames.items():
+                for b in bodies:
+                    tel.publish("vision/observations",
+                                observation_payload(PoseObservation(t, b, np.array([0.1, 0.2, 0.3]), np.eye(3), 4)))
+            threading.Event().wait(0.01)
+            got = remote.take()
+            if got:
+                break
+        tel.close()
+        remote.close()
+    assert got, "no observation arrived"
+    assert [r.t for r in got] == sorted(frames)  # capture times exactly as published
+    assert [sorted(o.body for o in r.observations) for r in got] == [["base", "object"], ["base"]]
+    assert remote.malformed == 0

@@ -14,36 +14,64 @@ from testbed.cli.main import app, check_can_log, console, fail, load_or_fail, wr
 def run(
     config: Path = typer.Option(..., "--config", "-c", help="the lab's testbed TOML (bus, drives, camera)"),
     camera: str = typer.Option(..., "--camera", help="camera: device index, /dev/videoN, a GStreamer pipeline "
-                                                     "(with '!'), or a video file / image folder to replay"),
+                                                     "(with '!'), a video file / image folder to replay, or "
+                                                     "'remote' (observations from `testbed vision --publish`)"),
     target: tuple[float, float, float] = typer.Option(..., "--target", help="where to place the rod: X Y THETA "
                                                                             "(m, m, rad, table frame)"),
     can_log: Path = typer.Option(None, "--can-log", help="log every CAN frame (.log, .blf, .asc)"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
     max_time: float = typer.Option(900.0, "--max-time", help="seconds before 'timeout'"),
+    record: Path = typer.Option(None, "--record", help="the run's MCAP (default runs/<time>-hardware.mcap)"),
+    no_record: bool = typer.Option(False, "--no-record", help="write no recording"),
+    telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry", help="publish on zenoh, serve cmd/*"),
+    wait_start: bool = typer.Option(True, "--wait-start/--no-wait-start",
+                                    help="armed, then wait for an operator's `testbed ctl start`"),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
 
+    from testbed.cli.sim import check_recording_path, default_recording_path
     from testbed.drivers.camera import CameraError
     from testbed.fusion import FusedState, SensorFusion
     from testbed.hardware import HardwareIO
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
+    from testbed.recording import open_run_recording
+    from testbed.run_tap import RunTap
     from testbed.runtime import Runtime, build_controller
     from testbed.safety import SafetySupervisor
+    from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
 
     cfg = load_or_fail(config)
     check_can_log(can_log)
+    log = None if no_record else (record or default_recording_path("hardware"))
+    if log is not None:
+        check_recording_path(Path(log))
+    session = None
+    if telemetry or camera == "remote":
+        try:
+            session = open_session(cfg.zenoh)
+        except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
+            fail(f"{config}: zenoh: {e}")
     try:
-        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None)
+        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session)
     except (can.CanError, OSError, ValueError, ImportError) as e:
         fail(f"{config}: can: cannot open interface {cfg.can.interface!r} channel {cfg.can.channel!r}: {e}")
     except CameraError as e:
         fail(f"--camera {camera}: {e}")
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
-    runtime = Runtime(cfg, io, FusedState(SensorFusion(cfg, params), io), build_controller(cfg, params, target, geom),
-                      SafetySupervisor(cfg, params, geometry=geom), measured_overruns_trip=True)
+    rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
+                             extra={"source": "hardware", "target": list(target)}) if log else None
+    tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
+                 recorder=rec, session=session)
+    if rec is not None:
+        io.nodes.bus.add_listener(tap.can_listener(io.clock))
+    loop_io = tap.wrap(io)
+    runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
+                      build_controller(cfg, params, target, geom), SafetySupervisor(cfg, params, geometry=geom),
+                      measured_overruns_trip=True, observers=[tap], wait_for_start=wait_start)
+    tap.bind(runtime)
 
     def on_sigterm(signum, frame) -> None:  # orderly shutdown from the loop, not from here
         runtime.stop_requested = "sigterm"
@@ -55,7 +83,10 @@ def run(
         signal.signal(signal.SIGTERM, old)
         io.close()
     res = {"outcome": end.outcome, "reason": end.reason, "t_end": end.t_end, "timing": end.timing,
-           "late_ticks": io.late, "safety_trips": end.trips, "estimator": "ekf", "io": "hardware"}
+           "late_ticks": io.late, "safety_trips": end.trips, "estimator": "ekf", "io": "hardware",
+           "log": str(log) if log else None}
+    tap.finish(end, res)
+    tap.close()
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
                   f"{end.timing.get('overruns_total', 0)} overruns, {io.late} late ticks)")
     write_json(json_path, res)

@@ -34,6 +34,7 @@ from testbed.estimation.camera_model import (
 )
 from testbed.estimation.markers import MarkerDetector, dictionary_by_name
 from testbed.estimation.vision import VisionPipeline, observation_to_json
+from testbed.telemetry import observation_payload
 
 calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
                             help="Camera calibration: intrinsics from ChArUco photos, pose from the table markers.")
@@ -143,6 +144,20 @@ class _MarkersOnly:
         return VisionResult(frame.index, frame.t, frame.source, self.detector.detect(frame.image), [])
 
 
+def _vision_node(cfg, connect: str | None):
+    """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
+    from testbed.telemetry import EVERY, Telemetry, open_session
+
+    if connect is not None and not connect.startswith("tcp/"):
+        fail(f"--connect {connect!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7447")
+    try:
+        session = open_session(cfg.zenoh, listen=[] if connect else None,
+                               connect=[connect] if connect else None)
+    except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
+        fail(f"zenoh: {e}")
+    return Telemetry(session, cfg, node="vision", rates={"vision/observations": EVERY})
+
+
 @app.command("vision")
 def vision_cmd(
     source: str = typer.Option(..., "--source", help="device index or /dev/videoN, GStreamer pipeline, "
@@ -154,9 +169,14 @@ def vision_cmd(
     extrinsics: Path = typer.Option(None, help="camera pose JSON (overrides the config's)"),
     frames: int = typer.Option(0, help="stop after this many frames (0: until the source ends)"),
     fps: float = typer.Option(None, help="frame rate of an image folder (default 1) or a video"),
+    publish: bool = typer.Option(False, "--publish", help="publish the observations on zenoh for a `testbed run "
+                                                          "--camera remote` elsewhere ([zenoh] of the config)"),
+    connect: str = typer.Option(None, "--connect", help="with --publish: zenoh endpoint of the runtime, "
+                                                        "e.g. tcp/10.0.0.2:7447"),
 ) -> None:
     """Run the vision pipeline on a camera, a video, an image or a folder of images."""
     cfg = load_or_fail(config)
+    tel = _vision_node(cfg, connect) if publish else None
     name = dictionary or cfg.markers.dictionary
     _check_dictionary(name)
     try:
@@ -193,6 +213,9 @@ def vision_cmd(
                     pipeline = _MarkersOnly(name)
             result = pipeline.process(frame)
             n += 1
+            if tel is not None:
+                for o in result.observations:  # the capture time travels in the payload
+                    tel.publish("vision/observations", observation_payload(o))
             if as_json:
                 sys.stdout.write(_frame_json(frame.source or source, result) + "\n")
                 sys.stdout.flush()
@@ -206,6 +229,9 @@ def vision_cmd(
         pass
     finally:
         src.close()
+        if tel is not None:
+            tel.close()
+            tel.session.close()
     counters = getattr(pipeline, "counters", None)
     if counters and not as_json:
         console.print("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(counters.items())))
