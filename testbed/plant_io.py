@@ -224,12 +224,13 @@ class BusIO(CanLoopIO):
     name = "bus"
 
     def __init__(self, cfg: TestbedConfig, plant: MockPlant, seed: int = 0, can_log: str | Path | None = None,
-                 camera: bool = False):
+                 camera: bool = False, pipeline=None):
         self.plant = plant
         # The overhead camera: frames rendered from truth at the frame times and
         # delivered after their latency (DESIGN §5, determinism).
         self.camera = MockCamera(cfg, seed) if camera else None
-        self.pipeline = VisionPipeline(cfg) if camera else None
+        # the frames' processing: here, or a vision node in another process (remote_vision)
+        self.pipeline = (pipeline or VisionPipeline(cfg)) if camera else None
         self._results: list = []
         self._frame_period = 1.0 / cfg.camera.fps
         self._next_frame = 0.0

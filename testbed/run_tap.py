@@ -73,13 +73,12 @@ class RunTap:
 
     def __init__(self, cfg: TestbedConfig, *, telemetry: Telemetry | None = None,
                  recorder: Recorder | None = None, truth: Callable[[], RobotState] | None = None,
-                 node: str = "runtime", session=None):
+                 node: str = "runtime"):
         self.cfg = cfg
         self.telemetry = telemetry
         self.recorder = recorder
         self.truth = truth  # the mock's truth (published on `truth`, never fed back)
         self.node = node
-        self.session = session  # closed with the tap when the tap opened it
         self._n_events = 0
         self._io: TapIO | None = None
         self.runtime: Runtime | None = None
@@ -200,11 +199,9 @@ class RunTap:
                 self._sink_error("recorder", e)
 
     def close(self) -> None:
-        """Undeclare the telemetry, close its session and the recording; idempotent."""
+        """Undeclare the telemetry (its session is the caller's) and close the recording; idempotent."""
         if self.telemetry is not None:
             self.telemetry.close()
-            if self.session is not None:
-                self.session.close()
             self.telemetry = None
         if self.recorder is not None:
             self.recorder.close()

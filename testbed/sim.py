@@ -35,6 +35,7 @@ from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.plant_io import BusIO, TruthIO, TruthSource, truth_state
 from testbed.recording import open_run_recording
+from testbed.remote_vision import RemotePipeline
 from testbed.run_tap import RunTap
 from testbed.runtime import RunEnd, Runtime, build_controller
 from testbed.safety import SafetySupervisor
@@ -57,6 +58,7 @@ class RunOptions:
     telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
+    vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
 
 
 def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
@@ -79,7 +81,7 @@ def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> Mock
 
 
 def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: RobotParams,
-             plant: MockPlant, io) -> RunTap:
+             plant: MockPlant, io, session=None) -> RunTap:
     """Telemetry (a zenoh session from cfg.zenoh) and/or the MCAP recording of this run.
 
     The recording's metadata is what a replay needs to rebuild the run's controller:
@@ -94,11 +96,10 @@ def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: R
                    "options_json": json.dumps(plain(asdict(opts))),
                    "controller_params_json": json.dumps(plain(asdict(params))),
                    "source": "mock", "io": io.name})
-    session = telemetry = None
+    telemetry = None
     if opts.telemetry:
-        session = open_session(cfg.zenoh, listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None)
         telemetry = Telemetry(session, cfg, node="runtime", rates={k: EVERY for k in TOPICS})
-    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, session=session, truth=lambda: truth_state(plant.truth()))
+    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, truth=lambda: truth_state(plant.truth()))
     nodes = getattr(io, "nodes", None)
     if nodes is not None and rec is not None:
         nodes.bus.add_listener(tap.can_listener(nodes.bus.clock))
@@ -121,12 +122,25 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         raise ValueError("the EKF needs the sensors: estimator 'ekf' runs with io 'bus'")
     if scenario.faults and opts.io != "bus":
         raise ValueError(f"scenario {scenario.name!r} injects faults on the devices: it needs io 'bus'")
-    io = BusIO(cfg, plant, opts.seed, opts.can_log, camera=full) if opts.io == "bus" else TruthIO(cfg, plant)
+    if opts.vision not in ("local", "remote"):
+        raise ValueError(f"vision must be 'local' or 'remote', got {opts.vision!r}")
+    session = remote = None
+    if opts.telemetry or opts.vision == "remote":
+        session = open_session(cfg.zenoh, listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None)
+    if opts.vision == "remote" and full:
+        remote = RemotePipeline(session, cfg.robot.name)
+        if not remote.wait_for_node():
+            remote.close()
+            session.close()
+            raise ValueError("--vision remote: no vision node (testbed vision --source zenoh --publish) "
+                             f"alive under testbed/{cfg.robot.name}/alive/vision within 10 s")
+    io = BusIO(cfg, plant, opts.seed, opts.can_log, camera=full, pipeline=remote) if opts.io == "bus" \
+        else TruthIO(cfg, plant)
     fusion = SensorFusion(cfg, params) if full else None
     source = FusedState(fusion, io) if fusion is not None else TruthSource(io)
     faults = FaultSchedule(cfg, scenario.faults, io) if scenario.faults else None
     scorer = _Scorer(score, plant, target, io.name, fusion)
-    tap = open_tap(cfg, scenario, opts, params, plant, io) if (opts.record or opts.telemetry) else None
+    tap = open_tap(cfg, scenario, opts, params, plant, io, session) if (opts.record or opts.telemetry) else None
     loop_io = tap.wrap(io) if tap is not None else io
     if fusion is not None:
         source = FusedState(fusion, loop_io)
@@ -141,9 +155,13 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     except BaseException:
         if tap is not None:
             tap.close()
+        if session is not None:
+            session.close()
         raise
     finally:
         io.close()
+        if remote is not None:
+            remote.close()
     res = _result(cfg, scenario, opts, end, plant, score, time.perf_counter() - wall0)
     res["log"] = opts.record
     res["operator_commands"] = [{"t": e.t, "command": e.reason} | dict(e.detail)
@@ -151,6 +169,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     if tap is not None:
         tap.finish(end, res)
         tap.close()
+    if session is not None:
+        session.close()
     if fusion is not None:
         h = fusion.health()
         res["estimator_health"] = {"diverged": h.diverged, "reason": h.reason, "accepted": h.accepted,

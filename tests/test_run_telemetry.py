@@ -189,33 +189,108 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     assert [c["command"] for c in res["operator_commands"]] == ["estop"]  # the viewer's never arrived
 
 
-def test_remote_vision_groups_a_frames_observations_by_capture_time():
+def test_remote_vision_results_keep_their_capture_time_and_frame():
     import numpy as np
 
+    from testbed.estimation.vision import VisionResult
+    from testbed.json_payload import encode
     from testbed.messages import PoseObservation
-    from testbed.remote_vision import RemoteVision
-    from testbed.telemetry import EVERY, Telemetry, observation_payload
+    from testbed.remote_vision import RESULTS, RemoteVision
+    from testbed.telemetry import key, vision_result_payload
 
     port = free_port()
     zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
     client = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]})
+    cov = np.diag([1e-8, 2e-8, 3e-8])
+    sent = [VisionResult(7, 1.234567891, "cam", [], [PoseObservation(1.234567891, "base", np.array([0.1, 0.2, 0.3]),
+                                                                     cov, 4),
+                                                      PoseObservation(1.234567891, "object", np.array([1.0, 0.5, -2.0]),
+                                                                      cov, 2)]),
+            VisionResult(8, 1.251234567, "cam", [], [], "no markers")]
     with open_session(zc, log=lambda line: None) as runtime_s, open_session(client, log=lambda line: None) as cam_s:
         remote = RemoteVision(runtime_s, ROBOT)
-        tel = Telemetry(cam_s, CFG, node="vision", rates={"vision/observations": EVERY})
-        frames = {1.234567891: ("base", "object"), 1.251234567: ("base",)}
-        got = []
+        pub = cam_s.declare_publisher(key(ROBOT, RESULTS))
+        got: list = []
         for _ in range(400):  # until the subscription is routed (ms on loopback)
-            for t, bodies in frames.items():
-                for b in bodies:
-                    tel.publish("vision/observations",
-                                observation_payload(PoseObservation(t, b, np.array([0.1, 0.2, 0.3]), np.eye(3), 4)))
+            for r in sent:
+                pub.put(encode(vision_result_payload(r, r.t + 0.03)))
             threading.Event().wait(0.01)
             got = remote.take()
-            if got:
+            if len(got) >= 2:
                 break
-        tel.close()
+        pub.put(b"not json")
+        threading.Event().wait(0.05)
+        remote.take()
+        pub.undeclare()
         remote.close()
-    assert got, "no observation arrived"
-    assert [r.t for r in got] == sorted(frames)  # capture times exactly as published
-    assert [sorted(o.body for o in r.observations) for r in got] == [["base", "object"], ["base"]]
-    assert remote.malformed == 0
+    assert [(r.frame, r.t, r.reason) for r in got[:2]] == [(7, 1.234567891, None), (8, 1.251234567, "no markers")]
+    o = got[0].observations[1]
+    assert o.body == "object" and o.n_markers == 2 and np.array_equal(o.pose, [1.0, 0.5, -2.0])
+    assert np.array_equal(o.cov, cov)
+    assert remote.malformed == 1  # counted, skipped, never raised
+
+
+def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
+    port = free_port()
+    node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
+    replies: dict[str, object] = {}
+    client_zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client"})
+
+    def operator() -> None:
+        s = None
+        for _ in range(600):
+            try:
+                s = open_session(client_zc, log=lambda line: None)
+                break
+            except zenoh.ZError:
+                threading.Event().wait(0.05)
+        with s:
+            for _ in range(2000):
+                st = query_json(s, ROBOT, "status", timeout=0.5)
+                if st is not None and st["state"] == "waiting":
+                    break
+            replies["waiting"] = st
+            replies["bad_target"] = send_command(s, ROBOT, "target", {"x": 50.0, "y": 0.0, "theta": 0.0})
+            replies["target"] = send_command(s, ROBOT, "target", {"x": 1.2, "y": 0.9, "theta": 0.5})
+            replies["start"] = send_command(s, ROBOT, "start")
+            replies["start_again"] = send_command(s, ROBOT, "start")
+            replies["running"] = query_json(s, ROBOT, "status")
+
+    th = threading.Thread(target=operator, daemon=True)
+    th.start()
+    res = run_mission(node, load_scenario("default", CFG),
+                      RunOptions(seed=0, estimator="truth", io="bus", max_time=2.0, telemetry=True,
+                                 wait_for_start=True))
+    th.join(timeout=30)
+    assert replies["waiting"]["state"] == "waiting"
+    assert not replies["bad_target"].accepted and "table" in replies["bad_target"].reason
+    assert replies["target"].accepted
+    assert replies["start"] == accept("start", "mission starting")
+    assert not replies["start_again"].accepted and "running" in replies["start_again"].reason
+    assert replies["running"]["detail"]["target"] == [1.2, 0.9, 0.5]
+    assert [c["command"] for c in res["operator_commands"]] == ["target", "start"]
+    assert res["operator_commands"][0]["target"] == [1.2, 0.9, 0.5]
+    assert res["outcome"] == "timeout"  # it ran its 2 s after the start
+
+
+def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit():
+    """The mock's frames to a `testbed vision --source zenoh --publish` process and its results
+    back: the EKF, the controller and the mission are exactly those of the local run."""
+    port = free_port()
+    node = subprocess.Popen([sys.executable, "-m", "testbed.cli", "vision", "--source", "zenoh", "--publish",
+                             "--connect", loopback(port)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        cfg = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
+        opts = RunOptions(seed=0, max_time=3.0)
+        remote = run_mission(cfg, load_scenario("default", CFG), RunOptions(seed=0, max_time=3.0, vision="remote"))
+        _, err = node.communicate(timeout=60)  # the node ends when the sim's camera goes away
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+    assert node.returncode == 0, err
+    local = run_mission(CFG, load_scenario("default", CFG), opts)
+    assert remote["estimator_health"]["accepted"]["vision_base"] > 100
+    for k in ("estimation_error", "estimation_consistency", "estimator_health", "phases", "fuel_Ns"):
+        assert remote[k] == local[k], k

@@ -64,7 +64,7 @@ def run(
     rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
                              extra={"source": "hardware", "target": list(target)}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
-                 recorder=rec, session=session)
+                 recorder=rec)
     if rec is not None:
         io.nodes.bus.add_listener(tap.can_listener(io.clock))
     loop_io = tap.wrap(io)
@@ -87,6 +87,8 @@ def run(
            "log": str(log) if log else None}
     tap.finish(end, res)
     tap.close()
+    if session is not None:
+        session.close()
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
                   f"{end.timing.get('overruns_total', 0)} overruns, {io.late} late ticks)")
     write_json(json_path, res)

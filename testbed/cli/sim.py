@@ -91,6 +91,8 @@ def sim(
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
                                                       "(overrides the config's)"),
     wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),
+    vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
+                                                         "`testbed vision --source zenoh --publish` node"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
     from testbed.scenario import ScenarioError, load_scenario
@@ -108,6 +110,10 @@ def sim(
     check_can_log(can_log)
     if scen.faults and truth and not bus:
         fail(f"scenario {scen.name!r} injects device faults: they need the bus (drop --truth or add --bus)")
+    if vision not in ("local", "remote"):
+        fail(f"--vision {vision!r}: expected local or remote")
+    if vision == "remote" and truth:
+        fail("--vision remote needs the full stack (drop --truth)")
     if record is not None and no_record:
         fail("--record and --no-record contradict each other")
     if listen is not None and not listen.startswith("tcp/"):
@@ -119,7 +125,7 @@ def sim(
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
                       record=log, telemetry=telemetry, wait_for_start=wait_start,
-                      zenoh_listen=(listen,) if listen else None)
+                      zenoh_listen=(listen,) if listen else None, vision=vision)
     try:
         res = run_mission(cfg, scen, opts)
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file

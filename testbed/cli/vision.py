@@ -34,7 +34,8 @@ from testbed.estimation.camera_model import (
 )
 from testbed.estimation.markers import MarkerDetector, dictionary_by_name
 from testbed.estimation.vision import VisionPipeline, observation_to_json
-from testbed.telemetry import observation_payload
+from testbed.json_payload import encode
+from testbed.telemetry import key, observation_payload, vision_result_payload
 
 calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
                             help="Camera calibration: intrinsics from ChArUco photos, pose from the table markers.")
@@ -160,7 +161,8 @@ def _vision_node(cfg, connect: str | None):
 
 @app.command("vision")
 def vision_cmd(
-    source: str = typer.Option(..., "--source", help="device index or /dev/videoN, GStreamer pipeline, "
+    source: str = typer.Option(..., "--source", help="device index or /dev/videoN, GStreamer pipeline, 'zenoh' "
+                                                      "(the frames of `testbed sim --vision remote`), "
                                                       "video file, image file or folder"),
     dictionary: str = typer.Option(None, help="marker dictionary (default: the config's)"),
     as_json: bool = typer.Option(False, "--json", help="one JSON line per frame on stdout"),
@@ -176,6 +178,8 @@ def vision_cmd(
 ) -> None:
     """Run the vision pipeline on a camera, a video, an image or a folder of images."""
     cfg = load_or_fail(config)
+    if source == "zenoh" and not publish:
+        fail("--source zenoh (the mock's frames from `testbed sim --vision remote`) goes with --publish")
     tel = _vision_node(cfg, connect) if publish else None
     name = dictionary or cfg.markers.dictionary
     _check_dictionary(name)
@@ -190,11 +194,20 @@ def vision_cmd(
     except CalibrationFileError as e:
         fail(str(e))
     try:
-        src: FrameSource = open_source(source, fps=fps, latency=cfg.camera.latency)
+        if source == "zenoh":
+            from testbed.remote_vision import ZenohFrameSource
+
+            src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
+        else:
+            src = open_source(source, fps=fps, latency=cfg.camera.latency)
     except CameraError as e:
         fail(str(e))
     pipeline = None
     n = 0
+    if tel is not None:
+        from testbed.remote_vision import RESULTS
+
+        results = tel.session.declare_publisher(key(cfg.robot.name, RESULTS))
     try:
         while not frames or n < frames:
             frame = src.read()
@@ -213,8 +226,9 @@ def vision_cmd(
                     pipeline = _MarkersOnly(name)
             result = pipeline.process(frame)
             n += 1
-            if tel is not None:
-                for o in result.observations:  # the capture time travels in the payload
+            if tel is not None:  # the capture time travels in the payloads
+                results.put(encode(vision_result_payload(result, frame.t_available or frame.t)))
+                for o in result.observations:
                     tel.publish("vision/observations", observation_payload(o))
             if as_json:
                 sys.stdout.write(_frame_json(frame.source or source, result) + "\n")
@@ -230,6 +244,7 @@ def vision_cmd(
     finally:
         src.close()
         if tel is not None:
+            results.undeclare()
             tel.close()
             tel.session.close()
     counters = getattr(pipeline, "counters", None)
