@@ -107,6 +107,11 @@ class Supervisor:
         self._hold_pose: Pose | None = None  # where HOLD / ABORT / DONE keep the robot
 
     # -- public API -----------------------------------------------------------
+    @property
+    def maneuver(self) -> Maneuver | None:
+        """The elementary maneuver under way (None between steps and after the end)."""
+        return self._maneuver
+
     def start(self, t: float, state: RobotState) -> None:
         if self.phase is not Phase.INIT:
             return

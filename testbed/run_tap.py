@@ -215,7 +215,7 @@ class RunTap:
         if self.truth is not None and self._due("truth", t):
             self.emit("truth", state_payload(self.truth()))
         if self._due("control/setpoint", t) and self.runtime is not None:
-            self.emit("control/setpoint", setpoint_payload(t, self.runtime.setpoint))
+            self.emit("control/setpoint", setpoint_payload(t, self.runtime.setpoint, sup.maneuver))
         if self._due("control/errors", t):
             self.emit("control/errors", errors_payload(t, self.errors(state, sup)))
         if self._due("health", t):

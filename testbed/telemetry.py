@@ -175,12 +175,18 @@ def phase_payload(t: float, phase: object, step: str = "", reason: object = "") 
     return _head("testbed.phase", t) | {"phase": _s(phase), "step": str(step), "reason": _s(reason)}
 
 
-def setpoint_payload(t: float, sp) -> dict:
-    """`control/setpoint` from a testbed.control.laws.Setpoint (duck-typed)."""
-    return _head("testbed.setpoint", t) | {
+def setpoint_payload(t: float, sp, maneuver=None) -> dict:
+    """`control/setpoint` from a testbed.control.laws.Setpoint (duck-typed), with the
+    maneuver under way (a testbed.control.maneuvers.Maneuver: start and end poses) if given."""
+    out = _head("testbed.setpoint", t) | {
         "joints": finite_list(sp.joints), "joints_rate": finite_list(sp.joints_rate),
         "centroid": finite_list(sp.centroid), "centroid_vel": finite_list(sp.centroid_vel),
         "theta0": _f(sp.theta0), "theta0_rate": _f(sp.theta0_rate)}
+    if maneuver is not None:
+        a, b = maneuver.start, maneuver.end_pose()
+        out["maneuver"] = {"name": str(maneuver.name), "start": finite_list([*a.centroid, a.theta0]),
+                           "goal": finite_list([*b.centroid, b.theta0])}
+    return out
 
 
 def commands_payload(t: float, joints: JointCommand | None = None, wrench: BaseWrench | None = None,
