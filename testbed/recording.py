@@ -25,7 +25,7 @@ from pathlib import Path
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from testbed.telemetry import can_frame_payload, encode, schema_text
@@ -200,21 +200,31 @@ class Recording:
     def messages(self, topics: Iterable[str] | str | None = None) -> Iterator[RecordedMessage]:
         """Messages in file order (= log-time order for one writer), JSON decoded,
         optionally only those of `topics`; stops where the damage is, if any."""
+        for offset, topic, log_time, data in self._raw(topics):
+            try:
+                doc = json.loads(data)
+            except ValueError as e:
+                raise RecordingError(self.path, offset, f"message on {topic} is not JSON: {e}") from None
+            yield RecordedMessage(topic, log_time, doc)
+
+    def raw_messages(self, topics: Iterable[str] | str | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time ns, payload bytes as recorded) in file order: republishing needs
+        no decoding."""
+        for _offset, topic, log_time, data in self._raw(topics):
+            yield topic, log_time, data
+
+    def _raw(self, topics) -> Iterator[tuple[int, str, int, bytes]]:
         want = {topics} if isinstance(topics, str) else set(topics) if topics is not None else None
         channels: dict[int, str] = {}
         for offset, rec in _records(self.path, stop_at=self.damage.offset if self.damage else None):
             if isinstance(rec, Channel):
                 channels[rec.id] = rec.topic
-            elif isinstance(rec, Message):
+            elif isinstance(rec, _ChunkMessage | Message):
                 topic = channels.get(rec.channel_id)
                 if topic is None:
                     raise RecordingError(self.path, offset, f"message on unknown channel {rec.channel_id}")
                 if want is None or topic in want:
-                    try:
-                        data = json.loads(rec.data)
-                    except ValueError as e:
-                        raise RecordingError(self.path, offset, f"message on {topic} is not JSON: {e}") from None
-                    yield RecordedMessage(topic, rec.log_time, data)
+                    yield offset, topic, rec.log_time, rec.data
 
     @property
     def run(self) -> dict[str, str]:
@@ -238,7 +248,7 @@ def read_recording(path: str | Path, *, tolerant: bool = False) -> Recording:
             elif isinstance(r, Channel):
                 channels[r.id] = r.topic
                 rec.topics[r.topic] = schema_names.get(r.schema_id, "")
-            elif isinstance(r, Message):
+            elif isinstance(r, _ChunkMessage | Message):
                 topic = channels.get(r.channel_id, "?")
                 rec.counts[topic] = rec.counts.get(topic, 0) + 1
             elif isinstance(r, Metadata):
@@ -246,7 +256,7 @@ def read_recording(path: str | Path, *, tolerant: bool = False) -> Recording:
             elif isinstance(r, Footer):
                 rec.complete = True
     except RecordingError as e:
-        if not tolerant or e.offset is None:
+        if not tolerant or e.offset is None or e.offset < len(MAGIC):  # not an MCAP at all
             raise
         rec.damage = Damage(e.offset, e.problem)
     return rec
@@ -293,10 +303,49 @@ def _opname(opcode: int) -> str:
         return f"unknown (opcode 0x{opcode:02x})"
 
 
+class _ChunkMessage:
+    """A message inside a chunk, its payload sliced only when asked for: a run's file is
+    mostly CAN frames, which a reader of the telemetry topics skips (mcap's breakup_chunk
+    builds every Message: 15x slower on a 3-minute run)."""
+
+    __slots__ = ("channel_id", "log_time", "_buf", "_a", "_b")
+
+    def __init__(self, channel_id: int, log_time: int, buf: bytes, a: int, b: int):
+        self.channel_id, self.log_time, self._buf, self._a, self._b = channel_id, log_time, buf, a, b
+
+    @property
+    def data(self) -> bytes:
+        return self._buf[self._a:self._b]
+
+
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_records(chunk: Chunk) -> list:
+    stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+    buf = stream.read(n)
+    out: list = []
+    pos = 0
+    while pos < n:
+        opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+        a, pos = pos + 9, pos + 9 + length
+        if pos > n:
+            raise ValueError(f"record at {a - 9} of the chunk runs past its end")
+        if opcode == Opcode.MESSAGE:
+            cid, _seq, log_time, _pub = _MESSAGE_HEAD.unpack_from(buf, a)
+            out.append(_ChunkMessage(cid, log_time, buf, a + _MESSAGE_HEAD.size, pos))
+        elif opcode == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(BytesIO(buf[a:pos]))))
+        elif opcode == Opcode.SCHEMA:
+            out.append(Schema.read(ReadDataStream(BytesIO(buf[a:pos]))))
+    return out
+
+
 def _parse(opcode: int, body: bytes) -> list:
     s = ReadDataStream(BytesIO(body))
     if opcode == Opcode.CHUNK:
-        return breakup_chunk(Chunk.read(s), validate_crc=True)
+        return _chunk_records(Chunk.read(s))
     if opcode == Opcode.SCHEMA:
         return [Schema.read(s)]
     if opcode == Opcode.CHANNEL:

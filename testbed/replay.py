@@ -304,15 +304,17 @@ def republish(path: str | Path, session, speed: float = 1.0, *,
     pubs = {t: session.declare_publisher(key(robot, t)) for t in topics}
     sent, t0_log, t0_wall = 0, None, clock()
     try:
-        for m in _messages(rec, topics):
-            tl = m.log_time_ns * 1e-9
+        for topic, log_ns, data in rec.raw_messages(topics):
+            tl = log_ns * 1e-9
             if t0_log is None:
                 t0_log = tl
             lag = (tl - t0_log) / speed - (clock() - t0_wall)
             if lag > 0.002:
                 sleep(lag)
-            pubs[m.topic].put(encode(m.data))
+            pubs[topic].put(data)  # the recorded JSON as it was published
             sent += 1
+    except RecordingError as e:
+        raise ReplayError(str(e)) from None
     finally:
         for p in pubs.values():
             p.undeclare()

@@ -175,12 +175,10 @@ def test_corrupt_chunk_cli_names_the_offset(recorded, tmp_path):
     r = RUNNER.invoke(app, ["replay", str(bad)])
     assert r.exit_code != 0
     assert re.search(rf"offset\s+{c.chunk_start_offset}", r.output), r.output
-    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+    assert "Traceback" not in r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: read_recording(tolerant=True) tolerates the bad magic at byte 0, "
-                                       "so load_run says 'not a replayable run recording' instead of "
-                                       "'not an MCAP file' (testbed/recording.py read_recording)")
 def test_not_an_mcap_says_so(tmp_path):
     path = tmp_path / "notes.mcap"
     path.write_bytes(b"hello, this is not a recording\n")

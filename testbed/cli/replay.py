@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from testbed.cli.main import app, console, fail, load_or_fail, write_json
+from testbed.cli.main import app, console, err_console, fail, load_or_fail, write_json
 
 
 @app.command("replay")
@@ -67,13 +67,18 @@ def _print_report(rep) -> None:
     console.print(f"replayed {rep.ticks} ticks ({rep.sim_time_s:.1f} s of run time) in {rep.wall_time_s:.2f} s: "
                   f"{rep.outcome} — {rep.reason} (recorded: {rep.recorded_outcome} — {rep.recorded_reason})")
     if rep.damage:
-        console.print(f"[yellow]recording damaged at {rep.damage}; replayed up to there ({rep.end})[/]")
+        err_console.print(f"recording damaged at {rep.damage}; replayed up to there ({rep.end})",
+                          highlight=False, markup=False)
     can = rep.can
     console.print(f"CAN: {can['rx_delivered']}/{can['rx_total']} frames in, {can['tx_matched']}/{can['tx_total']} "
                   f"sent frames identical, {can['tx_differing']} differing, {can['tx_missing']} missing, "
                   f"{can['tx_extra']} extra")
     if rep.identical:
         console.print("[green]identical: every command of every tick as recorded[/]")
+        return
+    if not rep.differing_ticks:
+        console.print("not identical: every replayed tick has the recorded commands, but the recording ends "
+                      f"before the run's end ({rep.end}; recorded outcome: {rep.recorded_outcome})")
         return
     console.print(f"[red]{rep.differing_ticks} of {rep.ticks} ticks with other commands[/]; first:")
     for d in rep.differences[:5]:
