@@ -177,6 +177,7 @@ class CanLoopIO:
         self._polled_at: float | None = None
         self._gyro = 0.0
         self._gyro_seen = False
+        self.measurement_listeners: list = []  # each tick's poll, e.g. the run's telemetry tap
 
     def _poll_nodes(self, t: float) -> CanMeasurements:
         return self.nodes.poll(t)
@@ -190,6 +191,8 @@ class CanLoopIO:
             if g is not None:
                 self._gyro = g.rate
                 self._gyro_seen = True
+            for listener in self.measurement_listeners:
+                listener(self._meas)
         return self._meas
 
     def ready(self, t: float) -> bool:

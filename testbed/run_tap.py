@@ -128,6 +128,9 @@ class RunTap:
     def wrap(self, io):
         """The loop's io with the tap in its path (give it to the Runtime and the state source)."""
         self._io = TapIO(io, self)
+        listeners = getattr(io, "measurement_listeners", None)
+        if listeners is not None:  # the CAN poll, whoever asks for it (EKF, truth-mode state)
+            listeners.append(self.on_measurements)
         return self._io
 
     def can_listener(self, clock: Callable[[], float], bus: str = "can0") -> can.Listener:
@@ -317,17 +320,9 @@ class TapIO:
         self._io = io
         self._tap = tap
         self._sent: dict[str, object] = {}
-        self._t_meas: float | None = None
 
     def __getattr__(self, name: str):
         return getattr(self._io, name)
-
-    def measurements(self, t: float):
-        m = self._io.measurements(t)
-        if m.t != self._t_meas:
-            self._t_meas = m.t
-            self._tap.on_measurements(m)
-        return m
 
     def vision_results(self, t: float) -> list:
         out = self._io.vision_results(t)

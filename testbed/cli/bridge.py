@@ -1,0 +1,125 @@
+"""`testbed foxglove-bridge` (the zenoh telemetry on a Foxglove WebSocket server) and
+`testbed report RUN.mcap` (a PNG report of a recorded run). Registered on
+`testbed.cli.main.app` when imported. Errors are one line, exit 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+import zenoh
+
+from testbed.cli.ctl import ConnectOpt, PasswordOpt, UserOpt, client_zenoh
+from testbed.cli.main import app, fail, load_or_fail
+
+RETRY_S = 0.5  # s between attempts to reach the node
+
+
+def _say(line: str) -> None:
+    typer.echo(line)  # plain: rich would wrap long lines
+
+
+@app.command("foxglove-bridge")
+def foxglove_bridge_cmd(
+    connect: ConnectOpt = None,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535,
+                                      help="port of the Foxglove WebSocket server (0: any free port)")] = 8765,
+    host: Annotated[str, typer.Option("--host", help="address the Foxglove server binds to")] = "127.0.0.1",
+    config: Annotated[Path | None, typer.Option(
+        "--config", "-c", help="testbed TOML (robot name, zenoh section); the embedded default when omitted")] = None,
+    log_time: Annotated[str, typer.Option(
+        "--log-time", help="message time in Foxglove: 'wall' (when received: monotonic across runs) "
+                           "or 'run' (the payload's run clock t)")] = "wall",
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="stop after this many seconds (default: until Ctrl-C)")] = None,
+    user: UserOpt = None,
+    password: PasswordOpt = None,
+) -> None:
+    """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
+    from testbed.foxglove_bridge import BridgeError, FoxgloveBridge
+    from testbed.telemetry import open_session
+
+    if log_time not in ("wall", "run"):
+        fail(f"--log-time {log_time!r}: must be 'wall' or 'run'")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        fail(f"--duration {duration:g}: must be a positive number of seconds")
+    try:
+        cfg = load_or_fail(config)
+    except typer.Exit:  # the problems are printed; exit 2 like every other bad input here
+        raise typer.Exit(2) from None
+    try:
+        zc = client_zenoh(cfg.zenoh, connect, user, password)
+    except ValueError as e:
+        fail(str(e))
+    robot = cfg.robot.name
+    try:  # the server first: a taken port fails before waiting for any node
+        bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
+                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"))
+    except BridgeError as e:
+        fail(f"--port {port}: {e}")
+    stop = threading.Event()  # never set: Ctrl-C or the duration ends the wait
+    session = None
+    where = ", ".join(zc.connect)
+    end = time.monotonic() + duration if duration is not None else math.inf
+    try:
+        _say(f"Foxglove WebSocket server on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)")
+        waited = False
+        while session is None and time.monotonic() < end:
+            try:
+                session = open_session(zc)
+            except zenoh.ZError:
+                if not waited:
+                    _say(f"waiting for a testbed node at {where} ...")
+                    waited = True
+                stop.wait(min(RETRY_S, max(0.0, end - time.monotonic())))
+            except ValueError as e:
+                fail(str(e))
+        if session is None:
+            fail(f"no testbed node reached at {where} within --duration {duration:g} s", code=1)
+        bridge.subscribe(session)
+        _say(f"republishing testbed/{robot}/** from {where} (client session, multicast scouting off); "
+             "Ctrl-C to stop")
+        stop.wait(None if duration is None else max(0.0, end - time.monotonic()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+        if session is not None:
+            session.close()
+    st = bridge.stats
+    skipped = ", ".join(f"{n} {why}" for why, n in sorted(st.malformed.items()))
+    _say(f"bridge stopped: {st.forwarded} messages on {len(st.per_channel)} channels"
+         + (f"; skipped {st.skipped} malformed ({skipped})" if st.skipped else ""))
+
+
+@app.command("report")
+def report_cmd(
+    path: Annotated[Path, typer.Argument(help="a run's MCAP (testbed sim --record writes one)")],
+    out: Annotated[Path | None, typer.Option(
+        "--out", "-o", help="PNG to write (default: RUN.png beside the file)")] = None,
+) -> None:
+    """A PNG report of a recorded run: top-down trajectory, errors over time with phases, gas used."""
+    from testbed.recording import RecordingError
+    from testbed.report import ReportError, make_report
+
+    if not path.exists():
+        fail(f"{path}: no such file")
+    if not path.is_file():
+        fail(f"{path}: not a file")
+    try:
+        s = make_report(path, out)
+    except (RecordingError, ReportError) as e:
+        fail(str(e))
+    n = s.samples
+    _say(f"wrote {s.out} ({s.size_px[0]}×{s.size_px[1]} px): {s.t_end:.2f} s, {n['state']} state, "
+         f"{n['truth']} truth, {n['control/errors']} error samples; phases: {', '.join(s.phases) or 'none'}")
+    for note in s.notes:
+        _say(f"note: {note}")
+    if s.truncated is not None:
+        _say(f"warning: the recording is truncated at byte {s.truncated.offset} ({s.truncated.problem}); "
+             f"reported up to t = {s.t_end:.2f} s")
