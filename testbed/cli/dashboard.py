@@ -1,0 +1,64 @@
+"""`testbed dashboard`: the live web view (testbed.dashboard), registered on the app when imported.
+
+Exit codes: 0 after Ctrl-C (or SIGTERM), 2 bad usage: a bad endpoint or configuration, or an
+HTTP port that is taken (one line, no traceback).
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from testbed.cli.ctl import ENDPOINT_FORM, parse_endpoint
+from testbed.cli.main import app, fail, load_or_fail
+
+
+@app.command("dashboard")
+def dashboard_cmd(
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", help=f"endpoint of the testbed node, {ENDPOINT_FORM} (repeatable); the "
+                          "config's zenoh endpoints when omitted. The dashboard connects, it never listens")] = None,
+    port: Annotated[int, typer.Option("--port", help="HTTP port of the page")] = 8080,
+    host: Annotated[str, typer.Option("--host", help="HTTP address to bind (loopback by default)")] = "127.0.0.1",
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="testbed TOML (geometry, robot name, zenoh section; a zenoh.acl_file "
+                         "makes the page ask for a login)")] = None,
+    robot: Annotated[str | None, typer.Option("--robot", help="robot name in the keys (testbed/<robot>/...); "
+                                                              "the config's when omitted")] = None,
+    lab: Annotated[bool, typer.Option("--lab", help="the node uses the lab zenoh config (login, ACL)")] = False,
+) -> None:
+    """Serve a live web view of a running testbed (or a `testbed replay --realtime`) from its telemetry."""
+    from testbed.dashboard import Dashboard, DashboardError
+
+    if not 0 <= port <= 65535:
+        fail(f"--port {port}: must be in 0..65535")
+    if robot is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", robot):
+        fail(f"--robot {robot!r}: a robot name is letters, digits, '_' and '-'")
+    try:
+        cfg = load_or_fail(config)
+    except typer.Exit:  # the problems are printed; bad usage is 2 here, as for the port
+        raise typer.Exit(2) from None
+    try:
+        endpoints = [parse_endpoint(ep) for ep in connect] if connect else None
+    except ValueError as e:
+        fail(f"--connect: {e}")
+    try:
+        dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab).start()
+    except DashboardError as e:
+        fail(str(e))
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    typer.echo(f"dashboard: {dash.url} (zenoh: {dash.connection}; Ctrl-C to stop)")
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        dash.close()
