@@ -11,20 +11,18 @@ from __future__ import annotations
 import json
 import math
 import re
-import threading
 import time
 from contextlib import contextmanager
 
 import pytest
 from typer.testing import CliRunner
+from zenoh_nodes import CommandNode
 
 import testbed.cli.ctl  # noqa: F401  registers `testbed ctl`
 from testbed.cli.ctl import client_zenoh, parse_endpoint, status_lines
 from testbed.cli.main import app
-from testbed.commands import COMMANDS, Command, CommandReply, accept, refuse
 from testbed.config import default_toml_text
 from testbed.telemetry import (
-    Telemetry,
     free_port,
     lab_config_path,
     loopback,
@@ -35,41 +33,7 @@ from testbed.telemetry import (
 
 RUNNER = CliRunner()
 DEFAULT = default_toml_text()
-WAIT = 10.0  # s, bound on joining the poll thread; normally milliseconds
 OFF_TABLE = "target: (9.000, 0.000) m is off the table's usable area |x| <= 1.900, |y| <= 1.400 m"
-
-
-class RecordingNode:
-    """A stand-in runtime: handlers record each command (start only while idle) and
-    a thread answers queries with poll() every millisecond, like the supervisor tick."""
-
-    def __init__(self, session, cfg):
-        self.seen: list[Command] = []
-        self.state = "idle"
-        self.tel = Telemetry(session, cfg, node="runtime")
-
-        def handler(cmd: Command) -> CommandReply:
-            self.seen.append(cmd)
-            if cmd.name == "start" and self.state != "idle":
-                return refuse("start", f"cannot start while {self.state}")
-            self.state = {"start": "running", "abort": "aborted", "estop": "estop"}.get(cmd.name, self.state)
-            return accept(cmd.name) if cmd.name != "estop" else accept("estop", "valves closed")
-
-        self.tel.serve({c: handler for c in COMMANDS}, clock=lambda: 12.5, status=lambda: status_payload(
-            12.5, cfg.robot.name, "runtime", self.state, "alignment", {"seed": 7, "loop": {"overruns": 0}}))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self):
-        while not self._stop.is_set():
-            self.tel.poll()
-            self._stop.wait(0.001)
-
-    def close(self):
-        self._stop.set()
-        self._thread.join(timeout=WAIT)
-        self.tel.close()
 
 
 @contextmanager
@@ -79,7 +43,8 @@ def serving(cfg, **zenoh_extra):
     users = zenoh_extra.pop("users_file", None)
     zc = cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": [], **zenoh_extra})
     s = open_session(zc, users_file=users, log=lambda line: None)
-    node = RecordingNode(s, cfg)
+    node = CommandNode(s, cfg, t=12.5, phase="alignment", detail={"seed": 7, "loop": {"overruns": 0}},
+                       estop_reason="valves closed", period=0.001)
     try:
         yield node, loopback(port)
     finally:

@@ -16,12 +16,12 @@ import subprocess
 import sys
 import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 from typer.testing import CliRunner
+from zenoh_nodes import session
 
 import testbed.cli.replay  # noqa: F401  registers the command
 import testbed.replay as replay_mod
@@ -32,7 +32,7 @@ from testbed.recording import Recorder, RecordingError, read_recording
 from testbed.replay import ReplayError, into_mock, load_run, replay, republish
 from testbed.scenario import load_scenario
 from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import encode, free_port, key, loopback, open_session, state_payload
+from testbed.telemetry import encode, free_port, key, loopback, state_payload
 
 RUN_TIME = 8.0  # s of run time: start-up, then the approach
 WAIT = 10.0  # s, bound of any wait on the network; normally milliseconds
@@ -233,15 +233,6 @@ def test_into_mock_reproduces_the_trajectory(recorded):
 
 
 # -- 7. republishing for dashboards ------------------------------------------------------------------
-@contextmanager
-def _session(zc):
-    s = open_session(zc, log=lambda line: None)
-    try:
-        yield s
-    finally:
-        s.close()
-
-
 def test_republish_delivers_every_state_in_order(recorded):
     cfg = default_config()
     robot = cfg.robot.name
@@ -249,7 +240,7 @@ def test_republish_delivers_every_state_in_order(recorded):
     node = cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
     viewer = cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]})
     want = [m.data["t"] for m in read_recording(recorded[0]).messages("state")]
-    with _session(node) as pub, _session(viewer) as sub:
+    with session(node) as pub, session(viewer) as sub:
         states: list[float] = []
         probes: list[int] = []
         s1 = sub.declare_subscriber(key(robot, "state"), lambda smp: states.append(

@@ -15,13 +15,13 @@ import sys
 import textwrap
 import threading
 import time
-from contextlib import contextmanager
 
 import jsonschema
 import numpy as np
 import pytest
+from zenoh_nodes import WAIT, CommandNode, client_cfg, node_cfg, session
 
-from testbed.commands import COMMANDS, Command, CommandReply, accept, refuse
+from testbed.commands import accept, refuse
 from testbed.control.laws import Setpoint
 from testbed.messages import (
     BaseWrench,
@@ -75,7 +75,6 @@ from testbed.telemetry import (
 BUILDERS = {"testbed.state": state_payload, "testbed.joints": joints_payload, "testbed.gyro": gyro_payload,
             "testbed.valves": valves_payload, "testbed.grippers": grippers_payload,
             "testbed.pose_observation": observation_payload}
-WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 
 
 def sample_payloads(t: float, phase: str = "alignment") -> dict[str, dict]:
@@ -167,23 +166,6 @@ def test_configs_never_scout_by_multicast(cfg):
 
 
 # -- sessions ----------------------------------------------------------------------
-@contextmanager
-def session(zc):
-    s = open_session(zc, log=lambda line: None)
-    try:
-        yield s
-    finally:
-        s.close()
-
-
-def node_cfg(cfg, port, **extra):
-    return cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": [], **extra})
-
-
-def client_cfg(cfg, port, **extra):
-    return cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], **extra})
-
-
 _SUBSCRIBER = textwrap.dedent("""
     import json, sys, zenoh
     endpoint, robot, n_keys = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -376,39 +358,6 @@ def test_taken_listen_port_says_so_in_one_line_and_goes_on(cfg, policy):
                 assert not second.is_closed()
         finally:
             second.close()
-
-
-class CommandNode:
-    """A stand-in runtime: handlers record commands; a thread calls poll() like a loop."""
-
-    def __init__(self, session, cfg):
-        self.seen: list[Command] = []
-        self.state = "idle"
-        self.tel = Telemetry(session, cfg, node="runtime")
-
-        def handler(cmd: Command) -> CommandReply:
-            self.seen.append(cmd)
-            if cmd.name == "start" and self.state != "idle":
-                return refuse("start", f"cannot start while {self.state}")
-            self.state = {"start": "running", "abort": "aborted", "estop": "estop"}.get(cmd.name, self.state)
-            return accept(cmd.name)
-
-        self.tel.serve({c: handler for c in COMMANDS},
-                       status=lambda: status_payload(1.0, cfg.robot.name, "runtime", self.state),
-                       clock=lambda: 1.0)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self):
-        while not self._stop.is_set():
-            self.tel.poll()
-            self._stop.wait(0.002)  # the supervisor tick
-
-    def close(self):
-        self._stop.set()
-        self._thread.join(timeout=WAIT)
-        self.tel.close()
 
 
 def test_command_queryables_reply_accepted_or_refused(cfg):
