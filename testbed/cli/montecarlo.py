@@ -1,0 +1,77 @@
+"""`testbed montecarlo`: a resumable Monte Carlo campaign of random missions (issue 10).
+
+Exit code 0 when the issue's acceptance holds, 1 when it does not (the summary names the
+criteria that failed), 2 on bad usage, 130 when interrupted (the finished runs are kept:
+`--resume` continues).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from testbed.cli.main import app, console, err_console, fail, load_or_fail
+
+
+@app.command("montecarlo")
+def montecarlo(
+    n: int = typer.Option(..., "--n", help="number of missions: random:SEED for SEED in seed0 .. seed0+N-1"),
+    full_stack: bool = typer.Option(False, "--full-stack", help="the EKF's state, devices on the CAN bus, "
+                                                                "rendered camera (issue 7)"),
+    truth: bool = typer.Option(False, "--truth", help="the mock's truth by direct calls (issue 4)"),
+    workers: int = typer.Option(2, "--workers", help="processes running missions"),
+    out: Path = typer.Option(None, "--out", help="output folder (default runs/montecarlo-<mode>)"),
+    resume: bool = typer.Option(False, "--resume", help="skip the runs already in OUT/results.jsonl"),
+    seed0: int = typer.Option(0, "--seed0", help="first seed"),
+    model_error: float = typer.Option(0.1, "--model-error", help="controller mass/inertia error drawn per run "
+                                                                 "within ±this (0.1 = ±10 %)"),
+    max_time: float = typer.Option(900.0, "--max-time", help="simulated seconds per mission before 'timeout'"),
+    config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
+) -> None:
+    """Run randomized feasible missions of all four cases; a table, plots, and failures as scenario files."""
+    from testbed.montecarlo import (  # noqa: PLC0415  keeps `testbed --help` fast
+        SUMMARY,
+        Campaign,
+        CampaignError,
+        exit_code,
+        finish,
+        run_campaign,
+        summary_table,
+    )
+
+    if full_stack == truth:
+        fail("choose exactly one of --full-stack or --truth")
+    if workers < 1:
+        fail(f"--workers {workers}: need at least one")
+    mode = "truth" if truth else "full-stack"
+    load_or_fail(config)  # every problem of a bad config now, not once per worker
+    out = out if out is not None else Path("runs") / f"montecarlo-{mode}"
+    try:
+        campaign = Campaign(n=n, mode=mode, seed0=seed0, model_error=model_error, max_time=max_time,
+                            config=str(config) if config is not None else None)
+        results = run_campaign(campaign, out, resume=resume, workers=workers, console=err_console)
+    except CampaignError as e:
+        fail(str(e))
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted: the finished runs are in {out / 'results.jsonl'}; "
+                          "continue with the same command and --resume", highlight=False)
+        raise typer.Exit(130) from None
+    try:
+        summary = finish(results, campaign, out)
+    except OSError as e:
+        fail(f"--out {out}: cannot write the outputs: {e.strerror}")
+    console.print(summary_table(summary))
+    for f in summary["failures"]:
+        console.print(f"FAILED {f['scenario']} (case {f['case']}): {'; '.join(f['why'])}\n  {f['command']}",
+                      highlight=False, markup=False, soft_wrap=True)
+    acc = summary["acceptance"]
+    if not acc["passed"]:
+        console.print("acceptance not met: " + ", ".join(
+            f"{c['name']} {'n/a' if c['value'] is None else format(c['value'], '.4g')} "
+            f"(needs {c['rule']} {c['limit']:g}{c['unit'] and ' ' + c['unit']})"
+            for c in acc["criteria"] if not c["passed"]), highlight=False, markup=False, soft_wrap=True)
+    console.print(f"written: {out / SUMMARY}, {out / 'results.jsonl'}, {len(summary['plots'])} plots"
+                  + (f", {len(summary['failures'])} failure(s) in {out / 'failures'}" if summary["failures"] else ""),
+                  highlight=False, soft_wrap=True)
+    raise typer.Exit(exit_code(summary))
