@@ -28,17 +28,15 @@ def per_call_us(fn, items) -> float:
     return (time.perf_counter() - t0) / len(items) * 1e6
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=3000, help="calls per measurement")
-    args = ap.parse_args()
+def measure(n: int = 3000) -> dict:
+    """µs per call of allocate (feasible, saturated), of linprog and of the modulator; gas agreement."""
     cfg = default_config()
     alloc = ThrusterAllocator(cfg)
     B, F = alloc.effectiveness, alloc.force_limits
     rng = np.random.default_rng(0)
-    feasible = [B @ (rng.uniform(0, 1, len(F)) * F) for _ in range(args.n)]
-    saturated = [np.array([*rng.uniform(-2, 2, 2), rng.uniform(-0.5, 0.5)]) for _ in range(args.n)]
-    n_lp = max(200, args.n // 10)  # HiGHS is slow; fewer calls give the same mean
+    feasible = [B @ (rng.uniform(0, 1, len(F)) * F) for _ in range(n)]
+    saturated = [np.array([*rng.uniform(-2, 2, 2), rng.uniform(-0.5, 0.5)]) for _ in range(n)]
+    n_lp = max(200, n // 10)  # HiGHS is slow; fewer calls give the same mean
 
     for w in feasible[:50]:  # warm-up (imports, caches)
         alloc.allocate(w[:2], w[2])
@@ -55,15 +53,25 @@ def main() -> None:
     thrusts = [alloc.allocate(w[:2], w[2]).thrusts for w in feasible]
     k = iter(range(10**9))
     us_mod = per_call_us(lambda th: mod.update(next(k) * mod.period, th), thrusts)
+    return {"n": n, "n_lp": n_lp, "n_sat": n_sat, "valves": len(F), "candidates": alloc.n_candidates,
+            "us_feas": us_feas, "us_sat": us_sat, "us_lp": us_lp, "gas_err": gas_err, "us_mod": us_mod}
 
-    print(f"valves: {len(F)}, optimal-basis candidates: {alloc.n_candidates}")
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=3000, help="calls per measurement")
+    args = ap.parse_args()
+    m = measure(args.n)
+    us_feas, us_sat, us_lp, n_lp = m["us_feas"], m["us_sat"], m["us_lp"], m["n_lp"]
+
+    print(f"valves: {m['valves']}, optimal-basis candidates: {m['candidates']}")
     print(f"allocate, feasible wrench:   {us_feas:8.1f} µs/call  ({args.n} calls)")
-    print(f"allocate, saturated request: {us_sat:8.1f} µs/call  ({n_sat} of {args.n} saturated)")
+    print(f"allocate, saturated request: {us_sat:8.1f} µs/call  ({m['n_sat']} of {args.n} saturated)")
     print(f"linprog HiGHS baseline:      {us_lp:8.1f} µs/call  ({n_lp} calls)")
     print(f"speed-up vs linprog:         {us_lp / us_feas:8.1f} x (feasible), "
           f"{us_lp / us_sat:.1f} x (saturated)")
-    print(f"max |gas - LP gas|:          {gas_err:8.2e} N")
-    print(f"modulator update:            {us_mod:8.1f} µs/call")
+    print(f"max |gas - LP gas|:          {m['gas_err']:8.2e} N")
+    print(f"modulator update:            {m['us_mod']:8.1f} µs/call")
     print(f"share of the 20 ms base period (allocate, saturated): {us_sat / 200:.2f} %")
 
 

@@ -42,10 +42,8 @@ def shapely_clearances(geom: RobotGeometry, q, pose, layer: float):
     return ro, aa, lb
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=5000, help="calls per timing run")
-    n = ap.parse_args().n
+def measure(n: int = 5000) -> dict:
+    """The rows (call, µs/call, baseline, baseline µs) and the agreement with shapely (m)."""
     cfg = default_config()
     model = DualArmModel(RobotParams.from_config(cfg))
     geom = RobotGeometry(cfg)
@@ -70,13 +68,20 @@ def main() -> None:
              ("clearances (full set)", t_c, "target 200 µs", 200.0)]
 
     c, ref = geom.clearances(q, pose, 0.02), shapely_clearances(geom, q, pose, 0.02)
+    return {"rows": rows, "robot_rod_err_m": abs(c.robot_object - ref[0]),
+            "arm_arm_err_m": abs(c.arm_arm - ref[1]), "ok": t_mm + t_b <= 30.0 and t_c <= 200.0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=5000, help="calls per timing run")
+    m = measure(ap.parse_args().n)
     print(f"{'call':32s} {'µs/call':>9s}   {'baseline':28s} {'µs':>9s} {'ratio':>7s}")
-    for name, t, base, tb in rows:
+    for name, t, base, tb in m["rows"]:
         print(f"{name:32s} {t:9.1f}   {base:28s} {tb:9.1f} {t / tb:7.2f}")
-    print(f"\nagreement with shapely: robot-rod {abs(c.robot_object - ref[0]) * 1e6:.1f} µm, "
-          f"arm-arm {abs(c.arm_arm - ref[1]) * 1e6:.1f} µm (shapely arcs are 32-segment polygons)")
-    ok = t_mm + t_b <= 30.0 and t_c <= 200.0
-    print("targets met" if ok else "TARGETS MISSED")
+    print(f"\nagreement with shapely: robot-rod {m['robot_rod_err_m'] * 1e6:.1f} µm, "
+          f"arm-arm {m['arm_arm_err_m'] * 1e6:.1f} µm (shapely arcs are 32-segment polygons)")
+    print("targets met" if m["ok"] else "TARGETS MISSED")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import os
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -117,21 +118,18 @@ def timed_republish(cfg, path: Path, speed: float) -> dict:
     return doc | {"total_s": total, "received": got[0]}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--minutes", type=float, default=3.0, help="run time of the mission (max_time), minutes")
-    ap.add_argument("--speed", type=float, default=50.0, help="republishing speed (× real time)")
-    ap.add_argument("--keep", type=Path, default=None, help="keep the recording here (.mcap)")
-    a = ap.parse_args()
+def measure(minutes: float = 3.0, speed: float = 50.0, keep: Path | None = None,
+            log: Callable[[str], None] = lambda line: print(line, flush=True)) -> dict:
+    """The recorded and the baseline run, the file, the closed-loop replay and the republish."""
     cfg = default_config()
     scen = load_scenario("default", cfg)
-    max_time = 60.0 * a.minutes
+    max_time = 60.0 * minutes
     with tempfile.TemporaryDirectory() as tmp:
-        path = a.keep if a.keep is not None else Path(tmp) / "bench_replay.mcap"
-        print(f"mission 'default', {a.minutes:g} min of run time: recorded run ...", flush=True)
+        path = keep if keep is not None else Path(tmp) / "bench_replay.mcap"
+        log(f"mission 'default', {minutes:g} min of run time: recorded run ...")
         with timing_the_tap() as spent:
             res, wall_rec, cpu_rec = timed_run(cfg, scen, max_time, str(path))
-        print("baseline run (no recording) ...", flush=True)
+        log("baseline run (no recording) ...")
         res0, wall_0, cpu_0 = timed_run(cfg, scen, max_time, None)
         size = os.path.getsize(path)
 
@@ -140,10 +138,25 @@ def main() -> None:
         scan = time.perf_counter() - w0
         ticks = rec.counts.get("control/commands", 0)
         n_msgs = sum(rec.counts.values())
-        print("closed-loop replay ...", flush=True)
+        log("closed-loop replay ...")
         rep = replay(path)
-        print(f"republish at {a.speed:g}× ...", flush=True)
-        rp = timed_republish(cfg, path, a.speed)
+        log(f"republish at {speed:g}× ...")
+        rp = timed_republish(cfg, path, speed)
+    return {"cfg": cfg, "res": res, "wall_rec": wall_rec, "cpu_rec": cpu_rec, "spent": spent, "res0": res0,
+            "wall_0": wall_0, "cpu_0": cpu_0, "size": size, "scan": scan, "ticks": ticks, "n_msgs": n_msgs,
+            "rep": rep, "rp": rp}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=3.0, help="run time of the mission (max_time), minutes")
+    ap.add_argument("--speed", type=float, default=50.0, help="republishing speed (× real time)")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the recording here (.mcap)")
+    a = ap.parse_args()
+    m = measure(a.minutes, a.speed, a.keep)
+    cfg, res, res0, rep, rp, spent = m["cfg"], m["res"], m["res0"], m["rep"], m["rp"], m["spent"]
+    wall_rec, cpu_rec, wall_0, cpu_0 = m["wall_rec"], m["cpu_rec"], m["wall_0"], m["cpu_0"]
+    size, scan, ticks, n_msgs = m["size"], m["scan"], m["ticks"], m["n_msgs"]
 
     run_t = res["sim_time_s"]
     minutes = run_t / 60.0

@@ -37,8 +37,8 @@ class VisionThread:
     oldest result (a stale pose is worth less than the next one), counted in `dropped`.
     """
 
-    def __init__(self, cfg: TestbedConfig, source: FrameSource, *, maxsize: int = 8):
-        self.pipeline = VisionPipeline(cfg)
+    def __init__(self, cfg: TestbedConfig, source: FrameSource, *, maxsize: int = 8, camera=None):
+        self.pipeline = VisionPipeline(cfg, camera)  # camera: the calibrated model (camera_model)
         self.source = source
         self.results: queue.Queue[VisionResult] = queue.Queue(maxsize)
         self.dropped = 0
@@ -87,10 +87,12 @@ class HardwareIO(CanLoopIO):
     name = "hardware"
 
     def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
-                 monotonic=time.monotonic, session=None):
+                 monotonic=time.monotonic, session=None, config_dir: str | None = None):
         self._mono = monotonic
-        self._t0 = monotonic()
-        self.clock = lambda: self._mono() - self._t0
+        # The run's clock is the machine's monotonic clock itself: a vision node in another
+        # process (`testbed vision --publish`) stamps its frames on the same clock.
+        self._t0 = 0.0
+        self.clock = monotonic
         bus = CanBus.from_config(cfg, self.clock, use_notifier=True, log_path=can_log)
         super().__init__(cfg, CanNodes(cfg, bus, clock=self.clock))
         # The camera stamps its frames on the run's clock (drivers.camera maps the device's
@@ -109,7 +111,15 @@ class HardwareIO(CanLoopIO):
             except Exception:
                 self.nodes.close()
                 raise
-            self.vision = VisionThread(cfg, source).start()
+            from testbed.estimation.camera_model import camera_model
+
+            try:
+                cam = camera_model(cfg, config_dir)
+            except Exception:
+                self.nodes.close()
+                source.close()
+                raise
+            self.vision = VisionThread(cfg, source, camera=cam).start()
         self.late = 0  # ticks that ended after their deadline
 
     def start(self, t: float) -> None:

@@ -220,6 +220,12 @@ class CanLoopIO:
     def safety_inputs(self, t: float) -> dict:
         return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
 
+    def health(self) -> dict:
+        """The bus and drives as the health topic shows them."""
+        h = self.nodes.health()
+        return {"bad_frames": h.bad_total, "bus_load": h.bus.load, "bus_state": h.bus.state,
+                "missed_tpdo": list(h.drives.missed_tpdo)}
+
 
 class BusIO(CanLoopIO):
     """The real drivers against the mock's CAN devices, in lockstep."""
@@ -305,11 +311,6 @@ class BusIO(CanLoopIO):
             (ready if (f.t_available if f.t_available is not None else f.t) <= t + 1e-12 else later).append(f)
         self._frames = later
         return ready
-
-    def health(self) -> dict:
-        h = self.nodes.health()
-        return {"bad_frames": h.bad_total, "bus_load": h.bus.load, "bus_state": h.bus.state,
-                "missed_tpdo": list(h.drives.missed_tpdo)}
 
     def close(self) -> None:
         self.nodes.close()

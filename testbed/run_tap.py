@@ -297,8 +297,11 @@ class RunTap:
 
     def _start(self, cmd: Command) -> CommandReply:
         rt = self.runtime
-        if rt.state != "waiting":
-            return refuse("start", f"not waiting for a start (runtime is {rt.state})")
+        if rt.state != "waiting" or rt.start_requested:
+            state = "starting the mission" if rt.start_requested and rt.state == "waiting" else rt.state
+            return refuse("start", f"not waiting for a start (runtime is {state})")
+        if rt.safety.active:
+            return refuse("start", "safety tripped: " + ", ".join(r.value for r in rt.safety.active))
         rt.start_requested = True
         self._operator(cmd, "start")
         return accept("start", "mission starting")

@@ -177,7 +177,10 @@ class Runtime:
     def start_up(self) -> float:
         """Bus, drives, devices, estimator, safety armed; returns the time the mission starts."""
         io, t0 = self.io, self.io.now()
-        io.start(t0)
+        try:
+            io.start(t0)
+        except Exception as e:  # noqa: BLE001 - a drive that does not answer, a bus that fails: named
+            raise StartupError(f"bus and drives: {e}") from None
         while True:
             t = io.now()
             self.source.sense(t)
@@ -205,7 +208,8 @@ class Runtime:
             io.advance(t + self.dt)
             t = io.now()
             self.source.sense(t)
-            self.safety.step(t, self._safety_inputs(t, None), ProposedActuation())
+            out = self.safety.step(t, self._safety_inputs(t, None), ProposedActuation())
+            self.events.extend(out.events)  # a trip while waiting is an event like any other
         return t
 
     @property

@@ -116,7 +116,7 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
             # the frames; the grippers report at 20 Hz, below the topic's rate). The publisher
             # drops rather than block the loop, so a subscriber sharing 2 busy cores may miss
             # a few: 90 %.
-            low = min(0.9 * expected, 19.0 * span) if rel.startswith("measurements/") else 0.9 * expected
+            low = 0.9 * (min(expected, 20.0 * span) if rel.startswith("measurements/") else expected)
             assert st["n"] >= low - 2, (rel, st)
     assert stats["vision/observations"]["n"] > 100  # every observation (60 Hz frames)
     assert stats["control/phase"]["n"] >= 1
@@ -266,7 +266,7 @@ def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
     assert not replies["bad_target"].accepted and "table" in replies["bad_target"].reason
     assert replies["target"].accepted
     assert replies["start"] == accept("start", "mission starting")
-    assert not replies["start_again"].accepted and "running" in replies["start_again"].reason
+    assert not replies["start_again"].accepted and "not waiting" in replies["start_again"].reason
     assert replies["running"]["detail"]["target"] == [1.2, 0.9, 0.5]
     assert [c["command"] for c in res["operator_commands"]] == ["target", "start"]
     assert res["operator_commands"][0]["target"] == [1.2, 0.9, 0.5]

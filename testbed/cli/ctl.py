@@ -146,7 +146,7 @@ def _reason(reason: str | None) -> dict | None:
 @ctl_app.command("start")
 def start(reason: ReasonOpt = None, config: ConfigOpt = None, connect: ConnectOpt = None,
           user: UserOpt = None, password: PasswordOpt = None, timeout: TimeoutOpt = 2.0) -> None:
-    """Start the mission (accepted only while the node is idle)."""
+    """Start the mission (accepted only while the node is armed and waiting for a start)."""
     _command("start", _reason(reason), config, connect, user, password, timeout)
 
 

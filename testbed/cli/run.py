@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from testbed.cli.main import app, check_can_log, console, fail, load_or_fail, write_json
+from testbed.cli.main import app, check_can_log, console, err_console, fail, load_or_fail, write_json
 
 
 @app.command("run")
@@ -32,6 +32,7 @@ def run(
 
     from testbed.cli.sim import check_recording_path, default_recording_path
     from testbed.drivers.camera import CameraError
+    from testbed.estimation.camera_model import CalibrationFileError
     from testbed.fusion import FusedState, SensorFusion
     from testbed.hardware import HardwareIO
     from testbed.model import RobotParams
@@ -54,7 +55,10 @@ def run(
         except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
             fail(f"{config}: zenoh: {e}")
     try:
-        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session)
+        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
+                        config_dir=str(config.parent))
+    except CalibrationFileError as e:
+        fail(f"{config}: camera calibration: {e}")
     except (can.CanError, OSError, ValueError, ImportError) as e:
         fail(f"{config}: can: cannot open interface {cfg.can.interface!r} channel {cfg.can.channel!r}: {e}")
     except CameraError as e:
@@ -89,6 +93,9 @@ def run(
     tap.close()
     if session is not None:
         session.close()
+    for e in end.events:
+        if e.kind == "safety" and e.reason == "startup":
+            err_console.print(f"start-up: {e.detail.get('error')}", highlight=False, markup=False)
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
                   f"{end.timing.get('overruns_total', 0)} overruns, {io.late} late ticks)")
     write_json(json_path, res)
