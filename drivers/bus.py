@@ -176,6 +176,7 @@ class CanBus:
         self._lock = threading.Lock()  # send path only: SDO start-up may come from a thread
         # Every frame in and out goes to these (a CAN log file, the run's recording).
         self._listeners: list[can.Listener] = []
+        self._listen_lock = threading.Lock()
         if log_path is not None:
             path = Path(log_path)
             if path.suffix.lower() not in LOG_SUFFIXES:
@@ -241,8 +242,7 @@ class CanBus:
                     return False
         h.tx_frames += 1
         self._account(msg)
-        for lst in self._listeners:
-            lst.on_message_received(msg)
+        self._notify(msg)
         return True
 
     # -- receiving ------------------------------------------------------------------
@@ -267,13 +267,26 @@ class CanBus:
         return out
 
     def set_direct_handler(self, handler: Callable[[can.Message], None] | None) -> None:
-        """Notifier mode: hand frames to `handler` in the notifier thread (start-up SDO)."""
-        self._buffer.direct = handler
+        """Notifier mode: hand frames to `handler` in the notifier thread (start-up SDO);
+        the listeners (CAN log, recording) see them too."""
+        if handler is None:
+            self._buffer.direct = None
+            return
+
+        def direct(msg: can.Message) -> None:
+            self._notify(msg)
+            handler(msg)
+
+        self._buffer.direct = direct
+
+    def _notify(self, msg: can.Message) -> None:
+        with self._listen_lock:  # the notifier thread (start-up) and the loop's sends
+            for lst in self._listeners:
+                lst.on_message_received(msg)
 
     def _take(self, msg: can.Message, out: list[can.Message]) -> None:
         self._account(msg)
-        for lst in self._listeners:
-            lst.on_message_received(msg)
+        self._notify(msg)
         if msg.is_error_frame:
             self._on_error_frame(msg)
             return

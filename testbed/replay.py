@@ -62,7 +62,8 @@ class RunRecord:
 
     path: Path
     cfg: TestbedConfig
-    scenario: Scenario
+    scenario: Scenario | None  # None: a run on the physical testbed
+    target: np.ndarray  # (x, y, θ) where the rod was to be placed
     options: dict
     params: RobotParams
     frames: list[RecordedFrame]
@@ -77,13 +78,19 @@ def load_run(path: str | Path) -> RunRecord:
     """Decode a run's MCAP (tolerant: a truncated file gives what it holds up to its damage)."""
     rec = read_recording(path, tolerant=True)
     run = rec.run
-    missing = [k for k in ("config_toml", "scenario_json", "options_json", "controller_params_json") if k not in run]
+    missing = [k for k in ("config_toml", "options_json", "controller_params_json") if k not in run]
+    if "scenario_json" not in run and "target_json" not in run:
+        missing.append("scenario_json or target_json")
     if missing:
         raise ReplayError(f"{path}: not a replayable run recording (no {', '.join(missing)} in its 'run' "
-                          "metadata; recorded by `testbed sim` with --record?)")
+                          "metadata; recorded by `testbed sim` or `testbed run`?)")
     try:
         cfg = parse_config(tomllib.loads(run["config_toml"]), source=f"{path}: run metadata config_toml")
-        scenario = parse_scenario(json.loads(run["scenario_json"]), cfg, source=f"{path}: scenario_json")
+        # a mock run has its scenario; a hardware run only its target (the world was real)
+        scenario = (parse_scenario(json.loads(run["scenario_json"]), cfg, source=f"{path}: scenario_json")
+                    if "scenario_json" in run else None)
+        target = (np.asarray(scenario.target_pose, float) if scenario is not None
+                  else np.asarray(json.loads(run["target_json"]), float))
         options = json.loads(run["options_json"])
         params = RobotParams(**json.loads(run["controller_params_json"]))
     except (ValueError, TypeError) as e:
@@ -110,7 +117,8 @@ def load_run(path: str | Path) -> RunRecord:
         raise ReplayError(f"{path}: no control/commands in the recording: nothing to replay")
     result = json.loads(rec.metadata["result"]["json"]) if "result" in rec.metadata else None
     damage = f"offset {rec.damage.offset}: {rec.damage.problem}" if rec.damage else None
-    return RunRecord(Path(path), cfg, scenario, options, params, frames, vision, commands, operator, result, damage)
+    return RunRecord(Path(path), cfg, scenario, target, options, params, frames, vision, commands, operator, result,
+                     damage)
 
 
 def _messages(rec: Recording, topics):
@@ -256,7 +264,7 @@ def replay(path: str | Path) -> ReplaySummary:
     run = load_run(path)
     cfg, opts = run.cfg, run.options
     geom = RobotGeometry(cfg)
-    target = np.asarray(run.scenario.target_pose, float)
+    target = run.target
     io = ReplayIO(run)
     fusion = SensorFusion(cfg, run.params)
     runtime = Runtime(cfg, io, FusedState(fusion, io), build_controller(cfg, run.params, target, geom),
@@ -332,6 +340,8 @@ def into_mock(path: str | Path) -> dict:
     from testbed.sim import RunOptions, make_plant
 
     run = load_run(path)
+    if run.scenario is None:
+        raise ReplayError(f"{path}: a run on the physical testbed: --into-mock needs the mock's scenario")
     cfg = run.cfg
     o = run.options
     opts = RunOptions(seed=int(o.get("seed", 0)), imperfections=bool(o.get("imperfections", True)))

@@ -201,7 +201,8 @@ def test_mcap_that_is_not_a_run_recording(tmp_path):
     path = tmp_path / "other.mcap"
     with Recorder(path) as rec:
         rec.write("state", state_payload(_state()))
-    missing = "no config_toml, scenario_json, options_json, controller_params_json in its 'run' metadata"
+    missing = ("no config_toml, options_json, controller_params_json, scenario_json or target_json in its 'run' "
+               "metadata")
     with pytest.raises(ReplayError, match=re.escape(f"{path}: not a replayable run recording ({missing}")):
         load_run(path)
     r = RUNNER.invoke(app, ["replay", str(path)])

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import signal
+from dataclasses import asdict
 from pathlib import Path
 
 import typer
@@ -35,6 +37,7 @@ def run(
     from testbed.estimation.camera_model import CalibrationFileError
     from testbed.fusion import FusedState, SensorFusion
     from testbed.hardware import HardwareIO
+    from testbed.json_payload import plain
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
     from testbed.recording import open_run_recording
@@ -65,8 +68,12 @@ def run(
         fail(f"--camera {camera}: {e}")
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
+    # what a replay needs to rebuild this run's controller (testbed.replay.load_run)
     rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
-                             extra={"source": "hardware", "target": list(target)}) if log else None
+                             extra={"source": "hardware", "target_json": json.dumps(list(target)),
+                                    "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,
+                                                                "settle_after_end": 1.0}),
+                                    "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
                  recorder=rec)
     if rec is not None:
