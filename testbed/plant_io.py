@@ -44,40 +44,53 @@ _channels = itertools.count()
 
 
 class ValveWatch:
-    """Which valves the board reports open although no command opens them (stuck open).
+    """Which valves do not do what they are commanded: stuck open, or stuck closed (a
+    failed valve, or a board that ignores its commands while its watchdog keeps them shut).
 
     The board's status (VALVE_STATUS, every 20 ms) carries the valves actually open; a
     valve may be open from its period's start + open delay to start + on-time + close delay
-    (plus one status period of slack for the frame's own age). Open outside that window
-    in `confirm` status frames in a row: stuck.
+    (plus one status period of slack for the frame's own age). Open outside that window in
+    `confirm` status frames in a row: stuck open. Closed in `confirm` status frames that fall
+    well inside the window (after the open delay and the slack, before the on-time's end):
+    stuck closed; a valve only shows it while it is commanded open long enough to be seen.
     """
 
-    def __init__(self, cfg: TestbedConfig, confirm: int = 3, slack: float = 0.02):
+    def __init__(self, cfg: TestbedConfig, confirm: int = 3, slack: float = 0.02, inner_slack: float = 0.005):
         th = cfg.thrusters
         self.names = [v.name for v in th.valve]
-        self.period, self.confirm, self.slack = th.pwm_period, confirm, slack
+        self.period, self.confirm, self.slack, self.inner = th.pwm_period, confirm, slack, inner_slack
+        self.open_delay = th.open_delay
         self.delay = th.open_delay + th.close_delay
         self._cmds: list[ValveCommand] = []
         self._count = np.zeros(len(self.names), int)
+        self._closed = np.zeros(len(self.names), int)
         self._last_status: float | None = None
 
     def command(self, cmd: ValveCommand) -> None:
         self._cmds = [c for c in self._cmds if c.t > cmd.t - 2 * self.period] + [cmd]
 
-    def _allowed(self, t: float) -> np.ndarray:
-        ok = np.zeros(len(self.names), bool)
+    def _windows(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(may be open, must be open) at t, per valve."""
+        may = np.zeros(len(self.names), bool)
+        must = np.zeros(len(self.names), bool)
         for c in self._cmds:
+            on = np.asarray(c.on_times, float)
             if c.t - self.slack <= t < c.t + self.period + self.slack:
-                ok |= t <= c.t + np.asarray(c.on_times, float) + self.delay + self.slack
-        return ok
+                may |= t <= c.t + on + self.delay + self.slack
+            if c.t + self.open_delay + self.inner <= t < c.t + self.period:
+                must |= (t <= c.t + on - self.inner) & (on > 0)
+        return may, must
 
     def stuck(self, status: ValveState | None) -> tuple[str, ...]:
         if status is not None and status.t != self._last_status:
             self._last_status = status.t
             mask = np.array([(status.open_mask >> i) & 1 for i in range(len(self.names))], bool)
-            bad = mask & ~self._allowed(status.t)
-            self._count = np.where(bad, self._count + 1, 0)
-        return tuple(n for n, c in zip(self.names, self._count, strict=True) if c >= self.confirm)
+            may, must = self._windows(status.t)
+            self._count = np.where(mask & ~may, self._count + 1, 0)
+            # a valve seen open when it must be resets its count; not seen at all: unchanged
+            self._closed = np.where(must & ~mask, self._closed + 1, np.where(must, 0, self._closed))
+        return tuple(n for n, c, z in zip(self.names, self._count, self._closed, strict=True)
+                     if c >= self.confirm or z >= self.confirm)
 
 
 def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t: float) -> dict:

@@ -1,0 +1,78 @@
+"""`testbed faults`: the fault matrix of issue 10 (testbed.fault_matrix).
+
+Exit code 0 when every row passes, 1 when any fails (the table and matrix.json say which and
+why), 2 on bad usage, 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from testbed.cli.main import app, console, err_console, fail, load_or_fail
+
+
+def _choices(value: str | None, known: tuple[str, ...], option: str) -> list[str]:
+    """A comma list of known names (all of them when omitted), or a one-line failure."""
+    if value is None:
+        return list(known)
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    unknown = [n for n in names if n not in known]
+    if not names:
+        fail(f"{option} {value!r}: empty list; choose from {', '.join(known)}")
+    if unknown:
+        fail(f"{option} {value!r}: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(known)}")
+    return list(dict.fromkeys(names))
+
+
+@app.command("faults")
+def faults(
+    phases: str = typer.Option(None, "--phases", help="comma list of alignment, acquisition, task (default all)"),
+    kinds: str = typer.Option(None, "--kinds", help="comma list of fault kinds (default every kind the mock "
+                                                    "injects)"),
+    workers: int = typer.Option(2, "--workers", help="processes running missions"),
+    out: Path = typer.Option(Path("runs/faults"), "--out", help="folder of the recordings and matrix.json"),
+    doc: Path = typer.Option(None, "--doc", help="also write the table as markdown here "
+                                                 "(docs/fault-matrix.md)"),
+    seed: int = typer.Option(1, "--seed", help="seed of the missions (mock imperfections, noise)"),
+    config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
+) -> None:
+    """Inject every fault at each mission phase, full stack; table of detection, safe state, recording."""
+    from testbed import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.scenario import FAULT_KINDS  # noqa: PLC0415
+
+    phase_list = _choices(phases, tuple(fm.PHASES), "--phases")
+    kind_list = _choices(kinds, FAULT_KINDS, "--kinds")
+    if workers < 1:
+        fail(f"--workers {workers}: need at least one")
+    cfg = load_or_fail(config)  # every problem of a bad config now, not once per worker
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        fail(f"--out {out}: cannot create the folder: {e.strerror}")
+    command = fm.command_line(kind_list, phase_list, out, workers, doc, seed,
+                              str(config) if config is not None else None)
+    wall0 = time.perf_counter()
+    try:
+        rows = fm.run_matrix(kind_list, phase_list, out, workers=workers, seed=seed,
+                             config=str(config) if config is not None else None, console=err_console)
+    except KeyboardInterrupt:
+        err_console.print("interrupted: no matrix written", highlight=False)
+        raise typer.Exit(130) from None
+    doc_json = fm.matrix_doc(rows, command, time.perf_counter() - wall0, seed=seed)
+    console.print(fm.rich_table(rows))
+    for r in rows:
+        if not r.passed:
+            console.print(f"FAILED {r.kind} at {r.phase}: {'; '.join(r.problems)}", highlight=False,
+                          markup=False, soft_wrap=True)
+    try:
+        fm.write_json(doc_json, out / fm.MATRIX_JSON)
+        if doc is not None:
+            doc.write_text(fm.markdown(doc_json, rows, cfg), encoding="utf-8")
+    except OSError as e:
+        fail(f"{e.filename}: cannot write: {e.strerror}")
+    console.print(f"written: {out / fm.MATRIX_JSON}" + (f", {doc}" if doc is not None else "")
+                  + f" ({doc_json['wall_time_s']:.0f} s)", highlight=False, soft_wrap=True)
+    raise typer.Exit(0 if doc_json["passed"] else 1)

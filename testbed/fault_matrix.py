@@ -1,0 +1,420 @@
+"""The fault matrix of issue 10 (`testbed faults`): every fault the mock can inject, at each
+phase of the default mission, full stack; per row: detected (and when), the trip reason
+against the expected one, the safe state reached (and when), the outcome, the recording
+complete and readable, no exception.
+
+Each row runs the default mission (EKF state, every device on the CAN bus, rendered camera,
+mock imperfections on, seeded) with one `[[faults]]` entry `phase = P<n>, after = AFTER[phase]`
+(`testbed.fault_schedule`: injected AFTER seconds into the phase), recorded to
+DIR/<kind>-<phase>.mcap. A detected fault ends the run by itself (abort, the settle time, any
+braking burn to its bounded end); `max_time` only bounds a fault that is not detected.
+
+`EXPECTED` (via `expectations(cfg)`) is the table of tests/test_faults.py, completed for the
+kinds that file does not inject: what each fault is injected as, the trip reason it must cause
+first and the detection bound after the injection. A row passes when all of these hold:
+
+- the fault was injected (its phase was reached) and nothing tripped before it;
+- the first trip after it has the expected reason, within the detection bound;
+- the safe state was reached: at once (one joint tick) or after a braking burn no longer
+  than the safety stage's `max_brake_time` (+ one tick);
+- the run ended `aborted` with that reason, no collision, no table violation;
+- the recording reads back (`read_recording`, not tolerant), is complete (footer) and holds
+  the run's "run" and "result" metadata, the latter with this run's outcome and reason, and
+  the trip as a recorded safety event;
+- the run raised no exception (a run that raises is a failed row with the exception's text).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from testbed.config import TestbedConfig, load_config
+from testbed.json_payload import encode
+from testbed.montecarlo import _imap, _progress  # the campaign's process pool and progress bar
+from testbed.recording import RecordingError, git_revision, read_recording
+from testbed.scenario import FAULT_KINDS, Fault
+
+# Mission phase (the result's `phases[].name`) -> the scenario's fault `phase` key.
+PHASES = {"alignment": "P1", "acquisition": "P2", "task": "P3"}
+# Seconds into the phase the fault starts. Alignment: 6 s, the base turning and translating
+# (the instant tests/test_faults.py validated); acquisition and task: 2 s, the approach under
+# way and the carry just started (the grasp closes the acquisition phase).
+AFTER = {"alignment": 6.0, "acquisition": 2.0, "task": 2.0}
+# Phase starts (s, run clock) of the default mission, full stack, seed 1, measured once
+# (alignment 0.05, acquisition 19.95, task 41.13; placed at 113.8 s). Only `max_time` uses them,
+# with PHASE_MARGIN: a row whose phase starts later is reported "not injected", never wrong.
+PHASE_START = {"alignment": 0.05, "acquisition": 19.95, "task": 41.13}
+PHASE_MARGIN = 1.1
+SCENARIO = "default"
+SEED = 1
+ESTOP_FRAME_PERIOD = 0.05  # s, the e-stop node's frame period (the DBC's ESTOP_STATE cycle)
+_TIME_EPS = 1e-9
+MATRIX_JSON = "matrix.json"
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """How one fault kind is injected and what the stack must do about it."""
+
+    params: dict
+    reason: str  # the first trip's reason (TripReason value), also the run's abort reason
+    detect_bound_s: float  # detection after the injection, at most
+    injected_as: str
+    note: str = ""  # a known gap, when the current stack does not detect the fault
+
+
+def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
+    """The expected trip reason and detection bound of every fault kind (FAULT_KINDS order)."""
+    tick = 1.0 / cfg.rates.joint_loop
+    gyro = cfg.safety.stale_gyro + 3 * tick
+    vision = cfg.safety.stale_vision + 0.05
+    valve = 0.3  # 3 valve-status frames + a PWM period
+    imu = [cfg.imu.can_id]
+    # A valve that does not open shows it only while it is commanded open long enough to be
+    # seen in 3 status frames: seconds, depending on the thrust the maneuver asks of it.
+    closed = 3.0
+    table = {
+        "estop": Expectation({}, "estop_hardware", ESTOP_FRAME_PERIOD + 2 * tick,
+                             "e-stop node reports pressed"),
+        "drive_fault": Expectation({"joint": "theta2"}, "drive_fault", 3 * tick, "EMCY + FAULT, theta2"),
+        "drive_silent": Expectation({"joint": "theta1p"}, "stale_joints", 6 * tick,
+                                    "drive theta1p sends nothing"),
+        "imu_silent": Expectation({}, "stale_gyro", gyro, "no gyro frames"),
+        "camera_dark": Expectation({"duration": 1.0}, "stale_vision", vision, "black frames for 1 s"),
+        "markers_occluded": Expectation({}, "stale_vision", vision, "every marker covered"),
+        "bus_off": Expectation({"duration": 0.5}, "bus_off", 3 * tick, "master bus-off for 0.5 s"),
+        "valve_stuck_open": Expectation({"valve": "FL_x"}, "valve_stuck", valve, "valve FL_x stays open"),
+        "valve_stuck_closed": Expectation({"valve": "FL_x"}, "valve_stuck", closed,
+                                          "valve FL_x stays closed"),
+        "valve_board_ignore": Expectation({}, "valve_stuck", closed,
+                                          "valve board ignores commands (its watchdog closes them)"),
+        "frame_drop": Expectation({"ids": imu, "count": 100}, "stale_gyro", gyro,
+                                  "the next 100 gyro frames dropped (0.5 s)"),
+        "frame_corrupt": Expectation({"how": "range", "ids": imu, "count": 100}, "stale_gyro", gyro,
+                                     "the next 100 gyro frames out of range (0.5 s)"),
+        "overrun_storm": Expectation({"count": 60, "extra": 0.010}, "overrun",
+                                     (cfg.safety.overrun_budget + 2) * tick, "60 ticks 10 ms late"),
+    }
+    return {k: table[k] for k in FAULT_KINDS}
+
+
+def safe_bound(cfg: TestbedConfig, braking: bool) -> float:
+    """Time (s) from detection to the safe state, at most: one tick, or the braking burn's cap."""
+    from testbed.safety import SafetySupervisor  # noqa: PLC0415  keeps `testbed --help` fast
+
+    tick = 1.0 / cfg.rates.joint_loop
+    return (SafetySupervisor(cfg).max_brake_time if braking else 0.0) + tick
+
+
+def max_time(cfg: TestbedConfig, phase: str) -> float:
+    """Simulated seconds a row may run: its injection (with margin), detection, brake, settle."""
+    worst_detect = max(e.detect_bound_s for e in expectations(cfg).values())
+    settle = 1.0  # RunOptions.settle_after_end
+    return PHASE_MARGIN * PHASE_START[phase] + AFTER[phase] + worst_detect + safe_bound(cfg, True) + settle + 1.0
+
+
+# -- one row ------------------------------------------------------------------------------
+@dataclass
+class Row:
+    """One fault kind at one phase: what happened and whether it passes."""
+
+    kind: str
+    phase: str
+    expected_reason: str
+    detect_bound_s: float
+    t_inject: float | None = None  # s, run clock
+    detected: bool = False
+    detect_s: float | None = None  # after the injection
+    reason: str | None = None  # the first trip's after the injection
+    reason_ok: bool = False
+    safe: bool = False
+    braking: bool | None = None
+    safe_s: float | None = None  # after the detection
+    safe_bound_s: float | None = None
+    outcome: str | None = None
+    run_reason: str | None = None
+    collisions: int | None = None
+    table_violations: int | None = None
+    recording: str | None = None  # its path
+    recording_ok: bool = False
+    exception: str | None = None
+    sim_time_s: float | None = None
+    wall_time_s: float | None = None
+    problems: list[str] = field(default_factory=list)
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return not self.problems
+
+    def as_dict(self) -> dict:
+        return asdict(self) | {"passed": self.passed}
+
+
+def check_recording(path: str | Path, result: dict) -> str | None:
+    """None when the run's recording is complete and readable with its result; else the problem."""
+    try:
+        rec = read_recording(path)
+    except RecordingError as e:
+        return str(e)
+    except OSError as e:
+        return f"{path}: cannot read: {e.strerror}"
+    if not rec.complete:
+        return f"{path}: no footer (the writer did not close it)"
+    if not rec.run:
+        return f"{path}: no 'run' metadata"
+    meta = rec.metadata.get("result")
+    if meta is None or "json" not in meta:
+        return f"{path}: no 'result' metadata"
+    try:
+        stored = json.loads(meta["json"])
+    except ValueError as e:
+        return f"{path}: 'result' metadata is not JSON: {e}"
+    for key in ("outcome", "reason"):
+        if stored.get(key) != result.get(key):
+            return f"{path}: recorded {key} {stored.get(key)!r}, the run's {result.get(key)!r}"
+    trips = result.get("safety_trips") or []
+    if trips:
+        want = trips[0]["reason"]
+        try:
+            seen = {m.data.get("reason") for m in rec.messages("events") if m.data.get("kind") == "safety"}
+        except RecordingError as e:
+            return str(e)
+        if want not in seen:
+            return f"{path}: the {want} trip is not among the recorded events"
+    return None
+
+
+def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result: dict | None,
+             recording_problem: str | None = None, exception: str | None = None,
+             recording: str | None = None) -> Row:
+    """The row of one run from its result dict (None when it raised: `exception`)."""
+    row = Row(kind, phase, exp.reason, exp.detect_bound_s, recording=recording, exception=exception,
+              note=exp.note)
+    p = row.problems
+    if exception is not None:
+        p.append(f"exception: {exception}")
+        return row
+    assert result is not None
+    row.outcome, row.run_reason = result.get("outcome"), result.get("reason")
+    row.collisions, row.table_violations = result.get("collisions"), result.get("table_violations")
+    row.sim_time_s, row.wall_time_s = result.get("sim_time_s"), result.get("wall_time_s")
+    starts = [f["t"] for f in result.get("faults") or [] if f.get("kind") == kind and f.get("injected")]
+    trips = result.get("safety_trips") or []
+    if not starts:
+        p.append(f"not injected: the {phase} phase did not start {AFTER[phase]:g} s before the run ended")
+    else:
+        t0 = row.t_inject = float(starts[0])
+        early = [t for t in trips if t["t_detect"] < t0 - _TIME_EPS]
+        if early:
+            p.append(f"tripped before the fault: {early[0]['reason']} at {early[0]['t_detect']:.3f} s")
+        after = [t for t in trips if t["t_detect"] >= t0 - _TIME_EPS]
+        if not after:
+            p.append("not detected" + (f" ({exp.note})" if exp.note else ""))
+        else:
+            first = after[0]
+            row.detected, row.reason = True, first["reason"]
+            row.detect_s = first["t_detect"] - t0
+            row.reason_ok = first["reason"] == exp.reason
+            if not row.reason_ok:
+                p.append(f"trip reason {first['reason']}, expected {exp.reason}")
+            if row.detect_s > exp.detect_bound_s + _TIME_EPS:
+                p.append(f"detected {row.detect_s * 1e3:.0f} ms after the injection, bound "
+                         f"{exp.detect_bound_s * 1e3:.0f} ms")
+            row.braking = bool(first.get("braking"))
+            row.safe_bound_s = safe_bound(cfg, row.braking)
+            if first.get("t_safe") is None:
+                p.append("safe state not reached")
+            else:
+                row.safe_s = first["t_safe"] - first["t_detect"]
+                row.safe = row.safe_s <= row.safe_bound_s + _TIME_EPS
+                if not row.safe:
+                    p.append(f"safe state {row.safe_s:.3f} s after detection, bound {row.safe_bound_s:.3f} s")
+    if row.outcome != "aborted" or row.run_reason != exp.reason:
+        p.append(f"outcome {row.outcome} ({row.run_reason}), expected aborted ({exp.reason})")
+    if row.collisions or row.table_violations:
+        p.append(f"{row.collisions} collision(s), {row.table_violations} table violation(s)")
+    row.recording_ok = recording_problem is None
+    if recording_problem is not None:
+        p.append(f"recording: {recording_problem}")
+    return row
+
+
+# -- the runs -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Job:
+    kind: str
+    phase: str
+    out: str  # folder of the recordings
+    seed: int = SEED
+    config: str | None = None
+
+    @property
+    def recording(self) -> str:
+        return str(Path(self.out) / f"{self.kind}-{self.phase}.mcap")
+
+
+_CONFIGS: dict[str | None, TestbedConfig] = {}
+
+
+def _config(path: str | None) -> TestbedConfig:
+    if path not in _CONFIGS:
+        _CONFIGS[path] = load_config(path)
+    return _CONFIGS[path]
+
+
+def run_row(job: Job) -> Row:
+    """Run one row (in a worker process). Never raises: an exception is the row's failure."""
+    from testbed.scenario import load_scenario  # noqa: PLC0415  workers import the stack themselves
+    from testbed.sim import RunOptions, run_mission  # noqa: PLC0415
+
+    wall0 = time.perf_counter()
+    cfg = _config(job.config)
+    exp = expectations(cfg)[job.kind]
+    try:
+        fault = Fault(job.kind, phase=PHASES[job.phase], after=AFTER[job.phase], params=dict(exp.params))
+        scen = replace(load_scenario(SCENARIO, cfg), faults=(fault,))
+        result = run_mission(cfg, scen, RunOptions(seed=job.seed, max_time=max_time(cfg, job.phase),
+                                                   record=job.recording))
+    except Exception as e:  # noqa: BLE001  the row reports it; the matrix goes on
+        row = evaluate(job.kind, job.phase, exp, cfg, None, exception=f"{type(e).__name__}: {e}",
+                       recording=job.recording)
+    else:
+        row = evaluate(job.kind, job.phase, exp, cfg, result, check_recording(job.recording, result),
+                       recording=job.recording)
+    row.wall_time_s = time.perf_counter() - wall0
+    return row
+
+
+def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, workers: int = 2,
+               seed: int = SEED, config: str | None = None, console: Console | None = None,
+               runner: Callable[[Job], Row] | None = None) -> list[Row]:
+    """Every (kind, phase) row, in (kind, phase) order; `runner` (default run_row) runs one."""
+    runner = runner or run_row
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [Job(k, ph, str(out), seed, config) for k in kinds for ph in phases]
+    # Longest rows first (the later the phase, the longer the run): the pool's workers finish
+    # together instead of one running the last task-phase row alone.
+    order = sorted(jobs, key=lambda j: -PHASE_START[j.phase])
+    rows: dict[tuple[str, str], Row] = {}
+    failed = 0
+    with _progress(console or Console(stderr=True)) as prog:
+        task = prog.add_task("fault matrix", total=len(jobs), status="")
+        for row in _imap(runner, order, workers):
+            rows[row.kind, row.phase] = row
+            failed += not row.passed
+            prog.update(task, advance=1, status=f"{failed} failed")
+    return [rows[j.kind, j.phase] for j in jobs]
+
+
+# -- outputs --------------------------------------------------------------------------------
+def command_line(kinds: Sequence[str], phases: Sequence[str], out: Path, workers: int,
+                 doc: Path | None, seed: int = SEED, config: str | None = None) -> str:
+    """The `testbed faults` command that runs this matrix again."""
+    args = ["testbed", "faults", "--phases", ",".join(phases), "--kinds", ",".join(kinds),
+            "--workers", str(workers), "--out", str(out)]
+    if seed != SEED:
+        args += ["--seed", str(seed)]
+    if config is not None:
+        args += ["--config", config]
+    if doc is not None:
+        args += ["--doc", str(doc)]
+    return shlex.join(args)
+
+
+def matrix_doc(rows: Iterable[Row], command: str, wall_time_s: float, *, seed: int = SEED,
+               when: datetime | None = None, revision: str | None = None) -> dict:
+    rows = list(rows)
+    return {"command": command, "date": (when or datetime.now(UTC)).isoformat(timespec="seconds"),
+            "git_revision": revision or git_revision(), "scenario": SCENARIO, "seed": seed,
+            "after_s": AFTER, "wall_time_s": wall_time_s, "passed": all(r.passed for r in rows),
+            "rows": [r.as_dict() for r in rows]}
+
+
+def write_json(doc: dict, path: Path) -> None:
+    path.write_text(encode(doc).decode() + "\n", encoding="utf-8")
+
+
+def _ms(v: float | None) -> str:
+    return "—" if v is None else f"{v * 1e3:.0f} ms"
+
+
+def _cells(r: Row) -> list[str]:
+    """fault, phase, injected, detected, reason, safe, outcome, recording, result."""
+    det = "no" if not r.detected else f"yes, {_ms(r.detect_s)} (≤ {_ms(r.detect_bound_s)})"
+    reason = "—" if r.reason is None else r.reason + ("" if r.reason_ok else f" (expected {r.expected_reason})")
+    safe = "—" if r.safe_s is None else f"{'yes' if r.safe else 'NO'}, {_ms(r.safe_s)}" + (
+        " braking" if r.braking else "")
+    outcome = "exception" if r.exception else f"{r.outcome} ({r.run_reason})"
+    return [r.kind, r.phase, "—" if r.t_inject is None else f"{r.t_inject:.2f} s", det, reason, safe, outcome,
+            "ok" if r.recording_ok else "NO", "pass" if r.passed else "FAIL"]
+
+
+HEADERS = ["fault", "phase", "injected at", "detected (after injection)", "trip reason", "safe state",
+           "outcome (reason)", "recording", "row"]
+
+
+def rich_table(rows: Iterable[Row]) -> Table:
+    rows = list(rows)
+    t = Table(title=f"fault matrix: {sum(r.passed for r in rows)} of {len(rows)} rows pass")
+    for i, h in enumerate(HEADERS):
+        t.add_column(h, no_wrap=i < 2)
+    for r in rows:
+        cells = _cells(r)
+        cells[-1] = "[green]pass[/]" if r.passed else "[bold red]FAIL[/]"
+        t.add_row(*cells)
+    return t
+
+
+def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
+    """docs/fault-matrix.md: the table, when and how it was made, what each row expects."""
+    rows = list(rows)
+    exp = expectations(cfg)
+    n_pass = sum(r.passed for r in rows)
+    lines = [
+        "# Fault matrix",
+        "",
+        "Written by `testbed faults --doc` (issue 10); do not edit by hand.",
+        "",
+        f"- date: {doc['date']}",
+        f"- git revision: `{doc['git_revision']}`",
+        f"- command: `{doc['command']}`",
+        f"- wall time: {doc['wall_time_s']:.0f} s; result: {n_pass} of {len(rows)} rows pass",
+        "",
+        f"Each row runs the `{SCENARIO}` mission full stack (EKF state, devices on the CAN bus, rendered "
+        f"camera, mock imperfections on, seed {doc['seed']}) with one fault injected "
+        + ", ".join(f"{a:g} s into {p}" for p, a in AFTER.items())
+        + ", recorded to `<out>/<fault>-<phase>.mcap`. A row passes when the fault is detected "
+        "within its bound with the expected trip reason, the safe state is reached (at once, or "
+        "after a bounded braking burn), the run ends aborted with that reason without contact, "
+        "the recording reads back complete with the run's result, and nothing raised.",
+        "",
+        "| " + " | ".join(HEADERS) + " |",
+        "| " + " | ".join("---" for _ in HEADERS) + " |",
+    ]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in _cells(r)) + " |" for r in rows]
+    failing = [r for r in rows if not r.passed]
+    if failing:
+        lines += ["", "## Failing rows", ""]
+        lines += [f"- {r.kind} at {r.phase}: {'; '.join(r.problems)}" for r in failing]
+    lines += ["", "## What each fault is and must cause", "",
+              "| fault | injected as (params) | first trip (and abort) reason | detection bound |",
+              "| --- | --- | --- | --- |"]
+    for kind in dict.fromkeys(r.kind for r in rows):
+        e = exp[kind]
+        params = ", ".join(f"{k} = {v}" for k, v in e.params.items())
+        lines.append(f"| {kind} | {e.injected_as}{f' ({params})' if params else ''} | {e.reason} | "
+                     f"{_ms(e.detect_bound_s)} |")
+    notes = {e.note for k, e in exp.items() if e.note and k in {r.kind for r in rows}}
+    if notes:
+        lines += [""] + [f"Known gap: {n}." for n in sorted(notes)]
+    return "\n".join(lines) + "\n"
