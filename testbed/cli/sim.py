@@ -47,6 +47,8 @@ def print_summary(res: dict) -> None:
     if tm and tm.get("count"):
         t.add_row("controller tick", f"p50 {tm['p50_s'] * 1e3:.2f} ms, p99 {tm['p99_s'] * 1e3:.2f} ms, "
                                      f"max {tm['max_s'] * 1e3:.2f} ms")
+    if res.get("log"):
+        t.add_row("recording", f"{res['log']} (testbed replay / report)")
     t.add_row("time", f"{res['sim_time_s']:.1f} s simulated in {res['wall_time_s']:.2f} s "
                       f"(real-time factor {res['realtime_factor']:.1f}×)")
     console.print(t)
