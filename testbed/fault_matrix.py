@@ -39,7 +39,7 @@ from rich.table import Table
 
 from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
-from testbed.montecarlo import _imap, _progress  # the campaign's process pool and progress bar
+from testbed.montecarlo import campaign_progress, imap_runs  # the campaign's process pool and progress bar
 from testbed.recording import RecordingError, git_revision, read_recording
 from testbed.scenario import FAULT_KINDS, Fault
 
@@ -307,9 +307,9 @@ def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, worker
     order = sorted(jobs, key=lambda j: -PHASE_START[j.phase])
     rows: dict[tuple[str, str], Row] = {}
     failed = 0
-    with _progress(console or Console(stderr=True)) as prog:
+    with campaign_progress(console or Console(stderr=True)) as prog:
         task = prog.add_task("fault matrix", total=len(jobs), status="")
-        for row in _imap(runner, order, workers):
+        for row in imap_runs(runner, order, workers):
             rows[row.kind, row.phase] = row
             failed += not row.passed
             prog.update(task, advance=1, status=f"{failed} failed")

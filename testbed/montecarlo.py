@@ -196,7 +196,7 @@ def _prepare(campaign: Campaign, out: Path, resume: bool) -> list[dict]:
     return read_results(results)
 
 
-def _progress(console: Console) -> Progress:
+def campaign_progress(console: Console) -> Progress:
     return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TextColumn("ETA"),
                     TimeRemainingColumn(), console=console)
@@ -222,9 +222,9 @@ def run_campaign(campaign: Campaign, out: Path, *, resume: bool = False, workers
                       f"{out / RESULTS}, {len(todo)} to go", highlight=False)
     jobs = [(campaign, s) for s in todo]
     failed = 0
-    with open(out / RESULTS, "a", encoding="utf-8") as f, _progress(console) as prog:
+    with open(out / RESULTS, "a", encoding="utf-8") as f, campaign_progress(console) as prog:
         task = prog.add_task(f"{campaign.mode} missions", total=len(jobs), status="")
-        for r in _imap(runner, jobs, workers):
+        for r in imap_runs(runner, jobs, workers):
             f.write(encode(r).decode() + "\n")
             f.flush()
             os.fsync(f.fileno())  # on disk before the next run is counted: a kill loses only runs in flight
@@ -234,7 +234,7 @@ def run_campaign(campaign: Campaign, out: Path, *, resume: bool = False, workers
     return [done[s] for s in campaign.seeds if s in done]
 
 
-def _imap(runner, jobs: list, workers: int) -> Iterable[dict]:
+def imap_runs(runner, jobs: list, workers: int) -> Iterable[dict]:
     if workers == 1 or len(jobs) <= 1:
         yield from map(runner, jobs)
         return
