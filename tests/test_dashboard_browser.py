@@ -154,7 +154,10 @@ def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(br
             if len(lags) >= 10:
                 break
             threading.Event().wait(0.05)
-        assert len(lags) >= 10 and max(lags) < 1.0, lags
+        # The truth-mode mission runs at up to 10x real time here, so one slow page.evaluate round
+        # trip on a loaded machine (0.2 s wall) shows as 2 s of run time: the median must be
+        # within 1 s, the worst within 3 s.
+        assert len(lags) >= 10 and sorted(lags)[len(lags) // 2] < 1.0 and max(lags) < 3.0, lags
 
         # frame time measured in the page (drawing one frame of the view and the five plots)
         _wait(page, "window.dashboardStats.frames >= 60", 10)
