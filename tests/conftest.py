@@ -35,3 +35,12 @@ def geom(cfg):
 def default_doc():
     """The default TOML as a fresh dict a test may mutate."""
     return tomllib.loads(default_toml_text())
+
+
+@pytest.fixture
+def lab_users(tmp_path):
+    """The users file of a lab-config node: one operator and one viewer account."""
+    users = tmp_path / "users.txt"
+    users.write_text("operator:op-secret\nviewer:view-secret\n")
+    users.chmod(0o600)
+    return users

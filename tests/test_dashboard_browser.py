@@ -193,14 +193,6 @@ def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(br
             mission.done.wait(30)
 
 
-@pytest.fixture
-def lab_users(tmp_path):
-    users = tmp_path / "users.txt"
-    users.write_text("operator:op-secret\nviewer:view-secret\n")
-    users.chmod(0o600)
-    return users
-
-
 def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browser, lab_users, monkeypatch):
     import testbed.sim as sim
 

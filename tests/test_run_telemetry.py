@@ -13,7 +13,6 @@ import sys
 import textwrap
 import threading
 
-import pytest
 import zenoh
 
 from testbed.commands import accept
@@ -127,15 +126,7 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
     assert [a for a in got["alive"] if a[0].endswith("alive/runtime")][-1][1] == "SampleKind.DELETE"
 
 
-@pytest.fixture
-def lab(tmp_path):
-    users = tmp_path / "users.txt"
-    users.write_text("operator:op-secret\nviewer:view-secret\n")
-    users.chmod(0o600)
-    return users
-
-
-def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_command(lab):
+def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_command(lab_users):
     port = free_port()
     node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": [], "acl_file": str(lab_config_path())})
     replies: dict[str, object] = {}
@@ -167,7 +158,7 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     original = open_session
 
     def node_session(zc, **kw):  # the mission's session checks the lab accounts
-        return original(zc, users_file=lab, **kw)
+        return original(zc, users_file=lab_users, **kw)
 
     import testbed.sim as sim
 
