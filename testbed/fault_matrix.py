@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import shlex
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -59,6 +59,7 @@ SEED = 1
 ESTOP_FRAME_PERIOD = 0.05  # s, the e-stop node's frame period (the DBC's ESTOP_STATE cycle)
 _TIME_EPS = 1e-9
 MATRIX_JSON = "matrix.json"
+DEMAND_WAIT_S = 20.0  # s a row of an on-demand fault runs past its injection for the first demand
 
 
 @dataclass(frozen=True)
@@ -67,9 +68,16 @@ class Expectation:
 
     params: dict
     reason: str  # the first trip's reason (TripReason value), also the run's abort reason
-    detect_bound_s: float  # detection after the injection, at most
+    detect_bound_s: float  # detection after the injection (after its first demand: `on_demand`), at most
     injected_as: str
     note: str = ""  # a known gap, when the current stack does not detect the fault
+    phase_params: Mapping[str, dict] = field(default_factory=dict)  # per phase, over `params`
+    # A latent fault (a valve that does not open) has no effect, so nothing can show it, until
+    # the mission asks for what failed: its detection is timed from that first demand.
+    on_demand: bool = False
+
+    def params_at(self, phase: str) -> dict:
+        return dict(self.params) | dict(self.phase_params.get(phase, {}))
 
 
 def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
@@ -82,6 +90,11 @@ def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
     # A valve that does not open shows it only while it is commanded open long enough to be
     # seen in 3 status frames: seconds, depending on the thrust the maneuver asks of it.
     closed = 3.0
+    # The stuck-closed valve of each phase is one its maneuvers fire (default mission, seed 1,
+    # full stack): FL_y turns the base in alignment (first >= 25 ms pulse 3.3 s after the
+    # injection) and carries the first correction of the acquisition's station keeping (11.9 s
+    # after); FL_x pushes the carry (task). FL_x itself is first fired in the task phase.
+    closed_valve = {"alignment": {"valve": "FL_y"}, "acquisition": {"valve": "FL_y"}}
     table = {
         "estop": Expectation({}, "estop_hardware", ESTOP_FRAME_PERIOD + 2 * tick,
                              "e-stop node reports pressed"),
@@ -94,7 +107,8 @@ def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
         "bus_off": Expectation({"duration": 0.5}, "bus_off", 3 * tick, "master bus-off for 0.5 s"),
         "valve_stuck_open": Expectation({"valve": "FL_x"}, "valve_stuck", valve, "valve FL_x stays open"),
         "valve_stuck_closed": Expectation({"valve": "FL_x"}, "valve_stuck", closed,
-                                          "valve FL_x stays closed"),
+                                          "a valve the phase fires stays closed", phase_params=closed_valve,
+                                          on_demand=True),
         "valve_board_ignore": Expectation({}, "valve_stuck", closed,
                                           "valve board ignores commands (its watchdog closes them)"),
         "frame_drop": Expectation({"ids": imu, "count": 100}, "stale_gyro", gyro,
@@ -115,11 +129,37 @@ def safe_bound(cfg: TestbedConfig, braking: bool) -> float:
     return (SafetySupervisor(cfg).max_brake_time if braking else 0.0) + tick
 
 
-def max_time(cfg: TestbedConfig, phase: str) -> float:
-    """Simulated seconds a row may run: its injection (with margin), detection, brake, settle."""
-    worst_detect = max(e.detect_bound_s for e in expectations(cfg).values())
+def max_time(cfg: TestbedConfig, phase: str, kind: str | None = None) -> float:
+    """Simulated seconds a row may run: its injection (with margin), the wait for the first
+    demand of an on-demand fault, detection, brake, settle."""
+    exp = expectations(cfg)
+    worst_detect = max(e.detect_bound_s for e in exp.values())
+    wait = DEMAND_WAIT_S if kind is not None and exp[kind].on_demand else 0.0
     settle = 1.0  # RunOptions.settle_after_end
-    return PHASE_MARGIN * PHASE_START[phase] + AFTER[phase] + worst_detect + safe_bound(cfg, True) + settle + 1.0
+    return (PHASE_MARGIN * PHASE_START[phase] + AFTER[phase] + wait + worst_detect + safe_bound(cfg, True)
+            + settle + 1.0)
+
+
+def demand_on_time(cfg: TestbedConfig) -> float:
+    """The on-time (s) a command must exceed for the valve to be due open at all (ValveWatch:
+    after the open delay and the inner slack, before the on-time's end less that slack): the
+    first such command is a closed valve's first chance to show in a VALVE_STATUS frame."""
+    from testbed.plant_io import ValveWatch  # noqa: PLC0415  keeps `testbed --help` fast
+
+    w = ValveWatch(cfg)
+    return w.open_delay + 2 * w.inner
+
+
+def first_demand(path: str | Path, cfg: TestbedConfig, valve: str, t0: float) -> float | None:
+    """Run time (s) of the first valve command at or after t0 that opens `valve` for longer
+    than `demand_on_time`, from the recording's `control/commands`; None if there is none."""
+    i = [v.name for v in cfg.thrusters.valve].index(valve)
+    on_min = demand_on_time(cfg) + _TIME_EPS
+    for m in read_recording(path).messages("control/commands"):
+        on = m.data.get("valve_on_times")
+        if on and m.data["t"] >= t0 - _TIME_EPS and on[i] > on_min:
+            return float(m.data["t"])
+    return None
 
 
 # -- one row ------------------------------------------------------------------------------
@@ -132,6 +172,7 @@ class Row:
     expected_reason: str
     detect_bound_s: float
     t_inject: float | None = None  # s, run clock
+    t_demand: float | None = None  # s, run clock: an on-demand fault's first demand
     detected: bool = False
     detect_s: float | None = None  # after the injection
     reason: str | None = None  # the first trip's after the injection
@@ -196,10 +237,11 @@ def check_recording(path: str | Path, result: dict) -> str | None:
 
 def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result: dict | None,
              recording_problem: str | None = None, exception: str | None = None,
-             recording: str | None = None) -> Row:
-    """The row of one run from its result dict (None when it raised: `exception`)."""
+             recording: str | None = None, t_demand: float | None = None) -> Row:
+    """The row of one run from its result dict (None when it raised: `exception`); `t_demand`
+    the first demand of an on-demand fault (`first_demand`), its detection timed from there."""
     row = Row(kind, phase, exp.reason, exp.detect_bound_s, recording=recording, exception=exception,
-              note=exp.note)
+              note=exp.note, t_demand=t_demand)
     p = row.problems
     if exception is not None:
         p.append(f"exception: {exception}")
@@ -219,7 +261,9 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
             p.append(f"tripped before the fault: {early[0]['reason']} at {early[0]['t_detect']:.3f} s")
         after = [t for t in trips if t["t_detect"] >= t0 - _TIME_EPS]
         if not after:
-            p.append("not detected" + (f" ({exp.note})" if exp.note else ""))
+            demand = "" if not exp.on_demand else (
+                "; never demanded" if t_demand is None else f"; first demanded at {t_demand:.2f} s")
+            p.append("not detected" + (f" ({exp.note})" if exp.note else "") + demand)
         else:
             first = after[0]
             row.detected, row.reason = True, first["reason"]
@@ -227,8 +271,11 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
             row.reason_ok = first["reason"] == exp.reason
             if not row.reason_ok:
                 p.append(f"trip reason {first['reason']}, expected {exp.reason}")
-            if row.detect_s > exp.detect_bound_s + _TIME_EPS:
-                p.append(f"detected {row.detect_s * 1e3:.0f} ms after the injection, bound "
+            since, t_from = (t0, "the injection") if not exp.on_demand else (t_demand, "the first demand")
+            if since is None:
+                p.append("no demand of the faulty part was recorded")
+            elif first["t_detect"] - since > exp.detect_bound_s + _TIME_EPS:
+                p.append(f"detected {(first['t_detect'] - since) * 1e3:.0f} ms after {t_from}, bound "
                          f"{exp.detect_bound_s * 1e3:.0f} ms")
             row.braking = bool(first.get("braking"))
             row.safe_bound_s = safe_bound(cfg, row.braking)
@@ -281,16 +328,21 @@ def run_row(job: Job) -> Row:
     cfg = _config(job.config)
     exp = expectations(cfg)[job.kind]
     try:
-        fault = Fault(job.kind, phase=PHASES[job.phase], after=AFTER[job.phase], params=dict(exp.params))
+        params = exp.params_at(job.phase)
+        fault = Fault(job.kind, phase=PHASES[job.phase], after=AFTER[job.phase], params=params)
         scen = replace(load_scenario(SCENARIO, cfg), faults=(fault,))
-        result = run_mission(cfg, scen, RunOptions(seed=job.seed, max_time=max_time(cfg, job.phase),
+        result = run_mission(cfg, scen, RunOptions(seed=job.seed, max_time=max_time(cfg, job.phase, job.kind),
                                                    record=job.recording))
+        problem = check_recording(job.recording, result)
+        starts = [f["t"] for f in result.get("faults") or [] if f.get("injected")]
+        t_demand = (first_demand(job.recording, cfg, params["valve"], starts[0])
+                    if exp.on_demand and starts and problem is None else None)
     except Exception as e:  # noqa: BLE001  the row reports it; the matrix goes on
         row = evaluate(job.kind, job.phase, exp, cfg, None, exception=f"{type(e).__name__}: {e}",
                        recording=job.recording)
     else:
-        row = evaluate(job.kind, job.phase, exp, cfg, result, check_recording(job.recording, result),
-                       recording=job.recording)
+        row = evaluate(job.kind, job.phase, exp, cfg, result, problem, recording=job.recording,
+                       t_demand=t_demand)
     row.wall_time_s = time.perf_counter() - wall0
     return row
 
@@ -350,7 +402,14 @@ def _ms(v: float | None) -> str:
 
 def _cells(r: Row) -> list[str]:
     """fault, phase, injected, detected, reason, safe, outcome, recording, result."""
-    det = "no" if not r.detected else f"yes, {_ms(r.detect_s)} (≤ {_ms(r.detect_bound_s)})"
+    if not r.detected:
+        det = "no"
+    elif r.t_demand is not None and r.t_inject is not None and r.detect_s is not None:
+        latent = r.t_demand - r.t_inject
+        det = (f"yes, {_ms(r.detect_s)}: {latent:.2f} s latent, then {_ms(r.detect_s - latent)} "
+               f"after the first demand (≤ {_ms(r.detect_bound_s)})")
+    else:
+        det = f"yes, {_ms(r.detect_s)} (≤ {_ms(r.detect_bound_s)})"
     reason = "—" if r.reason is None else r.reason + ("" if r.reason_ok else f" (expected {r.expected_reason})")
     safe = "—" if r.safe_s is None else f"{'yes' if r.safe else 'NO'}, {_ms(r.safe_s)}" + (
         " braking" if r.braking else "")
@@ -411,10 +470,23 @@ def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
               "| --- | --- | --- | --- |"]
     for kind in dict.fromkeys(r.kind for r in rows):
         e = exp[kind]
-        params = ", ".join(f"{k} = {v}" for k, v in e.params.items())
+        by_phase = {ph: e.params_at(ph) for ph in dict.fromkeys(r.phase for r in rows if r.kind == kind)}
+        shown = sorted({json.dumps(v, sort_keys=True) for v in by_phase.values()})
+        if len(shown) <= 1:
+            params = ", ".join(f"{k} = {v}" for k, v in e.params_at(next(iter(by_phase))).items())
+        else:
+            params = "; ".join(f"{ph}: " + ", ".join(f"{k} = {v}" for k, v in pv.items())
+                               for ph, pv in by_phase.items())
+        bound = _ms(e.detect_bound_s) + (" after the first demand" if e.on_demand else "")
         lines.append(f"| {kind} | {e.injected_as}{f' ({params})' if params else ''} | {e.reason} | "
-                     f"{_ms(e.detect_bound_s)} |")
+                     f"{bound} |")
     notes = {e.note for k, e in exp.items() if e.note and k in {r.kind for r in rows}}
     if notes:
         lines += [""] + [f"Known gap: {n}." for n in sorted(notes)]
+    if any(exp[k].on_demand for k in {r.kind for r in rows}):
+        lines += ["", "A valve that stays closed is latent: until the mission commands it open it has no "
+                  "effect, so nothing can show it. Its detection is timed from its first demand, the "
+                  "first valve command after the injection that opens it for longer than "
+                  f"{demand_on_time(cfg) * 1e3:.0f} ms (the open delay and the watch's slack at both "
+                  "ends: shorter, it is never due open when a VALVE_STATUS frame looks)."]
     return "\n".join(lines) + "\n"

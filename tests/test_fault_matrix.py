@@ -13,18 +13,21 @@ from testbed.cli.main import app
 from testbed.config import default_config
 from testbed.fault_matrix import (
     AFTER,
+    DEMAND_WAIT_S,
     PHASE_START,
     PHASES,
     check_recording,
+    demand_on_time,
     evaluate,
     expectations,
+    first_demand,
     max_time,
     safe_bound,
 )
-from testbed.messages import Event
+from testbed.messages import Event, ValveCommand
 from testbed.recording import open_run_recording, read_recording
 from testbed.scenario import FAULT_KINDS
-from testbed.telemetry import event_payload
+from testbed.telemetry import commands_payload, event_payload
 
 CFG = default_config()
 EXP = expectations(CFG)
@@ -73,8 +76,52 @@ def test_an_undetected_fault_fails_and_says_so():
             kind="valve_stuck_closed")
     assert not r.passed and not r.detected
     note = EXP["valve_stuck_closed"].note
-    assert r.problems == ["not detected" + (f" ({note})" if note else ""),
+    assert r.problems == ["not detected" + (f" ({note})" if note else "") + "; never demanded",
                           "outcome timeout (timeout), expected aborted (valve_stuck)"]
+
+
+def test_a_latent_valve_fault_is_timed_from_its_first_demand():
+    """A closed valve nobody commands open has no effect: the bound runs from the first demand."""
+    e = EXP["valve_stuck_closed"]
+    assert e.on_demand and not EXP["valve_stuck_open"].on_demand
+    assert e.params_at("alignment") == {"valve": "FL_y"} and e.params_at("task") == {"valve": "FL_x"}
+    # due open at all only past the open delay (4 ms) and the watch's slack at both ends (2 x 5 ms)
+    assert demand_on_time(CFG) == pytest.approx(0.004 + 2 * 0.005)
+    assert max_time(CFG, "acquisition", "valve_stuck_closed") == pytest.approx(
+        max_time(CFG, "acquisition") + DEMAND_WAIT_S)
+    trip = dict(reason="valve_stuck", kind="valve_stuck_closed")
+    late = result(t_detect=T0 + 9.0, **trip)  # 9 s after the injection, 2 s after the first demand
+    r = evaluate("valve_stuck_closed", "alignment", e, CFG, late, t_demand=T0 + 7.0)
+    assert r.passed, r.problems
+    assert r.t_demand == T0 + 7.0 and r.detect_s == pytest.approx(9.0)
+    slow = evaluate("valve_stuck_closed", "alignment", e, CFG, late, t_demand=T0 + 5.0)
+    assert slow.problems == ["detected 4000 ms after the first demand, bound 3000 ms"]
+    unknown = evaluate("valve_stuck_closed", "alignment", e, CFG, late, t_demand=None)
+    assert unknown.problems == ["no demand of the faulty part was recorded"]
+    # a fault that is not on demand keeps its bound from the injection
+    assert row(result(t_detect=T0 + 0.040)).problems == ["detected 40 ms after the injection, bound 32 ms"]
+
+
+def test_first_demand_is_the_first_long_enough_opening_after_the_injection(tmp_path):
+    path = tmp_path / "demand.mcap"
+    rec = open_run_recording(path, config_toml="", scenario="default", seed=1)
+    names = [v.name for v in CFG.thrusters.valve]
+    i = names.index("FL_y")
+
+    def valves(t, on_fl_y):
+        on = [0.05] * len(names)
+        on[i] = on_fl_y
+        rec.write("control/commands", commands_payload(t, valves=ValveCommand(t, on, 0.1)))
+
+    valves(5.0, 0.090)  # before the injection
+    valves(6.1, 0.014)  # never due open: a status frame cannot see it closed
+    rec.write("control/commands", commands_payload(6.15))  # a tick with no valve command
+    valves(6.2, 0.016)
+    valves(6.3, 0.090)
+    rec.close()
+    assert first_demand(path, CFG, "FL_y", T0) == pytest.approx(6.2)
+    assert first_demand(path, CFG, "FL_y", 6.25) == pytest.approx(6.3)
+    assert first_demand(path, CFG, "FL_y", 7.0) is None
 
 
 def test_the_wrong_reason_or_a_late_detection_fails():
