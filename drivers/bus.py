@@ -38,6 +38,7 @@ from pathlib import Path
 import can
 
 from testbed.config import TestbedConfig
+from testbed.messages import frame_bits as frame_bits  # the bus load counts with it
 
 LOG_SUFFIXES = (".log", ".blf", ".asc")
 
@@ -51,18 +52,6 @@ CAN_ERR_CRTL_TX_PASSIVE = 0x20
 CAN_ERR_CRTL_ACTIVE = 0x40
 
 ACTIVE, PASSIVE, BUS_OFF, FAILED = "active", "error-passive", "bus-off", "failed"
-
-
-def frame_bits(dlc: int, extended: bool = False) -> int:
-    """Bits of one data frame on the wire, with worst-case stuffing (+ 3 bits IFS).
-
-    Standard frame: 47 + 8n bits, of which the 34 + 8n from SOF to the CRC are
-    subject to stuffing, worst case one stuff bit per 4 (Tindell's bound).
-    """
-    n = min(dlc, 8)
-    if extended:
-        return 67 + 8 * n + (54 + 8 * n - 1) // 4
-    return 47 + 8 * n + (34 + 8 * n - 1) // 4
 
 
 @dataclass

@@ -33,6 +33,7 @@ import cantools
 import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.messages import frame_bits
 from testbed.mocksim.can_faults import CanFaults
 from testbed.mocksim.cia402_device import MockDrive, effective_joint_inertia, position_gains
 
@@ -293,6 +294,8 @@ class MockCanNetwork:
         self.frames_rx = 0
         self.frames_tx = 0
         self.frames_malformed = 0
+        self._step_bits = 0  # on the wire since the last step, both ways (the babbler fills the rest)
+        self._t_step: float | None = None
         if drive_gains is None:
             drive_gains = [position_gains(J, drive_bandwidth) for J in effective_joint_inertia(cfg)]
         self.drives = [MockDrive(cfg.drive_for(j), i, self.network, kp=drive_gains[i][0],
@@ -311,6 +314,7 @@ class MockCanNetwork:
         if out is not None:
             self.bus.send(out)
             self.frames_tx += 1
+            self._step_bits += frame_bits(out.dlc)
 
     def service(self) -> None:
         """Process every frame received so far, without advancing time (start-up SDO, NMT)."""
@@ -320,6 +324,7 @@ class MockCanNetwork:
 
     def _handle(self, msg: can.Message) -> None:
         self.frames_rx += 1
+        self._step_bits += frame_bits(msg.dlc)
         if msg.is_error_frame or msg.is_remote_frame or self.faults.rx_blocked():
             return
         try:
@@ -340,6 +345,10 @@ class MockCanNetwork:
             self.imu.step(t)
             self.grippers.step(t)
             self.estop.step(t)
+            if self._t_step is not None:
+                for msg in self.faults.babble_frames(t, t - self._t_step, self._step_bits):
+                    self.bus.send(msg)
+            self._t_step, self._step_bits = t, 0
 
     def _drives_step(self, t: float) -> None:
         q, qd = self.plant.joint_state()

@@ -5,7 +5,11 @@ statusword in FAULT; a silent drive sends nothing; a silent IMU; a valve
 board that ignores its commands; the hardware e-stop pressed). Wire faults
 act on the frames the mock sends: dropped, corrupted (truncated, a wrong
 DLC, an unknown id, out-of-range values), and bus-off (an error frame with
-the SocketCAN bus-off class, then nothing on the wire for a while).
+the SocketCAN bus-off class, then nothing on the wire for a while), and a
+babbling node: malformed frames filling every bit the other nodes leave on the
+bus (unknown ids; a real node's id with a wrong length, as a remote frame, or
+with values beyond the DBC's ranges), so the master must refuse them all at
+the bus's full rate without losing a good one.
 
 `MockCanNetwork` owns one `CanFaults` (`net.faults`) and passes every frame
 it sends through `filter_tx`.
@@ -13,11 +17,14 @@ it sends through `filter_tx`.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import can
 import numpy as np
+
+from testbed.messages import frame_bits
 
 if TYPE_CHECKING:
     from testbed.mocksim.can_devices import MockCanNetwork
@@ -26,6 +33,9 @@ if TYPE_CHECKING:
 CAN_ERR_BUSOFF = 0x0000_0040
 CORRUPTIONS = ("truncate", "extend", "id", "range")
 UNKNOWN_ID = 0x7E5  # not used by any node of the testbed
+# Ids no node of the testbed uses (0x7E4, LSS slave -> master, is left out: canopen listens there).
+BABBLE_UNKNOWN_IDS = tuple(range(0x7E5, 0x7F0))
+BABBLE_KINDS = ("unknown_id", "wrong_length", "remote", "out_of_range")
 
 
 @dataclass
@@ -46,6 +56,8 @@ class CanFaults:
         self._bus_off_until = -np.inf
         self.dropped = 0
         self.corrupted = 0
+        self._babble: tuple[float, float] | None = None  # (load, until)
+        self.babbled: Counter[str] = Counter()  # frames sent, by BABBLE_KINDS
 
     def tick(self, t: float) -> None:
         self.t = t
@@ -90,6 +102,61 @@ class CanFaults:
         self.net.bus.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True,
                                       data=bytes(8), timestamp=self.t, is_extended_id=False))
         self._bus_off_until = self.t + duration
+
+    def babble(self, load: float = 1.0, duration: float | None = None) -> None:
+        """A babbling node from now on (for `duration` s, None: until `babble_off`): malformed
+        frames, so many that the bus carries `load` of its bitrate (1.0: every free bit)."""
+        if not 0.0 < load <= 1.0:
+            raise ValueError(f"babble load {load!r}: expected a fraction of the bitrate in (0, 1]")
+        self._babble = (load, np.inf if duration is None else self.t + duration)
+
+    def babble_off(self) -> None:
+        self._babble = None
+
+    def babble_frames(self, t: float, dt: float, bits_used: int) -> list[can.Message]:
+        """The babbler's frames for the step of `dt` s ending at t, in which the other nodes put
+        `bits_used` bits on the wire: as many as fit in what they left (worst-case stuffing)."""
+        if self._babble is None:
+            return []
+        load, until = self._babble
+        if t >= until:
+            self._babble = None
+            return []
+        budget = load * self.net.cfg.can.bitrate * dt - bits_used
+        out: list[can.Message] = []
+        while True:
+            kind, msg = self._babble_frame(t)
+            budget -= frame_bits(msg.dlc)
+            if budget < 0:
+                return out
+            self.babbled[kind] += 1
+            out.append(msg)
+
+    def _babble_frame(self, t: float) -> tuple[str, can.Message]:
+        """One malformed frame, none of which a correct master may take as data."""
+        rng, net = self.rng, self.net
+        kind = BABBLE_KINDS[int(rng.integers(len(BABBLE_KINDS)))]
+        dbc = self._to_master = getattr(self, "_to_master", None) or [
+            m for m in net.db.messages if "MASTER" in m.receivers]
+        kw = dict(timestamp=t, is_extended_id=False)
+        if kind == "unknown_id":
+            n = int(rng.integers(9))
+            return kind, can.Message(arbitration_id=int(rng.choice(BABBLE_UNKNOWN_IDS)),
+                                     data=rng.bytes(n), **kw)
+        if kind == "out_of_range":  # IMU_RATE with RATE_Z (int32, 1e-7 rad/s) beyond its +-10 rad/s
+            raw = int(rng.integers(100_000_001, 2**31)) * (1 if rng.random() < 0.5 else -1)
+            data = raw.to_bytes(4, "little", signed=True) + rng.bytes(4)
+            return kind, can.Message(arbitration_id=net.cfg.imu.can_id, data=data, **kw)
+        if rng.random() < 0.5:  # a DBC frame of the master's: any length but its own
+            m = dbc[int(rng.integers(len(dbc)))]
+            can_id, n = m.frame_id, int(rng.choice([k for k in range(9) if k != m.length]))
+        else:  # a drive's heartbeat, EMCY or TPDO: shorter than any of them (1, 8, 7/8 bytes)
+            node = net.drives[int(rng.integers(len(net.drives)))].node_id
+            base = int(rng.choice([0x700, 0x080, 0x180, 0x280]))
+            can_id, n = base + node, 0 if base == 0x700 else int(rng.integers(7))
+        if kind == "remote":
+            return kind, can.Message(arbitration_id=can_id, is_remote_frame=True, dlc=n, **kw)
+        return kind, can.Message(arbitration_id=can_id, data=rng.bytes(n), **kw)
 
     def rx_blocked(self) -> bool:
         return self.t < self._bus_off_until

@@ -22,6 +22,11 @@ first and the detection bound after the injection. A row passes when all of thes
   the run's "run" and "result" metadata, the latter with this run's outcome and reason, and
   the trip as a recorded safety event;
 - the run raised no exception (a run that raises is a failed row with the exception's text).
+
+A fault the stack must ride through (`reason` None: the babbling node) passes instead when
+nothing trips, the mission goes on, and the master refused and counted every malformed frame
+the mock sent. A latent fault (`on_demand`: a valve stuck closed) is timed from its first
+demand instead of its injection.
 """
 
 from __future__ import annotations
@@ -67,7 +72,9 @@ class Expectation:
     """How one fault kind is injected and what the stack must do about it."""
 
     params: dict
-    reason: str  # the first trip's reason (TripReason value), also the run's abort reason
+    # The first trip's reason (TripReason value), also the run's abort reason. None: a fault
+    # the stack must ride through (refuse what is wrong, lose nothing, trip nothing).
+    reason: str | None
     detect_bound_s: float  # detection after the injection (after its first demand: `on_demand`), at most
     injected_as: str
     note: str = ""  # a known gap, when the current stack does not detect the fault
@@ -115,6 +122,8 @@ def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
                                   "the next 100 gyro frames dropped (0.5 s)"),
         "frame_corrupt": Expectation({"how": "range", "ids": imu, "count": 100}, "stale_gyro", gyro,
                                      "the next 100 gyro frames out of range (0.5 s)"),
+        "babble": Expectation({"load": 1.0, "duration": 2.0}, None, 0.0,
+                              "a node fills every free bit of the bus with malformed frames for 2 s"),
         "overrun_storm": Expectation({"count": 60, "extra": 0.010}, "overrun",
                                      (cfg.safety.overrun_budget + 2) * tick, "60 ticks 10 ms late"),
     }
@@ -169,10 +178,11 @@ class Row:
 
     kind: str
     phase: str
-    expected_reason: str
+    expected_reason: str | None  # None: ridden through
     detect_bound_s: float
     t_inject: float | None = None  # s, run clock
     t_demand: float | None = None  # s, run clock: an on-demand fault's first demand
+    refused: str | None = None  # a ridden-through wire fault: bad frames counted / frames the mock sent
     detected: bool = False
     detect_s: float | None = None  # after the injection
     reason: str | None = None  # the first trip's after the injection
@@ -260,7 +270,9 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
         if early:
             p.append(f"tripped before the fault: {early[0]['reason']} at {early[0]['t_detect']:.3f} s")
         after = [t for t in trips if t["t_detect"] >= t0 - _TIME_EPS]
-        if not after:
+        if exp.reason is None:
+            _ridden_through(row, result, after)
+        elif not after:
             demand = "" if not exp.on_demand else (
                 "; never demanded" if t_demand is None else f"; first demanded at {t_demand:.2f} s")
             p.append("not detected" + (f" ({exp.note})" if exp.note else "") + demand)
@@ -286,7 +298,10 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
                 row.safe = row.safe_s <= row.safe_bound_s + _TIME_EPS
                 if not row.safe:
                     p.append(f"safe state {row.safe_s:.3f} s after detection, bound {row.safe_bound_s:.3f} s")
-    if row.outcome != "aborted" or row.run_reason != exp.reason:
+    if exp.reason is None:
+        if row.outcome not in ("placed", "timeout"):
+            p.append(f"outcome {row.outcome} ({row.run_reason}), expected the mission to go on")
+    elif row.outcome != "aborted" or row.run_reason != exp.reason:
         p.append(f"outcome {row.outcome} ({row.run_reason}), expected aborted ({exp.reason})")
     if row.collisions or row.table_violations:
         p.append(f"{row.collisions} collision(s), {row.table_violations} table violation(s)")
@@ -294,6 +309,24 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
     if recording_problem is not None:
         p.append(f"recording: {recording_problem}")
     return row
+
+
+def _ridden_through(row: Row, result: dict, trips_after: list[dict]) -> None:
+    """A fault the stack must ride through: no trip, and every malformed frame the mock sent
+    refused and counted by the master (its bad-frame count equals the mock's)."""
+    p = row.problems
+    if trips_after:
+        p.append(f"tripped on a fault to ride through: {trips_after[0]['reason']} at "
+                 f"{trips_after[0]['t_detect']:.3f} s")
+    bus = result.get("can") or {}
+    sent = sum((bus.get("mock_babbled") or {}).values())
+    row.refused = f"{bus.get('bad_total', 0)} / {sent}"
+    row.detected = sent > 0 and bus.get("bad_total") == sent
+    row.safe = not trips_after
+    if not sent:
+        p.append("the mock sent no malformed frame")
+    elif bus.get("bad_total") != sent:
+        p.append(f"{bus.get('bad_total')} bad frames counted, the mock sent {sent}")
 
 
 # -- the runs -------------------------------------------------------------------------------
@@ -402,7 +435,9 @@ def _ms(v: float | None) -> str:
 
 def _cells(r: Row) -> list[str]:
     """fault, phase, injected, detected, reason, safe, outcome, recording, result."""
-    if not r.detected:
+    if r.refused is not None:
+        det = f"{'yes' if r.detected else 'NO'}, refused {r.refused} frames"
+    elif not r.detected:
         det = "no"
     elif r.t_demand is not None and r.t_inject is not None and r.detect_s is not None:
         latent = r.t_demand - r.t_inject
@@ -410,9 +445,13 @@ def _cells(r: Row) -> list[str]:
                f"after the first demand (≤ {_ms(r.detect_bound_s)})")
     else:
         det = f"yes, {_ms(r.detect_s)} (≤ {_ms(r.detect_bound_s)})"
-    reason = "—" if r.reason is None else r.reason + ("" if r.reason_ok else f" (expected {r.expected_reason})")
-    safe = "—" if r.safe_s is None else f"{'yes' if r.safe else 'NO'}, {_ms(r.safe_s)}" + (
-        " braking" if r.braking else "")
+    if r.expected_reason is None:
+        reason = "none (rides through)" if r.reason is None else r.reason
+        safe = "rode through" if r.safe else "NO"
+    else:
+        reason = "—" if r.reason is None else r.reason + ("" if r.reason_ok else f" (expected {r.expected_reason})")
+        safe = "—" if r.safe_s is None else f"{'yes' if r.safe else 'NO'}, {_ms(r.safe_s)}" + (
+            " braking" if r.braking else "")
     outcome = "exception" if r.exception else f"{r.outcome} ({r.run_reason})"
     return [r.kind, r.phase, "—" if r.t_inject is None else f"{r.t_inject:.2f} s", det, reason, safe, outcome,
             "ok" if r.recording_ok else "NO", "pass" if r.passed else "FAIL"]
@@ -455,7 +494,9 @@ def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
         + ", recorded to `<out>/<fault>-<phase>.mcap`. A row passes when the fault is detected "
         "within its bound with the expected trip reason, the safe state is reached (at once, or "
         "after a bounded braking burn), the run ends aborted with that reason without contact, "
-        "the recording reads back complete with the run's result, and nothing raised.",
+        "the recording reads back complete with the run's result, and nothing raised. A fault to "
+        "ride through passes when nothing trips, the mission goes on and every malformed frame the "
+        "mock sent was refused and counted by the master.",
         "",
         "| " + " | ".join(HEADERS) + " |",
         "| " + " | ".join("---" for _ in HEADERS) + " |",
@@ -478,8 +519,10 @@ def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
             params = "; ".join(f"{ph}: " + ", ".join(f"{k} = {v}" for k, v in pv.items())
                                for ph, pv in by_phase.items())
         bound = _ms(e.detect_bound_s) + (" after the first demand" if e.on_demand else "")
-        lines.append(f"| {kind} | {e.injected_as}{f' ({params})' if params else ''} | {e.reason} | "
-                     f"{bound} |")
+        if e.reason is None:
+            bound = "every frame refused and counted"
+        lines.append(f"| {kind} | {e.injected_as}{f' ({params})' if params else ''} | "
+                     f"{e.reason or 'none: ride through'} | {bound} |")
     notes = {e.note for k, e in exp.items() if e.note and k in {r.kind for r in rows}}
     if notes:
         lines += [""] + [f"Known gap: {n}." for n in sorted(notes)]

@@ -17,6 +17,7 @@ controller sees a fault the way it would see it on the physical testbed):
 | valve_stuck_open / _closed | the valve stays open / closed whatever it is commanded |
 | valve_board_ignore | the board ignores its commands (its watchdog closes the valves) |
 | frame_drop / frame_corrupt | the next `count` frames (of `ids`) dropped / corrupted |
+| babble | a node floods the bus with malformed frames up to `load` (default 1: all) of the bitrate |
 | overrun_storm | the controller's ticks take `extra` s (default 10 ms) for `count` ticks |
 
 The one controller-side fault, the overrun storm, is handed to the loop as its
@@ -106,6 +107,8 @@ class FaultSchedule:
         elif k == "frame_corrupt":
             mock.corrupt(str(p.get("how", "range")), p.get("ids"), int(p.get("count", 1)),
                          float(p.get("probability", 1.0)))
+        elif k == "babble":
+            mock.babble(float(p.get("load", 1.0)))
         elif k == "overrun_storm":
             self._storm = (t, float(p.get("extra", 0.010)), int(p.get("count", 50)))
             self._storm_ticks = 0
@@ -137,3 +140,5 @@ class FaultSchedule:
             io.plant.inject(k if on else "valve_ok", valve=self._valve(f))
         elif k == "valve_board_ignore":
             mock.valve_ignore(on)
+        elif k == "babble" and not on:
+            mock.babble_off()

@@ -174,6 +174,9 @@ class TruthIO:
     def t_vision(self) -> float | None:
         return self.plant.t
 
+    def bus_report(self) -> None:
+        return None  # no bus
+
     def close(self) -> None:
         pass
 
@@ -238,6 +241,15 @@ class CanLoopIO:
         h = self.nodes.health()
         return {"bad_frames": h.bad_total, "bus_load": h.bus.load, "bus_state": h.bus.state,
                 "missed_tpdo": list(h.drives.missed_tpdo)}
+
+    def bus_report(self) -> dict:
+        """The master's view of the bus over the whole run (the result's `can`)."""
+        h = self.nodes.health()
+        return {"bad_frames": {k: v for k, v in h.bad_frames.items() if v}, "bad_total": h.bad_total,
+                "recent_bad": list(h.recent_bad), "missed_tpdo": list(h.drives.missed_tpdo),
+                "sequence_gaps": {k: v for k, v in h.sequence_gaps.items() if v},
+                "rx_frames": h.bus.rx_frames, "tx_frames": h.bus.tx_frames, "error_frames": h.bus.error_frames,
+                "peak_load": h.bus.peak_load, "state": h.bus.state}
 
 
 class BusIO(CanLoopIO):

@@ -63,7 +63,7 @@ BACK_AWAY = 0.20  # m the robot backs away from the placed rod (P3)
 
 FAULT_KINDS = ("estop", "drive_fault", "drive_silent", "imu_silent", "camera_dark", "markers_occluded",
                "bus_off", "valve_stuck_open", "valve_stuck_closed", "valve_board_ignore", "frame_drop",
-               "frame_corrupt", "overrun_storm")
+               "frame_corrupt", "babble", "overrun_storm")
 # Parameters each fault kind accepts (all optional; `duration` (s) for every kind: absent =
 # until the end of the run). Types: "joint" a JOINT_NAMES entry or a drive node id,
 # "valve" a thrusters.valve name, "ids" a list of CAN ids (frames) or marker ids (markers).
@@ -80,6 +80,7 @@ FAULT_PARAMS: dict[str, dict[str, str]] = {
     "valve_board_ignore": {},
     "frame_drop": {"ids": "ids", "count": "int", "probability": "probability"},
     "frame_corrupt": {"how": "corruption", "ids": "ids", "count": "int", "probability": "probability"},
+    "babble": {"load": "load"},
     "overrun_storm": {"count": "int", "extra": "seconds"},
 }
 CORRUPTIONS = ("truncate", "extend", "id", "range")
@@ -265,6 +266,9 @@ def _fault_problems(faults: tuple[Fault, ...], cfg: TestbedConfig) -> list[Probl
                 p.append(Problem(where, "must be a number in [0, 1]"))
             elif kind == "ids" and not (isinstance(value, list) and all(isinstance(x, int) for x in value)):
                 p.append(Problem(where, "must be a list of integer ids"))
+            elif kind == "load" and (isinstance(value, bool) or not isinstance(value, int | float)
+                                     or not 0.0 < value <= 1.0):
+                p.append(Problem(where, "must be a fraction of the bitrate in (0, 1]"))
             elif kind == "corruption" and value not in CORRUPTIONS:
                 p.append(Problem(where, f"must be one of {', '.join(CORRUPTIONS)}"))
     return p

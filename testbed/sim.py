@@ -152,6 +152,7 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         tap.bind(runtime)
     try:
         end = runtime.run(opts.max_time, opts.settle_after_end)
+        bus = io.bus_report()
     except BaseException:
         if tap is not None:
             tap.close()
@@ -180,6 +181,9 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         res["estimation_consistency"] = scorer.consistency()
     res["faults"] = [{"t": e.t, "kind": e.reason, "injected": e.detail.get("injected")}
                      for e in (faults.events if faults is not None else [])]
+    res["can"] = bus
+    if bus is not None:
+        res["can"] = bus | {"mock_babbled": dict(io.mock.faults.babbled)}  # the mock's count, to score with
     return res
 
 

@@ -196,6 +196,7 @@ def test_fault_validation(tmp_path, cfg):
         {"kind": "valve_stuck_open", "t": 1.0, "params": {"valve": "XX"}},
         {"kind": "estop", "t": 1.0, "phase": "P1"},
         {"kind": "frame_drop", "phase": "P3", "params": {"rate": 0.1}},
+        {"kind": "babble", "t": 2.0, "params": {"load": 1.5}},
     ]
     msgs = problems(tmp_path, doc, cfg)
     assert msgs[0].startswith(f"{tmp_path / 'scn.toml'}: faults[0].kind: ")
@@ -207,6 +208,7 @@ def test_fault_validation(tmp_path, cfg):
         f"{p}: faults[1]: give exactly one of `t` (s) or `phase` (P1, P2, P3)",
         f"{p}: faults[2].params.rate: unknown parameter for frame_drop (known: ids, count, probability, "
         "duration)",
+        f"{p}: faults[3].params.load: must be a fraction of the bitrate in (0, 1]",
     ]
 
 
