@@ -1,10 +1,12 @@
 """Soak of the mock (issue 10): full-stack missions back to back, memory and tick time tracked.
 
-    .venv/bin/python benchmarks/soak.py [--minutes 60] [--seed 0] [--gate measured|safety] [--out FILE]
+    .venv/bin/python benchmarks/soak.py [--minutes 60] [--seed 0] [--gate measured|safety]
+                                        [--rt-priority 20] [--pace 1.0] [--out FILE]
 
-Runs `random:SEED` scenarios (SEED = --seed, --seed + 1, ...; each mission seeded with its
-scenario's seed, all mock imperfections on, the full stack: CAN bus, camera, vision, EKF)
-one after another in this process, starting a new mission while less than `--minutes` of
+Runs `random:SEED` scenarios (SEED = --seed, --seed + 1, ...) one after another in this
+process, each exactly as the full-stack Monte Carlo campaign runs it (`testbed.montecarlo.
+run_one`: all mock imperfections on, the CAN bus, camera, vision and EKF, the controller's
+model off by `--model-error`, the campaign's default), starting a new mission while less than `--minutes` of
 wall time has passed (so the soak overruns the budget by at most one mission). After each
 mission (and a gc.collect(), so cyclic garbage not yet collected is not counted as growth)
 it reads the process RSS (psutil if installed, else VmRSS of /proc/self/status).
@@ -22,6 +24,16 @@ Two overrun counts exist in the runtime (testbed/runtime.py):
   `measured_overruns_trip`, i.e. on hardware). random:SEED scenarios inject no faults, so
   this count is 0 by construction; the soak checks that no `overrun` safety trip occurred.
 `--gate` picks which one the exit status uses (default: measured, the stricter one).
+
+`--results FILE` appends each mission's result line in the campaign's results.jsonl format,
+so a soak's missions count towards a campaign: the runs are deterministic, the same bit for
+bit as a campaign worker's (pacing and scheduling change only the wall clock).
+
+The loop runs as it does on the testbed (testbed/realtime.py): under SCHED_FIFO at
+`--rt-priority` (0: the normal scheduler; a refusal is reported and the soak goes on) and
+paced to at most `--pace` x real time, so that the process sleeps for its spare time, as the
+hardware loop does, and is never throttled by the kernel's real-time limit. The simulated runs
+are unchanged by either.
 
 Exit status 0 if RSS growth after warm-up ≤ 5 % and zero overruns (of the gate) and no
 mission raised; 1 otherwise, saying which. Writes `--out` (default benchmarks/soak.json).
@@ -45,8 +57,10 @@ from rich.table import Table
 
 import testbed.runtime
 from testbed.config import default_config
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.json_payload import encode
+from testbed.montecarlo import Campaign, run_one
+from testbed.realtime import request_realtime
+from testbed.sim import RunOptions
 from testbed.timing import TickHistogram, TickTimer
 
 HERE = Path(__file__).resolve().parent
@@ -161,11 +175,29 @@ def main() -> int:
                     help="which overrun count decides the exit status (see the module docstring)")
     ap.add_argument("--max-time", type=float, default=RunOptions.max_time,
                     help="cap of each mission's simulated time, s (default: run_mission's; lower for a smoke run)")
+    ap.add_argument("--rt-priority", type=int, default=20,
+                    help="SCHED_FIFO priority of the soak's process (0: the normal scheduler)")
+    ap.add_argument("--pace", type=float, default=1.0,
+                    help="at most this x real time (0: as fast as it goes, never sleeping)")
+    ap.add_argument("--model-error", type=float, default=Campaign.model_error,
+                    help="controller mass/inertia error drawn per mission within ±this (the campaign's)")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="also append each mission's result line here (a campaign's results.jsonl format)")
     ap.add_argument("--out", type=Path, default=HERE / "soak.json")
     a = ap.parse_args()
     if not a.minutes > 0:
         console.print(f"--minutes must be > 0, got {a.minutes}")
         return 2
+    if a.pace < 0:
+        console.print(f"--pace must be >= 0, got {a.pace}")
+        return 2
+    try:
+        grant = request_realtime(a.rt_priority)
+    except ValueError as e:
+        console.print(f"--rt-priority: {e}")
+        return 2
+    console.print(f"scheduler: {grant.describe()}; pace: "
+                  + (f"at most {a.pace:g} x real time" if a.pace > 0 else "as fast as it goes"), highlight=False)
     cfg = default_config()
     budget = 1.0 / cfg.rates.joint_loop
     hist = TickHistogram()
@@ -176,20 +208,24 @@ def main() -> int:
     t0 = time.perf_counter()
     seed = a.seed
     interrupted = False
+    campaign = Campaign(n=1, mode="full-stack", model_error=a.model_error, max_time=a.max_time)
+    results = open(a.results, "a", encoding="utf-8") if a.results is not None else None  # noqa: SIM115
     try:
         while time.perf_counter() - t0 < 60.0 * a.minutes:
-            scen = load_scenario(f"random:{seed}", cfg)
-            rec: dict = {"scenario": scen.name, "kind": scen.kind, "faults": len(scen.faults)}
+            rec: dict = {"scenario": f"random:{seed}", "faults": 0}
             with capturing_tick_timers() as timers:
-                try:
-                    r = run_mission(cfg, scen, RunOptions(seed=scen.seed or 0, max_time=a.max_time))
-                except Exception as e:  # noqa: BLE001 - a soak records a failing mission and goes on
-                    rec |= {"outcome": "exception", "error": f"{type(e).__name__}: {e}"}
-                    r = None
+                r = run_one((campaign, seed), pace=a.pace)  # never raises: a crash is its outcome
             for tm in timers:
                 merge_into(hist, tm.histogram)
             del timers
-            if r is not None:
+            if r["outcome"] in ("exception", "no_scenario"):
+                rec |= {"outcome": "exception", "error": r["reason"]}
+            else:
+                rec |= {"kind": r["kind"], "faults": len(r["scenario_doc"].get("faults") or [])}
+            if results is not None:
+                results.write(encode(r).decode() + "\n")
+                results.flush()
+            if "error" not in rec:
                 rec |= {"outcome": r["outcome"], "reason": r["reason"], "sim_time_s": r["sim_time_s"],
                         "wall_time_s": r["wall_time_s"], "realtime_factor": r["realtime_factor"],
                         "collisions": r["collisions"], "timing": {k: v for k, v in r["timing"].items()
@@ -211,6 +247,9 @@ def main() -> int:
     except KeyboardInterrupt:
         interrupted = True
         console.print("interrupted: reporting the missions so far")
+    finally:
+        if results is not None:
+            results.close()
 
     s = summarize(missions, hist, budget, a.gate)
     th = s["tick_measured"]
@@ -224,6 +263,7 @@ def main() -> int:
                                               f"{fmt(s.get('rss_end_mb'))} MB"),
         ("RSS growth after warm-up (end; max)", f"{fmt(s['rss_growth_pct'])} %; {fmt(s['rss_max_growth_pct'])} %"),
         ("RSS slope (linear fit after warm-up)", f"{fmt(s['rss_slope_mb_per_h'])} MB/h"),
+        ("scheduler / pace", f"{grant.describe()} / " + (f"≤ {a.pace:g}x real time" if a.pace > 0 else "free")),
         ("outcomes", ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) or "—"),
         ("tick p99 per mission (measured)", ", ".join(fmt(p, 1e3) for p in s["tick_p99_per_mission_s"]) + " ms"),
         ("tick, whole soak (measured) p50 / p90 / p99 / p99.9 / max",
@@ -237,8 +277,10 @@ def main() -> int:
         t.add_row(name, value)
     console.print(t)
     doc = {"settings": {"minutes": a.minutes, "first_seed": a.seed, "gate": a.gate, "max_time_s": a.max_time,
+                        "model_error": a.model_error, "results": None if a.results is None else str(a.results),
                         "growth_limit_pct": GROWTH_LIMIT_PCT, "rss_source": rss_source,
-                        "interrupted": interrupted},
+                        "interrupted": interrupted, "pace": a.pace, "rt_priority": a.rt_priority,
+                        "scheduler": grant.describe(), "rt_runtime_us": grant.rt_runtime_us},
            "machine": machine(), "rss_start_mb": rss0, "wall_s": time.perf_counter() - t0,
            "summary": s, "missions": missions}
     a.out.write_text(json.dumps(doc, indent=1, ensure_ascii=False) + "\n")

@@ -109,10 +109,11 @@ def _config(path: str | None) -> TestbedConfig:
     return _CONFIGS[path]
 
 
-def run_one(job: tuple[Campaign, int]) -> dict:
+def run_one(job: tuple[Campaign, int], pace: float = 0.0) -> dict:
     """One mission of the campaign: the result dict of DESIGN §6 plus the scenario's document.
 
     Never raises: a crash is a failed run to report (outcome "exception"), not a lost one.
+    `pace` (RunOptions.pace) only slows the wall clock; the run is the same bit for bit.
     """
     campaign, seed = job
     from testbed.model import RobotParams  # noqa: PLC0415  workers import the stack themselves
@@ -128,7 +129,7 @@ def run_one(job: tuple[Campaign, int]) -> dict:
         return base | {"outcome": "no_scenario", "reason": str(e), "success": False}
     estimator, io = MODE_OPTIONS[campaign.mode]
     opts = RunOptions(seed=seed, estimator=estimator, io=io, imperfections=True,
-                      model_error=campaign.model_error, max_time=campaign.max_time)
+                      model_error=campaign.model_error, max_time=campaign.max_time, pace=pace)
     nominal, drawn = RobotParams.from_config(cfg), controller_params(cfg, opts)
     extra = {"kind": scen.kind, "scenario_doc": scen.to_dict(),
              "model_scale": {"mass": drawn.m0 / nominal.m0, "inertia": drawn.I0 / nominal.I0}}

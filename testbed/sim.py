@@ -34,6 +34,7 @@ from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.plant_io import BusIO, TruthIO, TruthSource, truth_state
+from testbed.realtime import PacedIO
 from testbed.recording import open_run_recording
 from testbed.remote_vision import RemotePipeline
 from testbed.run_tap import RunTap
@@ -59,6 +60,7 @@ class RunOptions:
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
     vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
+    pace: float = 0.0  # > 0: at most this x real time (testbed.realtime.PacedIO); 0: as fast as it goes
 
 
 def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
@@ -142,6 +144,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     scorer = _Scorer(score, plant, target, io.name, fusion)
     tap = open_tap(cfg, scenario, opts, params, plant, io, session) if (opts.record or opts.telemetry) else None
     loop_io = tap.wrap(io) if tap is not None else io
+    if opts.pace > 0:
+        loop_io = PacedIO(loop_io, opts.pace)
     if fusion is not None:
         source = FusedState(fusion, loop_io)
     runtime = Runtime(cfg, loop_io, source, controller, SafetySupervisor(cfg, params, geometry=geom),

@@ -28,6 +28,9 @@ def run(
     telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry", help="publish on zenoh, serve cmd/*"),
     wait_start: bool = typer.Option(True, "--wait-start/--no-wait-start",
                                     help="armed, then wait for an operator's `testbed ctl start`"),
+    rt_priority: int = typer.Option(0, "--rt-priority",
+                                    help="run the loop under SCHED_FIFO at this priority (1-99; needs "
+                                         "CAP_SYS_NICE or `ulimit -r`); 0: the normal scheduler"),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
@@ -40,6 +43,7 @@ def run(
     from testbed.json_payload import plain
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
+    from testbed.realtime import request_realtime
     from testbed.recording import open_run_recording
     from testbed.run_tap import RunTap
     from testbed.runtime import Runtime, build_controller
@@ -48,6 +52,13 @@ def run(
 
     cfg = load_or_fail(config)
     check_can_log(can_log)
+    try:
+        grant = request_realtime(rt_priority)
+    except ValueError as e:
+        fail(f"--rt-priority: {e}", code=2)
+    if rt_priority > 0 and not grant.granted:
+        err_console.print(f"warning: {grant.describe()}: overruns are likely on a busy machine",
+                          highlight=False, markup=False)
     log = None if no_record else (record or default_recording_path("hardware"))
     if log is not None:
         check_recording_path(Path(log))
@@ -95,6 +106,7 @@ def run(
         io.close()
     res = {"outcome": end.outcome, "reason": end.reason, "t_end": end.t_end, "timing": end.timing,
            "late_ticks": io.late, "safety_trips": end.trips, "estimator": "ekf", "io": "hardware",
+           "scheduler": grant.describe(),
            "log": str(log) if log else None}
     tap.finish(end, res)
     tap.close()
