@@ -19,7 +19,7 @@ import time
 import jsonschema
 import numpy as np
 import pytest
-from zenoh_nodes import WAIT, CommandNode, client_cfg, node_cfg, session
+from zenoh_nodes import WAIT, CommandNode, client_cfg, node_cfg, query_timeouts, session
 
 from testbed.commands import accept, refuse
 from testbed.control.laws import Setpoint
@@ -296,8 +296,8 @@ def test_a_failing_status_provider_gives_an_error_reply(cfg):
         th.start()
         try:
             errs = []
-            for _ in range(int(WAIT / 0.5)):  # zenoh's own "Timeout" reply: not answered yet, ask again
-                errs = [e for r in c.get(key(cfg.robot.name, "status"), timeout=0.5)
+            for wait in query_timeouts():  # zenoh's own "Timeout" reply: not answered yet, ask again
+                errs = [e for r in c.get(key(cfg.robot.name, "status"), timeout=wait)
                         if r.err is not None and (e := r.err.payload.to_string()) != "Timeout"]
                 if errs:
                     break
@@ -367,8 +367,8 @@ def test_command_queryables_reply_accepted_or_refused(cfg):
         node = CommandNode(s, cfg)
         try:
             # the first query may race the queryable's declaration reaching the client
-            for _ in range(int(WAIT / 0.5)):
-                st = query_json(c, robot, "status", timeout=0.5)
+            for wait in query_timeouts():
+                st = query_json(c, robot, "status", timeout=wait)
                 if st is not None:
                     break
             validate(st)
@@ -417,8 +417,8 @@ def test_lab_config_viewer_cannot_command_operator_can(cfg, tmp_path):
         try:
             with session(as_user["operator"]) as op, session(as_user["viewer"]) as viewer, \
                     session(as_user["intruder"]) as intruder:
-                for _ in range(int(WAIT / 0.5)):  # wait for the queryables to be visible
-                    if query_json(viewer, robot, "status", timeout=0.5) is not None:
+                for wait in query_timeouts():  # wait for the queryables to be visible
+                    if query_json(viewer, robot, "status", timeout=wait) is not None:
                         break
                 assert query_json(viewer, robot, "status")["state"] == "idle"  # viewers may read
                 for cmd, body in (("start", None), ("abort", None), ("target", {"x": 0, "y": 0, "theta": 0})):

@@ -16,6 +16,16 @@ from testbed.telemetry import Telemetry, loopback, open_session, status_payload
 WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 
 
+def query_timeouts(total: float = 2 * WAIT, first: float = 0.5) -> list[float]:
+    """Timeouts for asking again until `total`: 0.5, 1, 2, 4, 4, ... s. A reply slower than a
+    fixed timeout (a loaded machine) would miss every try; a growing one catches it."""
+    out, t = [], first
+    while sum(out) < total:
+        out.append(t)
+        t = min(2 * t, 4.0)
+    return out
+
+
 @contextmanager
 def session(zc):
     s = open_session(zc, log=lambda line: None)
