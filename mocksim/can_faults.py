@@ -57,6 +57,7 @@ class CanFaults:
         self.dropped = 0
         self.corrupted = 0
         self._babble: tuple[float, float] | None = None  # (load, until)
+        self._to_master: list = []  # the DBC frames the master receives (set when a babble starts)
         self.babbled: Counter[str] = Counter()  # frames sent, by BABBLE_KINDS
 
     def tick(self, t: float) -> None:
@@ -109,6 +110,7 @@ class CanFaults:
         if not 0.0 < load <= 1.0:
             raise ValueError(f"babble load {load!r}: expected a fraction of the bitrate in (0, 1]")
         self._babble = (load, np.inf if duration is None else self.t + duration)
+        self._to_master = [m for m in self.net.db.messages if "MASTER" in m.receivers]
 
     def babble_off(self) -> None:
         self._babble = None
@@ -136,8 +138,7 @@ class CanFaults:
         """One malformed frame, none of which a correct master may take as data."""
         rng, net = self.rng, self.net
         kind = BABBLE_KINDS[int(rng.integers(len(BABBLE_KINDS)))]
-        dbc = self._to_master = getattr(self, "_to_master", None) or [
-            m for m in net.db.messages if "MASTER" in m.receivers]
+        dbc = self._to_master
         kw = dict(timestamp=t, is_extended_id=False)
         if kind == "unknown_id":
             n = int(rng.integers(9))

@@ -245,6 +245,12 @@ def check_recording(path: str | Path, result: dict) -> str | None:
     return None
 
 
+def injection_time(result: dict, kind: str) -> float | None:
+    """Run time (s) the run's fault of `kind` was injected, None if its phase never came."""
+    starts = [f["t"] for f in result.get("faults") or [] if f.get("kind") == kind and f.get("injected")]
+    return float(starts[0]) if starts else None
+
+
 def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result: dict | None,
              recording_problem: str | None = None, exception: str | None = None,
              recording: str | None = None, t_demand: float | None = None) -> Row:
@@ -260,12 +266,12 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
     row.outcome, row.run_reason = result.get("outcome"), result.get("reason")
     row.collisions, row.table_violations = result.get("collisions"), result.get("table_violations")
     row.sim_time_s, row.wall_time_s = result.get("sim_time_s"), result.get("wall_time_s")
-    starts = [f["t"] for f in result.get("faults") or [] if f.get("kind") == kind and f.get("injected")]
+    t_inject = injection_time(result, kind)
     trips = result.get("safety_trips") or []
-    if not starts:
+    if t_inject is None:
         p.append(f"not injected: the {phase} phase did not start {AFTER[phase]:g} s before the run ended")
     else:
-        t0 = row.t_inject = float(starts[0])
+        t0 = row.t_inject = t_inject
         early = [t for t in trips if t["t_detect"] < t0 - _TIME_EPS]
         if early:
             p.append(f"tripped before the fault: {early[0]['reason']} at {early[0]['t_detect']:.3f} s")
@@ -367,9 +373,9 @@ def run_row(job: Job) -> Row:
         result = run_mission(cfg, scen, RunOptions(seed=job.seed, max_time=max_time(cfg, job.phase, job.kind),
                                                    record=job.recording))
         problem = check_recording(job.recording, result)
-        starts = [f["t"] for f in result.get("faults") or [] if f.get("injected")]
-        t_demand = (first_demand(job.recording, cfg, params["valve"], starts[0])
-                    if exp.on_demand and starts and problem is None else None)
+        t0 = injection_time(result, job.kind)
+        t_demand = (first_demand(job.recording, cfg, params["valve"], t0)
+                    if exp.on_demand and t0 is not None and problem is None else None)
     except Exception as e:  # noqa: BLE001  the row reports it; the matrix goes on
         row = evaluate(job.kind, job.phase, exp, cfg, None, exception=f"{type(e).__name__}: {e}",
                        recording=job.recording)

@@ -185,9 +185,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         res["estimation_consistency"] = scorer.consistency()
     res["faults"] = [{"t": e.t, "kind": e.reason, "injected": e.detail.get("injected")}
                      for e in (faults.events if faults is not None else [])]
-    res["can"] = bus
-    if bus is not None:
-        res["can"] = bus | {"mock_babbled": dict(io.mock.faults.babbled)}  # the mock's count, to score with
+    # the master's view of the bus, with the mock's count of babbled frames to score it against
+    res["can"] = None if bus is None else bus | {"mock_babbled": dict(io.mock.faults.babbled)}
     return res
 
 
