@@ -155,9 +155,8 @@ class EkfTuning:
     # rod average that error down and the rod's NEES was 4-13 for seconds (issue 7 NEES).
     object_accel_psd: float = 1.0e-9  # (m/s²)² s
     object_alpha_psd: float = 3.0e-8  # (rad/s²)² s
-    # While the jaws are around the rod (the fusion stops observing it then, its markers'
-    # edges are pulled) the rod can be nudged by a gripper before the grasp closes: the
-    # free-object noise for that time (0.5 mm, 0.1° in 2 s of coasting).
+    # While the jaws are around the rod the rod can be nudged by a gripper before the grasp
+    # closes: the free-object noise for that time (0.5 mm, 0.1° in 2 s of coasting).
     object_contact_accel_psd: float = 1.0e-7  # (m/s²)² s
     object_contact_alpha_psd: float = 1.0e-6  # (rad/s²)² s
     gyro_bias_tau: float = 100.0  # s, correlation time of the bias instability
@@ -167,6 +166,13 @@ class EkfTuning:
     # edges (0.2-0.7 mm on the mock); the base's own markers keep the composite's pose.
     grasp_sigma: float = 1.0e-3  # m
     grasp_angle_sigma: float = math.radians(0.2)  # rad
+    # An arm beside a rod marker before the grasp (set_object_contact) pulls its corner
+    # refinement: 0.25-0.45 mm on the mock with both rod markers, up to 1 mm with one. Its
+    # views are kept with this floor per marker (n markers: / √n) rather than dropped: the
+    # final approach creeps for up to 10 s, and a rod coasting that long on its air bearing
+    # drifted 2-2.5 mm from its velocity error alone (Monte Carlo random:154, 3.97 mm at grasp).
+    arm_edge_sigma: float = 7.0e-4  # m
+    arm_edge_angle_sigma: float = math.radians(0.2)  # rad
     # Vision error floor, added to every pose observation's covariance (per axis, for a pose
     # from ONE marker; n markers: / √n). The pipeline's covariance is its per-frame noise,
     # but a marker's corners also carry errors that persist from frame to frame: the
@@ -308,6 +314,8 @@ class MissionEKF:
         self._base_model = _pose_model(BASE_POSE)
         self._floors = {n: np.diag([tn.vision_marker_floor ** 2 / n] * 2 + [tn.vision_angle_floor ** 2 / n])
                         for n in range(1, 9)}
+        self._edge_floors = {n: np.diag([tn.arm_edge_sigma ** 2 / n] * 2 + [tn.arm_edge_angle_sigma ** 2 / n])
+                             for n in range(1, 9)}
         self._object_model = _pose_model(OBJ_POSE)
         self._cap = 1024  # records; the history is pruned by time long before (125 at 250 Hz)
         lim = cfg.limits
@@ -675,15 +683,15 @@ class MissionEKF:
                 self._stats["vision_object"].dropped += 1
                 return None
             pose, cov = em.pose_from_points(pts, self._grip_body, cov)
-            return self._object_item(obs.t, pose, cov + self._floor(1))
+            return self._object_item(obs.t, pose, cov, 1)
         if not isinstance(obs, PoseObservation):
             raise TypeError(f"update_vision: expected a PoseObservation or "
                             f"GripPointsObservation, got {type(obs).__name__}")
         pose = np.asarray(obs.pose, float)
         cov = np.asarray(obs.cov, float)
-        cov = cov + self._floor(obs.n_markers)
         if obs.body == "object":
-            return self._object_item(obs.t, pose, cov)
+            return self._object_item(obs.t, pose, cov, obs.n_markers)
+        cov = cov + self._floor(obs.n_markers)
         if obs.body != "base":
             raise ValueError(f"update_vision: PoseObservation.body must be 'base' or 'object', "
                              f"got {obs.body!r}")
@@ -696,13 +704,16 @@ class MissionEKF:
             return None
         return _Item("vision_base", pose, cov, self._base_model, (2,))
 
-    def _floor(self, n_markers: int) -> np.ndarray:
-        return self._floors[min(max(int(n_markers), 1), 8)]
+    def _floor(self, n_markers: int, floors: dict | None = None) -> np.ndarray:
+        return (floors or self._floors)[min(max(int(n_markers), 1), 8)]
 
-    def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray) -> _Item | None:
+    def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray, n_markers: int) -> _Item | None:
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             self._stats["vision_object"].dropped += 1
             return None
+        cov = cov + self._floor(n_markers)
+        if self._object_contact and self._grasp is None:
+            cov = cov + self._floor(n_markers, self._edge_floors)
         self._last_obj_t = t
         if not self.initialized:
             self._fix(t).obj = (pose, cov)

@@ -12,14 +12,14 @@ the mock, another machine over zenoh), so the same object serves all of them.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.estimation.ekf import EkfHealth, MissionEKF
 from testbed.estimation.vision import VisionResult
-from testbed.messages import GyroMeasurement, JointMeasurement, PoseObservation, RobotState, ValveCommand
+from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
 from testbed.model import DualArmModel, RobotParams
 from testbed.model.frames import body_to_table
 from testbed.model.geometry import point_segment_distance
@@ -41,10 +41,11 @@ class SensorFusion:
         self.counters = FusionCounters()
         self._t_joints = -1.0
         # An arm over or beside a rod marker pulls its corners by 0.3-1 mm (the gripping
-        # points are 4 cm from the rod's markers): the rod is not observed while an arm is
-        # within a marker's half-diagonal + the link's half-width + 3 cm (perspective of the
-        # arms 4 cm above the markers, blur, the quiet zone) of one of its markers. The rod
-        # is on its air bearing meanwhile; the EKF carries it (and, once grasped, the base).
+        # points are 4 cm from the rod's markers) while an arm is within a marker's
+        # half-diagonal + the link's half-width + 3 cm (perspective of the arms 4 cm above the
+        # markers, blur, the quiet zone) of one of its markers. The EKF is told (contact
+        # process noise, the arm-edge floor on the rod's views) and keeps fusing the rod: a
+        # rod carried blind through the whole final approach drifted further than that.
         ms = cfg.markers_on("object")
         self._rod_markers = np.array([m.position for m in ms], float).reshape(-1, 2)
         self._near_arms = (max((m.size for m in ms), default=0.0) * math.sqrt(0.5)
@@ -80,13 +81,7 @@ class SensorFusion:
     def on_result(self, res: VisionResult) -> None:
         """Fuse a frame's vision result at the frame's capture time."""
         c = self.counters
-        near = self.arms_over_rod()
-        self.ekf.set_object_contact(near)
-        if res.observations and near:
-            kept = [o for o in res.observations if isinstance(o, PoseObservation) and o.body == "base"]
-            c.frames_without_observation["rod_under_arms"] = (
-                c.frames_without_observation.get("rod_under_arms", 0) + int(len(kept) < len(res.observations)))
-            res = replace(res, observations=kept)
+        self.ekf.set_object_contact(self.arms_over_rod())
         c.frames += 1
         if not res.observations:
             key = res.reason or "none"

@@ -571,3 +571,34 @@ def test_a_rod_in_the_jaws_coasts_with_the_contact_noise():
     assert grown[True][0] >= tn.object_contact_accel_psd / 3.0 * 0.99
     assert grown[True][2] >= tn.object_contact_alpha_psd / 3.0 * 0.99
     assert grown[False][0] < tn.object_contact_accel_psd / 3.0 * 0.2
+
+
+def test_a_view_of_the_rod_beside_an_arm_is_fused_with_the_arm_edge_floor():
+    """An arm beside the rod: its views still correct the rod, with the arm-edge floor added.
+
+    A view 0.4 mm off (the corner pull the mock shows there) is accepted either way; the
+    correction is the scalar Kalman gain P/(P + R), with R the view's covariance plus, in
+    contact, arm_edge_sigma²/n: a smaller step than the same view gets in the open.
+    """
+    run = simulate(1)
+    tn = SYNTHETIC
+    step, expected = {}, {}
+    for contact in (False, True):
+        ekf = MissionEKF(CFG, tuning=tn)
+        replay(run, ekf, until=2.0)
+        ekf.set_object_contact(contact)
+        x0 = ekf.x[OBJ_POSE].copy()
+        cov = np.diag([1e-8, 1e-8, 1e-6])
+        # Only x is observed off: y and θ as estimated, so the step is x's own gain (the
+        # rod's states are nearly independent of the robot's before the grasp).
+        obs = PoseObservation(ekf.t, "object", x0 + [4e-4, 0.0, 0.0], cov, 2)
+        assert ekf.update_vision(obs)
+        step[contact] = ekf.x[OBJ_POSE][0] - x0[0]
+    ekf = MissionEKF(CFG, tuning=tn)
+    replay(run, ekf, until=2.0)
+    P = ekf.covariance()[OBJ_POSE[0], OBJ_POSE[0]]
+    for contact in (False, True):
+        R = 1e-8 + (tn.arm_edge_sigma ** 2 / 2 if contact else 0.0)
+        expected[contact] = 4e-4 * P / (P + R)
+        assert step[contact] == pytest.approx(expected[contact], rel=0.05)
+    assert step[True] < 0.5 * step[False]

@@ -54,13 +54,15 @@ def _fusion_with_arm_tip_at(distance: float) -> tuple[SensorFusion, _Ekf]:
     return f, ekf
 
 
-def test_the_rod_is_not_fused_while_an_arm_is_over_its_marker():
+def test_the_rod_is_fused_in_contact_while_an_arm_is_over_its_marker():
     f, ekf = _fusion_with_arm_tip_at(0.01)
     assert f.arms_over_rod()
     f.on_result(_frame())
-    assert [o.body for o in ekf.fused[-1]] == ["base"]
-    assert f.counters.frames_without_observation["rod_under_arms"] == 1
-    assert ekf.contact is True  # the rod coasts with the contact process noise
+    # Still fused (a rod carried blind through the approach drifts), the EKF told of the
+    # contact: its process noise and the arm-edge floor on the rod's views.
+    assert [o.body for o in ekf.fused[-1]] == ["base", "object"]
+    assert ekf.contact is True
+    assert not f.counters.frames_without_observation
 
 
 def test_the_rod_is_fused_when_the_arms_are_clear_of_its_markers():
