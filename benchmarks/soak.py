@@ -1,7 +1,7 @@
 """Soak of the mock (issue 10): full-stack missions back to back, memory and tick time tracked.
 
     .venv/bin/python benchmarks/soak.py [--minutes 60] [--seed 0] [--gate measured|safety]
-                                        [--rt-priority 20] [--pace 1.0] [--out FILE]
+                                        [--rt-priority 20] [--pace 1.0] [--no-trim] [--out FILE]
 
 Runs `random:SEED` scenarios (SEED = --seed, --seed + 1, ...) one after another in this
 process, each exactly as the full-stack Monte Carlo campaign runs it (`testbed.montecarlo.
@@ -9,7 +9,13 @@ run_one`: all mock imperfections on, the CAN bus, camera, vision and EKF, the co
 model off by `--model-error`, the campaign's default), starting a new mission while less than `--minutes` of
 wall time has passed (so the soak overruns the budget by at most one mission). After each
 mission (and a gc.collect(), so cyclic garbage not yet collected is not counted as growth)
-it reads the process RSS (psutil if installed, else VmRSS of /proc/self/status).
+it reads the process RSS (psutil if installed, else VmRSS of /proc/self/status), then asks
+glibc to return its free pages (malloc_trim(0)) and reads it again: the gate is the RSS after
+the trim (`--no-trim`: before it). Why: glibc keeps the memory a large mission freed on its
+free lists (its mmap threshold grows with the largest block freed, so later large numpy
+arrays come from the heap), and the untrimmed RSS is that high-water mark; measured after
+one default-sized mission, 70 MB of a 116 MB heap was free and the trim returned 54 MB. A
+leak is memory still in use: mallinfo2's in-use bytes (heap + mmapped), also reported.
 
 Reports: RSS after the warm-up (the first mission) and at the end, the growth after warm-up
 (%), the slope of a linear fit of RSS against wall time over the missions after warm-up
@@ -42,6 +48,7 @@ mission raised; 1 otherwise, saying which. Writes `--out` (default benchmarks/so
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import math
@@ -71,6 +78,40 @@ GROWTH_LIMIT_PCT = 5.0
 console = Console()
 if not console.is_terminal:
     console.width = 160
+
+
+class _Mallinfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                               "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def _glibc() -> ctypes.CDLL | None:
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = _Mallinfo2  # glibc >= 2.33
+        libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+GLIBC = _glibc()
+
+
+def heap_mb() -> tuple[float, float] | None:
+    """glibc's (in use, free but held) MB over all arenas; None off glibc."""
+    if GLIBC is None:
+        return None
+    m = GLIBC.mallinfo2()
+    return (m.uordblks + m.hblkhd) / 2**20, m.fordblks / 2**20
+
+
+def trim() -> bool:
+    """Hand glibc's free pages back to the kernel (malloc_trim(0)); False off glibc."""
+    if GLIBC is None:
+        return False
+    GLIBC.malloc_trim(0)  # its return value says only whether anything was released
+    return True
 
 
 def rss_mb() -> tuple[float, str]:
@@ -116,6 +157,7 @@ def merge_into(total: TickHistogram, h: TickHistogram) -> None:
 
 
 def summarize(missions: list[dict], hist: TickHistogram, budget: float, gate: str) -> dict:
+    """The soak's figures and verdict; `rss_mb` of each mission is the gated RSS."""
     ok = [m for m in missions if "error" not in m]
     rss = np.array([m["rss_mb"] for m in missions])
     t_h = np.array([m["t_end_s"] for m in missions]) / 3600.0
@@ -125,6 +167,12 @@ def summarize(missions: list[dict], hist: TickHistogram, budget: float, gate: st
         out["rss_after_warmup_mb"] = float(rss[0])
         out["rss_end_mb"] = float(rss[-1])
         out["rss_max_after_warmup_mb"] = float(rss.max())
+    for key in ("rss_raw_mb", "heap_in_use_mb"):  # the untrimmed RSS and glibc's live bytes, reported
+        v = [m[key] for m in missions if m.get(key) is not None]
+        name = key.removesuffix("_mb")
+        out[f"{name}_after_warmup_mb"] = v[0] if v else None
+        out[f"{name}_end_mb"] = v[-1] if v else None
+        out[f"{name}_growth_pct"] = float(100.0 * (v[-1] - v[0]) / v[0]) if len(v) >= 2 else None
     if len(missions) >= 2:
         out["rss_growth_pct"] = float(100.0 * (rss[-1] - rss[0]) / rss[0])
         out["rss_max_growth_pct"] = float(100.0 * (rss.max() - rss[0]) / rss[0])
@@ -183,6 +231,8 @@ def main() -> int:
                     help="controller mass/inertia error drawn per mission within ±this (the campaign's)")
     ap.add_argument("--results", type=Path, default=None,
                     help="also append each mission's result line here (a campaign's results.jsonl format)")
+    ap.add_argument("--no-trim", action="store_true",
+                    help="gate on the RSS as glibc leaves it (no malloc_trim before the reading)")
     ap.add_argument("--out", type=Path, default=HERE / "soak.json")
     a = ap.parse_args()
     if not a.minutes > 0:
@@ -233,7 +283,11 @@ def main() -> int:
                         "overrun_trips": sum(t["reason"] == "overrun" for t in r["safety_trips"])}
             del r
             gc.collect()
-            rec["rss_mb"], _ = rss_mb()
+            rec["rss_raw_mb"], _ = rss_mb()
+            heap = heap_mb()
+            rec["heap_in_use_mb"], rec["heap_free_held_mb"] = heap if heap else (None, None)
+            trimmed = not a.no_trim and trim()
+            rec["rss_mb"] = rss_mb()[0] if trimmed else rec["rss_raw_mb"]
             rec["t_end_s"] = time.perf_counter() - t0
             missions.append(rec)
             tm = rec.get("timing")
@@ -242,7 +296,9 @@ def main() -> int:
                 + (f"sim {rec['sim_time_s']:6.1f} s  wall {rec['wall_time_s']:6.1f} s  tick p50/p99/max "
                    f"{tm['p50_s'] * 1e3:.2f}/{tm['p99_s'] * 1e3:.2f}/{tm['max_s'] * 1e3:.1f} ms  "
                    f"overruns {tm['overruns_total']}" if tm else rec.get("error", ""))
-                + f"  RSS {rec['rss_mb']:.1f} MB  (t = {rec['t_end_s'] / 60:.1f} min)", highlight=False)
+                + f"  RSS {rec['rss_raw_mb']:.1f} MB, trimmed {rec['rss_mb']:.1f} MB"
+                + (f", heap in use {rec['heap_in_use_mb']:.1f} MB" if rec["heap_in_use_mb"] is not None else "")
+                + f"  (t = {rec['t_end_s'] / 60:.1f} min)", highlight=False)
             seed += 1
     except KeyboardInterrupt:
         interrupted = True
@@ -263,6 +319,10 @@ def main() -> int:
                                               f"{fmt(s.get('rss_end_mb'))} MB"),
         ("RSS growth after warm-up (end; max)", f"{fmt(s['rss_growth_pct'])} %; {fmt(s['rss_max_growth_pct'])} %"),
         ("RSS slope (linear fit after warm-up)", f"{fmt(s['rss_slope_mb_per_h'])} MB/h"),
+        ("untrimmed RSS after warm-up / end / growth", f"{fmt(s['rss_raw_after_warmup_mb'])} / "
+         f"{fmt(s['rss_raw_end_mb'])} MB / {fmt(s['rss_raw_growth_pct'])} %"),
+        ("glibc heap in use after warm-up / end / growth", f"{fmt(s['heap_in_use_after_warmup_mb'])} / "
+         f"{fmt(s['heap_in_use_end_mb'])} MB / {fmt(s['heap_in_use_growth_pct'])} %"),
         ("scheduler / pace", f"{grant.describe()} / " + (f"≤ {a.pace:g}x real time" if a.pace > 0 else "free")),
         ("outcomes", ", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) or "—"),
         ("tick p99 per mission (measured)", ", ".join(fmt(p, 1e3) for p in s["tick_p99_per_mission_s"]) + " ms"),
@@ -279,6 +339,7 @@ def main() -> int:
     doc = {"settings": {"minutes": a.minutes, "first_seed": a.seed, "gate": a.gate, "max_time_s": a.max_time,
                         "model_error": a.model_error, "results": None if a.results is None else str(a.results),
                         "growth_limit_pct": GROWTH_LIMIT_PCT, "rss_source": rss_source,
+                        "rss_gate": "untrimmed" if a.no_trim else "after malloc_trim(0)",
                         "interrupted": interrupted, "pace": a.pace, "rt_priority": a.rt_priority,
                         "scheduler": grant.describe(), "rt_runtime_us": grant.rt_runtime_us},
            "machine": machine(), "rss_start_mb": rss0, "wall_s": time.perf_counter() - t0,
