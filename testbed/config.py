@@ -209,6 +209,8 @@ class ZenohConfig(_Section):
     user: str | None = None
     password: str | None = None
     acl_file: str | None = None
+    # The serving node's accounts (one user:password per line, mode 600, out of the repo).
+    users_file: str | None = None
 
 
 class TestbedConfig(_Section):

@@ -292,7 +292,7 @@ class Dashboard:
                 raise DashboardError(f"zenoh.acl_file: cannot read {self.acl_file}: {e.strerror}") from None
         # client mode, connecting only; the ACL is the node's business (as `testbed ctl`)
         self._zc = zc.model_copy(update={"mode": "client", "listen": [], "connect": self.endpoints,
-                                         "acl_file": None})
+                                         "acl_file": None, "users_file": None})
         self.host, self.port = host, port
         self.data_dir = data_dir or Path(str(resources.files("testbed") / "data" / "dashboard"))
         self.command_timeout = command_timeout

@@ -393,7 +393,8 @@ def zenoh_config(zc: ZenohConfig, *, listen: list[str] | None = None, connect: l
     """A zenoh.Config from the [zenoh] section: mode and endpoints (arguments override
     them), multicast scouting always off, and with `acl_file` (a json5 such as the lab
     config) as the base; `user`/`password` authenticate this session, `users_file` (a
-    `user:password` per line) makes it check the sessions that connect to it.
+    `user:password` per line; the argument, else the section's) makes it check the
+    sessions that connect to it.
     """
     if zc.acl_file:
         try:
@@ -421,7 +422,13 @@ def zenoh_config(zc: ZenohConfig, *, listen: list[str] | None = None, connect: l
     if zc.user is not None:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(zc.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(zc.password or ""))
+    users_file = users_file if users_file is not None else zc.users_file
     if users_file is not None:
+        # zenoh reads it only when the session opens, with an error that does not name it
+        try:
+            Path(users_file).read_bytes()
+        except OSError as e:
+            raise ValueError(f"zenoh.users_file: cannot read {users_file}: {e.strerror}") from None
         conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
     return conf
 

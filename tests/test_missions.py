@@ -80,3 +80,17 @@ def test_sim_cli_refuses_a_bad_scenario(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     assert "robot.pose" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_sim_cli_names_an_unreadable_users_file(tmp_path):
+    from testbed.config import default_toml_text  # noqa: PLC0415
+
+    missing = tmp_path / "zenoh_users"
+    cfg = tmp_path / "lab.toml"
+    users = f"connect = []\nusers_file = {json.dumps(str(missing))}"
+    cfg.write_text(default_toml_text().replace("connect = []", users, 1))
+    p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--config", str(cfg), "--no-record"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert f"error: zenoh.users_file: cannot read {missing}: No such file or directory" in p.stderr
+    assert "Traceback" not in p.stderr

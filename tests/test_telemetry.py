@@ -165,6 +165,21 @@ def test_configs_never_scout_by_multicast(cfg):
     assert json.loads(lab.get_json("access_control/enabled")) is True
 
 
+
+def test_the_serving_nodes_users_file_comes_from_the_toml_and_must_be_readable(cfg, tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("operator:op-secret\n")
+    conf = zenoh_config(cfg.zenoh.model_copy(update={"users_file": str(users)}))
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(users)
+    other = tmp_path / "other.txt"
+    other.write_text("viewer:v\n")
+    conf = zenoh_config(cfg.zenoh.model_copy(update={"users_file": str(users)}), users_file=other)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(other)  # the argument wins
+    missing = tmp_path / "missing.txt"
+    with pytest.raises(ValueError, match=r"^zenoh.users_file: cannot read .*missing.txt: No such file or directory$"):
+        zenoh_config(cfg.zenoh.model_copy(update={"users_file": str(missing)}))
+
+
 # -- sessions ----------------------------------------------------------------------
 _SUBSCRIBER = textwrap.dedent("""
     import json, sys, zenoh

@@ -71,7 +71,7 @@ def client_zenoh(zc: ZenohConfig, connect: list[str] | None = None, user: str | 
     if password is not None and user is None:
         raise ValueError("a password without a user: give --user (or TESTBED_ZENOH_USER)")
     return zc.model_copy(update={"mode": "client", "listen": [], "connect": endpoints, "user": user,
-                                 "password": password, "acl_file": None})
+                                 "password": password, "acl_file": None, "users_file": None})
 
 
 # -- options shared by every sub-command --------------------------------------------
