@@ -10,7 +10,11 @@ cyclic path, which never blocks and never uses SDO or `BaseNode402`
 read the TPDOs, heartbeats and EMCYs that arrived. The enable sequence
 (shutdown → switch on → enable operation), fault reset and quick stop are
 driven by the controlword of the cyclic RPDO, watching the statusword of the
-cyclic TPDO, so they progress one cycle at a time.
+cyclic TPDO, so they progress one cycle at a time. A drive found in FAULT
+before it was first enabled (a fault latched from the last run, a drive
+powered up faulted) gets one fault reset as the first step of its enable
+sequence (CiA 402 transition 15); a fault that comes back, or any fault once
+the drive has been enabled, stays latched for the operator (`fault_reset`).
 
 Start-up SDO without threads (determinism, DESIGN §5): the SDO client of
 `canopen` sends a request and then waits on its response queue. In a
@@ -145,6 +149,8 @@ class _Drive:
         self.fault: DriveFault | None = None
         self.reset_phase = 0  # fault reset: 1 = send 0x0000, 2 = send the 0x0080 edge
         self.started = False
+        self.was_enabled = False  # reached OPERATION ENABLED since start()
+        self.startup_reset = False  # its one start-up fault reset is used
 
 
 class JointDrives:
@@ -169,6 +175,7 @@ class JointDrives:
         self._qs_latched = False  # quick_stop() holds until enable()
         self.faults_new: list[DriveFault] = []
         self.fault_log: list[DriveFault] = []
+        self.startup_resets: list[DriveFault] = []  # the faults start-up reset (also in fault_log)
         self.syncs = 0
         self._sync_t: float | None = None
         self._next_master_hb = -math.inf
@@ -218,6 +225,7 @@ class JointDrives:
                 d.node.sdo.__dict__.pop("RESPONSE_TIMEOUT", None)
         for d in self.drives:
             d.started = True
+            d.was_enabled = d.startup_reset = False
             d.hb_t = t  # supervision grace: the first heartbeat is due within one period
             d.hb_lost = False
         self._next_master_hb = t
@@ -330,6 +338,13 @@ class JointDrives:
 
     def _controlword(self, d: _Drive) -> int:
         s = d.state
+        d.was_enabled |= s is State402.OPERATION_ENABLED
+        if s is State402.FAULT and self.want_enabled and not d.was_enabled and not d.startup_reset \
+                and d.reset_phase == 0 and d.fault is not None:
+            # Faulted before its first enable: one reset (see the module docstring).
+            d.startup_reset = True
+            self.startup_resets.append(d.fault)
+            self.fault_reset(d.joint)
         if d.reset_phase == 1:
             d.reset_phase = 2
             return od.CW_DISABLE_VOLTAGE

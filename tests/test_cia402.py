@@ -324,6 +324,46 @@ def test_emcy_gives_a_typed_fault_and_fault_reset_brings_the_drive_back(rig):
     assert rig.cycle().joints.valid.all()
 
 
+
+def test_a_drive_faulted_before_start_up_gets_one_reset_and_enables(rig):
+    """A fault latched before this run (e.g. the last run's) is reset once by start-up."""
+    rig.mock.faults.drive_fault("theta2", 0x2310)  # the cause is gone: the fault is only latched
+    assert rig.mock.drives[1].state is State402.FAULT
+    rig.start()
+    n = rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=40)
+    assert n <= 16
+    drives = rig.nodes.drives
+    assert [(f.joint, f.node_id) for f in drives.startup_resets] == [("theta2", 2)]
+    assert drives.startup_resets[0] in rig.nodes.health().drives.fault_log  # the operator still sees it
+    assert rig.nodes.health().drives.active_faults == [None] * 4
+    assert rig.mock.drives[1].error_code == 0
+
+
+def test_a_fault_that_comes_back_at_start_up_stays_latched(rig):
+    """One reset only: a drive that faults again (its cause persists) stays in FAULT, named."""
+    rig.mock.faults.drive_fault("theta2", 0x2310)
+
+    def cause_persists(t, meas):
+        if rig.mock.drives[1].state is not State402.FAULT:
+            rig.mock.faults.drive_fault("theta2", 0x2310)
+
+    rig.start()
+    rig.run(0.5, extra=cause_persists)
+    h = rig.nodes.health().drives
+    assert len(rig.nodes.drives.startup_resets) == 1
+    assert states(rig)[1] == "FAULT" and not h.all_enabled
+    assert str(h.active_faults[1]) == "theta2 (node 2) emcy 0x2310: continuous over-current"
+
+
+def test_a_fault_after_the_first_enable_is_not_reset_by_the_master(rig):
+    rig.start()
+    rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=20)
+    rig.mock.faults.drive_fault("theta1", 0x2310)
+    rig.run(0.5)
+    assert states(rig)[0] == "FAULT"
+    assert rig.nodes.drives.startup_resets == []
+    assert rig.nodes.health().drives.active_faults[0] is not None
+
 def test_quick_stop_holds_position_and_re_enables(rig):
     rig.start()
     rig.run(0.1)

@@ -65,3 +65,15 @@ def test_start_up_that_never_gets_a_vision_fix_ends_aborted_and_says_why():
     assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: no consistent vision fix "
                                               "(estimator not initialized)")
     assert np.all(io.valves[-1].on_times == 0.0)
+
+
+def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
+    rt, io = _runtime()
+    fault = "theta2 (node 2) emcy 0x2310: continuous over-current"
+    io.ready = lambda t: False  # the drive never enables
+    base = io.safety_inputs
+    io.safety_inputs = lambda t: base(t) | {"drive_faults": {"theta2": fault}}
+    end = rt.run(max_time=60.0)
+    assert (end.outcome, end.reason) == ("aborted", "startup")
+    assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: devices not reporting "
+                                              f"(drive fault: {fault})")
