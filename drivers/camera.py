@@ -109,6 +109,14 @@ class CameraSource:
         for label, prop, value in settings:
             if not self._cap.set(prop, value):
                 self.warnings.append(f"{self.name}: the backend refused {label} = {value:g}")
+        # The calibration (and the vision's camera model) is for one image size: a camera in
+        # another mode gives frames the pipeline would refuse one by one ("wrong_size").
+        got = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if width and height and all(got) and got != (int(width), int(height)):
+            self._cap.release()
+            raise CameraError(f"{self.name}: gives {got[0]}x{got[1]} images, the config's camera is "
+                              f"{int(width)}x{int(height)} (camera.width, camera.height): set the camera's "
+                              "mode, or calibrate and configure that size")
 
     # -- grabbing -------------------------------------------------------------
     def poll(self) -> bool:
@@ -276,12 +284,17 @@ class ImageFolderSource:
 
 
 def open_source(spec: str, *, fps: float | None = None, latency: float = 0.0, exposure: float | None = None,
-                gain: float | None = None, clock: Callable[[], float] = time.monotonic) -> FrameSource:
+                gain: float | None = None, size: tuple[int, int] | None = None,
+                clock: Callable[[], float] = time.monotonic, capture_factory: Callable | None = None) -> FrameSource:
     """A source from a command-line spec: a device index or /dev/videoN, a GStreamer
-    pipeline (contains "!"), a video file, an image file or a folder of images."""
+    pipeline (contains "!"), a video file, an image file or a folder of images.
+
+    `size` (width, height): the image size a live camera is set to, and must then give."""
     if spec.isdigit() or spec.startswith("/dev/video") or "!" in spec:
         dev: int | str = int(spec) if spec.isdigit() else spec
-        cam = CameraSource(dev, fps=fps, exposure=exposure, gain=gain, latency=latency, clock=clock)
+        width, height = size if size is not None else (None, None)
+        cam = CameraSource(dev, width=width, height=height, fps=fps, exposure=exposure, gain=gain,
+                           latency=latency, clock=clock, capture_factory=capture_factory)
         return cam.start()
     p = Path(spec)
     if p.is_dir() or p.suffix.lower() in IMAGE_SUFFIXES:

@@ -107,7 +107,8 @@ class HardwareIO(CanLoopIO):
             self.vision = RemoteVision(session, cfg.robot.name)
         else:
             try:
-                source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure, clock=self.clock)
+                source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure,
+                                     size=(c.width, c.height), clock=self.clock)
             except Exception:
                 self.nodes.close()
                 raise

@@ -185,3 +185,31 @@ def test_the_mock_camera_is_a_frame_source():
     cam.render(0.0, np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.5, -0.2]), np.zeros(3))
     f = cam.read()
     assert f is not None and f.t == 0.0 and cam.read() is None and not cam.exhausted
+
+
+class ModeCapture(FakeCapture):
+    """A camera with one image mode: it reports `mode` whatever it was asked (None: what it was set to)."""
+
+    def __init__(self, mode=None):
+        super().__init__()
+        self.mode = mode
+
+    def get(self, prop):
+        keys = {cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1}
+        if prop in keys:
+            return float(self.mode[keys[prop]]) if self.mode else self.settings.get(prop, 0.0)
+        return super().get(prop)
+
+
+def test_a_live_camera_is_set_to_the_configured_size_and_must_give_it():
+    c = default_config().camera
+    size = (c.width, c.height)
+    fake = ModeCapture()
+    src = open_source("/dev/video0", size=size, capture_factory=lambda dev, api: fake)
+    src.close()
+    assert (fake.settings[cv2.CAP_PROP_FRAME_WIDTH], fake.settings[cv2.CAP_PROP_FRAME_HEIGHT]) == size
+    stuck = ModeCapture(mode=(640, 480))  # a camera left in another mode
+    with pytest.raises(CameraError, match=rf"^camera:/dev/video0: gives 640x480 images, the config's camera is "
+                                          rf"{c.width}x{c.height} \(camera.width, camera.height\)"):
+        open_source("/dev/video0", size=size, capture_factory=lambda dev, api: stuck)
+    assert stuck.released

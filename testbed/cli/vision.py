@@ -199,7 +199,8 @@ def vision_cmd(
 
             src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
         else:
-            src = open_source(source, fps=fps, latency=cfg.camera.latency)
+            src = open_source(source, fps=fps, latency=cfg.camera.latency,
+                              size=(cfg.camera.width, cfg.camera.height))
     except CameraError as e:
         fail(str(e))
     pipeline = None
