@@ -312,10 +312,8 @@ class MissionEKF:
         self._Hj: dict = {}
         self._all_joints = np.arange(4)
         self._base_model = _pose_model(BASE_POSE)
-        self._floors = {n: np.diag([tn.vision_marker_floor ** 2 / n] * 2 + [tn.vision_angle_floor ** 2 / n])
-                        for n in range(1, 9)}
-        self._edge_floors = {n: np.diag([tn.arm_edge_sigma ** 2 / n] * 2 + [tn.arm_edge_angle_sigma ** 2 / n])
-                             for n in range(1, 9)}
+        self._floors = _pose_floors(tn.vision_marker_floor, tn.vision_angle_floor)
+        self._edge_floors = _pose_floors(tn.arm_edge_sigma, tn.arm_edge_angle_sigma)
         self._object_model = _pose_model(OBJ_POSE)
         self._cap = 1024  # records; the history is pruned by time long before (125 at 250 Hz)
         lim = cfg.limits
@@ -704,8 +702,9 @@ class MissionEKF:
             return None
         return _Item("vision_base", pose, cov, self._base_model, (2,))
 
-    def _floor(self, n_markers: int, floors: dict | None = None) -> np.ndarray:
-        return (floors or self._floors)[min(max(int(n_markers), 1), 8)]
+    def _floor(self, n_markers: int, floors: dict[int, np.ndarray] | None = None) -> np.ndarray:
+        """The vision floor (or `floors`) for a pose from n markers."""
+        return (self._floors if floors is None else floors)[min(max(int(n_markers), 1), 8)]
 
     def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray, n_markers: int) -> _Item | None:
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
@@ -1108,6 +1107,11 @@ class MissionEKF:
             nis_dof={k: v.dof_sum / v.accepted if v.accepted else math.nan
                      for k, v in st.items()},
             last_update={k: v.last for k, v in st.items()}, object_reacquired=self.object_reacquired)
+
+
+def _pose_floors(sigma: float, angle_sigma: float) -> dict[int, np.ndarray]:
+    """A pose covariance floor per marker count n = 1..8: σ²/n on x and y, σθ²/n on θ."""
+    return {n: np.diag([sigma ** 2 / n] * 2 + [angle_sigma ** 2 / n]) for n in range(1, 9)}
 
 
 def _finite(*arrays) -> bool:

@@ -189,10 +189,13 @@ class Runtime:
             if io.ready(t) and self.source.ready and self.safety.arm(t):
                 return self._wait_for_start(t) if self.wait_for_start else t
             if t - t0 > self.startup_timeout:
-                faults = "; ".join(inputs.drive_faults.values())  # a drive in FAULT: which and why
-                why = ("devices not reporting" + (f" (drive fault: {faults})" if faults else "") if not io.ready(t) else
-                       "no consistent vision fix (estimator not initialized)" if not self.source.ready else
-                       "safety not armable: " + ", ".join(r.value for r in self.safety.blocking()))
+                if not io.ready(t):
+                    faults = "; ".join(inputs.drive_faults.values())  # a drive in FAULT: which and why
+                    why = "devices not reporting" + (f" (drive fault: {faults})" if faults else "")
+                elif not self.source.ready:
+                    why = "no consistent vision fix (estimator not initialized)"
+                else:
+                    why = "safety not armable: " + ", ".join(r.value for r in self.safety.blocking())
                 raise StartupError(f"start-up did not complete within {self.startup_timeout:g} s: {why}")
             io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
