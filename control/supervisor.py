@@ -276,9 +276,11 @@ class Supervisor:
             if self._footprint_on_table(state.q, back):
                 self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "preset", self._build_preset))
                 return self._translate(t0, state, "standoff", back)
-            if gap < -0.002:  # no room to back off, and Γ already meets the ε_A margin
-                self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifted within ε_A of Γ and the table "
-                                                    "leaves no room to back off")
+            # No room to back off. The preset goes ahead while Γ, with its boundary layer, stays
+            # clear of the rod for the whole move (requirement (a)); only ε_A's margin is spent.
+            if gap + self.cfg.control.eps_A - need < 0.002:
+                self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into Γ during the arm preset and the "
+                                                    "table leaves no room to back off")
                 return Hold("abort", self._pose_now(state), t0)
         return self._joint_move_builder(self.grasp_cfg.joints)(t0, state)
 
@@ -360,11 +362,33 @@ class Supervisor:
         for i, goal in enumerate(legs[1:-1]):
             self._steps.insert(i, Step(Phase.P1_ALIGNMENT, f"translate_{i + 2}",
                                        lambda t1, s, g=goal: self._translate(t1, s, "translate", g)))
-        if len(legs) > 1:  # the last leg aims at where the pre-approach point is by then
-            self._steps.insert(len(legs) - 2, Step(
-                Phase.P1_ALIGNMENT, f"translate_{len(legs)}",
-                lambda t1, s: self._translate(t1, s, "translate", self._pre_approach(s)[0])))
+        # Every candidate has two legs or more; the last aims at where the pre-approach point
+        # is by then.
+        self._steps.insert(len(legs) - 2, Step(Phase.P1_ALIGNMENT, f"translate_{len(legs)}", self._build_last_leg))
         return self._translate(t0, state, "translate", legs[0], start)
+
+    def _build_last_leg(self, t0: float, state: RobotState) -> Maneuver:
+        """The leg onto the pre-approach point, led by the rod's drift over the leg and the
+        preset: on its air bearing the rod keeps moving (a table tilt of 5 µrad brings it to
+        4 mm/s within a long alignment), and a robot that stops where the point was when the
+        leg began finds Γ inside ε_A of the rod (random:64: 9 cm closer after a 23 s leg).
+        Led as far as the table allows, and not at all where the led path is not clear."""
+        c_pre = self._pre_approach(state)[0]
+        vel = self._goal(state)[3]
+        preset = self._joint_move_builder(self.grasp_cfg.joints)(t0, state).duration
+        goal = c_pre
+        for _ in range(2):  # the lead changes the leg's length, so its duration: once more
+            goal = c_pre + vel * (self._translate(t0, state, "translate", goal).duration + preset)
+        lead = goal - c_pre
+        lo, hi = 0.0, 1.0
+        if not self._footprint_on_table(state.q, goal):
+            for _ in range(10):  # the largest fraction of the lead that keeps the robot on the table
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if self._footprint_on_table(state.q, c_pre + mid * lead) else (lo, mid)
+            goal = c_pre + lo * lead
+        if not self._path_clear(state, [self._pose_now(state).centroid, goal]):
+            goal = c_pre
+        return self._translate(t0, state, "translate", goal)
 
     def _path_clear(self, state: RobotState, points: list[np.ndarray]) -> bool:
         q = state.q.copy()

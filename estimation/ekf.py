@@ -168,11 +168,14 @@ class EkfTuning:
     grasp_angle_sigma: float = math.radians(0.2)  # rad
     # An arm beside a rod marker before the grasp (set_object_contact) pulls its corner
     # refinement: 0.25-0.45 mm on the mock with both rod markers, up to 1 mm with one. Its
-    # views are kept with this floor per marker (n markers: / √n) rather than dropped: the
-    # final approach creeps for up to 10 s, and a rod coasting that long on its air bearing
-    # drifted 2-2.5 mm from its velocity error alone (Monte Carlo random:154, 3.97 mm at grasp).
+    # views are kept with this floor at the markers seen (n markers: / √n) rather than
+    # dropped: the final approach creeps for up to 10 s, and a rod coasting that long on its
+    # air bearing drifted 2-2.5 mm from its velocity error alone (Monte Carlo random:154,
+    # 3.97 mm at grasp). The floor takes the shape of the view's own covariance (see
+    # `_edge_floor`): a view from one 60 mm marker has its heading from that marker's corners
+    # alone, and a 1 mm pull of one edge turns it by 0.5°, 2 mm at the far gripping point
+    # (random:44, aborted non-monotone at 1.5 mm from contact).
     arm_edge_sigma: float = 7.0e-4  # m
-    arm_edge_angle_sigma: float = math.radians(0.2)  # rad
     # Vision error floor, added to every pose observation's covariance (per axis, for a pose
     # from ONE marker; n markers: / √n). The pipeline's covariance is its per-frame noise,
     # but a marker's corners also carry errors that persist from frame to frame: the
@@ -313,7 +316,6 @@ class MissionEKF:
         self._all_joints = np.arange(4)
         self._base_model = _pose_model(BASE_POSE)
         self._floors = _pose_floors(tn.vision_marker_floor, tn.vision_angle_floor)
-        self._edge_floors = _pose_floors(tn.arm_edge_sigma, tn.arm_edge_angle_sigma)
         self._object_model = _pose_model(OBJ_POSE)
         self._cap = 1024  # records; the history is pruned by time long before (125 at 250 Hz)
         lim = cfg.limits
@@ -702,17 +704,18 @@ class MissionEKF:
             return None
         return _Item("vision_base", pose, cov, self._base_model, (2,))
 
-    def _floor(self, n_markers: int, floors: dict[int, np.ndarray] | None = None) -> np.ndarray:
-        """The vision floor (or `floors`) for a pose from n markers."""
-        return (self._floors if floors is None else floors)[min(max(int(n_markers), 1), 8)]
+    def _floor(self, n_markers: int) -> np.ndarray:
+        """The vision floor for a pose from n markers."""
+        return self._floors[min(max(int(n_markers), 1), 8)]
 
     def _object_item(self, t: float, pose: np.ndarray, cov: np.ndarray, n_markers: int) -> _Item | None:
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             self._stats["vision_object"].dropped += 1
             return None
-        cov = cov + self._floor(n_markers)
+        floor = self._floor(n_markers)
         if self._object_contact and self._grasp is None:
-            cov = cov + self._floor(n_markers, self._edge_floors)
+            floor = floor + _edge_floor(cov, self.tuning.arm_edge_sigma ** 2 / max(int(n_markers), 1))
+        cov = cov + floor
         self._last_obj_t = t
         if not self.initialized:
             self._fix(t).obj = (pose, cov)
@@ -1107,6 +1110,20 @@ class MissionEKF:
             nis_dof={k: v.dof_sum / v.accepted if v.accepted else math.nan
                      for k, v in st.items()},
             last_update={k: v.last for k, v in st.items()}, object_reacquired=self.object_reacquired)
+
+
+def _edge_floor(cov: np.ndarray, var: float) -> np.ndarray:
+    """The view's covariance scaled so that its position variance at the markers seen is
+    `var` per axis: a corner pull acts like more corner noise, so it keeps the fit's geometry
+    (the heading of one marker from its own corners, the lever from the markers to the
+    body's origin). The position at the markers is the position given the heading (Schur
+    complement of θ). A covariance without that shape gets `var` on x and y alone."""
+    c = np.asarray(cov, float)
+    at_markers = c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2] if c[2, 2] > 0 else c[:2, :2]
+    per_axis = 0.5 * float(np.trace(at_markers))
+    if not per_axis > 0.0 or not math.isfinite(per_axis):
+        return np.diag([var, var, 0.0])
+    return c * (var / per_axis)
 
 
 def _pose_floors(sigma: float, angle_sigma: float) -> dict[int, np.ndarray]:

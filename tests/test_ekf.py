@@ -24,9 +24,9 @@ import pytest
 from scipy.stats import chi2
 
 from testbed.config import JOINT_NAMES, default_config
-from testbed.estimation.ekf import EkfTuning, MissionEKF
+from testbed.estimation.ekf import EkfTuning, MissionEKF, _edge_floor
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE, ValveSchedule, pose_from_points
-from testbed.estimation.vision import VisionPipeline
+from testbed.estimation.vision import VisionPipeline, fit_rigid, square_corners
 from testbed.messages import (
     GripPointsObservation,
     GyroMeasurement,
@@ -602,3 +602,50 @@ def test_a_view_of_the_rod_beside_an_arm_is_fused_with_the_arm_edge_floor():
         expected[contact] = 4e-4 * P / (P + R)
         assert step[contact] == pytest.approx(expected[contact], rel=0.05)
     assert step[True] < 0.5 * step[False]
+
+
+def _one_marker_fit(heading_error: float = 0.0):
+    """The rod (at the origin, heading 0) seen through one of its markers alone, with 0.1 mm
+    corner noise, the marker's corners turned about its centre by `heading_error`."""
+    m = CFG.markers_on("object")[0]
+    model = np.asarray(m.position) + square_corners(m.size)
+    seen = np.asarray(m.position) + square_corners(m.size) @ rot(heading_error).T
+    return m, fit_rigid(model, seen, np.repeat(np.eye(2)[None] / 1e-4 ** 2, 4, axis=0))
+
+
+def test_the_arm_edge_floor_of_a_one_marker_view_keeps_the_fit_geometry():
+    """σ per axis at the marker seen, and the heading that marker's corners give: a pull
+    σ of one edge turns a marker of side s by σ√2/s (0.95° for 0.7 mm on 60 mm), carried
+    to the rod's origin by the marker's lever."""
+    m, fit = _one_marker_fit()
+    var = 7e-4 ** 2
+    floor = _edge_floor(fit.cov, var)
+    assert math.sqrt(floor[2, 2]) == pytest.approx(math.sqrt(2 * var) / m.size, rel=0.02)
+    lever = np.array([[1.0, 0.0, -m.position[1]], [0.0, 1.0, m.position[0]]])  # δp = δc + δθ J p
+    assert lever @ floor @ lever.T == pytest.approx(np.eye(2) * var, rel=0.02, abs=var * 0.02)
+    # Not a pose covariance (no heading variance): the floor falls back to x and y alone.
+    assert np.allclose(_edge_floor(np.zeros((3, 3)), var), np.diag([var, var, 0.0]))
+
+
+def test_a_one_marker_view_beside_an_arm_barely_turns_the_rod():
+    """random:44: one rod marker seen, an arm's edge beside it, the view turned about that
+    marker (0.1° here, 1.5σ of the fit's own noise, so the open view is not gated out; the
+    mock's pull reached 0.5°). Beside the arm the rod's heading moves by less than 2 % of
+    what the same view moves it in the open (a diagonal 0.2° floor, the one before, let
+    10 % through: 60 Hz of that carried the far gripping point 2 mm off)."""
+    run = simulate(1)
+    turn = {}
+    for contact in (False, True):
+        ekf = MissionEKF(CFG, tuning=SYNTHETIC)
+        replay(run, ekf, until=2.0)
+        ekf.set_object_contact(contact)
+        x0 = ekf.x[OBJ_POSE].copy()
+        m, fit = _one_marker_fit(math.radians(0.1))
+        # The fit's offset from the truth, applied to the estimate: the same view of this rod.
+        c, s_ = math.cos(x0[2]), math.sin(x0[2])
+        d = fit.pose
+        z = np.array([x0[0] + c * d[0] - s_ * d[1], x0[1] + s_ * d[0] + c * d[1], x0[2] + d[2]])
+        Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        assert ekf.update_vision(PoseObservation(ekf.t, "object", z, Rz @ fit.cov @ Rz.T, 1))
+        turn[contact] = abs(wrap(ekf.x[OBJ_POSE][2] - x0[2]))
+    assert turn[True] < 0.02 * turn[False]

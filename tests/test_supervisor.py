@@ -75,3 +75,55 @@ def test_infeasible_plan_is_reported_as_infeasible():
     status = sup.step(0.0, st)
     assert sup.phase is Phase.ABORT and sup.outcome == "infeasible"
     assert Reason.INFEASIBLE.value in _reasons(status.events)
+
+
+def _drifting(st: RobotState, v: np.ndarray, q: np.ndarray | None = None,
+              object_pose: np.ndarray | None = None) -> RobotState:
+    return RobotState(t=0.0, q=st.q if q is None else q, qd=st.qd,
+                      object_pose=st.object_pose if object_pose is None else object_pose,
+                      object_vel=np.array([v[0], v[1], 0.0]))
+
+
+def test_the_last_alignment_leg_leads_a_drifting_rod_as_far_as_the_table_allows():
+    """random:64: the rod drifting at 3 mm/s toward the robot. The leg onto the pre-approach
+    point ends where that point will be when the leg and the arm preset are over; a drift that
+    would lead it off the table is followed up to the table's keep-out, not past it."""
+    sup, st = _start("default")
+    n_o = sup.geom.approach_direction(st.object_pose)
+    c_pre = sup._pre_approach(st)[0]
+    preset = sup._joint_move_builder(sup.grasp_cfg.joints)(0.0, st).duration
+    v = -0.003 * n_o
+    leg = sup._build_last_leg(0.0, _drifting(st, v))
+    end = leg.setpoint(leg.duration, st).centroid
+    np.testing.assert_allclose(end, c_pre + v * (leg.duration + preset), atol=1e-3)
+    assert np.linalg.norm(end - c_pre) > 0.04  # 3 mm/s over 12 s of leg and 4.6 s of preset
+    fast = _drifting(st, -0.08 * n_o)  # would lead the robot ~1.5 m back, past the table edge
+    end = sup._build_last_leg(0.0, fast).setpoint(1e3, fast).centroid
+    assert sup._footprint_on_table(st.q, end)
+    assert not sup._footprint_on_table(st.q, end - 0.005 * n_o)
+
+
+def test_the_preset_spends_eps_a_only_while_the_layer_holds_against_the_table_edge():
+    """The robot backed against the table edge, Γ 30 mm from the rod (inside ε_A = 50 mm): no
+    room to back off. A rod at rest cannot reach Γ during the preset, so the arms go to their
+    grasp joints; a rod closing at 10 mm/s would cover 45 mm meanwhile, so the plan stops with
+    no_safe_path before any arm moves."""
+    sup, st = _start("default")
+    n_o = sup.geom.approach_direction(st.object_pose)
+    q = st.q.copy()
+    c = sup._pose_now(st).centroid
+    lo, hi = -1.0, 0.0  # the robot slid back along -n_o to the last position on the table
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if sup._footprint_on_table(q, c + mid * n_o) else (mid, hi)
+    q[5:7] += hi * n_o
+    disc = sup.geom.swept_region(q, sup.layer)
+    obj = np.asarray(st.object_pose, float).copy()
+    obj[:2] -= (disc.distance(sup.geom.object_polygon(obj)) - 0.030) * n_o
+    assert abs(disc.distance(sup.geom.object_polygon(obj)) - 0.030) < 1e-4
+    still = _drifting(st, np.zeros(2), q, obj)
+    m = sup._build_preset(0.0, still)
+    assert sup.phase is not Phase.ABORT and m.name == "joints"
+    np.testing.assert_allclose(m.setpoint(m.duration, still).joints, sup.grasp_cfg.joints, atol=1e-9)
+    sup._build_preset(0.0, _drifting(st, -0.010 * n_o, q, obj))
+    assert sup.phase is Phase.ABORT and sup.reason == Reason.NO_SAFE_PATH.value
