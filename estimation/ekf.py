@@ -1117,9 +1117,13 @@ def _edge_floor(cov: np.ndarray, var: float) -> np.ndarray:
     `var` per axis: a corner pull acts like more corner noise, so it keeps the fit's geometry
     (the heading of one marker from its own corners, the lever from the markers to the
     body's origin). The position at the markers is the position given the heading (Schur
-    complement of θ). A covariance without that shape gets `var` on x and y alone."""
+    complement of θ). A covariance without that shape (no heading variance, not positive
+    semi-definite: a remote vision node's message can hold anything) gets `var` on x and y
+    alone, so the floor itself is never negative."""
     c = np.asarray(cov, float)
-    at_markers = c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2] if c[2, 2] > 0 else c[:2, :2]
+    if not c[2, 2] > 0.0 or np.linalg.eigvalsh(0.5 * (c + c.T))[0] < -1e-9 * float(np.trace(c)):
+        return np.diag([var, var, 0.0])
+    at_markers = c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2]
     per_axis = 0.5 * float(np.trace(at_markers))
     if not per_axis > 0.0 or not math.isfinite(per_axis):
         return np.diag([var, var, 0.0])

@@ -623,8 +623,11 @@ def test_the_arm_edge_floor_of_a_one_marker_view_keeps_the_fit_geometry():
     assert math.sqrt(floor[2, 2]) == pytest.approx(math.sqrt(2 * var) / m.size, rel=0.02)
     lever = np.array([[1.0, 0.0, -m.position[1]], [0.0, 1.0, m.position[0]]])  # δp = δc + δθ J p
     assert lever @ floor @ lever.T == pytest.approx(np.eye(2) * var, rel=0.02, abs=var * 0.02)
-    # Not a pose covariance (no heading variance): the floor falls back to x and y alone.
-    assert np.allclose(_edge_floor(np.zeros((3, 3)), var), np.diag([var, var, 0.0]))
+    # Not a pose covariance (no heading variance, or not positive semi-definite: what a remote
+    # vision node may send): the floor falls back to x and y alone, never negative.
+    for bad in (np.zeros((3, 3)), np.diag([1e-8, 1e-8, -1e-6]),
+                np.array([[1e-8, 0.0, 1e-7], [0.0, 1e-8, 0.0], [1e-7, 0.0, 1e-7]])):
+        assert np.allclose(_edge_floor(bad, var), np.diag([var, var, 0.0]))
 
 
 def test_a_one_marker_view_beside_an_arm_barely_turns_the_rod():
