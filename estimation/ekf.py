@@ -14,7 +14,9 @@ frame: the table tilt, which accelerates every body on the table alike), and
 the object's pose (rod centre, long-axis angle) and velocity.
 
 Process model (paper (14)-(19) through `DualArmModel`): q̈ = M⁻¹ (Q(u) − bias)
-+ (0, …, d), where a uniform in-plane gravity d acts on (X0, Y0) only:
++ (0, …, d) (with the rod held, the closed chain locks the joints: q̈_j = 0 and
+the composite's base block alone, see `_accel`), where a uniform in-plane
+gravity d acts on (X0, Y0) only:
 Σ m_b J_bᵀ d = M[:, X0:Y0] d, so M⁻¹ of it is d on X0, Y0 exactly. Q(u) holds
 the joint torques (measured, minus the drives' configured Coulomb friction)
 and the valve forces: each valve's force × its open time within the step
@@ -439,7 +441,18 @@ class MissionEKF:
             wvar = _ZERO3
         Minv = np.linalg.inv(M)
         self._inertial = gen - b  # M q̈ without d: what an inertia error scales
-        a = Minv @ self._inertial
+        if self._grasp is None:
+            a = Minv @ self._inertial
+        else:
+            # Held at both grippers, the rod closes a chain through the base (the composite
+            # carries it at a fixed offset, so each end-effector is fixed to the base): the
+            # joints cannot move, and their torques are internal to the chain. The drives'
+            # squeeze against a grasp misfit (0.06-0.12 N m for a minute, Monte Carlo
+            # random:28) taken as free-joint torques predicted the joints at 2°/s between
+            # encoder samples, and the carry never settled. So q̈_j = 0 and the composite
+            # moves as one rigid body: M_bb q̈_b = Q_b − b_b.
+            a = np.zeros(7)
+            a[TH0:] = np.linalg.solve(M[TH0:, TH0:], self._inertial[TH0:])
         a[X0] += x[15]
         a[Y0] += x[16]
         return a, Minv, wvar

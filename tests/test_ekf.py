@@ -537,6 +537,28 @@ def test_grasp_makes_the_object_ride_on_the_base():
     assert not ekf.grasped and ekf.state().grasped is False
 
 
+def test_a_held_rod_locks_the_joints_against_the_drives_squeeze():
+    """Both grippers on the rod close a chain through the base: the drives' torques against
+    a grasp misfit are internal to it. random:28 held 0.06-0.12 N m for a minute; as free
+    joints they were predicted at 2°/s within 8 ms of an encoder sample, above the carry's
+    1°/s settle tolerance, and the carry timed out. Free arms do accelerate under the same
+    torques."""
+    run = simulate(7, 3.0, grasp=True)
+    squeeze = np.array([-0.12, -0.055, -0.12, -0.06])
+    rates = {}
+    for held in (True, False):
+        ekf = MissionEKF(CFG, tuning=SYNTHETIC)
+        replay(run, ekf, on_tick=_grasp_hook(run) if held else None)
+        assert ekf.grasped is held
+        t = ekf.t
+        ekf.set_joint_torques(t, squeeze)
+        qd0 = ekf.x[7:11].copy()
+        ekf.predict(t + 0.008)
+        rates[held] = np.abs(ekf.state().qd[:4] - qd0).max()
+    assert rates[True] < 1e-9
+    assert rates[False] > math.radians(1.0)
+
+
 # -- end to end: rendered frames through the real pipeline -----------------------
 def test_end_to_end_with_rendered_frames():
     """One second of frames rendered by MockCamera and measured by VisionPipeline."""
