@@ -265,11 +265,12 @@ class Supervisor:
         drifted closer since the plan first sends the robot straight back along
         −n_o by the shortfall; the preset follows from there."""
         disc = self.geom.swept_region(state.q, self.layer)
-        gap = disc.distance(self.geom.object_polygon(state.object_pose)) - self.cfg.control.eps_A
+        dist = disc.distance(self.geom.object_polygon(state.object_pose))
+        gap = dist - self.cfg.control.eps_A
         n_o = self.geom.approach_direction(state.object_pose)
         closing = max(0.0, -float(np.asarray(state.object_vel[:2]) @ n_o))  # rod drifting toward us
-        preset_time = self._joint_move_builder(self.grasp_cfg.joints)(t0, state).duration
-        need = closing * preset_time  # what the rod covers while the arms move
+        preset = self._preset(t0, state)
+        need = closing * preset.duration  # what the rod covers while the arms move
         if gap < need - 0.002:
             # back by the shortfall plus what the rod covers during this move (~10 s)
             back = self._pose_now(state).centroid + (gap - need - closing * 10.0 - 0.01) * n_o
@@ -278,10 +279,14 @@ class Supervisor:
                 return self._translate(t0, state, "standoff", back)
             # No room to back off. The preset goes ahead while Γ, with its boundary layer, stays
             # clear of the rod for the whole move (requirement (a)); only ε_A's margin is spent.
-            if gap + self.cfg.control.eps_A - need < 0.002:
+            if dist - need < 0.002:
                 self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into Γ during the arm preset and the "
                                                     "table leaves no room to back off")
                 return Hold("abort", self._pose_now(state), t0)
+        return preset
+
+    def _preset(self, t0: float, state: RobotState) -> Maneuver:
+        """The arm preset from the present joints to the grasp configuration's."""
         return self._joint_move_builder(self.grasp_cfg.joints)(t0, state)
 
     def _build_align_rotation(self, t0: float, state: RobotState) -> Maneuver:
@@ -375,7 +380,7 @@ class Supervisor:
         Led as far as the table allows, and not at all where the led path is not clear."""
         c_pre = self._pre_approach(state)[0]
         vel = self._goal(state)[3]
-        preset = self._joint_move_builder(self.grasp_cfg.joints)(t0, state).duration
+        preset = self._preset(t0, state).duration
         goal = c_pre
         for _ in range(2):  # the lead changes the leg's length, so its duration: once more
             goal = c_pre + vel * (self._translate(t0, state, "translate", goal).duration + preset)
@@ -386,7 +391,8 @@ class Supervisor:
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if self._footprint_on_table(state.q, c_pre + mid * lead) else (lo, mid)
             goal = c_pre + lo * lead
-        if not self._path_clear(state, [self._pose_now(state).centroid, goal]):
+        led = bool(np.any(goal != c_pre))  # an unled goal's path is the one planned
+        if led and not self._path_clear(state, [self._pose_now(state).centroid, goal]):
             goal = c_pre
         return self._translate(t0, state, "translate", goal)
 

@@ -1134,11 +1134,10 @@ def _edge_floor(cov: np.ndarray, var: float) -> np.ndarray:
     semi-definite: a remote vision node's message can hold anything) gets `var` on x and y
     alone, so the floor itself is never negative."""
     c = np.asarray(cov, float)
-    if not c[2, 2] > 0.0 or np.linalg.eigvalsh(0.5 * (c + c.T))[0] < -1e-9 * float(np.trace(c)):
-        return np.diag([var, var, 0.0])
-    at_markers = c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2]
-    per_axis = 0.5 * float(np.trace(at_markers))
-    if not per_axis > 0.0 or not math.isfinite(per_axis):
+    per_axis = 0.0
+    if c[2, 2] > 0.0 and np.linalg.eigvalsh(0.5 * (c + c.T))[0] >= -1e-9 * float(np.trace(c)):
+        per_axis = 0.5 * float(np.trace(c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2]))
+    if not (per_axis > 0.0 and math.isfinite(per_axis)):
         return np.diag([var, var, 0.0])
     return c * (var / per_axis)
 
