@@ -29,6 +29,10 @@ Two overrun counts exist in the runtime (testbed/runtime.py):
   on the mock (`tick_load`, a fault's overrun storm; the measured time counts only with
   `measured_overruns_trip`, i.e. on hardware). random:SEED scenarios inject no faults, so
   this count is 0 by construction; the soak checks that no `overrun` safety trip occurred.
+Of the measured overruns, `timing.overruns_cpu` counts those whose tick also used more than
+the budget of the loop thread's CPU time (time.thread_time): the code's own. The rest are the
+machine's: the thread was off the CPU for part of the tick (another task, an interrupt, the
+hypervisor's steal), which `benchmarks/latency_probe.py` measures with no code at all.
 `--gate` picks which one the exit status uses (default: measured, the stricter one).
 
 `--results FILE` appends each mission's result line in the campaign's results.jsonl format,
@@ -182,6 +186,8 @@ def summarize(missions: list[dict], hist: TickHistogram, budget: float, gate: st
         out["rss_growth_pct"] = out["rss_max_growth_pct"] = out["rss_slope_mb_per_h"] = None
     out["overruns_measured"] = int(sum(m["timing"]["overruns_total"] for m in ok))
     out["overruns_measured_max_in_row"] = max((m["timing"]["overruns_max_in_row"] for m in ok), default=0)
+    cpu = [m["timing"].get("overruns_cpu") for m in ok]
+    out["overruns_measured_cpu"] = None if any(c is None for c in cpu) else int(sum(cpu))
     out["overrun_trips_safety"] = int(sum(m["overrun_trips"] for m in ok))
     out["faults_injected"] = int(sum(m["faults"] for m in ok))
     # No fault injected: no tick_load, so the safety stage's (injected) count is 0 by construction.
@@ -295,7 +301,8 @@ def main() -> int:
                 f"{len(missions):3d} {rec['scenario']:>10s} {rec['outcome']:>10s}  "
                 + (f"sim {rec['sim_time_s']:6.1f} s  wall {rec['wall_time_s']:6.1f} s  tick p50/p99/max "
                    f"{tm['p50_s'] * 1e3:.2f}/{tm['p99_s'] * 1e3:.2f}/{tm['max_s'] * 1e3:.1f} ms  "
-                   f"overruns {tm['overruns_total']}" if tm else rec.get("error", ""))
+                   f"overruns {tm['overruns_total']} ({tm.get('overruns_cpu') or 0} CPU)" if tm
+                   else rec.get("error", ""))
                 + f"  RSS {rec['rss_raw_mb']:.1f} MB, trimmed {rec['rss_mb']:.1f} MB"
                 + (f", heap in use {rec['heap_in_use_mb']:.1f} MB" if rec["heap_in_use_mb"] is not None else "")
                 + f"  (t = {rec['t_end_s'] / 60:.1f} min)", highlight=False)
@@ -330,6 +337,9 @@ def main() -> int:
          " / ".join(fmt(th[k], 1e3) for k in ("p50_s", "p90_s", "p99_s", "p99_9_s", "max_s")) + " ms"),
         ("ticks / measured overruns (> 4 ms) / max in a row",
          f"{th['ticks']} / {s['overruns_measured']} / {s['overruns_measured_max_in_row']}"),
+        ("of them: the code's (tick CPU time > 4 ms) / the machine's (descheduled)",
+         "—" if s["overruns_measured_cpu"] is None else
+         f"{s['overruns_measured_cpu']} / {s['overruns_measured'] - s['overruns_measured_cpu']}"),
         ("safety-counted overruns (injected tick time) / overrun trips",
          f"{s['overruns_safety'] if s['overruns_safety'] is not None else '—'} / {s['overrun_trips_safety']}"),
         (f"verdict (gate: {a.gate} overruns)", "PASS" if s["passed"] else "FAIL: " + "; ".join(s["failed"])),

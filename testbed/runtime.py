@@ -14,7 +14,9 @@ The loop owns no clock of its own: `io.advance(t_next)` is where time passes
 (on the mock, the plant steps in lockstep on the virtual clock; on hardware,
 the loop sleeps until the next deadline on the monotonic clock). Tick work
 is timed with `wall` (perf_counter by default) into a `TickTimer`: the
-histogram and overrun counts are the deadline monitor. On the mock the wall
+histogram and overrun counts are the deadline monitor. `cpu` (the loop
+thread's CPU time) splits the overruns: those whose CPU time was over the
+budget are the code's; the others, the machine's (the thread was descheduled). On the mock the wall
 time of a tick is reported but does not trip safety (a shared CI machine's
 wall time is not the controller's); `tick_load` injects the tick times of a
 fault (the overrun storm), which do. On hardware the measured ones do.
@@ -141,7 +143,8 @@ class Runtime:
 
     def __init__(self, cfg: TestbedConfig, io: LoopIO, source: StateSource, ctl: Controller,
                  safety: SafetySupervisor, *, observers: list | None = None,
-                 wall: Callable[[], float] = time.perf_counter, measured_overruns_trip: bool = False,
+                 wall: Callable[[], float] = time.perf_counter, cpu: Callable[[], float] | None = time.thread_time,
+                 measured_overruns_trip: bool = False,
                  tick_load: Callable[[float], float] | None = None,
                  on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0,
                  wait_for_start: bool = False):
@@ -149,7 +152,7 @@ class Runtime:
         self.observers = list(observers or [])
         self.sched = FixedRateScheduler.from_config(cfg)
         self.dt = self.sched.period
-        self.timer = TickTimer(self.dt, clock=wall)
+        self.timer = TickTimer(self.dt, clock=wall, cpu_clock=cpu)
         self.wall = wall
         self.measured_overruns_trip = measured_overruns_trip
         self.tick_load = tick_load

@@ -11,7 +11,11 @@ the same code is deterministic under the virtual clock.
   bound within one bin, 12 %), capped at the exact maximum.
 - `TickTimer(period, budget)`: times each tick, counts overruns (tick time >
   budget) in a row and in total; the safety supervisor trips when the count
-  in a row exceeds `cfg.safety.overrun_budget`.
+  in a row exceeds `cfg.safety.overrun_budget`. With a `cpu_clock` (the loop
+  thread's CPU time, `time.thread_time`) it also counts the overruns whose own
+  CPU time was over the budget: the code's work. The others were ticks the
+  thread spent descheduled (another task, an interrupt, the hypervisor's steal):
+  the machine's, which a core of its own removes and faster code does not.
 - `FixedRateScheduler(rates, base_rate)`: which tasks are due at tick k; every
   rate must divide the base rate exactly.
 """
@@ -43,11 +47,12 @@ class TickStats:
     max: float  # s
     overruns_total: int = 0
     overruns_max_in_row: int = 0
+    overruns_cpu: int | None = None  # of overruns_total, those with CPU time > budget; None: not timed
 
     def as_dict(self) -> dict:
         return {"count": self.count, "mean_s": self.mean, "p50_s": self.p50, "p99_s": self.p99,
                 "max_s": self.max, "overruns_total": self.overruns_total,
-                "overruns_max_in_row": self.overruns_max_in_row}
+                "overruns_max_in_row": self.overruns_max_in_row, "overruns_cpu": self.overruns_cpu}
 
 
 class TickHistogram:
@@ -98,22 +103,27 @@ class TickHistogram:
 class TickTimer:
     """Times the work of each tick of a loop of `period` s against `budget` s
     (default: the period). `start(t)` / `stop(t)` with explicit times, or
-    `with timer:` reading the injected `clock` (seconds)."""
+    `with timer:` reading the injected `clock` (seconds). `cpu_clock` (seconds of
+    the loop thread's CPU time) is read at the same two points when given."""
 
     def __init__(self, period: float, budget: float | None = None, clock: Clock | None = None,
-                 histogram: TickHistogram | None = None):
+                 histogram: TickHistogram | None = None, cpu_clock: Clock | None = None):
         if not period > 0:
             raise ValueError(f"TickTimer: period must be > 0 s, got {period!r}")
         budget = period if budget is None else budget
         if not budget > 0:
             raise ValueError(f"TickTimer: budget must be > 0 s, got {budget!r}")
-        self.period, self.budget, self.clock = period, budget, clock
+        self.period, self.budget, self.clock, self.cpu_clock = period, budget, clock, cpu_clock
         self.histogram = histogram or TickHistogram()
         self.overruns_in_row = 0
         self.overruns_total = 0
         self.overruns_max_in_row = 0
+        self.overruns_cpu = 0
+        self.cpu_timed = False  # some tick had its CPU time: overruns_cpu means something
         self.last: float | None = None
+        self.last_cpu: float | None = None
         self._t0: float | None = None
+        self._c0: float | None = None
 
     def _now(self, t: float | None, what: str) -> float:
         if t is not None:
@@ -122,27 +132,36 @@ class TickTimer:
             raise ValueError(f"TickTimer.{what}: no time given and no clock injected")
         return self.clock()
 
-    def start(self, t_wall: float | None = None) -> None:
-        self._t0 = self._now(t_wall, "start")
+    def _cpu(self, t_cpu: float | None) -> float | None:
+        return t_cpu if t_cpu is not None else self.cpu_clock() if self.cpu_clock is not None else None
 
-    def stop(self, t_wall: float | None = None) -> float:
+    def start(self, t_wall: float | None = None, t_cpu: float | None = None) -> None:
+        self._t0 = self._now(t_wall, "start")
+        self._c0 = self._cpu(t_cpu)
+
+    def stop(self, t_wall: float | None = None, t_cpu: float | None = None) -> float:
         """End the tick; returns its duration (s) and counts an overrun if > budget."""
         if self._t0 is None:
             raise RuntimeError("TickTimer.stop() without start()")
         dt = self._now(t_wall, "stop") - self._t0
-        self._t0 = None
-        self.record(dt)
+        c1 = self._cpu(t_cpu)
+        cpu = c1 - self._c0 if c1 is not None and self._c0 is not None else None
+        self._t0 = self._c0 = None
+        self.record(dt, cpu)
         return dt
 
-    def record(self, dt: float) -> bool:
-        """Account one tick of duration dt; True if it overran."""
-        self.last = dt
+    def record(self, dt: float, cpu: float | None = None) -> bool:
+        """Account one tick of duration dt (and CPU time cpu, if timed); True if it overran."""
+        self.last, self.last_cpu = dt, cpu
         self.histogram.add(dt)
         over = dt > self.budget + _EPS
+        if cpu is not None:
+            self.cpu_timed = True
         if over:
             self.overruns_in_row += 1
             self.overruns_total += 1
             self.overruns_max_in_row = max(self.overruns_max_in_row, self.overruns_in_row)
+            self.overruns_cpu += int(cpu is not None and cpu > self.budget + _EPS)
         else:
             self.overruns_in_row = 0
         return over
@@ -157,7 +176,7 @@ class TickTimer:
     def stats(self) -> TickStats:
         s = self.histogram.stats()
         return TickStats(s.count, s.mean, s.p50, s.p99, s.max, self.overruns_total,
-                         self.overruns_max_in_row)
+                         self.overruns_max_in_row, self.overruns_cpu if self.cpu_timed else None)
 
 
 # -- scheduling ------------------------------------------------------------------

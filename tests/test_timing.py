@@ -78,6 +78,31 @@ def test_overrun_counting():
     assert st.as_dict()["overruns_max_in_row"] == 3
 
 
+def test_overruns_split_by_the_ticks_own_cpu_time():
+    """A tick late with its CPU time within the budget was descheduled (the machine's);
+    one whose CPU time is over the budget is the code's. Without a CPU clock: not known."""
+    tm = TickTimer(period=0.004)
+    # (wall, cpu) per tick: on time; late and busy; late but preempted; exactly at the budget
+    for k, (wall, cpu) in enumerate([(0.001, 0.001), (0.006, 0.0055), (0.009, 0.0012), (0.005, 0.004)]):
+        t = 0.004 * k
+        tm.start(t, t_cpu=10.0 * k)
+        tm.stop(t + wall, t_cpu=10.0 * k + cpu)
+    st = tm.stats()
+    assert (st.overruns_total, st.overruns_cpu) == (3, 1)
+    assert tm.last_cpu == pytest.approx(0.004)
+    assert st.as_dict()["overruns_cpu"] == 1
+    plain = TickTimer(period=0.004)
+    plain.start(0.0)
+    plain.stop(0.006)
+    assert plain.stats().overruns_total == 1 and plain.stats().overruns_cpu is None
+    # the injected CPU clock is read at start and stop, like the wall clock
+    wall, cpu = iter([0.0, 0.0050]), iter([2.0, 2.0045])
+    tm = TickTimer(0.004, clock=lambda: next(wall), cpu_clock=lambda: next(cpu))
+    with tm:
+        pass
+    assert tm.stats().overruns_cpu == 1 and tm.last_cpu == pytest.approx(0.0045)
+
+
 def test_context_manager_reads_the_injected_clock():
     now = iter([1.0, 1.0025, 2.0, 2.0005])
     tm = TickTimer(0.004, clock=lambda: next(now))  # budget defaults to the period

@@ -116,7 +116,8 @@ def run(
         if e.kind == "safety" and e.reason == "startup":
             err_console.print(f"start-up: {e.detail.get('error')}", highlight=False, markup=False)
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
-                  f"{end.timing.get('overruns_total', 0)} overruns, {io.late} late ticks)")
+                  f"{end.timing.get('overruns_total', 0)} overruns, {end.timing.get('overruns_cpu') or 0} of them "
+                  f"the code's own (CPU time over budget), {io.late} late ticks)")
     write_json(json_path, res)
     if end.outcome != "placed":
         raise typer.Exit(3)
