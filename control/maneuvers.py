@@ -211,16 +211,21 @@ class ApproachObject(Maneuver):
     def __post_init__(self) -> None:
         self._prof = Approach(self.distance, self.v_cruise, self.v_end, self.a_max, self.creep)
         self._offset: tuple[np.ndarray, float] | None = None
+        self._goal: Pose | None = None
 
     @property
     def duration(self) -> float:
         return self._prof.duration
 
     def end_pose(self) -> Pose:
-        return self.start
+        """The contact pose as last tracked (both end-effectors on their gripping points);
+        the start until the first setpoint. The approach ends on contact, not on settling, so
+        this is what the maneuver is heading for (telemetry's goal), not a settle target."""
+        return self._goal if self._goal is not None else self.start
 
     def setpoint(self, t: float, state: RobotState | None = None) -> Setpoint:
         goal_c, goal_th, n_o, goal_vel = self.goal_fn(state)
+        self._goal = Pose(np.asarray(goal_c, float).copy(), float(goal_th), self.start.joints)
         s = self._prof.at(t - self.t0)
         back = self.distance - s.s
         if self._offset is None:

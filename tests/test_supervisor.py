@@ -10,6 +10,7 @@ from testbed.control.supervisor import Supervisor
 from testbed.messages import GripperState, RobotState
 from testbed.model import RobotParams
 from testbed.scenario import load_scenario
+from testbed.telemetry import setpoint_payload
 
 CFG = default_config()
 
@@ -127,3 +128,21 @@ def test_the_preset_spends_eps_a_only_while_the_layer_holds_against_the_table_ed
     np.testing.assert_allclose(m.setpoint(m.duration, still).joints, sup.grasp_cfg.joints, atol=1e-9)
     sup._build_preset(0.0, _drifting(st, -0.010 * n_o, q, obj))
     assert sup.phase is Phase.ABORT and sup.reason == Reason.NO_SAFE_PATH.value
+
+
+def test_the_approach_reports_the_contact_pose_it_is_heading_for():
+    """Telemetry's maneuver goal: the approach's end is contact with both gripping points,
+    tracked with the rod, not where the approach began."""
+    sup, st = _start("default")
+    approach = sup._build_approach(0.0, st)
+    assert approach.end_pose() is approach.start  # nothing tracked yet
+    goal_c, goal_th, n_o, _ = sup._goal(st)
+    sp = approach.setpoint(approach.duration, st)
+    end = approach.end_pose()
+    np.testing.assert_allclose(end.centroid, goal_c, atol=1e-12)
+    assert end.theta0 == goal_th
+    assert np.linalg.norm(end.centroid - approach.start.centroid) > 0.01
+    # at the profile's end the reference has reached the contact pose
+    np.testing.assert_allclose(sp.centroid, goal_c, atol=1e-6)
+    payload = setpoint_payload(0.0, sp, approach)
+    np.testing.assert_allclose(payload["maneuver"]["goal"], [*goal_c, goal_th], atol=1e-12)
