@@ -197,6 +197,8 @@ class MockImu(_DbcNode):
         self.bias = float(rng.normal(0.0, self.bias_sigma))
         self._phi = math.exp(-self.period / GYRO_BIAS_TAU)
         self.silent = False
+        self.self_test_failed = False  # STATUS bit 0 on every frame, the rate frozen at its last value
+        self._frozen: float | None = None
         self.temperature = 25.0  # °C
         self.counter = 0
         self.next_due = 0.0
@@ -212,6 +214,11 @@ class MockImu(_DbcNode):
         status = 0
         if abs(rate) > GYRO_RANGE:
             rate, status = math.copysign(GYRO_RANGE, rate), 0x02
+        if self.self_test_failed:
+            self._frozen = rate if self._frozen is None else self._frozen
+            rate, status = self._frozen, status | 0x01
+        else:
+            self._frozen = None
         self.counter = (self.counter + 1) & 0xFF
         if self.silent:
             return

@@ -81,6 +81,10 @@ class CanFaults:
     def imu_silent(self, silent: bool = True) -> None:
         self.net.imu.silent = silent
 
+    def imu_self_test_failed(self, failed: bool = True) -> None:
+        """The IMU keeps sending, flagging its samples (STATUS bit 0) with a frozen rate."""
+        self.net.imu.self_test_failed = failed
+
     def valve_ignore(self, ignore: bool = True) -> None:
         self.net.valves.ignoring = ignore
 

@@ -109,6 +109,7 @@ def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
         "drive_silent": Expectation({"joint": "theta1p"}, "stale_joints", 6 * tick,
                                     "drive theta1p sends nothing"),
         "imu_silent": Expectation({}, "stale_gyro", gyro, "no gyro frames"),
+        "imu_self_test": Expectation({}, "stale_gyro", gyro, "gyro frames flagged self-test failed"),
         "camera_dark": Expectation({"duration": 1.0}, "stale_vision", vision, "black frames for 1 s"),
         "markers_occluded": Expectation({}, "stale_vision", vision, "every marker covered"),
         "bus_off": Expectation({"duration": 0.5}, "bus_off", 3 * tick, "master bus-off for 0.5 s"),

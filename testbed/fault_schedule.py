@@ -11,6 +11,7 @@ controller sees a fault the way it would see it on the physical testbed):
 | drive_fault | the drive sends EMCY and goes to FAULT (torque off) |
 | drive_silent | the drive stops sending (heartbeat, TPDOs) |
 | imu_silent | no gyro frames |
+| imu_self_test | the IMU's frames go on, with STATUS bit 0 (self-test failed) set and its rate frozen |
 | camera_dark | every frame black (lens capped, lights off) |
 | markers_occluded | the markers `ids` (default all) covered in the image |
 | bus_off | the master's controller goes bus-off for `duration` (default 0.5 s) |
@@ -131,6 +132,8 @@ class FaultSchedule:
             mock.drive_silent(self._joint(f), on)
         elif k == "imu_silent":
             mock.imu_silent(on)
+        elif k == "imu_self_test":
+            mock.imu_self_test_failed(on)
         elif k == "camera_dark":
             io.camera.dark = on
         elif k == "markers_occluded":

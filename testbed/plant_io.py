@@ -15,6 +15,7 @@ Both offer the same small interface, so the loop in `testbed.sim` is one.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 from pathlib import Path
 
@@ -97,9 +98,12 @@ def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t
     """The safety stage's view of the CAN devices (drives, IMU, e-stop node, valve board)."""
     faults = {JOINT_NAMES[i]: str(f) for i, f in enumerate(h.drives.active_faults) if f is not None}
     lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
-    g = m.latest_gyro
+    # A sample the IMU flags (self-test failed, saturated) does not refresh the gyro for the
+    # stale check; the EKF refuses it too (MissionEKF.update_gyro).
+    usable = [g for g in m.gyro if g.status == 0 and math.isfinite(g.rate)]
+    g = usable[-1] if usable else m.latest_gyro
     return {"t_joints": m.joints.t if bool(np.all(m.joints.valid)) else None,
-            "t_gyro": None if g is None else g.t,
+            "t_gyro": None if g is None else g.t, "gyro_valid": bool(usable),
             "drive_faults": faults, "heartbeat_lost": lost,
             "bus_off": h.bus.state in (BUS_OFF, FAILED), "error_passive": h.bus.state == PASSIVE,
             "estop_hardware": bool(m.estop is not None and m.estop.pressed),

@@ -61,7 +61,8 @@ ROOM_MARGIN = 0.15  # m kept from the keep-out margin by every foreseeable swept
 NOMINAL_REACH = 0.35  # m, C_B y of the end-effectors in a nominal grasp (for the room check)
 BACK_AWAY = 0.20  # m the robot backs away from the placed rod (P3)
 
-FAULT_KINDS = ("estop", "drive_fault", "drive_silent", "imu_silent", "camera_dark", "markers_occluded",
+FAULT_KINDS = ("estop", "drive_fault", "drive_silent", "imu_silent", "imu_self_test", "camera_dark",
+               "markers_occluded",
                "bus_off", "valve_stuck_open", "valve_stuck_closed", "valve_board_ignore", "frame_drop",
                "frame_corrupt", "babble", "overrun_storm")
 # Parameters each fault kind accepts (all optional; `duration` (s) for every kind: absent =
@@ -72,6 +73,7 @@ FAULT_PARAMS: dict[str, dict[str, str]] = {
     "drive_fault": {"joint": "joint", "code": "int"},
     "drive_silent": {"joint": "joint"},
     "imu_silent": {},
+    "imu_self_test": {},
     "camera_dark": {},
     "markers_occluded": {"ids": "ids"},
     "bus_off": {},

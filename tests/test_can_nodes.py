@@ -16,6 +16,7 @@ from testbed.drivers import od
 from testbed.drivers.bus import BadFrames
 from testbed.drivers.canio import CanCodec, CanNodes, EstopState
 from testbed.messages import GripperCommand, GripperState, GyroMeasurement, ValveCommand, ValveState
+from testbed.plant_io import ValveWatch, device_safety_inputs
 
 
 @pytest.fixture
@@ -118,6 +119,26 @@ def test_silent_imu_is_reported_by_age(rig):
     got = [s for _ in range(25) for s in rig.cycle().gyro]
     assert len(got) <= 1
     assert rig.nodes.health().ages["gyro"] > 0.09
+
+
+def test_an_imu_failing_its_self_test_is_flagged_on_the_wire_and_not_fresh_for_safety(rig, cfg):
+    """STATUS bit 0 on every frame, the rate frozen: the frames still arrive (the IMU is not
+    silent), but no sample refreshes the gyro for the stale check."""
+    rig.run(0.1)
+    assert device_safety_inputs(rig.meas, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"]
+    rig.mock.faults.imu_self_test_failed()
+    got, usable = [], []
+    for _ in range(25):
+        m = rig.cycle()
+        got += m.gyro
+        usable.append(device_safety_inputs(m, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"])
+    flagged = [s for s in got if s.status & 0x01]
+    assert len(flagged) >= len(got) - 1 >= 18 and len({s.rate for s in flagged}) == 1
+    assert not any(usable[1:])
+    assert rig.nodes.health().ages["gyro"] < 0.01  # by age alone the IMU would look alive
+    rig.mock.faults.imu_self_test_failed(False)
+    rig.run(0.02)
+    assert device_safety_inputs(rig.meas, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"]
 
 
 # -- grippers and e-stop --------------------------------------------------------------------------

@@ -10,6 +10,7 @@ the alignment phase). The table of docs/faults is these rows:
 | drive fault | drive_fault | EMCY + statusword (≤ 2 ticks) | quick stop, valves closed |
 | drive silent | stale_joints (heartbeat_lost follows) | 3 joint cycles + 1 (16 ms) | joints hold, valves closed |
 | IMU silent | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
+| IMU self-test failed (its frames flagged) | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
 | camera dark | stale_vision | 250 ms + 1 frame | valves closed |
 | markers occluded | stale_vision | 250 ms + 1 frame | valves closed |
 | bus-off | bus_off | the error frame (1 tick) | valves closed (board watchdog) |
@@ -37,6 +38,7 @@ CASES = {
     "drive_fault": ({"joint": "theta2"}, "drive_fault", 3 * TICK),
     "drive_silent": ({"joint": "theta1p"}, "stale_joints", 6 * TICK),
     "imu_silent": ({}, "stale_gyro", 0.020 + 3 * TICK),
+    "imu_self_test": ({}, "stale_gyro", 0.020 + 3 * TICK),
     "camera_dark": ({"duration": 1.0}, "stale_vision", 0.25 + 0.05),
     "markers_occluded": ({}, "stale_vision", 0.25 + 0.05),
     "bus_off": ({"duration": 0.5}, "bus_off", 3 * TICK),
