@@ -30,9 +30,10 @@ Two overrun counts exist in the runtime (testbed/runtime.py):
   `measured_overruns_trip`, i.e. on hardware). random:SEED scenarios inject no faults, so
   this count is 0 by construction; the soak checks that no `overrun` safety trip occurred.
 Of the measured overruns, `timing.overruns_cpu` counts those whose tick also used more than
-the budget of the loop thread's CPU time (time.thread_time): the code's own. The rest are the
-machine's: the thread was off the CPU for part of the tick (another task, an interrupt, the
-hypervisor's steal), which `benchmarks/latency_probe.py` measures with no code at all.
+the budget of the loop thread's CPU time (time.thread_time): the code's own. In the rest the
+thread was not running for part of the tick: descheduled (another task, an interrupt, the
+hypervisor's steal: `benchmarks/latency_probe.py` measures that floor with no code at all),
+waiting for the GIL, or blocked in a system call or a page fault.
 `--gate` picks which one the exit status uses (default: measured, the stricter one).
 
 `--results FILE` appends each mission's result line in the campaign's results.jsonl format,
@@ -301,7 +302,7 @@ def main() -> int:
                 f"{len(missions):3d} {rec['scenario']:>10s} {rec['outcome']:>10s}  "
                 + (f"sim {rec['sim_time_s']:6.1f} s  wall {rec['wall_time_s']:6.1f} s  tick p50/p99/max "
                    f"{tm['p50_s'] * 1e3:.2f}/{tm['p99_s'] * 1e3:.2f}/{tm['max_s'] * 1e3:.1f} ms  "
-                   f"overruns {tm['overruns_total']} ({tm.get('overruns_cpu') or 0} CPU)" if tm
+                   f"overruns {tm['overruns_total']} ({tm.get('overruns_cpu', '?')} CPU)" if tm
                    else rec.get("error", ""))
                 + f"  RSS {rec['rss_raw_mb']:.1f} MB, trimmed {rec['rss_mb']:.1f} MB"
                 + (f", heap in use {rec['heap_in_use_mb']:.1f} MB" if rec["heap_in_use_mb"] is not None else "")

@@ -638,7 +638,7 @@ class MissionEKF:
         if not self.initialized:
             self._stats["gyro"].dropped += 1
             return False
-        if m.status != 0 or not math.isfinite(m.rate):
+        if not m.usable:
             self._stats["gyro"].dropped += 1
             return False
         H = np.zeros((1, NX))

@@ -6,6 +6,7 @@ clock, in seconds, never the time it arrived. Arrays are numpy, SI units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -30,7 +31,12 @@ class GyroMeasurement:
     rate: float  # rad/s about z
     temperature: float = 25.0
     counter: int = 0
-    status: int = 0
+    status: int = 0  # bit 0 self-test failed, bit 1 rate saturated (the DBC's IMU_RATE)
+
+    @property
+    def usable(self) -> bool:
+        """A sample to use: the IMU flags nothing and the rate is a number."""
+        return self.status == 0 and math.isfinite(self.rate)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,6 @@ Both offer the same small interface, so the loop in `testbed.sim` is one.
 from __future__ import annotations
 
 import itertools
-import math
 import os
 from pathlib import Path
 
@@ -100,7 +99,7 @@ def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t
     lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
     # A sample the IMU flags (self-test failed, saturated) does not refresh the gyro for the
     # stale check; the EKF refuses it too (MissionEKF.update_gyro).
-    usable = [g for g in m.gyro if g.status == 0 and math.isfinite(g.rate)]
+    usable = [g for g in m.gyro if g.usable]
     g = usable[-1] if usable else m.latest_gyro
     return {"t_joints": m.joints.t if bool(np.all(m.joints.valid)) else None,
             "t_gyro": None if g is None else g.t, "gyro_valid": bool(usable),
@@ -207,8 +206,8 @@ class CanLoopIO:
         if self._polled_at != t:
             self._meas = self._poll_nodes(t)
             self._polled_at = t
-            g = self._meas.latest_gyro
-            if g is not None:
+            g = next((s for s in reversed(self._meas.gyro) if s.usable), None)
+            if g is not None:  # a flagged sample is not a rate (the truth mode) nor a live IMU (ready)
                 self._gyro = g.rate
                 self._gyro_seen = True
             for listener in self.measurement_listeners:

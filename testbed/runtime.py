@@ -16,7 +16,8 @@ the loop sleeps until the next deadline on the monotonic clock). Tick work
 is timed with `wall` (perf_counter by default) into a `TickTimer`: the
 histogram and overrun counts are the deadline monitor. `cpu` (the loop
 thread's CPU time) splits the overruns: those whose CPU time was over the
-budget are the code's; the others, the machine's (the thread was descheduled). On the mock the wall
+budget are the code's; in the others the thread was not running (descheduled,
+waiting for the GIL, blocked in a system call). On the mock the wall
 time of a tick is reported but does not trip safety (a shared CI machine's
 wall time is not the controller's); `tick_load` injects the tick times of a
 fault (the overrun storm), which do. On hardware the measured ones do.
@@ -31,6 +32,7 @@ settle time observed, then `io.close()` by the caller (logs closed).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -235,8 +237,8 @@ class Runtime:
                "bus_off": bool(dev.get("bus_off")), "estop_hardware": bool(dev.get("estop_hardware")),
                "drive_faults": ", ".join(dev.get("drive_faults", {})) or None,
                "heartbeat_lost": ", ".join(dev.get("heartbeat_lost", ())) or None,
-               "joints_age_s": None if dev.get("t_joints") is None else t - dev["t_joints"],
-               "gyro_age_s": None if dev.get("t_gyro") is None else t - dev["t_gyro"],
+               **{f"{k}_age_s": a if math.isfinite(a) else None
+                  for k, a in self.safety.sensor_ages(t).items() if k in ("joints", "gyro")},
                "vision_age_s": None if self.source.t_vision() is None else t - self.source.t_vision()}
         h = getattr(self.io, "health", None)
         if callable(h):

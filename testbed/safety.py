@@ -311,7 +311,9 @@ class SafetySupervisor:
         return min(self.geom.self_clearances(q, 0.0)[1]) > 0.0
 
     # -- trip conditions --------------------------------------------------------
-    def _ages(self, t: float) -> dict[str, float]:
+    def sensor_ages(self, t: float) -> dict[str, float]:
+        """Age (s) of the last valid joints, gyro and vision sample as the stale checks see
+        them (inf: none yet); a flagged or invalid sample does not make a sensor younger."""
         return {k: (math.inf if v is None else t - v) for k, v in self._last_valid.items()}
 
     def _conditions(self, t: float, inp: SafetyInputs, moving_cmd: bool) -> dict[TripReason, dict]:
@@ -322,7 +324,7 @@ class SafetySupervisor:
         if inp.estop_hardware or inp.estop_hardware_stale:
             out[TripReason.ESTOP_HARDWARE] = {"pressed": inp.estop_hardware,
                                              "stale": inp.estop_hardware_stale}
-        ages = self._ages(t)
+        ages = self.sensor_ages(t)
         for name, reason in (("joints", TripReason.STALE_JOINTS), ("gyro", TripReason.STALE_GYRO),
                              ("vision", TripReason.STALE_VISION)):
             if ages[name] > self.stale_limits[name] + _TIME_EPS:

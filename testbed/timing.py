@@ -13,9 +13,11 @@ the same code is deterministic under the virtual clock.
   budget) in a row and in total; the safety supervisor trips when the count
   in a row exceeds `cfg.safety.overrun_budget`. With a `cpu_clock` (the loop
   thread's CPU time, `time.thread_time`) it also counts the overruns whose own
-  CPU time was over the budget: the code's work. The others were ticks the
-  thread spent descheduled (another task, an interrupt, the hypervisor's steal):
-  the machine's, which a core of its own removes and faster code does not.
+  CPU time was over the budget: the code's work. In the others the thread was
+  not running for part of the tick: descheduled (another task, an interrupt, the
+  hypervisor's steal), waiting for the GIL held by another thread of this
+  process (the CAN notifier, the vision thread), or blocked in a system call or
+  a page fault. Faster code does not remove those.
 - `FixedRateScheduler(rates, base_rate)`: which tasks are due at tick k; every
   rate must divide the base rate exactly.
 """
@@ -176,7 +178,8 @@ class TickTimer:
     def stats(self) -> TickStats:
         s = self.histogram.stats()
         return TickStats(s.count, s.mean, s.p50, s.p99, s.max, self.overruns_total,
-                         self.overruns_max_in_row, self.overruns_cpu if self.cpu_timed else None)
+                         self.overruns_max_in_row,
+                         self.overruns_cpu if self.cpu_timed or self.cpu_clock is not None else None)
 
 
 # -- scheduling ------------------------------------------------------------------

@@ -123,22 +123,30 @@ def test_silent_imu_is_reported_by_age(rig):
 
 def test_an_imu_failing_its_self_test_is_flagged_on_the_wire_and_not_fresh_for_safety(rig, cfg):
     """STATUS bit 0 on every frame, the rate frozen: the frames still arrive (the IMU is not
-    silent), but no sample refreshes the gyro for the stale check."""
-    rig.run(0.1)
-    assert device_safety_inputs(rig.meas, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"]
+    silent), but no sample refreshes the gyro for the stale check. The IMU sends every 5 ms
+    and the loop polls every 4 ms: only the polls that carry a sample say anything."""
+    watch = ValveWatch(cfg)
+
+    def polls(n: int) -> list[tuple[list, dict]]:
+        out = []
+        for _ in range(n):
+            m = rig.cycle()
+            if m.gyro:
+                out.append((m.gyro, device_safety_inputs(m, rig.nodes.health(), watch, rig.t)))
+        return out
+
+    before = polls(25)
+    assert len(before) >= 18 and all(d["gyro_valid"] and d["t_gyro"] == g[-1].t for g, d in before)
     rig.mock.faults.imu_self_test_failed()
-    got, usable = [], []
-    for _ in range(25):
-        m = rig.cycle()
-        got += m.gyro
-        usable.append(device_safety_inputs(m, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"])
-    flagged = [s for s in got if s.status & 0x01]
-    assert len(flagged) >= len(got) - 1 >= 18 and len({s.rate for s in flagged}) == 1
-    assert not any(usable[1:])
-    assert rig.nodes.health().ages["gyro"] < 0.01  # by age alone the IMU would look alive
+    during = polls(25)[1:]  # the first poll may still carry a sample sent before the fault
+    flagged = [s for g, _ in during for s in g]
+    assert len(during) >= 18 and all(s.status & 0x01 and not s.usable for s in flagged)
+    assert len({s.rate for s in flagged}) == 1  # frozen
+    assert all(d["t_gyro"] is not None and not d["gyro_valid"] for _, d in during)
+    assert rig.nodes.health().ages["gyro"] < 0.01  # by frame age alone the IMU looks alive
     rig.mock.faults.imu_self_test_failed(False)
-    rig.run(0.02)
-    assert device_safety_inputs(rig.meas, rig.nodes.health(), ValveWatch(cfg), rig.t)["gyro_valid"]
+    after = polls(25)[1:]
+    assert len(after) >= 18 and all(d["gyro_valid"] for _, d in after)
 
 
 # -- grippers and e-stop --------------------------------------------------------------------------

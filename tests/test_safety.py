@@ -107,6 +107,9 @@ def test_invalid_sample_does_not_refresh(make):
     out = s.step(T + 0.021, inputs(T + 0.021, t_gyro=T + 0.021, gyro_valid=False), ProposedActuation())
     assert reasons(out) == [TripReason.STALE_GYRO]
     assert out.events[0].detail["age_s"] == pytest.approx(0.021)
+    # the health topic's ages are the same: the flagged sample did not make the gyro younger
+    ages = s.sensor_ages(T + 0.021)
+    assert ages["gyro"] == pytest.approx(0.021) and ages["joints"] == pytest.approx(0.0)
 
 
 def test_overrun_budget(make, cfg):

@@ -12,6 +12,10 @@ import typer
 from testbed.cli.main import app, check_can_log, console, err_console, fail, load_or_fail, write_json
 
 
+def _known(n: int | None) -> str:
+    return "?" if n is None else str(n)
+
+
 @app.command("run")
 def run(
     config: Path = typer.Option(..., "--config", "-c", help="the lab's testbed TOML (bus, drives, camera)"),
@@ -116,7 +120,7 @@ def run(
         if e.kind == "safety" and e.reason == "startup":
             err_console.print(f"start-up: {e.detail.get('error')}", highlight=False, markup=False)
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
-                  f"{end.timing.get('overruns_total', 0)} overruns, {end.timing.get('overruns_cpu') or 0} of them "
+                  f"{end.timing.get('overruns_total', 0)} overruns, {_known(end.timing.get('overruns_cpu'))} of them "
                   f"the code's own (CPU time over budget), {io.late} late ticks)")
     write_json(json_path, res)
     if end.outcome != "placed":
