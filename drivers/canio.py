@@ -199,6 +199,11 @@ class CanMeasurements:
     def latest_gyro(self) -> GyroMeasurement | None:
         return self.gyro[-1] if self.gyro else None
 
+    @property
+    def latest_usable_gyro(self) -> GyroMeasurement | None:
+        """The newest sample the IMU does not flag (GyroMeasurement.usable)."""
+        return next((g for g in reversed(self.gyro) if g.usable), None)
+
 
 @dataclass
 class CanHealth:

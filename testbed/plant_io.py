@@ -99,10 +99,10 @@ def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t
     lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
     # A sample the IMU flags (self-test failed, saturated) does not refresh the gyro for the
     # stale check; the EKF refuses it too (MissionEKF.update_gyro).
-    usable = [g for g in m.gyro if g.usable]
-    g = usable[-1] if usable else m.latest_gyro
+    usable = m.latest_usable_gyro
+    g = usable or m.latest_gyro
     return {"t_joints": m.joints.t if bool(np.all(m.joints.valid)) else None,
-            "t_gyro": None if g is None else g.t, "gyro_valid": bool(usable),
+            "t_gyro": None if g is None else g.t, "gyro_valid": usable is not None,
             "drive_faults": faults, "heartbeat_lost": lost,
             "bus_off": h.bus.state in (BUS_OFF, FAILED), "error_passive": h.bus.state == PASSIVE,
             "estop_hardware": bool(m.estop is not None and m.estop.pressed),
@@ -206,7 +206,7 @@ class CanLoopIO:
         if self._polled_at != t:
             self._meas = self._poll_nodes(t)
             self._polled_at = t
-            g = next((s for s in reversed(self._meas.gyro) if s.usable), None)
+            g = self._meas.latest_usable_gyro
             if g is not None:  # a flagged sample is not a rate (the truth mode) nor a live IMU (ready)
                 self._gyro = g.rate
                 self._gyro_seen = True
