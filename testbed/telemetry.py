@@ -60,7 +60,9 @@ TOPICS: dict[str, tuple[str, ...]] = {
     "health": ("testbed.health",),
     "events": ("testbed.event",),
 }
-QUERYABLES = ("config", "status") + tuple(f"cmd/{c}" for c in COMMANDS)
+# status is declared last: declarations reach a peer in order over its link, so a client
+# that gets a status reply can already reach every cmd/* queryable (its readiness signal).
+QUERYABLES = tuple(f"cmd/{c}" for c in COMMANDS) + ("config", "status")
 ON_CHANGE = "change"  # rate of a topic published only when its content changes
 EVERY = "every"  # rate of a topic published on every occurrence (events, observations)
 

@@ -14,6 +14,7 @@ import textwrap
 import threading
 
 import zenoh
+from zenoh_nodes import eventually, status_when_ready
 
 from testbed.commands import accept
 from testbed.config import default_config, with_overrides
@@ -33,6 +34,28 @@ from testbed.telemetry import (
 CFG = default_config()
 ROBOT = CFG.robot.name
 SIM_S = 6.0  # s of mission, full stack: start-up, alignment under way
+MISSION_WAIT = 120.0  # s: bound of a wait on a mission's start-up (a loaded machine), normally ~1 s
+
+
+def connect_when_listening(zc) -> zenoh.Session:
+    """A session to the mission's node, once its start-up has opened it and listens."""
+    def attempt():
+        try:
+            return open_session(zc, log=lambda line: None)
+        except zenoh.ZError:
+            return None
+    s = eventually(attempt, MISSION_WAIT, pause=0.05)
+    if s is None:
+        raise AssertionError("the mission's node never listened")
+    return s
+
+
+def status_when(s: zenoh.Session, pred) -> dict | None:
+    """The node's first status for which pred holds (queried to a deadline, not a count of tries)."""
+    def probe():
+        st = query_json(s, ROBOT, "status", timeout=0.5)
+        return st if st is not None and pred(st) else None
+    return eventually(probe, MISSION_WAIT)
 
 # A subscriber in its own process and session: it listens (so the mission connects to it
 # whenever it starts), validates every payload against its schema, counts samples and the
@@ -134,21 +157,13 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     def client(user: str, password: str):
         zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client",
                                           "user": user, "password": password})
-        for _ in range(600):  # the mission's node listens once its start-up opened the session
-            try:
-                return open_session(zc, log=lambda line: None)
-            except zenoh.ZError:
-                threading.Event().wait(0.05)
-        raise AssertionError("the mission's node never listened")
+        return connect_when_listening(zc)
 
     def operator() -> None:
         # waits on the node's status, then: a viewer tries to abort and re-target, the operator e-stops
         with client("viewer", "view-secret") as viewer, client("operator", "op-secret") as op:
-            for _ in range(2000):
-                st = query_json(viewer, ROBOT, "status", timeout=0.5)
-                if st is not None and st["state"] == "running" and st["t"] > 2.0:
-                    break
-            replies["status"] = st
+            replies["status"] = status_when(viewer, lambda st: st["state"] == "running" and st["t"] > 2.0)
+            status_when_ready(op, ROBOT)
             replies["viewer_abort"] = send_command(viewer, ROBOT, "abort", {"reason": "viewer"}, timeout=0.5)
             replies["viewer_target"] = send_command(viewer, ROBOT, "target", {"x": 0, "y": 0, "theta": 0},
                                                     timeout=0.5)
@@ -206,13 +221,13 @@ def test_remote_vision_results_keep_their_capture_time_and_frame():
         remote = RemoteVision(runtime_s, ROBOT)
         pub = cam_s.declare_publisher(key(ROBOT, RESULTS))
         got: list = []
-        for _ in range(400):  # until the subscription is routed (ms on loopback)
+
+        def publish_and_take():  # until the subscription is routed (ms on loopback)
             for r in sent:
                 pub.put(encode(vision_result_payload(r, r.t + 0.03)))
-            threading.Event().wait(0.01)
-            got = remote.take()
-            if len(got) >= 2:
-                break
+            got[:] = remote.take()
+            return len(got) >= 2
+        eventually(publish_and_take, pause=0.01)
         pub.put(b"not json")
         threading.Event().wait(0.05)
         remote.take()
@@ -232,19 +247,8 @@ def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
     client_zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client"})
 
     def operator() -> None:
-        s = None
-        for _ in range(600):
-            try:
-                s = open_session(client_zc, log=lambda line: None)
-                break
-            except zenoh.ZError:
-                threading.Event().wait(0.05)
-        with s:
-            for _ in range(2000):
-                st = query_json(s, ROBOT, "status", timeout=0.5)
-                if st is not None and st["state"] == "waiting":
-                    break
-            replies["waiting"] = st
+        with connect_when_listening(client_zc) as s:
+            replies["waiting"] = status_when(s, lambda st: st["state"] == "waiting")
             replies["bad_target"] = send_command(s, ROBOT, "target", {"x": 50.0, "y": 0.0, "theta": 0.0})
             replies["target"] = send_command(s, ROBOT, "target", {"x": 1.2, "y": 0.9, "theta": 0.5})
             replies["start"] = send_command(s, ROBOT, "start")

@@ -19,7 +19,7 @@ import time
 import jsonschema
 import numpy as np
 import pytest
-from zenoh_nodes import WAIT, CommandNode, client_cfg, node_cfg, query_timeouts, session
+from zenoh_nodes import WAIT, CommandNode, client_cfg, eventually, node_cfg, session, status_when_ready
 
 from testbed.commands import accept, refuse
 from testbed.control.laws import Setpoint
@@ -310,13 +310,10 @@ def test_a_failing_status_provider_gives_an_error_reply(cfg):
         th = threading.Thread(target=loop, daemon=True)
         th.start()
         try:
-            errs = []
-            for wait in query_timeouts():  # zenoh's own "Timeout" reply: not answered yet, ask again
-                errs = [e for r in c.get(key(cfg.robot.name, "status"), timeout=wait)
-                        if r.err is not None and (e := r.err.payload.to_string()) != "Timeout"]
-                if errs:
-                    break
-            assert errs == ["status failed: KeyError: 'phase'"]
+            def error_replies():  # zenoh's own "Timeout" reply: not answered yet, ask again
+                return [e for r in c.get(key(cfg.robot.name, "status"), timeout=1.0)
+                        if r.err is not None and (e := r.err.payload.to_string()) != "Timeout"] or None
+            assert eventually(error_replies) == ["status failed: KeyError: 'phase'"]
             assert send_command(c, cfg.robot.name, "estop") == refuse("estop", "estop is not available in this node")
         finally:
             stop.set()
@@ -381,11 +378,8 @@ def test_command_queryables_reply_accepted_or_refused(cfg):
     with session(node_cfg(cfg, port)) as s, session(client_cfg(cfg, port)) as c:
         node = CommandNode(s, cfg)
         try:
-            # the first query may race the queryable's declaration reaching the client
-            for wait in query_timeouts():
-                st = query_json(c, robot, "status", timeout=wait)
-                if st is not None:
-                    break
+            # the first query may race the queryables' declarations reaching the client
+            st = status_when_ready(c, robot)
             validate(st)
             assert st["state"] == "idle"
             assert send_command(c, robot, "target", {"x": 1.0, "y": -0.5, "theta": 0.25}) == accept("target")
@@ -432,10 +426,8 @@ def test_lab_config_viewer_cannot_command_operator_can(cfg, tmp_path):
         try:
             with session(as_user["operator"]) as op, session(as_user["viewer"]) as viewer, \
                     session(as_user["intruder"]) as intruder:
-                for wait in query_timeouts():  # wait for the queryables to be visible
-                    if query_json(viewer, robot, "status", timeout=wait) is not None:
-                        break
-                assert query_json(viewer, robot, "status")["state"] == "idle"  # viewers may read
+                assert status_when_ready(viewer, robot)["state"] == "idle"  # viewers may read
+                assert status_when_ready(op, robot) is not None  # the operator's session sees them too
                 for cmd, body in (("start", None), ("abort", None), ("target", {"x": 0, "y": 0, "theta": 0})):
                     assert not send_command(viewer, robot, cmd, body, timeout=0.5).accepted
                     assert not send_command(intruder, robot, cmd, body, timeout=0.5).accepted

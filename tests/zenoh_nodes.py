@@ -7,23 +7,41 @@ forces it) and is closed; waits are bounded.
 from __future__ import annotations
 
 import threading
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from contextlib import contextmanager
+from typing import TypeVar
 
 from testbed.commands import COMMANDS, Command, CommandReply, accept, refuse
-from testbed.telemetry import Telemetry, loopback, open_session, status_payload
+from testbed.telemetry import Telemetry, loopback, open_session, query_json, status_payload
 
 WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 
+T = TypeVar("T")
 
-def query_timeouts(total: float = 2 * WAIT, first: float = 0.5) -> list[float]:
-    """Timeouts for asking again until `total`: 0.5, 1, 2, 4, 4, ... s. A reply slower than a
-    fixed timeout (a loaded machine) would miss every try; a growing one catches it."""
-    out, t = [], first
-    while sum(out) < total:
-        out.append(t)
-        t = min(2 * t, 4.0)
-    return out
+
+def eventually(probe: Callable[[], T | None], timeout: float = 2 * WAIT, pause: float = 0.02) -> T | None:
+    """`probe()` again until it gives something (not None, not False) or `timeout` s of the
+    monotonic clock have passed; then its last answer.
+
+    The wait is bounded in time, not in tries: a zenoh `get` that no queryable matches yet
+    (its declaration still on the way to this session) returns at once with no reply, so
+    any count of tries can run out in a millisecond on a loaded machine. `pause` keeps the
+    retries from spinning; it is a bound on the wait, never a guess at how long it takes.
+    """
+    deadline = time.monotonic() + timeout
+    gate = threading.Event()
+    while True:
+        got = probe()
+        if (got is not None and got is not False) or time.monotonic() >= deadline:
+            return got
+        gate.wait(pause)
+
+
+def status_when_ready(session, robot: str, timeout: float = 2 * WAIT) -> dict | None:
+    """The node's first status reply. Status is its last declared queryable, so once it
+    answers, every cmd/* queryable is reachable from this session too."""
+    return eventually(lambda: query_json(session, robot, "status", timeout=1.0), timeout)
 
 
 @contextmanager
