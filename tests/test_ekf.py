@@ -24,7 +24,8 @@ import pytest
 from scipy.stats import chi2
 
 from testbed.config import JOINT_NAMES, default_config
-from testbed.estimation.ekf import EkfTuning, MissionEKF, _edge_floor
+from testbed.estimation.ekf import EkfTuning, MissionEKF
+from testbed.estimation.ekf_aid_sources import edge_floor
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE, ValveSchedule, pose_from_points
 from testbed.estimation.vision import VisionPipeline, fit_rigid, square_corners
 from testbed.messages import (
@@ -595,7 +596,7 @@ def test_a_rod_in_the_jaws_coasts_with_the_contact_noise():
     assert grown[False][0] < tn.object_contact_accel_psd / 3.0 * 0.2
 
 
-def test_a_view_of_the_rod_beside_an_arm_is_fused_with_the_arm_edge_floor():
+def test_a_view_of_the_rod_beside_an_arm_is_fused_with_the_armedge_floor():
     """An arm beside the rod: its views still correct the rod, with the arm-edge floor added.
 
     A view 0.4 mm off (the corner pull the mock shows there) is accepted either way; the
@@ -641,7 +642,7 @@ def test_the_arm_edge_floor_of_a_one_marker_view_keeps_the_fit_geometry():
     to the rod's origin by the marker's lever."""
     m, fit = _one_marker_fit()
     var = 7e-4 ** 2
-    floor = _edge_floor(fit.cov, var)
+    floor = edge_floor(fit.cov, var)
     assert math.sqrt(floor[2, 2]) == pytest.approx(math.sqrt(2 * var) / m.size, rel=0.02)
     lever = np.array([[1.0, 0.0, -m.position[1]], [0.0, 1.0, m.position[0]]])  # δp = δc + δθ J p
     assert lever @ floor @ lever.T == pytest.approx(np.eye(2) * var, rel=0.02, abs=var * 0.02)
@@ -649,7 +650,7 @@ def test_the_arm_edge_floor_of_a_one_marker_view_keeps_the_fit_geometry():
     # vision node may send): the floor falls back to x and y alone, never negative.
     for bad in (np.zeros((3, 3)), np.diag([1e-8, 1e-8, -1e-6]),
                 np.array([[1e-8, 0.0, 1e-7], [0.0, 1e-8, 0.0], [1e-7, 0.0, 1e-7]])):
-        assert np.allclose(_edge_floor(bad, var), np.diag([var, var, 0.0]))
+        assert np.allclose(edge_floor(bad, var), np.diag([var, var, 0.0]))
 
 
 def test_a_one_marker_view_beside_an_arm_barely_turns_the_rod():

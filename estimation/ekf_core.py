@@ -1,0 +1,277 @@
+"""The EKF's filter core: the state, its covariance and time, propagated through the dynamics.
+
+The process model, its Jacobian and its noise are derived in estimation/README.md
+("Process model"); the grasped rod rides on the base ("Object").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.model import DualArmModel, RobotParams
+
+from . import ekf_models as em
+from .ekf_models import (
+    BASE_POSE,
+    BIAS,
+    DIST,
+    NX,
+    OBJ,
+    OBJ_POSE,
+    OBJ_TH,
+    OBJD,
+    QD,
+    TH0,
+    TH0D,
+    X0,
+    X0D,
+    Y0,
+    Y0D,
+    Q,
+)
+from .ekf_tuning import EkfTuning
+
+EYE = np.eye(NX)
+_ZERO3 = np.zeros(3)
+
+
+class _Kalman(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear state prediction supplied by the caller."""
+
+    def predict_x(self, u=0):
+        # filterpy's documented extension point: the caller computed f(x, u).
+        self.x = u
+
+
+@dataclass
+class Grasp:
+    offset: np.ndarray  # (x, y, φ) of the object in C_B
+    model: DualArmModel = field(repr=False)
+
+
+class FilterCore:
+    """x (23, layout in ekf_models), P and their time t; `propagate(t)` through the dynamics.
+
+    filterpy's ExtendedKalmanFilter (`kf`) holds x and P and propagates P with the F and
+    Q set per step; the measurement updates apply their correction with `correct`.
+    """
+
+    def __init__(self, cfg: TestbedConfig, params: RobotParams, tuning: EkfTuning):
+        self.params = params
+        self.tuning = tn = tuning
+        self.model_free = DualArmModel(params)
+        self.valves = em.ValveSchedule(cfg, keep=max(1.0, 2 * tn.history))
+        self._friction = np.array([cfg.drive_for(j).friction for j in JOINT_NAMES])
+        self.bias_sigma = math.radians(cfg.imu.bias_instability_deg_h) / 3600.0
+        self._bias_q = 2.0 * self.bias_sigma ** 2 / tn.gyro_bias_tau  # (rad/s)²/s
+        self._obj_mass, self._obj_inertia = float(cfg.object.mass), float(cfg.object.inertia)
+        self._Sq = np.array([tn.joint_torque_psd] * 4
+                            + [tn.base_torque_psd, tn.base_force_psd, tn.base_force_psd])
+        self._tmpl: dict = {}
+        self.object_contact = False  # grippers around the free rod: its process noise is larger
+        self.reset()
+
+    def reset(self) -> None:
+        self.kf = _Kalman(NX, 1)
+        self.kf.x = np.zeros(NX)
+        self.kf.P = np.eye(NX)
+        self.t = -math.inf  # time of the estimate (−inf until initialized)
+        self.tau = np.zeros(4)  # joint torques applied, N m
+        self.grasp: Grasp | None = None
+
+    def start(self, t: float, x: np.ndarray, P: np.ndarray) -> None:
+        self.kf.x = x
+        self.kf.P = P
+        self.t = t
+
+    def correct(self, dx: np.ndarray, Ka: np.ndarray, Kb: np.ndarray) -> None:
+        """x += dx, P −= Ka Kbᵀ (K S Kᵀ as K (P Hᵀ)ᵀ: the optimal-gain reduction), symmetrized."""
+        kf = self.kf
+        kf.x = kf.x + dx
+        P = kf.P - Ka @ Kb.T
+        kf.P = 0.5 * (P + P.T)
+
+    # -- prediction -----------------------------------------------------------
+    def propagate(self, t: float) -> np.ndarray:
+        """Step x and P from self.t to t in steps of at most max_step; returns their
+        error transition (the product of the steps' F)."""
+        total = t - self.t
+        n = max(1, math.ceil(total / self.tuning.max_step - 1e-9))
+        A = None
+        for k in range(n):
+            ta = self.t + total * k / n
+            tb = self.t + total * (k + 1) / n if k < n - 1 else t
+            F = self._step(ta, tb)
+            A = F if A is None else F @ A
+        self.t = t
+        return A
+
+    def _accel(self, x: np.ndarray, ta: float, tb: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q̈, M⁻¹ and the thrust's generalized-force rms (7,) over [ta, tb)."""
+        q, qd = x[Q], x[QD]
+        model = self.grasp.model if self.grasp else self.model_free
+        M = model.mass_matrix(q)
+        b = model.bias(q, qd)
+        dt = tb - ta
+        gen = np.zeros(7)
+        self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
+        gen[:4] = self.tau - self._friction * self._tanh_q
+        open_t = self.valves.open_time(ta, tb)
+        if open_t.any():
+            frac = open_t * (1.0 / dt)
+            W = self.valves.wrench
+            wb = W @ frac  # mean body wrench (fx, fy, moment about O) over the step
+            c, s = math.cos(q[TH0]), math.sin(q[TH0])
+            gen[TH0] = wb[2]
+            gen[X0] = c * wb[0] - s * wb[1]
+            gen[Y0] = s * wb[0] + c * wb[1]
+            # Thrust scatter: each valve's force error × its open fraction, independent valves.
+            wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)
+        else:
+            wvar = _ZERO3
+        Minv = np.linalg.inv(M)
+        self._inertial = gen - b  # M q̈ without d: what an inertia error scales
+        if self.grasp is None:
+            a = Minv @ self._inertial
+        else:
+            # Held at both grippers, the rod closes a chain through the base: the joints
+            # cannot move and their torques are internal to the chain. The drives' squeeze
+            # against a grasp misfit (0.06-0.12 N m for a minute) taken as free-joint torques
+            # predicted the joints at 2°/s between encoder samples, and the carry never
+            # settled. So q̈_j = 0 and the composite moves as one rigid body: M_bb q̈_b = Q_b − b_b.
+            a = np.zeros(7)
+            a[TH0:] = np.linalg.solve(M[TH0:, TH0:], self._inertial[TH0:])
+        a[X0] += x[15]
+        a[Y0] += x[16]
+        return a, Minv, wvar
+
+    def _templates(self, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+        """F and the constant part of Q for a step of dt (cached: the tick is fixed)."""
+        key = (round(dt, 9), self.grasp is not None, self.object_contact)
+        hit = self._tmpl.get(key)
+        if hit is not None:
+            return hit
+        tn = self.tuning
+        h2, h3 = 0.5 * dt * dt, dt ** 3 / 3.0
+        F = EYE.copy()
+        F[Q, QD] = np.eye(7) * dt
+        F[X0:Y0 + 1, DIST] = np.eye(2) * h2
+        F[X0D:Y0D + 1, DIST] = np.eye(2) * dt
+        F[OBJ, OBJD] = np.eye(3) * dt
+        F[17:19, DIST] = np.eye(2) * h2
+        F[20:22, DIST] = np.eye(2) * dt
+        Qd = np.zeros((NX, NX))
+        Qd[BIAS, BIAS] = self._bias_q * dt
+        Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
+        if self.grasp is None:
+            acc, alpha = ((tn.object_contact_accel_psd, tn.object_contact_alpha_psd) if self.object_contact
+                          else (tn.object_accel_psd, tn.object_alpha_psd))
+            for i, psd in ((17, acc), (18, acc), (19, alpha)):
+                Qd[i, i] = psd * h3
+                Qd[i, i + 3] = Qd[i + 3, i] = psd * h2
+                Qd[i + 3, i + 3] = psd * dt
+        if len(self._tmpl) > 8:
+            self._tmpl.clear()
+        hit = self._tmpl[key] = (F, Qd, (h3, h2, dt))
+        return hit
+
+    def _step(self, ta: float, tb: float) -> np.ndarray:
+        """One propagation step; returns its error-transition F (23×23)."""
+        dt = tb - ta
+        x = self.kf.x
+        a, Minv, wvar = self._accel(x, ta, tb)
+        Ft, Qt, (c3, c2, c1) = self._templates(dt)
+        xn = x.copy()
+        xn[Q] += x[QD] * dt + a * c2
+        xn[QD] += a * dt
+        d = x[DIST]
+        if self.grasp is None:
+            xn[OBJ] += x[OBJD] * dt
+            xn[17:19] += d * c2
+            xn[20:22] += d * dt
+        F = Ft.copy()
+        # ∂q̈_XY/∂θ0 = J (q̈_XY − d) (rotation invariance about O); ∂q̈_XY/∂d = I (template).
+        gx, gy = -(a[Y0] - d[1]), a[X0] - d[0]
+        F[X0, TH0], F[Y0, TH0] = c2 * gx, c2 * gy
+        F[X0D, TH0], F[Y0D, TH0] = dt * gx, dt * gy
+        kf = self.kf
+        kf.F, kf.Q = F, self._process_noise(Qt, Minv, wvar, (c3, c2, c1))
+        kf.predict(u=xn)
+        if self.grasp is not None:
+            F = self.attach() @ F
+        return F
+
+    def _process_noise(self, Qt: np.ndarray, Minv: np.ndarray, wvar: np.ndarray,
+                       coef: tuple[float, float, float]) -> np.ndarray:
+        """Q of a step: generalized-force noise through M⁻¹ (white over the step), the thrust
+        scatter with its correlation time, on top of the step's constant part Qt."""
+        tn = self.tuning
+        c3, c2, c1 = coef
+        Sq = self._Sq.copy()
+        # Near zero speed the dry friction is anywhere in ±friction (stiction): its full range.
+        sech2 = 1.0 - self._tanh_q ** 2
+        Sq[:4] += self._friction ** 2 * tn.stiction_time * sech2
+        Sq[TH0] += wvar[2] * tn.thrust_correlation
+        Sq[X0] += max(wvar[0], wvar[1]) * tn.thrust_correlation
+        Sq[Y0] = Sq[X0]
+        # The model's masses and inertias are known to `model_uncertainty` (relative): the
+        # generalized forces they turn into accelerations carry that error, correlated over
+        # a maneuver's accelerations (model_correlation).
+        if tn.model_uncertainty > 0:
+            Sq += (tn.model_uncertainty * self._inertial) ** 2 * tn.model_correlation
+        Qc = (Minv * Sq) @ Minv
+        Qd = Qt.copy()
+        Qd[Q, Q] = Qc * c3
+        Qd[Q, QD] = Qd[QD, Q] = Qc * c2
+        Qd[QD, QD] = Qc * c1
+        return Qd
+
+    # -- grasp ----------------------------------------------------------------
+    def attach(self) -> np.ndarray:
+        """Put the object on the base (x_o = g(x_base)) and project P; returns the projection."""
+        x, P = self.kf.x, self.kf.P
+        pose, G = em.attached_pose(x[BASE_POSE], self.grasp.offset)
+        T = EYE.copy()
+        T[OBJ] = 0.0
+        T[np.ix_(OBJ_POSE, BASE_POSE)] = G
+        # Velocity: v_o = v_O + θ̇0 J (p_o − O), ω_o = θ̇0 (linearized in θ̇0 and the rates).
+        r = pose[:2] - x[[X0, Y0]]
+        w = x[TH0D]
+        T[OBJD] = 0.0
+        T[20, X0D] = T[21, Y0D] = T[22, TH0D] = 1.0
+        T[20, TH0D], T[21, TH0D] = -r[1], r[0]
+        T[20, TH0], T[21, TH0] = -w * r[0], -w * r[1]
+        x[OBJ] = pose
+        x[OBJD] = (x[X0D] - w * r[1], x[Y0D] + w * r[0], w)
+        self.kf.P = T @ P @ T.T
+        return T
+
+    def hold(self) -> np.ndarray:
+        """The rod held at its current offset from the base: the composite's dynamics from now
+        on. Returns the projection onto the attached state (see `attach`)."""
+        x = self.kf.x
+        th = x[TH0]
+        c, s = math.cos(th), math.sin(th)
+        d = x[17:19] - x[[X0, Y0]]
+        offset = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], x[OBJ_TH] - th])
+        params = em.composite_params(self.params, self._obj_mass, self._obj_inertia, offset)
+        self.grasp = Grasp(offset, DualArmModel(params))
+        return self.attach()
+
+    def release(self) -> None:
+        """The rod free again. While attached it was only known to the grasp's compliance;
+        letting go also nudges it: some velocity uncertainty (1 mm/s, 0.1°/s)."""
+        self.grasp = None
+        P, tn = self.kf.P, self.tuning
+        P[17, 17] += tn.grasp_sigma ** 2
+        P[18, 18] += tn.grasp_sigma ** 2
+        P[19, 19] += tn.grasp_angle_sigma ** 2
+        P[20, 20] += 1e-6
+        P[21, 21] += 1e-6
+        P[22, 22] += math.radians(0.1) ** 2
