@@ -10,7 +10,7 @@ tick in the order the runtime would: predict to the tick, joints, gyro
 samples since the last tick, vision observations that arrived. Only the
 filter calls are timed.
 
-Target (issue 7): estimator + supervisor + safety tick p99 ≤ 1 ms, so the
+Target: estimator + supervisor + safety tick p99 ≤ 1 ms, so the
 EKF tick should stay well below (aim p99 ≤ 0.5 ms). Baseline, measured in
 the same run: a plain filterpy KalmanFilter of the same size (23 states,
 8 measurements) with a constant F, one predict and one update per tick —

@@ -11,8 +11,8 @@ of the testbed, testable on their own:
   time.
 - `valve_wrench_matrix`: body-frame (fx, fy, moment about O) per valve at full
   force. It is the effectiveness matrix of control/allocation.py taken about O
-  instead of the centroid; estimation may not import control (DESIGN §5), so
-  this tiny pure function lives here (candidate to move into testbed.model).
+  instead of the centroid; estimation does not import control, so this tiny
+  pure function lives here (candidate to move into testbed.model).
 - `composite_params`: the base with the grasped rod welded to it (the
   composite of the task phase), as RobotParams for DualArmModel.
 """
@@ -30,7 +30,7 @@ from testbed.model import RobotParams
 from testbed.model.thrusters import effectiveness_matrix
 
 # -- state layout (n = 23) ------------------------------------------------------
-# q and q̇ in the order of DESIGN §3 (θ1, θ2, θ1', θ2', θ0, X0, Y0), so the
+# q and q̇ in the paper's order (θ1, θ2, θ1', θ2', θ0, X0, Y0), so the
 # robot block is the model's own coordinates.
 Q = slice(0, 7)
 QD = slice(7, 14)

@@ -20,8 +20,8 @@ Per frame (`VisionPipeline.process`):
    `max_fit_residual_px`) is dropped and the fit repeated; two markers that
    disagree reject the body. The covariance is the inverse of the
    Gauss-Newton information, i.e. the corner noise propagated to the pose.
-5. Outputs: `PoseObservation` of the base (x, y, θ0 of O, the origin of C_B,
-   DESIGN §3) and of the object (rod centre and long-axis angle), and a
+5. Outputs: `PoseObservation` of the base (x, y, θ0 of O, the origin of the
+   body frame C_B) and of the object (rod centre and long-axis angle), and a
    `GripPointsObservation` (the two gripping points of cfg.object, n_o and
    their 4×4 covariance by the Jacobian of the points with respect to the
    rod pose), all stamped with the frame's CAPTURE time.

@@ -540,7 +540,7 @@ def test_grasp_makes_the_object_ride_on_the_base():
 
 def test_a_held_rod_locks_the_joints_against_the_drives_squeeze():
     """Both grippers on the rod close a chain through the base: the drives' torques against
-    a grasp misfit are internal to it. random:28 held 0.06-0.12 N m for a minute; as free
+    a grasp misfit are internal to it. A Monte Carlo run held 0.06-0.12 N m for a minute; as free
     joints they were predicted at 2°/s within 8 ms of an encoder sample, above the carry's
     1°/s settle tolerance, and the carry timed out. Free arms do accelerate under the same
     torques."""
@@ -654,7 +654,7 @@ def test_the_arm_edge_floor_of_a_one_marker_view_keeps_the_fit_geometry():
 
 
 def test_a_one_marker_view_beside_an_arm_barely_turns_the_rod():
-    """random:44: one rod marker seen, an arm's edge beside it, the view turned about that
+    """One rod marker seen, an arm's edge beside it, the view turned about that
     marker (0.1° here, 1.5σ of the fit's own noise, so the open view is not gated out; the
     mock's pull reached 0.5°). Beside the arm the rod's heading moves by less than 2 % of
     what the same view moves it in the open (a diagonal 0.2° floor, the one before, let
