@@ -193,11 +193,11 @@ class BaseVisionUpdate(AidSource):
         self._model = pose_model(BASE_POSE)
 
     def measurement(self, ekf: MissionEKF, obs: PoseObservation) -> Measurement | None:
-        pose = np.asarray(obs.pose, float)
-        cov = np.asarray(obs.cov, float) + self._floor(obs.n_markers)
+        pose, cov = np.asarray(obs.pose, float), np.asarray(obs.cov, float)
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             ekf.supervision.drop(self.sensor)
             return None
+        cov = cov + self._floor(obs.n_markers)
         if not ekf.initialized:
             ekf.start(ekf.init.add_base(obs))
             return None

@@ -308,6 +308,18 @@ def test_bad_inputs_are_clear_errors():
         ekf.set_joint_torques(0.0, np.zeros(3))
 
 
+def test_a_base_view_with_a_malformed_covariance_is_dropped():
+    """A remote vision node's message can hold anything: a covariance that is not 3×3 is
+    counted as dropped (it used to be broadcast against the 3×3 vision floor, or raise)."""
+    ekf = MissionEKF(CFG, tuning=SYNTHETIC)
+    replay(simulate(1), ekf, until=1.0)
+    assert ekf.initialized
+    for cov in (np.eye(2), np.ones(3), 1e-8):
+        before = ekf.health().dropped["vision_base"]
+        assert ekf.update_vision(PoseObservation(ekf.t, "base", ekf.x[BASE_POSE], cov, 4)) is False
+        assert ekf.health().dropped["vision_base"] == before + 1
+
+
 # -- accuracy and consistency ---------------------------------------------------
 SEEDS = (1, 2, 3, 4)
 
