@@ -43,7 +43,11 @@ from .ekf_tuning import EkfTuning
 
 
 class MissionEKF:
-    """Base, arms, gyro bias, table tilt and the object, from encoders, gyro and vision."""
+    """Base, arms, gyro bias, table tilt and the object, from encoders, gyro and vision.
+
+    The pieces (`core`, `history`, `supervision`, `initializer`, the aiding sources) and
+    `fuse` / `start` are what the pieces use of each other; callers use the methods below.
+    """
 
     def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None,
                  tuning: EkfTuning | None = None):
@@ -59,8 +63,8 @@ class MissionEKF:
         self.object_vision = ObjectVisionUpdate(cfg, tn)
         self.aid_sources: dict[str, AidSource] = {
             s.sensor: s for s in (self.encoders, self.gyro, self.base_vision, self.object_vision)}
-        self.init = Initializer(cfg, tn, PriorSigmas(self.encoders.sigma, self.encoders.sigma_rate,
-                                                     self.core.bias_sigma))
+        sigmas = PriorSigmas(self.encoders.sigma, self.encoders.sigma_rate, self.core.bias_sigma)
+        self.initializer = Initializer(cfg, tn, sigmas)
         self._fusion = MeasurementFusion(tn)
         self.reset()
 
@@ -71,7 +75,7 @@ class MissionEKF:
         self.core.reset()
         self.history.clear()
         self.supervision.reset()
-        self.init.reset()
+        self.initializer.reset()
         self.object_vision.reset()
         self._t_now = -math.inf  # latest tick time asked for
         self.initialized = False

@@ -68,7 +68,7 @@ class EncoderUpdate(AidSource):
             ekf.core.tau = tau.copy()
         if not ekf.initialized:
             if all_ok:
-                ekf.init.add_joints(m)
+                ekf.initializer.add_joints(m)
             ekf.supervision.drop(self.sensor)
             return False
         idx = self._all if all_ok else np.flatnonzero(ok)
@@ -199,7 +199,7 @@ class BaseVisionUpdate(AidSource):
             return None
         cov = cov + self._floor(obs.n_markers)
         if not ekf.initialized:
-            ekf.start(ekf.init.add_base(obs))
+            ekf.start(ekf.initializer.add_base(obs))
             return None
         return Measurement(self.sensor, pose, cov, self._model, (2,))
 
@@ -258,7 +258,7 @@ class ObjectVisionUpdate(AidSource):
         cov = cov + floor
         self._last_t = t
         if not ekf.initialized:
-            ekf.start(ekf.init.add_object(t, pose, cov))
+            ekf.start(ekf.initializer.add_object(t, pose, cov))
             return None
         if ekf.grasped:
             cov = cov + np.diag([tn.grasp_sigma ** 2] * 2 + [tn.grasp_angle_sigma ** 2])

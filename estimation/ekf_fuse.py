@@ -10,6 +10,7 @@ form P − K S Kᵀ = P − K (P Hᵀ)ᵀ, symmetrized (estimation/README.md, "U
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -31,7 +32,7 @@ class Measurement:
     sensor: str
     z: np.ndarray
     R: np.ndarray
-    model: object
+    model: Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
     angles: tuple[int, ...]  # rows of z that are angles (their innovation is wrapped)
 
 
