@@ -197,11 +197,10 @@ class BaseVisionUpdate(AidSource):
         if pose.shape != (3,) or cov.shape != (3, 3) or not _finite(pose, cov):
             ekf.supervision.drop(self.sensor)
             return None
-        cov = cov + self._floor(obs.n_markers)
         if not ekf.initialized:
-            ekf.start(ekf.initializer.add_base(obs))
+            ekf.start(ekf.initializer.add_base(obs))  # the fix takes the view's own covariance
             return None
-        return Measurement(self.sensor, pose, cov, self._model, (2,))
+        return Measurement(self.sensor, pose, cov + self._floor(obs.n_markers), self._model, (2,))
 
 
 class ObjectVisionUpdate(AidSource):

@@ -1,6 +1,6 @@
 """Process-model pieces of the mission EKF: state layout, valve impulses, composite body.
 
-Kept apart from the filter (estimation/ekf.py) because they are plain physics
+Kept apart from the filter (ekf_core.py) because they are plain physics
 of the testbed, testable on their own:
 
 - `ValveSchedule`: the valve on-times actually commanded (ValveCommand) turned
