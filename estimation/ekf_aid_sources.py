@@ -112,7 +112,8 @@ class GyroUpdate(AidSource):
     def __init__(self, cfg: TestbedConfig):
         imu = cfg.imu
         # A rate noise density N (rad/s/√Hz) sampled at fs: σ = N √fs per sample.
-        self._sigma = math.radians(imu.noise_density_deg) * math.sqrt(imu.rate)
+        sigma = math.radians(imu.noise_density_deg) * math.sqrt(imu.rate)
+        self._R = np.array([[sigma ** 2]])
         self._H = np.zeros((1, NX))
         self._H[0, TH0D] = self._H[0, BIAS] = 1.0
 
@@ -125,8 +126,7 @@ class GyroUpdate(AidSource):
         def model(x, dt):
             return np.array([x[TH0D] + x[BIAS]]), H
 
-        R = np.array([[self._sigma ** 2]])
-        return ekf.fuse(m.t, [Measurement(self.sensor, np.array([m.rate]), R, model, ())])[0]
+        return ekf.fuse(m.t, [Measurement(self.sensor, np.array([m.rate]), self._R, model, ())])[0]
 
 
 def pose_floors(sigma: float, angle_sigma: float) -> dict[int, np.ndarray]:

@@ -25,7 +25,7 @@ if TYPE_CHECKING:  # the facade, for the type hints only (it imports this module
     from .ekf import MissionEKF
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: built per sample, and a frozen __init__ costs ~1 µs
 class Measurement:
     """One measurement to fuse: z ≈ h(x, dt) with h, H = model(x, dt), noise R."""
 
