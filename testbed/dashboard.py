@@ -13,6 +13,12 @@ and pushes the telemetry to it with Server-Sent Events:
     POST /api/logout
     POST /api/cmd/<name>   start | abort | estop | target: the node's reply {"command", "accepted", "reason"}
 
+Only the dashboard's own page commands (testbed.same_origin): every request's Host must
+name this server; the POSTs need the page's Origin, a JSON body and the CSRF token the
+page was served with. A refusal is 403 {"error": reason}, counted in /api/stats, and never
+reaches zenoh. Off loopback the server starts only with the lab config or
+--insecure-listen (testbed.listen_guard).
+
 Threads, and why nothing stalls: zenoh delivers into bounded ring channels (the oldest
 dropped, zenoh never blocked, no Python in its callbacks); one pump thread drains them,
 checks each payload (malformed ones are counted and skipped), adds the geometry of every
@@ -50,7 +56,9 @@ import zenoh
 from testbed.commands import COMMANDS, MAX_PAYLOAD, CommandReply, refuse
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
+from testbed.listen_guard import ListenRefused, check_http
 from testbed.model.geometry import RobotGeometry
+from testbed.same_origin import CSRF_HEADER, Refusal, SameOrigin
 from testbed.telemetry import TOPICS, alive_key, key, open_session, query_json, send_command
 
 # Topics the page shows; the others are only counted (their rates are in the stats item).
@@ -60,6 +68,11 @@ STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
           "/app.js": ("app.js", "text/javascript; charset=utf-8"),
           "/style.css": ("style.css", "text/css; charset=utf-8")}
 COOKIE = "testbed_dashboard"
+CSRF_META = b'<meta name="testbed-csrf" content="">'  # index.html's placeholder, filled per page
+# on every response: no other site may frame the page (a click on Start through an invisible frame)
+SECURITY_HEADERS = {"X-Frame-Options": "DENY", "Content-Security-Policy": "frame-ancestors 'none'",
+                    "X-Content-Type-Options": "nosniff", "Referrer-Policy": "same-origin"}
+COMMAND_PATHS = ("/api/cmd/", "/api/login", "/api/logout")
 RING = 4096  # samples waiting in zenoh for the pump (a few seconds of every topic at 10x)
 CLIENT_QUEUE = 256  # batches waiting for one page (several seconds); then the oldest go
 WINDOW_S = 60.0  # s of run time the page plots and the snapshot keeps
@@ -264,6 +277,9 @@ class Stats:
     per_key: dict[str, int] = field(default_factory=dict)
     batches: int = 0
     pump_errors: int = 0
+    refused: int = 0  # requests refused 403 by the same-origin checks
+    refused_by: dict[str, int] = field(default_factory=dict)  # Refusal.kind -> requests
+    last_refused: str = ""
 
 
 class Dashboard:
@@ -272,7 +288,8 @@ class Dashboard:
     def __init__(self, cfg: TestbedConfig, connect: list[str] | None = None, *, host: str = "127.0.0.1",
                  port: int = 8080, robot: str | None = None, lab: bool | None = None,
                  acl_file: str | Path | None = None, data_dir: Path | None = None,
-                 command_timeout: float = COMMAND_TIMEOUT, client_queue: int = CLIENT_QUEUE):
+                 command_timeout: float = COMMAND_TIMEOUT, client_queue: int = CLIENT_QUEUE,
+                 insecure_listen: bool = False):
         self.cfg = cfg
         self.robot = robot or cfg.robot.name
         zc = cfg.zenoh
@@ -294,6 +311,9 @@ class Dashboard:
         self._zc = zc.model_copy(update={"mode": "client", "listen": [], "connect": self.endpoints,
                                          "acl_file": None, "users_file": None})
         self.host, self.port = host, port
+        self.insecure_listen = insecure_listen
+        self.listen_warning: str | None = None  # set by start() when --insecure-listen let it listen
+        self.guard: SameOrigin | None = None  # the same-origin checks, once the port is known
         self.data_dir = data_dir or Path(str(resources.files("testbed") / "data" / "dashboard"))
         self.command_timeout = command_timeout
         self.client_queue = client_queue
@@ -324,6 +344,13 @@ class Dashboard:
 
     def start(self) -> Dashboard:
         try:
+            self.listen_warning = check_http(
+                "--host", self.host, lab=self.lab, insecure=self.insecure_listen,
+                safe="--lab or --config with a zenoh.acl_file (the lab config: login and ACL)",
+                risk="anyone on the network could command the robot")
+        except ListenRefused as e:
+            raise DashboardError(str(e)) from None
+        try:
             self._http = _Server((self.host, self.port), _Handler)
         except OSError as e:
             why = "the port is taken (another dashboard?); choose another with --port" \
@@ -331,6 +358,7 @@ class Dashboard:
             raise DashboardError(f"cannot serve on {self.host}:{self.port}: {why}") from None
         self._http.dashboard = self
         self.port = self._http.server_address[1]
+        self.guard = SameOrigin(self.host, self.port)
         self._connect()  # once now (a node already running is seen at once); else the pump retries
         for name, target in (("http", self._http.serve_forever), ("pump", self._pump),
                              ("status", self._poll_status)):
@@ -563,7 +591,9 @@ class Dashboard:
             clients = [{"dropped": c.dropped} for c in self._clients]
         doc = {"received": s.received, "forwarded": s.forwarded, "malformed": s.malformed,
                "last_malformed": s.last_malformed, "per_key": dict(s.per_key), "batches": s.batches,
-               "pump_errors": s.pump_errors, "clients": clients, "connection": self.connection}
+               "pump_errors": s.pump_errors, "clients": clients, "connection": self.connection,
+               "refused": s.refused, "refused_by": dict(s.refused_by), "last_refused": s.last_refused,
+               "insecure_listen": self.listen_warning is not None}
         if rates is not None:
             doc["rates_hz"] = {k: round(v, 1) for k, v in rates.items()}
         return doc
@@ -620,6 +650,14 @@ class Dashboard:
             lg = self._logins.pop(token or "", None)
         if lg is not None:
             lg.session.close()
+
+    def refused(self, r: Refusal) -> None:
+        """Count a request the same-origin checks refused."""
+        with self._lock:
+            s = self.stats
+            s.refused += 1
+            s.refused_by[r.kind] = s.refused_by.get(r.kind, 0) + 1
+            s.last_refused = r.reason
 
     def command(self, name: str, body: bytes, token: str | None) -> tuple[int, CommandReply]:
         """Send cmd/<name> with `body` (a JSON object, checked) through this browser's
@@ -698,7 +736,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
-        for k, v in (headers or {}).items():
+        for k, v in (SECURITY_HEADERS | dict(headers or {})).items():
             self.send_header(k, v)
         self.end_headers()
         self.wfile.write(body)
@@ -706,14 +744,26 @@ class _Handler(BaseHTTPRequestHandler):
     def _json(self, status: int, doc: Mapping, headers: Mapping[str, str] | None = None) -> None:
         self._send(status, encode(doc), "application/json", headers)
 
+    def _refuse(self, r: Refusal) -> None:
+        """403 with the reason; the connection closes (an unread body is never parsed)."""
+        self.dash.refused(r)
+        self.close_connection = True
+        self._json(HTTPStatus.FORBIDDEN, {"error": r.reason}, {"Connection": "close"})
+
     def do_GET(self) -> None:  # noqa: N802 - the stdlib's name
         path = self.path.split("?", 1)[0]
+        refused = self.dash.guard.host_ok(self.headers.get("Host"))
+        if refused is not None:  # a rebinding page must not read the page's token or the telemetry
+            return self._refuse(refused)
         if path in STATIC:
             name, ctype = STATIC[path]
             try:
                 body = (self.dash.data_dir / name).read_bytes()
             except OSError:
                 return self._json(HTTPStatus.NOT_FOUND, {"error": f"{name} is not installed"})
+            if name == "index.html":
+                token = self.dash.guard.tokens.issue()
+                body = body.replace(CSRF_META, f'<meta name="testbed-csrf" content="{token}">'.encode())
             return self._send(HTTPStatus.OK, body, ctype)
         if path == "/events":
             return self._events()
@@ -725,8 +775,18 @@ class _Handler(BaseHTTPRequestHandler):
             return self._json(HTTPStatus.OK, self.dash.session_doc(self._token()))
         self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {path}"})
 
+    def do_OPTIONS(self) -> None:  # noqa: N802
+        """A CORS preflight: never granted, so no other site's page sends a JSON command."""
+        self._refuse(Refusal("preflight", f"cross-origin request to {self.path.split('?', 1)[0]} refused: "
+                                          "this dashboard grants no CORS preflight"))
+
     def do_POST(self) -> None:  # noqa: N802
         path = self.path.split("?", 1)[0]
+        guard = self.dash.guard
+        refused = guard.command_ok(self.headers) if path.startswith(COMMAND_PATHS) \
+            else guard.host_ok(self.headers.get("Host"))
+        if refused is not None:
+            return self._refuse(refused)
         try:
             n = int(self.headers.get("Content-Length") or 0)
         except ValueError:
@@ -794,4 +854,4 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 __all__ = ["Dashboard", "DashboardError", "FORWARDED", "ViewGeometry", "check_payload", "command_role",
-           "parse_body"]
+           "parse_body", "CSRF_HEADER"]

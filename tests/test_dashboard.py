@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -23,7 +24,7 @@ import pytest
 
 from testbed.commands import accept, parse_target
 from testbed.config import default_config
-from testbed.dashboard import Dashboard, DashboardError, command_role
+from testbed.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 from testbed.messages import Event, RobotState
 from testbed.model import DualArmModel, RobotParams
 from testbed.model.geometry import RobotGeometry
@@ -95,7 +96,7 @@ class SSE:
         self.seen: list[dict] = []  # every item taken so far
         host, port = url.removeprefix("http://").rstrip("/").split(":")
         self.sock = socket.create_connection((host, int(port)), timeout=WAIT)
-        self.sock.sendall(b"GET /events HTTP/1.1\r\nHost: dashboard\r\n\r\n")
+        self.sock.sendall(f"GET /events HTTP/1.1\r\nHost: {host}:{port}\r\n\r\n".encode())
         self.f = self.sock.makefile("rb")
         head = []
         while (line := self.f.readline()) not in (b"\r\n", b""):
@@ -159,8 +160,17 @@ def get_json(url: str) -> dict:
         return json.loads(r.read())
 
 
+def page_token(base: str) -> str:
+    """The CSRF token the dashboard serves with its page (what the page echoes on every POST)."""
+    with urllib.request.urlopen(base, timeout=WAIT) as r:
+        return re.search(r'<meta name="testbed-csrf" content="([^"]+)">', r.read().decode())[1]
+
+
 def post(url: str, body: bytes) -> tuple[int, dict]:
-    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": "application/json"})
+    """A POST as the dashboard's own page sends it: its Origin, a JSON body, the page's token."""
+    base = url[:url.index("/", len("http://"))]
+    req = urllib.request.Request(url, data=body, method="POST", headers={
+        "Content-Type": "application/json", "Origin": base, CSRF_HEADER: page_token(base + "/")})
     try:
         with urllib.request.urlopen(req, timeout=WAIT) as r:
             return r.status, json.loads(r.read())
@@ -312,7 +322,7 @@ def test_a_slow_page_loses_its_oldest_batches_and_never_stalls_the_others(node_a
     fast = SSE(dash.url)
     slow = socket.create_connection(("127.0.0.1", dash.port), timeout=WAIT)
     slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    slow.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")  # ...and never reads
+    slow.sendall(f"GET /events HTTP/1.1\r\nHost: 127.0.0.1:{dash.port}\r\n\r\n".encode())  # ...never reads
     try:
         fast.wait_for(lambda it: it["k"] == "snapshot")
         ev = event_payload(Event(0.0, "step", "approach", {"note": "x" * 4000}))

@@ -1,7 +1,8 @@
 """`testbed dashboard`: the live web view (testbed.dashboard), registered on the app when imported.
 
-Exit codes: 0 after Ctrl-C (or SIGTERM), 2 bad usage: a bad endpoint or configuration, or an
-HTTP port that is taken (one line, no traceback).
+Exit codes: 0 after Ctrl-C (or SIGTERM), 2 bad usage: a bad endpoint or configuration, an
+HTTP port that is taken, or a --host off loopback without the lab config (one line, no
+traceback).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Annotated
 import typer
 
 from testbed.cli.ctl import ENDPOINT_FORM, parse_endpoint
-from testbed.cli.main import app, fail, load_or_fail
+from testbed.cli.main import app, err_console, fail, load_or_fail
 
 
 @app.command("dashboard")
@@ -24,13 +25,18 @@ def dashboard_cmd(
         "--connect", help=f"endpoint of the testbed node, {ENDPOINT_FORM} (repeatable); the "
                           "config's zenoh endpoints when omitted. The dashboard connects, it never listens")] = None,
     port: Annotated[int, typer.Option("--port", help="HTTP port of the page")] = 8080,
-    host: Annotated[str, typer.Option("--host", help="HTTP address to bind (loopback by default)")] = "127.0.0.1",
+    host: Annotated[str, typer.Option(
+        "--host", help="HTTP address to bind (loopback by default); any other needs the lab config "
+                       "(--lab or a zenoh.acl_file) or --insecure-listen")] = "127.0.0.1",
     config: Annotated[Path | None, typer.Option(
         "--config", help="testbed TOML (geometry, robot name, zenoh section; a zenoh.acl_file "
                          "makes the page ask for a login)")] = None,
     robot: Annotated[str | None, typer.Option("--robot", help="robot name in the keys (testbed/<robot>/...); "
                                                               "the config's when omitted")] = None,
     lab: Annotated[bool, typer.Option("--lab", help="the node uses the lab zenoh config (login, ACL)")] = False,
+    insecure_listen: Annotated[bool, typer.Option(
+        "--insecure-listen", help="serve off loopback without the lab config: anyone who reaches the "
+                                  "port can command the robot (a closed lab network only)")] = False,
 ) -> None:
     """Serve a live web view of a running testbed (or a `testbed replay --realtime`) from its telemetry."""
     from testbed.dashboard import Dashboard, DashboardError
@@ -48,9 +54,12 @@ def dashboard_cmd(
     except ValueError as e:
         fail(f"--connect: {e}")
     try:
-        dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab).start()
+        dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab,
+                         insecure_listen=insecure_listen).start()
     except DashboardError as e:
         fail(str(e))
+    if dash.listen_warning is not None:
+        err_console.print(dash.listen_warning, highlight=False, markup=False, soft_wrap=True)
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     typer.echo(f"dashboard: {dash.url} (zenoh: {dash.connection}; Ctrl-C to stop)")

@@ -371,7 +371,9 @@
     const ss = S.serverStats;
     $("footer").textContent = `messages ${stats.messages} · frame ${stats.meanFrameMs.toFixed(2)} ms ` +
       `(p95 ${stats.p95FrameMs.toFixed(2)} ms)` + (ss ? ` · server received ${ss.received}, malformed ` +
-      `${ss.malformed}${ss.last_malformed ? " (" + ss.last_malformed + ")" : ""}` : "");
+      `${ss.malformed}${ss.last_malformed ? " (" + ss.last_malformed + ")" : ""}` +
+      (ss.refused ? ` · refused ${ss.refused} foreign request(s): ${ss.last_refused}` : "") : "");
+    $("insecure").hidden = !(ss && ss.insecure_listen);
   }
 
   let phaseListN = -1;
@@ -416,7 +418,7 @@
     }));
   }
 
-  const BAD_WHEN_TRUE = new Set(["bus_off", "estop_hardware"]);
+  const BAD_WHEN_TRUE = new Set(["bus_off", "estop_hardware", "insecure_listen"]);
   function updateHealth() {
     const hl = S.health;
     const box = $("health");
@@ -446,15 +448,22 @@
   function ms(s) { return s === null || s === undefined ? "—" : (s * 1e3).toFixed(2) + " ms"; }
 
   // -- operator ------------------------------------------------------------------------------
+  // Every POST carries this page's CSRF token and a JSON body: the server takes commands only
+  // from its own page (testbed/same_origin.py).
+  const CSRF = (document.querySelector('meta[name="testbed-csrf"]') || {}).content || "";
+  function post(path, payload) {
+    return fetch(path, {
+      method: "POST", body: JSON.stringify(payload || {}),
+      headers: { "Content-Type": "application/json", "X-Testbed-CSRF": CSRF },
+    });
+  }
+
   async function command(name, payload) {
     const reply = $("reply");
     reply.textContent = `${name}: sending…`; reply.className = "panel";
     let doc;
     try {
-      const r = await fetch(`/api/cmd/${name}`, {
-        method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(payload || {}),
-      });
-      doc = await r.json();
+      doc = await (await post(`/api/cmd/${name}`, payload)).json();
     } catch (err) {
       doc = { command: name, accepted: false, reason: `the dashboard did not answer: ${err}` };
     }
@@ -497,17 +506,14 @@
     $("login").onsubmit = async (e) => {
       e.preventDefault();
       $("login-error").textContent = "logging in…";
-      const r = await fetch("/api/login", {
-        method: "POST", headers: { "Content-Type": "application/json" },
-        body: JSON.stringify({ user: $("login-user").value, password: $("login-password").value }),
-      });
+      const r = await post("/api/login", { user: $("login-user").value, password: $("login-password").value });
       const doc = await r.json();
       $("login-error").textContent = r.ok ? "" : doc.error;
       $("login-password").value = "";
       if (r.ok) showSession(doc);
     };
     $("logout").onclick = async () => {
-      showSession(await (await fetch("/api/logout", { method: "POST" })).json());
+      showSession(await (await post("/api/logout")).json());
     };
     window.addEventListener("resize", schedule);
   }
