@@ -23,6 +23,12 @@ per reason and skipped. A payload that names a known schema is forwarded as it i
 bridge does not re-validate it against the schema: the publisher builds it from the
 typed record).
 
+Read only, and only for pages it trusts. The server advertises no capability: no client
+publishing, no services, no parameters, so nothing a Foxglove client sends can reach zenoh
+or command the robot (commands are `testbed ctl` and the dashboard's). Its WebSocket is
+behind testbed.origin_gate: a browser page whose Origin is not allowed (by default only
+Foxglove's web app, https://app.foxglove.dev) is refused 403, counted in `stats.refused`.
+
 Log time: "wall" (default) stamps each message with the wall clock when the bridge got it,
 so the live timeline is monotonic across runs; "run" uses the payload's `t` (the run
 clock, ns), which is what a recording's log time is.
@@ -41,10 +47,12 @@ from typing import Literal
 import foxglove
 import zenoh
 
+from testbed.origin_gate import OriginGate, hidden_loopback
 from testbed.telemetry import TOPICS, key, schema_names, schema_text
 
 DEFAULT_PORT = 8765
 DEFAULT_CAPACITY = 1024  # samples the zenoh ring holds while the pump is busy
+FOXGLOVE_APP = "https://app.foxglove.dev"  # the Foxglove web app's origin: allowed by default
 LogTime = Literal["wall", "run"]
 
 # reasons a payload is skipped (the keys of BridgeStats.malformed)
@@ -65,6 +73,8 @@ class BridgeStats:
     malformed: dict[str, int] = field(default_factory=dict)  # reason -> samples skipped
     errors: int = 0  # logging failed (the server stopping)
     per_channel: dict[str, int] = field(default_factory=dict)  # Foxglove topic -> messages
+    refused: int = 0  # WebSocket clients refused for their Origin
+    last_refused: str = ""
 
     @property
     def skipped(self) -> int:
@@ -75,18 +85,33 @@ def short_schema(schema: str) -> str:
     return schema.removeprefix("testbed.")
 
 
+def _bind_error(host: str, port: int, why: str) -> BridgeError:
+    if "in use" in why:
+        return BridgeError(f"{host}:{port} is already in use (another bridge or Foxglove server?); "
+                           "choose another --port")
+    return BridgeError(f"cannot serve on {host}:{port}: {why}")
+
+
 def start_server(host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
                  context: foxglove.Context | None = None, name: str = "testbed") -> foxglove.WebSocketServer:
-    """A Foxglove WebSocket server on host:port (0: any free port); BridgeError in one line
-    if the port is taken or the host cannot be bound."""
+    """A Foxglove WebSocket server on host:port (0: any free port) advertising no capability
+    (no client publish, services or parameters: read only); BridgeError in one line if the
+    port is taken or the host cannot be bound."""
     try:
-        return foxglove.start_server(name=name, host=host, port=port, context=context)
+        return foxglove.start_server(name=name, host=host, port=port, context=context, capabilities=[],
+                                     services=None, server_listener=None)
     except RuntimeError as e:
-        why = str(e).removeprefix("FoxgloveError: ")
-        if "in use" in why:
-            raise BridgeError(f"{host}:{port} is already in use (another bridge or Foxglove server?); "
-                              "choose another --port") from None
-        raise BridgeError(f"cannot serve on {host}:{port}: {why}") from None
+        raise _bind_error(host, port, str(e).removeprefix("FoxgloveError: ")) from None
+
+
+def _start_hidden(context: foxglove.Context, name: str) -> tuple[foxglove.WebSocketServer, str]:
+    """The server behind the gate and its host: a random loopback address (127.0.0.1 if
+    that cannot be bound)."""
+    host = hidden_loopback()
+    try:
+        return start_server(host, 0, context=context, name=name), host
+    except BridgeError:
+        return start_server("127.0.0.1", 0, context=context, name=name), "127.0.0.1"
 
 
 class FoxgloveBridge:
@@ -98,7 +123,9 @@ class FoxgloveBridge:
 
     def __init__(self, robot: str, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                  capacity: int = DEFAULT_CAPACITY, log_time: LogTime = "wall",
-                 on_channel: Callable[[str, str], None] | None = None):
+                 on_channel: Callable[[str, str], None] | None = None,
+                 allowed_origins: tuple[str, ...] = (FOXGLOVE_APP,),
+                 on_refused: Callable[[str], None] | None = None):
         if log_time not in ("wall", "run"):
             raise ValueError(f"log_time must be 'wall' or 'run', got {log_time!r}")
         if capacity < 1:
@@ -110,7 +137,13 @@ class FoxgloveBridge:
         self.stats = BridgeStats()
         # a context of its own: this bridge's channels go to this server only
         self.context = foxglove.Context()
-        self.server = start_server(host, port, context=self.context, name=f"testbed {robot}")
+        self.server, inner = _start_hidden(self.context, f"testbed {robot}")
+        self._on_refused = on_refused
+        try:
+            self.gate = OriginGate(host, port, (inner, self.server.port), allowed_origins, on_refused=self._refused)
+        except OSError as e:
+            self.server.stop()
+            raise _bind_error(host, port, "address already in use" if e.errno == 98 else str(e.strerror)) from None
         self.host = host
         self._prefix = key(robot, "")
         self._known = set(schema_names())
@@ -123,7 +156,14 @@ class FoxgloveBridge:
 
     @property
     def port(self) -> int:
-        return self.server.port
+        """The port clients connect to (the gate's)."""
+        return self.gate.port
+
+    def _refused(self, why: str) -> None:
+        self.stats.refused += 1
+        self.stats.last_refused = why
+        if self._on_refused is not None:
+            self._on_refused(why)
 
     @property
     def url(self) -> str:
@@ -226,6 +266,7 @@ class FoxgloveBridge:
         with self._lock:
             for ch in self._channels.values():
                 ch.close()
+        self.gate.close()
         self.server.stop()
 
     def __enter__(self) -> FoxgloveBridge:

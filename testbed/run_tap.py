@@ -73,12 +73,13 @@ class RunTap:
 
     def __init__(self, cfg: TestbedConfig, *, telemetry: Telemetry | None = None,
                  recorder: Recorder | None = None, truth: Callable[[], RobotState] | None = None,
-                 node: str = "runtime"):
+                 node: str = "runtime", insecure_listen: bool = False):
         self.cfg = cfg
         self.telemetry = telemetry
         self.recorder = recorder
         self.truth = truth  # the mock's truth (published on `truth`, never fed back)
         self.node = node
+        self.insecure_listen = insecure_listen  # serving off loopback without the lab config: said in health
         self._n_events = 0
         self._io: TapIO | None = None
         self.runtime: Runtime | None = None
@@ -242,6 +243,8 @@ class RunTap:
     def health(self, t: float) -> dict:
         rt = self.runtime
         checks: dict[str, bool | float | str | None] = {"camera_fps": self.camera_fps}
+        if self.insecure_listen:
+            checks["insecure_listen"] = True
         status, period, worst, overruns = "ok", math.nan, math.nan, 0
         if rt is not None:
             st = rt.timer.stats()

@@ -61,6 +61,7 @@ class RunOptions:
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
     vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
     pace: float = 0.0  # > 0: at most this x real time (testbed.realtime.PacedIO); 0: as fast as it goes
+    insecure_listen: bool = False  # zenoh off loopback without the lab config (--insecure-listen): in health
 
 
 def controller_params(cfg: TestbedConfig, opts: RunOptions) -> RobotParams:
@@ -101,7 +102,8 @@ def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: R
     telemetry = None
     if opts.telemetry:
         telemetry = Telemetry(session, cfg, node="runtime", rates={k: EVERY for k in TOPICS})
-    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, truth=lambda: truth_state(plant.truth()))
+    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, truth=lambda: truth_state(plant.truth()),
+                 insecure_listen=opts.insecure_listen)
     nodes = getattr(io, "nodes", None)
     if nodes is not None and rec is not None:
         nodes.bus.add_listener(tap.can_listener(nodes.bus.clock))

@@ -1,6 +1,7 @@
 """`testbed foxglove-bridge` (the zenoh telemetry on a Foxglove WebSocket server) and
 `testbed report RUN.mcap` (a PNG report of a recorded run). Registered on
-`testbed.cli.main.app` when imported. Errors are one line, exit 2, never a traceback.
+`testbed.cli.main.app` when imported. Errors are one line, exit 2, never a traceback; so is
+a --host off loopback without the lab config (testbed.listen_guard).
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ def foxglove_bridge_cmd(
     connect: ConnectOpt = None,
     port: Annotated[int, typer.Option("--port", min=0, max=65535,
                                       help="port of the Foxglove WebSocket server (0: any free port)")] = 8765,
-    host: Annotated[str, typer.Option("--host", help="address the Foxglove server binds to")] = "127.0.0.1",
+    host: Annotated[str, typer.Option(
+        "--host", help="address the Foxglove server binds to (loopback by default); any other needs the lab "
+                       "config (a zenoh.acl_file and an account) or --insecure-listen")] = "127.0.0.1",
     config: Annotated[Path | None, typer.Option(
         "--config", "-c", help="testbed TOML (robot name, zenoh section); the embedded default when omitted")] = None,
     log_time: Annotated[str, typer.Option(
@@ -39,9 +42,16 @@ def foxglove_bridge_cmd(
         "--duration", help="stop after this many seconds (default: until Ctrl-C)")] = None,
     user: UserOpt = None,
     password: PasswordOpt = None,
+    allow_origin: Annotated[list[str] | None, typer.Option(
+        "--allow-origin", help="a web origin whose pages may connect (repeatable); Foxglove's web app "
+                               "(https://app.foxglove.dev) and clients sending no Origin are allowed")] = None,
+    insecure_listen: Annotated[bool, typer.Option(
+        "--insecure-listen", help="serve off loopback without the lab config: anyone who reaches the "
+                                  "port reads the telemetry (a closed lab network only)")] = False,
 ) -> None:
     """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
-    from testbed.foxglove_bridge import BridgeError, FoxgloveBridge
+    from testbed.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
+    from testbed.listen_guard import ListenRefused, acl_enabled, check_http
     from testbed.telemetry import open_session
 
     if log_time not in ("wall", "run"):
@@ -56,10 +66,22 @@ def foxglove_bridge_cmd(
         zc = client_zenoh(cfg.zenoh, connect, user, password)
     except ValueError as e:
         fail(str(e))
+    try:  # the lab config: the node checks this bridge's account; the bridge never commands
+        warning = check_http("--host", host, lab=acl_enabled(cfg.zenoh.acl_file) and zc.user is not None,
+                             insecure=insecure_listen,
+                             safe="--config with a zenoh.acl_file and an account (--user, --password)",
+                             risk="anyone on the network could read the telemetry without an account")
+    except ListenRefused as e:
+        fail(str(e))
+    if warning is not None:
+        _say(warning)
     robot = cfg.robot.name
+    origins = (FOXGLOVE_APP, *(o.rstrip("/") for o in allow_origin or ()))
     try:  # the server first: a taken port fails before waiting for any node
         bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
-                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"))
+                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"),
+                                allowed_origins=origins,
+                                on_refused=lambda why: _say(f"refused a WebSocket client: {why}"))
     except BridgeError as e:
         fail(f"--port {port}: {e}")
     stop = threading.Event()  # never set: Ctrl-C or the duration ends the wait
@@ -94,7 +116,8 @@ def foxglove_bridge_cmd(
     st = bridge.stats
     skipped = ", ".join(f"{n} {why}" for why, n in sorted(st.malformed.items()))
     _say(f"bridge stopped: {st.forwarded} messages on {len(st.per_channel)} channels"
-         + (f"; skipped {st.skipped} malformed ({skipped})" if st.skipped else ""))
+         + (f"; skipped {st.skipped} malformed ({skipped})" if st.skipped else "")
+         + (f"; refused {st.refused} WebSocket client(s) for their Origin" if st.refused else ""))
 
 
 @app.command("report")

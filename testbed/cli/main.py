@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from testbed.config import ConfigError, TestbedConfig, load_config
+from testbed.config import ConfigError, TestbedConfig, ZenohConfig, load_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Controller of the dual-arm air-bearing testbed (Wang's three-phase strategy).")
@@ -48,6 +48,24 @@ def check_can_log(path: Path | None) -> None:
     """A `--can-log` path with a format python-can writes, or a one-line failure."""
     if path is not None and path.suffix.lower() not in CAN_LOG_SUFFIXES:
         fail(f"--can-log {path}: unknown log format {path.suffix!r}; use .log, .blf or .asc")
+
+
+INSECURE_LISTEN_HELP = ("listen off loopback without the lab config: any host that reaches the endpoint "
+                        "can command the robot (a closed lab network only; warned, and flagged in health)")
+
+
+def check_node_listen(zc: ZenohConfig, listen: list[str] | None, insecure: bool) -> bool:
+    """A serving node's zenoh endpoints and users file (testbed.listen_guard.check_node): the
+    refusal in one line and exit 2, else True when --insecure-listen let it listen (warned)."""
+    from testbed.listen_guard import ListenRefused, check_node
+
+    try:
+        warning = check_node(zc, listen=listen, insecure=insecure)
+    except ListenRefused as e:
+        fail(str(e))
+    if warning is not None:
+        err_console.print(warning, highlight=False, markup=False, soft_wrap=True)
+    return warning is not None
 
 
 def write_json(path: Path | None, doc: dict) -> None:

@@ -9,7 +9,17 @@ from pathlib import Path
 
 import typer
 
-from testbed.cli.main import app, check_can_log, console, err_console, fail, load_or_fail, write_json
+from testbed.cli.main import (
+    INSECURE_LISTEN_HELP,
+    app,
+    check_can_log,
+    check_node_listen,
+    console,
+    err_console,
+    fail,
+    load_or_fail,
+    write_json,
+)
 
 
 def _known(n: int | None) -> str:
@@ -35,6 +45,7 @@ def run(
     rt_priority: int = typer.Option(0, "--rt-priority",
                                     help="run the loop under SCHED_FIFO at this priority (1-99; needs "
                                          "CAP_SYS_NICE or `ulimit -r`); 0: the normal scheduler"),
+    insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
@@ -55,6 +66,8 @@ def run(
     from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
 
     cfg = load_or_fail(config)
+    # endpoints and users file before any bus, device or session is opened
+    insecure = check_node_listen(cfg.zenoh, None, insecure_listen) if telemetry or camera == "remote" else False
     check_can_log(can_log)
     try:
         grant = request_realtime(rt_priority)
@@ -90,7 +103,7 @@ def run(
                                                                 "settle_after_end": 1.0}),
                                     "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
-                 recorder=rec)
+                 recorder=rec, insecure_listen=insecure)
     if rec is not None:
         io.nodes.bus.add_listener(tap.can_listener(io.clock))
     loop_io = tap.wrap(io)

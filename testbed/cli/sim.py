@@ -8,7 +8,16 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from testbed.cli.main import app, check_can_log, console, fail, load_or_fail, write_json
+from testbed.cli.main import (
+    INSECURE_LISTEN_HELP,
+    app,
+    check_can_log,
+    check_node_listen,
+    console,
+    fail,
+    load_or_fail,
+    write_json,
+)
 
 
 def print_summary(res: dict) -> None:
@@ -93,6 +102,7 @@ def sim(
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
                                                       "(overrides the config's)"),
     wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),
+    insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
     vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
                                                          "`testbed vision --source zenoh --publish` node"),
 ) -> None:
@@ -120,6 +130,8 @@ def sim(
         fail("--record and --no-record contradict each other")
     if listen is not None and not listen.startswith("tcp/"):
         fail(f"--listen {listen!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7448")
+    insecure = check_node_listen(cfg.zenoh, [listen] if listen else None, insecure_listen) \
+        if telemetry or vision == "remote" else False
     log = None if no_record else str(record if record is not None else default_recording_path(scen.name))
     if log is not None:
         check_recording_path(Path(log))
@@ -127,7 +139,7 @@ def sim(
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
                       record=log, telemetry=telemetry, wait_for_start=wait_start,
-                      zenoh_listen=(listen,) if listen else None, vision=vision)
+                      zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure)
     try:
         res = run_mission(cfg, scen, opts)
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
