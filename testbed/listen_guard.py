@@ -28,7 +28,7 @@ import zenoh
 from testbed.config import ZenohConfig
 
 INSECURE_OPTION = "--insecure-listen"
-LAB_HINT = "the lab config: zenoh.acl_file and zenoh.users_file, see docs/security.md"
+LAB_HINT = "the lab config (zenoh.acl_file and zenoh.users_file, docs/security.md)"
 
 
 class ListenRefused(Exception):
