@@ -13,21 +13,28 @@ import json
 import os
 import shutil
 import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
-import zenoh
+from background_mission import Mission, estop_if_running, status_of
+from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
 from testbed.dashboard import Dashboard
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import Inbox, free_port, lab_config_path, loopback, open_session, send_command
+from testbed.sim import RunOptions
+from testbed.telemetry import free_port, lab_config_path, loopback
 
 CFG = default_config()
 ROBOT = CFG.robot.name
 REPO = Path(__file__).resolve().parents[1]
 MS = 1000  # Playwright timeouts are in ms
+REBIND = "rebind.test"  # a DNS-rebinding page's name: Chromium resolves it to 127.0.0.1 (CHROMIUM_ARGS)
+# --no-sandbox: Chromium's sandbox needs user namespaces, which containers often lack; nothing
+# in the background talks to the network
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
+                 "--disable-extensions", "--disable-sync", "--disable-default-apps",
+                 f"--host-resolver-rules=MAP {REBIND} 127.0.0.1"]
 
 
 def _chromium() -> str | None:
@@ -57,37 +64,11 @@ def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        # --no-sandbox: Chromium's sandbox needs user namespaces, which containers often lack
-        b = pw.chromium.launch(executable_path=_chromium(), args=["--no-sandbox"])
+        b = pw.chromium.launch(executable_path=_chromium(), args=CHROMIUM_ARGS)
         try:
             yield b
         finally:
             b.close()
-
-
-class Mission:
-    """run_mission in a background thread; `result` once `done` is set."""
-
-    def __init__(self, cfg, opts: RunOptions):
-        self.result: dict | None = None
-        self.error: BaseException | None = None
-        self.done = threading.Event()
-        self._th = threading.Thread(target=self._run, args=(cfg, opts), daemon=True)
-        self._th.start()
-
-    def _run(self, cfg, opts):
-        try:
-            self.result = run_mission(cfg, load_scenario("default", CFG), opts)
-        except BaseException as e:  # noqa: BLE001 - reported by join()
-            self.error = e
-        finally:
-            self.done.set()
-
-    def join(self, timeout: float) -> dict:
-        assert self.done.wait(timeout), f"the mission did not end within {timeout:g} s"
-        if self.error is not None:
-            raise self.error
-        return self.result
 
 
 def _wait(page, expr: str, timeout_s: float, arg=None):
@@ -98,7 +79,7 @@ def _stats(page) -> dict:
     return page.evaluate("() => ({...window.dashboardStats})")
 
 
-def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(browser, tmp_path):
+def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tmp_path):
     port = free_port()
     node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
     mission = Mission(node, RunOptions(seed=0, estimator="truth", io="bus", max_time=120.0, telemetry=True,
@@ -107,7 +88,6 @@ def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(br
     page = browser.new_page(viewport={"width": 1400, "height": 1200})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    watcher = None
     try:
         page.goto(dash.url)
         _wait(page, "document.body.dataset.runState === 'waiting'", 40)  # armed, waiting for a start
@@ -141,31 +121,7 @@ def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(br
             (REPO / "artifacts").mkdir(exist_ok=True)
             shutil.copy(shot, REPO / "artifacts" / "dashboard-mid-approach.png")
 
-        # keeping up: the page's last state is within 1 s of run time of what the mission publishes
-        client = CFG.zenoh.model_copy(update={"mode": "client", "listen": [], "connect": [loopback(port)]})
-        watcher = open_session(client, log=lambda line: None)
-        inbox = Inbox(watcher, ROBOT, "state", capacity=4)
-        lags = []
-        for _ in range(200):
-            page_t = page.evaluate("window.dashboardStats.lastStateT")
-            recs = inbox.drain()  # after the page's: a lag measured here is never flattered
-            if recs:
-                lags.append(max(r.t for r in recs) - page_t)
-            if len(lags) >= 10:
-                break
-            threading.Event().wait(0.05)
-        # The truth-mode mission runs at up to 10x real time here, so one slow page.evaluate round
-        # trip on a loaded machine (0.2 s wall) shows as 2 s of run time: the median must be
-        # within 1 s, the worst within 3 s.
-        assert len(lags) >= 10 and sorted(lags)[len(lags) // 2] < 1.0 and max(lags) < 3.0, lags
-
-        # frame time measured in the page (drawing one frame of the view and the five plots)
-        _wait(page, "window.dashboardStats.frames >= 60", 10)
-        st = _stats(page)
-        print(f"\npage frames {st['frames']}, mean {st['meanFrameMs']:.2f} ms, p95 {st['p95FrameMs']:.2f} ms, "
-              f"interval {st['meanIntervalMs']:.1f} ms, messages {st['messages']}, lag max {max(lags):.3f} s")
-        assert st["p95FrameMs"] < 50.0, st
-
+        # (how far the page lags the run and its frame times: benchmarks/bench_dashboard.py)
         # the e-stop: accepted, the mission aborts, the page logs the events
         page.click("#btn-estop")
         _wait(page, "document.getElementById('reply').dataset.command === 'estop'", 5)
@@ -178,19 +134,9 @@ def test_a_live_mission_moves_advances_plots_keeps_up_and_the_estop_aborts_it(br
         assert [c["command"] for c in res["operator_commands"]] == ["start", "estop"]
         assert dash.stats.malformed == 0 and errors == []
     finally:
-        if watcher is not None:
-            watcher.close()
         page.close()
         dash.close()
-        if not mission.done.is_set():  # a failed test: stop the mission without waiting 120 s
-            try:
-                with open_session(CFG.zenoh.model_copy(update={"mode": "client", "listen": [],
-                                                               "connect": [loopback(port)]}),
-                                  log=lambda line: None) as s:
-                    send_command(s, ROBOT, "estop", {"reason": "test teardown"})
-            except zenoh.ZError:
-                pass  # the node never listened
-            mission.done.wait(30)
+        estop_if_running(mission, CFG, port)  # a failed test: without waiting 120 s
 
 
 def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browser, lab_users, monkeypatch):
@@ -266,3 +212,122 @@ def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browse
         dash.close()
         if not mission.done.is_set():
             mission.done.wait(70)
+
+
+# Another site's page (another origin: another port): it tries what any page can do to 127.0.0.1.
+EVIL_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>a page on another site</title></head>
+<body><form id="form" method="POST" enctype="text/plain" target="sink" action="{dash}api/cmd/estop">
+<input name='{{"reason": "' value='form"}}'></form><iframe name="sink"></iframe></body></html>"""
+
+
+class EvilSite:
+    """An HTTP server on another loopback port serving EVIL_PAGE (for `dash`, the dashboard's URL)."""
+
+    def __init__(self, dash: str):
+        page = EVIL_PAGE.format(dash=dash).encode()
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self):  # noqa: N802 - the stdlib's name
+                self.send_response(200)
+                self.send_header("Content-Type", "text/html; charset=utf-8")
+                self.send_header("Content-Length", str(len(page)))
+                self.end_headers()
+                self.wfile.write(page)
+
+            def log_message(self, *args):
+                pass
+
+        self.http = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.http.server_address[1]}/"
+        self._th = threading.Thread(target=self.http.serve_forever, daemon=True)
+        self._th.start()
+
+    def close(self):
+        self.http.shutdown()
+        self.http.server_close()
+        self._th.join(10)
+
+
+def test_other_sites_and_rebinding_pages_cannot_command_the_pages_own_buttons_can(browser):
+    port = free_port()
+    node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
+    mission = Mission(node, RunOptions(seed=0, estimator="truth", io="bus", max_time=120.0, telemetry=True,
+                                       wait_for_start=True))
+    dash = Dashboard(CFG, [loopback(port)], port=0).start()
+    evil_site = EvilSite(dash.url)
+    own, evil, rebound = (browser.new_page() for _ in range(3))
+    try:
+        own.goto(dash.url)
+        _wait(own, "document.body.dataset.runState === 'waiting'", 40)
+
+        # another site's page: a no-CORS text/plain POST (sent, its answer unreadable), a JSON POST
+        # (needs a preflight, refused: the request never goes) and a text/plain form
+        evil.goto(evil_site.url)
+        tried = evil.evaluate("""async (dash) => {
+            await fetch(dash + "api/cmd/start", {method: "POST", mode: "no-cors",
+                headers: {"Content-Type": "text/plain"}, body: "{}"});
+            let json;
+            try {
+                await fetch(dash + "api/cmd/target", {method: "POST", headers: {"Content-Type": "application/json"},
+                    body: JSON.stringify({x: 0.5, y: 0.2, theta: 0})});
+                json = "sent";
+            } catch (e) { json = "blocked: " + e.name; }
+            document.getElementById("form").submit();
+            return json;
+        }""", dash.url)
+        assert tried == "blocked: TypeError"
+        assert eventually(lambda: dash.stats.refused >= 3, 10), dash.stats
+        assert dash.stats.refused_by == {"origin": 2, "preflight": 1}
+        assert dash.stats.last_refused.startswith(f"Origin '{evil_site.url.rstrip('/')}' is not this dashboard's")
+
+        # a DNS-rebinding page: its name now resolves to 127.0.0.1, so its requests are same-origin
+        # to the browser; the Host header gives it away, for the page (and its token) as for commands
+        resp = rebound.goto(f"http://{REBIND}:{dash.port}/")
+        assert resp.status == 403
+        assert json.loads(rebound.inner_text("body"))["error"].startswith(f"Host '{REBIND}:{dash.port}' is not")
+        doc = rebound.evaluate("""async () => {
+            const r = await fetch("/api/cmd/start", {method: "POST", headers: {"Content-Type": "application/json"},
+                                                     body: "{}"});
+            return {status: r.status, ...(await r.json())};
+        }""")
+        assert doc["status"] == 403 and doc["error"].startswith(f"Host '{REBIND}:{dash.port}' is not")
+
+        # the dashboard's own origin without the page's token
+        doc = own.evaluate("""async () => {
+            const r = await fetch("/api/cmd/start", {method: "POST", headers: {"Content-Type": "application/json"},
+                                                     body: "{}"});
+            return {status: r.status, ...(await r.json())};
+        }""")
+        assert doc == {"status": 403, "error": "no X-Testbed-CSRF token: reload the dashboard's page"}
+        by = dict(dash.stats.refused_by)
+        assert by.pop("host") >= 2  # the page, the command (and the browser's own favicon request)
+        assert by == {"origin": 2, "preflight": 1, "csrf": 1}
+
+        # none of it reached the run: still waiting for its start
+        assert status_of(CFG, port, lambda st: True)["state"] == "waiting"
+        assert own.evaluate("document.body.dataset.runState") == "waiting"
+
+        # the page's own controls: retarget, start, abort (the e-stop button: the test above)
+        own.fill("#target-x", "0.6")
+        own.fill("#target-y", "0.1")
+        own.fill("#target-theta", "90")
+        own.click("#btn-target")
+        _wait(own, "document.getElementById('reply').dataset.command === 'target'", 5)
+        assert own.inner_text("#reply") == "target: accepted — target set to x 0.600 m, y 0.100 m, θ 90.0°"
+        own.click("#btn-start")
+        _wait(own, "document.getElementById('reply').dataset.command === 'start'", 5)
+        assert own.inner_text("#reply") == "start: accepted — mission starting"
+        _wait(own, "window.dashboardStats.phase === 'alignment'", 20)
+        own.click("#btn-abort")
+        _wait(own, "document.getElementById('reply').dataset.command === 'abort'", 5)
+        assert own.inner_text("#reply") == "abort: accepted — aborting: safe state, then stop"
+        res = mission.join(30)
+        assert res["outcome"] == "aborted"
+        assert [c["command"] for c in res["operator_commands"]] == ["target", "start", "abort"]
+        assert res["operator_commands"][0]["target"] == pytest.approx([0.6, 0.1, 1.5707963267948966])
+    finally:
+        for p in (own, evil, rebound):
+            p.close()
+        evil_site.close()
+        dash.close()
+        estop_if_running(mission, CFG, port)

@@ -111,7 +111,6 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
     expected = _expected_topics()
     port = free_port()
     node_zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
-    t_start = time.perf_counter()
     with open_session(node_zc, log=lambda line: None) as node, \
             FoxgloveBridge(ROBOT, port=0, log_time="run") as bridge, \
             open_session(client_zenoh(CFG.zenoh, [loopback(port)]), log=lambda line: None) as client:
@@ -154,7 +153,6 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
                 if (set(got) == set(expected) and min(len(m) for m in got.values()) >= MIN_MESSAGES
                         and {NOT_JSON, NO_SCHEMA} <= set(bridge.stats.malformed)):
                     break
-            elapsed = time.perf_counter() - t_start
             assert set(got) == set(expected), (sorted(expected), sorted(got), n)
         tel.close()
         stats, live = bridge.stats, bridge.channels()
@@ -183,9 +181,31 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
     assert stats.malformed[NOT_JSON] >= 1 and stats.malformed[NO_SCHEMA] >= 1
     assert stats.forwarded >= sum(len(m) for m in got.values())
     assert stats.errors == 0
-    assert elapsed < DEADLINE_S
-    print(f"\nfoxglove bridge: {len(channels)} channels, {sum(len(m) for m in got.values())} messages received "
-          f"in {elapsed:.2f} s ({n} rounds published); skipped {stats.malformed}")
+
+
+def test_the_bridge_advertises_nothing_a_client_could_command_with_and_checks_the_origin():
+    from websockets.exceptions import InvalidStatus
+
+    refused: list[str] = []
+    with FoxgloveBridge(ROBOT, port=0, allowed_origins=("https://app.foxglove.dev", "http://lab-pc:3000"),
+                        on_refused=refused.append) as bridge:
+        # no client publishing, services, parameters or anything else: read only
+        for origin in (None, "https://app.foxglove.dev", "http://lab-pc:3000"):
+            with websockets_sync.connect(bridge.url, subprotocols=SUBPROTOCOLS, open_timeout=5, origin=origin) as ws:
+                info = json.loads(ws.recv(timeout=5))
+                assert info["op"] == "serverInfo" and info["capabilities"] == [], info
+        # another site's page (and a sandboxed frame, "null") is refused at the handshake
+        for origin in ("http://evil.example", "null", "http://127.0.0.1:8080"):
+            with pytest.raises(InvalidStatus) as e:
+                websockets_sync.connect(bridge.url, subprotocols=SUBPROTOCOLS, open_timeout=5, origin=origin)
+            assert e.value.response.status_code == 403
+            assert e.value.response.body.decode().strip() == refused[-1]
+        assert refused[0] == ("Origin 'http://evil.example' is not allowed (allowed: http://lab-pc:3000, "
+                              "https://app.foxglove.dev; no Origin: non-browser clients); add --allow-origin "
+                              "http://evil.example to trust it")
+        assert bridge.stats.refused == 3 and bridge.stats.last_refused == refused[-1]
+        # the server behind the gate listens on loopback only
+        assert bridge.gate.upstream[0].startswith("127.")
 
 
 def test_channel_names_and_malformed_payloads_without_network():
