@@ -583,7 +583,10 @@ class Dashboard:
     def config_doc(self) -> dict:
         with self._lock:
             target = self._target
-        return self.view.config(self.robot, self.lab, target)
+        return self._config(target)
+
+    def _config(self, target: list | None) -> dict:
+        return self.view.config(self.robot, self.lab, target) | {"insecure_listen": self.listen_warning is not None}
 
     def stats_doc(self, rates: Mapping[str, float] | None = None) -> dict:
         s = self.stats
@@ -601,7 +604,7 @@ class Dashboard:
     def snapshot(self) -> bytes:
         """Everything a page that (re)connects needs, as one batch."""
         with self._lock:
-            doc = {"config": self.view.config(self.robot, self.lab, self._target),
+            doc = {"config": self._config(self._target),
                    "alive": dict(self._alive), "last": dict(self._last), "phases": list(self._phases),
                    "events": list(self._events), "errors": list(self._errors), "status": self._status,
                    "connection": {"text": self.connection, "ok": self._session is not None}}

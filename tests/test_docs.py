@@ -24,7 +24,8 @@ from testbed.telemetry import QUERYABLES, TOPICS, schema_names
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
-PAGES = ("README.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md", "fault-matrix.md")
+PAGES = ("README.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md", "fault-matrix.md",
+         "security.md")
 
 
 def _generator():

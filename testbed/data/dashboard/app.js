@@ -373,7 +373,7 @@
       `(p95 ${stats.p95FrameMs.toFixed(2)} ms)` + (ss ? ` · server received ${ss.received}, malformed ` +
       `${ss.malformed}${ss.last_malformed ? " (" + ss.last_malformed + ")" : ""}` +
       (ss.refused ? ` · refused ${ss.refused} foreign request(s): ${ss.last_refused}` : "") : "");
-    $("insecure").hidden = !(ss && ss.insecure_listen);
+    $("insecure").hidden = !((S.cfg && S.cfg.insecure_listen) || (ss && ss.insecure_listen));
   }
 
   let phaseListN = -1;
