@@ -117,6 +117,7 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
         tel = Telemetry(node, CFG, node="test", rates={k: EVERY for k in TOPICS})
         bridge.subscribe(client)
         channels: dict[int, dict] = {}  # advertised, by channel id
+        subs: dict[int, int] = {}  # subscription id -> channel id
         got: dict[str, list[tuple[int, bytes]]] = {}  # topic -> (log time, payload)
         sent: dict[tuple[str, float], bytes] = {}  # (schema, t) -> the bytes published
         with websockets_sync.connect(bridge.url, subprotocols=SUBPROTOCOLS, open_timeout=5) as ws:
@@ -133,6 +134,14 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
                     sent[(p["schema"], p["t"])] = encode(p)
                 node.put(key(ROBOT, "state"), b"not json {")  # malformed: counted, skipped
                 node.put(key(ROBOT, "control/errors"), b'{"t": 1.0, "errors": {}}')
+                if n % 25 == 0:  # a subscription the server took for an unknown channel (its
+                    # advertise raced it, under load) is asked again under a new id
+                    quiet = [c for c in channels if channels[c]["topic"] not in got]
+                    if quiet:
+                        new = {len(subs) + 1000 * (n + 1) + c: c for c in quiet}
+                        subs.update(new)
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": i, "channelId": c} for i, c in new.items()]}))
                 # the frames this round brought (the first rounds may precede the subscription)
                 while True:
                     try:
@@ -144,12 +153,13 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
                         if op["op"] == "advertise":
                             for ch in op["channels"]:
                                 channels[ch["id"]] = ch
+                                subs[1000 + ch["id"]] = ch["id"]
                             ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                                 {"id": 1000 + ch["id"], "channelId": ch["id"]} for ch in op["channels"]]}))
                         continue
                     assert frame[0] == 0x01  # message data
                     sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
-                    got.setdefault(channels[sub_id - 1000]["topic"], []).append((log_time, frame[13:]))
+                    got.setdefault(channels[subs[sub_id]]["topic"], []).append((log_time, frame[13:]))
                 if (set(got) == set(expected) and min(len(m) for m in got.values()) >= MIN_MESSAGES
                         and {NOT_JSON, NO_SCHEMA} <= set(bridge.stats.malformed)):
                     break
