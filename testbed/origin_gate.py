@@ -125,14 +125,14 @@ class OriginGate:
         with self._lock:
             self.refused += 1
             self.last_refused = why
+        if self.on_refused is not None:  # counted before the client hears of it
+            self.on_refused(why)
         body = (why + "\n").encode()
         try:
             client.sendall(b"HTTP/1.1 403 Forbidden\r\nContent-Type: text/plain; charset=utf-8\r\n"
                            + f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n".encode() + body)
         except OSError:
             pass
-        if self.on_refused is not None:
-            self.on_refused(why)
 
     @staticmethod
     def _pipe(src: socket.socket, dst: socket.socket) -> None:
