@@ -32,7 +32,7 @@ import can
 import cantools
 import numpy as np
 
-from testbed.config import TestbedConfig
+from testbed.config import VALVE_CMD_MAX_ON, VALVE_CMD_UNIT, TestbedConfig
 from testbed.drivers.bus import BadFrames, BusHealth, CanBus, check_frame_length
 from testbed.drivers.cia402 import DriveFault, DriveHealth, JointDrives
 from testbed.drivers.od import Mode
@@ -107,16 +107,18 @@ class CanCodec:
 
     # -- encode ------------------------------------------------------------------------
     def encode_valves(self, cmd: ValveCommand) -> can.Message:
-        """On-times (s) to whole milliseconds within [0, period]; bad values clipped and counted."""
+        """On-times (s) to multiples of the resolution (whole milliseconds) within [0, period] and
+        VALVE_CMD's 100 ms, so the encode never raises; bad values clipped and counted."""
         on = np.zeros(8)
         src = np.asarray(cmd.on_times, dtype=float).ravel()[: self.n_valves]
         clean = np.where(np.isfinite(src), src, 0.0)
-        clipped = np.clip(clean, 0.0, self.period)
+        clipped = np.clip(clean, 0.0, min(self.period, VALVE_CMD_MAX_ON))
         if src.size != self.n_valves or not np.array_equal(clipped, src):
             self.clipped_commands += 1
         on[: clipped.size] = clipped
         self._alive = (self._alive + 1) & 0xFF
-        values = {f"ON_TIME_{k}": int(round(on[k] * 1000.0)) for k in range(8)}
+        step = max(1, round(self.resolution / VALVE_CMD_UNIT))  # ms per resolution step
+        values = {f"ON_TIME_{k}": step * int(round(on[k] / VALVE_CMD_UNIT / step)) for k in range(8)}
         values["ALIVE"] = self._alive
         return can.Message(arbitration_id=self._valve_cmd.frame_id,
                            data=self._valve_cmd.encode(values), is_extended_id=False)

@@ -170,6 +170,42 @@ def _make_print(bits: np.ndarray, cell_px: float) -> _Print:
     return _Print(blur(P), blur(A), T, margin)
 
 
+@dataclass(frozen=True)
+class BoardPrint:
+    """A printed calibration board (OpenCV's CharucoBoard image) with a white margin, pre-filtered.
+
+    `P` (grey × coverage) and `A` (coverage) are texels of `1 / texels_per_m` m; the
+    print is filtered with a Gaussian of the variance of the footprint of one pixel at
+    `pixel_m` (the board's nearest distance), as the marker prints are.
+    """
+
+    P: np.ndarray
+    A: np.ndarray
+    texels_per_m: float
+    size_m: tuple[float, float]  # the squares' extent, x and y
+    margin_m: float  # white paper around it
+
+    @classmethod
+    def charuco(cls, board: cv2.aruco.CharucoBoard, pixel_m: float, texels_per_pixel: float = 4.0
+                ) -> BoardPrint:
+        nx, ny = board.getChessboardSize()
+        side = board.getSquareLength()
+        k = texels_per_pixel / pixel_m
+        tps = max(8, int(round(k * side)))  # whole texels per square: corners on texel edges
+        k = tps / side
+        ink = board.generateImage((nx * tps, ny * tps), marginSize=0, borderBits=1)
+        grey = np.where(ink > 127, PAPER, INK).astype(np.float32)
+        m = tps
+        P = np.full((ny * tps + 2 * m, nx * tps + 2 * m), PAPER, np.float32)
+        P[m:m + ny * tps, m:m + nx * tps] = grey
+        A = np.ones_like(P)
+        pad = int(math.ceil(4 * texels_per_pixel)) + 2  # transparent texels outside the paper
+        P, A = (np.pad(x, pad) for x in (P, A))
+        sigma = texels_per_pixel / math.sqrt(12.0)
+        blur = lambda im: cv2.GaussianBlur(im, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+        return cls(blur(P), blur(A), k, (nx * side, ny * side), (m + pad) / k)
+
+
 # -- sensor noise -------------------------------------------------------------------
 class _NoiseBank:
     """Per-frame Gaussian sensor noise from a seeded bank, added while rounding to 8 bits.
@@ -306,6 +342,55 @@ class MockCamera:
 
     def close(self) -> None:
         self._pending = None
+
+    # -- the camera-backend interface (testbed.drivers.cameras.base.Camera) ---------
+    backend = "mock"
+    settings: list = []  # nothing is asked of it: it renders cfg.camera's size, rate and exposure
+
+    def start(self) -> MockCamera:
+        return self
+
+    def info(self) -> dict:
+        c = self.cfg.camera
+        return {"backend": self.backend, "device": self.name, "size": list(self.geometry.size), "fps": c.fps,
+                "exposure_s": self.exposure, "latency_s": self.latency, "pixel_noise": self.noise_sigma,
+                "drop_rate": self.drop_rate, "modes": [f"{c.width}x{c.height} Mono8 @ {c.fps:g} fps"]}
+
+    # -- the calibration board -----------------------------------------------------
+    def render_board(self, board: BoardPrint, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The 8-bit image of a printed board at pose (R, t) board → camera, over the empty table.
+
+        The board's frame is OpenCV's CharucoBoard's (x right, y down the print, origin at
+        its top-left square's corner). Each pixel's undistorted normalized coordinates (the
+        lens map) go through the inverse of the board's plane homography [r1 r2 t] into the
+        print, sampled bilinearly; then the lens PSF, noise and rounding as for every frame.
+        """
+        H = np.column_stack((R[:, 0], R[:, 1], np.asarray(t, float)))
+        corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * board.margin_m
+        corners += [[0, 0], [board.size_m[0], 0], board.size_m, [0, board.size_m[1]]]
+        hom = (H @ np.column_stack((corners, np.ones(4))).T).T
+        px = self.geometry.project_normalized(hom[:, :2] / hom[:, 2:])
+        w, h = self.geometry.size
+        pad = 3 + int(math.ceil(3 * self.psf_sigma))
+        x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - pad, 0)
+        x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + pad + 1, (w, h))
+        if x1 <= x0 or y1 <= y0:
+            return self._bg8.copy()
+        # board metres → print texels (texel i's centre at (i + 0.5) / k - margin)
+        k = board.texels_per_m
+        to_print = np.array([[k, 0.0, k * board.margin_m - 0.5], [0.0, k, k * board.margin_m - 0.5],
+                             [0.0, 0.0, 1.0]])
+        m = cv2.perspectiveTransform(self._norm[y0:y1, x0:x1], to_print @ np.linalg.inv(H))
+        P = cv2.remap(board.P, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        A = cv2.remap(board.A, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        P, A = self._psf(P), self._psf(A)
+        box = self._background[y0:y1, x0:x1] * (1.0 - A) + P
+        box16 = np.rint(box * np.float32(_FIX)).astype(np.int16)
+        if self._noise is not None:
+            return self._noise.apply(self._bg16, [((y0, y1, x0, x1), box16)], self._rng)
+        out = self._bg8.copy()
+        out[y0:y1, x0:x1] = cv2.convertScaleAbs(box16, alpha=1.0 / _FIX)
+        return out
 
     # -- rendering ------------------------------------------------------------
     def render(self, t: float, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None,

@@ -26,6 +26,8 @@ Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 Vec2 = tuple[float, float]
 JOINT_NAMES = ("theta1", "theta2", "theta1p", "theta2p")
+VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (drivers/testbed.dbc)
+VALVE_CMD_MAX_ON = 0.100  # s: the largest on-time VALVE_CMD's ON_TIME_k fields carry
 
 
 class _Section(BaseModel):
@@ -85,6 +87,12 @@ class CanConfig(_Section):
     channel: str
     bitrate: Annotated[int, Field(gt=0)]
 
+    # Passed as they are to python-can's Bus (docs/bring-up.md, the bus section), e.g.
+    # { fd = true, data_bitrate = 2000000, sjw = 1, receive_own_messages = false }.
+    options: dict[str, str | int | float | bool] = {}
+
+    timestamps: Literal["adapter", "host"] = "adapter"
+
 
 class DriveConfig(_Section):
     joint: Literal["theta1", "theta2", "theta1p", "theta2p"]
@@ -129,6 +137,14 @@ class CameraConfig(_Section):
     yaw_deg: float
     latency: NonNeg
     exposure: NonNeg
+
+    gain: float | None = None  # the backend's unit: dB on GenICam, the driver's raw value on V4L2
+    fourcc: str | None = Field(None, pattern=r"^[0-9A-Za-z ]{4}$")  # V4L2/UVC pixel format, e.g. MJPG
+    buffers: Annotated[int, Field(ge=1, le=64)] | None = None  # driver buffers (V4L2 queue, GenTL buffers)
+    pixel_format: str | None = None  # GenICam PixelFormat, e.g. Mono8
+    trigger: str = Field("off", pattern=r"^[A-Za-z0-9_]+$")  # off (free run), or a GenICam TriggerSource: Line0
+    genicam_cti: str | None = None  # the GenTL producer (.cti) of the genicam backend
+
     pixel_noise: NonNeg
     drop_rate: Annotated[float, Field(ge=0, lt=1)]
     # Optional calibration files (`testbed calibrate ...`), relative to this file.
@@ -335,6 +351,15 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("thrusters.min_on_time", "must be <= thrusters.pwm_period"))
     if t.resolution > t.pwm_period:
         p.append(Problem("thrusters.resolution", "must be <= thrusters.pwm_period"))
+    # VALVE_CMD (drivers/testbed.dbc) carries each on-time in whole milliseconds, 0-100 ms.
+    if t.pwm_period > VALVE_CMD_MAX_ON + 1e-12:
+        p.append(Problem("thrusters.pwm_period", f"{t.pwm_period * 1e3:g} ms is longer than VALVE_CMD can carry: "
+                                                 "on-times are 7-bit milliseconds, at most 100 ms"))
+    if abs(t.resolution / VALVE_CMD_UNIT - round(t.resolution / VALVE_CMD_UNIT)) > 1e-6:
+        p.append(Problem("thrusters.resolution", f"{t.resolution * 1e3:g} ms is not a whole number of "
+                                                 "milliseconds (VALVE_CMD's on-time unit)"))
+    if abs(t.pwm_period / t.resolution - round(t.pwm_period / t.resolution)) > 1e-6:
+        p.append(Problem("thrusters.pwm_period", "must be a whole multiple of thrusters.resolution"))
     for i, v in enumerate(t.valve):
         n = math.hypot(*v.direction)
         if abs(n - 1.0) > 1e-6:

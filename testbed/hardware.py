@@ -3,7 +3,7 @@
 Same drivers as on the mock (`CanNodes`: CiA 402 drives, DBC nodes), but on
 the configured python-can interface (`cfg.can`: socketcan, pcan, kvaser, ...)
 with a Notifier thread feeding the receive queue, stamped on the monotonic
-clock; the overhead camera grabs in its own thread (`drivers.camera`), and
+clock; the overhead camera grabs in its own thread (`drivers.cameras`), and
 the vision pipeline runs in another (`VisionThread`), so a frame's 4-13 ms of
 processing never sits inside a 4 ms control tick. Results keep their capture
 time; the EKF fuses them in the past.
@@ -21,7 +21,7 @@ import time
 
 from testbed.config import TestbedConfig
 from testbed.drivers.bus import CanBus
-from testbed.drivers.camera import open_source
+from testbed.drivers.cameras import open_camera
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.od import Mode
 from testbed.estimation.vision import VisionPipeline, VisionResult
@@ -95,9 +95,8 @@ class HardwareIO(CanLoopIO):
         self.clock = monotonic
         bus = CanBus.from_config(cfg, self.clock, use_notifier=True, log_path=can_log)
         super().__init__(cfg, CanNodes(cfg, bus, clock=self.clock))
-        # The camera stamps its frames on the run's clock (drivers.camera maps the device's
+        # The camera stamps its frames on the run's clock (drivers.cameras maps the device's
         # own stamps onto it), so vision results need no shifting.
-        c = cfg.camera
         if camera == "remote":  # observations from `testbed vision --publish` over zenoh
             if session is None:
                 self.nodes.close()
@@ -107,8 +106,7 @@ class HardwareIO(CanLoopIO):
             self.vision = RemoteVision(session, cfg.robot.name)
         else:
             try:
-                source = open_source(camera, fps=c.fps, latency=c.latency, exposure=c.exposure,
-                                     size=(c.width, c.height), clock=self.clock)
+                source = open_camera(camera, cfg, clock=self.clock)  # as `testbed vision` opens it
             except Exception:
                 self.nodes.close()
                 raise

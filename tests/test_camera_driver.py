@@ -1,5 +1,5 @@
-"""Camera sources: live capture (with a fake VideoCapture and an injected clock), video files,
-image folders, and the common FrameSource interface."""
+"""Camera backends: the registry and specs, OpenCV capture (with a fake VideoCapture and an injected
+clock), video files, image folders, the mock, and the common Camera interface."""
 
 from __future__ import annotations
 
@@ -7,16 +7,27 @@ import cv2
 import numpy as np
 import pytest
 
-from testbed.config import default_config
-from testbed.drivers.camera import (
+from testbed.config import default_config, with_overrides
+from testbed.drivers.cameras import (
+    BACKENDS,
+    Camera,
     CameraError,
-    CameraSource,
+    CameraSettings,
     FrameSource,
-    ImageFolderSource,
-    VideoFileSource,
-    open_source,
+    open_camera,
+    parse_spec,
+    refused_lines,
 )
+from testbed.drivers.cameras.files import ImageFolderSource, VideoFileSource
+from testbed.drivers.cameras.opencv import OpenCVCamera
 from testbed.mocksim.camera import MockCamera
+
+CFG = default_config()
+
+
+def open_source(spec, *, size=None, capture_factory=None, fps=None):
+    cam = {} if size is None else {"width": size[0], "height": size[1]}
+    return open_camera(spec, with_overrides(CFG, camera=cam), capture_factory=capture_factory, fps=fps)
 
 
 class FakeCapture:
@@ -55,6 +66,11 @@ class FakeCapture:
         self.released = True
 
 
+def CameraSource(device, *, latency=0.0, capture_factory=None, clock=None, **settings):  # noqa: N802
+    kw = {"clock": clock} if clock is not None else {}
+    return OpenCVCamera(device, CameraSettings(latency=latency, **settings), capture_factory=capture_factory, **kw)
+
+
 def _source(fake, clock, device=0, **kw):
     return CameraSource(device, capture_factory=lambda dev, api: fake, clock=clock, **kw)
 
@@ -77,9 +93,9 @@ def test_a_driver_stamp_on_its_own_clock_is_mapped_by_the_smallest_delay():
     for _ in range(4):
         src.poll()
         ts.append(src.read().t)
-    # The offset settles on the fastest frame (the 2nd: 50.052 - 0.025 - 1.016667).
-    off = 50.052 - 0.025 - 1.016667
-    assert ts[1:] == pytest.approx([s / 1e3 + off for s in stamps[1:]], abs=1e-9)
+    # The offset settles on the fastest frame (the 2nd: 50.052 - 1.016667); then the latency.
+    off = 50.052 - 1.016667
+    assert ts[1:] == pytest.approx([s / 1e3 + off - 0.025 for s in stamps[1:]], abs=1e-9)
     assert np.diff(ts[1:]) == pytest.approx(np.diff(stamps[1:]) / 1e3, abs=1e-9)  # driver spacing kept
 
 
@@ -116,11 +132,65 @@ def test_capture_thread_delivers_and_stops_after_repeated_failures():
 
 def test_exposure_and_gain_are_set_and_refusals_reported():
     fake = FakeCapture(refuse={cv2.CAP_PROP_GAIN})
-    src = CameraSource("/dev/video2", exposure=0.004, gain=6.0, fps=60.0,
-                       capture_factory=lambda dev, api: fake)
+    src = CameraSource("/dev/video2", exposure=0.004, gain=6.0, fps=60.0, capture_factory=lambda dev, api: fake)
     assert fake.settings[cv2.CAP_PROP_EXPOSURE] == pytest.approx(40.0)  # V4L2: 100 µs units
     assert fake.settings[cv2.CAP_PROP_AUTO_EXPOSURE] == 1.0 and fake.settings[cv2.CAP_PROP_FPS] == 60.0
-    assert src.warnings == ["camera:/dev/video2: the backend refused gain = 6"]
+    assert refused_lines(src) == ["camera:/dev/video2: gain: asked 6, got ? (the backend refused it)"]
+
+
+class ReadBackCapture(FakeCapture):
+    """A camera that takes every setting but clamps some: reads back what it really runs at."""
+
+    def __init__(self, clamp):
+        super().__init__()
+        self.clamp = clamp
+
+    def get(self, prop):
+        if prop in self.clamp:
+            return self.clamp[prop]
+        return self.settings.get(prop, super().get(prop))
+
+
+def test_clamped_settings_show_the_value_asked_and_the_value_got():
+    fake = ReadBackCapture({cv2.CAP_PROP_EXPOSURE: 333.0, cv2.CAP_PROP_FPS: 30.0,
+                            cv2.CAP_PROP_FOURCC: float(cv2.VideoWriter_fourcc(*"YUYV"))})
+    src = CameraSource("/dev/video0", exposure=0.004, fps=60.0, fourcc="MJPG", buffers=2,
+                       capture_factory=lambda dev, api: fake)
+    assert refused_lines(src) == ["camera:/dev/video0: fourcc: asked MJPG, got YUYV",
+                                  "camera:/dev/video0: fps: asked 60, got 30",
+                                  "camera:/dev/video0: exposure: asked 0.004, got 0.0333"]
+    assert fake.settings[cv2.CAP_PROP_BUFFERSIZE] == 2.0
+    assert [s.name for s in src.settings if s.accepted] == ["buffers", "auto exposure"]
+
+
+def test_the_registry_names_every_backend_and_infers_specs(tmp_path):
+    assert set(BACKENDS) == {"opencv", "genicam", "video", "images", "mock"}
+    (tmp_path / "frames").mkdir()
+    assert [parse_spec(s) for s in ("0", "/dev/video2", "a ! appsink", "genicam:2131", "mock", "mock:board",
+                                    str(tmp_path / "frames"), "x.png", "clip.mp4", "opencv:3")] == [
+        ("opencv", "0"), ("opencv", "/dev/video2"), ("opencv", "a ! appsink"), ("genicam", "2131"),
+        ("mock", ""), ("mock", "board"), ("images", str(tmp_path / "frames")), ("images", "x.png"),
+        ("video", "clip.mp4"), ("opencv", "3")]
+
+
+def test_run_and_vision_open_the_camera_with_the_configured_settings():
+    # testbed run (hardware.HardwareIO) and testbed vision both call open_camera(spec, cfg):
+    # the exposure, gain, fourcc and buffers of cfg.camera reach the device.
+    fake = ReadBackCapture({})
+    cfg = with_overrides(CFG, camera={"exposure": 0.002, "gain": 3.0, "fourcc": "MJPG", "buffers": 3})
+    cam = open_camera("/dev/video0", cfg, capture_factory=lambda dev, api: fake, start=False)
+    assert fake.settings[cv2.CAP_PROP_EXPOSURE] == pytest.approx(20.0)
+    assert fake.settings[cv2.CAP_PROP_GAIN] == 3.0 and fake.settings[cv2.CAP_PROP_BUFFERSIZE] == 3.0
+    assert fake.settings[cv2.CAP_PROP_FOURCC] == float(cv2.VideoWriter_fourcc(*"MJPG"))
+    assert (fake.settings[cv2.CAP_PROP_FRAME_WIDTH], fake.settings[cv2.CAP_PROP_FRAME_HEIGHT]) == (1280, 1024)
+    assert refused_lines(cam) == [] and isinstance(cam, Camera)
+    import inspect
+
+    from testbed import hardware
+    from testbed.cli import vision
+
+    assert "open_camera(camera, cfg, clock=self.clock)" in inspect.getsource(hardware.HardwareIO)
+    assert "open_cli_camera(source, False, cfg, fps=fps)" in inspect.getsource(vision.vision_cmd)
 
 
 def test_a_camera_that_does_not_open_is_a_clear_error():
@@ -146,7 +216,7 @@ def test_video_file_frames_and_times(tmp_path):
         w.write(np.full((48, 64, 3), 40 * i, np.uint8))
     w.release()
     src = open_source(str(path))
-    assert isinstance(src, VideoFileSource)
+    assert isinstance(src, VideoFileSource) and isinstance(src, Camera)
     frames = []
     while (f := src.read()) is not None:
         frames.append(f)
@@ -185,6 +255,18 @@ def test_the_mock_camera_is_a_frame_source():
     cam.render(0.0, np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.5, -0.2]), np.zeros(3))
     f = cam.read()
     assert f is not None and f.t == 0.0 and cam.read() is None and not cam.exhausted
+    assert isinstance(cam, Camera) and cam.info()["size"] == [1280, 1024] and refused_lines(cam) == []
+
+
+def test_the_mock_backend_renders_the_default_scene_as_a_run_does():
+    q, obj = np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.5, -0.2]), np.array([0.6, 0.7, 0.3])
+    src = open_camera("mock", CFG, state=(q, obj))
+    f0, f1 = src.read(), src.read()
+    assert (f0.index, f1.index) == (0, 1) and f1.t == pytest.approx(1 / CFG.camera.fps)
+    ref = MockCamera(CFG, seed=0, drops=False).render_image(q, obj)  # the same renderer, same seed
+    assert np.array_equal(f0.image, ref)
+    with pytest.raises(ValueError, match="needs the robot's and the rod's state"):
+        open_camera("mock", CFG)
 
 
 class ModeCapture(FakeCapture):

@@ -12,7 +12,7 @@ import pytest
 from scipy.stats import chi2
 
 from testbed.config import default_config, with_overrides
-from testbed.drivers.camera import ImageFolderSource
+from testbed.drivers.cameras.files import ImageFolderSource
 from testbed.estimation.markers import MarkerDetector, detector_parameters, refine_edges
 from testbed.estimation.vision import VisionPipeline, square_corners
 from testbed.messages import GripPointsObservation, PoseObservation

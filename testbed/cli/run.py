@@ -51,7 +51,7 @@ def run(
     import can
 
     from testbed.cli.sim import check_recording_path, default_recording_path
-    from testbed.drivers.camera import CameraError
+    from testbed.drivers.cameras import CameraError, refused_lines
     from testbed.estimation.camera_model import CalibrationFileError
     from testbed.fusion import FusedState, SensorFusion
     from testbed.hardware import HardwareIO
@@ -94,6 +94,8 @@ def run(
         fail(f"{config}: can: cannot open interface {cfg.can.interface!r} channel {cfg.can.channel!r}: {e}")
     except CameraError as e:
         fail(f"--camera {camera}: {e}")
+    for line in refused_lines(getattr(io.vision, "source", None)):  # once, at start-up
+        err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
     # what a replay needs to rebuild this run's controller (testbed.replay.load_run)

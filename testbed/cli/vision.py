@@ -16,7 +16,7 @@ import numpy as np
 import typer
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
-from testbed.drivers.camera import CameraError, FrameSource, open_source
+from testbed.drivers.cameras import FrameSource
 from testbed.estimation.calibration import (
     CalibrationError,
     calibrate_intrinsics,
@@ -145,6 +145,17 @@ class _MarkersOnly:
         return VisionResult(frame.index, frame.t, frame.source, self.detector.detect(frame.image), [])
 
 
+def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
+    """The frame annotated (testbed.estimation.annotate), replacing the file atomically."""
+    from testbed.estimation.annotate import annotate
+
+    img, _ = annotate(image, result, cfg, cam)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)  # a viewer never sees a half-written file
+    if not cv2.imwrite(str(tmp), img):
+        fail(f"--show {path}: cannot write")
+    tmp.replace(path)
+
+
 def _vision_node(cfg, connect: str | None):
     """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
     from testbed.telemetry import EVERY, Telemetry, open_session
@@ -161,9 +172,10 @@ def _vision_node(cfg, connect: str | None):
 
 @app.command("vision")
 def vision_cmd(
-    source: str = typer.Option(..., "--source", help="device index or /dev/videoN, GStreamer pipeline, 'zenoh' "
-                                                      "(the frames of `testbed sim --vision remote`), "
-                                                      "video file, image file or folder"),
+    source: str = typer.Option(None, "--source", help="a camera as `testbed run --camera` takes it (BACKEND:DEVICE, "
+                                                       "a device index, /dev/videoN, a GStreamer pipeline, mock), "
+                                                       "'zenoh' (the frames of `testbed sim --vision remote`), "
+                                                       "a video file, an image file or a folder"),
     dictionary: str = typer.Option(None, help="marker dictionary (default: the config's)"),
     as_json: bool = typer.Option(False, "--json", help="one JSON line per frame on stdout"),
     config: Path = typer.Option(None, help="testbed TOML (default: the embedded one)"),
@@ -175,9 +187,16 @@ def vision_cmd(
                                                           "--camera remote` elsewhere ([zenoh] of the config)"),
     connect: str = typer.Option(None, "--connect", help="with --publish: zenoh endpoint of the runtime, "
                                                         "e.g. tcp/10.0.0.2:7447"),
+    mock: bool = typer.Option(False, "--mock", help="the mock camera on the default scene (as --source mock)"),
+    show: Path = typer.Option(None, "--show", help="write the latest annotated frame to this PNG (markers, "
+                                                   "ids, pose axes, reprojection error)"),
 ) -> None:
     """Run the vision pipeline on a camera, a video, an image or a folder of images."""
     cfg = load_or_fail(config)
+    if mock:
+        source = "mock"
+    if source is None:
+        fail("give --source SPEC (or --mock for the mock camera)")
     if source == "zenoh" and not publish:
         fail("--source zenoh (the mock's frames from `testbed sim --vision remote`) goes with --publish")
     tel = _vision_node(cfg, connect) if publish else None
@@ -198,10 +217,11 @@ def vision_cmd(
             from testbed.remote_vision import ZenohFrameSource
 
             src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
-        else:
-            src = open_source(source, fps=fps, latency=cfg.camera.latency,
-                              size=(cfg.camera.width, cfg.camera.height))
-    except CameraError as e:
+        else:  # the camera as `testbed run` opens it: same code, same config
+            from testbed.cli.camera import open_cli_camera
+
+            src = open_cli_camera(source, False, cfg, fps=fps)
+    except CalibrationFileError as e:
         fail(str(e))
     pipeline = None
     n = 0
@@ -227,6 +247,8 @@ def vision_cmd(
                     pipeline = _MarkersOnly(name)
             result = pipeline.process(frame)
             n += 1
+            if show is not None and frame.image is not None:
+                _write_annotated(show, frame.image, result, cfg, cam)
             if tel is not None:  # the capture time travels in the payloads
                 results.put(encode(vision_result_payload(result, frame.t_available or frame.t)))
                 for o in result.observations:
