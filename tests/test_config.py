@@ -119,3 +119,36 @@ def test_check_config_cli_ok_and_errors(tmp_path, default_doc):
     assert "Traceback" not in bad.stderr and "Traceback" not in bad.stdout
     missing = _cli("check-config", str(tmp_path / "nope.toml"))
     assert missing.returncode == 1 and "cannot read: No such file or directory" in missing.stderr
+
+
+def test_check_config_refuses_a_pwm_period_valve_cmd_cannot_carry(tmp_path, default_doc):
+    default_doc["thrusters"]["pwm_period"] = 0.2
+    default_doc["rates"]["valves"] = 5.0  # consistent otherwise: only the encoding's limit is left
+    bad = _cli("check-config", str(_write(tmp_path, default_doc)))
+    assert bad.returncode == 1
+    assert bad.stderr.splitlines()[0] == (f"{tmp_path / 'lab.toml'}: thrusters.pwm_period: 200 ms is longer than "
+                                          "VALVE_CMD can carry: on-times are 7-bit milliseconds, at most 100 ms")
+
+
+def test_the_resolution_must_be_whole_milliseconds_and_divide_the_period(default_doc):
+    default_doc["thrusters"]["resolution"] = 0.0015
+    with pytest.raises(ConfigError) as e:
+        parse_config(default_doc)
+    assert [(p.key, p.message) for p in e.value.problems] == [
+        ("thrusters.resolution", "1.5 ms is not a whole number of milliseconds (VALVE_CMD's on-time unit)"),
+        ("thrusters.pwm_period", "must be a whole multiple of thrusters.resolution")]
+
+
+def test_valve_on_times_are_encoded_at_the_resolution_and_never_raise(default_doc):
+    import numpy as np
+
+    from testbed.drivers.canio import CanCodec
+    from testbed.messages import ValveCommand
+
+    default_doc["thrusters"]["resolution"] = 0.002
+    default_doc["thrusters"]["min_on_time"] = 0.010
+    codec = CanCodec(parse_config(default_doc))
+    msg = codec.encode_valves(ValveCommand(0.0, np.array([0.0123, 0.5, -1, np.nan, 0.1, 0.0029, 0.001, 0.099]), 0.1))
+    v = codec.db.get_message_by_name("VALVE_CMD").decode(bytes(msg.data))
+    assert [v[f"ON_TIME_{k}"] for k in range(8)] == [12, 100, 0, 0, 100, 2, 0, 100]
+    assert codec.clipped_commands == 1
