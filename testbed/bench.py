@@ -65,9 +65,11 @@ class Bench:
     def elapsed(self) -> float:
         return self.now() - self.t0
 
-    def wait(self, seconds: float) -> list[GyroMeasurement | ValveState | EstopState]:
+    def wait(self, seconds: float, on_frame: Callable[[can.Message], None] | None = None
+             ) -> list[GyroMeasurement | ValveState | EstopState]:
         """Advance `seconds` (the virtual clock on the mock, real time on hardware); the DBC
-        records that arrived meanwhile, oldest first (other frames, e.g. the drives', are skipped)."""
+        records that arrived meanwhile, oldest first (other frames, e.g. the drives', are skipped).
+        `on_frame` sees every frame received, whatever it is."""
         out: list = []
         end = self.now() + seconds
         while self.now() < end - 1e-9:
@@ -81,6 +83,8 @@ class Bench:
             else:
                 time.sleep(min(STEP, max(end - self.now(), 0.0)))
             for msg in self.bus.receive():
+                if on_frame is not None:
+                    on_frame(msg)
                 if msg.arbitration_id in self.codec.ids:
                     rec = self.codec.decode(msg)
                     if rec is not None:
