@@ -38,6 +38,7 @@ from pathlib import Path
 import can
 
 from testbed.config import TestbedConfig
+from testbed.drivers.stamps import StampMap, usable
 from testbed.messages import frame_bits as frame_bits  # the bus load counts with it
 
 LOG_SUFFIXES = (".log", ".blf", ".asc")
@@ -68,6 +69,10 @@ class BusHealth:
     load: float = 0.0  # fraction of the bitrate over the last full window
     peak_load: float = 0.0
     last_error: str | None = None
+    state_source: str = "bus.state"  # or "error frames, silence" where the backend has no state
+    silent_for: float = 0.0  # s since the last frame received (notifier mode)
+    silent: bool = False  # silent_for over the limit on a backend without bus.state
+    error_counters: dict | None = None  # what the backend reports (Kvaser: error frames, overruns)
 
 
 class BadFrames:
@@ -114,14 +119,20 @@ def check_frame_length(msg: can.Message, expected: int, bad: BadFrames, what: st
 class _Buffer(can.Listener):
     """Notifier listener: append frames for the loop; optionally hand them over directly."""
 
-    def __init__(self, clock: Callable[[], float]):
+    def __init__(self, clock: Callable[[], float], adapter_stamps: bool = False):
         self.frames: deque[can.Message] = deque()
         self.clock = clock
         self.direct: Callable[[can.Message], None] | None = None
+        self.stamps = StampMap() if adapter_stamps else None
+        self.last_rx: float | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
-        # Interface time stamps are on the interface's clock; re-stamp on the run's.
-        msg.timestamp = self.clock()
+        # The adapter's stamp (its own clock) mapped onto the run's, which keeps the adapter's
+        # precise spacing of the frames; without one, the time the frame reached us.
+        now = self.clock()
+        self.last_rx = now
+        msg.timestamp = self.stamps.map(now, msg.timestamp) if self.stamps is not None and \
+            usable(msg.timestamp) else now
         if self.direct is not None:
             self.direct(msg)
         else:
@@ -146,7 +157,7 @@ class CanBus:
                  recovery_time: float = 0.1, max_retries: int = 3,
                  retry_sleep: Callable[[float], None] | None = None,
                  retry_delay: float = 0.0002, load_window: float = 1.0,
-                 state_poll_period: float = 0.1):
+                 state_poll_period: float = 0.1, adapter_stamps: bool = False, silence_limit: float = 0.1):
         self._factory = source if callable(source) and not isinstance(source, can.BusABC) else None
         self.bus: can.BusABC = self._factory() if self._factory else source  # type: ignore[assignment]
         self.bitrate = bitrate
@@ -172,7 +183,12 @@ class CanBus:
                 raise ValueError(f"CAN log {str(path)!r}: unsupported suffix {path.suffix!r}, "
                                  f"use one of {', '.join(LOG_SUFFIXES)}")
             self._listeners.append(can.Logger(str(path)))
-        self._buffer = _Buffer(clock)
+        self._buffer = _Buffer(clock, adapter_stamps)
+        # Where the backend reports its controller's state (python-can's BusABC.state answers
+        # ACTIVE for every backend that does not override it); elsewhere frame silence tells.
+        self.silence_limit = silence_limit
+        self._has_state = type(self.bus).state is not can.BusABC.state
+        self._health.state_source = "bus.state" if self._has_state else "error frames, silence"
         self._notifier: can.Notifier | None = None
         if use_notifier:
             self._start_notifier()
@@ -183,6 +199,8 @@ class CanBus:
         """A bus from `cfg.can`; the virtual interface keeps the senders' time stamps."""
         c = cfg.can
         extra = {"preserve_timestamps": True} if c.interface == "virtual" else {}
+        extra.update(c.options)  # the backend's own (fd, data_bitrate, sjw, receive_own_messages, ...)
+        kw.setdefault("adapter_stamps", c.timestamps == "adapter" and c.interface != "virtual")
 
         def factory() -> can.BusABC:
             return can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **extra)
@@ -322,10 +340,14 @@ class CanBus:
             if self._recover_at is not None and now >= self._recover_at:
                 self._recover()
             return
+        if self._notifier is not None and self._buffer.last_rx is not None:
+            h.silent_for = now - self._buffer.last_rx
+            h.silent = not self._has_state and h.silent_for > self.silence_limit
         if now >= self._next_state_poll:
             self._next_state_poll = now + self.state_poll_period
+            h.error_counters = _error_counters(self.bus)
             try:
-                st = self.bus.state
+                st = self.bus.state if self._has_state else can.BusState.ACTIVE
             except (NotImplementedError, can.CanError, OSError):
                 st = can.BusState.ACTIVE
             if st == can.BusState.ERROR:
@@ -395,6 +417,18 @@ class CanBus:
             lst.stop()
         self._listeners.clear()
         self.bus.shutdown()
+
+
+def _error_counters(bus: can.BusABC) -> dict | None:
+    """Error statistics where python-can's backend offers them (Kvaser's get_stats), else None."""
+    get_stats = getattr(bus, "get_stats", None)
+    if get_stats is None:
+        return None
+    try:
+        s = get_stats()
+    except (can.CanError, OSError, NotImplementedError):
+        return None
+    return {k: int(getattr(s, k)) for k in ("err_frame", "overruns", "bus_load") if hasattr(s, k)}
 
 
 def _is_enobufs(e: BaseException) -> bool:

@@ -31,6 +31,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from testbed.drivers.stamps import StampMap, usable
 from testbed.model.camera_geometry import Frame, FrameSource
 
 __all__ = ["Camera", "CameraError", "CameraSettings", "CaptureClock", "Frame", "FrameSource", "Setting",
@@ -122,16 +123,19 @@ class CaptureClock:
     def __init__(self, latency: float, stamps_on_run_clock: bool = False):
         self.latency = float(latency)
         self.same_clock = stamps_on_run_clock
-        self.offset: float | None = None  # run clock − stamp, the smallest seen
+        self._map = StampMap()
+
+    @property
+    def offset(self) -> float | None:
+        """Run clock − device clock, the smallest delay seen (None before a device stamp)."""
+        return self._map.offset
 
     def capture_time(self, t_arrival: float, stamp: float | None) -> float:
-        if stamp is None or not (stamp > 0 and math.isfinite(stamp)):
+        if not usable(stamp):
             return t_arrival - self.latency
         if self.same_clock:
             return stamp - self.latency
-        off = t_arrival - stamp
-        self.offset = off if self.offset is None else min(self.offset, off)
-        return stamp + self.offset - self.latency
+        return self._map.map(t_arrival, stamp) - self.latency
 
 
 class ThreadedCamera:
