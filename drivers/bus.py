@@ -185,7 +185,7 @@ class CanBus:
         extra = {"preserve_timestamps": True} if c.interface == "virtual" else {}
 
         def factory() -> can.BusABC:
-            return can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **extra)
+            return can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.options, **extra)
 
         if use_notifier is None:
             use_notifier = c.interface != "virtual"

@@ -251,10 +251,11 @@ class CanNodes:
         self._t = t
 
     def start(self, t: float, mode: Mode = Mode.CST, peer: Callable[[], None] | None = None,
-              enable: bool = True) -> None:
-        """Drive start-up over SDO (see `JointDrives.start`); raises DriveStartError."""
+              enable: bool = True, **kw) -> None:
+        """Drive start-up over SDO (see `JointDrives.start`, and its `reset_faults`,
+        `require_homed`, `homing_offsets`); raises DriveStartError."""
         self._now(t)
-        self.drives.start(t, mode=mode, peer=peer, enable=enable)
+        self.drives.start(t, mode=mode, peer=peer, enable=enable, **kw)
 
     def poll(self, t: float) -> CanMeasurements:
         self._now(t)

@@ -1,20 +1,32 @@
 """CANopen CiA 402 master for the four joint drives, on top of `canopen`.
 
-Start-up (`JointDrives.start`) uses SDO, in PRE-OPERATIONAL: device type
-check, PDO mapping (`PDO_LAYOUT`), producer heartbeat 0x1017, consumer
-heartbeat 0x1016 (the drive watches the master's heartbeat), communication
-cycle 0x1006, interpolation period 0x60C2, max torque 0x6072, quick-stop
-option 0x605A, mode 0x6060; then NMT start. Everything after that is the
-cyclic path, which never blocks and never uses SDO or `BaseNode402`
-(DESIGN §8): `command()` sends the RPDOs and the SYNC, `poll()`/`update()`
-read the TPDOs, heartbeats and EMCYs that arrived. The enable sequence
-(shutdown → switch on → enable operation), fault reset and quick stop are
-driven by the controlword of the cyclic RPDO, watching the statusword of the
-cyclic TPDO, so they progress one cycle at a time. A drive found in FAULT
-before it was first enabled (a fault latched from the last run, a drive
-powered up faulted) gets one fault reset as the first step of its enable
-sequence (CiA 402 transition 15); a fault that comes back, or any fault once
-the drive has been enabled, stays latched for the operator (`fault_reset`).
+Start-up (`JointDrives.start`) uses SDO, in PRE-OPERATIONAL, and follows one plan per
+drive (`drive_setup.drive_plan`, printed by `testbed drives configure --dry-run`):
+
+1. before anything is sent, every drive's plan is checked against its dictionary (the
+   vendor's EDS, or the built-in one): a write to an object the drive lacks, a read-only
+   object or a value out of range stops start-up naming the drive, the object and the file;
+2. per drive: NMT pre-operational; read the device type (402), the supported modes
+   (0x6502), the statusword (a drive in FAULT is named with its error code and reset only
+   when asked: `reset_faults`), the motor rated torque 0x6076 (never written: it is the
+   base of every per-mille torque value);
+3. per drive: PDO mapping, the standard writes (heartbeats, cycle, drive-side safety:
+   0x6007, 0x605A-0x605E, 0x6085, 0x6072, 0x6080, 0x607D, 0x6065/0x6066; homing
+   parameters), the config's extra writes, then every write read back, the velocity unit
+   and the homing state checked: a mismatch or an unhomed incremental axis stops start-up
+   naming it;
+4. NMT start, then the enable sequence on the cyclic path.
+
+Everything after that is the cyclic path, which never blocks and never uses SDO or
+`BaseNode402` (DESIGN §8): `command()` sends the RPDOs and the SYNC, `poll()`/`update()`
+read the TPDOs, heartbeats and EMCYs that arrived. The enable sequence (shutdown → switch
+on → enable operation), fault reset, quick stop, homing (mode 6, controlword bit 4,
+statusword bits 12/13) and the orderly shutdown (quick stop, disable voltage, NMT
+pre-operational, the drives' heartbeat consumer off) are driven by the controlword of the
+cyclic RPDO, watching the statusword of the cyclic TPDO, one cycle at a time. With
+`reset_faults`, a drive found in FAULT at start-up gets one fault reset (CiA 402
+transition 15) as the first step of its enable sequence; a fault that comes back, or any
+fault once the drive has been enabled, stays latched for the operator (`fault_reset`).
 
 Start-up SDO without threads (determinism, DESIGN §5): the SDO client of
 `canopen` sends a request and then waits on its response queue. In a
@@ -35,7 +47,8 @@ heartbeat periods), and its joint invalid.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import can
@@ -44,25 +57,21 @@ import numpy as np
 from canopen.emcy import EmcyError
 
 from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.drivers import drive_setup as setup
 from testbed.drivers import od
 from testbed.drivers.bus import BadFrames, CanBus, check_frame_length
+from testbed.drivers.drive_setup import PDO_LAYOUT, SYNC_TRANSMISSION, DrivePlan, SdoStep
 from testbed.drivers.od import Mode, State402
+from testbed.drivers.units import DriveScaling, joint_rated_torque
 from testbed.messages import JointCommand, JointMeasurement, JointMode
 
-#: PDO mapping the master writes: (PDO number 1-4, [(index, subindex, bits), ...]).
-#: RPDO1 is sent every cycle, RPDO2 only in CSP. TPDOs are sent on every SYNC.
-PDO_LAYOUT: dict[str, dict[int, list[tuple[int, int, int]]]] = {
-    "rpdo": {
-        1: [(od.CONTROLWORD, 0, 16), (od.MODES_OF_OPERATION, 0, 8), (od.TARGET_TORQUE, 0, 16)],
-        2: [(od.TARGET_POSITION, 0, 32), (od.TORQUE_OFFSET, 0, 16)],
-    },
-    "tpdo": {
-        1: [(od.STATUSWORD, 0, 16), (od.POSITION_ACTUAL, 0, 32), (od.TORQUE_ACTUAL, 0, 16)],
-        2: [(od.VELOCITY_ACTUAL, 0, 32), (od.MODES_DISPLAY, 0, 8), (od.ERROR_CODE, 0, 16)],
-    },
-}
-SYNC_TRANSMISSION = 1  # TPDO on every SYNC, RPDO applied at the next SYNC
+__all__ = ["PDO_LAYOUT", "SYNC_TRANSMISSION", "DriveFault", "DriveHealth", "DriveStartError",
+           "JointDrives"]
+
 QUICK_STOP_HOLD = 6  # 0x605A: decelerate, then stay in QUICK STOP ACTIVE holding position
+RATED_TORQUE_TOLERANCE = 0.01  # relative: 0x6076 has 1 mN m steps
+SHUTDOWN_CYCLES = 25  # per shutdown step, at most (0.1 s at 250 Hz): a drive that does not follow is named
+_STOPPED = (State402.SWITCH_ON_DISABLED, State402.FAULT, State402.NOT_READY, None)
 
 
 class DriveStartError(RuntimeError):
@@ -76,7 +85,7 @@ class DriveFault:
     t: float
     joint: str
     node_id: int
-    kind: str  # "emcy", "statusword" (FAULT without its EMCY), "heartbeat", "bootup"
+    kind: str  # "emcy", "statusword" (FAULT without its EMCY), "heartbeat", "bootup", "homing"
     code: int  # EMCY error code (0 for the non-EMCY kinds)
     register: int
     text: str
@@ -124,13 +133,22 @@ class _Drive:
 
     def __init__(self, joint: str, index: int, cfg: TestbedConfig, network: _PumpedNetwork):
         d = cfg.drive_for(joint)
+        self.cfg = d
         self.joint, self.index, self.node_id = joint, index, d.node_id
-        self.scale = od.DriveScaling.from_config(d)
-        self.node = canopen.RemoteNode(d.node_id, od.drive_object_dictionary(d.node_id))
+        dic, self.source = od.dictionary_for(d)
+        self.node = canopen.RemoteNode(d.node_id, dic)
         network.add_node(self.node)
-        dic = self.node.object_dictionary
-        self.rpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["rpdo"].items()}
-        self.tpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["tpdo"].items()}
+        self.dic = dic
+        # Until start-up reads the drive's 0x6076: the config's rated torque, or the file's.
+        rated = d.rated_torque
+        if rated is None and od.RATED_TORQUE in dic and dic[od.RATED_TORQUE].default:
+            rated = joint_rated_torque(int(dic[od.RATED_TORQUE].default), d)
+        self.scale = DriveScaling.from_config(d, rated if rated is not None else d.max_torque)
+        try:
+            self.rpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["rpdo"].items()}
+            self.tpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["tpdo"].items()}
+        except ValueError as e:
+            raise od.DictionaryError(f"drive {joint} (node {d.node_id}): {self.source}: {e}") from None
         self.rpdo_id = {n: od.RPDO_BASE[n - 1] + d.node_id for n in self.rpdo}
         self.tpdo_id = {n: od.TPDO_BASE[n - 1] + d.node_id for n in self.tpdo}
         # latest values (drive units) and when they were sampled
@@ -151,12 +169,44 @@ class _Drive:
         self.started = False
         self.was_enabled = False  # reached OPERATION ENABLED since start()
         self.startup_reset = False  # its one start-up fault reset is used
+        self.startup_fault: str | None = None  # found in FAULT at start-up (0x603F), with --reset-faults
+        self.homed: bool | None = None  # incremental axes: homing attained (None: absolute)
+        self.homing = 0  # 1 requested, 2 bit 4 low, 3 bit 4 high (running)
+        self.plan: DrivePlan | None = None
+
+
+@dataclass(frozen=True)
+class StartupReads:
+    """What start-up read from one drive before writing anything."""
+
+    device_type: int
+    supported_modes: int | None
+    statusword: int
+    error_code: int
+    motor_rated_torque: int | None  # 0x6076, mN m at the motor
+
+
+class _StepContext:
+    """Turns an SDO or bus failure into a DriveStartError naming the drive and the step."""
+
+    def __init__(self, d: _Drive, what: str):
+        self.d, self.what = d, what
+
+    def __enter__(self) -> _StepContext:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if kind is not None and issubclass(kind, (canopen.SdoCommunicationError, canopen.SdoAbortedError,
+                                                  can.CanError)):
+            raise DriveStartError(f"drive {self.d.joint} (node {self.d.node_id}): {self.what}: {exc}") from None
+        return False
 
 
 class JointDrives:
-    """The four CiA 402 joint drives: start-up, cyclic exchange, supervision.
+    """The four CiA 402 joint drives: start-up, cyclic exchange, supervision, shutdown.
 
-    `bus` is a `CanBus`; `bad` the shared counter of rejected frames.
+    `bus` is a `CanBus`; `bad` the shared counter of rejected frames. Raises
+    `od.DictionaryError` (a ValueError) when a drive's device description cannot be used.
     """
 
     def __init__(self, cfg: TestbedConfig, bus: CanBus, bad: BadFrames | None = None):
@@ -171,8 +221,12 @@ class JointDrives:
         self.stale = cfg.safety.stale_joints_cycles * self.cycle
         self.mode = Mode.CST
         self.want_enabled = False
+        self.reset_faults = False
         self.hold = False  # quick stop in effect this cycle
         self._qs_latched = False  # quick_stop() holds until enable()
+        self.stopping: str | None = None  # orderly shutdown: "quick_stop", "disable", "done"
+        self._stop_cycles = 0
+        self.shutdown_log: list[str] = []  # what the shutdown did, per step (and who did not follow)
         self.faults_new: list[DriveFault] = []
         self.fault_log: list[DriveFault] = []
         self.startup_resets: list[DriveFault] = []  # the faults start-up reset (also in fault_log)
@@ -190,15 +244,11 @@ class JointDrives:
             self.network.subscribe(od.HEARTBEAT_BASE + d.node_id, self._hb_callback(d))
             d.node.emcy.add_callback(self._emcy_callback(d))
 
-    # -- start-up (SDO allowed) ------------------------------------------------------
-    def start(self, t: float, mode: Mode = Mode.CST, peer: Callable[[], None] | None = None,
-              enable: bool = True) -> None:
-        """Configure every drive over SDO, NMT-start it and request the enable sequence.
-
-        Raises DriveStartError naming the drive and the step that failed.
-        """
-        self._t = t
-        self.mode = Mode(mode)
+    # -- SDO sessions (start-up, bring-up tools, shutdown) -----------------------------
+    @contextmanager
+    def sdo_session(self, peer: Callable[[], None] | None = None) -> Iterator[None]:
+        """SDO traffic outside the cyclic path: in lockstep `peer` answers after every frame
+        sent (see the module docstring); on a notifier bus the notifier hands frames over."""
         if peer is None and not self.bus.threaded:
             raise ValueError("start-up on a lockstep bus needs a peer to answer the SDO "
                              "requests (e.g. MockCanNetwork.service), or a notifier bus")
@@ -215,64 +265,175 @@ class JointDrives:
         else:
             self.bus.set_direct_handler(self.feed)
         try:
-            for d in self.drives:
-                self._configure(d)
-            self.network.nmt.send_command(0x01)  # NMT start all (broadcast)
+            yield
         finally:
             self.network.after_send = None
             self.bus.set_direct_handler(None)
             for d in self.drives:
                 d.node.sdo.__dict__.pop("RESPONSE_TIMEOUT", None)
+
+    def drive(self, joint: str | int) -> _Drive:
+        if isinstance(joint, int):
+            return self.drives[joint]
+        for d in self.drives:
+            if d.joint == joint:
+                return d
+        raise KeyError(f"no drive {joint!r}; the joints are {', '.join(JOINT_NAMES)}")
+
+    def sdo_read(self, d: _Drive, index: int, sub: int = 0) -> int | float | str | bytes:
+        """One SDO upload, decoded with the drive's dictionary (raw bytes for unknown objects)."""
+        data = d.node.sdo.upload(index, sub)
+        var = setup.find_variable(d.dic, index, sub)
+        return var.decode_raw(data) if var is not None else bytes(data)
+
+    def sdo_write(self, d: _Drive, index: int, sub: int, value: int) -> None:
+        var = setup.find_variable(d.dic, index, sub)
+        if var is None:
+            raise ValueError(f"drive {d.joint} (node {d.node_id}): 0x{index:04X}:{sub:02X} is not in "
+                             f"{d.source}")
+        d.node.sdo.download(index, sub, var.encode_raw(value))
+
+    # -- start-up (SDO allowed) ------------------------------------------------------
+    def plans(self, mode: Mode = Mode.CST, homing_offsets: dict[str, float] | None = None,
+              ) -> list[tuple[DrivePlan, list[str]]]:
+        """Every drive's start-up plan (with its rated torque as known now) and its problems."""
+        out = []
+        for d in self.drives:
+            plan = setup.drive_plan(self.cfg, d.cfg, d.source, d.scale, mode=mode,
+                                    homing_offset=(homing_offsets or {}).get(d.joint))
+            out.append((plan, setup.plan_problems(plan, d.dic)))
+        return out
+
+    def start(self, t: float, mode: Mode = Mode.CST, peer: Callable[[], None] | None = None,
+              enable: bool = True, *, reset_faults: bool = False, require_homed: bool = True,
+              homing_offsets: dict[str, float] | None = None) -> None:
+        """Configure every drive over SDO, NMT-start it and request the enable sequence.
+
+        `reset_faults`: a drive found in FAULT is reset once (else start-up stops, naming
+        it); `require_homed`: an unhomed incremental axis stops start-up (`testbed home`
+        starts without). Raises DriveStartError naming the drive and the step that failed.
+        """
+        self._t = t
+        self.mode = Mode(mode)
+        self.reset_faults = reset_faults
+        self.stopping = None
+        problems = [p for _, ps in self.plans(self.mode, homing_offsets) for p in ps]
+        if problems:
+            raise DriveStartError("; ".join(problems))
+        with self.sdo_session(peer):
+            reads = [self._read_drive(d) for d in self.drives]
+            plans = []
+            for d, r in zip(self.drives, reads, strict=True):
+                self._take_reads(d, r)
+                plan = setup.drive_plan(self.cfg, d.cfg, d.source, d.scale, mode=self.mode,
+                                        homing_offset=(homing_offsets or {}).get(d.joint))
+                problems += setup.plan_problems(plan, d.dic)
+                plans.append(plan)
+            if problems:
+                raise DriveStartError("; ".join(problems))
+            for d, plan in zip(self.drives, plans, strict=True):
+                self._configure(d, plan)
+            unhomed = [d for d in self.drives if d.homed is False]
+            if unhomed and require_homed:
+                raise DriveStartError("; ".join(
+                    f"drive {d.joint} (node {d.node_id}): not homed (incremental encoder, homing mode "
+                    f"{d.cfg.homing.mode}): run `testbed home {d.joint}`" for d in unhomed))
+            self.network.nmt.send_command(0x01)  # NMT start all (broadcast)
         for d in self.drives:
             d.started = True
             d.was_enabled = d.startup_reset = False
             d.hb_t = t  # supervision grace: the first heartbeat is due within one period
             d.hb_lost = False
+            d.homing = 0
         self._next_master_hb = t
         self.want_enabled = enable
 
-    def _configure(self, d: _Drive) -> None:
-        node, dt = d.node, self.cfg.drive_timing
-        step = "NMT pre-operational"
-        try:
-            node.nmt.send_command(0x80)
-            step = "read device type 0x1000"
-            dev = node.sdo[od.DEVICE_TYPE].raw
-            if dev & 0xFFFF != 402:
-                raise DriveStartError(f"drive {d.joint} (node {d.node_id}): device type 0x{dev:08X}"
-                                      f" is not a CiA 402 drive")
-            for kind, maps in (("tpdo", node.tpdo), ("rpdo", node.rpdo)):
-                for n in range(1, od.N_PDO + 1):
-                    step = f"map {kind.upper()}{n}"
-                    m = maps[n]
-                    m.clear()
-                    entries = PDO_LAYOUT[kind].get(n, [])
-                    for index, sub, bits in entries:
-                        m.add_variable(index, sub, bits)
-                    m.cob_id = (od.TPDO_BASE if kind == "tpdo" else od.RPDO_BASE)[n - 1] + d.node_id
-                    m.trans_type = SYNC_TRANSMISSION
-                    m.enabled = bool(entries)
-                    m.save()
-            writes = [
-                (od.PRODUCER_HEARTBEAT, None, int(round(dt.heartbeat_period * 1000))),
-                (od.CONSUMER_HEARTBEAT, 1,
-                 (od.MASTER_NODE_ID << 16) | int(round(dt.heartbeat_consumer * 1000))),
-                (od.COMM_CYCLE_PERIOD, None, int(round(self.cycle * 1e6))),
-                (od.INTERPOLATION_PERIOD, 1, int(round(self.cycle * 1000))),
-                (od.INTERPOLATION_PERIOD, 2, -3),
-                (od.MAX_TORQUE, None, d.scale.max_torque_permille),
-                (od.RATED_TORQUE, None, int(round(d.scale.rated_torque * 1000))),
-                (od.QUICK_STOP_OPTION, None, QUICK_STOP_HOLD),
-                (od.MODES_OF_OPERATION, None, int(self.mode)),
-            ]
-            for index, sub, value in writes:
-                step = f"write 0x{index:04X}" + (f":{sub:02X}" if sub is not None else "")
-                var = node.sdo[index] if sub is None else node.sdo[index][sub]
-                var.raw = value
-        except DriveStartError:
-            raise
-        except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError) as e:
-            raise DriveStartError(f"drive {d.joint} (node {d.node_id}): {step}: {e}") from None
+    def _step(self, d: _Drive, what: str):
+        """A context naming the drive and the step in any SDO failure."""
+        return _StepContext(d, what)
+
+    def _read_drive(self, d: _Drive) -> StartupReads:
+        with self._step(d, "NMT pre-operational"):
+            d.node.nmt.send_command(0x80)
+        with self._step(d, "read device type 0x1000"):
+            dev = int(self.sdo_read(d, od.DEVICE_TYPE))
+        if dev & 0xFFFF != 402:
+            raise DriveStartError(f"drive {d.joint} (node {d.node_id}): device type 0x{dev:08X}"
+                                  f" is not a CiA 402 drive")
+        modes = None
+        if od.SUPPORTED_MODES in d.dic:
+            with self._step(d, "read supported drive modes 0x6502"):
+                modes = int(self.sdo_read(d, od.SUPPORTED_MODES))
+            if not modes & od.mode_bit(self.mode):
+                raise DriveStartError(f"drive {d.joint} (node {d.node_id}): 0x6502 supported drive modes "
+                                      f"0x{modes:08X} lacks mode {int(self.mode)} ({self.mode.name})")
+        with self._step(d, "read statusword 0x6041"):
+            sw = int(self.sdo_read(d, od.STATUSWORD))
+        code = 0
+        if od.state_from_statusword(sw) in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
+            with self._step(d, "read error code 0x603F"):
+                code = int(self.sdo_read(d, od.ERROR_CODE)) if od.ERROR_CODE in d.dic else 0
+            d.startup_fault = f"0x{code:04X} {od.emcy_text(code)}"
+            if not self.reset_faults:
+                raise DriveStartError(f"drive {d.joint} (node {d.node_id}): in FAULT at start-up: error "
+                                      f"{d.startup_fault} (0x603F); reset it with --reset-faults or "
+                                      f"`testbed drives fault-reset`")
+        rated = None
+        if od.RATED_TORQUE in d.dic:
+            with self._step(d, "read motor rated torque 0x6076"):
+                rated = int(self.sdo_read(d, od.RATED_TORQUE))
+        return StartupReads(dev, modes, sw, code, rated)
+
+    def _take_reads(self, d: _Drive, r: StartupReads) -> None:
+        """The drive's scaling from its own 0x6076 (the config's rated_torque is a check)."""
+        c = d.cfg
+        extra = next((v for i, s, v in c.sdo if (i, s) == (od.RATED_TORQUE, 0)), None)
+        mnm = extra if extra is not None else r.motor_rated_torque
+        if mnm is None or mnm <= 0:
+            if c.rated_torque is None:
+                raise DriveStartError(f"drive {d.joint} (node {d.node_id}): 0x6076 motor rated torque is "
+                                      f"{'not in ' + d.source if mnm is None else mnm}: give rated_torque")
+            rated = c.rated_torque
+        else:
+            rated = joint_rated_torque(mnm, c)
+            if c.rated_torque is not None:
+                if abs(rated - c.rated_torque) > RATED_TORQUE_TOLERANCE * c.rated_torque:
+                    k = c.torque_constant if c.torque_constant is not None else c.gear_ratio
+                    raise DriveStartError(
+                        f"drive {d.joint} (node {d.node_id}): 0x6076 motor rated torque {mnm} mN m x "
+                        f"torque constant {k:g} = {rated:g} N m at the joint, the config's rated_torque "
+                        f"is {c.rated_torque:g} N m")
+                rated = c.rated_torque
+        d.scale = DriveScaling.from_config(c, rated)
+
+    def _configure(self, d: _Drive, plan: DrivePlan) -> None:
+        d.plan = plan
+        d.homed = None
+        for step in plan.steps:
+            self._execute(d, step)
+
+    def _execute(self, d: _Drive, step: SdoStep) -> None:
+        name = setup.find_variable(d.dic, step.index, step.sub)
+        what = f"{step.kind} {step.where}" + (f" {name.name}" if name is not None else "")
+        with self._step(d, what):
+            if step.kind == setup.WRITE:
+                self.sdo_write(d, step.index, step.sub, step.value)
+                return
+            if step.kind == setup.RATIO:
+                a, b = int(self.sdo_read(d, step.index, 1)), int(self.sdo_read(d, step.index, 2))
+                if a != b:
+                    raise DriveStartError(f"drive {d.joint} (node {d.node_id}): {what} is {a}:{b}, expected "
+                                          f"1:1 ({step.source}): set it in the vendor's tool")
+                return
+            got = int(self.sdo_read(d, step.index, step.sub))
+        if step.kind == setup.HOMED:
+            d.homed = bool(got & od.SW_HOMING_ATTAINED) and not got & od.SW_HOMING_ERROR
+        elif got != step.value:
+            if step.source.startswith("read back ("):
+                why = f"{step.source[len('read back ('):-1]} wrote {step.value}: the drive did not keep it"
+            else:
+                why = f"expected {step.value} (0x{step.value:X}) for {step.source}"
+            raise DriveStartError(f"drive {d.joint} (node {d.node_id}): {what} reads {got} (0x{got:X}), {why}")
 
     # -- commands (cyclic path, non-blocking) ----------------------------------------------
     def enable(self) -> None:
@@ -294,6 +455,78 @@ class JointDrives:
                 d.reset_phase = 1
                 d.fault = None
 
+    def home(self, joint: str) -> None:
+        """Run the drive's homing method (mode 6, controlword bit 4) once it is enabled;
+        `homing_state(joint)` tells when it is done."""
+        d = self.drive(joint)
+        d.homing = 1
+        d.homed = False
+
+    def homing_state(self, joint: str) -> str:
+        """"idle", "running", "done" (statusword: homing attained, target reached) or "error"."""
+        d = self.drive(joint)
+        if d.homing:
+            return "running"
+        if d.fault is not None and d.fault.kind == "homing":
+            return "error"
+        return "done" if d.homed else "idle"
+
+    # -- orderly shutdown -------------------------------------------------------------------
+    def begin_shutdown(self) -> None:
+        """Quick stop every drive, then disable voltage (`command()` carries it out, one step
+        per cycle); `shutdown_pending` is False when the drives are down."""
+        if any(d.started for d in self.drives):
+            self.stopping = "quick_stop"
+            self._stop_cycles = 0
+            self.shutdown_log = []
+
+    @property
+    def shutdown_pending(self) -> bool:
+        return self.stopping in ("quick_stop", "disable")
+
+    def _shutdown_progress(self) -> None:
+        """After each cycle's statuswords: the next shutdown step when every drive followed
+        (or, naming the ones that did not, after SHUTDOWN_CYCLES)."""
+        self._stop_cycles += 1
+        live = [d for d in self.drives if d.started and not d.hb_lost]
+        if self.stopping == "quick_stop":
+            done = [d for d in live if d.state in (State402.QUICK_STOP_ACTIVE, *_STOPPED)]
+            nxt = "disable"
+        else:
+            done = [d for d in live if d.state in _STOPPED]
+            nxt = "done"
+        if len(done) < len(live) and self._stop_cycles < SHUTDOWN_CYCLES:
+            return
+        late = [f"{d.joint} ({d.state.value if d.state else '?'})" for d in live if d not in done]
+        self.shutdown_log.append(f"{self.stopping}: {len(done)} of {len(live)} drives followed"
+                                 + (f"; not: {', '.join(late)}" if late else ""))
+        self.stopping, self._stop_cycles = nxt, 0
+
+    def finish_shutdown(self, peer: Callable[[], None] | None = None) -> None:
+        """NMT pre-operational to every drive (PDOs stop), then each drive's heartbeat consumer
+        off (0x1016:01 = 0 over SDO), so that the master going silent leaves no fault behind.
+        A drive that does not answer is noted in `shutdown_log`, never raised."""
+        if self.stopping is None:
+            return
+        self.network.nmt.send_command(0x80)  # enter pre-operational, broadcast
+        self.shutdown_log.append("NMT pre-operational")
+        try:
+            with self.sdo_session(peer):
+                for d in self.drives:
+                    if not d.started:
+                        continue
+                    try:
+                        self.sdo_write(d, od.CONSUMER_HEARTBEAT, 1, 0)
+                    except (canopen.SdoCommunicationError, canopen.SdoAbortedError, can.CanError,
+                            ValueError) as e:
+                        self.shutdown_log.append(f"{d.joint}: consumer heartbeat off: {e}")
+        except ValueError as e:  # no peer on a lockstep bus
+            self.shutdown_log.append(f"consumer heartbeat off: {e}")
+        for d in self.drives:
+            d.started = False
+        self.want_enabled = False
+        self.stopping = "done"
+
     def command(self, cmd: JointCommand) -> None:
         """Send the RPDOs for `cmd`, then the SYNC that applies them (at time `cmd.t`)."""
         t = cmd.t
@@ -314,12 +547,17 @@ class JointDrives:
             if arr is not None and arr.shape != (4,):
                 raise ValueError(f"JointCommand.{name}: expected 4 values (θ1, θ2, θ1', θ2'), "
                                  f"got shape {arr.shape}")
+        if self.stopping in ("quick_stop", "disable"):
+            self.hold = True
         send = self.network.send_message
         for d in self.drives:
             if not d.started:
                 continue
             cw = self._controlword(d)
             enabled = d.state is State402.OPERATION_ENABLED and not self.hold
+            if d.homing:  # the drive's own homing method: mode 6, no torque from here
+                send(d.rpdo_id[1], d.rpdo[1].pack(cw, int(Mode.HOMING), 0))
+                continue
             tq = d.scale.permille(_finite(torque[d.index])) if enabled else 0
             if mode is Mode.CSP:
                 # Until enabled, the target follows the actual position: no jump on enable.
@@ -339,9 +577,14 @@ class JointDrives:
     def _controlword(self, d: _Drive) -> int:
         s = d.state
         d.was_enabled |= s is State402.OPERATION_ENABLED
-        if s is State402.FAULT and self.want_enabled and not d.was_enabled and not d.startup_reset \
-                and d.reset_phase == 0 and d.fault is not None:
-            # Faulted before its first enable: one reset (see the module docstring).
+        if self.stopping == "quick_stop":
+            return od.CW_DISABLE_VOLTAGE if s in (State402.FAULT, State402.FAULT_REACTION_ACTIVE) \
+                else od.CW_QUICK_STOP
+        if self.stopping == "disable":
+            return od.CW_DISABLE_VOLTAGE
+        if s is State402.FAULT and self.want_enabled and self.reset_faults and not d.was_enabled \
+                and not d.startup_reset and d.reset_phase == 0 and d.fault is not None:
+            # Faulted before its first enable, and asked to: one reset (see the module docstring).
             d.startup_reset = True
             self.startup_resets.append(d.fault)
             self.fault_reset(d.joint)
@@ -363,7 +606,29 @@ class JointDrives:
             return od.CW_SHUTDOWN
         if s is State402.READY_TO_SWITCH_ON:
             return od.CW_SWITCH_ON
+        if d.homing and s is State402.OPERATION_ENABLED:
+            return self._homing_controlword(d)
         return od.CW_ENABLE_OPERATION  # SWITCHED ON -> 4, OE stays, QSA -> 16
+
+    def _homing_controlword(self, d: _Drive) -> int:
+        """Bit 4 low until the drive shows mode 6, then high (the rising edge starts the
+        method) until the statusword says attained and target reached, or homing error."""
+        sw = d.statusword or 0
+        if d.homing == 1 or d.mode_display != Mode.HOMING:
+            d.homing = 2 if d.mode_display == Mode.HOMING else 1
+            return od.CW_ENABLE_OPERATION
+        if d.homing == 2:
+            d.homing = 3
+            return od.CW_ENABLE_OPERATION | od.CW_HOMING_START
+        if sw & od.SW_HOMING_ERROR:
+            d.homing, d.homed = 0, False
+            self._fault(d, self._t, "homing", 0, 0, f"homing error (method {d.cfg.homing.method}, "
+                                                    f"statusword 0x{sw:04X})")
+            return od.CW_ENABLE_OPERATION
+        if sw & od.SW_HOMING_ATTAINED and sw & od.SW_TARGET_REACHED:
+            d.homing, d.homed = 0, True
+            return od.CW_ENABLE_OPERATION
+        return od.CW_ENABLE_OPERATION | od.CW_HOMING_START
 
     def _close_sync_window(self) -> None:
         """Count the TPDOs that did not answer the previous SYNC before this one."""
@@ -397,7 +662,6 @@ class JointDrives:
     def _tpdo_route(self, d: _Drive, n: int) -> Callable[[can.Message], bool]:
         codec = d.tpdo[n]
         what = f"{d.joint} TPDO{n}"
-        lim = int(1.5 * d.scale.max_torque_permille)
 
         def decode(msg: can.Message) -> bool:
             if not check_frame_length(msg, codec.size, self.bad, what):
@@ -406,7 +670,7 @@ class JointDrives:
             if n == 1:
                 sw, pos, tq = vals
                 state = od.state_from_statusword(sw)
-                if state is None or abs(tq) > lim:
+                if state is None or abs(tq) > 1.5 * d.scale.max_torque_permille:
                     self.bad.add("out_of_range", msg, f"{what}: statusword 0x{sw:04X}, "
                                                       f"torque {tq} per-mille")
                     return False
@@ -480,6 +744,8 @@ class JointDrives:
                 t_sample = max(t_sample, ts)
         if not np.isfinite(t_sample):
             t_sample = t
+        if self.stopping in ("quick_stop", "disable"):
+            self._shutdown_progress()
         return JointMeasurement(t=t_sample, position=pos, velocity=vel, torque=tq, valid=valid)
 
     @property

@@ -1,26 +1,19 @@
 """The joint drives' CANopen object dictionary: the one definition of the wire.
 
-Both the master (`testbed.drivers.cia402`) and the mock drive
-(`testbed.mocksim.cia402_device`) build their `canopen.ObjectDictionary` from
-`drive_object_dictionary()` and convert units with `DriveScaling`, so the two
-sides of the wire cannot disagree (DESIGN §5). This module holds protocol
-definitions only (indices, bits, codes, scaling): no bus access, no logic of
-either side.
-
-Units on the wire (CiA 402):
-- position in encoder counts at the motor: counts = θ · gear · counts_per_rev / 2π;
-- velocity in counts/s;
-- torque in per-mille of the rated torque (0x6071 target, 0x6077 actual,
-  0x60B2 offset, 0x6072 max), the rated torque being given at the joint.
-The encoder is absolute and homed: count 0 is joint angle 0.
+Both the master (`testbed.drivers.cia402`) and the mock drives (`testbed.mocksim`) take a
+drive's `canopen.ObjectDictionary` from `dictionary_for(drive_config)`: the vendor's
+device description (EDS/DCF, `[[drives]] eds`, read with `canopen.import_od`) when the
+config names one, else the built-in dictionary of `drive_object_dictionary()`; they
+convert units with `testbed.drivers.units.DriveScaling`, so the two sides of the wire
+cannot disagree (DESIGN §5). This module holds protocol definitions only (indices, bits,
+codes): no bus access, no logic of either side.
 """
 
 from __future__ import annotations
 
-import math
 import struct
-from dataclasses import dataclass
 from enum import IntEnum, StrEnum
+from pathlib import Path
 
 from canopen import objectdictionary as odm
 
@@ -29,6 +22,8 @@ from testbed.config import DriveConfig
 # -- object indices ------------------------------------------------------------------
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
+DEVICE_NAME = 0x1008
+SOFTWARE_VERSION = 0x100A
 COB_ID_SYNC = 0x1005
 COMM_CYCLE_PERIOD = 0x1006  # µs
 CONSUMER_HEARTBEAT = 0x1016  # sub 1: (node id << 16) | time ms
@@ -38,21 +33,39 @@ RPDO_COM, RPDO_MAP = 0x1400, 0x1600
 TPDO_COM, TPDO_MAP = 0x1800, 0x1A00
 N_PDO = 4
 
+ABORT_CONNECTION_OPTION = 0x6007  # 0 nothing, 1 fault, 2 disable voltage, 3 quick stop
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
 QUICK_STOP_OPTION = 0x605A
+SHUTDOWN_OPTION = 0x605B
+DISABLE_OPERATION_OPTION = 0x605C
+FAULT_REACTION_OPTION = 0x605E
 MODES_OF_OPERATION = 0x6060
 MODES_DISPLAY = 0x6061
 POSITION_ACTUAL = 0x6064
+FOLLOWING_ERROR_WINDOW = 0x6065  # position units
+FOLLOWING_ERROR_TIMEOUT = 0x6066  # ms
 VELOCITY_ACTUAL = 0x606C
 TARGET_TORQUE = 0x6071
 MAX_TORQUE = 0x6072
-RATED_TORQUE = 0x6076  # mN m
+RATED_TORQUE = 0x6076  # mN m at the motor: 1000 per-mille of every torque object
 TORQUE_ACTUAL = 0x6077
 TARGET_POSITION = 0x607A
+HOME_OFFSET = 0x607C
+SOFTWARE_POSITION_LIMIT = 0x607D  # sub 1 min, sub 2 max (position units)
+POLARITY = 0x607E  # bit 7 position, bit 6 velocity
+MAX_MOTOR_SPEED = 0x6080
+QUICK_STOP_DECELERATION = 0x6085
+GEAR_RATIO = 0x6091  # sub 1 motor revolutions, sub 2 shaft revolutions
+FEED_CONSTANT = 0x6092  # sub 1 feed, sub 2 shaft revolutions
+HOMING_METHOD = 0x6098
+HOMING_SPEEDS = 0x6099  # sub 1 switch search, sub 2 zero search
+HOMING_ACCELERATION = 0x609A
+SI_UNIT_VELOCITY = 0x60A9
 TORQUE_OFFSET = 0x60B2
 INTERPOLATION_PERIOD = 0x60C2  # record: sub 1 value, sub 2 index (10^index s)
+SUPPORTED_HOMING_METHODS = 0x60E3
 SUPPORTED_MODES = 0x6502
 
 #: The master's own node id: it produces a heartbeat the drives consume (0x1016).
@@ -69,7 +82,9 @@ SDO_RX_BASE = 0x600  # client -> server
 HEARTBEAT_BASE = 0x700
 PDO_NOT_VALID = 0x8000_0000
 
-#: SDO abort codes the mock drive uses (CiA 301 table 22).
+#: SDO abort codes (CiA 301 table 22).
+ABORT_READ_ONLY = 0x0601_0002  # attempt to write a read-only object
+ABORT_NO_OBJECT = 0x0602_0000
 ABORT_CANNOT_MAP = 0x0604_0041
 ABORT_PDO_TOO_LONG = 0x0604_0042
 ABORT_VALUE_RANGE = 0x0609_0030
@@ -80,12 +95,21 @@ class Mode(IntEnum):
     """Modes of operation (0x6060) this testbed uses."""
 
     NONE = 0
+    HOMING = 6
     CSP = 8  # cyclic synchronous position
     CST = 10  # cyclic synchronous torque
 
 
-# 0x6502 bit (mode - 1): CSP bit 7, CST bit 9.
-SUPPORTED_MODES_BITS = (1 << (Mode.CSP - 1)) | (1 << (Mode.CST - 1))
+def mode_bit(mode: Mode) -> int:
+    """The bit of `mode` in 0x6502 supported drive modes (bit mode - 1)."""
+    return 1 << (int(mode) - 1)
+
+
+SUPPORTED_MODES_BITS = mode_bit(Mode.CSP) | mode_bit(Mode.CST)
+
+#: 0x6007 abort connection option codes by the config's `drive_safety.on_master_loss`.
+ABORT_CONNECTION_CODES = {"none": 0, "fault": 1, "disable": 2, "quick_stop": 3}
+HOMING_ON_CURRENT_POSITION = 37  # 0x6098: the current position is the home position
 
 
 # -- CiA 402 state machine ------------------------------------------------------------
@@ -116,8 +140,11 @@ SW_VOLTAGE_ENABLED = 0x0010
 SW_WARNING = 0x0080
 SW_REMOTE = 0x0200
 SW_TARGET_REACHED = 0x0400
+SW_INTERNAL_LIMIT = 0x0800
 SW_FOLLOWING_ERROR = 0x2000  # CSP; bit 12 in CSP/CST = "drive follows the command value"
 SW_FOLLOWS_COMMAND = 0x1000
+SW_HOMING_ATTAINED = 0x1000  # bit 12 in homing mode
+SW_HOMING_ERROR = 0x2000  # bit 13 in homing mode
 
 # Controlword commands (CiA 402-2 table 28) and bits.
 CW_SHUTDOWN = 0x0006
@@ -126,6 +153,7 @@ CW_ENABLE_OPERATION = 0x000F
 CW_DISABLE_VOLTAGE = 0x0000
 CW_QUICK_STOP = 0x0002
 CW_FAULT_RESET = 0x0080
+CW_HOMING_START = 0x0010  # bit 4 in homing mode: a rising edge starts the homing method
 
 
 def state_from_statusword(sw: int) -> State402 | None:
@@ -202,49 +230,6 @@ def emcy_register_for(code: int) -> int:
 EMCY_STRUCT = struct.Struct("<HB5s")  # code, register, manufacturer data
 
 
-# -- unit conversion (the one place) ---------------------------------------------------
-@dataclass(frozen=True)
-class DriveScaling:
-    """Joint SI units <-> drive units, from one `[[drives]]` entry of the config."""
-
-    counts_per_rad: float  # at the joint: gear · counts_per_rev / 2π
-    rated_torque: float  # N m at the joint = 1000 per-mille
-    max_torque: float  # N m at the joint
-
-    @classmethod
-    def from_config(cls, d: DriveConfig) -> DriveScaling:
-        return cls(d.gear_ratio * d.encoder_counts / (2.0 * math.pi), d.rated_torque, d.max_torque)
-
-    @property
-    def max_torque_permille(self) -> int:
-        return int(round(1000.0 * self.max_torque / self.rated_torque))
-
-    def counts(self, angle: float) -> int:
-        """Joint angle (rad) -> position in counts (nearest count, within INTEGER32)."""
-        return _int32(angle * self.counts_per_rad)
-
-    def angle(self, counts: int) -> float:
-        return counts / self.counts_per_rad
-
-    def counts_per_s(self, rate: float) -> int:
-        return _int32(rate * self.counts_per_rad)
-
-    def rate(self, counts_per_s: int) -> float:
-        return counts_per_s / self.counts_per_rad
-
-    def permille(self, torque: float) -> int:
-        """Joint torque (N m) -> per-mille of rated, clipped to the max torque."""
-        lim = self.max_torque_permille
-        return max(-lim, min(lim, int(round(1000.0 * torque / self.rated_torque))))
-
-    def torque(self, permille: int) -> float:
-        return permille * self.rated_torque / 1000.0
-
-
-def _int32(x: float) -> int:
-    return int(round(min(max(x, -2.0**31), 2.0**31 - 1)))
-
-
 # -- the object dictionary -------------------------------------------------------------
 def _var(name: str, index: int, sub: int, dtype: int, access: str, default: int | None,
          mappable: bool = False) -> odm.ODVariable:
@@ -269,32 +254,44 @@ _APP_OBJECTS: tuple[tuple[int, str, int, str, int, bool], ...] = (
     (ERROR_CODE, "Error code", odm.UNSIGNED16, "ro", 0, True),
     (CONTROLWORD, "Controlword", odm.UNSIGNED16, "rw", 0, True),
     (STATUSWORD, "Statusword", odm.UNSIGNED16, "ro", 0, True),
+    (ABORT_CONNECTION_OPTION, "Abort connection option code", odm.INTEGER16, "rw", 1, False),
     (QUICK_STOP_OPTION, "Quick stop option code", odm.INTEGER16, "rw", 6, False),
+    (SHUTDOWN_OPTION, "Shutdown option code", odm.INTEGER16, "rw", 0, False),
+    (DISABLE_OPERATION_OPTION, "Disable operation option code", odm.INTEGER16, "rw", 1, False),
+    (FAULT_REACTION_OPTION, "Fault reaction option code", odm.INTEGER16, "rw", 2, False),
     (MODES_OF_OPERATION, "Modes of operation", odm.INTEGER8, "rw", 0, True),
     (MODES_DISPLAY, "Modes of operation display", odm.INTEGER8, "ro", 0, True),
     (POSITION_ACTUAL, "Position actual value", odm.INTEGER32, "ro", 0, True),
+    (FOLLOWING_ERROR_WINDOW, "Following error window", odm.UNSIGNED32, "rw", 0xFFFF_FFFF, False),
+    (FOLLOWING_ERROR_TIMEOUT, "Following error time out", odm.UNSIGNED16, "rw", 0, False),
     (VELOCITY_ACTUAL, "Velocity actual value", odm.INTEGER32, "ro", 0, True),
     (TARGET_TORQUE, "Target torque", odm.INTEGER16, "rw", 0, True),
     (MAX_TORQUE, "Max torque", odm.UNSIGNED16, "rw", 1000, True),
-    (RATED_TORQUE, "Motor rated torque", odm.UNSIGNED32, "rw", 0, False),
     (TORQUE_ACTUAL, "Torque actual value", odm.INTEGER16, "ro", 0, True),
     (TARGET_POSITION, "Target position", odm.INTEGER32, "rw", 0, True),
+    (POLARITY, "Polarity", odm.UNSIGNED8, "rw", 0, False),
+    (MAX_MOTOR_SPEED, "Max motor speed", odm.UNSIGNED32, "rw", 0xFFFF_FFFF, False),
+    (QUICK_STOP_DECELERATION, "Quick stop deceleration", odm.UNSIGNED32, "rw", 0xFFFF_FFFF, False),
+    (SI_UNIT_VELOCITY, "SI unit velocity", odm.UNSIGNED32, "rw", 0x00B5_0300, False),
     (TORQUE_OFFSET, "Torque offset", odm.INTEGER16, "rw", 0, True),
     (SUPPORTED_MODES, "Supported drive modes", odm.UNSIGNED32, "ro", SUPPORTED_MODES_BITS, False),
 )
 
 
-def drive_object_dictionary(node_id: int) -> odm.ObjectDictionary:
-    """The object dictionary of one joint drive (CiA 301 communication + CiA 402).
+def drive_object_dictionary(node_id: int, motor_rated_torque: int = 0) -> odm.ObjectDictionary:
+    """The built-in object dictionary of one joint drive (CiA 301 communication + CiA 402).
 
     PDOs are all invalid by default (COB-ID bit 31 set): the master maps them
     in PRE-OPERATIONAL (`cia402.PDO_LAYOUT`), the drive honours what was written.
+    `motor_rated_torque` is the drive's 0x6076 (mN m at the motor).
     """
     od = odm.ObjectDictionary()
     od.node_id = node_id
     od.device_information.product_name = "testbed joint drive (CiA 402)"
     od.add_object(_var("Device type", DEVICE_TYPE, 0, odm.UNSIGNED32, "ro", 0x0002_0192))
     od.add_object(_var("Error register", ERROR_REGISTER, 0, odm.UNSIGNED8, "ro", 0, True))
+    od.add_object(_string("Manufacturer device name", DEVICE_NAME, "testbed joint drive"))
+    od.add_object(_string("Manufacturer software version", SOFTWARE_VERSION, "1.0"))
     od.add_object(_var("COB-ID SYNC", COB_ID_SYNC, 0, odm.UNSIGNED32, "rw", SYNC_ID))
     od.add_object(_var("Communication cycle period", COMM_CYCLE_PERIOD, 0, odm.UNSIGNED32,
                        "rw", 0))
@@ -327,15 +324,60 @@ def drive_object_dictionary(node_id: int) -> odm.ObjectDictionary:
             od.add_object(rec)
     for index, name, dtype, access, default, mappable in _APP_OBJECTS:
         od.add_object(_var(name, index, 0, dtype, access, default, mappable))
+    od.add_object(_var("Motor rated torque", RATED_TORQUE, 0, odm.UNSIGNED32, "rw", motor_rated_torque))
+    od.add_object(_record("Software position limit", SOFTWARE_POSITION_LIMIT, [
+        ("Min position limit", odm.INTEGER32, "rw", -2**31),
+        ("Max position limit", odm.INTEGER32, "rw", 2**31 - 1)]))
     od.add_object(_record("Interpolation time period", INTERPOLATION_PERIOD, [
         ("Interpolation time period value", odm.UNSIGNED8, "rw", 1),
         ("Interpolation time index", odm.INTEGER8, "rw", -3)]))
     return od
 
 
+def _string(name: str, index: int, text: str) -> odm.ODVariable:
+    v = _var(name, index, 0, odm.VISIBLE_STRING, "const", None)
+    v.default = text
+    return v
+
+
 def write_eds(path: str, node_id: int = 1) -> None:
     """Export the dictionary as an EDS file for lab tools; generated, never edited by hand."""
     odm.export_od(drive_object_dictionary(node_id), path, doc_type="eds")
+
+
+class DictionaryError(ValueError):
+    """A device description that cannot be used; the message names the file."""
+
+
+#: What `canopen.import_od` reads (XDD/XDC it does not: export an EDS from the vendor's tool).
+DESCRIPTION_SUFFIXES = (".eds", ".dcf", ".epf")
+
+
+def load_dictionary(path: str | Path, node_id: int) -> odm.ObjectDictionary:
+    """A vendor's device description (EDS, DCF) as the dictionary of the drive at `node_id`."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix in (".xdd", ".xdc"):
+        raise DictionaryError(f"{p}: an XDD/XDC device description; canopen reads EDS and DCF only: "
+                              f"export an EDS from the vendor's tool")
+    if suffix not in DESCRIPTION_SUFFIXES:
+        raise DictionaryError(f"{p}: not a device description (expected {', '.join(DESCRIPTION_SUFFIXES)})")
+    try:
+        dic = odm.import_od(str(p), node_id)
+    except OSError as e:
+        raise DictionaryError(f"{p}: cannot read: {e.strerror}") from None
+    except Exception as e:  # noqa: BLE001 - configparser, KeyError, ValueError: all one line
+        raise DictionaryError(f"{p}: not a valid device description: {type(e).__name__}: {e}") from None
+    if DEVICE_TYPE not in dic:
+        raise DictionaryError(f"{p}: no object 0x1000 (device type): not a CANopen device description")
+    return dic
+
+
+def dictionary_for(d: DriveConfig, motor_rated_torque: int = 0) -> tuple[odm.ObjectDictionary, str]:
+    """The dictionary of one drive and where it comes from (its file, or "built-in")."""
+    if d.eds is not None:
+        return load_dictionary(d.eds, d.node_id), d.eds
+    return drive_object_dictionary(d.node_id, motor_rated_torque), "built-in dictionary"
 
 
 # -- PDO layouts -------------------------------------------------------------------------

@@ -19,6 +19,7 @@ Physics come through `PlantPort` (the MockPlant of mocksim/plant.py).
 
 from __future__ import annotations
 
+import importlib
 import math
 import threading
 import time
@@ -36,6 +37,22 @@ from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.messages import frame_bits
 from testbed.mocksim.can_faults import CanFaults
 from testbed.mocksim.cia402_device import MockDrive, effective_joint_inertia, position_gains
+
+#: Mock drive profiles by name (`[[drives]] mock_profile`): (module, class), imported on first
+#: use, the way python-can registers its interfaces. A profile is one module and one line here.
+DRIVE_PROFILES: dict[str, tuple[str, str]] = {
+    "builtin": ("testbed.mocksim.cia402_device", "MockDrive"),
+    "vendor": ("testbed.mocksim.cia402_vendor", "VendorDrive"),
+}
+
+
+def drive_profile(name: str, where: str = "mock_profile") -> type[MockDrive]:
+    """The mock drive class registered as `name`; ValueError naming the known ones."""
+    if name not in DRIVE_PROFILES:
+        raise ValueError(f"{where}: unknown mock drive profile {name!r}; known: {', '.join(DRIVE_PROFILES)}")
+    module, cls = DRIVE_PROFILES[name]
+    return getattr(importlib.import_module(module), cls)
+
 
 ESTOP_PERIOD = 0.050
 VALVE_STATUS_PERIOD = 0.020
@@ -286,8 +303,8 @@ class MockCanNetwork:
         """`drive_gains` [(kp, kd)] per joint overrides the drives' position-loop tuning,
         by default `position_gains` on `effective_joint_inertia(cfg)` at `drive_bandwidth`."""
         if bus is None:
-            bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel,
-                          preserve_timestamps=True)
+            extra = {"preserve_timestamps": True} if cfg.can.interface == "virtual" else {}
+            bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **cfg.can.options, **extra)
         elif callable(bus) and not isinstance(bus, can.BusABC):
             bus = bus()
         self.cfg = cfg
@@ -305,8 +322,11 @@ class MockCanNetwork:
         self._t_step: float | None = None
         if drive_gains is None:
             drive_gains = [position_gains(J, drive_bandwidth) for J in effective_joint_inertia(cfg)]
-        self.drives = [MockDrive(cfg.drive_for(j), i, self.network, kp=drive_gains[i][0],
-                                 kd=drive_gains[i][1]) for i, j in enumerate(JOINT_NAMES)]
+        self.drives: list[MockDrive] = []
+        for i, j in enumerate(JOINT_NAMES):
+            d = cfg.drive_for(j)
+            cls = drive_profile(d.mock_profile, f"drives[{cfg.drives.index(d)}].mock_profile")
+            self.drives.append(cls(d, i, self.network, kp=drive_gains[i][0], kd=drive_gains[i][1]))
         self.valves = MockValveBoard(cfg, self.network, self.db, plant)
         self.imu = MockImu(cfg, self.network, self.db, plant, self.rng)
         self.grippers = MockGrippers(self.network, self.db, plant)

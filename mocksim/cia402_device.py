@@ -15,7 +15,7 @@ use. What the drive does on top:
 - CST: target torque (per-mille of rated) limited by 0x6072 and by the
   drive's max torque; CSP: the drive's own position loop on its encoder
   plus the torque offset 0x60B2, same limits;
-- encoder quantisation (counts at the motor, `DriveScaling`);
+- encoder quantisation (counts at the motor, `units.DriveScaling`);
 - heartbeat producer (0x1017) on the mock's virtual clock, heartbeat
   consumer of the master (0x1016, EMCY 0x8130) and an RPDO watchdog (no
   command for 3 communication cycles 0x1006, EMCY 0x8250): both fault the
@@ -41,6 +41,7 @@ from canopen.sdo import SdoAbortedError
 from testbed.config import DriveConfig, TestbedConfig
 from testbed.drivers import od
 from testbed.drivers.od import Mode, State402
+from testbed.drivers.units import DriveScaling, motor_rated_mNm
 from testbed.model import DualArmModel, RobotParams
 
 
@@ -76,19 +77,24 @@ class _Pdo:
 
 
 class MockDrive:
-    """One mock drive on a canopen `Network` owned by `MockCanNetwork`."""
+    """One mock drive on a canopen `Network` owned by `MockCanNetwork`: the "builtin"
+    profile, the project's own drive (absolute encoder, the built-in dictionary unless the
+    config names a device description)."""
+
+    #: Modes of operation (0x6060) the drive accepts.
+    MODES = (Mode.NONE, Mode.CSP, Mode.CST)
 
     def __init__(self, cfg: DriveConfig, index: int, network: canopen.Network, *,
                  kp: float = 2.0, kd: float = 0.1):
         self.cfg = cfg
         self.index = index
         self.node_id = cfg.node_id
-        self.scale = od.DriveScaling.from_config(cfg)
         self.kp, self.kd = kp, kd  # N m/rad, N m s/rad: the drive's CSP/hold position loop
         self.network = network
-        self.node = canopen.LocalNode(cfg.node_id, od.drive_object_dictionary(cfg.node_id))
+        self.node = canopen.LocalNode(cfg.node_id, self._dictionary())
         network.add_node(self.node)
         self.dic = self.node.object_dictionary
+        self.scale = self._scaling()
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         network.subscribe(od.SYNC_ID, self._on_sync)
@@ -99,6 +105,19 @@ class MockDrive:
         self.silent = False  # fault injection: sends nothing at all
         self._reset_application()
         self._boot()
+
+    def _dictionary(self) -> odm.ObjectDictionary:
+        if self.cfg.rated_torque is None:
+            raise ValueError(f"drive {self.cfg.joint}: the builtin mock drive needs rated_torque")
+        return od.dictionary_for(self.cfg, motor_rated_mNm(self.cfg))[0]
+
+    def _scaling(self) -> DriveScaling:
+        """What the drive's own units are: those of the axis the config describes."""
+        return DriveScaling.from_config(self.cfg)
+
+    def encoder(self, angle: float) -> int:
+        """The position the drive reports at joint angle `angle` (absolute encoder)."""
+        return self.scale.counts(angle)
 
     # -- life cycle -------------------------------------------------------------------
     def _reset_application(self) -> None:
@@ -187,7 +206,7 @@ class MockDrive:
         if index == od.CONTROLWORD:
             self._apply_controlword(value)
         elif index == od.MODES_OF_OPERATION:
-            if value not in (m.value for m in Mode):
+            if value not in self.MODES:
                 raise SdoAbortedError(od.ABORT_VALUE_RANGE)
             self.mode = Mode(value)
         elif index == od.TARGET_TORQUE:
@@ -241,7 +260,7 @@ class MockDrive:
         self._consumer_ok = (consumer >> 16) & 0x7F == od.MASTER_NODE_ID
         self._consumer_limit = (consumer & 0xFFFF) / 1000.0
         self._cycle = self._raw(od.COMM_CYCLE_PERIOD) * 1e-6
-        self._torque_limit = min(self.scale.max_torque, self.scale.torque(self._raw(od.MAX_TORQUE)))
+        self._torque_limit = min(self.scale.max_torque, abs(self.scale.torque(self._raw(od.MAX_TORQUE))))
         ip = self._raw(od.INTERPOLATION_PERIOD, 1) * 10.0 ** self._raw(od.INTERPOLATION_PERIOD, 2)
         self._interp_period = ip if ip > 0 else 0.0
         self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self._tpdos}
@@ -360,7 +379,8 @@ class MockDrive:
 
     def _apply(self, values: dict[int, int]) -> None:
         tracking = self.mode is Mode.CSP and self.state is State402.OPERATION_ENABLED
-        if od.MODES_OF_OPERATION in values and values[od.MODES_OF_OPERATION] in (8, 10):
+        if od.MODES_OF_OPERATION in values and values[od.MODES_OF_OPERATION] in self.MODES \
+                and values[od.MODES_OF_OPERATION] != Mode.NONE:
             self.mode = Mode(values[od.MODES_OF_OPERATION])
         if od.TARGET_TORQUE in values:
             self.target_torque = values[od.TARGET_TORQUE]
@@ -411,10 +431,10 @@ class MockDrive:
             if self._latched:
                 self._apply(self._latched)
                 self._latched = {}
-        self.position = self.scale.counts(angle)  # encoder quantisation
-        self.velocity = self.scale.counts_per_s(rate)
+        self.position = self.encoder(angle)  # encoder quantisation
+        self.velocity = self.scale.velocity(rate)
         self.torque = self._torque_law(rate)
-        self.torque_actual = int(round(1000.0 * self.torque / self.scale.rated_torque))
+        self.torque_actual = int(round(self.scale.polarity * 1000.0 * self.torque / self.scale.rated_torque))
         if synced and not self.silent:
             for p in self._tpdos.values():
                 if p.trans_type == 0 or (p.trans_type <= 240 and self.sync_count % p.trans_type == 0):
@@ -437,11 +457,11 @@ class MockDrive:
         if self.state is S.OPERATION_ENABLED and self.mode is Mode.CST:
             tau = self.scale.torque(self.target_torque)
         elif self.state is S.OPERATION_ENABLED and self.mode is Mode.CSP:
-            err = self.scale.angle(self.target_position - self.position)
-            rate_err = self.scale.rate(self.target_velocity) - rate
+            err = self.scale.angle_delta(self.target_position - self.position)
+            rate_err = self.scale.count_rate(self.target_velocity) - rate
             tau = self.kp * err + self.kd * rate_err + self.scale.torque(self.torque_offset)
         elif self.state is S.QUICK_STOP_ACTIVE:
-            err = self.scale.angle(self.hold_position - self.position)
+            err = self.scale.angle_delta(self.hold_position - self.position)
             tau = self.kp * err - self.kd * rate
         else:
             return 0.0

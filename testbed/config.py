@@ -84,6 +84,27 @@ class CanConfig(_Section):
     interface: str
     channel: str
     bitrate: Annotated[int, Field(gt=0)]
+    # Extra keyword arguments of the python-can interface (e.g. host, port and tcp_tune of
+    # socketcand, fd of pcan), passed to can.Bus as they are.
+    options: dict[str, str | int | float | bool] = {}
+
+
+class HomingConfig(_Section):
+    # absolute: the encoder knows the joint angle at power-on (checked against window); drive:
+    # CiA 402 homing mode 6 with method, speeds, acceleration and offset; manual: homing on the
+    # current position (method 37) with the joint held at a known angle (offset, or
+    # `testbed home JOINT --at DEG`).
+    mode: Literal["absolute", "drive", "manual"] = "absolute"
+
+    # absolute: the angle range the encoder must report at start-up (default: the drive's
+    # software position limits, 0x607D).
+    window: tuple[float, float] | None = None
+
+    method: Annotated[int, Field(ge=-128, le=127)] = 37  # 0x6098 (mode drive)
+    speeds: tuple[Pos, Pos] = (0.1, 0.02)  # 0x6099: switch search, zero search
+    acceleration: Pos = 1.0  # 0x609A
+    offset: float = 0.0  # 0x607C: the joint angle the drive's position means right after homing
+    timeout: Pos = 30.0  # testbed home gives up after this
 
 
 class DriveConfig(_Section):
@@ -91,9 +112,52 @@ class DriveConfig(_Section):
     node_id: Annotated[int, Field(ge=1, le=127)]
     gear_ratio: Pos
     encoder_counts: Annotated[int, Field(gt=0)]
-    rated_torque: Pos
+    rated_torque: Pos | None = None
     max_torque: Pos
     friction: NonNeg = 0.0
+
+    # Joint torque per motor torque: the gear ratio times its efficiency (default gear_ratio);
+    # the rated torque at the joint is the drive's 0x6076 times this.
+    torque_constant: Pos | None = None
+
+    polarity: Literal[1, -1] = 1  # -1: the drive's positive direction turns the joint negative
+    position_offset: float = 0.0  # the joint angle at which the drive reports position 0
+
+    # How the drive reports velocity (0x606C, checked against its 0x60A9): a unit name, or
+    # drive units per encoder count/s.
+    velocity_unit: Literal["counts/s", "rpm", "0.1rpm", "0.01rpm", "0.001rpm"] | Pos = "counts/s"
+
+    # The drive's software position limits (0x607D); default: the joint's range widened by
+    # drive_safety.limit_margin_deg.
+    position_limits: tuple[float, float] | None = None
+
+    # The drive's device description (EDS or DCF), relative to this file; default: the
+    # built-in dictionary of drivers/od.py.
+    eds: str | None = None
+
+    # Extra start-up writes [index, subindex, value], after the standard ones.
+    sdo: list[tuple[int, int, int]] = []
+
+    # Standard start-up writes to leave out: an index, or [index, subindex].
+    skip: list[int | tuple[int, int]] = []
+
+    homing: HomingConfig = HomingConfig()
+
+    # The mock drive that stands in for this one in simulation (mocksim DRIVE_PROFILES).
+    mock_profile: str = "builtin"
+
+
+class DriveSafetyConfig(_Section):
+    on_master_loss: Literal["quick_stop", "disable", "fault", "none"] = "quick_stop"
+    quick_stop_option: Annotated[int, Field(ge=-32768, le=32767)] = 6
+    shutdown_option: Annotated[int, Field(ge=-32768, le=32767)] = 1
+    disable_option: Annotated[int, Field(ge=-32768, le=32767)] = 1
+    fault_reaction: Annotated[int, Field(ge=-32768, le=32767)] = 2
+    quick_stop_deceleration: Pos = 20.0
+    max_speed: Pos = 3.0
+    following_error: Pos = 0.05
+    following_error_timeout: Pos = 0.02
+    limit_margin_deg: NonNeg = 3.0
 
 
 class DriveTimingConfig(_Section):
@@ -220,6 +284,7 @@ class TestbedConfig(_Section):
     can: CanConfig
     drives: list[DriveConfig] = Field(min_length=4, max_length=4)
     drive_timing: DriveTimingConfig
+    drive_safety: DriveSafetyConfig = DriveSafetyConfig()
     imu: ImuConfig
     grippers: GrippersConfig
     camera: CameraConfig
@@ -348,8 +413,14 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
     if len(set(ids)) != len(ids):
         p.append(Problem("drives", f"node ids must be distinct, got {ids}"))
     for i, d in enumerate(cfg.drives):
-        if d.max_torque < d.rated_torque:
+        if d.rated_torque is not None and d.max_torque < d.rated_torque:
             p.append(Problem(f"drives[{i}].max_torque", "must be >= rated_torque"))
+        for name, pair in (("position_limits", d.position_limits), ("homing.window", d.homing.window)):
+            if pair is not None and not pair[0] < pair[1]:
+                p.append(Problem(f"drives[{i}].{name}", "must be [min, max] with min < max"))
+        for k, (index, sub, _) in enumerate(d.sdo):
+            if not (0x1000 <= index <= 0xFFFF and 0 <= sub <= 0xFF):
+                p.append(Problem(f"drives[{i}].sdo[{k}]", "index must be 0x1000-0xFFFF, subindex 0-255"))
     mids = [m.id for m in cfg.markers.marker]
     if len(set(mids)) != len(mids):
         p.append(Problem("markers.marker", f"marker ids must be distinct, got {mids}"))
@@ -372,8 +443,11 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
     return p
 
 
-def parse_config(data: dict, source: str = "<config>") -> TestbedConfig:
-    """Validate a parsed TOML document; raise ConfigError naming every problem."""
+def parse_config(data: dict, source: str = "<config>", base_dir: str | Path | None = None) -> TestbedConfig:
+    """Validate a parsed TOML document; raise ConfigError naming every problem.
+
+    A drive's relative `eds` path is taken from `base_dir` (the config file's folder) and
+    made absolute, so the config means the same file wherever it is used from."""
     try:
         cfg = TestbedConfig.model_validate(data)
     except ValidationError as err:
@@ -383,10 +457,21 @@ def parse_config(data: dict, source: str = "<config>") -> TestbedConfig:
         if isinstance(robot, dict):
             problems += [x for x in _c1_problems(robot) if x.key not in seen]
         raise ConfigError(source, problems) from None
+    cfg = _resolve_eds(cfg, Path(base_dir) if base_dir is not None else Path.cwd())
     problems = _rule_problems(cfg)
+    problems += [Problem(f"drives[{i}].eds", f"no such file: {d.eds}")
+                 for i, d in enumerate(cfg.drives) if d.eds is not None and not Path(d.eds).is_file()]
     if problems:
         raise ConfigError(source, problems)
     return cfg
+
+
+def _resolve_eds(cfg: TestbedConfig, base: Path) -> TestbedConfig:
+    if not any(d.eds is not None and not Path(d.eds).is_absolute() for d in cfg.drives):
+        return cfg
+    drives = [d.model_copy(update={"eds": str((base / d.eds).resolve())})
+              if d.eds is not None and not Path(d.eds).is_absolute() else d for d in cfg.drives]
+    return cfg.model_copy(update={"drives": drives})
 
 
 def read_toml(path: str | Path) -> dict:
@@ -408,7 +493,7 @@ def load_config(path: str | Path | None = None) -> TestbedConfig:
     """The testbed described by `path`, or the embedded default when None."""
     if path is None:
         return default_config()
-    return parse_config(read_toml(path), str(path))
+    return parse_config(read_toml(path), str(path), Path(path).parent)
 
 
 def default_toml_text() -> str:

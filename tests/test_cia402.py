@@ -25,6 +25,7 @@ from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.cia402 import PDO_LAYOUT, DriveFault, DriveStartError
 from testbed.drivers.od import Mode, State402
+from testbed.drivers.units import DriveScaling
 from testbed.messages import JointCommand, JointMode
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia
@@ -108,8 +109,8 @@ class Rig:
     def t(self) -> float:
         return self.k * DT
 
-    def start(self, mode: Mode = Mode.CST, enable: bool = True) -> None:
-        self.nodes.start(self.t, mode=mode, peer=self.mock.service, enable=enable)
+    def start(self, mode: Mode = Mode.CST, enable: bool = True, **kw) -> None:
+        self.nodes.start(self.t, mode=mode, peer=self.mock.service, enable=enable, **kw)
 
     def cycle(self, command=zero_torque, send: bool = True, extra=None) -> CanMeasurements:
         t = self.t
@@ -325,11 +326,21 @@ def test_emcy_gives_a_typed_fault_and_fault_reset_brings_the_drive_back(rig):
 
 
 
+def test_a_drive_faulted_before_start_up_is_named_and_not_reset(rig):
+    """A fault latched before this run is shown with its error code; start-up stops, nothing reset."""
+    rig.mock.faults.drive_fault("theta2", 0x2310)
+    with pytest.raises(DriveStartError, match=r"^drive theta2 \(node 2\): in FAULT at start-up: error 0x2310 "
+                                              r"continuous over-current \(0x603F\); reset it with --reset-faults"):
+        rig.start()
+    assert rig.mock.drives[1].state is State402.FAULT and rig.mock.drives[1].error_code == 0x2310
+    assert rig.nodes.drives.startup_resets == []
+
+
 def test_a_drive_faulted_before_start_up_gets_one_reset_and_enables(rig):
-    """A fault latched before this run (e.g. the last run's) is reset once by start-up."""
+    """A fault latched before this run (e.g. the last run's) is reset once when asked (--reset-faults)."""
     rig.mock.faults.drive_fault("theta2", 0x2310)  # the cause is gone: the fault is only latched
     assert rig.mock.drives[1].state is State402.FAULT
-    rig.start()
+    rig.start(reset_faults=True)
     n = rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=40)
     assert n <= 16
     drives = rig.nodes.drives
@@ -347,7 +358,7 @@ def test_a_fault_that_comes_back_at_start_up_stays_latched(rig):
         if rig.mock.drives[1].state is not State402.FAULT:
             rig.mock.faults.drive_fault("theta2", 0x2310)
 
-    rig.start()
+    rig.start(reset_faults=True)
     rig.run(0.5, extra=cause_persists)
     h = rig.nodes.health().drives
     assert len(rig.nodes.drives.startup_resets) == 1
@@ -521,12 +532,12 @@ def test_dictionary_exports_as_an_eds_that_reads_back(tmp_path):
 
 
 def test_drive_scaling_from_config(cfg):
-    sc = od.DriveScaling.from_config(cfg.drives[0])
+    sc = DriveScaling.from_config(cfg.drives[0])
     assert sc.counts(2 * math.pi) == 409600
     assert sc.angle(409600) == pytest.approx(2 * math.pi)
     assert sc.permille(5.0) == 1000 and sc.permille(-12.0) == -2000
     assert sc.torque(2000) == pytest.approx(10.0)
-    assert sc.rate(sc.counts_per_s(0.5)) == pytest.approx(0.5, abs=1e-4)
+    assert sc.rate(sc.velocity(0.5)) == pytest.approx(0.5, abs=1e-4)
 
 
 def test_startup_on_a_notifier_bus_as_on_hardware(cfg):

@@ -51,6 +51,13 @@ UNITS: dict[tuple[str, str], str] = {
     ("CanConfig", "bitrate"): "bit/s",
     ("DriveConfig", "encoder_counts"): "counts/rev",
     **{("DriveConfig", k): "N m" for k in ("rated_torque", "max_torque", "friction")},
+    ("DriveConfig", "torque_constant"): "N m / N m", ("DriveConfig", "position_offset"): "rad",
+    ("DriveConfig", "position_limits"): "rad",
+    ("HomingConfig", "window"): "rad", ("HomingConfig", "speeds"): "rad/s",
+    ("HomingConfig", "acceleration"): "rad/s²", ("HomingConfig", "offset"): "rad", ("HomingConfig", "timeout"): "s",
+    ("DriveSafetyConfig", "quick_stop_deceleration"): "rad/s²", ("DriveSafetyConfig", "max_speed"): "rad/s",
+    ("DriveSafetyConfig", "following_error"): "rad", ("DriveSafetyConfig", "following_error_timeout"): "s",
+    ("DriveSafetyConfig", "limit_margin_deg"): "°",
     ("DriveTimingConfig", "heartbeat_period"): "s", ("DriveTimingConfig", "heartbeat_consumer"): "s",
     ("ImuConfig", "rate"): "Hz", ("ImuConfig", "noise_density_deg"): "°/s/√Hz",
     ("ImuConfig", "bias_instability_deg_h"): "°/h",
@@ -157,7 +164,7 @@ NOTES: dict[tuple[str, str], str] = {
 
 # How default.toml spells the units in its comments, for the ones UNITS writes otherwise.
 _ASCII_UNITS = {"kg m²": ("kg m^2",), "°/s": ("deg/s",), "°/h": ("deg/h",), "°/s/√Hz": ("deg/s/sqrt(Hz)",),
-                "°": ("deg",)}
+                "°": ("deg",), "rad/s²": ("rad/s^2",)}
 
 
 def strip_unit(comment: str, unit: str) -> str:
@@ -428,7 +435,7 @@ class Renderer:
         entries = self.toml.entries.get(path, [])
         if not entries:
             return
-        keys = list(cls.model_fields)
+        keys = [k for k in cls.model_fields if any(k in e for e in entries)]  # the keys the file sets
         self.out += [f"Default entries ({len(entries)}):", ""]
         self.out += ["| " + " | ".join(f"`{k}`" for k in keys) + " |", "|" + "---|" * len(keys)]
         for e in entries:
