@@ -56,7 +56,7 @@ import canopen
 import numpy as np
 from canopen.emcy import EmcyError
 
-from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.config import JOINT_NAMES, DriveConfig, TestbedConfig
 from testbed.drivers import drive_setup as setup
 from testbed.drivers import od
 from testbed.drivers.bus import BadFrames, CanBus, check_frame_length
@@ -139,11 +139,7 @@ class _Drive:
         self.node = canopen.RemoteNode(d.node_id, dic)
         network.add_node(self.node)
         self.dic = dic
-        # Until start-up reads the drive's 0x6076: the config's rated torque, or the file's.
-        rated = d.rated_torque
-        if rated is None and od.RATED_TORQUE in dic and dic[od.RATED_TORQUE].default:
-            rated = joint_rated_torque(int(dic[od.RATED_TORQUE].default), d)
-        self.scale = DriveScaling.from_config(d, rated if rated is not None else d.max_torque)
+        self.scale = provisional_scaling(d, dic)
         try:
             self.rpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["rpdo"].items()}
             self.tpdo = {n: od.pdo_struct(dic, e) for n, e in PDO_LAYOUT["tpdo"].items()}
@@ -173,6 +169,28 @@ class _Drive:
         self.homed: bool | None = None  # incremental axes: homing attained (None: absolute)
         self.homing = 0  # 1 requested, 2 bit 4 low, 3 bit 4 high (running)
         self.plan: DrivePlan | None = None
+
+
+def provisional_scaling(d: DriveConfig, dic) -> DriveScaling:
+    """A drive's units until start-up reads its 0x6076: the config's rated torque, else the
+    description's default 0x6076, else (not known at all) the max torque as a stand-in."""
+    rated = d.rated_torque
+    if rated is None and od.RATED_TORQUE in dic and dic[od.RATED_TORQUE].default:
+        rated = joint_rated_torque(int(dic[od.RATED_TORQUE].default), d)
+    return DriveScaling.from_config(d, rated if rated is not None else d.max_torque)
+
+
+def dry_run_plans(cfg: TestbedConfig, mode: Mode = Mode.CST) -> list[tuple[DrivePlan, object, list[str]]]:
+    """Every drive's start-up plan, its dictionary and its problems, without a bus: what
+    `testbed drives configure --dry-run` prints (0x6076 from the config or the description).
+    Raises od.DictionaryError for a description that cannot be read."""
+    out = []
+    for j in JOINT_NAMES:
+        d = cfg.drive_for(j)
+        dic, source = od.dictionary_for(d)
+        plan = setup.drive_plan(cfg, d, source, provisional_scaling(d, dic), mode=mode)
+        out.append((plan, dic, setup.plan_problems(plan, dic)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -271,6 +289,26 @@ class JointDrives:
             self.bus.set_direct_handler(None)
             for d in self.drives:
                 d.node.sdo.__dict__.pop("RESPONSE_TIMEOUT", None)
+
+    @contextmanager
+    def probe(self, node_id: int) -> Iterator[canopen.sdo.SdoClient]:
+        """An SDO client for any node id, configured or not (inside an `sdo_session`): the
+        configured drive's own, else a temporary node with an empty dictionary."""
+        known = next((d for d in self.drives if d.node_id == node_id), None)
+        if known is not None:
+            yield known.node.sdo
+            return
+        node = canopen.RemoteNode(node_id, canopen.ObjectDictionary())
+        self.network.add_node(node)
+        cob = od.SDO_TX_BASE + node_id
+        self._routes[cob] = self._len_route(8, f"node {node_id} SDO")
+        if self.network.after_send is not None:
+            node.sdo.RESPONSE_TIMEOUT = 0.0
+        try:
+            yield node.sdo
+        finally:
+            del self._routes[cob]
+            del self.network[node_id]
 
     def drive(self, joint: str | int) -> _Drive:
         if isinstance(joint, int):
@@ -481,6 +519,11 @@ class JointDrives:
             self.shutdown_log = []
 
     @property
+    def last_sync_t(self) -> float | None:
+        """When the last SYNC went out (None: none yet)."""
+        return self._sync_t
+
+    @property
     def shutdown_pending(self) -> bool:
         return self.stopping in ("quick_stop", "disable")
 
@@ -501,6 +544,8 @@ class JointDrives:
         self.shutdown_log.append(f"{self.stopping}: {len(done)} of {len(live)} drives followed"
                                  + (f"; not: {', '.join(late)}" if late else ""))
         self.stopping, self._stop_cycles = nxt, 0
+        if nxt == "done":
+            self.want_enabled = False
 
     def finish_shutdown(self, peer: Callable[[], None] | None = None) -> None:
         """NMT pre-operational to every drive (PDOs stop), then each drive's heartbeat consumer
@@ -580,7 +625,7 @@ class JointDrives:
         if self.stopping == "quick_stop":
             return od.CW_DISABLE_VOLTAGE if s in (State402.FAULT, State402.FAULT_REACTION_ACTIVE) \
                 else od.CW_QUICK_STOP
-        if self.stopping == "disable":
+        if self.stopping in ("disable", "done"):
             return od.CW_DISABLE_VOLTAGE
         if s is State402.FAULT and self.want_enabled and self.reset_faults and not d.was_enabled \
                 and not d.startup_reset and d.reset_phase == 0 and d.fault is not None:

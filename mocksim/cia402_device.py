@@ -151,6 +151,14 @@ class MockDrive:
         self.network.send_message(od.HEARTBEAT_BASE + self.node_id, bytes([0]))
         self.node.nmt.state = "PRE-OPERATIONAL"  # starts the 0x1017 heartbeat task
 
+    def power_on(self) -> None:
+        """Switch the drive off and on (a mock action): stored values back to the dictionary's,
+        the application reset, then the boot-up frame."""
+        self.node.nmt.stop_heartbeat()
+        self.node.data_store.clear()
+        self._reset_application()
+        self._boot()
+
     @property
     def nmt_state(self) -> str:
         return self.node.nmt.state

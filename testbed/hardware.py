@@ -20,6 +20,7 @@ import threading
 import time
 
 from testbed.config import TestbedConfig
+from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.camera import open_source
 from testbed.drivers.canio import CanNodes
@@ -87,8 +88,10 @@ class HardwareIO(CanLoopIO):
     name = "hardware"
 
     def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
-                 monotonic=time.monotonic, session=None, config_dir: str | None = None):
+                 monotonic=time.monotonic, session=None, config_dir: str | None = None,
+                 reset_faults: bool = False):
         self._mono = monotonic
+        self.reset_faults = reset_faults  # a drive found in FAULT at start-up: reset it once
         # The run's clock is the machine's monotonic clock itself: a vision node in another
         # process (`testbed vision --publish`) stamps its frames on the same clock.
         self._t0 = 0.0
@@ -124,7 +127,7 @@ class HardwareIO(CanLoopIO):
         self.late = 0  # ticks that ended after their deadline
 
     def start(self, t: float) -> None:
-        self.nodes.start(t, mode=Mode.CST)
+        self.nodes.start(t, mode=Mode.CST, reset_faults=self.reset_faults)
 
     def now(self) -> float:
         return self.clock()
@@ -139,7 +142,13 @@ class HardwareIO(CanLoopIO):
         return self.vision.take()
 
     def close(self) -> None:
+        """The drives' orderly shutdown (quick stop, disable voltage, NMT pre-operational, their
+        heartbeat consumer off) in real time, then vision stopped and the bus closed."""
         try:
-            self.vision.close()
+            if any(d.started for d in self.nodes.drives.drives):
+                bringup.shutdown(self)  # first: the drives watch the master's heartbeat meanwhile
         finally:
-            self.nodes.close()
+            try:
+                self.vision.close()
+            finally:
+                self.nodes.close()

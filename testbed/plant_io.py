@@ -22,8 +22,11 @@ import can
 import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
+from testbed.drivers import bringup
 from testbed.drivers.bus import BUS_OFF, FAILED, PASSIVE, CanBus, VirtualClock
 from testbed.drivers.canio import CanHealth, CanMeasurements, CanNodes
+from testbed.drivers.cia402 import DriveStartError
+from testbed.drivers.drive_setup import INCREMENTAL
 from testbed.drivers.od import Mode
 from testbed.estimation.vision import VisionPipeline
 from testbed.messages import (
@@ -279,11 +282,29 @@ class BusIO(CanLoopIO):
 
         self.mock = MockCanNetwork(cfg, factory, plant, seed)
         self.clock = VirtualClock()
+        self._closing = False
         super().__init__(cfg, CanNodes(cfg, CanBus(factory, cfg.can.bitrate, self.clock, log_path=can_log)))
 
     def start(self, t: float) -> None:
         self.clock.t = t
-        self.nodes.start(t, mode=Mode.CST, peer=self.mock.service)
+        incremental = [d.joint for d in self.cfg.drives if d.homing.mode in INCREMENTAL]
+        if incremental:
+            self._home(incremental)
+        self.nodes.start(self.plant.t, mode=Mode.CST, peer=self.mock.service)
+
+    def _home(self, joints: list[str]) -> None:
+        """The mock's incremental encoders start unhomed: as a lab runs `testbed home` before a
+        mission, each is zeroed on its current position (a manual zero at the angle the joint
+        stands at, the scenario's start joints) through the master's homing, on the wire."""
+        q, _ = self.plant.joint_state()
+        offsets = {j: float(q[JOINT_NAMES.index(j)]) for j in joints}
+        self.nodes.start(self.plant.t, mode=Mode.CST, peer=self.mock.service, require_homed=False,
+                         homing_offsets=offsets)
+        if not bringup.wait_enabled(self):
+            raise DriveStartError("homing: the drives did not enable within 1 s")
+        for r in bringup.home(self, joints):
+            if r.state != "done":
+                raise DriveStartError(f"drive {r.joint}: homing {r.state}" + (f": {r.detail}" if r.detail else ""))
 
     def now(self) -> float:
         return self.plant.t
@@ -293,7 +314,7 @@ class BusIO(CanLoopIO):
         plant steps to the next tick: lockstep on the virtual clock (DESIGN §5, determinism)."""
         t = self.plant.t
         self.mock.step(t)
-        if self.camera is not None and t >= self._next_frame - 1e-9:
+        if self.camera is not None and not self._closing and t >= self._next_frame - 1e-9:
             self._next_frame += self._frame_period
             tr = self.plant.truth()
             frame = self.camera.render(t, tr.q, tr.object_pose, tr.qd, tr.object_vel)
@@ -341,8 +362,14 @@ class BusIO(CanLoopIO):
         return ready
 
     def close(self) -> None:
-        self.nodes.close()
-        self.mock.close()
+        """The drives' orderly shutdown on the wire (the plant steps meanwhile), then the buses."""
+        try:
+            if any(d.started for d in self.nodes.drives.drives):
+                self._closing = True
+                bringup.shutdown(self, peer=self.mock.service)
+        finally:
+            self.nodes.close()
+            self.mock.close()
 
 
 class TruthSource:

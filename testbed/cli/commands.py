@@ -1,3 +1,3 @@
 """Imports every module that registers sub-commands on `app`."""
 
-from testbed.cli import bridge, ctl, dashboard, faults, montecarlo, replay, run, sim, vision  # noqa: F401
+from testbed.cli import bridge, ctl, dashboard, drives, faults, montecarlo, replay, run, sim, vision  # noqa: F401

@@ -32,6 +32,9 @@ def run(
     telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry", help="publish on zenoh, serve cmd/*"),
     wait_start: bool = typer.Option(True, "--wait-start/--no-wait-start",
                                     help="armed, then wait for an operator's `testbed ctl start`"),
+    reset_faults: bool = typer.Option(False, "--reset-faults",
+                                      help="a drive found in FAULT at start-up is reset once (else start-up "
+                                           "stops, naming it and its error code)"),
     rt_priority: int = typer.Option(0, "--rt-priority",
                                     help="run the loop under SCHED_FIFO at this priority (1-99; needs "
                                          "CAP_SYS_NICE or `ulimit -r`); 0: the normal scheduler"),
@@ -74,7 +77,7 @@ def run(
             fail(f"{config}: zenoh: {e}")
     try:
         io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
-                        config_dir=str(config.parent))
+                        config_dir=str(config.parent), reset_faults=reset_faults)
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
     except (can.CanError, OSError, ValueError, ImportError) as e:
