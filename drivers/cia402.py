@@ -387,7 +387,14 @@ class JointDrives:
         self.want_enabled = enable
 
     def _step(self, d: _Drive, what: str):
-        """A context naming the drive and the step in any SDO failure."""
+        """A context naming the drive and the step in any SDO failure; on a bus where time passes
+        (hardware) the master's heartbeat goes on meanwhile, so that drives still watching it
+        from an earlier start-up (0x1016) do not see the master lost during a long one."""
+        if self.bus.threaded:
+            now = self.bus.clock()
+            if now >= self._next_master_hb:
+                self.network.send_message(od.HEARTBEAT_BASE + od.MASTER_NODE_ID, bytes([0x05]))
+                self._next_master_hb = now + self.hb_period
         return _StepContext(d, what)
 
     def _read_drive(self, d: _Drive) -> StartupReads:

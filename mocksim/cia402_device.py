@@ -376,14 +376,14 @@ class MockDrive:
                 return
             values = dict(zip((e[0] for e in p.entries), p.codec.unpack(bytes(data)),
                               strict=True))
-            self.last_rpdo_t = timestamp
+            self.last_rpdo_t = self.network.t  # the drive's own clock: when it received it
             if p.trans_type <= 240:
                 self._latched.update(values)  # applied at the next SYNC
             else:
                 self._apply(values)
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        self.master_hb_t = timestamp
+        self.master_hb_t = self.network.t  # the drive's own clock (a frame's stamp is its sender's)
 
     def _apply(self, values: dict[int, int]) -> None:
         tracking = self.mode is Mode.CSP and self.state is State402.OPERATION_ENABLED

@@ -123,7 +123,7 @@ class VendorDrive(MockDrive):
 
     # -- master heartbeat: 0x6007 --------------------------------------------------------
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        self.master_hb_t = timestamp
+        self.master_hb_t = self.network.t
         self._hb_event = False
 
     def watchdogs(self, t: float) -> None:
