@@ -264,14 +264,17 @@ def plan_problems(plan: DrivePlan, dic: odm.ObjectDictionary) -> list[str]:
     reason; optional checks on objects the dictionary lacks move to `plan.notes`."""
     out: list[str] = []
     keep: list[SdoStep] = []
+    refused: set[tuple[int, int]] = set()
     for step in plan.steps:
         why = step_problem(dic, step)
         if why == "not in the dictionary" and step.optional:
             plan.notes.append(f"{step.where} is not in {plan.source}: not checked ({step.source})")
             continue
         keep.append(step)
-        if why is None:
-            continue
+        if why is None or (step.kind == CHECK and (step.index, step.sub) in refused):
+            continue  # a write already refused is not read back either
+        if step.kind == WRITE:
+            refused.add((step.index, step.sub))
         hint = ""
         if why == "not in the dictionary" and step.kind == WRITE and ".sdo" not in step.source:
             hint = f"; if the drive has no such object, add 0x{step.index:04X} to {plan.key}.skip"

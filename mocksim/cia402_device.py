@@ -216,7 +216,7 @@ class MockDrive:
         elif index == od.MODES_OF_OPERATION:
             if value not in self.MODES:
                 raise SdoAbortedError(od.ABORT_VALUE_RANGE)
-            self.mode = Mode(value)
+            self._set_mode(Mode(value))
         elif index == od.TARGET_TORQUE:
             self.target_torque = value
         elif index == od.TARGET_POSITION:
@@ -229,6 +229,11 @@ class MockDrive:
                 od.TPDO_MAP <= index < od.TPDO_MAP + od.N_PDO:
             self._check_mapping_write(index, subindex, value)
         self._dirty = True  # stored after this callback returns: re-read lazily
+
+    def _set_mode(self, mode: Mode) -> None:
+        if mode is Mode.CSP and self.mode is not Mode.CSP:
+            self.target_position = self.position  # the interpolator starts where the axis is
+        self.mode = mode
 
     def _check_mapping_write(self, index: int, sub: int, value: int) -> None:
         com = index - 0x200  # 0x1600 -> 0x1400, 0x1A00 -> 0x1800
@@ -389,7 +394,7 @@ class MockDrive:
         tracking = self.mode is Mode.CSP and self.state is State402.OPERATION_ENABLED
         if od.MODES_OF_OPERATION in values and values[od.MODES_OF_OPERATION] in self.MODES \
                 and values[od.MODES_OF_OPERATION] != Mode.NONE:
-            self.mode = Mode(values[od.MODES_OF_OPERATION])
+            self._set_mode(Mode(values[od.MODES_OF_OPERATION]))
         if od.TARGET_TORQUE in values:
             self.target_torque = values[od.TARGET_TORQUE]
         if od.TARGET_POSITION in values:
