@@ -108,7 +108,8 @@ def scan(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_l
                   _hex(i.get("supported_modes"), 4))
     console.print(t)
     found = [n for n in rep.nodes if n.answered and n.joint is not None]
-    console.print(f"{len(found)} of {len(cfg.drives)} configured drives answer with identity", highlight=False)
+    console.print(f"{len(found)} of {len(cfg.drives)} configured drives answer with identity", highlight=False,
+                  soft_wrap=True)
     for p in rep.problems:
         console.print(f"problem: {p}", highlight=False, markup=False, soft_wrap=True)
     write_json(json_path, rep.as_dict())
@@ -165,7 +166,7 @@ def sdo(action: str = typer.Argument(..., help="read or write"),
     bench.close()
     decoded = _decode(var, type_, data)
     console.print(f"{where} = {decoded}" + (f" (0x{decoded:X})" if isinstance(decoded, int) else "")
-                  + f"  [{data.hex()}]", highlight=False, markup=False)
+                  + f"  [{data.hex()}]", highlight=False, markup=False, soft_wrap=True)
     write_json(json_path, {"node_id": node_id, "index": idx, "subindex": sb, "name": var.name if var else None,
                            "value": decoded if isinstance(decoded, int | str) else data.hex(), "raw": data.hex(),
                            "written": action == "write"})
@@ -254,10 +255,10 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
     writes = sum(1 for e in doc["drives"] for s in e["steps"] if s["kind"] == "write")
     if dry_run:
         console.print(f"dry run: {writes} SDO writes on {len(doc['drives'])} drive(s), nothing sent"
-                      + (f"; {n_problems} problem(s)" if n_problems else ""), highlight=False)
+                      + (f"; {n_problems} problem(s)" if n_problems else ""), highlight=False, soft_wrap=True)
     else:
         console.print(f"configured {len(doc['drives'])} drive(s): {writes} SDO writes, every one read back; "
-                      + "; ".join(log), highlight=False)
+                      + "; ".join(log), highlight=False, soft_wrap=True)
     write_json(json_path, doc)
     if n_problems:
         raise typer.Exit(1)
@@ -357,7 +358,7 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
     for r in out:
         if "error_code" in r:
             console.print(f"{r['joint']} (node {r['node_id']}): FAULT 0x{r['error_code']:04X} {r['error']} -> "
-                          f"{r['after']}", highlight=False)
+                          f"{r['after']}", highlight=False, soft_wrap=True)
             if r["after"] in ("FAULT", "FAULT REACTION ACTIVE"):
                 still.append(r["joint"])
         else:
@@ -417,7 +418,7 @@ def home(joint: str = typer.Argument(None, help="the joint (default: every incre
             out.append({"joint": j, "mode": "absolute", "state": "inside" if inside else "outside",
                         "angle_deg": math.degrees(q)})
         console.print(line + (f": {results[j].detail}" if j in results and results[j].detail else ""),
-                      highlight=False, markup=False)
+                      highlight=False, markup=False, soft_wrap=True)
     write_json(json_path, {"joints": out})
     if not ok:
         raise typer.Exit(1)
@@ -465,7 +466,7 @@ def jog(joint: str = typer.Argument(..., help="the joint to move"),
     console.print(f"{joint}: {res.reason}; moved {math.degrees(res.moved):+.3f}° (from {math.degrees(res.start):.3f}° "
                   f"to {math.degrees(res.end):.3f}°)"
                   + (f"; at rest {lat * 1e3:.0f} ms after the {'deadman' if res.reason == 'deadman' else 'stop'}"
-                     if lat is not None else ""), highlight=False)
+                     if lat is not None else ""), highlight=False, soft_wrap=True)
     write_json(json_path, res.as_dict())
     if res.reason == "fault":
         raise typer.Exit(1)
