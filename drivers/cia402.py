@@ -70,6 +70,7 @@ __all__ = ["PDO_LAYOUT", "SYNC_TRANSMISSION", "DriveFault", "DriveHealth", "Driv
 
 QUICK_STOP_HOLD = 6  # 0x605A: decelerate, then stay in QUICK STOP ACTIVE holding position
 RATED_TORQUE_TOLERANCE = 0.01  # relative: 0x6076 has 1 mN m steps
+MODE_CYCLES = 10  # enabled cycles with 0x6061 not the commanded mode before it is a fault
 SHUTDOWN_CYCLES = 25  # per shutdown step, at most (0.1 s at 250 Hz): a drive that does not follow is named
 _STOPPED = (State402.SWITCH_ON_DISABLED, State402.FAULT, State402.NOT_READY, None)
 
@@ -85,7 +86,7 @@ class DriveFault:
     t: float
     joint: str
     node_id: int
-    kind: str  # "emcy", "statusword" (FAULT without its EMCY), "heartbeat", "bootup", "homing"
+    kind: str  # "emcy", "statusword" (FAULT without its EMCY), "heartbeat", "bootup", "homing", "mode"
     code: int  # EMCY error code (0 for the non-EMCY kinds)
     register: int
     text: str
@@ -168,6 +169,8 @@ class _Drive:
         self.startup_fault: str | None = None  # found in FAULT at start-up (0x603F), with --reset-faults
         self.homed: bool | None = None  # incremental axes: homing attained (None: absolute)
         self.homing = 0  # 1 requested, 2 bit 4 low, 3 bit 4 high (running)
+        self.mode_cmd: Mode | None = None  # the mode the last RPDO1 carried
+        self.mode_mismatch = 0  # enabled cycles whose 0x6061 was not that mode
         self.plan: DrivePlan | None = None
 
 
@@ -609,7 +612,9 @@ class JointDrives:
             enabled = d.state is State402.OPERATION_ENABLED and not self.hold
             if d.homing:  # the drive's own homing method: mode 6, no torque from here
                 send(d.rpdo_id[1], d.rpdo[1].pack(cw, int(Mode.HOMING), 0))
+                d.mode_cmd = Mode.HOMING
                 continue
+            d.mode_cmd = mode
             tq = d.scale.permille(_finite(torque[d.index])) if enabled else 0
             if mode is Mode.CSP:
                 # Until enabled, the target follows the actual position: no jump on enable.
@@ -754,6 +759,18 @@ class JointDrives:
             self._fault(d, e.timestamp, "emcy", e.code, e.register, od.emcy_text(e.code))
         return on_emcy
 
+    def _check_mode(self, d: _Drive, t: float) -> None:
+        """0x6061 (TPDO2) must show the mode commanded while the drive is enabled: a drive that
+        runs another mode than the one commanded is a fault (after MODE_CYCLES, a mode switch
+        takes a few cycles on some drives)."""
+        if d.state is not State402.OPERATION_ENABLED or d.mode_cmd is None or d.mode_display == d.mode_cmd:
+            d.mode_mismatch = 0
+            return
+        d.mode_mismatch += 1
+        if d.mode_mismatch == MODE_CYCLES and (d.fault is None or d.fault.kind != "mode"):
+            self._fault(d, t, "mode", 0, 0, f"modes of operation display 0x6061 = {d.mode_display}, "
+                                            f"commanded {int(d.mode_cmd)} for {MODE_CYCLES} cycles")
+
     def _fault(self, d: _Drive, t: float, kind: str, code: int, reg: int, text: str) -> None:
         f = DriveFault(t, d.joint, d.node_id, kind, code, reg, text)
         d.fault = f
@@ -781,6 +798,7 @@ class JointDrives:
                 d.hb_lost = True
                 self._fault(d, t, "heartbeat", 0, 0, f"no heartbeat for {t - d.hb_t:.3f} s "
                                                      f"(limit {self.hb_consumer:.3f} s)")
+            self._check_mode(d, t)
             if d.state is State402.FAULT and d.fault is None and d.reset_phase == 0:
                 # FAULT seen on the statusword without its EMCY (lost, e.g. during bus-off)
                 self._fault(d, t, "statusword", d.error_code, 0,

@@ -372,3 +372,19 @@ def test_csp_on_both_profiles(default_doc, cfg, profile):
             assert rig.nodes.health().drives.states[0] == "FAULT"
     finally:
         rig.close()
+
+
+def test_a_drive_that_runs_another_mode_than_commanded_is_a_fault(cfg):
+    rig = _rig(cfg)
+    try:
+        rig.start()
+        rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=10)
+        d = rig.mock.drives[2]
+        d.MODES = (Mode.NONE, Mode.CSP)  # it stops taking CST from the RPDO, and stays in CSP
+        d.mode = Mode.CSP
+        rig.run(0.06)
+        [f] = rig.nodes.new_faults()
+        assert str(f) == ("theta1p (node 3) mode 0x0000: modes of operation display 0x6061 = 8, commanded 10 "
+                          "for 10 cycles")
+    finally:
+        rig.close()

@@ -117,6 +117,11 @@ def scan(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_l
         raise typer.Exit(1)
 
 
+def _value(v: int) -> str:
+    """A value as the vendor's tool shows it: in hex too when it is an id or a code."""
+    return f"{v} (0x{v:X})" if abs(v) > 0xFFFF else str(v)
+
+
 def _hex(v: object, width: int = 0) -> str:
     return "-" if v is None else f"0x{int(v):0{width}X}"
 
@@ -237,7 +242,7 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
         for col in ("step", "object", "name", "value", "from"):
             t.add_column(col)
         for s in rows:
-            t.add_row(s.kind, s.where, plan.name(dic, s), str(s.value), s.source)
+            t.add_row(s.kind, s.where, plan.name(dic, s), _value(s.value), s.source)
         console.print(t)
         for s in plan.skipped:
             console.print(f"  skipped (drives skip): {s.where} {plan.name(dic, s)} = {s.value}", highlight=False)

@@ -44,6 +44,7 @@ def run(
 
     from testbed.cli.sim import check_recording_path, default_recording_path
     from testbed.drivers.camera import CameraError
+    from testbed.drivers.od import DictionaryError
     from testbed.estimation.camera_model import CalibrationFileError
     from testbed.fusion import FusedState, SensorFusion
     from testbed.hardware import HardwareIO
@@ -80,6 +81,8 @@ def run(
                         config_dir=str(config.parent), reset_faults=reset_faults)
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
+    except DictionaryError as e:
+        fail(f"{config}: drives: {e}")
     except (can.CanError, OSError, ValueError, ImportError) as e:
         fail(f"{config}: can: cannot open interface {cfg.can.interface!r} channel {cfg.can.channel!r}: {e}")
     except CameraError as e:
