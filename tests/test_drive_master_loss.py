@@ -94,6 +94,7 @@ def _drive_config(tmp_path: Path, default_doc: dict, options: dict) -> Path:
     return write_config(doc, tmp_path / "lab.toml")
 
 
+@pytest.mark.slow  # real time across three processes: 5-10 s, and a loaded machine's timing
 @pytest.mark.timeout(120)
 def test_kill_9_of_the_master_each_drive_does_its_0x6007(tmp_path, default_doc, caplog):
     caplog.set_level(logging.ERROR, logger="can.interfaces.socketcand")
