@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from testbed.config import TestbedConfig, parse_config
+from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.od import Mode
@@ -152,6 +153,8 @@ class ReplayIO(CanLoopIO):
         self.ticks = 0
         self.differing = 0
         self.differences: list[dict] = []
+        self._loop_ended = False
+        self._shutting_down = False
 
     def start(self, t: float) -> None:
         # The master's start-up SDO exchange, request by request from the recording.
@@ -179,6 +182,9 @@ class ReplayIO(CanLoopIO):
         super().send_grippers(cmd)
 
     def advance(self, t_next: float) -> None:
+        if self._shutting_down:  # after the recorded ticks: the drives' shutdown, on the joint period
+            self._t = t_next
+            return
         t = self._t
         self._compare(t)
         self._apply_operator(t)
@@ -190,6 +196,7 @@ class ReplayIO(CanLoopIO):
     def finish(self) -> None:
         """The loop ended: its last tick (and the shutdown's commands) against the recording's;
         recorded ticks left over mean the replayed loop ended earlier."""
+        self._loop_ended = True
         self._compare(self._t)
         left = len(self._recorded)
         if left:
@@ -229,7 +236,15 @@ class ReplayIO(CanLoopIO):
             rt.events.append(record_from_payload(e))
 
     def close(self) -> None:
-        self.nodes.close()
+        """After a loop that ended, the drives' orderly shutdown as the recorded run made it (its
+        frames follow the last tick; a recording without them has nothing pending), then the bus."""
+        try:
+            if self._loop_ended and self.replay_bus.report().tx_pending \
+                    and any(d.started for d in self.nodes.drives.drives):
+                self._shutting_down = True
+                bringup.shutdown(self, peer=lambda: None)
+        finally:
+            self.nodes.close()
 
 
 @dataclass

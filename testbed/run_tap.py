@@ -323,6 +323,7 @@ class TapIO:
         self._io = io
         self._tap = tap
         self._sent: dict[str, object] = {}
+        self._t_sent: float | None = None  # when the tick's commands went out
 
     def __getattr__(self, name: str):
         return getattr(self._io, name)
@@ -335,20 +336,24 @@ class TapIO:
 
     def send_joint(self, cmd: JointCommand) -> None:
         self._sent["joints"] = cmd
+        self._t_sent = self._io.now()
         self._io.send_joint(cmd)
 
     def send_valves(self, cmd: ValveCommand) -> None:
         self._sent["valves"] = cmd
+        self._t_sent = self._io.now()
         self._io.send_valves(cmd)
 
     def send_grippers(self, cmd: GripperCommand) -> None:
         self._sent["grippers"] = cmd
+        self._t_sent = self._io.now()
         self._io.send_grippers(cmd)
 
     def flush(self) -> None:
-        """The tick's commands to the tap (the loop's last tick has no advance after it)."""
-        self._tap.on_tick_end(self._io.now(), self._sent)
-        self._sent = {}
+        """The tick's commands to the tap (the loop's last tick has no advance after it), at the
+        time they went out: the io's clock may have moved on since (the drives' shutdown)."""
+        self._tap.on_tick_end(self._t_sent if self._t_sent is not None else self._io.now(), self._sent)
+        self._sent, self._t_sent = {}, None
 
     def advance(self, t_next: float) -> None:
         self.flush()
