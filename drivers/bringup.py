@@ -406,6 +406,5 @@ def shutdown(io: CycleIO, peer: Callable[[], None] | None = None, max_cycles: in
     while drives.shutdown_pending and n < max_cycles:
         cycle(io, hold)
         n += 1
-    io.measurements(io.now())  # the drives' last statuswords, on the clock of this instant
     drives.finish_shutdown(peer)
     return list(drives.shutdown_log)

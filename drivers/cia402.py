@@ -430,7 +430,22 @@ class JointDrives:
         if od.RATED_TORQUE in d.dic:
             with self._step(d, "read motor rated torque 0x6076"):
                 rated = int(self.sdo_read(d, od.RATED_TORQUE))
+        if d.cfg.homing.mode == "absolute":
+            with self._step(d, "read position actual 0x6064"):
+                counts = int(self.sdo_read(d, od.POSITION_ACTUAL))
+            self._check_window(d, counts)
         return StartupReads(dev, modes, sw, code, rated)
+
+    def _check_window(self, d: _Drive, counts: int) -> None:
+        """An absolute encoder must report an angle inside its window (homing.window, default the
+        drive's position limits): outside it, the zero or the sign is wrong, or the encoder."""
+        lo, hi = setup.homing_window(self.cfg, d.cfg)
+        q = d.scale.angle(counts)
+        if not lo <= q <= hi:
+            raise DriveStartError(
+                f"drive {d.joint} (node {d.node_id}): absolute encoder reads {math.degrees(q):.1f}° (0x6064 = "
+                f"{counts}), outside its window [{math.degrees(lo):.1f}°, {math.degrees(hi):.1f}°]: check "
+                f"position_offset, polarity and the encoder")
 
     def _take_reads(self, d: _Drive, r: StartupReads) -> None:
         """The drive's scaling from its own 0x6076 (the config's rated_torque is a check)."""

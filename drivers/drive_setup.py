@@ -120,6 +120,12 @@ def default_position_limits(cfg: TestbedConfig, joint: str) -> tuple[float, floa
     return lo - margin, hi + margin
 
 
+def homing_window(cfg: TestbedConfig, d: DriveConfig) -> tuple[float, float]:
+    """Where an absolute encoder must find its joint (rad): homing.window, else the drive's
+    position limits (configured, or the joint's range)."""
+    return d.homing.window or d.position_limits or default_position_limits(cfg, d.joint)
+
+
 def drive_plan(cfg: TestbedConfig, d: DriveConfig, source: str, scaling: DriveScaling, *,
                mode: Mode, homing_offset: float | None = None) -> DrivePlan:
     """Every SDO step start-up takes on drive `d` once its reads are done (module docstring).

@@ -327,6 +327,7 @@ class MockCanNetwork:
             d = cfg.drive_for(j)
             cls = drive_profile(d.mock_profile, f"drives[{cfg.drives.index(d)}].mock_profile")
             self.drives.append(cls(d, i, self.network, kp=drive_gains[i][0], kd=drive_gains[i][1]))
+        self._sample()
         self.valves = MockValveBoard(cfg, self.network, self.db, plant)
         self.imu = MockImu(cfg, self.network, self.db, plant, self.rng)
         self.grippers = MockGrippers(self.network, self.db, plant)
@@ -344,10 +345,17 @@ class MockCanNetwork:
             self._step_bits += frame_bits(out.dlc)
 
     def service(self) -> None:
-        """Process every frame received so far, without advancing time (start-up SDO, NMT)."""
+        """Process every frame received so far, without advancing time (start-up SDO, NMT);
+        the drives' encoders read the plant as it is now."""
         with self._lock:
+            self._sample()
             while (msg := self.bus.recv(timeout=0)) is not None:
                 self._handle(msg)
+
+    def _sample(self) -> None:
+        q, qd = self.plant.joint_state()
+        for d in self.drives:
+            d.sample(float(q[d.index]), float(qd[d.index]))
 
     def _handle(self, msg: can.Message) -> None:
         self.frames_rx += 1

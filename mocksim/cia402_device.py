@@ -428,6 +428,12 @@ class MockDrive:
                 and t - self.last_rpdo_t > 3 * cycle + 1e-9:
             self.fault(0x8250)
 
+    def sample(self, angle: float, rate: float) -> None:
+        """The encoder read (position 0x6064, velocity 0x606C), no torque computed: what an SDO
+        read sees between SYNCs (start-up reads the position of an absolute encoder)."""
+        self.position = self.encoder(angle)
+        self.velocity = self.scale.velocity(rate)
+
     def sync_step(self, t: float, angle: float, rate: float) -> None:
         """After a SYNC: apply the latched RPDOs, sample the plant, compute torque, send TPDOs.
 
@@ -444,8 +450,7 @@ class MockDrive:
             if self._latched:
                 self._apply(self._latched)
                 self._latched = {}
-        self.position = self.encoder(angle)  # encoder quantisation
-        self.velocity = self.scale.velocity(rate)
+        self.sample(angle, rate)  # encoder quantisation
         self.torque = self._torque_law(rate)
         self.torque_actual = int(round(self.scale.polarity * 1000.0 * self.torque / self.scale.rated_torque))
         if synced and not self.silent:

@@ -155,13 +155,19 @@ class ReplayIO(CanLoopIO):
         self.differences: list[dict] = []
         self._loop_ended = False
         self._shutting_down = False
+        self._t_next: float | None = None  # shutdown: the next instant, the bus's clock at the next poll
 
     def start(self, t: float) -> None:
         # The master's start-up SDO exchange, request by request from the recording.
         self.nodes.start(t, mode=Mode.CST, peer=lambda: None)
 
     def now(self) -> float:
-        return self._t
+        return self._t if self._t_next is None else self._t_next
+
+    def _poll_nodes(self, t: float):
+        if self._t_next is not None:
+            self._t, self._t_next = self._t_next, None
+        return self.nodes.poll(t)
 
     def vision_results(self, t: float) -> list:
         out = []
@@ -182,8 +188,10 @@ class ReplayIO(CanLoopIO):
         super().send_grippers(cmd)
 
     def advance(self, t_next: float) -> None:
-        if self._shutting_down:  # after the recorded ticks: the drives' shutdown, on the joint period
-            self._t = t_next
+        if self._shutting_down:
+            # After the recorded ticks, the drives' shutdown on the joint period. As on the mock,
+            # the bus's clock moves at the next poll: frames sent before it keep this instant's.
+            self._t_next = t_next
             return
         t = self._t
         self._compare(t)

@@ -212,8 +212,9 @@ def test_a_bus_that_cannot_be_opened_is_named(tmp_path, default_doc):
 
 
 def test_jog_soft_limits_come_from_the_config(tmp_path, default_doc):
-    path = write_config(dict(default_doc, drives=[dict(d, position_limits=[-0.5, math.radians(105)])
-                                                   for d in default_doc["drives"]]), tmp_path / "lab.toml")
+    drives = [dict(d) for d in default_doc["drives"]]
+    drives[0]["position_limits"] = [-0.5, math.radians(105)]
+    path = write_config(dict(default_doc, drives=drives), tmp_path / "lab.toml")
     text, doc = run_json(tmp_path, "jog", "theta1", "--position", "20", "--for", "3", "--mock", "--config", str(path))
     # 105° less the 3° margin the jog keeps inside the drive's own limit
     assert doc["reason"] == "done" and doc["end_deg"] == pytest.approx(102.0, abs=0.06)

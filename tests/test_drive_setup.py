@@ -388,3 +388,14 @@ def test_a_drive_that_runs_another_mode_than_commanded_is_a_fault(cfg):
                           "for 10 cycles")
     finally:
         rig.close()
+
+
+def test_an_absolute_encoder_outside_its_window_stops_start_up(cfg):
+    """θ1 at -10°: link 1 would be inside the base; the encoder's zero or sign is wrong."""
+    rig = _rig(cfg, q0=np.array([-0.1745, 0.5, 2.0, -0.5]))
+    try:
+        with pytest.raises(DriveStartError, match=r"^drive theta1 \(node 1\): absolute encoder reads -10\.0° "
+                                                  r"\(0x6064 = -11376\), outside its window \[-3\.0°, 183\.0°\]"):
+            rig.start()
+    finally:
+        rig.close()

@@ -384,7 +384,7 @@ def home(joint: str = typer.Argument(None, help="the joint (default: every incre
     """Home the incremental axes with their configured method (CiA 402 homing mode 6), or check an
     absolute encoder against its window."""
     from testbed.drivers import bringup
-    from testbed.drivers.drive_setup import INCREMENTAL, default_position_limits
+    from testbed.drivers.drive_setup import INCREMENTAL, homing_window
 
     cfg = load_or_fail(config)
     joints = [_joint(joint)] if joint is not None else [d.joint for d in cfg.drives]
@@ -414,7 +414,7 @@ def home(joint: str = typer.Argument(None, help="the joint (default: every incre
                         "detail": r.detail})
         else:
             q = float(m.joints.position[k])
-            lo, hi = d.homing.window or default_position_limits(cfg, j)
+            lo, hi = homing_window(cfg, d)
             inside = lo <= q <= hi
             ok &= inside
             line = (f"{j} (node {d.node_id}): absolute encoder at {math.degrees(q):.3f}°, "
