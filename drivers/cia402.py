@@ -18,7 +18,7 @@ drive (`drive_setup.drive_plan`, printed by `testbed drives configure --dry-run`
 4. NMT start, then the enable sequence on the cyclic path.
 
 Everything after that is the cyclic path, which never blocks and never uses SDO or
-`BaseNode402` (DESIGN §8): `command()` sends the RPDOs and the SYNC, `poll()`/`update()`
+`BaseNode402`: `command()` sends the RPDOs and the SYNC, `poll()`/`update()`
 read the TPDOs, heartbeats and EMCYs that arrived. The enable sequence (shutdown → switch
 on → enable operation), fault reset, quick stop, homing (mode 6, controlword bit 4,
 statusword bits 12/13) and the orderly shutdown (quick stop, disable voltage, NMT
@@ -28,7 +28,7 @@ cyclic RPDO, watching the statusword of the cyclic TPDO, one cycle at a time. Wi
 transition 15) as the first step of its enable sequence; a fault that comes back, or any
 fault once the drive has been enabled, stays latched for the operator (`fault_reset`).
 
-Start-up SDO without threads (determinism, DESIGN §5): the SDO client of
+Start-up SDO without threads (determinism): the SDO client of
 `canopen` sends a request and then waits on its response queue. In a
 lockstep simulation the mock answers only when stepped, so `start(peer=...)`
 takes the mock's frame-service function: after every frame the master sends
@@ -362,16 +362,13 @@ class JointDrives:
         if problems:
             raise DriveStartError("; ".join(problems))
         with self.sdo_session(peer):
-            reads = [self._read_drive(d) for d in self.drives]
-            plans = []
-            for d, r in zip(self.drives, reads, strict=True):
-                self._take_reads(d, r)
-                plan = setup.drive_plan(self.cfg, d.cfg, d.source, d.scale, mode=self.mode,
-                                        homing_offset=(homing_offsets or {}).get(d.joint))
-                problems += setup.plan_problems(plan, d.dic)
-                plans.append(plan)
+            for d in self.drives:
+                self._take_reads(d, self._read_drive(d))
+            checked = self.plans(self.mode, homing_offsets)  # with each drive's own 0x6076 now
+            problems = [p for _, ps in checked for p in ps]
             if problems:
                 raise DriveStartError("; ".join(problems))
+            plans = [plan for plan, _ in checked]
             for d, plan in zip(self.drives, plans, strict=True):
                 self._configure(d, plan)
             unhomed = [d for d in self.drives if d.homed is False]

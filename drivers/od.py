@@ -5,7 +5,7 @@ drive's `canopen.ObjectDictionary` from `dictionary_for(drive_config)`: the vend
 device description (EDS/DCF, `[[drives]] eds`, read with `canopen.import_od`) when the
 config names one, else the built-in dictionary of `drive_object_dictionary()`; they
 convert units with `testbed.drivers.units.DriveScaling`, so the two sides of the wire
-cannot disagree (DESIGN §5). This module holds protocol definitions only (indices, bits,
+cannot disagree. This module holds protocol definitions only (indices, bits,
 codes): no bus access, no logic of either side.
 """
 
