@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from testbed.config import TestbedConfig, parse_config
+from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.od import Mode
@@ -152,13 +153,21 @@ class ReplayIO(CanLoopIO):
         self.ticks = 0
         self.differing = 0
         self.differences: list[dict] = []
+        self._loop_ended = False
+        self._shutting_down = False
+        self._t_next: float | None = None  # shutdown: the next instant, the bus's clock at the next poll
 
     def start(self, t: float) -> None:
         # The master's start-up SDO exchange, request by request from the recording.
         self.nodes.start(t, mode=Mode.CST, peer=lambda: None)
 
     def now(self) -> float:
-        return self._t
+        return self._t if self._t_next is None else self._t_next
+
+    def _poll_nodes(self, t: float):
+        if self._t_next is not None:
+            self._t, self._t_next = self._t_next, None
+        return self.nodes.poll(t)
 
     def vision_results(self, t: float) -> list:
         out = []
@@ -179,6 +188,11 @@ class ReplayIO(CanLoopIO):
         super().send_grippers(cmd)
 
     def advance(self, t_next: float) -> None:
+        if self._shutting_down:
+            # After the recorded ticks, the drives' shutdown on the joint period. As on the mock,
+            # the bus's clock moves at the next poll: frames sent before it keep this instant's.
+            self._t_next = t_next
+            return
         t = self._t
         self._compare(t)
         self._apply_operator(t)
@@ -190,6 +204,7 @@ class ReplayIO(CanLoopIO):
     def finish(self) -> None:
         """The loop ended: its last tick (and the shutdown's commands) against the recording's;
         recorded ticks left over mean the replayed loop ended earlier."""
+        self._loop_ended = True
         self._compare(self._t)
         left = len(self._recorded)
         if left:
@@ -229,7 +244,15 @@ class ReplayIO(CanLoopIO):
             rt.events.append(record_from_payload(e))
 
     def close(self) -> None:
-        self.nodes.close()
+        """After a loop that ended, the drives' orderly shutdown as the recorded run made it (its
+        frames follow the last tick; a recording without them has nothing pending), then the bus."""
+        try:
+            if self._loop_ended and self.replay_bus.report().tx_pending \
+                    and any(d.started for d in self.nodes.drives.drives):
+                self._shutting_down = True
+                bringup.shutdown(self, peer=lambda: None)
+        finally:
+            self.nodes.close()
 
 
 @dataclass

@@ -1,3 +1,17 @@
 """Imports every module that registers sub-commands on `app`."""
 
-from testbed.cli import bridge, bus, camera, ctl, dashboard, devices, faults, montecarlo, replay, run, sim, vision  # noqa: F401
+from testbed.cli import (  # noqa: F401
+    bridge,
+    bus,
+    camera,
+    ctl,
+    dashboard,
+    devices,
+    drives,
+    faults,
+    montecarlo,
+    replay,
+    run,
+    sim,
+    vision,
+)
