@@ -98,9 +98,16 @@ class ComputedTorqueLaw:
         self._qdd_base = np.zeros(3)
 
     def reset_integrators(self) -> None:
+        """Zero the integrals: at each new maneuver (a new reference) and at the grasp (new
+        dynamics), so what was learned for the last one is not released into the next."""
         self._int_p[:] = 0.0
         self._int_th = 0.0
         self._int_j[:] = 0.0
+
+    @property
+    def integrals(self) -> np.ndarray:
+        """(∫e_x, ∫e_y, ∫e_θ0, ∫e_θ1, ∫e_θ2, ∫e_θ1', ∫e_θ2'), a copy."""
+        return np.concatenate((self._int_p, [self._int_th], self._int_j))
 
     def centroid(self, q: np.ndarray) -> np.ndarray:
         return q[X0:] + rot(q[TH0]) @ self.c_body

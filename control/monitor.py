@@ -10,7 +10,10 @@
     within the gripping range; ‖Δn‖ held within ε_n;
 (c) the check uses the state estimate only (on-board data).
 
-A violation returns a typed reason; the supervisor aborts on it.
+A violation returns a typed reason; the supervisor aborts on it. The same
+findings reach the safety stage, which trips on them on its own: the last
+clearances (`last_clearance`, kept up to date by `watch` after an abort before
+the grasp, so a stopping base stays watched) and `approach_monotone`.
 """
 
 from __future__ import annotations
@@ -27,12 +30,18 @@ from testbed.model.geometry import RobotGeometry
 
 
 class RequirementsMonitor:
-    def __init__(self, cfg: TestbedConfig, geom: RobotGeometry, noise_floor: float = 2e-4):
+    """`check` each supervisor tick before the grasp. A step's clearance floor is the layer,
+    or, for a step that starts closer (a retreat out of Cases 2-4), where it starts; either
+    less `start_slack` (the estimate's noise and the tracking of a straight line)."""
+
+    def __init__(self, cfg: TestbedConfig, geom: RobotGeometry, noise_floor: float = 2e-4,
+                 start_slack: float = 0.003):
         self.cfg = cfg
         self.geom = geom
         self.model = DualArmModel(RobotParams.from_config(cfg))
         self.layer = cfg.control.boundary_layer
         self.noise_floor = noise_floor
+        self.start_slack = start_slack
         self.eps_n = math.radians(cfg.control.heading_tolerance_deg)
         self.v_contact = cfg.limits.approach_speed
         self._step = ""
@@ -41,6 +50,14 @@ class RequirementsMonitor:
         self._start: np.ndarray | None = None
         self.min_clearance = math.inf
         self.last_clearance: tuple[float, object] | None = None  # (t, Clearances) of the last check
+        # Requirement (b) as last checked: None outside the approach's monotone window, True
+        # while it holds, False once it failed (a growing ‖Δp‖ or ‖Δn‖ beyond 2 ε_n).
+        self.approach_monotone: bool | None = None
+        self._exclude_tips = False
+
+    def step_floor(self, start_clearance: float) -> float:
+        """The clearance floor (m) of a step that starts `start_clearance` (m) clear."""
+        return max(min(self.layer, start_clearance) - self.start_slack, 0.001)
 
     @property
     def floor(self) -> float:
@@ -54,6 +71,7 @@ class RequirementsMonitor:
         is still picking up the speed of a drifting object."""
         self._start = self.grip_errors(state)
         self._best = None
+        self.approach_monotone = None
 
     def grip_errors(self, state: RobotState) -> np.ndarray:
         """‖Δp_i‖: each end-effector to its gripping point (arm 1 takes the one
@@ -86,12 +104,11 @@ class RequirementsMonitor:
         if phase not in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION):
             return None
         approach = step == "approach"
-        c = self.geom.clearances(state.q, state.object_pose, 0.0, exclude_tips=approach)
-        self.last_clearance = (t, c)
-        self.min_clearance = min(self.min_clearance, c.min)
+        self._exclude_tips = approach
+        c = self.watch(t, state)
         if step != self._step:
             self._step = step
-            self._floor = max(min(self.layer, c.min) - 0.003, 0.001)
+            self._floor = self.step_floor(c.min)
         if c.min < self._floor:
             return Reason.CLEARANCE, (f"{step}: clearance {c.min * 1e3:.1f} mm below "
                                  f"{self._floor * 1e3:.1f} mm ({c.closest})")
@@ -100,9 +117,11 @@ class RequirementsMonitor:
             if self._best is None:
                 if np.all(err < self._start - 0.001):
                     self._best = err
+                    self.approach_monotone = True
                 return None
             if np.any(err > self._best + self.noise_floor):
                 i = int(np.argmax(err - self._best))
+                self.approach_monotone = False
                 return Reason.NON_MONOTONE, (f"end-effector {i + 1}: ‖Δp‖ grew from {self._best[i] * 1e3:.2f} "
                                         f"to {err[i] * 1e3:.2f} mm")
             self._best = np.minimum(self._best, err)
@@ -112,5 +131,14 @@ class RequirementsMonitor:
                 return Reason.SPEED_BOUND, f"relative speed {v.max() * 1e3:.1f} mm/s within the gripping range"
             dn = self.heading_error(state)
             if dn > 2 * self.eps_n:
+                self.approach_monotone = False
                 return Reason.NON_MONOTONE, f"heading error ‖Δn‖ = {math.degrees(dn):.2f}° during the approach"
         return None
+
+    def watch(self, t: float, state: RobotState):
+        """The clearances of requirement (a) now (tips excepted as in the last step checked),
+        kept as `last_clearance`: also after an abort before the grasp, for the safety stage."""
+        c = self.geom.clearances(state.q, state.object_pose, 0.0, exclude_tips=self._exclude_tips)
+        self.last_clearance = (t, c)
+        self.min_clearance = min(self.min_clearance, c.min)
+        return c

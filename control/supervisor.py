@@ -13,7 +13,14 @@ target, settle, release, back away along a straight line.
 HOLD (operator pause), ABORT (with a reason; everything held) and DONE.
 
 Each step is built lazily from the state at the moment it starts, so a
-drifting object is planned against where it is, not where it was. Every
+drifting object is planned against where it is, not where it was: the
+alignment rotation and the arm preset are re-checked against the rod's drift
+(backing off first when it closes in). Every path the plan accepts keeps the
+requirements monitor's clearance floor for that step plus a tracking margin,
+checked exactly (see `_clear_along`), so a planned path cannot be aborted by
+the monitor for a clearance the planner accepted; arm-arm clearance
+(requirement (a)(ii)) is checked for the grasp configuration and along the
+preset. Every
 transition is an `Event` with a typed `Reason`. The supervisor is a plain
 object stepped with explicit times and inputs; it never reads ground truth —
 the state it gets is whatever the composition layer feeds it.
@@ -26,6 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from shapely.geometry import Point
+from shapely.ops import nearest_points
 
 from testbed.config import TestbedConfig
 from testbed.control.grasp import GraspConfig, grasp_configuration
@@ -45,7 +54,7 @@ from testbed.control.phases import Phase, Reason
 from testbed.control.retreat import plan_retreat
 from testbed.messages import Event, GripperState, RobotState
 from testbed.model import RobotParams, rot, table_to_body, unit, wrap
-from testbed.model.geometry import RobotGeometry
+from testbed.model.geometry import Disc, RobotGeometry
 
 
 @dataclass
@@ -91,6 +100,9 @@ class Supervisor:
         self.alpha_max = 0.04
         self.joint_rate = math.radians(lim.joint_speed_deg) * 0.5
         self.monitor = RequirementsMonitor(cfg, self.geom)
+        # What a planned path keeps above the monitor's floor: the tracking of the executed
+        # path (half the monitor's slack below the step's start).
+        self.track_margin = 0.5 * self.monitor.start_slack
         self.phase = Phase.INIT
         self.step_name = "init"
         self.outcome: str | None = None
@@ -156,9 +168,17 @@ class Supervisor:
             return Setpoint(joints=p.joints, centroid=p.centroid, theta0=p.theta0)
         return self._maneuver.setpoint(t, state)
 
+    @property
+    def before_grasp(self) -> bool:
+        """No grasp planned yet: the rod is free, requirement (a) applies (also on hold or
+        after an abort, while the base stops)."""
+        return self._grasp_obj_body is None
+
     def step(self, t: float, state: RobotState, grippers: GripperState | None = None) -> SupervisorStatus:
         """One supervisor tick: monitor requirements (a)-(c), advance the plan."""
         if self.phase in (Phase.INIT, Phase.HOLD, Phase.ABORT, Phase.DONE):
+            if self.phase in (Phase.HOLD, Phase.ABORT) and self.before_grasp:
+                self.monitor.watch(t, state)  # the base may still be moving toward the rod
             return self._status_with_events()
         self._hold_pose = None
         verdict = self.monitor.check(t, self.phase, self.step_name, state)
@@ -216,9 +236,15 @@ class Supervisor:
     def _grasp_configuration(self, state: RobotState) -> GraspConfig | None:
         cfg = self.cfg
         return grasp_configuration(
-            self.params, self._grip_spacing(state), cfg.object.length,
-            lambda j: self.geom.arm_admissible(np.concatenate((j, [0.0, 0.0, 0.0])), self.layer),
+            self.params, self._grip_spacing(state), cfg.object.length, self._grasp_admissible,
             cfg.base.link_radius, self.layer, math.radians(1.0), cfg.grippers.length)
+
+    def _grasp_admissible(self, joints: np.ndarray) -> bool:
+        """C2, and the arms (ii) the monitor's floor plus the tracking margin apart: the
+        approach is checked against the layer with the arms in this configuration."""
+        q = np.concatenate((joints, [0.0, 0.0, 0.0]))
+        return (self.geom.arm_admissible(q, self.layer)
+                and self.geom.self_clearances(q)[0] >= self.layer + self.track_margin)
 
     def _grip_spacing(self, state: RobotState) -> float:
         g = self.geom.grip_points(state.object_pose)
@@ -283,15 +309,83 @@ class Supervisor:
                 self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into Γ during the arm preset and the "
                                                     "table leaves no room to back off")
                 return Hold("abort", self._pose_now(state), t0)
+        if not self._joint_path_clear(state.q, self.grasp_cfg.joints):
+            self.abort(t0, Reason.NO_SAFE_PATH, "the arm preset's straight line in joint space brings the "
+                                                "arms closer to each other or to the base than the layer")
+            return Hold("abort", self._pose_now(state), t0)
         return preset
+
+    def _joint_path_clear(self, q: np.ndarray, goal: np.ndarray) -> bool:
+        """(ii) arm-arm and (iii) link-base along a JointMove from q's joints to `goal` (base
+        held), at the monitor's floor for the move plus the tracking margin. Robot-object is
+        Γ's: the preset starts with Γ clear of the rod."""
+        q = np.asarray(q, float).copy()
+        j0 = q[:4].copy()
+        d = np.asarray(goal, float) - j0
+        length = float(np.max(np.abs(d)))
+        if length == 0.0:
+            return True
+        u = d / length  # JointMove's direction: the largest joint step is the path parameter
+        p = self.params
+        # How fast any point moves per unit of the parameter: a joint turns every member out
+        # to the arm's tip (link 1 moves link 2 too); two arms' points approach at both speeds.
+        lip = (p.l1 + p.l2) * abs(u[0]) + p.l2 * abs(u[1]) + (p.l1p + p.l2p) * abs(u[2]) + p.l2p * abs(u[3])
+
+        def clearance(s: float) -> float:
+            q[:4] = j0 + s * u
+            aa, lb = self.geom.self_clearances(q)
+            return min(aa, *lb)
+
+        return self._clear_along(clearance, length, lip)
+
+    def _clear_along(self, clearance: Callable[[float], float], length: float, lipschitz: float) -> bool:
+        """Whether `clearance(s)`, s in [0, length], stays at or above the monitor's floor for
+        a step starting at `clearance(0)`, plus the tracking margin. Exact, not sampled: a
+        clearance that changes at most `lipschitz` per unit of s cannot fall below the floor
+        within (c − floor) / lipschitz of a point c clear, so the march steps by that."""
+        c = clearance(0.0)
+        floor = self.monitor.step_floor(c) + self.track_margin
+        s, eps = 0.0, 1e-4  # m: closer to the floor than this cannot be certified
+        while True:
+            if c < floor + eps:
+                return False
+            if s >= length:
+                return True
+            s = min(length, s + (c - floor) / lipschitz)
+            c = clearance(s)
 
     def _preset(self, t0: float, state: RobotState) -> Maneuver:
         """The arm preset from the present joints to the grasp configuration's."""
         return self._joint_move_builder(self.grasp_cfg.joints)(t0, state)
 
     def _build_align_rotation(self, t0: float, state: RobotState) -> Maneuver:
-        return Rotate("rotate", self._pose_now(state), t0, goal_theta=self._aligned_theta(state),
-                      rate_max=self.rate_max, acc_max=self.alpha_max)
+        """The rotation in place to n_R = n_o, re-checked against the rod as the preset is: the
+        disc the locked robot sweeps, with its layer, must stay ε_A clear of the rod for the
+        rotation's duration at the rod's closing speed. A rod that drifted closer since the
+        retreat first sends the robot straight away from it by the shortfall."""
+        start = self._pose_now(state)
+        rotate = Rotate("rotate", start, t0, goal_theta=self._aligned_theta(state),
+                        rate_max=self.rate_max, acc_max=self.alpha_max)
+        rod = self.geom.object_polygon(state.object_pose)
+        disc = Disc((float(start.centroid[0]), float(start.centroid[1])),
+                    self.geom.locked_radius(state.q, self.layer))
+        dist = disc.distance(rod)
+        near = np.array(nearest_points(rod, Point(*start.centroid))[0].coords[0])
+        away = (start.centroid - near) / max(float(np.linalg.norm(start.centroid - near)), 1e-9)
+        closing = max(0.0, float(np.asarray(state.object_vel[:2]) @ away))  # rod drifting toward us
+        need = closing * rotate.duration
+        gap = dist - self.cfg.control.eps_A
+        if gap >= need - 0.002:
+            return rotate
+        back = start.centroid + (need - gap + closing * 10.0 + 0.01) * away
+        if self._footprint_on_table(state.q, back):
+            self._steps.insert(0, Step(Phase.P1_ALIGNMENT, "rotate", self._build_align_rotation))
+            return self._translate(t0, state, "standoff", back)
+        if dist - need < 0.002:
+            self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into the disc the alignment rotation sweeps "
+                                                "and the table leaves no room to back off")
+            return Hold("abort", start, t0)
+        return rotate
 
     def _pre_approach(self, state: RobotState) -> tuple[np.ndarray, float]:
         """Centroid of the pre-approach point and the approach length.
@@ -397,14 +491,20 @@ class Supervisor:
         return self._translate(t0, state, "translate", goal)
 
     def _path_clear(self, state: RobotState, points: list[np.ndarray]) -> bool:
+        """Every leg (a translation, heading and joints held) keeps the monitor's floor for
+        that step plus the tracking margin (`_clear_along`: a translation moves every point
+        by the distance covered, so the clearance changes at most 1 m per m)."""
         q = state.q.copy()
         for a, b in zip(points[:-1], points[1:], strict=False):
-            n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
-            for s in np.linspace(0.0, 1.0, n):
-                c = a + s * (b - a)
-                q[5:7] = c - rot(q[4]) @ self.c_body
-                if self.geom.clearances(q, state.object_pose, 0.0).min < 0.5 * self.layer:
-                    return False
+            length = float(np.linalg.norm(b - a))
+            u = (b - a) / length if length > 0 else np.zeros(2)
+
+            def clearance(s: float, a=a, u=u) -> float:
+                q[5:7] = a + s * u - rot(q[4]) @ self.c_body
+                return self.geom.clearances(q, state.object_pose, 0.0).min
+
+            if not self._clear_along(clearance, length, 1.0):
+                return False
         return True
 
     def _build_approach(self, t0: float, state: RobotState) -> Maneuver:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from shapely.geometry import Point
 
 from testbed.config import default_config
 from testbed.control.phases import Phase, Reason
@@ -146,3 +147,65 @@ def test_the_approach_reports_the_contact_pose_it_is_heading_for():
     np.testing.assert_allclose(sp.centroid, goal_c, atol=1e-6)
     payload = setpoint_payload(0.0, sp, approach)
     np.testing.assert_allclose(payload["maneuver"]["goal"], [*goal_c, goal_th], atol=1e-12)
+
+
+# -- the planner against the monitor's floor ------------------------------------------------
+def test_a_path_is_held_to_the_monitors_floor_exactly_not_at_samples():
+    """A leg whose clearance dips between two 1-cm samples: the dip (to 18 mm, under the floor
+    of 17 mm + the 1.5 mm tracking margin) is found; a dip to 19 mm passes. The floor is the
+    monitor's for a step starting there: never below what the monitor will hold the step to."""
+    sup, _ = _start("default")
+    floor = sup.monitor.step_floor(0.10) + sup.track_margin
+    assert floor == sup.layer - sup.monitor.start_slack + sup.track_margin > sup.monitor.step_floor(0.10)
+
+    def v_dip(bottom: float):
+        return lambda s: max(0.10 - s, bottom + abs(s - 0.505))  # 1 m/m, the bottom off the 1 cm grid
+
+    samples = np.linspace(0.0, 1.0, 101)
+    assert min(v_dip(0.018)(s) for s in samples) > floor  # sampling every 1 cm misses it
+    assert not sup._clear_along(v_dip(0.018), 1.0, 1.0)
+    assert sup._clear_along(v_dip(0.019), 1.0, 1.0)
+    # a step that starts closer than the layer is held to where it starts, less the slack
+    assert sup._clear_along(lambda s: 0.012 + 0.5 * s, 0.2, 1.0)
+    assert not sup._clear_along(lambda s: 0.012 - 0.5 * s, 0.2, 1.0)
+
+
+def test_the_grasp_configuration_and_the_preset_keep_the_arms_apart():
+    """Requirement (a)(ii) at plan time: the grasp joints leave the arms the monitor's floor
+    apart, and a preset whose straight line in joint space crosses the arms is refused."""
+    sup, st = _start("default")
+    q = st.q.copy()
+    q[:4] = sup.grasp_cfg.joints
+    assert sup.geom.self_clearances(q)[0] >= sup.layer + sup.track_margin
+    assert sup._joint_path_clear(st.q, sup.grasp_cfg.joints)
+    folded = np.array([0.7, 0.5, 2.4, -0.5])  # both arms reach in toward each other: they cross
+    q[:4] = folded
+    assert sup.geom.self_clearances(q)[0] == 0.0 and sup.geom.arm_admissible(q)  # C2 alone allows it
+    assert not sup._grasp_admissible(folded)
+    assert not sup._joint_path_clear(st.q, folded)
+
+
+def test_the_alignment_rotation_backs_off_a_rod_drifting_into_its_disc():
+    """The rotation re-checked as the preset is: the robot a quarter turn from aligned, the disc
+    its locked rotation sweeps 55 mm from the rod (ε_A + 5 mm). A rod at rest: it rotates; a rod
+    closing at 10 mm/s would cover more than the 5 mm during the turn: the robot first backs
+    straight away from it (a standoff), then rotates."""
+    sup, st = _start("default")
+    q = st.q.copy()
+    q[4] += np.pi / 2
+    start = RobotState(t=0.0, q=q, qd=st.qd, object_pose=st.object_pose, object_vel=np.zeros(3))
+    c = sup._pose_now(start).centroid
+    rod = np.asarray(st.object_pose, float).copy()
+    u = (c - rod[:2]) / np.linalg.norm(c - rod[:2])
+    r = sup.geom.locked_radius(q, sup.layer)
+    for _ in range(3):  # the rod moved along u until its gap to the disc is ε_A + 5 mm
+        gap = max(0.0, float(sup.geom.object_polygon(rod).distance(Point(*c))) - r)
+        rod[:2] -= (sup.cfg.control.eps_A + 0.005 - gap) * u
+    still = sup._build_align_rotation(0.0, _drifting(start, np.zeros(2), q, rod))
+    assert still.name == "rotate" and still.duration > 5.0 and sup.phase is Phase.P1_ALIGNMENT
+    closing = _drifting(start, 0.010 * u, q, rod)
+    m = sup._build_align_rotation(0.0, closing)
+    assert m.name == "standoff" and sup._steps[0].name == "rotate"
+    end = m.setpoint(m.duration, closing).centroid
+    gap_after = float(sup.geom.object_polygon(rod).distance(Point(*end))) - r - sup.cfg.control.eps_A
+    assert gap_after > 0.010 * still.duration  # from there the turn keeps ε_A at that closing speed
