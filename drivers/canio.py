@@ -303,6 +303,10 @@ class CanNodes:
     def fault_reset(self, joint: str | None = None) -> None:
         self.drives.fault_reset(joint)
 
+    def reset_fault(self, t: float, joint: str | None = None) -> tuple[str, ...]:
+        """The operator's bounded fault reset (`JointDrives.reset_fault`)."""
+        return self.drives.reset_fault(t, joint)
+
     def new_faults(self) -> list[DriveFault]:
         return self.drives.new_faults()
 

@@ -14,7 +14,10 @@ cyclic TPDO, so they progress one cycle at a time. A drive found in FAULT
 before it was first enabled (a fault latched from the last run, a drive
 powered up faulted) gets one fault reset as the first step of its enable
 sequence (CiA 402 transition 15); a fault that comes back, or any fault once
-the drive has been enabled, stays latched for the operator (`fault_reset`).
+the drive has been enabled, stays latched for the operator (`reset_fault`).
+An operator's reset is bounded: the drive must leave FAULT within
+`reset_timeout`, or the reset has failed (the cause is still there) and the
+fault, with its EMCY, stays latched; either way a `ResetOutcome` says so.
 
 Start-up SDO without threads (determinism, DESIGN §5): the SDO client of
 `canopen` sends a request and then waits on its response queue. In a
@@ -85,6 +88,22 @@ class DriveFault:
         return f"{self.joint} (node {self.node_id}) {self.kind} 0x{self.code:04X}: {self.text}"
 
 
+@dataclass(frozen=True)
+class ResetOutcome:
+    """How an operator's fault reset of one drive ended (`JointDrives.reset_fault`)."""
+
+    t: float
+    joint: str
+    node_id: int
+    cleared: bool  # the drive left FAULT (transition 15)
+    fault: DriveFault | None  # the fault that was reset, or the one still latched
+
+    def __str__(self) -> str:
+        what = "cleared" if self.cleared else "still in FAULT"
+        return f"{self.joint} (node {self.node_id}): fault reset {what}" + (
+            "" if self.fault is None else f" ({self.fault})")
+
+
 @dataclass
 class DriveHealth:
     """Snapshot of the four drives, in q order."""
@@ -148,6 +167,7 @@ class _Drive:
         self.hb_lost = False
         self.fault: DriveFault | None = None
         self.reset_phase = 0  # fault reset: 1 = send 0x0000, 2 = send the 0x0080 edge
+        self.reset_watch: tuple[float, DriveFault | None] | None = None  # operator's: (t, fault)
         self.started = False
         self.was_enabled = False  # reached OPERATION ENABLED since start()
         self.startup_reset = False  # its one start-up fault reset is used
@@ -159,8 +179,11 @@ class JointDrives:
     `bus` is a `CanBus`; `bad` the shared counter of rejected frames.
     """
 
-    def __init__(self, cfg: TestbedConfig, bus: CanBus, bad: BadFrames | None = None):
+    def __init__(self, cfg: TestbedConfig, bus: CanBus, bad: BadFrames | None = None,
+                 reset_timeout: float = 0.1):
         self.cfg = cfg
+        self.reset_timeout = reset_timeout  # s a drive has to leave FAULT after an operator's reset
+        self.reset_outcomes: list[ResetOutcome] = []  # not yet taken (new_reset_outcomes)
         self.bus = bus
         self.bad = bad if bad is not None else BadFrames()
         self.network = _PumpedNetwork(bus)
@@ -293,6 +316,36 @@ class JointDrives:
             if joint is None or d.joint == joint:
                 d.reset_phase = 1
                 d.fault = None
+
+    def reset_fault(self, t: float, joint: str | None = None) -> tuple[str, ...]:
+        """The operator's fault reset (CiA 402 transition 15) of `joint`, or of every drive in
+        FAULT or with a latched fault; returns the joints being reset. Each ends in a
+        `ResetOutcome` within `reset_timeout` (see `new_reset_outcomes`): a drive still in
+        FAULT then keeps its fault latched, never a silent retry."""
+        out = []
+        for d in self.drives:
+            if (joint is None or d.joint == joint) and (d.fault is not None or d.state is State402.FAULT):
+                d.reset_watch = (t, d.fault)
+                self.fault_reset(d.joint)
+                out.append(d.joint)
+        return tuple(out)
+
+    def new_reset_outcomes(self) -> list[ResetOutcome]:
+        out, self.reset_outcomes = self.reset_outcomes, []
+        return out
+
+    def _watch_reset(self, d: _Drive, t: float) -> None:
+        t0, fault = d.reset_watch
+        if d.reset_phase == 0 and d.state not in (State402.FAULT, State402.FAULT_REACTION_ACTIVE, None):
+            d.reset_watch = None
+            self.reset_outcomes.append(ResetOutcome(t, d.joint, d.node_id, True, fault))
+        elif t - t0 > self.reset_timeout:
+            # The cause is still there: stop the edge, keep the fault (its EMCY if it came again).
+            d.reset_watch = None
+            d.reset_phase = 0
+            if d.fault is None:
+                d.fault = fault
+            self.reset_outcomes.append(ResetOutcome(t, d.joint, d.node_id, False, d.fault))
 
     def command(self, cmd: JointCommand) -> None:
         """Send the RPDOs for `cmd`, then the SYNC that applies them (at time `cmd.t`)."""
@@ -461,6 +514,8 @@ class JointDrives:
         t_sample = -math.inf
         for d in self.drives:
             i = d.index
+            if d.reset_watch is not None:
+                self._watch_reset(d, t)
             if d.started and not d.hb_lost and t - d.hb_t > self.hb_consumer:
                 d.hb_lost = True
                 self._fault(d, t, "heartbeat", 0, 0, f"no heartbeat for {t - d.hb_t:.3f} s "

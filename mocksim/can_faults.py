@@ -64,9 +64,10 @@ class CanFaults:
         self.t = t
 
     # -- device faults ---------------------------------------------------------------
-    def drive_fault(self, joint: str | int, code: int = 0x2310) -> None:
-        """The drive faults: EMCY with `code`, statusword FAULT, torque off."""
-        self.net.drive(joint).fault(code)
+    def drive_fault(self, joint: str | int, code: int = 0x2310, persistent: bool = False) -> None:
+        """The drive faults: EMCY with `code`, statusword FAULT, torque off; `persistent`: the
+        cause stays, a fault reset does not clear it."""
+        self.net.drive(joint).fault(code, persistent=persistent)
 
     def drive_silent(self, joint: str | int, silent: bool = True) -> None:
         """The drive stops sending (no heartbeat, TPDO, EMCY, SDO answer); it still listens."""

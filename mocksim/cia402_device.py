@@ -21,7 +21,9 @@ use. What the drive does on top:
   command for 3 communication cycles 0x1006, EMCY 0x8250): both fault the
   drive, which then applies no torque;
 - faults raise EMCY (code, error register 0x1001, 0x603F) and FAULT state;
-  fault reset sends the EMCY "error reset".
+  fault reset sends the EMCY "error reset", unless the fault is persistent
+  (its cause still there): then the drive stays in FAULT and sends its EMCY
+  again.
 
 The drive is passive: `MockCanNetwork` (can_devices.py) feeds it frames and
 calls `sync_step(t, q, qd)` after a SYNC; `torque` is what it applies.
@@ -97,6 +99,7 @@ class MockDrive:
         self._rpdo_subscribed: set[int] = set()
         self.t = 0.0
         self.silent = False  # fault injection: sends nothing at all
+        self.fault_persistent = False  # fault injection: a fault reset does not clear it
         self._reset_application()
         self._boot()
 
@@ -275,7 +278,9 @@ class MockDrive:
         edge = cw & od.CW_FAULT_RESET and not self.controlword & od.CW_FAULT_RESET
         self.controlword = cw
         if s is S.FAULT:
-            if edge:  # transition 15
+            if edge and self.fault_persistent:  # the cause is still there: no transition 15
+                self._emcy(self.error_code, self.error_register)
+            elif edge:  # transition 15
                 self.state = S.SWITCH_ON_DISABLED
                 self.error_code = 0
                 self.error_register = 0
@@ -317,8 +322,10 @@ class MockDrive:
         elif s is S.QUICK_STOP_ACTIVE and enable_op:
             self.state = S.OPERATION_ENABLED  # 16 (quick stop option 5-8)
 
-    def fault(self, code: int, register: int | None = None) -> None:
-        """Enter FAULT (fault reaction: torque off) and send the EMCY."""
+    def fault(self, code: int, register: int | None = None, persistent: bool = False) -> None:
+        """Enter FAULT (fault reaction: torque off) and send the EMCY; `persistent`: its cause
+        stays, so a fault reset leaves the drive in FAULT."""
+        self.fault_persistent = persistent
         if self.state is State402.FAULT:
             return
         self.state = State402.FAULT

@@ -303,6 +303,17 @@ class MockPlant:
             if g.holding:
                 self._set_holding(arm, False)
 
+    def push(self, force: tuple[float, float] | None) -> None:
+        """An external force (N, table frame) on the base at its centre of mass from now on,
+        None to end it: a hand on the robot, a hose that snags. Not the thrusters: the valve
+        board and the impulse count do not see it."""
+        b = self._base_id
+        self.data.xfrc_applied[b, :] = 0.0
+        if force is not None:
+            f = _as_vector("push: force", force, 2)
+            self.data.xfrc_applied[b, :2] = f
+        self._clear_until = 0.0  # the last q̈ no longer bounds the motion: probe again
+
     def inject(self, fault: str, **params) -> None:
         """Fault injection from now on: "valve_stuck_open" / "valve_stuck_closed" /
         "valve_ok" with valve=<index or thrusters.valve name>, optional duration=<s>

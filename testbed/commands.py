@@ -1,4 +1,4 @@
-"""Operator commands (`cmd/start`, `cmd/abort`, `cmd/estop`, `cmd/target`): parsing,
+"""Operator commands (`cmd/start`, `cmd/abort`, `cmd/estop`, `cmd/target`, `cmd/fault_reset`): parsing,
 validation and replies. Pure: no zenoh, no I/O, so the same rules apply to a query
 from a dashboard, the `testbed ctl` client, a replay or a test.
 
@@ -16,10 +16,10 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
-from testbed.config import TableConfig
+from testbed.config import JOINT_NAMES, TableConfig
 from testbed.model import wrap
 
-COMMANDS = ("start", "abort", "estop", "target")
+COMMANDS = ("start", "abort", "estop", "target", "fault_reset")
 MAX_PAYLOAD = 4096  # bytes: a command is a few numbers, anything larger is not one
 _REASON_MAX = 200  # characters kept of an operator's free-text reason
 
@@ -35,6 +35,7 @@ class Command:
     name: str  # one of COMMANDS
     target: tuple[float, float, float] | None = None  # (x, y, θ) table frame, for "target"
     note: str = ""  # operator's free-text reason (abort, estop), informational
+    joint: str | None = None  # the drive of a "fault_reset" (None: every drive in fault)
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,13 @@ def parse_command(name: str, payload: bytes | str | None, table: TableConfig) ->
         return Command("estop", note=note)
     if name == "target":
         return Command("target", target=parse_target(payload, table))
+    if name == "fault_reset":
+        obj = _object(name, _decode(payload), ("reason", "joint"))
+        joint = obj.get("joint")
+        if joint is not None and joint not in JOINT_NAMES:
+            raise CommandError(f"fault_reset: joint must be one of {', '.join(JOINT_NAMES)}, "
+                               f"got {json.dumps(joint)[:40]}")
+        return Command(name, note=_note(name, obj), joint=joint)
     obj = _object(name, _decode(payload), ("reason",))
     return Command(name, note=_note(name, obj))
 

@@ -8,7 +8,7 @@ controller sees a fault the way it would see it on the physical testbed):
 | kind | injected as |
 | --- | --- |
 | estop | the hardware e-stop node reports pressed |
-| drive_fault | the drive sends EMCY and goes to FAULT (torque off) |
+| drive_fault | the drive sends EMCY and goes to FAULT (torque off); `persistent`: a fault reset does not clear it |
 | drive_silent | the drive stops sending (heartbeat, TPDOs) |
 | imu_silent | no gyro frames |
 | imu_self_test | the IMU's frames go on, with STATUS bit 0 (self-test failed) set and its rate frozen |
@@ -20,6 +20,7 @@ controller sees a fault the way it would see it on the physical testbed):
 | frame_drop / frame_corrupt | the next `count` frames (of `ids`) dropped / corrupted |
 | babble | a node floods the bus with malformed frames up to `load` (default 1: all) of the bitrate |
 | overrun_storm | the controller's ticks take `extra` s (default 10 ms) for `count` ticks |
+| base_push | a disturbance: `force` [fx, fy] N on the base, in C_B at the start (e_y the heading), then fixed |
 
 The one controller-side fault, the overrun storm, is handed to the loop as its
 tick-time load (`tick_load`): the deadline monitor sees the slow ticks.
@@ -29,8 +30,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.messages import Event
+from testbed.model import rot
 from testbed.scenario import Fault
 
 _PHASES = {"P1": "alignment", "P2": "acquisition", "P3": "task"}
@@ -99,7 +103,7 @@ class FaultSchedule:
         p, mock, k = f.params, self.io.mock.faults, f.kind
         d = self._duration(f)
         if k == "drive_fault":
-            mock.drive_fault(self._joint(f), int(p.get("code", 0x2310)))
+            mock.drive_fault(self._joint(f), int(p.get("code", 0x2310)), bool(p.get("persistent", False)))
         elif k == "bus_off":
             mock.bus_off(0.5 if d is None else d)
             d = None  # the mock ends its bus-off itself
@@ -113,6 +117,8 @@ class FaultSchedule:
         elif k == "overrun_storm":
             self._storm = (t, float(p.get("extra", 0.010)), int(p.get("count", 50)))
             self._storm_ticks = 0
+        elif k == "base_push":
+            self.io.plant.push(self._table_force(p.get("force", [0.0, 1.0])))
         else:
             self._set(f, True)
         self.events.append(Event(t, "fault", k, {"injected": True, **{str(a): b for a, b in p.items()}}))
@@ -123,10 +129,18 @@ class FaultSchedule:
         self._set(f, False)
         self.events.append(Event(t, "fault", f.kind, {"injected": False}))
 
+    def _table_force(self, force_body) -> tuple[float, float]:
+        """A force given in the base's frame C_B (N) in the table frame, at the base's heading now."""
+        th = float(self.io.plant.body_pose("base")[2])
+        f = rot(th) @ np.asarray(force_body, float)
+        return float(f[0]), float(f[1])
+
     def _set(self, f: Fault, on: bool) -> None:
         """The faults that hold a state: on at their start, off at their end."""
         io, mock, k = self.io, self.io.mock.faults, f.kind
-        if k == "estop":
+        if k == "base_push" and not on:
+            io.plant.push(None)
+        elif k == "estop":
             mock.estop(on)
         elif k == "drive_silent":
             mock.drive_silent(self._joint(f), on)

@@ -37,6 +37,7 @@ from testbed.messages import (
 )
 from testbed.mocksim.camera import MockCamera
 from testbed.mocksim.can_devices import MockCanNetwork
+from testbed.mocksim.cia402_device import effective_joint_inertia, position_gains
 from testbed.mocksim.plant import MockPlant
 from testbed.model.camera_geometry import Frame
 
@@ -70,14 +71,19 @@ class ValveWatch:
         self._cmds = [c for c in self._cmds if c.t > cmd.t - 2 * self.period] + [cmd]
 
     def _windows(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(may be open, must be open) at t, per valve."""
+        """(may be open, must be open) at t, per valve. A command rules until the next one:
+        the board restarts its period on each (a close or a burn sent off the PWM schedule
+        cuts the pulses under way)."""
         may = np.zeros(len(self.names), bool)
         must = np.zeros(len(self.names), bool)
-        for c in self._cmds:
-            on = np.asarray(c.on_times, float)
-            if c.t - self.slack <= t < c.t + self.period + self.slack:
+        for i, c in enumerate(self._cmds):
+            end = c.t + self.period
+            if i + 1 < len(self._cmds):
+                end = min(end, self._cmds[i + 1].t)
+            on = np.minimum(np.asarray(c.on_times, float), end - c.t)
+            if c.t - self.slack <= t < end + self.slack:
                 may |= t <= c.t + on + self.delay + self.slack
-            if c.t + self.open_delay + self.inner <= t < c.t + self.period:
+            if c.t + self.open_delay + self.inner <= t < end:
                 must |= (t <= c.t + on - self.inner) & (on > 0)
         return may, must
 
@@ -101,7 +107,7 @@ def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t
     # stale check; the EKF refuses it too (MissionEKF.update_gyro).
     usable = m.latest_usable_gyro
     g = usable or m.latest_gyro
-    return {"t_joints": m.joints.t if bool(np.all(m.joints.valid)) else None,
+    return {"t_joints": m.joints.t, "joints_valid": bool(np.all(m.joints.valid)),
             "t_gyro": None if g is None else g.t, "gyro_valid": usable is not None,
             "drive_faults": faults, "heartbeat_lost": lost,
             "bus_off": h.bus.state in (BUS_OFF, FAILED), "error_passive": h.bus.state == PASSIVE,
@@ -125,6 +131,10 @@ class TruthIO:
         self.plant = plant
         self._max_tau = np.array([cfg.drive_for(j).max_torque for j in ("theta1", "theta2", "theta1p", "theta2p")])
         self._hold: np.ndarray | None = None
+        # HOLD as a drive holds: its position loop, tuned on the inertia it sees, at the tick rate
+        # (the mock's CiA 402 drives use the same gains)
+        gains = np.array([position_gains(J) for J in effective_joint_inertia(cfg)])
+        self._kp, self._kd = gains[:, 0], gains[:, 1]
 
     def start(self, t: float) -> None:
         pass
@@ -150,11 +160,11 @@ class TruthIO:
         return GripperState(t, closed, holding)
 
     def send_joint(self, cmd: JointCommand) -> None:
-        if cmd.mode is JointMode.HOLD:  # no drive here to hold: a stiff PD on the truth
+        if cmd.mode is JointMode.HOLD:  # no drive here to hold: its position loop on the truth
             pos, vel = self.plant.joint_state()
             ref = pos if cmd.position is None else np.asarray(cmd.position, float)
             self._hold = ref if self._hold is None else self._hold
-            tau = 20.0 * (self._hold - pos) - 2.0 * vel
+            tau = self._kp * (self._hold - pos) - self._kd * vel
         else:
             self._hold = None
             tau = np.asarray(cmd.torque, float)
@@ -235,6 +245,13 @@ class CanLoopIO:
 
     def quick_stop(self) -> None:
         self.nodes.quick_stop()
+
+    def reset_fault(self, t: float, joint: str | None = None) -> tuple[str, ...]:
+        """The operator's drive fault reset; outcomes in `new_reset_outcomes`."""
+        return self.nodes.reset_fault(t, joint)
+
+    def new_reset_outcomes(self) -> list:
+        return self.nodes.drives.new_reset_outcomes()
 
     def safety_inputs(self, t: float) -> dict:
         return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)

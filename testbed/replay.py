@@ -69,7 +69,7 @@ class RunRecord:
     frames: list[RecordedFrame]
     vision: list[tuple[float, object]]  # (arrival time, VisionResult)
     commands: list[dict]  # control/commands payloads, one per tick, in order
-    operator: list[dict]  # operator events (start, abort, estop, target)
+    operator: list[dict]  # operator events (start, abort, estop, target, fault_reset)
     result: dict | None  # the run's result JSON (None: the run did not finish writing)
     damage: str | None  # where a truncated or damaged file stopped
 
@@ -226,6 +226,8 @@ class ReplayIO(CanLoopIO):
                 rt.start_requested = True
             elif what == "target" and d.get("target") is not None:
                 rt.ctl.supervisor.target = np.asarray(d["target"], float)
+            elif what == "fault_reset":
+                rt.request_fault_reset(d.get("joint"))
             rt.events.append(record_from_payload(e))
 
     def close(self) -> None:

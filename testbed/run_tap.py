@@ -15,7 +15,7 @@ The tap sits in the composition layer around the unchanged cores:
   next tick.
 
 Both sinks get one stream: topics at their configured rates (state 50 Hz, health 1 Hz,
-phase on change, events and observations as they come); the recording also keeps, at the
+phase and safety on change, events and observations as they come); the recording also keeps, at the
 full loop rate, `control/commands`, `vision/results` and `can/frames`, which a replay
 needs. Publishing never blocks (Telemetry drops when no one keeps up); nothing here raises
 into the loop: a sink that fails is counted and dropped (`sink_errors`).
@@ -52,6 +52,7 @@ from testbed.telemetry import (
     joints_payload,
     observation_payload,
     phase_payload,
+    safety_payload,
     setpoint_payload,
     state_payload,
     status_payload,
@@ -223,6 +224,8 @@ class RunTap:
             self.emit("control/errors", errors_payload(t, self.errors(state, sup)))
         if self._due("health", t):
             self.emit("health", self.health(t))
+        if self.runtime is not None:
+            self.emit("safety", safety_payload(self.runtime.safety.status()))
 
     def event(self, e: Event) -> None:
         self.emit("events", event_payload(e))
@@ -261,7 +264,8 @@ class RunTap:
         self.runtime = runtime
         if self.telemetry is not None:
             self.telemetry.serve({"start": self._start, "abort": self._abort, "estop": self._estop,
-                                  "target": self._target}, self.status, runtime.io.now)
+                                  "target": self._target, "fault_reset": self._fault_reset},
+                                 self.status, runtime.io.now)
 
     def status(self) -> dict:
         rt = self.runtime
@@ -305,6 +309,15 @@ class RunTap:
         rt.start_requested = True
         self._operator(cmd, "start")
         return accept("start", "mission starting")
+
+    def _fault_reset(self, cmd: Command) -> CommandReply:
+        ok, why = self.runtime.request_fault_reset(cmd.joint)
+        if not ok:
+            return refuse("fault_reset", why)
+        e = self._operator(cmd, "fault_reset")
+        if cmd.joint is not None:
+            e.detail["joint"] = cmd.joint
+        return accept("fault_reset", why)
 
     def _target(self, cmd: Command) -> CommandReply:
         rt = self.runtime

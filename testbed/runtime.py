@@ -24,10 +24,18 @@ fault (the overrun storm), which do. On hardware the measured ones do.
 
 Orderly start-up: bus up and drives enabled (`io.start`), then every device
 reporting and the estimator initialized from its first consistent vision
-fix, then the safety stage armed, then the supervisor starts. Orderly
-shutdown, on completion, a trip, an operator abort, Ctrl-C, SIGTERM or an
-exception: valves closed (sent at once), drives holding position, the
-settle time observed, then `io.close()` by the caller (logs closed).
+fix, then the safety stage armed, then the supervisor starts.
+
+The end of a mission (done, a trip, an abort of the supervisor or the
+operator, Ctrl-C, SIGTERM) is one stop path, the safety stage's: control
+proposes the stop (`ProposedActuation.stop`), the safety stage brakes the
+base through allocation, modulation and its valve filter whatever the phase
+(or closes the valves at once for the reasons where a burn must not be
+tried), and the loop runs on until the estimate shows the base at rest for
+the settle time, or `rest_timeout` after the stop began (a second Ctrl-C
+during the stop ends it at once). Then the orderly shutdown (also on an
+exception): valves closed (sent at once), drives holding position, then
+`io.close()` by the caller (logs closed).
 """
 
 from __future__ import annotations
@@ -59,7 +67,7 @@ from testbed.messages import (
 )
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.safety import ProposedActuation, SafetyInputs, SafetyOutput, SafetyState, SafetySupervisor
+from testbed.safety import SAFE_STATES, ProposedActuation, SafetyInputs, SafetyOutput, SafetySupervisor
 from testbed.timing import FixedRateScheduler, TickHistogram, TickTimer
 
 # The parts of a tick timed on their own (the deadline monitor times the whole tick).
@@ -98,7 +106,8 @@ class StateSource(Protocol):
 
 
 class Observer(Protocol):
-    """Takes a copy of each supervisor tick (scoring, telemetry, recording)."""
+    """Takes a copy of each supervisor tick (scoring, telemetry, recording), and of the tick a
+    stop of the base began (`on_stop`, optional: a trip or the mission's end)."""
 
     def on_supervisor(self, t: float, state: RobotState, status: SupervisorStatus, sup: Supervisor) -> None: ...
 
@@ -114,6 +123,8 @@ class RunEnd:
     timing: dict  # TickStats.as_dict() of the controller's tick
     trips: list[dict] = field(default_factory=list)  # safety trips: reason, detect, safe, detail
     events: list[Event] = field(default_factory=list)
+    stop: dict | None = None  # the stop of the base, as actuated (StopRecord.as_dict)
+    rest: dict | None = None  # how it ended on the estimate (RestFigures.as_dict)
 
 
 @dataclass
@@ -169,6 +180,9 @@ class Runtime:
         self.estop_requested = False  # operator e-stop (cmd/estop), latched
         self.abort_requested: str | None = None
         self.stop_requested: str | None = None  # Ctrl-C / SIGTERM: "sigint" / "sigterm"
+        self.fault_reset_requested: str | None = None  # cmd/fault_reset: a joint, "" for every drive
+        self._resets_pending: set[str] = set()
+        self._rearm_wanted = False  # a drive fault was reset while waiting: re-arm once clear
         self.events: list[Event] = []
         self._overruns_in_row = 0
         self._overruns_total = 0
@@ -176,6 +190,7 @@ class Runtime:
         self._wrench = BaseWrench(0.0, np.zeros(2), 0.0)
         self._u = np.zeros(7)
         self._observe: tuple | None = None
+        self._stop_told = False  # observers told of the stop (on_stop)
         self.stages = {name: TickHistogram() for name in STAGES}
 
     # -- start-up ---------------------------------------------------------------------------
@@ -219,7 +234,48 @@ class Runtime:
             self.source.sense(t)
             out = self.safety.step(t, self._safety_inputs(t, None), ProposedActuation())
             self.events.extend(out.events)  # a trip while waiting is an event like any other
+            self._fault_resets(t)
+            if self._rearm_wanted and self.safety.reset(t):
+                self._rearm_wanted = False
+                self.events.append(Event(t, "safety", "reset", {"after": "drive fault reset"}))
         return t
+
+    # -- the operator's drive fault reset ---------------------------------------------------
+    def request_fault_reset(self, joint: str | None = None) -> tuple[bool, str]:
+        """cmd/fault_reset: reset a latched drive fault (CiA 402 transition 15) while the run
+        holds (waiting for its start, or stopped after the mission with no burn under way).
+        Returns (accepted, why). The outcome is an event at the next ticks: `drive`
+        `fault_reset` (cleared), or `fault_reset_failed` naming the drive and its EMCY."""
+        if self.state not in ("waiting", "stopping"):
+            return False, f"a fault reset only while the run holds (runtime is {self.state})"
+        if self.safety.braking:
+            return False, "the base is still braking"
+        if not callable(getattr(self.io, "reset_fault", None)):
+            return False, "no drives on this run's io"
+        faults = self.io.safety_inputs(self.io.now()).get("drive_faults", {})
+        targets = [j for j in faults if joint is None or j == joint]
+        if not targets:
+            return False, f"no drive fault latched{'' if joint is None else f' on {joint}'}"
+        self.fault_reset_requested = joint or ""
+        return True, "resetting " + "; ".join(faults[j] for j in targets)
+
+    def _fault_resets(self, t: float) -> None:
+        """Start a requested reset; report each drive's outcome as an event."""
+        if self.fault_reset_requested is not None:
+            self._resets_pending |= set(self.io.reset_fault(t, self.fault_reset_requested or None))
+            self.fault_reset_requested = None
+        if not self._resets_pending:
+            return
+        for o in self.io.new_reset_outcomes():
+            self._resets_pending.discard(o.joint)
+            drive = f"{o.joint} (node {o.node_id})"
+            emcy = None if o.fault is None else f"0x{o.fault.code:04X}: {o.fault.text}"
+            if o.cleared:
+                self.events.append(Event(t, "drive", "fault_reset", {"drive": drive, "cleared": emcy}))
+                self._rearm_wanted = self.state == "waiting"
+            else:
+                self.events.append(Event(t, "drive", "fault_reset_failed", {
+                    "drive": drive, "emcy": emcy, "fault": None if o.fault is None else str(o.fault)}))
 
     @property
     def wrench(self) -> BaseWrench:
@@ -247,7 +303,9 @@ class Runtime:
         return out
 
     # -- the loop ---------------------------------------------------------------------------
-    def run(self, max_time: float, settle_after_end: float = 1.0) -> RunEnd:
+    def run(self, max_time: float, settle_after_end: float = 1.0, rest_timeout: float = 10.0) -> RunEnd:
+        """The mission, then its stop: until the base has been at rest (on the estimate) for
+        `settle_after_end`, or `rest_timeout` after the stop began."""
         try:
             t_start = self.start_up()
         except StartupError as e:
@@ -261,40 +319,74 @@ class Runtime:
         self._sp = sup.setpoint(t_start, state)
         self._t_sp = t_start
         self.state = "running"
-        end_t: float | None = None
-        k = 0
-        t = t_start
-        try:
-            while True:
-                t = self.io.now()
-                self.timer.start()
-                self._tick(k, t)
-                dt_tick = self.timer.stop()
-                self._account_overrun(t, dt_tick)
-                if self._observe is not None:  # a copy for scoring, after the timed tick
-                    for obs in self.observers:
-                        obs.on_supervisor(*self._observe, sup)
-                    self._observe = None
-                if sup.phase in (Phase.DONE, Phase.ABORT) and end_t is None:
-                    end_t = t
-                    self.state = "stopping"
-                # After the end: the settle time, and any braking burn to its (bounded) end.
-                if end_t is not None and t >= end_t + settle_after_end - 1e-9 and not self.safety.braking:
-                    break
-                if t - t_start >= max_time and end_t is None:
-                    break
-                if self.stop_requested and end_t is None:
-                    sup.abort(t, Reason.OPERATOR_ABORT, self.stop_requested)
-                k += 1
-                self.io.advance(t + self.dt)
-        except BaseException as e:  # Ctrl-C or a bug: leave the testbed safe, then re-raise
-            self._shutdown(self.io.now())
-            if isinstance(e, KeyboardInterrupt):
-                sup.abort(t, Reason.OPERATOR_ABORT, "sigint")
-                return self._end(end_t, t)
-            raise
+        self._end_t: float | None = None
+        self._k = 0
+        while True:
+            try:
+                t = self._loop(t_start, max_time, settle_after_end, rest_timeout)
+                break
+            except KeyboardInterrupt:
+                if self.stop_requested is None and self._end_t is None:
+                    # The first Ctrl-C is SIGTERM's orderly stop: the base brought to rest.
+                    self.stop_requested = "sigint"
+                    continue
+                self._shutdown(self.io.now())  # a second one, or during the stop: at once
+                sup.abort(self.io.now(), Reason.OPERATOR_ABORT, "sigint")
+                return self._end(self._end_t, self.io.now())
+            except BaseException:  # a bug: leave the testbed safe, then re-raise
+                self._shutdown(self.io.now())
+                raise
         self._shutdown(t)
-        return self._end(end_t, t)
+        return self._end(self._end_t, t)
+
+    def _loop(self, t_start: float, max_time: float, settle: float, rest_timeout: float) -> float:
+        """Tick until the mission and its stop are over (or `max_time` without an end); returns
+        the last tick's time. Resumable: its progress is in `_k` and `_end_t`."""
+        sup = self.ctl.supervisor
+        while True:
+            t = self.io.now()
+            self.timer.start()
+            self._tick(self._k, t)
+            dt_tick = self.timer.stop()
+            self._account_overrun(t, dt_tick)
+            self._tell_observers(t)
+            if sup.phase in (Phase.DONE, Phase.ABORT) and self._end_t is None:
+                self._end_t = t
+                self.state = "stopping"
+            if self._end_t is not None and self._stopped(t, self._end_t, settle, rest_timeout):
+                return t
+            if t - t_start >= max_time and self._end_t is None:
+                return t
+            if self.stop_requested and self._end_t is None:
+                sup.abort(t, Reason.OPERATOR_ABORT, self.stop_requested)
+            self._k += 1
+            self.io.advance(t + self.dt)
+
+    def _tell_observers(self, t: float) -> None:
+        """After the timed tick: a copy of the supervisor tick, and the start of a stop."""
+        sup = self.ctl.supervisor
+        stop = self.safety.stop
+        if stop is not None and not self._stop_told:
+            self._stop_told = True
+            for obs in self.observers:
+                on_stop = getattr(obs, "on_stop", None)
+                if on_stop is not None:
+                    on_stop(t, stop)
+        if self._observe is not None:  # a copy for scoring, after the timed tick
+            for obs in self.observers:
+                obs.on_supervisor(*self._observe, sup)
+            self._observe = None
+
+    def _stopped(self, t: float, end_t: float, settle: float, rest_timeout: float) -> bool:
+        """The mission over: the base at rest on the estimate (no burn, valves closed) for the
+        settle time, or the stop's bounded time has passed (an estimate that cannot show rest)."""
+        stop = self.safety.stop
+        t0 = stop.t_start if stop is not None else end_t
+        if t - t0 >= rest_timeout - 1e-9:
+            return True
+        rest = self.safety.rest.at_rest_since
+        return (t >= end_t + settle - 1e-9 and not self.safety.braking and rest is not None
+                and t - rest >= settle - 1e-9)
 
     def _end(self, end_t: float | None, t: float) -> RunEnd:
         self.state = "ended"
@@ -302,8 +394,11 @@ class Runtime:
         trips = [{"reason": r.reason.value, "t_detect": r.t_detect, "t_safe": r.t_safe,
                   "time_to_safe_s": r.time_to_safe, "braking": r.braking,
                   "detail": plain(r.detail)} for r in self.safety.history]
+        stop = self.safety.stops[-1] if self.safety.stops else None
+        rest = self.safety.rest.figures()
         return RunEnd(sup.outcome or "timeout", sup.reason if sup.outcome else "timeout", end_t, t,
-                      self.timing(), trips, self.events)
+                      self.timing(), trips, self.events, None if stop is None else stop.as_dict(),
+                      None if rest is None else rest.as_dict())
 
     def timing(self) -> dict:
         """The tick's TickStats and each stage's p50 / p99 / max (s)."""
@@ -325,6 +420,11 @@ class Runtime:
         if sched.is_due("supervisor", k):
             status = sup.step(t, state, self.io.grippers(t))
             ctl.law.payload = sup.payload
+            if any(e.kind == "step" or (e.kind == "grasp" and e.reason == "both grippers holding")
+                   for e in status.events):
+                # A new maneuver (or the rod now held) is a new reference and new dynamics:
+                # what the integrators learned for the last one would be released into it.
+                ctl.law.reset_integrators()
             self._sp, self._t_sp = sup.setpoint(t, state), t
             self._u = ctl.law.command(state.q, state.qd, self._sp)
             ctl.law.integrate(state.q, self._sp, self.dt * self.sched.divisors["supervisor"])
@@ -347,11 +447,12 @@ class Runtime:
         proposed = ProposedActuation(
             joints=JointCommand(t, JointMode.TORQUE, np.asarray(tau, float)),
             wrench=BaseWrench(t, np.zeros(2), 0.0) if ending else self._wrench,
-            gripper=gripper)
+            gripper=gripper, stop=sup.reason if ending else None)
         w2 = self.wall()
         out = self.safety.step(t, self._safety_inputs(t, state), proposed)
         w3 = self.wall()
-        self._act(k, t, out, ending)
+        self._act(k, t, out)
+        self._fault_resets(t)
         st = self.stages
         st["estimator"].add(w1 - w0)  # the bus poll and the EKF
         st["control"].add(w2 - w1)
@@ -359,7 +460,7 @@ class Runtime:
         st["actuation"].add(self.wall() - w3)
         st["estimator+control+safety"].add(w3 - w0)
 
-    def _act(self, k: int, t: float, out: SafetyOutput, ending: bool) -> None:
+    def _act(self, k: int, t: float, out: SafetyOutput) -> None:
         io, sup = self.io, self.ctl.supervisor
         if out.events:
             self.events.extend(out.events)
@@ -375,19 +476,26 @@ class Runtime:
         if out.gripper is not None:
             io.send_grippers(out.gripper)
         valve_slot = self.sched.is_due("valves", k)
-        if valve_slot or out.send_valves_now:
-            if out.state in (SafetyState.TRIPPED, SafetyState.DISARMED) and not out.braking or ending:
+        if not (valve_slot or out.send_valves_now):
+            return
+        if out.state in SAFE_STATES and not out.braking:
+            self.ctl.modulator.reset()
+            cmd = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
+        else:
+            # The mission's wrench, limited, or the safety stage's braking burn: the same
+            # allocation and modulation, then the valve stage. A burn's first command goes out
+            # at once (it replaces the PWM period under way) without the mission's carried impulse.
+            if out.send_valves_now:
                 self.ctl.modulator.reset()
-                cmd = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
-            elif valve_slot:
-                w = out.wrench if out.wrench is not None else self._wrench
-                a = self.ctl.allocator.allocate(np.asarray(w.force, float), float(w.torque))
-                cmd = self.safety.filter_valves(t, self.ctl.modulator.update(t, a.thrusts))
-            else:
-                cmd = None
-            if cmd is not None:
-                io.send_valves(cmd)
-                self.source.on_valves(cmd)
+            w = out.wrench if out.wrench is not None else self._wrench
+            a = self.ctl.allocator.allocate(np.asarray(w.force, float), float(w.torque))
+            cmd = self.safety.filter_valves(t, self.ctl.modulator.update(t, a.thrusts))
+        self._send_valves(cmd)
+
+    def _send_valves(self, cmd: ValveCommand) -> None:
+        self.io.send_valves(cmd)
+        self.safety.on_valves_sent(cmd)
+        self.source.on_valves(cmd)
 
     def _account_overrun(self, t: float, measured: float) -> None:
         """Overruns as the safety stage counts them: the measured tick on hardware, the
@@ -404,7 +512,9 @@ class Runtime:
         sup = self.ctl.supervisor
         mon = sup.monitor
         last = mon.last_clearance
-        before_grasp = sup.phase in (Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION)
+        # Before the grasp, in the mission or after its end (an abort, a hold: the monitor keeps
+        # measuring), the clearance reaches the safety stage.
+        before_grasp = sup.before_grasp and last is not None
         return SafetyInputs(
             t_vision=self.source.t_vision(),
             estop_operator=self.estop_requested,
@@ -413,8 +523,9 @@ class Runtime:
             phase=sup.phase.value, grasped=bool(state.grasped) if state is not None else False,
             # The requirements monitor owns the clearance floor of each step (a retreat starts
             # closer than the layer); the safety stage trips on the same floor.
-            clearance=last[1].min if (before_grasp and last is not None) else None,
+            clearance=last[1].min if before_grasp else None,
             boundary_layer=mon.floor if before_grasp else None,
+            approach_monotone=mon.approach_monotone,
             **dev)
 
     # -- shutdown ---------------------------------------------------------------------------
@@ -422,7 +533,9 @@ class Runtime:
         """Valves closed at once, drives holding; never raises (the caller closes the io)."""
         try:
             self.ctl.modulator.reset()
-            self.io.send_valves(ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period))
+            closed = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
+            self.io.send_valves(closed)
+            self.safety.on_valves_sent(closed)
             self.io.send_joint(JointCommand(t, JointMode.HOLD, np.zeros(4), None))
             self.safety.disarm(t)
         except Exception as e:  # noqa: BLE001 - shutdown must finish; the fault is in the events

@@ -7,20 +7,33 @@ code runs live, in the mock and in replay.
 
 Per step it checks every trip condition on the inputs; a trip is latched with
 a typed `TripReason` until `reset(t)` succeeds, which it does only once every
-latched cause is gone and the safe state has been reached. While tripped the
-output is the safe state:
+latched cause is gone and the safe state has been reached.
+
+It owns the one stop path of the base. A stop begins at the first trip, or
+when control proposes one (`ProposedActuation.stop`: the mission ended, by an
+abort of the supervisor or the operator, or done); either way the output is
+the safe state until `reset`:
 
 - valves closed (zero on-times, sent at once: `send_valves_now`), or, when the
   estimate is trusted and the base is moving, a braking burn: a wrench
   opposing the estimated centroid velocity and base rate, bounded in
   magnitude (`brake_force`: the force the thrusters guarantee in every
-  direction, derated; `brake_torque`) and in duration (`brake_time_factor` ×
-  the nominal stopping time, at most `max_brake_time`), then zero; no burn
-  for the reasons in `NO_BRAKE_REASONS`;
-- joints holding position (`JointMode.HOLD` at the positions of the trip
-  time; `quick_stop` on a drive fault or a lost heartbeat);
+  direction, derated; `brake_torque`; less in the last valve period, so the
+  burn does not push past rest) and in duration (`brake_time_factor` × the
+  nominal stopping time, at most `max_brake_time`), then zero. The runtime
+  allocates and modulates the burn's wrench like any other and sends it
+  through `filter_valves`, whatever the mission's phase. No burn for the
+  reasons in `NO_BRAKE_REASONS`;
+- joints holding position (`JointMode.HOLD` at the positions of the stop's
+  start; `quick_stop` on a drive fault or a lost heartbeat);
 - grippers unchanged: the last allowed gripper command is repeated, so a
   holding gripper is never opened.
+
+What a stop reports is what was actuated: the runtime hands every valve
+command it sent to `on_valves_sent`; `braking` means a valve command with an
+on-time went out after the trip, and the safe state (`t_safe`) is reached when
+no burn is under way and every pulse sent has ended. `rest` (a
+`testbed.rest.RestWatch` on the estimate) says when the base came to rest.
 
 While armed it limits without tripping: joint torques clamped to the drives'
 `max_torque`; near the base speed (rate) limit the accelerating component of
@@ -59,6 +72,7 @@ from testbed.messages import (
 )
 from testbed.model import DualArmModel, RobotParams, rot
 from testbed.model.geometry import RobotGeometry
+from testbed.rest import RestFigures, RestWatch
 
 # Timestamps on a virtual clock built from k * period differ from the exact
 # multiple by an ulp or so; an age exactly at its limit must not trip.
@@ -102,6 +116,11 @@ class SafetyState(StrEnum):
     ARMED = "armed"  # proposals pass unchanged
     LIMITING = "limiting"  # armed, but something was clamped or removed this step
     TRIPPED = "tripped"  # latched: safe-state output until reset()
+    STOPPING = "stopping"  # a stop control proposed (the mission ended): the safe state, no trip
+
+
+# The states whose output is the safe state (valves closed or the burn, joints holding).
+SAFE_STATES = frozenset({SafetyState.DISARMED, SafetyState.TRIPPED, SafetyState.STOPPING})
 
 
 @dataclass(frozen=True)
@@ -110,15 +129,15 @@ class SafetyInputs:
 
     Sensor times are those of the LATEST measurement received (its capture
     time), with its validity; the supervisor remembers the last valid one, so an
-    invalid sample does not refresh the data.
+    invalid sample does not refresh the data. The vision time is that of the last
+    frame that gave an observation (a frame without one is not a sample).
     """
 
     t_joints: float | None = None
-    joints_valid: bool = True
+    joints_valid: bool = True  # every joint in the sample valid (drive enabled, fresh TPDOs)
     t_gyro: float | None = None
-    gyro_valid: bool = True
+    gyro_valid: bool = True  # the IMU flags nothing (STATUS = 0)
     t_vision: float | None = None
-    vision_valid: bool = True
     drive_faults: dict[str, str] = field(default_factory=dict)  # joint -> what (str(DriveFault))
     heartbeat_lost: tuple[str, ...] = ()  # joints (nodes) whose heartbeat is lost
     bus_off: bool = False
@@ -137,17 +156,21 @@ class SafetyInputs:
     grasped: bool = False
     clearance: float | None = None  # m, min clearance before the grasp (monitor), None: n/a
     boundary_layer: float | None = None  # m, None: cfg.control.boundary_layer
-    approach_monotone: bool | None = None  # None: not in the final approach
+    approach_monotone: bool | None = None  # None: not in the final approach (monitor)
 
 
 @dataclass(frozen=True)
 class ProposedActuation:
-    """What control proposes this step; None for what it does not command now."""
+    """What control proposes this step; None for what it does not command now.
+
+    `stop`: the mission has ended (its reason: an abort's, or "backed_away"); the safety
+    stage brings the base to rest the way it does after a trip."""
 
     joints: JointCommand | None = None
     wrench: BaseWrench | None = None
     valves: ValveCommand | None = None
     gripper: GripperCommand | None = None
+    stop: str | None = None
 
 
 @dataclass(frozen=True)
@@ -169,18 +192,40 @@ class SafetyOutput:
 
 @dataclass
 class TripRecord:
-    """One trip, for telemetry and the fault matrix (detection to safe state)."""
+    """One trip, for telemetry and the fault matrix (detection to safe state), from what
+    was actuated."""
 
     reason: TripReason
     t_detect: float
     detail: dict
-    t_safe: float | None = None  # first output of the full safe state (valves closed, joints hold)
-    braking: bool = False  # a braking burn preceded the closed valves
+    t_safe: float | None = None  # no burn under way and every valve pulse sent has ended
+    braking: bool = False  # a valve command with an on-time > 0 was sent after the detection
     t_cleared: float | None = None  # reset time
 
     @property
     def time_to_safe(self) -> float | None:
         return None if self.t_safe is None else self.t_safe - self.t_detect
+
+
+@dataclass
+class StopRecord:
+    """One stop of the base, from its start (the first trip, or the stop control proposed)
+    to the safe state, from the valve commands sent (`on_valves_sent`)."""
+
+    cause: str  # the first trip's reason, or the mission's end reason
+    t_start: float
+    tripped: bool  # begun by a trip (else by control's stop)
+    burn: bool = False  # a braking burn was started (planned)
+    braking: bool = False  # a valve command with an on-time > 0 was sent after t_start
+    pulses: int = 0  # valve commands sent after t_start with an on-time > 0
+    on_time_s: float = 0.0  # their on-times, summed over the valves
+    t_safe: float | None = None  # no burn under way and every pulse sent has ended
+
+    def as_dict(self) -> dict:
+        return {"cause": self.cause, "t_start_s": self.t_start, "tripped": self.tripped,
+                "burn_planned": self.burn, "braking": self.braking, "pulses": self.pulses,
+                "valve_on_time_s": self.on_time_s, "t_safe_s": self.t_safe,
+                "time_to_safe_s": None if self.t_safe is None else self.t_safe - self.t_start}
 
 
 @dataclass(frozen=True)
@@ -195,14 +240,25 @@ class SafetyStatus:
     limited: tuple[str, ...]
     error_passive: bool
     trips_total: int
+    stop: StopRecord | None = None  # the stop under way or done (None: none since the last reset)
+    rest: RestFigures | None = None  # that stop as the estimate shows it
 
 
 @dataclass
 class _Brake:
+    """A burn under way: which motions it brakes, each in the direction it had when its
+    braking began (a motion reversed has crossed rest), and the burn's time bound."""
+
     t0: float
-    t_end: float  # hard bound of the burn
-    v0: np.ndarray  # centroid velocity at the start (table frame)
-    w0: float
+    t_end: float  # the burn's bound now (extended while the motion needs it, up to t_cap)
+    t_cap: float  # what is left of the stop's burn budget, as an end time
+    v_dir: np.ndarray | None  # centroid velocity being braked (table frame), None: not braked
+    w_sign: float  # sign of the base rate being braked, 0: not braked
+    peak: float = 0.0  # the longest nominal stopping time seen during the burn (s)
+
+    @property
+    def active(self) -> bool:
+        return self.v_dir is not None or self.w_sign != 0.0
 
 
 class SafetySupervisor:
@@ -212,16 +268,22 @@ class SafetySupervisor:
     condition holds. `thrust_margin` derates the thrusters' force for the
     stopping distance and braking (the valves scatter ±10 %); `speed_soft`
     is the fraction of the speed/rate limit from which accelerating commands
-    are removed (the trip is at the limit itself); braking ends when the
-    centroid speed is ≤ `stop_speed` and the rate ≤ `stop_rate`, or at
-    `brake_time_factor` × the nominal stopping time, at most `max_brake_time`.
+    are removed (the trip is at the limit itself). The base is at rest with
+    its centroid speed ≤ `stop_speed` and its rate ≤ `stop_rate`; a burn
+    starts only above them and brakes each motion to `brake_floor` × its
+    threshold (a burn that stopped at the threshold would leave the base
+    drifting just at it, in and out of rest), or to a reversal, or until
+    `brake_time_factor` × the nominal stopping time of the motion (from the
+    latest step that needs longer). A base that moves again during a stop
+    (pushed) gets another burn; all the burns of one stop together last at
+    most `max_brake_time`.
     """
 
     def __init__(self, cfg: TestbedConfig, params: RobotParams | None = None, *,
                  geometry: RobotGeometry | None = None, thrust_margin: float = 0.9,
                  speed_soft: float = 0.9, stop_speed: float = 0.002,
-                 stop_rate: float = math.radians(0.2), brake_time_factor: float = 1.5,
-                 max_brake_time: float = 6.0):
+                 stop_rate: float = math.radians(0.2), brake_floor: float = 0.25,
+                 brake_time_factor: float = 1.5, max_brake_time: float = 6.0):
         self.cfg = cfg
         self.params = params or RobotParams.from_config(cfg)
         self.geom = geometry or RobotGeometry(cfg, self.params)
@@ -238,6 +300,7 @@ class SafetySupervisor:
         self.rate_limit = math.radians(lim.base_rate_deg)
         self.speed_soft = speed_soft
         self.stop_speed, self.stop_rate = stop_speed, stop_rate
+        self.brake_speed, self.brake_rate = brake_floor * stop_speed, brake_floor * stop_rate
         self.brake_time_factor, self.max_brake_time = brake_time_factor, max_brake_time
         self.max_torque = np.array([d.max_torque for d in cfg.drives], float)
         self.c_body = np.array([self.params.x_co, self.params.y_co])
@@ -269,6 +332,11 @@ class SafetySupervisor:
         self._gripper: tuple[bool, bool] | None = None
         self._limited: tuple[str, ...] = ()
         self._moving = False  # last trusted estimate showed base motion
+        self.stop: StopRecord | None = None  # the stop since the last reset
+        self.stops: list[StopRecord] = []
+        self.rest = RestWatch(stop_speed, stop_rate)  # that stop on the estimate
+        self._open_until = -math.inf  # end of the longest pulse of the last valve command sent
+        self._burn_left = max_brake_time  # of the stop's burn budget (s)
 
     # -- derived quantities ---------------------------------------------------
     def total_mass(self, grasped: bool) -> float:
@@ -390,40 +458,108 @@ class SafetySupervisor:
         self._t = t
         self._inputs = inputs
         self._note_sensors(inputs)
-        st = inputs.state
-        trusted = inputs.estimate_trusted and st is not None
         if self.state is SafetyState.DISARMED:
             self._update_moving(inputs)
-            return self._safe_output(t, inputs, proposed, [], first=False)
+            return self._safe_output(t, inputs, proposed, [], first=False, was_braking=False)
+        was_braking = self._brake is not None
+        began = False
+        if proposed.stop is not None and self.stop is None:
+            self.state = SafetyState.STOPPING
+            self._begin_stop(t, inputs, proposed.stop, tripped=False)
+            began = True
         conds = self._conditions(t, inputs, self._actuation_proposed(proposed))
         self._update_moving(inputs)
         events = []
         new = [r for r in conds if r not in self.active]
-        first = bool(new) and not self.active
         for r in new:
             rec = TripRecord(r, t, conds[r])
             self.active[r] = rec
             self.history.append(rec)
             events.append(Event(t, "safety", r, {"reason": r.value, **conds[r]}))
         if new:
-            if first:
-                self._t_trip, self._t_safe = t, None
-                self._hold = None if st is None else np.asarray(st.q[:4], float).copy()
-                if trusted:
-                    self._start_brake(t, inputs)
-            if self._brake is not None and any(r in NO_BRAKE_REASONS for r in new):
-                self._brake = None
             self.state = SafetyState.TRIPPED
-        if self.state is SafetyState.TRIPPED:
-            out = self._safe_output(t, inputs, proposed, events, first=bool(new),
+            if self.stop is None:
+                self._begin_stop(t, inputs, new[0].value, tripped=True)
+                began = True
+            elif any(r in NO_BRAKE_REASONS for r in new):
+                self._end_burn(t)
+        if self.state in (SafetyState.TRIPPED, SafetyState.STOPPING):
+            if self._brake is None and not began and self.rest.at_rest_since is None:
+                self._try_brake(t, inputs)  # moving again (pushed, or a trip on a base at rest)
+            out = self._safe_output(t, inputs, proposed, events, first=began, was_braking=was_braking,
                                     quick=any(r in QUICK_STOP_REASONS for r in new))
+            self._watch_rest(t, inputs)
             return out
         return self._limit(t, inputs, proposed)
+
+    def _begin_stop(self, t: float, inp: SafetyInputs, cause: str, tripped: bool) -> None:
+        """The stop's start: joints held where they are, a burn if one may be tried."""
+        self.stop = StopRecord(cause, t, tripped)
+        self.stops.append(self.stop)
+        self._burn_left = self.max_brake_time
+        self._t_trip, self._t_safe = t, None
+        st = inp.state
+        self._hold = None if st is None else np.asarray(st.q[:4], float).copy()
+        self._try_brake(t, inp)
+        self.rest = RestWatch(self.stop_speed, self.stop_rate)
+        trusted = inp.estimate_trusted and st is not None
+        self.rest.start(t, cause, self._centroid(st) if trusted else None)
+
+    def _try_brake(self, t: float, inp: SafetyInputs) -> None:
+        if inp.estimate_trusted and inp.state is not None:
+            self._start_brake(t, inp)
+        if self.stop is not None:
+            self.stop.burn = self.stop.burn or self._brake is not None
+
+    def _centroid(self, st: RobotState) -> np.ndarray:
+        return np.asarray(st.q[5:7], float) + rot(float(st.q[4])) @ self.c_body
+
+    def _watch_rest(self, t: float, inp: SafetyInputs) -> None:
+        """The stop on the estimate: at rest once no burn is under way, every pulse sent has
+        ended and the estimate shows the speed and rate below the stop thresholds."""
+        st = inp.state
+        if st is None or not inp.estimate_trusted:
+            return
+        v = self.centroid_velocity(st)
+        quiet = self._brake is None and t >= self._open_until - _TIME_EPS
+        self.rest.sample(t, self._centroid(st), float(np.hypot(*v)), float(st.qd[4]), quiet,
+                         None if inp.grasped or st.grasped else inp.clearance)
+
+    def on_valves_sent(self, cmd: ValveCommand) -> None:
+        """A valve command as it went out (after `filter_valves`, or the zeros of a close):
+        what `braking` and the safe state of a stop are measured on."""
+        on = np.asarray(cmd.on_times, float)
+        longest = float(on.max()) if on.size else 0.0
+        # a command replaces the one before it from its start (the board restarts its period)
+        self._open_until = cmd.t + longest
+        stop = self.stop
+        if stop is None or cmd.t < stop.t_start - _TIME_EPS:
+            return
+        if longest > 0.0:
+            stop.braking = True
+            stop.pulses += 1
+            stop.on_time_s += float(on.sum())
+            for rec in self.active.values():
+                if cmd.t >= rec.t_detect - _TIME_EPS:
+                    rec.braking = True
+        self._note_safe(cmd.t)
+
+    def _note_safe(self, t: float) -> None:
+        """The safe state is reached at t when no burn is under way and no pulse sent is on."""
+        if self.stop is None or self._brake is not None or t < self._open_until - _TIME_EPS:
+            return
+        if self.stop.t_safe is None:
+            self.stop.t_safe = t
+        if self._t_safe is None:
+            self._t_safe = t
+        for rec in self.active.values():
+            if rec.t_safe is None:
+                rec.t_safe = t
 
     def _note_sensors(self, inp: SafetyInputs) -> None:
         for name, tm, ok in (("joints", inp.t_joints, inp.joints_valid),
                              ("gyro", inp.t_gyro, inp.gyro_valid),
-                             ("vision", inp.t_vision, inp.vision_valid)):
+                             ("vision", inp.t_vision, True)):
             last = self._last_valid[name]
             if tm is not None and ok and (last is None or tm > last):
                 self._last_valid[name] = tm
@@ -448,41 +584,84 @@ class SafetySupervisor:
         assert st is not None
         v = self.centroid_velocity(st)
         speed, w = float(np.hypot(*v)), float(st.qd[4])
-        if any(r in NO_BRAKE_REASONS for r in self.active):
+        if any(r in NO_BRAKE_REASONS for r in self.active) or self._burn_left <= 0.0:
             return
         if speed <= self.stop_speed and abs(w) <= self.stop_rate:
             return
+        b = _Brake(t, t, t + self._burn_left, None, 0.0)
+        self._brake = b
+        self._update_brake(b, v, w)
+        self._extend_bound(b, t, inp)
+
+    def _extend_bound(self, b: _Brake, t: float, inp: SafetyInputs) -> None:
+        """The burn's bound: `brake_time_factor` × the nominal stopping time of the motion at its
+        fastest, from then: a base still pushed needs longer than its speed at the start said,
+        while one the burn does not slow (a wrong estimate, a valve that does not deliver) gets
+        no more than its start allowed. Never past the stop's burn budget (`max_brake_time` in
+        all, per stop)."""
+        st = inp.state
+        v = self.centroid_velocity(st)
         grasped = inp.grasped or st.grasped
-        t_lin = speed / self.brake_accel(grasped)
+        t_lin = float(np.hypot(*v)) / self.brake_accel(grasped)
         # M[θ0, θ0] is the inertia about O with the arms: at least that about
         # the centroid, so the time bound is conservative.
-        t_rot = abs(w) * float(self.model.mass_matrix(np.asarray(st.q, float))[4, 4]) / self.brake_torque
-        dur = min(self.max_brake_time, self.brake_time_factor * max(t_lin, t_rot))
-        self._brake = _Brake(t, t + dur, v.copy(), w)
+        t_rot = abs(float(st.qd[4])) * float(self.model.mass_matrix(np.asarray(st.q, float))[4, 4]) \
+            / self.brake_torque
+        nominal = max(t_lin, t_rot)
+        if nominal > b.peak:
+            b.peak = nominal
+            b.t_end = min(b.t_cap, max(b.t_end, t + self.brake_time_factor * nominal))
+
+    def _end_burn(self, t: float) -> None:
+        if self._brake is not None:
+            self._burn_left = max(0.0, self._burn_left - (t - self._brake.t0))
+            self._brake = None
+
+    def _update_brake(self, b: _Brake, v: np.ndarray, w: float) -> None:
+        """Which motions the burn brakes now. A motion above its stop threshold is braked, to
+        `brake_floor` × the threshold or to its reversal; the thrust scatter of a burn on one
+        motion can start the other (two valves of a pair 10 % apart turn the base), which is
+        then braked in its turn."""
+        speed = float(np.hypot(*v))
+        if b.v_dir is not None and (speed <= self.brake_speed or float(v @ b.v_dir) <= 0.0):
+            b.v_dir = None
+        elif b.v_dir is None and speed > self.stop_speed:
+            b.v_dir = v / speed
+        if b.w_sign != 0.0 and (abs(w) <= self.brake_rate or w * b.w_sign <= 0.0):
+            b.w_sign = 0.0
+        elif b.w_sign == 0.0 and abs(w) > self.stop_rate:
+            b.w_sign = math.copysign(1.0, w)
 
     def _brake_wrench(self, t: float, inp: SafetyInputs) -> BaseWrench | None:
-        """The braking wrench now (body frame at the centroid), or None when the burn is over."""
+        """The braking wrench now (body frame at the centroid), or None when the burn is over.
+
+        Bounded by `brake_force` and `brake_torque`, and by what stops the motion within one
+        valve period (m v / T, I0 |ω| / T): a mean force held for a whole period would
+        otherwise push the base past rest in the burn's last period."""
         b = self._brake
         st = inp.state
         if b is None:
             return None
-        if t >= b.t_end or st is None or not inp.estimate_trusted:
-            self._brake = None
+        if st is None or not inp.estimate_trusted:
+            self._end_burn(t)
             return None
         v = self.centroid_velocity(st)
         w = float(st.qd[4])
         speed = float(np.hypot(*v))
-        # Stop at rest, and never push past it (a reversal means rest was crossed).
-        lin = speed > self.stop_speed and float(v @ b.v0) > 0.0
-        ang = abs(w) > self.stop_rate and w * b.w0 > 0.0
-        if not lin and not ang:
-            self._brake = None
+        self._update_brake(b, v, w)
+        if b.active:
+            self._extend_bound(b, t, inp)
+        if not b.active or t >= b.t_end:
+            self._end_burn(t)
             return None
         f = np.zeros(2)
-        if lin:
+        if b.v_dir is not None:
             v_body = rot(float(st.q[4])).T @ v
-            f = -self.brake_force * v_body / speed
-        tau = -math.copysign(self.brake_torque, w) if ang else 0.0
+            grasped = inp.grasped or st.grasped
+            mag = min(self.brake_force, self.total_mass(grasped) * speed / self.pwm_period)
+            f = -mag * v_body / speed
+        # I0 (the base alone about its centroid) is the least inertia the rate can have.
+        tau = -b.w_sign * min(self.brake_torque, self.params.I0 * abs(w) / self.pwm_period)
         return BaseWrench(t, f, tau)
 
     def _zero_valves(self, t: float) -> ValveCommand:
@@ -495,28 +674,23 @@ class SafetySupervisor:
         return JointCommand(t, JointMode.HOLD, np.zeros(4), pos)
 
     def _safe_output(self, t: float, inp: SafetyInputs, proposed: ProposedActuation,
-                     events: list[Event], first: bool, quick: bool = False) -> SafetyOutput:
-        was_braking = self._brake is not None
+                     events: list[Event], first: bool, was_braking: bool,
+                     quick: bool = False) -> SafetyOutput:
         wrench = self._brake_wrench(t, inp)
         braking = wrench is not None
         if not braking:
             wrench = BaseWrench(t, np.zeros(2), 0.0)
-        # Close at once on the trip (the PWM period under way may hold accelerating
-        # pulses; a burn's valves follow at the next valve slot) and when a burn
-        # ends; otherwise answer proposed valve commands only.
+        # At the stop's start the period under way may hold accelerating pulses: the valves
+        # close at once, or the burn's first command replaces them at once (the runtime
+        # allocates `wrench` now); when a burn ends, the valves close at once.
         send_now = first or (was_braking and not braking) or self.state is SafetyState.DISARMED
-        if proposed.valves is not None and not (first and not braking):
+        if proposed.valves is not None and braking:
             valves = self._safe_valves(inp, proposed.valves)
         else:
-            valves = self._zero_valves(t) if send_now else None
+            valves = self._zero_valves(t) if send_now and not braking else None
         gripper = None if self._gripper is None else GripperCommand(t, self._gripper)
-        if self.state is SafetyState.TRIPPED:
-            for rec in self.active.values():
-                rec.braking = rec.braking or braking or was_braking
-                if not braking and rec.t_safe is None:
-                    rec.t_safe = t
-            if not braking and self._t_safe is None:
-                self._t_safe = t
+        if self.stop is not None and not braking:
+            self._note_safe(t)
         self._limited = ()
         return SafetyOutput(t, self.state, self._hold_command(t, inp), wrench, valves, gripper,
                             quick_stop=quick, send_valves_now=send_now, braking=braking,
@@ -542,21 +716,24 @@ class SafetySupervisor:
 
     def _safe_valves(self, inp: SafetyInputs, cmd: ValveCommand) -> ValveCommand:
         """Tripped or disarmed: zero on-times, or during the burn only the valves that
-        push against a motion still being braked and add to none (a sideways valve
-        would start a new motion), each ending by the burn's time bound."""
+        push against a motion still being braked and add to none of those motions (a
+        valve adding to one would work against the burn), each ending by the burn's time
+        bound. A motion the burn does not brake (at rest) is not guarded either."""
         on = np.zeros(self.n_valves)
         m = self._motion(inp)
-        if self._brake is not None and m is not None:
-            v_body, speed, w = m
+        b = self._brake
+        if b is not None and m is not None:
+            v_body, _, _ = m
+            lin, ang = b.v_dir is not None, b.w_sign != 0.0
             B = self.valve_wrench
             opposes = np.zeros(self.n_valves, bool)
-            if speed > self.stop_speed:
+            if lin:
                 opposes |= (B[:2].T @ v_body) < -1e-12
-            if abs(w) > self.stop_rate:
-                opposes |= B[2] * w < -1e-12
-            keep = opposes & ~self._accelerating_valves(v_body, w)
+            if ang:
+                opposes |= B[2] * b.w_sign < -1e-12
+            keep = opposes & ~self._accelerating_valves(v_body if lin else None, b.w_sign if ang else None)
             on = np.where(keep, np.asarray(cmd.on_times, float), 0.0)
-            on = np.minimum(on, max(0.0, self._brake.t_end - cmd.t))
+            on = np.minimum(on, max(0.0, b.t_end - cmd.t))
             on[on < self.min_on_time] = 0.0
         return ValveCommand(cmd.t, on, cmd.period)
 
@@ -582,9 +759,9 @@ class SafetySupervisor:
 
     def filter_valves(self, t: float, cmd: ValveCommand) -> ValveCommand:
         """The valve stage alone (after allocation and modulation of `step`'s wrench),
-        on the inputs of the last `step`: zeros or the burn's valves when tripped or
-        disarmed, accelerating valves removed near the speed limit when armed."""
-        if self.state in (SafetyState.TRIPPED, SafetyState.DISARMED):
+        on the inputs of the last `step`: zeros or the burn's valves in the safe state,
+        accelerating valves removed near the speed limit when armed."""
+        if self.state in SAFE_STATES:
             return self._safe_valves(self._inputs, cmd)
         out, limited = self._armed_valves(self._inputs, cmd)
         if limited and "valves" not in self._limited:
@@ -647,6 +824,7 @@ class SafetySupervisor:
         self.active.clear()
         self._t_trip = self._t_safe = None
         self._hold = None
+        self.stop = None
         self.state = SafetyState.ARMED
         return True
 
@@ -656,7 +834,7 @@ class SafetySupervisor:
 
     def disarm(self, t: float) -> None:
         """Back to the safe-state output without a trip (orderly shutdown)."""
-        self._brake = None
+        self._end_burn(t)
         self.state = SafetyState.DISARMED
 
     @property
@@ -664,8 +842,14 @@ class SafetySupervisor:
         """A braking burn is under way (the safe state is not reached yet)."""
         return self._brake is not None
 
+    @property
+    def stopping(self) -> bool:
+        """A stop has begun (a trip, or control's stop) and not been reset."""
+        return self.stop is not None
+
     def status(self) -> SafetyStatus:
         blocking = tuple(r for r in self.blocking() if r in self.active) if self.active else ()
         return SafetyStatus(self._t, self.state, tuple(self.active), self._t_trip, self._t_safe,
                             self._brake is not None, blocking, self._limited,
-                            self._inputs.error_passive, len(self.history))
+                            self._inputs.error_passive, len(self.history), self.stop,
+                            self.rest.figures() if self.stop is not None else None)

@@ -17,7 +17,7 @@ A scenario file is TOML, SI units (angles in radians):
     gas_mass = true               #   drag_base, drag_object, centroid_offset, thrust_scale,
                                   #   open_delay_scale, close_delay_scale, joint_friction, gas_mass)
     [[faults]]                    # optional, any number
-    kind = "drive_fault"          # one of FAULT_KINDS
+    kind = "drive_fault"          # one of FAULT_KINDS, or a DISTURBANCE_KINDS (base_push)
     t = 12.0                      # seconds after the start, or
     # phase = "P2"                #   at the start of a phase (P1, P2, P3) plus `after` seconds
     params = { joint = "theta2", code = 0x2310 }   # per kind, see FAULT_PARAMS
@@ -61,16 +61,22 @@ ROOM_MARGIN = 0.15  # m kept from the keep-out margin by every foreseeable swept
 NOMINAL_REACH = 0.35  # m, C_B y of the end-effectors in a nominal grasp (for the room check)
 BACK_AWAY = 0.20  # m the robot backs away from the placed rod (P3)
 
+# Faults of the testbed's devices, bus and computer: the fault matrix runs every one.
 FAULT_KINDS = ("estop", "drive_fault", "drive_silent", "imu_silent", "imu_self_test", "camera_dark",
                "markers_occluded",
                "bus_off", "valve_stuck_open", "valve_stuck_closed", "valve_board_ignore", "frame_drop",
                "frame_corrupt", "babble", "overrun_storm")
+# Disturbances of the plant itself, injected the same way (`[[faults]]`): a situation forced
+# on the mission (a push toward the rod), not a device that fails.
+DISTURBANCE_KINDS = ("base_push",)
+INJECTED_KINDS = FAULT_KINDS + DISTURBANCE_KINDS
 # Parameters each fault kind accepts (all optional; `duration` (s) for every kind: absent =
 # until the end of the run). Types: "joint" a JOINT_NAMES entry or a drive node id,
-# "valve" a thrusters.valve name, "ids" a list of CAN ids (frames) or marker ids (markers).
+# "valve" a thrusters.valve name, "ids" a list of CAN ids (frames) or marker ids (markers),
+# "force" [fx, fy] N in the base's frame.
 FAULT_PARAMS: dict[str, dict[str, str]] = {
     "estop": {},
-    "drive_fault": {"joint": "joint", "code": "int"},
+    "drive_fault": {"joint": "joint", "code": "int", "persistent": "bool"},
     "drive_silent": {"joint": "joint"},
     "imu_silent": {},
     "imu_self_test": {},
@@ -84,6 +90,7 @@ FAULT_PARAMS: dict[str, dict[str, str]] = {
     "frame_corrupt": {"how": "corruption", "ids": "ids", "count": "int", "probability": "probability"},
     "babble": {"load": "load"},
     "overrun_storm": {"count": "int", "extra": "seconds"},
+    "base_push": {"force": "force"},
 }
 CORRUPTIONS = ("truncate", "extend", "id", "range")
 PHASES = ("P1", "P2", "P3")
@@ -110,7 +117,7 @@ class _Pose(_Section):
 
 
 class _Fault(_Section):
-    kind: Literal[FAULT_KINDS]  # type: ignore[valid-type]
+    kind: Literal[INJECTED_KINDS]  # type: ignore[valid-type]
     t: Annotated[float, Field(ge=0)] | None = None
     phase: Literal[PHASES] | None = None  # type: ignore[valid-type]
     after: Annotated[float, Field(ge=0)] = 0.0
@@ -260,6 +267,11 @@ def _fault_problems(faults: tuple[Fault, ...], cfg: TestbedConfig) -> list[Probl
                 p.append(Problem(where, f"must be a valve name ({', '.join(valves)})"))
             elif kind == "int" and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
                 p.append(Problem(where, "must be a non-negative integer"))
+            elif kind == "bool" and not isinstance(value, bool):
+                p.append(Problem(where, "must be true or false"))
+            elif kind == "force" and not (isinstance(value, list) and len(value) == 2 and all(
+                    isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in value)):
+                p.append(Problem(where, "must be [fx, fy] in N, the base's frame (e_y its heading)"))
             elif kind == "seconds" and (isinstance(value, bool) or not isinstance(value, int | float)
                                         or value < 0):
                 p.append(Problem(where, "must be a non-negative number of seconds"))

@@ -31,12 +31,13 @@ from testbed.fusion import FusedState, SensorFusion
 from testbed.json_payload import plain
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
-from testbed.model import RobotParams
+from testbed.model import RobotParams, rot
 from testbed.model.geometry import RobotGeometry
 from testbed.plant_io import BusIO, TruthIO, TruthSource, truth_state
 from testbed.realtime import PacedIO
 from testbed.recording import open_run_recording
 from testbed.remote_vision import RemotePipeline
+from testbed.rest import RestWatch
 from testbed.run_tap import RunTap
 from testbed.runtime import RunEnd, Runtime, build_controller
 from testbed.safety import SafetySupervisor
@@ -54,7 +55,8 @@ class RunOptions:
     imperfections: bool = True
     model_error: float = 0.0  # controller's masses/inertias drawn within ±this (relative)
     max_time: float = 900.0  # s of simulated time
-    settle_after_end: float = 1.0  # s simulated after DONE/ABORT (safe state observed)
+    settle_after_end: float = 1.0  # s the base stays at rest (on the estimate) after DONE/ABORT
+    rest_timeout: float = 10.0  # s after a stop began at most (a base that never shows rest)
     record: str | None = None  # write the run's MCAP here (DESIGN §6 "Recording")
     telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
@@ -141,21 +143,22 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     fusion = SensorFusion(cfg, params) if full else None
     source = FusedState(fusion, io) if fusion is not None else TruthSource(io)
     faults = FaultSchedule(cfg, scenario.faults, io) if scenario.faults else None
-    scorer = _Scorer(score, plant, target, io.name, fusion)
+    safety = SafetySupervisor(cfg, params, geometry=geom)
+    scorer = _Scorer(score, plant, target, io.name, fusion, RestWatch(safety.stop_speed, safety.stop_rate))
     tap = open_tap(cfg, scenario, opts, params, plant, io, session) if (opts.record or opts.telemetry) else None
     loop_io = tap.wrap(io) if tap is not None else io
     if opts.pace > 0:
         loop_io = PacedIO(loop_io, opts.pace)
     if fusion is not None:
         source = FusedState(fusion, loop_io)
-    runtime = Runtime(cfg, loop_io, source, controller, SafetySupervisor(cfg, params, geometry=geom),
+    runtime = Runtime(cfg, loop_io, source, controller, safety,
                       observers=[scorer] + ([tap] if tap is not None else []),
                       tick_load=faults.tick_load if faults is not None else None,
                       on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start)
     if tap is not None:
         tap.bind(runtime)
     try:
-        end = runtime.run(opts.max_time, opts.settle_after_end)
+        end = runtime.run(opts.max_time, opts.settle_after_end, opts.rest_timeout)
         bus = io.bus_report()
     except BaseException:
         if tap is not None:
@@ -168,6 +171,7 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         if remote is not None:
             remote.close()
     res = _result(cfg, scenario, opts, end, plant, score, time.perf_counter() - wall0)
+    res["rest"] = scorer.rest_figures()
     res["log"] = opts.record
     res["operator_commands"] = [{"t": e.t, "command": e.reason} | dict(e.detail)
                                 for e in end.events if e.kind == "operator"]
@@ -191,15 +195,48 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
 
 
 class _Scorer:
-    """Scores the run from the mock's truth at every supervisor tick (never fed back)."""
+    """Scores the run from the mock's truth at every supervisor tick (never fed back), and the
+    stop of the base from the tick it began (`rest`, a RestWatch on truth)."""
 
     def __init__(self, score: MissionScore, plant: MockPlant, target: np.ndarray, io_name: str,
-                 fusion: SensorFusion | None):
+                 fusion: SensorFusion | None, rest: RestWatch):
         self.score, self.plant, self.target, self.io_name, self.fusion = score, plant, target, io_name, fusion
         self.nees: dict[str, list[float]] = {"base_pose": [], "object_pose": []}
+        self.rest = rest
+        self._contacts_at_stop = 0
+        self._c_body = np.array(score.cfg.robot.centroid, float)
+
+    def on_stop(self, t: float, stop) -> None:
+        truth = self.plant.truth()
+        self._contacts_at_stop = self.plant.collision_count()
+        self.rest.start(t, stop.cause, self._centroid(truth.q))
+        self._sample_rest(truth)
+
+    def _centroid(self, q: np.ndarray) -> np.ndarray:
+        return q[5:7] + rot(q[4]) @ self._c_body
+
+    def _sample_rest(self, truth, clearance: float | None = None) -> None:
+        q, qd = truth.q, truth.qd
+        r = rot(q[4]) @ self._c_body
+        v = qd[5:7] + qd[4] * np.array([-r[1], r[0]])
+        if clearance is None and not any(truth.grasped):
+            clearance = self.score.geom.clearances(q, truth.object_pose, 0.0).min
+        self.rest.sample(truth.t, self._centroid(q), float(np.hypot(*v)), float(qd[4]),
+                         self.plant.valve_open_mask() == 0, clearance)
+
+    def rest_figures(self) -> dict | None:
+        """`rest` of the result: the stop as the mock's truth shows it, and the contacts
+        after it began."""
+        if not self.rest.started:
+            return None
+        self._sample_rest(self.plant.truth())
+        return self.rest.figures().as_dict() | {
+            "contacts": self.plant.collision_count() - self._contacts_at_stop}
 
     def on_supervisor(self, t: float, state, status, sup: Supervisor) -> None:
         score, truth = self.score, self.plant.truth()
+        if self.rest.started:
+            self._sample_rest(truth)
         score.on_events(status.events)
         for e in status.events:
             if e.kind == "grasp" and e.reason.startswith("contact"):
@@ -264,4 +301,5 @@ def _result(cfg, scenario: Scenario, opts: RunOptions, end: RunEnd, plant: MockP
         "estimation_error": score.estimation_error() if opts.estimator == "ekf" else None,
         "timing": end.timing,
         "safety_trips": end.trips,
+        "stop": None if end.stop is None else end.stop | {"rest_estimate": end.rest},
     }

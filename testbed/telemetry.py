@@ -58,6 +58,7 @@ TOPICS: dict[str, tuple[str, ...]] = {
     "control/commands": ("testbed.commands",),
     "control/errors": ("testbed.errors",),
     "health": ("testbed.health",),
+    "safety": ("testbed.safety",),
     "events": ("testbed.event",),
 }
 # status is declared last: declarations reach a peer in order over its link, so a client
@@ -81,7 +82,7 @@ def topic_rates(cfg: TestbedConfig) -> dict[str, float | str]:
     state = cfg.rates.telemetry_state
     rates: dict[str, float | str] = {k: state for k in TOPICS}
     rates.update({"health": cfg.rates.telemetry_health, "control/phase": ON_CHANGE,
-                  "events": EVERY, "vision/observations": EVERY})
+                  "safety": ON_CHANGE, "events": EVERY, "vision/observations": EVERY})
     return rates
 
 
@@ -221,6 +222,19 @@ def health_payload(t: float, node: str, status: Literal["ok", "degraded", "fault
         "loop": {"period_s": _f(loop_period_s), "max_s": _f(loop_max_s), "overruns": int(overruns)},
         "telemetry_dropped": int(telemetry_dropped),
         "checks": {str(k): check(v) for k, v in (checks or {}).items()}}
+
+
+def safety_payload(status) -> dict:
+    """`safety` from a testbed.safety.SafetyStatus (duck-typed): the stage's state, the latched
+    trips, and the stop of the base as actuated and as the estimate shows it (null before one)."""
+    stop, rest = status.stop, status.rest
+    return _head("testbed.safety", status.t) | {
+        "state": _s(status.state), "active": [_s(r) for r in status.active], "braking": bool(status.braking),
+        "limited": [str(x) for x in status.limited],
+        "stop": None if stop is None else {k: _f(v) if isinstance(v, float) else v
+                                           for k, v in stop.as_dict().items()},
+        "rest": None if rest is None else {k: _f(v) if isinstance(v, float) else v
+                                           for k, v in rest.as_dict().items()}}
 
 
 def event_payload(e: Event) -> dict:
@@ -552,7 +566,7 @@ class Telemetry:
     def serve(self, handlers: Mapping[str, Handler], status: Callable[[], dict],
               clock: Callable[[], float], capacity: int = 32) -> None:
         """Declare config, status and cmd/* queryables; `handlers` maps command names
-        (start, abort, estop, target) to the runtime's callables, `status` gives the
+        (start, abort, estop, target, fault_reset) to the runtime's callables, `status` gives the
         status payload (see status_payload), `clock` the run time for replies.
         Queries wait in ring channels of `capacity` (a flood drops the oldest, never
         blocks zenoh) until `poll`.

@@ -18,3 +18,5 @@ def assert_placed_within_limits(r: dict) -> None:
     assert p["position_error_m"] <= 0.005 and p["orientation_error_rad"] <= math.radians(1.0)
     assert r["min_clearance_m"] > 0.0
     assert [ph["name"] for ph in r["phases"]][:4] == ["alignment", "acquisition", "task", "done"]
+    rest = r["rest"]  # backed away, the run ends with the base at rest (the mock's truth)
+    assert rest["cause"] == "backed_away" and rest["reached"] and rest["contacts"] == 0, rest

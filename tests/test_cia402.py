@@ -325,6 +325,46 @@ def test_emcy_gives_a_typed_fault_and_fault_reset_brings_the_drive_back(rig):
 
 
 
+def test_the_operators_fault_reset_ends_in_an_outcome_cleared(rig):
+    rig.start()
+    rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=20)
+    rig.mock.faults.drive_fault("theta2", 0x2310)
+    rig.run(0.02)
+    assert rig.nodes.reset_fault(rig.t) == ("theta2",)  # the drive in fault, no other
+    n = rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=20)
+    assert n <= 8
+    rig.cycle()
+    (o,) = rig.nodes.drives.new_reset_outcomes()
+    assert o.cleared and (o.joint, o.node_id) == ("theta2", 2) and o.fault.code == 0x2310
+    assert str(o) == "theta2 (node 2): fault reset cleared (theta2 (node 2) emcy 0x2310: continuous over-current)"
+    assert rig.nodes.health().drives.active_faults == [None] * 4
+    assert rig.nodes.reset_fault(rig.t) == ()  # nothing left to reset
+
+
+def test_a_fault_reset_that_leaves_the_drive_in_fault_says_so_and_stops_resetting(rig):
+    """The cause persists (the drive refuses transition 15): within the reset timeout the
+    outcome names the drive and its EMCY, the fault stays latched, and the master stops sending
+    reset edges (no silent retry)."""
+    rig.start()
+    rig.until(lambda: rig.nodes.health().drives.all_enabled, max_cycles=20)
+    rig.mock.faults.drive_fault("theta1p", 0x2310, persistent=True)
+    rig.run(0.02)
+    rig.nodes.new_faults()
+    t0 = rig.t
+    assert rig.nodes.reset_fault(t0, "theta1p") == ("theta1p",)
+    outcomes = []
+    rig.until(lambda: bool(outcomes.extend(rig.nodes.drives.new_reset_outcomes()) or outcomes), max_cycles=60)
+    (o,) = outcomes
+    assert not o.cleared and rig.t - t0 <= rig.nodes.drives.reset_timeout + 2 * DT
+    assert str(o) == ("theta1p (node 3): fault reset still in FAULT "
+                      "(theta1p (node 3) emcy 0x2310: continuous over-current)")
+    assert str(rig.nodes.health().drives.active_faults[2]) == "theta1p (node 3) emcy 0x2310: continuous over-current"
+    edges = rig.mock.drives[2]
+    rig.run(0.2)
+    assert states(rig)[2] == "FAULT" and edges.controlword & od.CW_FAULT_RESET == 0
+    assert rig.nodes.drives.new_reset_outcomes() == []
+
+
 def test_a_drive_faulted_before_start_up_gets_one_reset_and_enables(rig):
     """A fault latched before this run (e.g. the last run's) is reset once by start-up."""
     rig.mock.faults.drive_fault("theta2", 0x2310)  # the cause is gone: the fault is only latched

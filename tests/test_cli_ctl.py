@@ -124,6 +124,18 @@ def test_start_abort_estop_are_accepted_and_carry_the_reason(node):
     assert n.state == "estop"
 
 
+def test_fault_reset_carries_its_joint_and_a_bad_joint_is_exit_2(node):
+    n, ep = node
+    r = ctl("fault-reset", "--connect", ep, "--joint", "theta2", "--reason", "EMCY understood")
+    assert (r.exit_code, r.output) == (0, "fault_reset: accepted\n")
+    assert ctl("fault-reset", "--connect", ep).exit_code == 0  # every drive in fault
+    assert [(c.name, c.joint, c.note) for c in n.seen] == [("fault_reset", "theta2", "EMCY understood"),
+                                                           ("fault_reset", None, "")]
+    r = ctl("fault-reset", "--connect", ep, "--joint", "elbow")
+    assert r.exit_code == 2 and "--joint 'elbow': choose from theta1, theta2, theta1p, theta2p" in r.output
+    assert len(n.seen) == 2
+
+
 def test_a_refusal_is_exit_1_with_the_nodes_reason(node):
     n, ep = node
     assert ctl("start", "--connect", ep).exit_code == 0
@@ -232,6 +244,10 @@ def test_lab_config_viewer_cannot_abort_operator_can(cfg, tmp_path):
         r = ctl("abort", "--connect", ep, "--timeout", "0.5", env=viewer)
         assert (r.exit_code, r.output) == (1, f"abort: refused: no reply from testbed/{cfg.robot.name}/cmd/abort "
                                               "within 0.5 s (no node serving it, or not authorized)\n")
+        r = ctl("fault-reset", "--connect", ep, "--timeout", "0.5", env=viewer)
+        assert (r.exit_code, r.output) == (1, f"fault_reset: refused: no reply from testbed/{cfg.robot.name}/"
+                                              "cmd/fault_reset within 0.5 s (no node serving it, or not "
+                                              "authorized)\n")
         assert ctl("status", "--connect", ep, env=viewer).exit_code == 0  # viewers may read
         r = ctl("abort", "--connect", ep, "--timeout", "0.5", "--user", "intruder", "--password", "x")
         assert (r.exit_code, r.output) == (1, f"error: cannot connect to {ep} (no node listening there, or the "
@@ -240,10 +256,12 @@ def test_lab_config_viewer_cannot_abort_operator_can(cfg, tmp_path):
         r = ctl("abort", "--connect", ep, "--user", "operator", "--password", "op-secret", "--reason", "drill",
                 env=viewer)  # the options override the environment
         assert (r.exit_code, r.output) == (0, "abort: accepted\n")
+        r = ctl("fault-reset", "--connect", ep, "--user", "operator", "--password", "op-secret")
+        assert (r.exit_code, r.output) == (0, "fault_reset: accepted\n")
         # the node's lab TOML as the client's config: its ACL file is the node's business
         # (applied on the client's own link it would drop the reply), its account is used
         lab = tmp_path / "lab.toml"
         lab.write_text(toml_with([ep], acl_file=str(lab_config_path()), user="operator", password="op-secret"))
         r = ctl("estop", "--config", str(lab), "--timeout", "0.5")
         assert (r.exit_code, r.output) == (0, "estop: accepted (valves closed)\n")
-    assert [(c.name, c.note) for c in n.seen] == [("abort", "drill"), ("estop", "")]
+    assert [(c.name, c.note) for c in n.seen] == [("abort", "drill"), ("fault_reset", ""), ("estop", "")]

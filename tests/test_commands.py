@@ -78,6 +78,19 @@ def test_start_abort_accept_empty_or_reason(table):
     assert dispatch("abort", b'{"reason": 3}', h, table) == refuse("abort", "abort: reason must be a string")
 
 
+def test_fault_reset_takes_an_optional_joint_by_name(table):
+    seen: list = []
+    h = recording_handlers(seen)
+    assert dispatch("fault_reset", None, h, table).accepted
+    assert dispatch("fault_reset", b'{"joint": "theta1p", "reason": "EMCY read"}', h, table).accepted
+    assert seen == [Command("fault_reset"), Command("fault_reset", note="EMCY read", joint="theta1p")]
+    assert dispatch("fault_reset", b'{"joint": "elbow"}', h, table) == refuse(
+        "fault_reset", 'fault_reset: joint must be one of theta1, theta2, theta1p, theta2p, got "elbow"')
+    assert dispatch("fault_reset", b'{"node": 2}', h, table) == refuse(
+        "fault_reset", "fault_reset: unexpected field(s) node (allowed: reason, joint)")
+    assert len(seen) == 2
+
+
 def test_estop_is_accepted_whatever_the_payload(table):
     seen: list = []
     h = recording_handlers(seen)
@@ -96,7 +109,7 @@ def test_handler_problems_become_refusals(table):
         "start", "start handler returned str, not a CommandReply")
     assert dispatch("abort", b"", {}, table) == refuse("abort", "abort is not available in this node")
     assert dispatch("launch", b"", {}, table) == refuse(
-        "launch", "unknown command 'launch' (known: start, abort, estop, target)")
+        "launch", "unknown command 'launch' (known: start, abort, estop, target, fault_reset)")
     with pytest.raises(CommandError, match="unknown command"):
         parse_command("launch", b"", table)
 

@@ -269,7 +269,7 @@ def test_commands_are_the_nodes_replies_and_bad_bodies_get_400(node_and_dash):
         400, {"error": "body is not JSON: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)"})
     assert post(url + "abort", b"[1, 2]") == (400, {"error": "body must be a JSON object, got list"})
     assert post(url + "fly", b"{}") == (
-        400, {"error": "unknown command 'fly' (known: start, abort, estop, target)"})
+        400, {"error": "unknown command 'fly' (known: start, abort, estop, target, fault_reset)"})
     assert post(url + "target", b'{"x": NaN, "y": 0, "theta": 0}')[0] == 400
     # an e-stop goes out whatever its body (DESIGN §7)
     assert post(url + "estop", b"garbage") == (200, {"command": "estop", "accepted": True, "reason": "e-stop latched"})

@@ -16,6 +16,7 @@ import json
 import socket
 import struct
 import time
+from dataclasses import replace
 from types import SimpleNamespace
 
 import jsonschema
@@ -39,6 +40,7 @@ from testbed.messages import (
     RobotState,
     ValveState,
 )
+from testbed.safety import SafetySupervisor
 from testbed.telemetry import (
     EVERY,
     TOPICS,
@@ -57,6 +59,7 @@ from testbed.telemetry import (
     open_session,
     phase_payload,
     pose_observation_payload,
+    safety_payload,
     schema_text,
     setpoint_payload,
     state_payload,
@@ -66,6 +69,7 @@ from testbed.telemetry import (
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
 CFG = default_config()
+SAFETY = SafetySupervisor(CFG)  # its status before arming: the `safety` payload with no stop
 ROBOT = CFG.robot.name
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 DEADLINE_S = 12.0
@@ -95,6 +99,7 @@ def _payloads(t: float) -> list[tuple[str, dict]]:
         ("control/errors", errors_payload(t, {"dp1_m": 0.5 - 0.01 * t, "dp2_m": 0.5, "dn_rad": float("nan")})),
         ("health", health_payload(t, "test", "ok", loop_period_s=0.004, loop_max_s=0.005, overruns=0,
                                   checks={"camera_fps": 60.0})),
+        ("safety", safety_payload(replace(SAFETY.status(), t=t))),
         ("events", event_payload(Event(t, "phase", "start", {"from": "init", "to": "alignment"}))),
     ]
 

@@ -84,13 +84,15 @@ def test_recorded_mission_replays_bit_identically(recorded):
 
 # -- 2. a changed controller shows where its commands differ ---------------------------------------
 def test_changed_joint_law_shows_where_commands_differ(recorded, monkeypatch):
-    """The joint loop's torques (between supervisor ticks) scaled by 1.01: the replay must find it."""
+    """The joint loop's torques (between supervisor ticks) scaled by 1.25: the replay must find it.
+    (The RPDOs carry torques in per-mille of the rated 5 N m: the locked joints' few mN m of the
+    first seconds move by whole steps only with a change this large.)"""
     real = replay_mod.build_controller
 
     def changed(*args, **kwargs):
         ctl = real(*args, **kwargs)
         law_torques = ctl.law.joint_torques
-        ctl.law.joint_torques = lambda *a, **k: 1.01 * np.asarray(law_torques(*a, **k), float)
+        ctl.law.joint_torques = lambda *a, **k: 1.25 * np.asarray(law_torques(*a, **k), float)
         return ctl
 
     monkeypatch.setattr(replay_mod, "build_controller", changed)
@@ -100,7 +102,7 @@ def test_changed_joint_law_shows_where_commands_differ(recorded, monkeypatch):
     first = s.differences[0]
     assert set(first["fields"]) == {"joint_torque"}  # only the torques, nothing downstream yet
     got, want = (np.asarray(first["fields"]["joint_torque"][k], float) for k in ("replayed", "recorded"))
-    np.testing.assert_allclose(got, 1.01 * want, rtol=1e-12)
+    np.testing.assert_allclose(got, 1.25 * want, rtol=1e-12)
     assert np.any(want != 0)
     # every tick before the first difference was identical; the first one is a recorded tick
     cmds = _commands(recorded[0])

@@ -103,3 +103,64 @@ def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
     assert (end.outcome, end.reason) == ("aborted", "startup")
     assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: devices not reporting "
                                               f"(drive fault: {fault})")
+
+
+def test_the_laws_integrators_start_from_zero_at_each_maneuver():
+    """Each step of the plan is a new reference: the integrals start from zero there, not from
+    what the last maneuver wound up (they do integrate in between)."""
+    rt, _ = _runtime()
+    sup, law = rt.ctl.supervisor, rt.ctl.law
+    at_step: list[float] = []
+    before: dict[float, np.ndarray] = {}
+    step, integrate = sup.step, law.integrate
+
+    def spy_step(t, state, grippers=None):
+        status = step(t, state, grippers)
+        if any(e.kind == "step" for e in status.events):
+            at_step.append(t)
+        return status
+
+    def spy_integrate(q, sp, dt):
+        before[rt.io.now()] = law.integrals
+        integrate(q, sp, dt)
+
+    sup.step, law.integrate = spy_step, spy_integrate
+
+    def stop_at_16s(t: float, phase: str) -> None:
+        if t >= 16.0:
+            rt.stop_requested = "sigterm"
+
+    rt.on_tick = stop_at_16s
+    rt.run(max_time=60.0)
+    assert len(at_step) >= 4  # rotate, translate, translate_2, preset of the default mission
+    for t in at_step:
+        assert np.all(before[t] == 0.0), (t, before[t])
+    assert max(np.abs(v).max() for v in before.values()) > 1e-4
+
+
+def test_the_first_ctrl_c_is_an_orderly_stop_the_second_one_closes_at_once():
+    """Ctrl-C in the mission: the same stop path as SIGTERM (the base brought to rest, then the
+    settle time); another Ctrl-C during that stop ends the run at once, valves closed."""
+    rt, io = _runtime()
+    hits: list[float] = []
+
+    def interrupt_at(*times: float):
+        pending = list(times)
+
+        def tick(t: float, phase: str) -> None:
+            if pending and t >= pending[0]:
+                hits.append(pending.pop(0))
+                raise KeyboardInterrupt
+        return tick
+
+    rt.on_tick = interrupt_at(6.0)
+    end = rt.run(max_time=60.0)
+    assert (end.outcome, end.reason) == ("aborted", "operator_abort") and len(hits) == 1
+    assert end.stop["cause"] == "operator_abort" and end.stop["braking"]  # it was moving at 6 s
+    assert end.rest["reached"] and end.t_stop >= end.rest["t_s"] + 1.0 - 1e-9
+    rt, io = _runtime()
+    hits.clear()
+    rt.on_tick = interrupt_at(6.0, 6.1)
+    end = rt.run(max_time=60.0)
+    assert len(hits) == 2 and end.reason == "operator_abort" and end.t_stop < 6.2
+    assert np.all(io.valves[-1].on_times == 0.0) and not end.rest["reached"]

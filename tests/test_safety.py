@@ -298,6 +298,9 @@ def test_braking_burn_opposes_velocity_bounded_then_zero(make):
     assert np.linalg.norm(out.wrench.force) == pytest.approx(s.brake_force)
     np.testing.assert_allclose(f_table / np.linalg.norm(f_table), -v0 / np.linalg.norm(v0), atol=1e-12)
     assert s.history[0].t_safe is None  # not safe until the burn ends
+    assert not s.history[0].braking  # planned, not yet actuated
+    s.on_valves_sent(s.filter_valves(T, ValveCommand(T, np.full(8, 0.09), 0.1)))
+    assert s.history[0].braking and s.stop.pulses == 1
     # Integrate the base under the burn: the speed falls, the burn stops at rest.
     m = s.total_mass(False)
     v, t, dt = v0.copy(), T, 0.02
@@ -308,12 +311,30 @@ def test_braking_burn_opposes_velocity_bounded_then_zero(make):
         n += 1
         out = s.step(t, inputs(t, state=state(q, vc=v, sup=s), estop_operator=True), ProposedActuation())
         assert n < 1000
-    t_nominal = (np.linalg.norm(v0) - s.stop_speed) / (s.brake_force / m)  # to the stop speed
-    assert t - T == pytest.approx(t_nominal, abs=dt)
-    assert np.linalg.norm(v) <= s.stop_speed + s.brake_force / m * dt
+    # Full force down to the speed one valve period of it removes (a T), then what stops the
+    # base within a period (m v / T): an exponential with time constant T to the burn's floor.
+    a, T_pwm = s.brake_force / m, s.pwm_period
+    t_nominal = (np.linalg.norm(v0) - a * T_pwm) / a + T_pwm * math.log(a * T_pwm / s.brake_speed)
+    assert t - T == pytest.approx(t_nominal, abs=2 * dt)
+    assert s.brake_speed < s.stop_speed and np.linalg.norm(v) <= s.brake_speed
     assert out.send_valves_now and np.all(out.valves.on_times == 0.0) and np.all(out.wrench.force == 0)
-    assert s.history[0].t_safe == t and s.history[0].braking
-    assert s.status().t_safe == t
+    # the pulse sent at T (90 ms) ended long before: the safe state is the burn's end
+    assert s.history[0].t_safe == t and s.status().t_safe == t and s.stop.t_safe == t
+
+
+def test_the_safe_state_waits_for_the_last_pulse_sent(make):
+    """What was sent, not what was planned: a pulse still on keeps the safe state away."""
+    s = make()
+    st = state(vc=(0.003, 0.0), sup=s)
+    s.step(T, inputs(state=st, estop_operator=True), ProposedActuation())
+    s.on_valves_sent(s.filter_valves(T, ValveCommand(T, np.full(8, 0.05), 0.1)))
+    assert s.braking and s.stop.braking
+    rest = state(vc=(0.0, 0.0), sup=s)
+    out = s.step(T + 0.02, inputs(T + 0.02, state=rest, estop_operator=True), ProposedActuation())
+    assert not out.braking and out.send_valves_now  # the burn is over, its pulse (to T + 50 ms) is not
+    assert s.stop.t_safe is None
+    s.on_valves_sent(out.valves)  # the zeros the runtime sends at once close them
+    assert s.stop.t_safe == T + 0.02 and s.history[0].t_safe == T + 0.02
 
 
 def test_braking_is_time_bounded(make):
@@ -329,6 +350,47 @@ def test_braking_is_time_bounded(make):
         out = s.step(t, inputs(t, state=state(vc=v0, sup=s)), ProposedActuation())
     assert t_end <= t < t_end + 0.02 + 1e-9
     assert np.all(out.valves.on_times == 0.0) and out.send_valves_now
+
+
+def test_a_stop_control_proposes_is_the_same_stop_without_a_trip(make):
+    """The mission ended (an abort of the supervisor or the operator, or done): the same burn,
+    the same safe state, no trip event; the rest watch on the estimate says when it is over."""
+    s = make()
+    moving = state(vc=(0.0, 0.02), sup=s)
+    out = s.step(T, inputs(state=moving), ProposedActuation(stop="operator_abort"))
+    assert out.state is SafetyState.STOPPING and out.braking and out.send_valves_now and not out.events
+    assert s.history == [] and (s.stop.cause, s.stop.tripped, s.stop.burn) == ("operator_abort", False, True)
+    assert out.joints.mode is JointMode.HOLD
+    t = T
+    while out.braking:
+        t = round(t + 0.02, 9)
+        out = s.step(t, inputs(t, state=state(vc=(0.0, 0.0), sup=s)), ProposedActuation(stop="operator_abort"))
+    assert s.stop.t_safe == t and s.status().stop is s.stop
+    for k in range(1, 8):  # at rest on the estimate once its 0.1 s window has settled
+        s.step(t + 0.02 * k, inputs(t + 0.02 * k, state=state(sup=s)), ProposedActuation(stop="operator_abort"))
+    rest = s.status().rest
+    assert rest.reached and t <= rest.t_s <= t + 0.1 and rest.cause == "operator_abort"
+    assert s.reset(t + 0.14) and s.state is SafetyState.ARMED and s.stop is None
+
+
+def test_a_base_pushed_during_the_stop_is_braked_again_within_the_stops_budget(make):
+    """A stop that found the base at rest, then a push: the motion gets a burn, whose bound
+    follows the motion at its fastest; all the burns of the stop last at most max_brake_time."""
+    s = make()
+    out = s.step(T, inputs(estop_operator=True), ProposedActuation())
+    assert not out.braking and not s.stop.burn  # at rest: nothing to brake
+    for k in range(1, 6):
+        s.step(T + 0.02 * k, inputs(T + 0.02 * k, estop_operator=True), ProposedActuation())
+    assert s.rest.at_rest_since is not None
+    t, v, burning = T + 0.1, 0.0, 0.0
+    while t < T + 20.0:
+        t = round(t + 0.02, 9)
+        v = min(v + 0.002, 0.06)  # pushed on: faster and faster, then a steady 60 mm/s
+        out = s.step(t, inputs(t, state=state(vc=(v, 0.0), sup=s), estop_operator=True), ProposedActuation())
+        burning += 0.02 * out.braking
+    assert s.stop.burn and not s.braking
+    # longer than the bound the first instant's 2 mm/s gave (1.5 × 0.08 s), never past the budget
+    assert 1.5 * 0.06 / s.brake_accel() <= burning <= s.max_brake_time + 0.02
 
 
 def test_no_burn_on_bus_off_and_burn_cut_by_it(make):
@@ -424,10 +486,10 @@ def test_filter_valves_is_the_valve_stage_of_the_last_step(make):
     pushes_x = s.valve_wrench[0]
     np.testing.assert_array_equal(out.on_times, np.where(pushes_x > 0, 0.0, 0.03))
     assert s.status().state is SafetyState.LIMITING and "valves" in s.status().limited
-    # the trip tick of a burn closes the period under way; the burn's valves follow
+    # the trip tick of a burn replaces the period under way at once with the burn's valves
     trip = s.step(T + 0.02, inputs(T + 0.02, state=st, estop_operator=True), wrench((0.1, 0.0)))
-    assert trip.braking and trip.send_valves_now and np.all(trip.valves.on_times == 0.0)
-    burn = s.filter_valves(T + 0.1, ValveCommand(T + 0.1, np.full(8, 0.03), 0.1))
+    assert trip.braking and trip.send_valves_now and trip.valves is None
+    burn = s.filter_valves(T + 0.02, ValveCommand(T + 0.02, np.full(8, 0.03), 0.1))
     np.testing.assert_array_equal(burn.on_times, np.where(pushes_x < 0, 0.03, 0.0))
     s2 = make()
     s2.step(T, inputs(bus_off=True), ProposedActuation())

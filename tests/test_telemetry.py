@@ -15,6 +15,7 @@ import sys
 import textwrap
 import threading
 import time
+from dataclasses import replace
 
 import jsonschema
 import numpy as np
@@ -22,6 +23,7 @@ import pytest
 from zenoh_nodes import WAIT, CommandNode, client_cfg, eventually, node_cfg, session, status_when_ready
 
 from testbed.commands import accept, refuse
+from testbed.config import default_config
 from testbed.control.laws import Setpoint
 from testbed.messages import (
     BaseWrench,
@@ -38,6 +40,7 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
+from testbed.safety import ProposedActuation, SafetyInputs, SafetySupervisor
 from testbed.telemetry import (
     TOPICS,
     ChangeFilter,
@@ -63,6 +66,7 @@ from testbed.telemetry import (
     phase_payload,
     query_json,
     record_from_payload,
+    safety_payload,
     schema_names,
     send_command,
     setpoint_payload,
@@ -100,8 +104,21 @@ def sample_payloads(t: float, phase: str = "alignment") -> dict[str, dict]:
         "control/errors": errors_payload(t, {"centroid_m": 0.002, "theta0_rad": float("inf")}),
         "health": health_payload(t, "runtime", "ok", loop_period_s=0.004, loop_max_s=0.0051, overruns=0,
                                  checks={"can": True, "gyro_age_s": 0.004}),
+        "safety": safety_payload(_stopping_status(t)),
         "events": event_payload(Event(t, "phase", "aligned", {"err": np.float64(0.001), "x": np.ones(2)})),
     }
+
+
+def _stopping_status(t: float):
+    """A safety stage braking after an operator e-stop (its status, for the `safety` payload)."""
+    s = SafetySupervisor(default_config())
+    st = RobotState(t=t, q=np.array([1.5, 0.3, 1.5, -0.3, 0.0, 0.0, 0.0]), qd=np.array([0, 0, 0, 0, 0, 0.03, 0]),
+                    object_pose=np.array([0.0, 1.0, 0.0]), object_vel=np.zeros(3))
+    clean = SafetyInputs(t_joints=t, t_gyro=t, t_vision=t, estimate_trusted=True, state=st, clearance=0.2)
+    s.step(t, clean, ProposedActuation())
+    s.arm(t)
+    s.step(t, replace(clean, estop_operator=True), ProposedActuation())
+    return s.status()
 
 
 def validate(payload: dict, allowed: tuple[str, ...] | None = None) -> None:

@@ -1,4 +1,4 @@
-"""`testbed ctl start|abort|estop|target X Y THETA|status`: the operator's client.
+"""`testbed ctl start|abort|estop|target X Y THETA|fault-reset|status`: the operator's client.
 
 Registered on `testbed.cli.main.app` when imported. Each call opens a zenoh session
 in CLIENT mode (it connects, it never listens), multicast scouting off (forced by
@@ -22,11 +22,12 @@ import zenoh
 
 from testbed.cli.main import app, fail, load_or_fail
 from testbed.commands import CommandReply
-from testbed.config import TestbedConfig, ZenohConfig
+from testbed.config import JOINT_NAMES, TestbedConfig, ZenohConfig
 from testbed.telemetry import key, open_session, query_json, send_command
 
 ctl_app = typer.Typer(no_args_is_help=True, add_completion=False,
-                      help="Command a running testbed node over zenoh: start, abort, estop, target, status.")
+                      help="Command a running testbed node over zenoh: start, abort, estop, target, "
+                           "fault-reset, status.")
 app.add_typer(ctl_app, name="ctl")
 
 ENDPOINT_FORM = "PROTOCOL/HOST:PORT such as tcp/127.0.0.1:7447"
@@ -162,6 +163,21 @@ def estop(reason: ReasonOpt = None, config: ConfigOpt = None, connect: ConnectOp
           user: UserOpt = None, password: PasswordOpt = None, timeout: TimeoutOpt = 2.0) -> None:
     """Emergency stop: accepted in any state, acted on within one supervisor tick."""
     _command("estop", _reason(reason), config, connect, user, password, timeout)
+
+
+@ctl_app.command("fault-reset")
+def fault_reset(joint: Annotated[str | None, typer.Option(
+                    "--joint", help=f"the drive to reset ({', '.join(JOINT_NAMES)}); default: every drive "
+                                    "in fault")] = None,
+                reason: ReasonOpt = None, config: ConfigOpt = None, connect: ConnectOpt = None,
+                user: UserOpt = None, password: PasswordOpt = None, timeout: TimeoutOpt = 2.0) -> None:
+    """Reset a latched drive fault (CiA 402 fault reset) while the run holds: waiting for its
+    start, or stopped after the mission. Operators only (the lab ACL). A drive still in FAULT
+    after the reset is an event `fault_reset_failed` naming the drive and its EMCY."""
+    if joint is not None and joint not in JOINT_NAMES:
+        fail(f"--joint {joint!r}: choose from {', '.join(JOINT_NAMES)}")
+    payload = {k: v for k, v in (("joint", joint), ("reason", reason)) if v is not None}
+    _command("fault_reset", payload or None, config, connect, user, password, timeout)
 
 
 # negative coordinates ("-0.5") must be numbers, not unknown options

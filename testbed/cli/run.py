@@ -109,7 +109,8 @@ def run(
         signal.signal(signal.SIGTERM, old)
         io.close()
     res = {"outcome": end.outcome, "reason": end.reason, "t_end": end.t_end, "timing": end.timing,
-           "late_ticks": io.late, "safety_trips": end.trips, "estimator": "ekf", "io": "hardware",
+           "late_ticks": io.late, "safety_trips": end.trips, "stop": end.stop, "rest": end.rest,
+           "estimator": "ekf", "io": "hardware",
            "scheduler": grant.describe(),
            "log": str(log) if log else None}
     tap.finish(end, res)

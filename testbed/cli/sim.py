@@ -42,7 +42,14 @@ def print_summary(res: dict) -> None:
     for trip in res.get("safety_trips") or []:
         tts = trip["time_to_safe_s"]
         t.add_row("safety trip", f"{trip['reason']} at {trip['t_detect']:.3f} s, safe "
-                                 + ("not reached" if tts is None else f"{tts * 1e3:.0f} ms later"))
+                                 + ("not reached" if tts is None else f"{tts * 1e3:.0f} ms later")
+                                 + (" (braking)" if trip.get("braking") else ""))
+    rest = res.get("rest")
+    if rest:
+        speed = rest["speed_m_s"] or 0.0
+        t.add_row("stop of the base", f"{rest['cause']}: " + (
+            f"at rest {rest['t_s'] - rest['t_stop_s']:.2f} s later" if rest["reached"]
+            else f"NOT at rest ({speed * 1e3:.1f} mm/s at the end)") + f", travel {rest['travel_m'] * 1e3:.1f} mm")
     tm = res.get("timing")
     if tm and tm.get("count"):
         t.add_row("controller tick", f"p50 {tm['p50_s'] * 1e3:.2f} ms, p99 {tm['p99_s'] * 1e3:.2f} ms, "
