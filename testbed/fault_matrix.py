@@ -16,7 +16,10 @@ first and the detection bound after the injection. A row passes when all of thes
 - the fault was injected (its phase was reached) and nothing tripped before it;
 - the first trip after it has the expected reason, within the detection bound;
 - the safe state was reached: at once (one joint tick) or after a braking burn no longer
-  than the safety stage's `max_brake_time` (+ one tick);
+  than the safety stage's `max_brake_time` (+ one tick), `braking` meaning valve pulses were
+  sent after the trip;
+- the base came to rest (the result's `rest`, from the mock's truth) if the trip reason allows a
+  braking burn (not in `NO_BRAKE_REASONS`), and nothing touched after the trip;
 - the run ended `aborted` with that reason, no collision, no table violation;
 - the recording reads back (`read_recording`, not tolerant), is complete (footer) and holds
   the run's "run" and "result" metadata, the latter with this run's outcome and reason, and
@@ -192,6 +195,13 @@ class Row:
     braking: bool | None = None
     safe_s: float | None = None  # after the detection
     safe_bound_s: float | None = None
+    burn_allowed: bool | None = None  # the expected reason allows a braking burn
+    rest_reached: bool | None = None  # the mock's truth: at rest at the end (result's `rest`)
+    rest_s: float | None = None  # at rest since, after the detection
+    rest_speed_m_s: float | None = None  # at the end
+    travel_m: float | None = None  # after the trip, until rest
+    clearance_after_m: float | None = None  # least clearance to the rod after the trip (None: held)
+    contacts_after: int | None = None
     outcome: str | None = None
     run_reason: str | None = None
     collisions: int | None = None
@@ -305,6 +315,7 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
                 row.safe = row.safe_s <= row.safe_bound_s + _TIME_EPS
                 if not row.safe:
                     p.append(f"safe state {row.safe_s:.3f} s after detection, bound {row.safe_bound_s:.3f} s")
+            _rest(row, result.get("rest"), first["t_detect"])
     if exp.reason is None:
         if row.outcome not in ("placed", "timeout"):
             p.append(f"outcome {row.outcome} ({row.run_reason}), expected the mission to go on")
@@ -316,6 +327,28 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
     if recording_problem is not None:
         p.append(f"recording: {recording_problem}")
     return row
+
+
+def _rest(row: Row, rest: dict | None, t_detect: float) -> None:
+    """The stop after the trip as the mock's truth shows it: at rest where a burn is allowed,
+    and no contact after the trip."""
+    from testbed.safety import NO_BRAKE_REASONS  # noqa: PLC0415  keeps `testbed --help` fast
+
+    p = row.problems
+    row.burn_allowed = row.expected_reason not in {r.value for r in NO_BRAKE_REASONS}
+    if rest is None:
+        p.append("no stop of the base in the result")
+        return
+    row.rest_reached = bool(rest["reached"])
+    row.rest_s = None if rest["t_s"] is None else rest["t_s"] - t_detect
+    row.rest_speed_m_s = rest["speed_m_s"]
+    row.travel_m, row.clearance_after_m = rest["travel_m"], rest["min_clearance_m"]
+    row.contacts_after = int(rest.get("contacts") or 0)
+    if row.burn_allowed and not row.rest_reached:
+        speed = "?" if rest["speed_m_s"] is None else f"{rest['speed_m_s'] * 1e3:.1f} mm/s"
+        p.append(f"the base did not come to rest ({speed} at the end)")
+    if row.contacts_after:
+        p.append(f"{row.contacts_after} contact(s) after the trip")
 
 
 def _ridden_through(row: Row, result: dict, trips_after: list[dict]) -> None:
@@ -440,8 +473,28 @@ def _ms(v: float | None) -> str:
     return "—" if v is None else f"{v * 1e3:.0f} ms"
 
 
+def _mm(v: float | None) -> str:
+    return "—" if v is None else f"{v * 1e3:.0f} mm"
+
+
+def _rest_cells(r: Row) -> list[str]:
+    """came to rest, travel after trip, min clearance after trip."""
+    if r.rest_reached is None:
+        return ["—", "—", "—"]
+    if r.rest_reached:
+        came = f"yes, {r.rest_s:.2f} s" if r.rest_s is not None else "yes"
+    else:
+        speed = "" if r.rest_speed_m_s is None else f" ({r.rest_speed_m_s * 1e3:.0f} mm/s)"
+        came = ("NO" if r.burn_allowed else "no, no burn") + speed
+    clear = "— (rod held)" if r.clearance_after_m is None else _mm(r.clearance_after_m)
+    if r.contacts_after:
+        clear += f", {r.contacts_after} CONTACT(S)"
+    return [came, _mm(r.travel_m), clear]
+
+
 def _cells(r: Row) -> list[str]:
-    """fault, phase, injected, detected, reason, safe, outcome, recording, result."""
+    """fault, phase, injected, detected, reason, safe, came to rest, travel, clearance after,
+    outcome, recording, result."""
     if r.refused is not None:
         det = f"{'yes' if r.detected else 'NO'}, refused {r.refused} frames"
     elif not r.detected:
@@ -460,12 +513,13 @@ def _cells(r: Row) -> list[str]:
         safe = "—" if r.safe_s is None else f"{'yes' if r.safe else 'NO'}, {_ms(r.safe_s)}" + (
             " braking" if r.braking else "")
     outcome = "exception" if r.exception else f"{r.outcome} ({r.run_reason})"
-    return [r.kind, r.phase, "—" if r.t_inject is None else f"{r.t_inject:.2f} s", det, reason, safe, outcome,
-            "ok" if r.recording_ok else "NO", "pass" if r.passed else "FAIL"]
+    return [r.kind, r.phase, "—" if r.t_inject is None else f"{r.t_inject:.2f} s", det, reason, safe,
+            *_rest_cells(r), outcome, "ok" if r.recording_ok else "NO", "pass" if r.passed else "FAIL"]
 
 
 HEADERS = ["fault", "phase", "injected at", "detected (after injection)", "trip reason", "safe state",
-           "outcome (reason)", "recording", "row"]
+           "came to rest", "travel after trip", "min clearance after trip", "outcome (reason)", "recording",
+           "row"]
 
 
 def rich_table(rows: Iterable[Row]) -> Table:
@@ -500,10 +554,16 @@ def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
         + ", ".join(f"{a:g} s into {p}" for p, a in AFTER.items())
         + ", recorded to `<out>/<fault>-<phase>.mcap`. A row passes when the fault is detected "
         "within its bound with the expected trip reason, the safe state is reached (at once, or "
-        "after a bounded braking burn), the run ends aborted with that reason without contact, "
-        "the recording reads back complete with the run's result, and nothing raised. A fault to "
-        "ride through passes when nothing trips, the mission goes on and every malformed frame the "
-        "mock sent was refused and counted by the master.",
+        "after a bounded braking burn: `braking` means valve pulses went out after the trip), the "
+        "base comes to rest where the reason allows a burn, nothing touches after the trip, the run "
+        "ends aborted with that reason without contact, the recording reads back complete with the "
+        "run's result, and nothing raised. *Came to rest* (since, after the detection), *travel "
+        "after trip* (the farthest the base centroid got from where it was at the trip, until rest) "
+        "and *min clearance after trip* (to the rod, before the grasp) are the mock's truth; the run "
+        "goes on until the estimate shows the base at rest for 1 s, at most 10 s after the trip. "
+        "Where no burn may be tried (`no, no burn`: the valves close at once) the base coasts on at "
+        "the speed it had. A fault to ride through passes when nothing trips, the mission goes on "
+        "and every malformed frame the mock sent was refused and counted by the master.",
         "",
         "| " + " | ".join(HEADERS) + " |",
         "| " + " | ".join("---" for _ in HEADERS) + " |",

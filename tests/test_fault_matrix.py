@@ -4,6 +4,8 @@ check on small MCAP files, and a real two-row matrix through the CLI (2 workers)
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -14,6 +16,7 @@ from testbed.config import default_config
 from testbed.fault_matrix import (
     AFTER,
     DEMAND_WAIT_S,
+    PHASE_MARGIN,
     PHASE_START,
     PHASES,
     check_recording,
@@ -22,7 +25,6 @@ from testbed.fault_matrix import (
     expectations,
     first_demand,
     max_time,
-    safe_bound,
 )
 from testbed.messages import Event, ValveCommand
 from testbed.recording import open_run_recording, read_recording
@@ -36,14 +38,18 @@ T0 = 6.048
 
 
 def result(reason="stale_gyro", t_detect=T0 + 0.016, t_safe=None, braking=False, outcome="aborted",
-           run_reason=None, t_inject=T0, trips=None, kind="imu_silent", **extra) -> dict:
-    """A run_mission result dict with one fault and one trip (as sim.run_mission shapes them)."""
+           run_reason=None, t_inject=T0, trips=None, kind="imu_silent", rest=None, **extra) -> dict:
+    """A run_mission result dict with one fault and one trip (as sim.run_mission shapes them);
+    the base at rest 1.2 s after the trip unless `rest` says otherwise."""
     t_safe = t_detect if t_safe is None else t_safe
+    rest = {"reached": True, "t_s": t_detect + 1.2, "t_stop_s": t_detect, "speed_m_s": 0.0004,
+            "rate_deg_s": 0.05, "travel_m": 0.019, "min_clearance_m": 0.25, "cause": reason,
+            "contacts": 0} | (rest or {})
     trips = trips if trips is not None else [
         {"reason": reason, "t_detect": t_detect, "t_safe": t_safe,
          "time_to_safe_s": None if t_safe is None else t_safe - t_detect, "braking": braking, "detail": {}}]
     return {"outcome": outcome, "reason": run_reason or reason, "collisions": 0, "table_violations": 0,
-            "sim_time_s": 8.0, "wall_time_s": 10.0, "safety_trips": trips,
+            "sim_time_s": 8.0, "wall_time_s": 10.0, "safety_trips": trips, "rest": rest,
             "faults": [] if t_inject is None else [{"t": t_inject, "kind": kind, "injected": True}]} | extra
 
 
@@ -59,8 +65,21 @@ def test_every_kind_has_an_expectation_and_the_matrix_covers_the_phases():
     assert EXP["imu_silent"].detect_bound_s == pytest.approx(0.020 + 3 * TICK)
     assert EXP["overrun_storm"].detect_bound_s == pytest.approx((CFG.safety.overrun_budget + 2) * TICK)
     assert EXP["drive_silent"].reason == "stale_joints"
-    # each row runs long enough for its injection, detection and the longest braking burn
-    assert max_time(CFG, "task") > 41.13 + AFTER["task"] + safe_bound(CFG, True)
+
+
+def test_each_row_runs_past_the_injection_and_detection_the_last_matrix_measured():
+    """`max_time` (a row's run is cut there before a detection) and PHASE_START (when a phase is
+    expected to begin) against the injection times docs/fault-matrix.md measured on the real
+    stack: a mission that got slower injects later, and its rows would read "not injected" or
+    time out before the fault is detected."""
+    text = (Path(__file__).resolve().parent.parent / "docs" / "fault-matrix.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| (\w+) \| (alignment|acquisition|task) \| ([\d.]+) s \|", text, re.M)
+    assert {(k, ph) for k, ph, _ in rows} == {(k, ph) for k in FAULT_KINDS for ph in PHASES}
+    for kind, phase, t in rows:
+        t_inject, e = float(t), EXP[kind]
+        assert t_inject - AFTER[phase] <= PHASE_MARGIN * PHASE_START[phase], (kind, phase)
+        wait = DEMAND_WAIT_S if e.on_demand else 0.0
+        assert max_time(CFG, phase, kind) >= t_inject + wait + e.detect_bound_s, (kind, phase)
 
 
 def test_a_detected_fault_in_bound_safe_at_once_with_a_good_recording_passes():
@@ -140,6 +159,21 @@ def test_the_safe_state_must_be_reached_within_its_bound():
     never = row(result(trips=[{"reason": "stale_gyro", "t_detect": T0 + 0.01, "t_safe": None,
                                "time_to_safe_s": None, "braking": True, "detail": {}}]))
     assert never.problems == ["safe state not reached"]
+
+
+def test_a_burn_reason_must_end_at_rest_and_no_row_may_touch_after_the_trip():
+    drive = dict(reason="drive_fault", kind="drive_fault", braking=True, t_detect=T0 + 0.004, t_safe=T0 + 1.3)
+    r = evaluate("drive_fault", "alignment", EXP["drive_fault"], CFG, result(**drive))
+    assert r.passed, r.problems
+    assert (r.burn_allowed, r.rest_reached) == (True, True) and r.rest_s == pytest.approx(1.2)
+    coasting = result(**drive, rest={"reached": False, "t_s": None, "speed_m_s": 0.0213})
+    r = evaluate("drive_fault", "alignment", EXP["drive_fault"], CFG, coasting)
+    assert r.problems == ["the base did not come to rest (21.3 mm/s at the end)"]
+    # stale_gyro forbids a burn: coasting on is the design's safe state, not a failure
+    r = row(result(rest={"reached": False, "t_s": None, "speed_m_s": 0.031}))
+    assert r.passed and r.burn_allowed is False and r.rest_reached is False
+    touched = row(result(rest={"contacts": 2, "min_clearance_m": 0.0}))
+    assert touched.problems == ["2 contact(s) after the trip"]
 
 
 def test_a_trip_before_the_fault_a_missing_injection_or_contact_fails():
