@@ -7,8 +7,8 @@ the alignment phase). The table of docs/faults is these rows:
 | fault | trip (reason) | detection bound | safe state |
 | --- | --- | --- | --- |
 | hardware e-stop | estop_hardware | next e-stop frame (≤ 50 ms) + 1 tick | valves closed, joints hold |
-| drive fault | drive_fault | EMCY + statusword (≤ 2 ticks) | quick stop, valves closed |
-| drive silent | stale_joints (heartbeat_lost follows) | 3 joint cycles + 1 (16 ms) | joints hold, valves closed |
+| drive fault | drive_fault | EMCY + statusword (≤ 2 ticks) | quick stop, a braking burn to rest, valves closed |
+| drive silent | stale_joints (heartbeat_lost follows) | 3 joint cycles + 1 (16 ms) | joints hold, a braking burn to rest, valves closed |
 | IMU silent | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
 | IMU self-test failed (its frames flagged) | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
 | camera dark | stale_vision | 250 ms + 1 frame | valves closed |
@@ -51,7 +51,9 @@ CASES = {
 def test_fault_reaches_its_safe_state_and_aborts_with_its_reason(kind):
     params, reason, bound = CASES[kind]
     scen = replace(load_scenario("default", CFG), faults=(Fault(kind, t=T_FAULT, params=params),))
-    r = run_mission(CFG, scen, RunOptions(seed=1, max_time=T_FAULT + 4.0))
+    # the stop is bounded at 2 s here (10 s by default): a base that may not be braked coasts
+    # on, and where it comes to rest is tests/test_safe_stop.py's and the fault matrix's matter
+    r = run_mission(CFG, scen, RunOptions(seed=1, max_time=T_FAULT + 4.0, rest_timeout=2.0))
     assert r["outcome"] == "aborted", r["outcome"]
     assert r["reason"] == reason
     trips = r["safety_trips"]
