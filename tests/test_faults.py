@@ -8,7 +8,7 @@ the alignment phase). The table of docs/faults is these rows:
 | --- | --- | --- | --- |
 | hardware e-stop | estop_hardware | next e-stop frame (≤ 50 ms) + 1 tick | valves closed, joints hold |
 | drive fault | drive_fault | EMCY + statusword (≤ 2 ticks) | quick stop, a braking burn to rest, valves closed |
-| drive silent | stale_joints (heartbeat_lost follows) | 3 joint cycles + 1 (16 ms) | joints hold, a braking burn to rest, valves closed |
+| drive silent | stale_joints, then heartbeat_lost | 3 joint cycles + 1 (16 ms) | joints hold, a burn, valves closed |
 | IMU silent | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
 | IMU self-test failed (its frames flagged) | stale_gyro | 20 ms + 1 tick | valves closed (no braking burn) |
 | camera dark | stale_vision | 250 ms + 1 frame | valves closed |

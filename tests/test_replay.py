@@ -60,6 +60,17 @@ def _report(s) -> dict:
     return {k: v for k, v in s.as_dict().items() if k != "wall_time_s"}
 
 
+def _chunk_spans(data: bytes):
+    """(start, end) byte spans of the MCAP Chunk records (opcode 0x06), read from the record
+    framing: opcode (1 byte), content length (uint64 LE), content."""
+    pos = 8  # the magic
+    while pos + 9 <= len(data):
+        op, n = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:
+            yield pos, pos + 9 + n
+        pos += 9 + n
+
+
 def _commands(path) -> list[dict]:
     return [m.data for m in read_recording(path, tolerant=True).messages("control/commands")]
 
@@ -116,10 +127,13 @@ def test_changed_joint_law_shows_where_commands_differ(recorded, monkeypatch):
 def test_truncated_recording_replays_up_to_its_last_chunk(recorded, tmp_path):
     cut = tmp_path / "cut.mcap"
     data = recorded[0].read_bytes()
-    cut.write_bytes(data[: int(0.6 * len(data))])
+    # cut through the middle of the chunk that holds the 60 % mark: where a plain fraction lands
+    # (a chunk, or the message index after it) depends on the recording's exact sizes
+    start, end = next((a, b) for a, b in _chunk_spans(data) if b > 0.6 * len(data))
+    cut.write_bytes(data[: (start + end) // 2])
     with pytest.raises(RecordingError, match=r"cut.mcap: damaged at byte \d+: truncated Chunk record") as e:
         read_recording(cut)
-    assert e.value.offset is not None and 0 < e.value.offset <= 0.6 * len(data)
+    assert e.value.offset == start  # the damaged chunk named at its first byte
     n_cut = len(_commands(cut))
     s = replay(cut)
     assert s.differing_ticks == 0 and s.differences == []

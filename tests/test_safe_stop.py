@@ -60,6 +60,9 @@ def _truth_at(path, t: float):
     return np.array(best["q"]), np.array(best["qd"])
 
 
+SHUTDOWN_ALLOWANCE = 0.05  # s
+
+
 def _centroid_velocity(q, qd) -> np.ndarray:
     r = rot(q[4]) @ SAFETY.c_body
     return qd[5:7] + qd[4] * np.array([-r[1], r[0]])
@@ -111,7 +114,9 @@ def test_a_no_brake_trip_closes_the_valves_at_once_and_they_stay_closed(tmp_path
     # no burn: the base coasts on at its speed, and the run ends at the stop's bound
     rest = r["rest"]
     assert not rest["reached"] and rest["speed_m_s"] > 0.02
-    assert r["sim_time_s"] == pytest.approx(t0 + 2.0, abs=2 * TICK)
+    # the loop ends at the bound; the plant then steps on through the drives' orderly shutdown
+    # on the wire (quick stop, disable, pre-operational: a few SDO round trips, not a tick's work)
+    assert t0 + 2.0 - 2 * TICK <= r["sim_time_s"] <= t0 + 2.0 + 2 * TICK + SHUTDOWN_ALLOWANCE
 
 
 def test_a_monitor_abort_ends_at_rest_without_contact(tmp_path):
