@@ -44,3 +44,13 @@ def lab_users(tmp_path):
     users.write_text("operator:op-secret\nviewer:view-secret\n")
     users.chmod(0o600)
     return users
+
+
+# The suite runs on two xdist workers, which take tests in collection order: the files of long
+# missions go first, so neither worker is left running one alone at the end.
+LONG_FIRST = ("test_fullstack.py", "test_missions_drives.py", "test_faults.py", "test_babble.py",
+              "test_safe_stop.py", "test_run_telemetry.py", "test_replay.py", "test_missions_bus.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONG_FIRST)  # stable: the rest keep their order

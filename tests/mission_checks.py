@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 
 def assert_placed_within_limits(r: dict) -> None:
     assert r["outcome"] == "placed", (r["outcome"], r["reason"])
@@ -20,3 +22,8 @@ def assert_placed_within_limits(r: dict) -> None:
     assert [ph["name"] for ph in r["phases"]][:4] == ["alignment", "acquisition", "task", "done"]
     rest = r["rest"]  # backed away, the run ends with the base at rest (the mock's truth)
     assert rest["cause"] == "backed_away" and rest["reached"] and rest["contacts"] == 0, rest
+
+
+def breadth(*values) -> list:
+    """Parameters run only with `-m slow`: the breadth behind one value CI keeps."""
+    return [pytest.param(v, marks=pytest.mark.slow) for v in values]

@@ -13,7 +13,7 @@ import subprocess
 import sys
 
 import pytest
-from mission_checks import assert_placed_within_limits
+from mission_checks import assert_placed_within_limits, breadth
 
 from testbed.config import default_config
 from testbed.scenario import load_scenario
@@ -28,7 +28,8 @@ def _run(spec: str, imperfections: bool, model_error: float, seed: int | None = 
                                              imperfections=imperfections, model_error=model_error))
 
 
-@pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])
+# CI keeps one ideal-mock case (the imperfect runs below cover every case); the rest are breadth
+@pytest.mark.parametrize("case", ["case1"] + breadth("case2", "case3", "case4"))
 def test_builtin_cases_placed_on_the_ideal_mock(case):
     assert_placed_within_limits(_run(case, imperfections=False, model_error=0.0))
 
@@ -38,7 +39,8 @@ def test_builtin_cases_placed_with_imperfections_and_model_error(case):
     assert_placed_within_limits(_run(case, imperfections=True, model_error=0.10))
 
 
-@pytest.mark.parametrize("seed", range(20))
+# three draws in CI, the other seventeen as breadth (the Monte Carlo campaigns run hundreds)
+@pytest.mark.parametrize("seed", [0, 1, 2] + breadth(*range(3, 20)))
 def test_random_scenarios_placed_with_imperfections_and_model_error(seed):
     assert_placed_within_limits(_run(f"random:{seed}", imperfections=True, model_error=0.10))
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import can
 import pytest
-from mission_checks import assert_placed_within_limits
+from mission_checks import assert_placed_within_limits, breadth
 
 from testbed.config import default_config
 from testbed.drivers.canio import load_dbc
@@ -18,7 +18,8 @@ from testbed.sim import RunOptions, run_mission
 CFG = default_config()
 
 
-@pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])
+# the bus adds nothing case-specific: CI runs case4 (the most maneuvers), the others are breadth
+@pytest.mark.parametrize("case", ["case4"] + breadth("case1", "case2", "case3"))
 def test_builtin_cases_placed_through_the_bus(case):
     scen = load_scenario(case, CFG)
     r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
