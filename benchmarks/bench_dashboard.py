@@ -28,9 +28,9 @@ sys.path.insert(0, str(HERE.parent / "tests"))  # the tests' background mission 
 from background_mission import Mission, estop_if_running  # noqa: E402
 
 from testbed.config import default_config, with_overrides  # noqa: E402
-from testbed.dashboard import Dashboard  # noqa: E402
-from testbed.sim import RunOptions  # noqa: E402
-from testbed.telemetry import Inbox, free_port, loopback, open_session  # noqa: E402
+from testbed.mission.sim import RunOptions  # noqa: E402
+from testbed.telemetry.payloads import Inbox, free_port, loopback, open_session  # noqa: E402
+from testbed.ui.dashboard import Dashboard  # noqa: E402
 
 CFG = default_config()
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",

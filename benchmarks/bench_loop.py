@@ -15,8 +15,8 @@ import argparse
 from collections.abc import Callable
 
 from testbed.config import default_config
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 
 def _line(name: str, r: dict) -> str:

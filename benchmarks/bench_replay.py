@@ -11,7 +11,7 @@ recording its MCAP, once not (the baseline); then replays the recording. Prints 
   ticks, in µs and as a ratio of the two walls; the same with process CPU time, which other
   load on the machine inflates less; and the time spent inside the tap and the recorder,
   timed in the recorded run (wall and thread CPU time; the timers add ~1 µs a call, ~20 calls a tick);
-- closed-loop replay (`testbed.replay.replay`): wall time, speed (run time / wall) and its
+- closed-loop replay (`testbed.recording.replay.replay`): wall time, speed (run time / wall) and its
   ratio to the original run's wall;
 - `republish` at `--speed` to a subscriber session on loopback: the time to open and scan the
   file (start-up), the paced wall time against the ideal run_time / speed (the issue's target:
@@ -30,13 +30,13 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
-from testbed import run_tap
 from testbed.config import default_config
-from testbed.recording import read_recording
-from testbed.replay import replay, republish
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import free_port, key, loopback, open_session
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
+from testbed.recording import run_tap
+from testbed.recording.mcap_file import read_recording
+from testbed.recording.replay import replay, republish
+from testbed.telemetry.payloads import free_port, key, loopback, open_session
 
 WAIT = 10.0  # s, bound of the subscriber's connection and of the last samples' arrival
 

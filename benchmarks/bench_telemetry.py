@@ -43,8 +43,8 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
-from testbed.recording import Recorder
-from testbed.telemetry import (
+from testbed.recording.mcap_file import Recorder
+from testbed.telemetry.payloads import (
     EVERY,
     ON_CHANGE,
     ChangeFilter,

@@ -29,7 +29,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 from testbed.config import default_config  # noqa: E402
-from testbed.realtime import request_realtime  # noqa: E402
+from testbed.loop.realtime import request_realtime  # noqa: E402
 
 
 def steal_jiffies() -> int | None:

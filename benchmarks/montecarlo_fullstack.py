@@ -4,7 +4,7 @@ and ±10 % model error.
     .venv/bin/python benchmarks/montecarlo_fullstack.py [--n 20] [--workers 2] [--out DIR] [--resume]
     .venv/bin/python benchmarks/montecarlo_fullstack.py --summarize DIR
 
-A thin wrapper of `testbed montecarlo --full-stack` (testbed.montecarlo): the same campaign,
+A thin wrapper of `testbed montecarlo --full-stack` (testbed.campaigns.montecarlo): the same campaign,
 outputs and table, plus the estimator's consistency against its χ² intervals.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 from rich.console import Console
 from scipy.stats import chi2
 
-from testbed.montecarlo import RESULTS, Campaign, finish, read_results, run_campaign, summary_table
+from testbed.campaigns.montecarlo import RESULTS, Campaign, finish, read_results, run_campaign, summary_table
 
 
 def main() -> None:

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/montecarlo_truth.py --n 200 [--workers 2] [--model-error 0.1] [--out DIR]
 
-A thin wrapper of `testbed montecarlo --truth` (testbed.montecarlo): the same campaign,
+A thin wrapper of `testbed montecarlo --truth` (testbed.campaigns.montecarlo): the same campaign,
 outputs and table, plus the real-time factor against a baseline measured in the same
 run (the mock's physics stepped alone for the same simulated time, no controller).
 """
@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from testbed.montecarlo import Campaign, finish, run_campaign, summary_table
+from testbed.campaigns.montecarlo import Campaign, finish, run_campaign, summary_table
 
 
 def _physics_baseline(sim_time: float) -> float:
     """Wall seconds for the bare mock physics over `sim_time` simulated seconds."""
     from testbed.config import default_config
+    from testbed.mission.scenario import load_scenario
     from testbed.mocksim.imperfections import Imperfections
     from testbed.mocksim.plant import MockPlant
-    from testbed.scenario import load_scenario
 
     cfg = default_config()
     scen = load_scenario("default", cfg)

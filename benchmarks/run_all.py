@@ -39,7 +39,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from testbed.recording import git_revision
+from testbed.recording.mcap_file import git_revision
 
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:  # the bench_* modules import each other by their plain names
@@ -238,7 +238,7 @@ def bench_mock(s: dict) -> list[Row]:
 def bench_can(s: dict) -> list[Row]:
     import bench_can
 
-    from testbed.drivers.od import Mode
+    from testbed.canproto.od import Mode
 
     rows = []
     for mode in (Mode.CST, Mode.CSP):

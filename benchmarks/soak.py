@@ -4,7 +4,7 @@
                                         [--rt-priority 20] [--pace 1.0] [--no-trim] [--out FILE]
 
 Runs `random:SEED` scenarios (SEED = --seed, --seed + 1, ...) one after another in this
-process, each exactly as the full-stack Monte Carlo campaign runs it (`testbed.montecarlo.
+process, each exactly as the full-stack Monte Carlo campaign runs it (`testbed.campaigns.montecarlo.
 run_one`: all mock imperfections on, the CAN bus, camera, vision and EKF, the controller's
 model off by `--model-error`, the campaign's default), starting a new mission while less than `--minutes` of
 wall time has passed (so the soak overruns the budget by at most one mission). After each
@@ -22,7 +22,7 @@ Reports: RSS after the warm-up (the first mission) and at the end, the growth af
 (MB/hour), per mission the outcome and the measured tick p50/p99/max, the measured tick
 histogram over the whole soak, and the overruns.
 
-Two overrun counts exist in the runtime (testbed/runtime.py):
+Two overrun counts exist in the runtime (testbed/loop/runtime.py):
 - measured: the result's `timing.overruns_total` is `TickTimer`'s count of ticks whose
   measured wall time exceeded the 4 ms budget (the deadline monitor's histogram);
 - safety: `Runtime._account_overrun` feeds the safety stage with the *injected* tick time
@@ -40,7 +40,7 @@ waiting for the GIL, or blocked in a system call or a page fault.
 so a soak's missions count towards a campaign: the runs are deterministic, the same bit for
 bit as a campaign worker's (pacing and scheduling change only the wall clock).
 
-The loop runs as it does on the testbed (testbed/realtime.py): under SCHED_FIFO at
+The loop runs as it does on the testbed (testbed/loop/realtime.py): under SCHED_FIFO at
 `--rt-priority` (0: the normal scheduler; a refusal is reported and the soak goes on) and
 paced to at most `--pace` x real time, so that the process sleeps for its spare time, as the
 hardware loop does, and is never throttled by the kernel's real-time limit. The simulated runs
@@ -67,13 +67,13 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-import testbed.runtime
+import testbed.loop.runtime
+from testbed.campaigns.montecarlo import Campaign, run_one
 from testbed.config import default_config
 from testbed.json_payload import encode
-from testbed.montecarlo import Campaign, run_one
-from testbed.realtime import request_realtime
-from testbed.sim import RunOptions
-from testbed.timing import TickHistogram, TickTimer
+from testbed.loop.realtime import request_realtime
+from testbed.loop.timing import TickHistogram, TickTimer
+from testbed.mission.sim import RunOptions
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -144,12 +144,12 @@ def capturing_tick_timers():
             super().__init__(*args, **kwargs)
             made.append(self)
 
-    saved = testbed.runtime.TickTimer
-    testbed.runtime.TickTimer = Captured
+    saved = testbed.loop.runtime.TickTimer
+    testbed.loop.runtime.TickTimer = Captured
     try:
         yield made
     finally:
-        testbed.runtime.TickTimer = saved
+        testbed.loop.runtime.TickTimer = saved
 
 
 def merge_into(total: TickHistogram, h: TickHistogram) -> None:

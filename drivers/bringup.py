@@ -22,11 +22,11 @@ import can
 import canopen
 import numpy as np
 
+from testbed.canproto import od
+from testbed.canproto.od import State402
 from testbed.config import JOINT_NAMES, TestbedConfig
-from testbed.drivers import od
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.drive_setup import default_position_limits
-from testbed.drivers.od import State402
 from testbed.messages import JointCommand, JointMode
 
 SCAN_OBJECTS: tuple[tuple[int, int, str, str], ...] = (

@@ -3,7 +3,7 @@
 `FrameNamer(cfg).name(msg)` gives a `FrameName`: what the frame is (its DBC
 message, or NMT, SYNC, EMCY, heartbeat, a PDO of a drive with its mapped
 objects, an SDO request or response with the object it addresses, an error
-frame) and what it carries, decoded. The DBC (drivers/testbed.dbc) wins where
+frame) and what it carries, decoded. The DBC (testbed/canproto/testbed.dbc) wins where
 an id is both (the IMU's 0x180 is no drive's TPDO: node 0 does not exist).
 The drives' PDO contents follow `cia402.PDO_LAYOUT` and their object names
 `od.drive_object_dictionary`, the definitions the driver and the mock share.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import can
 
+from testbed.canproto import od
 from testbed.config import TestbedConfig
-from testbed.drivers import od
 from testbed.drivers.canio import load_dbc
 from testbed.drivers.cia402 import PDO_LAYOUT
 

@@ -32,10 +32,10 @@ import can
 import cantools
 import numpy as np
 
+from testbed.canproto.od import Mode
 from testbed.config import VALVE_CMD_MAX_ON, VALVE_CMD_UNIT, TestbedConfig
 from testbed.drivers.bus import BadFrames, BusHealth, CanBus, check_frame_length
 from testbed.drivers.cia402 import DriveFault, DriveHealth, JointDrives
-from testbed.drivers.od import Mode
 from testbed.messages import (
     GripperCommand,
     GripperState,
@@ -61,7 +61,7 @@ class EstopState:
 
 def load_dbc(cfg: TestbedConfig) -> cantools.database.can.Database:
     """The testbed DBC, with the IMU frame on `cfg.imu.can_id`."""
-    text = resources.files("testbed.drivers").joinpath(DBC_FILE).read_text(encoding="utf-8")
+    text = resources.files("testbed.canproto").joinpath(DBC_FILE).read_text(encoding="utf-8")
     db = cantools.database.load_string(text, database_format="dbc")
     db.get_message_by_name("IMU_RATE").frame_id = cfg.imu.can_id
     db.refresh()

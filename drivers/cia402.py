@@ -59,13 +59,13 @@ import canopen
 import numpy as np
 from canopen.emcy import EmcyError
 
+from testbed.canproto import od
+from testbed.canproto.od import Mode, State402
+from testbed.canproto.units import DriveScaling, joint_rated_torque
 from testbed.config import JOINT_NAMES, DriveConfig, TestbedConfig
 from testbed.drivers import drive_setup as setup
-from testbed.drivers import od
 from testbed.drivers.bus import BadFrames, CanBus, check_frame_length
 from testbed.drivers.drive_setup import PDO_LAYOUT, SYNC_TRANSMISSION, DrivePlan, SdoStep
-from testbed.drivers.od import Mode, State402
-from testbed.drivers.units import DriveScaling, joint_rated_torque
 from testbed.messages import JointCommand, JointMeasurement, JointMode
 
 __all__ = ["PDO_LAYOUT", "SYNC_TRANSMISSION", "DriveFault", "DriveHealth", "DriveStartError",

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 
 from canopen import objectdictionary as odm
 
+from testbed.canproto import od
+from testbed.canproto.od import Mode
+from testbed.canproto.units import DriveScaling, velocity_unit_code, velocity_unit_name
 from testbed.config import DriveConfig, TestbedConfig
-from testbed.drivers import od
-from testbed.drivers.od import Mode
-from testbed.drivers.units import DriveScaling, velocity_unit_code, velocity_unit_name
 
 #: PDO mapping the master writes: (PDO number 1-4, [(index, subindex, bits), ...]).
 #: RPDO1 is sent every cycle, RPDO2 only in CSP. TPDOs are sent on every SYNC.

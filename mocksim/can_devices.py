@@ -77,7 +77,7 @@ class PlantPort(Protocol):
 
 def load_dbc(cfg: TestbedConfig) -> cantools.database.can.Database:
     """The DBC of `testbed.drivers`, with the IMU frame on `cfg.imu.can_id`."""
-    text = resources.files("testbed.drivers").joinpath("testbed.dbc").read_text(encoding="utf-8")
+    text = resources.files("testbed.canproto").joinpath("testbed.dbc").read_text(encoding="utf-8")
     db = cantools.database.load_string(text, database_format="dbc")
     db.get_message_by_name("IMU_RATE").frame_id = cfg.imu.can_id
     db.refresh()

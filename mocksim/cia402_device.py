@@ -1,7 +1,7 @@
 """Mock CiA 402 joint drive answering on the CAN wire.
 
 Built on `canopen.LocalNode` (its SDO server and NMT slave) with the drive's
-object dictionary from `testbed.drivers.od`, the one definition both sides
+object dictionary from `testbed.canproto.od`, the one definition both sides
 use. What the drive does on top:
 
 - PDO mapping honoured: the layouts are read from the dictionary as the
@@ -40,10 +40,10 @@ import numpy as np
 from canopen import objectdictionary as odm
 from canopen.sdo import SdoAbortedError
 
+from testbed.canproto import od
+from testbed.canproto.od import Mode, State402
+from testbed.canproto.units import DriveScaling, motor_rated_mNm
 from testbed.config import DriveConfig, TestbedConfig
-from testbed.drivers import od
-from testbed.drivers.od import Mode, State402
-from testbed.drivers.units import DriveScaling, motor_rated_mNm
 from testbed.model import DualArmModel, RobotParams
 
 

@@ -27,9 +27,9 @@ import math
 
 from canopen import objectdictionary as odm
 
-from testbed.drivers import od
-from testbed.drivers.od import Mode, State402
-from testbed.drivers.units import DriveScaling, joint_rated_torque, velocity_unit_name
+from testbed.canproto import od
+from testbed.canproto.od import Mode, State402
+from testbed.canproto.units import DriveScaling, joint_rated_torque, velocity_unit_name
 from testbed.mocksim.cia402_device import MockDrive
 
 _RPM = {"rpm": 1.0, "0.1rpm": 0.1, "0.01rpm": 0.01, "0.001rpm": 0.001}

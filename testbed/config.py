@@ -26,7 +26,7 @@ Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 Vec2 = tuple[float, float]
 JOINT_NAMES = ("theta1", "theta2", "theta1p", "theta2p")
-VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (drivers/testbed.dbc)
+VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (testbed/canproto/testbed.dbc)
 VALVE_CMD_MAX_ON = 0.100  # s: the largest on-time VALVE_CMD's ON_TIME_k fields carry
 
 
@@ -137,7 +137,7 @@ class DriveConfig(_Section):
     position_limits: tuple[float, float] | None = None
 
     # The drive's device description (EDS or DCF), relative to this file; default: the
-    # built-in dictionary of drivers/od.py.
+    # built-in dictionary of testbed/canproto/od.py.
     eds: str | None = None
 
     # Extra start-up writes [index, subindex, value], after the standard ones.
@@ -413,7 +413,7 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("thrusters.min_on_time", "must be <= thrusters.pwm_period"))
     if t.resolution > t.pwm_period:
         p.append(Problem("thrusters.resolution", "must be <= thrusters.pwm_period"))
-    # VALVE_CMD (drivers/testbed.dbc) carries each on-time in whole milliseconds, 0-100 ms.
+    # VALVE_CMD (testbed/canproto/testbed.dbc) carries each on-time in whole milliseconds, 0-100 ms.
     if t.pwm_period > VALVE_CMD_MAX_ON + 1e-12:
         p.append(Problem("thrusters.pwm_period", f"{t.pwm_period * 1e3:g} ms is longer than VALVE_CMD can carry: "
                                                  "on-times are 7-bit milliseconds, at most 100 ms"))

@@ -9,9 +9,9 @@ import zenoh
 from zenoh_nodes import eventually
 
 from testbed.config import TestbedConfig
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import loopback, open_session, query_json, send_command
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
+from testbed.telemetry.payloads import loopback, open_session, query_json, send_command
 
 
 class Mission:

@@ -129,7 +129,7 @@ def sim_insecure(seen: dict) -> None:
     import zenoh
 
     from testbed.config import default_config
-    from testbed.telemetry import key, open_session, query_json, send_command
+    from testbed.telemetry.payloads import key, open_session, query_json, send_command
 
     cfg = default_config()
     port = free_port()

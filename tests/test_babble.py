@@ -8,10 +8,10 @@ from dataclasses import replace
 
 import pytest
 
+from testbed.campaigns.fault_matrix import evaluate, expectations
 from testbed.config import default_config
-from testbed.fault_matrix import evaluate, expectations
-from testbed.scenario import Fault, load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import Fault, load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 RUN_S = 4.0

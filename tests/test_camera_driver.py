@@ -186,7 +186,7 @@ def test_run_and_vision_open_the_camera_with_the_configured_settings():
     assert refused_lines(cam) == [] and isinstance(cam, Camera)
     import inspect
 
-    from testbed import hardware
+    from testbed.backends import hardware
     from testbed.cli import vision
 
     assert "open_camera(camera, cfg, clock=self.clock)" in inspect.getsource(hardware.HardwareIO)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from test_cia402 import DT, FakePlant, Rig
 
+from testbed.canproto.od import Mode
 from testbed.config import with_overrides
 from testbed.drivers.bus import (
     ACTIVE,
@@ -25,7 +26,6 @@ from testbed.drivers.bus import (
     frame_bits,
 )
 from testbed.drivers.canio import CanNodes, load_dbc
-from testbed.drivers.od import Mode
 from testbed.messages import JointCommand, JointMode, ValveCommand
 from testbed.mocksim.can_devices import MockCanNetwork
 

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 from canopen.profiles.p402 import BaseNode402
 
-from testbed.drivers import od
+from testbed.canproto import od
+from testbed.canproto.od import Mode, State402
+from testbed.canproto.units import DriveScaling
 from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.cia402 import PDO_LAYOUT, DriveFault, DriveStartError
-from testbed.drivers.od import Mode, State402
-from testbed.drivers.units import DriveScaling
 from testbed.messages import JointCommand, JointMode
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia

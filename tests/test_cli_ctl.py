@@ -22,7 +22,7 @@ import testbed.cli.ctl  # noqa: F401  registers `testbed ctl`
 from testbed.cli.ctl import client_zenoh, parse_endpoint, status_lines
 from testbed.cli.main import app
 from testbed.config import default_toml_text
-from testbed.telemetry import (
+from testbed.telemetry.payloads import (
     free_port,
     lab_config_path,
     loopback,

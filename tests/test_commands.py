@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from testbed.commands import (
+from testbed.telemetry.commands import (
     COMMANDS,
     Command,
     CommandError,
@@ -21,7 +21,7 @@ from testbed.commands import (
     parse_target,
     refuse,
 )
-from testbed.telemetry import load_schema
+from testbed.telemetry.payloads import load_schema
 
 
 @pytest.fixture

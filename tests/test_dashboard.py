@@ -22,16 +22,15 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from testbed.commands import accept, parse_target
 from testbed.config import default_config
-from testbed.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 from testbed.messages import Event, RobotState
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 from testbed.model import DualArmModel, RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.replay import republish
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import (
+from testbed.recording.replay import republish
+from testbed.telemetry.commands import accept, parse_target
+from testbed.telemetry.payloads import (
     EVERY,
     TOPICS,
     Telemetry,
@@ -46,6 +45,7 @@ from testbed.telemetry import (
     state_payload,
     status_payload,
 )
+from testbed.ui.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 
 CFG = default_config()
 ROBOT = CFG.robot.name

@@ -21,9 +21,9 @@ from background_mission import Mission, estop_if_running, status_of
 from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
-from testbed.dashboard import Dashboard
-from testbed.sim import RunOptions
-from testbed.telemetry import free_port, lab_config_path, loopback
+from testbed.mission.sim import RunOptions
+from testbed.telemetry.payloads import free_port, lab_config_path, loopback
+from testbed.ui.dashboard import Dashboard
 
 CFG = default_config()
 ROBOT = CFG.robot.name
@@ -140,7 +140,7 @@ def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tm
 
 
 def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browser, lab_users, monkeypatch):
-    import testbed.sim as sim
+    import testbed.mission.sim as sim
 
     port = free_port()
     lab = str(lab_config_path())

@@ -1,4 +1,4 @@
-"""The dashboard takes commands only from its own page (testbed.same_origin), seen with raw
+"""The dashboard takes commands only from its own page (testbed.ui.same_origin), seen with raw
 HTTP (http.client: every header is the test's): against a real mission waiting for its
 start, each foreign request is refused 403 with its one-line reason, counted, and never
 reaches the node, which stays waiting; the page's own kind of request still commands it.
@@ -17,10 +17,10 @@ from background_mission import Mission, estop_if_running, status_of
 from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
-from testbed.dashboard import Dashboard
-from testbed.same_origin import CSRF_HEADER, CsrfTokens, SameOrigin, split_host
-from testbed.sim import RunOptions
-from testbed.telemetry import free_port, loopback
+from testbed.mission.sim import RunOptions
+from testbed.telemetry.payloads import free_port, loopback
+from testbed.ui.dashboard import Dashboard
+from testbed.ui.same_origin import CSRF_HEADER, CsrfTokens, SameOrigin, split_host
 
 CFG = default_config()
 ROBOT = CFG.robot.name

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command
-from testbed.bench import Bench
+from testbed.backends.bench import Bench
 from testbed.cli.devices import fire
 from testbed.cli.main import app
 from testbed.config import default_config

@@ -1,8 +1,8 @@
 """The operator documentation in docs/ against the code it describes.
 
 - docs/configuration.md is exactly what tools/gen_config_reference.py generates now;
-- every telemetry topic (testbed.telemetry.TOPICS), queryable, payload schema and operator
-  command (testbed.commands.COMMANDS) is in docs/telemetry.md, every safety trip reason in
+- every telemetry topic (testbed.telemetry.payloads.TOPICS), queryable, payload schema and operator
+  command (testbed.telemetry.commands.COMMANDS) is in docs/telemetry.md, every safety trip reason in
   docs/troubleshooting.md, every CLI command registered on the app in docs/README.md;
 - every relative link in docs/*.md points at a file that exists (and a heading that exists,
   for links with an anchor).
@@ -18,9 +18,9 @@ import pytest
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command on the app
 from testbed.cli.main import app
-from testbed.commands import COMMANDS
-from testbed.safety import TripReason
-from testbed.telemetry import QUERYABLES, TOPICS, schema_names
+from testbed.loop.safety import TripReason
+from testbed.telemetry.commands import COMMANDS
+from testbed.telemetry.payloads import QUERYABLES, TOPICS, schema_names
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"

@@ -29,9 +29,9 @@ from drive_helpers import VENDOR_EDS, vendor_doc, write_config
 from test_cia402 import FakePlant
 from zenoh_nodes import eventually
 
+from testbed.canproto import od
+from testbed.canproto.od import State402
 from testbed.config import load_config
-from testbed.drivers import od
-from testbed.drivers.od import State402
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia
 

@@ -16,11 +16,12 @@ import pytest
 from drive_helpers import VENDOR_EDS, RigIO, vendor_config, vendor_doc
 from test_cia402 import Rig
 
+from testbed.canproto import od
+from testbed.canproto.od import Mode, State402
 from testbed.config import ConfigError, load_config, parse_config
-from testbed.drivers import bringup, od
+from testbed.drivers import bringup
 from testbed.drivers.cia402 import DriveStartError, dry_run_plans
 from testbed.drivers.drive_setup import PDO_LAYOUT
-from testbed.drivers.od import Mode, State402
 from testbed.messages import JointCommand, JointMode
 
 JOINTS = ("theta1", "theta2", "theta1p", "theta2p")

@@ -1,4 +1,4 @@
-"""Joint SI units <-> drive units (drivers/units.py): a round trip for every unit and sign."""
+"""Joint SI units <-> drive units (testbed/canproto/units.py): a round trip for every unit and sign."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from testbed.config import DriveConfig, default_config
-from testbed.drivers.units import (
+from testbed.canproto.units import (
     VELOCITY_UNIT_CODES,
     DriveScaling,
     joint_rated_torque,
@@ -19,6 +18,7 @@ from testbed.drivers.units import (
     velocity_unit_code,
     velocity_unit_name,
 )
+from testbed.config import DriveConfig, default_config
 
 BASE = default_config().drives[0]  # gear 100, 4096 counts/rev, rated 5 N m, max 10 N m
 VELOCITY_UNITS = typing.get_args(typing.get_args(DriveConfig.model_fields["velocity_unit"].annotation)[0])

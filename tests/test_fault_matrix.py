@@ -10,10 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from testbed.cli import faults  # noqa: F401  registers `testbed faults`
-from testbed.cli.main import app
-from testbed.config import default_config
-from testbed.fault_matrix import (
+from testbed.campaigns.fault_matrix import (
     AFTER,
     DEMAND_WAIT_S,
     PHASE_MARGIN,
@@ -26,10 +23,13 @@ from testbed.fault_matrix import (
     first_demand,
     max_time,
 )
+from testbed.cli import faults  # noqa: F401  registers `testbed faults`
+from testbed.cli.main import app
+from testbed.config import default_config
 from testbed.messages import Event, ValveCommand
-from testbed.recording import open_run_recording, read_recording
-from testbed.scenario import FAULT_KINDS
-from testbed.telemetry import commands_payload, event_payload
+from testbed.mission.scenario import FAULT_KINDS
+from testbed.recording.mcap_file import open_run_recording, read_recording
+from testbed.telemetry.payloads import commands_payload, event_payload
 
 CFG = default_config()
 EXP = expectations(CFG)
@@ -252,13 +252,13 @@ def test_two_faults_at_alignment_through_the_cli(tmp_path):
 
 
 def test_a_run_that_raises_is_a_failed_row_not_a_crash(tmp_path, monkeypatch):
-    import testbed.sim
+    import testbed.mission.sim
 
     def boom(cfg, scenario, opts):
         f = scenario.faults[0]
         raise RuntimeError(f"the plant exploded {f.after:g} s into {f.phase}")
 
-    monkeypatch.setattr(testbed.sim, "run_mission", boom)
+    monkeypatch.setattr(testbed.mission.sim, "run_mission", boom)
     out = tmp_path / "faults"
     r = CliRunner().invoke(app, ["faults", "--phases", "task,alignment", "--kinds", "bus_off", "--workers", "1",
                                  "--out", str(out)])

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from testbed.backends.mock import BusIO, TruthSource
 from testbed.config import default_config
+from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.safety import SafetySupervisor, TripReason
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, make_plant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.plant_io import BusIO, TruthSource
-from testbed.runtime import RunEnd, Runtime, build_controller
-from testbed.safety import SafetySupervisor, TripReason
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, make_plant
 
 CFG = default_config()
 

@@ -25,8 +25,8 @@ from dataclasses import replace
 import pytest
 
 from testbed.config import default_config
-from testbed.scenario import Fault, load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import Fault, load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 T_FAULT = 6.0

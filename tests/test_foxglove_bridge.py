@@ -28,8 +28,8 @@ from testbed.cli import bridge as _bridge_cli  # noqa: F401  registers the comma
 from testbed.cli.ctl import client_zenoh
 from testbed.cli.main import app
 from testbed.config import default_config
-from testbed.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT, FoxgloveBridge
 from testbed.json_payload import encode
+from testbed.loop.safety import SafetySupervisor
 from testbed.messages import (
     Event,
     GripperState,
@@ -40,8 +40,7 @@ from testbed.messages import (
     RobotState,
     ValveState,
 )
-from testbed.safety import SafetySupervisor
-from testbed.telemetry import (
+from testbed.telemetry.payloads import (
     EVERY,
     TOPICS,
     Telemetry,
@@ -65,6 +64,7 @@ from testbed.telemetry import (
     state_payload,
     valves_payload,
 )
+from testbed.ui.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT, FoxgloveBridge
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 

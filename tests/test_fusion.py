@@ -1,4 +1,4 @@
-"""Sensor fusion wiring (testbed.fusion): which vision results reach the EKF."""
+"""Sensor fusion wiring (testbed.loop.fusion): which vision results reach the EKF."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 
 from testbed.config import default_config
 from testbed.estimation.vision import VisionResult
-from testbed.fusion import SensorFusion
+from testbed.loop.fusion import SensorFusion
 from testbed.messages import PoseObservation, RobotState
 
 CFG = default_config()

@@ -1,4 +1,4 @@
-"""Where the servers may listen (testbed.listen_guard): loopback freely; off loopback only with
+"""Where the servers may listen (testbed.telemetry.listen_guard): loopback freely; off loopback only with
 the lab config or --insecure-listen; a users file of the node's own, mode 0600.
 
 Nothing here binds an address off loopback: the refusals happen before any bind, and the
@@ -22,7 +22,8 @@ import testbed.cli.sim  # noqa: F401
 from testbed.cli import bridge as _bridge  # noqa: F401
 from testbed.cli.main import app
 from testbed.config import default_config, default_toml_text
-from testbed.listen_guard import (
+from testbed.recording.run_tap import RunTap
+from testbed.telemetry.listen_guard import (
     ListenRefused,
     acl_enabled,
     check_http,
@@ -32,8 +33,7 @@ from testbed.listen_guard import (
     is_loopback,
     off_loopback,
 )
-from testbed.run_tap import RunTap
-from testbed.telemetry import free_port, lab_config_path, loopback
+from testbed.telemetry.payloads import free_port, lab_config_path, loopback
 
 CFG = default_config()
 RUNNER = CliRunner()

@@ -16,8 +16,8 @@ import pytest
 from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 

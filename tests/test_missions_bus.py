@@ -12,8 +12,8 @@ from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
 from testbed.drivers.canio import load_dbc
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 

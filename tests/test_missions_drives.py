@@ -7,10 +7,10 @@ import pytest
 from drive_helpers import vendor_config
 from mission_checks import assert_placed_within_limits
 
-from testbed.drivers import od
-from testbed.drivers.od import State402
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.canproto import od
+from testbed.canproto.od import State402
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 
 def _statusword_state(data: bytes) -> State402 | None:

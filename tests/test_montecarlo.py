@@ -13,10 +13,10 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-import testbed.montecarlo as mc
+import testbed.campaigns.montecarlo as mc
 from testbed.cli import montecarlo, sim  # noqa: F401  registers the commands
 from testbed.cli.main import app
-from testbed.scenario import load_scenario, random_scenario
+from testbed.mission.scenario import load_scenario, random_scenario
 
 RUNNER = CliRunner()
 QUIET = Console(file=open("/dev/null", "w"))  # noqa: SIM115  the progress bar, not under test

@@ -1,4 +1,4 @@
-"""The loop's real-time scheduling and the mock's pacing (testbed/realtime.py), on fake clocks."""
+"""The loop's real-time scheduling and the mock's pacing (testbed/loop/realtime.py), on fake clocks."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from testbed.cli.main import app
-from testbed.realtime import PacedIO, RealtimeGrant, request_realtime
+from testbed.loop.realtime import PacedIO, RealtimeGrant, request_realtime
 
 
 class LockstepIO:

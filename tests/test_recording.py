@@ -15,8 +15,15 @@ import pytest
 from mcap.reader import make_reader
 
 from testbed.messages import JointMeasurement, RobotState
-from testbed.recording import CAN_TOPIC, Recorder, RecordingError, git_revision, open_run_recording, read_recording
-from testbed.telemetry import joints_payload, schema_text, state_payload
+from testbed.recording.mcap_file import (
+    CAN_TOPIC,
+    Recorder,
+    RecordingError,
+    git_revision,
+    open_run_recording,
+    read_recording,
+)
+from testbed.telemetry.payloads import joints_payload, schema_text, state_payload
 
 
 def _state(i: int) -> RobotState:
@@ -77,8 +84,8 @@ _WRITER = textwrap.dedent("""
     import os, sys
     import numpy as np
     from testbed.messages import RobotState
-    from testbed.recording import open_run_recording
-    from testbed.telemetry import state_payload
+    from testbed.recording.mcap_file import open_run_recording
+    from testbed.telemetry.payloads import state_payload
     rec = open_run_recording(sys.argv[1], config_toml="", scenario="default", seed=1, chunk_size=4096)
     i = 0
     while os.path.getsize(sys.argv[1]) < 60_000:  # what has reached the OS

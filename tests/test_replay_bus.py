@@ -17,15 +17,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_cia402 import DT, FakePlant
 
+from testbed.backends.replay_bus import RecordedFrame, ReplayBus, ReplayReport, TxDifference
+from testbed.canproto.od import Mode
 from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanMeasurements, CanNodes
-from testbed.drivers.od import Mode
 from testbed.json_payload import plain
 from testbed.messages import GripperCommand, JointCommand, JointMode, ValveCommand
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia
-from testbed.replay_bus import RecordedFrame, ReplayBus, ReplayReport, TxDifference
-from testbed.telemetry import can_frame_payload
+from testbed.telemetry.payloads import can_frame_payload
 
 _channels = itertools.count()
 

@@ -14,10 +14,10 @@ from typer.testing import CliRunner
 from testbed.cli import bridge as _bridge_cli  # noqa: F401  registers the commands
 from testbed.cli.main import app
 from testbed.config import default_config
-from testbed.recording import MAGIC, RecordingError, read_recording
-from testbed.report import DPI, FIGSIZE, SERIES, make_report
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
+from testbed.recording.mcap_file import MAGIC, RecordingError, read_recording
+from testbed.recording.report import DPI, FIGSIZE, SERIES, make_report
 
 CFG = default_config()
 SIM_S = 8.0

@@ -18,8 +18,8 @@ from testbed.control.retreat import (
     retreat_distance,
     swept_rod,
 )
+from testbed.mission.scenario import builtin, random_scenario
 from testbed.model.geometry import HullEdge, RobotGeometry
-from testbed.scenario import builtin, random_scenario
 
 D = math.radians
 

@@ -16,11 +16,11 @@ import threading
 import zenoh
 from zenoh_nodes import eventually, status_when_ready
 
-from testbed.commands import accept
 from testbed.config import default_config, with_overrides
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import (
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
+from testbed.telemetry.commands import accept
+from testbed.telemetry.payloads import (
     TOPICS,
     free_port,
     lab_config_path,
@@ -62,7 +62,7 @@ def status_when(s: zenoh.Session, pred) -> dict | None:
 # span of their t per key, and ends when the runtime's liveliness token goes away.
 _SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh, jsonschema
-    from testbed.telemetry import load_schema
+    from testbed.telemetry.payloads import load_schema
     endpoint, robot = sys.argv[1], sys.argv[2]
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -175,7 +175,7 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     def node_session(zc, **kw):  # the mission's session checks the lab accounts
         return original(zc, users_file=lab_users, **kw)
 
-    import testbed.sim as sim
+    import testbed.mission.sim as sim
 
     sim.open_session, saved = node_session, sim.open_session
     try:
@@ -202,11 +202,11 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
 def test_remote_vision_results_keep_their_capture_time_and_frame():
     import numpy as np
 
+    from testbed.backends.remote_vision import RESULTS, RemoteVision
     from testbed.estimation.vision import VisionResult
     from testbed.json_payload import encode
     from testbed.messages import PoseObservation
-    from testbed.remote_vision import RESULTS, RemoteVision
-    from testbed.telemetry import key, vision_result_payload
+    from testbed.telemetry.payloads import key, vision_result_payload
 
     port = free_port()
     zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})

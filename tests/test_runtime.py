@@ -1,19 +1,19 @@
-"""The runtime loop (testbed.runtime): orderly stop and start-up failure, on the mock's truth
+"""The runtime loop (testbed.loop.runtime): orderly stop and start-up failure, on the mock's truth
 (direct calls, fast); the full stack goes through the same loop (test_fullstack, test_faults)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from testbed.backends.mock import TruthIO, TruthSource
 from testbed.config import default_config
+from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.safety import SafetySupervisor
 from testbed.messages import ValveCommand
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, make_plant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.plant_io import TruthIO, TruthSource
-from testbed.runtime import RunEnd, Runtime, build_controller
-from testbed.safety import SafetySupervisor
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, make_plant
 
 CFG = default_config()
 

@@ -22,11 +22,11 @@ import pytest
 
 from testbed.config import default_config
 from testbed.drivers.canio import load_dbc
+from testbed.loop.safety import SafetySupervisor
+from testbed.mission.scenario import Fault, load_scenario, parse_scenario
+from testbed.mission.sim import RunOptions, run_mission
 from testbed.model import rot
-from testbed.recording import read_recording
-from testbed.safety import SafetySupervisor
-from testbed.scenario import Fault, load_scenario, parse_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.recording.mcap_file import read_recording
 
 CFG = default_config()
 TICK = 1.0 / CFG.rates.joint_loop

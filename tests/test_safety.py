@@ -9,15 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from testbed.messages import BaseWrench, GripperCommand, JointCommand, JointMode, RobotState, ValveCommand
-from testbed.model import rot
-from testbed.safety import (
+from testbed.loop.safety import (
     ProposedActuation,
     SafetyInputs,
     SafetyState,
     SafetySupervisor,
     TripReason,
 )
+from testbed.messages import BaseWrench, GripperCommand, JointCommand, JointMode, RobotState, ValveCommand
+from testbed.model import rot
 
 Q0 = np.array([math.pi / 2, 0.3, math.pi / 2, -0.3, 0.0, 0.0, 0.0])
 D = 1e-6  # the step across each threshold

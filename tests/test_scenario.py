@@ -10,7 +10,7 @@ import pytest
 import tomli_w
 
 from testbed.control.retreat import classify_case
-from testbed.scenario import (
+from testbed.mission.scenario import (
     BUILTINS,
     FAULT_KINDS,
     ScenarioError,

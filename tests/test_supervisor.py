@@ -9,9 +9,9 @@ from testbed.config import default_config
 from testbed.control.phases import Phase, Reason
 from testbed.control.supervisor import Supervisor
 from testbed.messages import GripperState, RobotState
+from testbed.mission.scenario import load_scenario
 from testbed.model import RobotParams
-from testbed.scenario import load_scenario
-from testbed.telemetry import setpoint_payload
+from testbed.telemetry.payloads import setpoint_payload
 
 CFG = default_config()
 

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 from zenoh_nodes import WAIT, CommandNode, client_cfg, eventually, node_cfg, session, status_when_ready
 
-from testbed.commands import accept, refuse
 from testbed.config import default_config
 from testbed.control.laws import Setpoint
+from testbed.loop.safety import ProposedActuation, SafetyInputs, SafetySupervisor
 from testbed.messages import (
     BaseWrench,
     Event,
@@ -40,8 +40,8 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
-from testbed.safety import ProposedActuation, SafetyInputs, SafetySupervisor
-from testbed.telemetry import (
+from testbed.telemetry.commands import accept, refuse
+from testbed.telemetry.payloads import (
     TOPICS,
     ChangeFilter,
     Inbox,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from testbed.config import ConfigError, with_overrides
-from testbed.timing import (
+from testbed.loop.timing import (
     FixedRateScheduler,
     TickHistogram,
     TickTimer,

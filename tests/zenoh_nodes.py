@@ -1,6 +1,6 @@
 """Zenoh helpers shared by the tests: loopback sessions and a stand-in command node.
 
-Every session is loopback-only with multicast scouting off (testbed.telemetry.open_session
+Every session is loopback-only with multicast scouting off (testbed.telemetry.payloads.open_session
 forces it) and is closed; waits are bounded.
 """
 
@@ -12,8 +12,8 @@ from collections.abc import Callable, Mapping
 from contextlib import contextmanager
 from typing import TypeVar
 
-from testbed.commands import COMMANDS, Command, CommandReply, accept, refuse
-from testbed.telemetry import Telemetry, loopback, open_session, query_json, status_payload
+from testbed.telemetry.commands import COMMANDS, Command, CommandReply, accept, refuse
+from testbed.telemetry.payloads import Telemetry, loopback, open_session, query_json, status_payload
 
 WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 

@@ -37,9 +37,9 @@ class Bench:
         self.plant = None
         self.on_step: Callable[[float], None] | None = None  # mock: called after every step (tests)
         if mock:
+            from testbed.mission.scenario import builtin
             from testbed.mocksim.can_devices import MockCanNetwork
             from testbed.mocksim.plant import MockPlant
-            from testbed.scenario import builtin
 
             channel = f"testbed-bench-{os.getpid()}-{next(_channels)}"
 

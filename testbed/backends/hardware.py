@@ -19,16 +19,16 @@ import queue
 import threading
 import time
 
+from testbed.backends.mock import CanLoopIO
+from testbed.canproto.od import Mode
 from testbed.config import TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.cameras import open_camera
 from testbed.drivers.canio import CanNodes
-from testbed.drivers.od import Mode
 from testbed.estimation.vision import VisionPipeline, VisionResult
+from testbed.loop.timing import sleep_until
 from testbed.model.camera_geometry import FrameSource
-from testbed.plant_io import CanLoopIO
-from testbed.timing import sleep_until
 
 
 class VisionThread:
@@ -104,7 +104,7 @@ class HardwareIO(CanLoopIO):
             if session is None:
                 self.nodes.close()
                 raise ValueError("--camera remote needs a zenoh session")
-            from testbed.remote_vision import RemoteVision
+            from testbed.backends.remote_vision import RemoteVision
 
             self.vision = RemoteVision(session, cfg.robot.name)
         else:

@@ -9,7 +9,7 @@ lockstep on the virtual clock. Until the estimator lands, `BusIO` takes only
 the base pose and the object pose from truth; joint angles and rates come
 from the drives' TPDOs and the base rate from the IMU frame.
 
-Both offer the same small interface, so the loop in `testbed.sim` is one.
+Both offer the same small interface, so the loop in `testbed.mission.sim` is one.
 """
 
 from __future__ import annotations
@@ -21,13 +21,13 @@ from pathlib import Path
 import can
 import numpy as np
 
+from testbed.canproto.od import Mode
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import BUS_OFF, FAILED, PASSIVE, CanBus, VirtualClock
 from testbed.drivers.canio import CanHealth, CanMeasurements, CanNodes
 from testbed.drivers.cia402 import DriveStartError
 from testbed.drivers.drive_setup import INCREMENTAL
-from testbed.drivers.od import Mode
 from testbed.estimation.vision import VisionPipeline
 from testbed.messages import (
     GripperCommand,

@@ -27,7 +27,7 @@ import zenoh
 
 from testbed.estimation.vision import VisionResult
 from testbed.model.camera_geometry import Frame
-from testbed.telemetry import Inbox, key, record_from_payload
+from testbed.telemetry.payloads import Inbox, key, record_from_payload
 
 FRAMES = "camera/frames"
 RESULTS = "vision/results"

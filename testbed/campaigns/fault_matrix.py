@@ -5,7 +5,7 @@ complete and readable, no exception.
 
 Each row runs the default mission (EKF state, every device on the CAN bus, rendered camera,
 mock imperfections on, seeded) with one `[[faults]]` entry `phase = P<n>, after = AFTER[phase]`
-(`testbed.fault_schedule`: injected AFTER seconds into the phase), recorded to
+(`testbed.mission.fault_schedule`: injected AFTER seconds into the phase), recorded to
 DIR/<kind>-<phase>.mcap. A detected fault ends the run by itself (abort, the settle time, any
 braking burn to its bounded end); `max_time` only bounds a fault that is not detected.
 
@@ -45,11 +45,11 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from testbed.campaigns.montecarlo import campaign_progress, imap_runs  # the campaign's process pool and progress bar
 from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
-from testbed.montecarlo import campaign_progress, imap_runs  # the campaign's process pool and progress bar
-from testbed.recording import RecordingError, git_revision, read_recording
-from testbed.scenario import FAULT_KINDS, Fault
+from testbed.mission.scenario import FAULT_KINDS, Fault
+from testbed.recording.mcap_file import RecordingError, git_revision, read_recording
 
 # Mission phase (the result's `phases[].name`) -> the scenario's fault `phase` key.
 PHASES = {"alignment": "P1", "acquisition": "P2", "task": "P3"}
@@ -136,7 +136,7 @@ def expectations(cfg: TestbedConfig) -> dict[str, Expectation]:
 
 def safe_bound(cfg: TestbedConfig, braking: bool) -> float:
     """Time (s) from detection to the safe state, at most: one tick, or the braking burn's cap."""
-    from testbed.safety import SafetySupervisor  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.loop.safety import SafetySupervisor  # noqa: PLC0415  keeps `testbed --help` fast
 
     tick = 1.0 / cfg.rates.joint_loop
     return (SafetySupervisor(cfg).max_brake_time if braking else 0.0) + tick
@@ -157,7 +157,7 @@ def demand_on_time(cfg: TestbedConfig) -> float:
     """The on-time (s) a command must exceed for the valve to be due open at all (ValveWatch:
     after the open delay and the inner slack, before the on-time's end less that slack): the
     first such command is a closed valve's first chance to show in a VALVE_STATUS frame."""
-    from testbed.plant_io import ValveWatch  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.backends.mock import ValveWatch  # noqa: PLC0415  keeps `testbed --help` fast
 
     w = ValveWatch(cfg)
     return w.open_delay + 2 * w.inner
@@ -332,7 +332,7 @@ def evaluate(kind: str, phase: str, exp: Expectation, cfg: TestbedConfig, result
 def _rest(row: Row, rest: dict | None, t_detect: float) -> None:
     """The stop after the trip as the mock's truth shows it: at rest where a burn is allowed,
     and no contact after the trip."""
-    from testbed.safety import NO_BRAKE_REASONS  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.loop.safety import NO_BRAKE_REASONS  # noqa: PLC0415  keeps `testbed --help` fast
 
     p = row.problems
     row.burn_allowed = row.expected_reason not in {r.value for r in NO_BRAKE_REASONS}
@@ -394,8 +394,8 @@ def _config(path: str | None) -> TestbedConfig:
 
 def run_row(job: Job) -> Row:
     """Run one row (in a worker process). Never raises: an exception is the row's failure."""
-    from testbed.scenario import load_scenario  # noqa: PLC0415  workers import the stack themselves
-    from testbed.sim import RunOptions, run_mission  # noqa: PLC0415
+    from testbed.mission.scenario import load_scenario  # noqa: PLC0415  workers import the stack themselves
+    from testbed.mission.sim import RunOptions, run_mission  # noqa: PLC0415
 
     wall0 = time.perf_counter()
     cfg = _config(job.config)

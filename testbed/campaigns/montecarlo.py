@@ -4,7 +4,7 @@ A campaign runs `random:SEED` for SEED in seed0 .. seed0+N-1: feasible random
 scenarios, kind SEED % 4 + 1, so any four consecutive seeds cover the four
 cases of the paper's §4.1. Every mock imperfection is on (drawn from the
 seed) and the controller's masses and inertias are off by a factor drawn
-within ±model_error from the seed (`testbed.sim.controller_params`), so
+within ±model_error from the seed (`testbed.mission.sim.controller_params`), so
 `testbed sim --scenario FILE --seed SEED --model-error E` repeats a run bit
 for bit (DESIGN §5 "Determinism").
 
@@ -44,7 +44,7 @@ from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
 
 MODES = ("full-stack", "truth")
-# (estimator, io) of each mode (testbed.sim.RunOptions)
+# (estimator, io) of each mode (testbed.mission.sim.RunOptions)
 MODE_OPTIONS = {"full-stack": ("ekf", "bus"), "truth": ("truth", "truth")}
 DEFAULT_MAX_TIME = 900.0  # s, as `testbed sim --max-time`
 
@@ -116,9 +116,9 @@ def run_one(job: tuple[Campaign, int], pace: float = 0.0) -> dict:
     `pace` (RunOptions.pace) only slows the wall clock; the run is the same bit for bit.
     """
     campaign, seed = job
+    from testbed.mission.scenario import ScenarioError, random_scenario  # noqa: PLC0415
+    from testbed.mission.sim import RunOptions, controller_params, run_mission  # noqa: PLC0415
     from testbed.model import RobotParams  # noqa: PLC0415  workers import the stack themselves
-    from testbed.scenario import ScenarioError, random_scenario  # noqa: PLC0415
-    from testbed.sim import RunOptions, controller_params, run_mission  # noqa: PLC0415
 
     name = f"random:{seed}"
     base = {"seed": seed, "scenario": name, "mode": campaign.mode, "model_error": campaign.model_error}
@@ -429,7 +429,7 @@ def summary_table(summary: dict) -> Table:
 # -- plots --------------------------------------------------------------------------
 def write_plots(results: list[dict], out: Path, boundary_layer_m: float | None = None) -> list[Path]:
     """PNG histograms (limits drawn) and the outcome bar chart; the files written."""
-    from matplotlib.figure import Figure  # noqa: PLC0415  Agg canvas, no pyplot (as testbed.report)
+    from matplotlib.figure import Figure  # noqa: PLC0415  Agg canvas, no pyplot (as testbed.recording.report)
 
     s = _samples(results)
     panels = {

@@ -4,7 +4,7 @@ Both the master (`testbed.drivers.cia402`) and the mock drives (`testbed.mocksim
 drive's `canopen.ObjectDictionary` from `dictionary_for(drive_config)`: the vendor's
 device description (EDS/DCF, `[[drives]] eds`, read with `canopen.import_od`) when the
 config names one, else the built-in dictionary of `drive_object_dictionary()`; they
-convert units with `testbed.drivers.units.DriveScaling`, so the two sides of the wire
+convert units with `testbed.canproto.units.DriveScaling`, so the two sides of the wire
 cannot disagree. This module holds protocol definitions only (indices, bits,
 codes): no bus access, no logic of either side.
 """

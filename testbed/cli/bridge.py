@@ -1,7 +1,7 @@
 """`testbed foxglove-bridge` (the zenoh telemetry on a Foxglove WebSocket server) and
 `testbed report RUN.mcap` (a PNG report of a recorded run). Registered on
 `testbed.cli.main.app` when imported. Errors are one line, exit 2, never a traceback; so is
-a --host off loopback without the lab config (testbed.listen_guard).
+a --host off loopback without the lab config (testbed.telemetry.listen_guard).
 """
 
 from __future__ import annotations
@@ -50,9 +50,9 @@ def foxglove_bridge_cmd(
                                   "port reads the telemetry (a closed lab network only)")] = False,
 ) -> None:
     """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
-    from testbed.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
-    from testbed.listen_guard import ListenRefused, acl_enabled, check_http
-    from testbed.telemetry import open_session
+    from testbed.telemetry.listen_guard import ListenRefused, acl_enabled, check_http
+    from testbed.telemetry.payloads import open_session
+    from testbed.ui.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
 
     if log_time not in ("wall", "run"):
         fail(f"--log-time {log_time!r}: must be 'wall' or 'run'")
@@ -127,8 +127,8 @@ def report_cmd(
         "--out", "-o", help="PNG to write (default: RUN.png beside the file)")] = None,
 ) -> None:
     """A PNG report of a recorded run: top-down trajectory, errors over time with phases, gas used."""
-    from testbed.recording import RecordingError
-    from testbed.report import ReportError, make_report
+    from testbed.recording.mcap_file import RecordingError
+    from testbed.recording.report import ReportError, make_report
 
     if not path.exists():
         fail(f"{path}: no such file")

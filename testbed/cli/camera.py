@@ -41,7 +41,7 @@ def board_or_fail(board: str, square: float, marker: float, dictionary: str, leg
 
 def mock_state(cfg) -> tuple[np.ndarray, np.ndarray]:
     """The default scenario's start: what the mock camera's default scene shows."""
-    from testbed.scenario import builtin
+    from testbed.mission.scenario import builtin
 
     scn = builtin("default", cfg)
     return scn.q0(), np.asarray(scn.object_pose, float)

@@ -1,4 +1,4 @@
-"""`testbed dashboard`: the live web view (testbed.dashboard), registered on the app when imported.
+"""`testbed dashboard`: the live web view (testbed.ui.dashboard), registered on the app when imported.
 
 Exit codes: 0 after Ctrl-C (or SIGTERM), 2 bad usage: a bad endpoint or configuration, an
 HTTP port that is taken, or a --host off loopback without the lab config (one line, no
@@ -39,7 +39,7 @@ def dashboard_cmd(
                                   "port can command the robot (a closed lab network only)")] = False,
 ) -> None:
     """Serve a live web view of a running testbed (or a `testbed replay --realtime`) from its telemetry."""
-    from testbed.dashboard import Dashboard, DashboardError
+    from testbed.ui.dashboard import Dashboard, DashboardError
 
     if not 0 <= port <= 65535:
         fail(f"--port {port}: must be in 0..65535")

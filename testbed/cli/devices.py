@@ -1,6 +1,6 @@
 """`testbed valves test|sweep|watch`, `testbed imu watch`, `testbed estop watch`: the DBC nodes at bring-up.
 
-Each talks to the nodes through `testbed.bench.Bench`: the configured bus, or
+Each talks to the nodes through `testbed.backends.bench.Bench`: the configured bus, or
 with `--mock` the mock's CAN devices on a virtual bus. `--json` prints one
 JSON document (or line) instead of text; errors are one line and exit 2.
 Registered on `testbed.cli.main.app` when imported.
@@ -36,7 +36,7 @@ def open_bench(config: Path | None, mock: bool, can_log: Path | None = None):
     """(cfg, Bench) for a command, or a one-line failure."""
     import can
 
-    from testbed.bench import Bench
+    from testbed.backends.bench import Bench
 
     cfg = load_or_fail(config)
     check_can_log(can_log)

@@ -16,14 +16,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from testbed.backends.mock import BusIO, CanLoopIO
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus, monotonic_clock
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.drive_setup import INCREMENTAL
-from testbed.plant_io import BusIO, CanLoopIO
-from testbed.realtime import PacedIO
-from testbed.timing import sleep_until
+from testbed.loop.realtime import PacedIO
+from testbed.loop.timing import sleep_until
 
 
 class HardwareBench(CanLoopIO):
@@ -84,8 +84,8 @@ def open_bench(cfg: TestbedConfig, *, mock: bool, can_log: str | Path | None = N
     if not mock:
         hw = HardwareBench(cfg, can_log)
         return Bench(hw, None, None, hw.close)
+    from testbed.mission.scenario import load_scenario  # noqa: PLC0415
     from testbed.mocksim.plant import MockPlant  # noqa: PLC0415 - MuJoCo only for --mock
-    from testbed.scenario import load_scenario  # noqa: PLC0415
 
     scen = load_scenario("default", cfg)
     plant = MockPlant(cfg, seed=seed)

@@ -50,8 +50,8 @@ def _bench(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bo
     """The bench, or a one-line failure naming the interface."""
     import can
 
+    from testbed.canproto.od import DictionaryError
     from testbed.cli.drive_bench import open_bench
-    from testbed.drivers.od import DictionaryError
 
     check_can_log(can_log)
     try:
@@ -214,8 +214,8 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
               pdo: bool = typer.Option(False, "--pdo", help="list the PDO mapping writes too")):
     """Every SDO write start-up makes per drive, with the dictionary's name of each object; without
     --dry-run, make them (and read them back) and leave the drives disabled in PRE-OPERATIONAL."""
+    from testbed.canproto.od import DictionaryError
     from testbed.drivers.cia402 import dry_run_plans
-    from testbed.drivers.od import DictionaryError
 
     cfg = load_or_fail(config)
     if joint is not None:
@@ -328,8 +328,8 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
                                                      help="with --mock: latch a fault first, JOINT:CODE")):
     """Show each drive's fault (statusword, 0x603F) and reset it (controlword 0x0000, then the 0x0080
     edge) over SDO; the drives stay disabled."""
-    from testbed.drivers import od
-    from testbed.drivers.od import State402
+    from testbed.canproto import od
+    from testbed.canproto.od import State402
 
     cfg = load_or_fail(config)
     if joint is not None:

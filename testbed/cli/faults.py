@@ -1,4 +1,4 @@
-"""`testbed faults`: the fault matrix of issue 10 (testbed.fault_matrix).
+"""`testbed faults`: the fault matrix of issue 10 (testbed.campaigns.fault_matrix).
 
 Exit code 0 when every row passes, 1 when any fails (the table and matrix.json say which and
 why), 2 on bad usage, 130 when interrupted.
@@ -40,8 +40,8 @@ def faults(
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
 ) -> None:
     """Inject every fault at each mission phase, full stack; table of detection, safe state, recording."""
-    from testbed import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
-    from testbed.scenario import FAULT_KINDS  # noqa: PLC0415
+    from testbed.campaigns import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.mission.scenario import FAULT_KINDS  # noqa: PLC0415
 
     phase_list = _choices(phases, tuple(fm.PHASES), "--phases")
     kind_list = _choices(kinds, FAULT_KINDS, "--kinds")

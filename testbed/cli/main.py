@@ -55,9 +55,9 @@ INSECURE_LISTEN_HELP = ("listen off loopback without the lab config: any host th
 
 
 def check_node_listen(zc: ZenohConfig, listen: list[str] | None, insecure: bool) -> bool:
-    """A serving node's zenoh endpoints and users file (testbed.listen_guard.check_node): the
+    """A serving node's zenoh endpoints and users file (testbed.telemetry.listen_guard.check_node): the
     refusal in one line and exit 2, else True when --insecure-listen let it listen (warned)."""
-    from testbed.listen_guard import ListenRefused, check_node
+    from testbed.telemetry.listen_guard import ListenRefused, check_node
 
     try:
         warning = check_node(zc, listen=listen, insecure=insecure)

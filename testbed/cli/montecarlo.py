@@ -30,7 +30,7 @@ def montecarlo(
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
 ) -> None:
     """Run randomized feasible missions of all four cases; a table, plots, and failures as scenario files."""
-    from testbed.montecarlo import (  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.campaigns.montecarlo import (  # noqa: PLC0415  keeps `testbed --help` fast
         SUMMARY,
         Campaign,
         CampaignError,

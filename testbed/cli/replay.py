@@ -23,9 +23,9 @@ def replay_cmd(
     json_path: Path = typer.Option(None, "--json", help="write the replay report here"),
 ) -> None:
     """Replay a recorded run; by default through the estimator and the controller again."""
-    from testbed.recording import RecordingError
-    from testbed.replay import ReplayError, replay, republish
-    from testbed.replay import into_mock as run_into_mock
+    from testbed.recording.mcap_file import RecordingError
+    from testbed.recording.replay import ReplayError, replay, republish
+    from testbed.recording.replay import into_mock as run_into_mock
 
     if not path.is_file():
         fail(f"{path}: no such file")
@@ -36,7 +36,7 @@ def replay_cmd(
             s = 1.0 if realtime else speed
             if not (s > 0 and math.isfinite(s)):
                 fail(f"--speed {speed}: must be a positive number")
-            from testbed.telemetry import open_session
+            from testbed.telemetry.payloads import open_session
 
             cfg = load_or_fail(config)
             session = open_session(cfg.zenoh, listen=[listen] if listen else None)

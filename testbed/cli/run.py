@@ -53,21 +53,21 @@ def run(
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
 
+    from testbed.backends.hardware import HardwareIO
+    from testbed.canproto.od import DictionaryError
     from testbed.cli.sim import check_recording_path, default_recording_path
     from testbed.drivers.cameras import CameraError, refused_lines
-    from testbed.drivers.od import DictionaryError
     from testbed.estimation.camera_model import CalibrationFileError
-    from testbed.fusion import FusedState, SensorFusion
-    from testbed.hardware import HardwareIO
     from testbed.json_payload import plain
+    from testbed.loop.fusion import FusedState, SensorFusion
+    from testbed.loop.realtime import request_realtime
+    from testbed.loop.runtime import Runtime, build_controller
+    from testbed.loop.safety import SafetySupervisor
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
-    from testbed.realtime import request_realtime
-    from testbed.recording import open_run_recording
-    from testbed.run_tap import RunTap
-    from testbed.runtime import Runtime, build_controller
-    from testbed.safety import SafetySupervisor
-    from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
+    from testbed.recording.mcap_file import open_run_recording
+    from testbed.recording.run_tap import RunTap
+    from testbed.telemetry.payloads import EVERY, TOPICS, Telemetry, open_session
 
     cfg = load_or_fail(config)
     # endpoints and users file before any bus, device or session is opened
@@ -104,7 +104,7 @@ def run(
         err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
-    # what a replay needs to rebuild this run's controller (testbed.replay.load_run)
+    # what a replay needs to rebuild this run's controller (testbed.recording.replay.load_run)
     rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
                              extra={"source": "hardware", "target_json": json.dumps(list(target)),
                                     "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,

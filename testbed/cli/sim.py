@@ -114,8 +114,8 @@ def sim(
                                                          "`testbed vision --source zenoh --publish` node"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
-    from testbed.scenario import ScenarioError, load_scenario
-    from testbed.sim import RunOptions, run_mission
+    from testbed.mission.scenario import ScenarioError, load_scenario
+    from testbed.mission.sim import RunOptions, run_mission
 
     cfg = load_or_fail(config)
     try:

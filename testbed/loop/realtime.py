@@ -21,7 +21,7 @@ import os
 import time
 from dataclasses import dataclass
 
-from testbed.timing import sleep_until
+from testbed.loop.timing import sleep_until
 
 RT_RUNTIME = "/proc/sys/kernel/sched_rt_runtime_us"
 

@@ -55,6 +55,8 @@ from testbed.control.modulation import SigmaDeltaModulator
 from testbed.control.phases import Phase, Reason
 from testbed.control.supervisor import Supervisor, SupervisorStatus
 from testbed.json_payload import plain
+from testbed.loop.safety import SAFE_STATES, ProposedActuation, SafetyInputs, SafetyOutput, SafetySupervisor
+from testbed.loop.timing import FixedRateScheduler, TickHistogram, TickTimer
 from testbed.messages import (
     BaseWrench,
     Event,
@@ -67,8 +69,6 @@ from testbed.messages import (
 )
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.safety import SAFE_STATES, ProposedActuation, SafetyInputs, SafetyOutput, SafetySupervisor
-from testbed.timing import FixedRateScheduler, TickHistogram, TickTimer
 
 # The parts of a tick timed on their own (the deadline monitor times the whole tick).
 STAGES = ("estimator", "control", "safety", "actuation", "estimator+control+safety")

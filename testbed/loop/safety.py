@@ -33,7 +33,7 @@ What a stop reports is what was actuated: the runtime hands every valve
 command it sent to `on_valves_sent`; `braking` means a valve command with an
 on-time went out after the trip, and the safe state (`t_safe`) is reached when
 no burn is under way and every pulse sent has ended. `rest` (a
-`testbed.rest.RestWatch` on the estimate) says when the base came to rest.
+`testbed.loop.rest.RestWatch` on the estimate) says when the base came to rest.
 
 While armed it limits without tripping: joint torques clamped to the drives'
 `max_torque`; near the base speed (rate) limit the accelerating component of
@@ -61,6 +61,7 @@ import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.control.allocation import ThrusterAllocator
+from testbed.loop.rest import RestFigures, RestWatch
 from testbed.messages import (
     BaseWrench,
     Event,
@@ -72,7 +73,6 @@ from testbed.messages import (
 )
 from testbed.model import DualArmModel, RobotParams, rot
 from testbed.model.geometry import RobotGeometry
-from testbed.rest import RestFigures, RestWatch
 
 # Timestamps on a virtual clock built from k * period differ from the exact
 # multiple by an ulp or so; an age exactly at its limit must not trip.

@@ -34,8 +34,8 @@ import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.messages import Event
+from testbed.mission.scenario import Fault
 from testbed.model import rot
-from testbed.scenario import Fault
 
 _PHASES = {"P1": "alignment", "P2": "acquisition", "P3": "task"}
 

@@ -3,7 +3,7 @@
 The composition layer: it wires the mock plant and its CAN devices and
 camera, the estimator, the controller (supervisor, computed-torque law,
 thruster allocation and modulation), the safety stage and the scorer into
-`testbed.runtime.Runtime`, the same loop as on the physical testbed, in
+`testbed.loop.runtime.Runtime`, the same loop as on the physical testbed, in
 lockstep on the virtual clock. By default the controller's state is the EKF's
 (drivers, rendered camera, vision, EKF: the full stack); in truth mode it is
 the mock's truth (issue 4). Truth is read here only to score the run.
@@ -22,28 +22,28 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import tomli_w
 
+from testbed.backends.mock import BusIO, TruthIO, TruthSource, truth_state
+from testbed.backends.remote_vision import RemotePipeline
 from testbed.config import TestbedConfig
 from testbed.control.phases import Phase
 from testbed.control.supervisor import Supervisor
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE
-from testbed.fault_schedule import FaultSchedule
-from testbed.fusion import FusedState, SensorFusion
 from testbed.json_payload import plain
+from testbed.loop.fusion import FusedState, SensorFusion
+from testbed.loop.realtime import PacedIO
+from testbed.loop.rest import RestWatch
+from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.safety import SafetySupervisor
+from testbed.mission.fault_schedule import FaultSchedule
+from testbed.mission.scenario import Scenario
+from testbed.mission.scoring import MissionScore
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams, rot
 from testbed.model.geometry import RobotGeometry
-from testbed.plant_io import BusIO, TruthIO, TruthSource, truth_state
-from testbed.realtime import PacedIO
-from testbed.recording import open_run_recording
-from testbed.remote_vision import RemotePipeline
-from testbed.rest import RestWatch
-from testbed.run_tap import RunTap
-from testbed.runtime import RunEnd, Runtime, build_controller
-from testbed.safety import SafetySupervisor
-from testbed.scenario import Scenario
-from testbed.scoring import MissionScore
-from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
+from testbed.recording.mcap_file import open_run_recording
+from testbed.recording.run_tap import RunTap
+from testbed.telemetry.payloads import EVERY, TOPICS, Telemetry, open_session
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class RunOptions:
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
     vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
-    pace: float = 0.0  # > 0: at most this x real time (testbed.realtime.PacedIO); 0: as fast as it goes
+    pace: float = 0.0  # > 0: at most this x real time (testbed.loop.realtime.PacedIO); 0: as fast as it goes
     insecure_listen: bool = False  # zenoh off loopback without the lab config (--insecure-listen): in health
 
 

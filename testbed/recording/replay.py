@@ -31,24 +31,24 @@ from pathlib import Path
 
 import numpy as np
 
+from testbed.backends.mock import CanLoopIO
+from testbed.backends.replay_bus import RecordedFrame, ReplayBus
+from testbed.canproto.od import Mode
 from testbed.config import TestbedConfig, parse_config
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.canio import CanNodes
-from testbed.drivers.od import Mode
-from testbed.fusion import FusedState, SensorFusion
 from testbed.json_payload import encode
+from testbed.loop.fusion import FusedState, SensorFusion
+from testbed.loop.runtime import Runtime, build_controller
+from testbed.loop.safety import SafetySupervisor
 from testbed.messages import GripperCommand, JointCommand, JointMode, ValveCommand
+from testbed.mission.scenario import Scenario, parse_scenario
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.plant_io import CanLoopIO
-from testbed.recording import CAN_TOPIC, Recording, RecordingError, read_recording
-from testbed.replay_bus import RecordedFrame, ReplayBus
-from testbed.run_tap import VISION_RESULTS
-from testbed.runtime import Runtime, build_controller
-from testbed.safety import SafetySupervisor
-from testbed.scenario import Scenario, parse_scenario
-from testbed.telemetry import commands_payload, key, record_from_payload
+from testbed.recording.mcap_file import CAN_TOPIC, Recording, RecordingError, read_recording
+from testbed.recording.run_tap import VISION_RESULTS
+from testbed.telemetry.payloads import commands_payload, key, record_from_payload
 
 MAX_DIFFERENCES = 20  # kept in the report (all are counted)
 
@@ -361,8 +361,8 @@ def into_mock(path: str | Path) -> dict:
     """Send the recorded commands, tick by tick, through the real drivers into a mock testbed
     built like the run's (scenario, seed, imperfections); compare its trajectory with the
     recorded estimates (base position and attitude, at the recorded state samples)."""
-    from testbed.plant_io import BusIO
-    from testbed.sim import RunOptions, make_plant
+    from testbed.backends.mock import BusIO
+    from testbed.mission.sim import RunOptions, make_plant
 
     run = load_run(path)
     if run.scenario is None:

@@ -27,7 +27,7 @@ from matplotlib.patches import Rectangle
 
 from testbed.config import ConfigError, TestbedConfig, default_config, parse_config
 from testbed.model.geometry import RobotGeometry
-from testbed.recording import Damage, RecordingError, read_recording
+from testbed.recording.mcap_file import Damage, RecordingError, read_recording
 
 STATE, TRUTH, ERRORS, PHASE, EVENTS = "state", "truth", "control/errors", "control/phase", "events"
 READ_TOPICS = (STATE, TRUTH, ERRORS, PHASE, EVENTS)

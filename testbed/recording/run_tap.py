@@ -30,12 +30,12 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
-from testbed.commands import Command, CommandReply, accept, refuse
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
 from testbed.messages import Event, GripperCommand, JointCommand, RobotState, ValveCommand
-from testbed.recording import CAN_TOPIC, Recorder
-from testbed.telemetry import (
+from testbed.recording.mcap_file import CAN_TOPIC, Recorder
+from testbed.telemetry.commands import Command, CommandReply, accept, refuse
+from testbed.telemetry.payloads import (
     EVERY,
     ON_CHANGE,
     TOPICS,
@@ -63,7 +63,7 @@ from testbed.telemetry import (
 
 if TYPE_CHECKING:
     from testbed.control.supervisor import Supervisor, SupervisorStatus
-    from testbed.runtime import Runtime
+    from testbed.loop.runtime import Runtime
 
 VISION_RESULTS = "vision/results"  # recording only: what the estimator was handed, and when
 FULL_RATE_IN_RECORDING = ("control/commands",)

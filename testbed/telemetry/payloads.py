@@ -25,7 +25,6 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from testbed.commands import COMMANDS, CommandReply, Handler, dispatch
 from testbed.config import TestbedConfig, ZenohConfig
 from testbed.json_payload import encode, finite_list
 from testbed.messages import (
@@ -42,6 +41,7 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
+from testbed.telemetry.commands import COMMANDS, CommandReply, Handler, dispatch
 
 # -- key tree -------------------------------------------------------------------
 # Published topics (relative to testbed/<robot>/) and the schemas each may carry.
@@ -225,7 +225,7 @@ def health_payload(t: float, node: str, status: Literal["ok", "degraded", "fault
 
 
 def safety_payload(status) -> dict:
-    """`safety` from a testbed.safety.SafetyStatus (duck-typed): the stage's state, the latched
+    """`safety` from a testbed.loop.safety.SafetyStatus (duck-typed): the stage's state, the latched
     trips, and the stop of the base as actuated and as the estimate shows it (null before one)."""
     stop, rest = status.stop, status.rest
     return _head("testbed.safety", status.t) | {

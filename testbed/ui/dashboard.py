@@ -1,7 +1,7 @@
 """`testbed dashboard`: a local web view of a running testbed from its zenoh telemetry.
 
 A stdlib `ThreadingHTTPServer` (no new dependency) serves the page in
-testbed/data/dashboard (plain JS + canvas, no build step, nothing from the internet)
+testbed/ui/static (plain JS + canvas, no build step, nothing from the internet)
 and pushes the telemetry to it with Server-Sent Events:
 
     GET  /                 the page (index.html, app.js, style.css)
@@ -13,12 +13,12 @@ and pushes the telemetry to it with Server-Sent Events:
     POST /api/logout
     POST /api/cmd/<name>   start | abort | estop | target: the node's reply {"command", "accepted", "reason"}
 
-The HTTP side is testbed.dashboard_http; the roles shown come from testbed.acl_roles.
-Only the dashboard's own page commands (testbed.same_origin): every request's Host must
+The HTTP side is testbed.ui.dashboard_http; the roles shown come from testbed.ui.acl_roles.
+Only the dashboard's own page commands (testbed.ui.same_origin): every request's Host must
 name this server; the POSTs need the page's Origin, a JSON body and the CSRF token the
 page was served with. A refusal is 403 {"error": reason}, counted in /api/stats, and never
 reaches zenoh. Off loopback the server starts only with the lab config or
---insecure-listen (testbed.listen_guard).
+--insecure-listen (testbed.telemetry.listen_guard).
 
 Threads, and why nothing stalls: zenoh delivers into bounded ring channels (the oldest
 dropped, zenoh never blocked, no Python in its callbacks); one pump thread drains them,
@@ -53,15 +53,15 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from testbed.acl_roles import command_role
-from testbed.commands import COMMANDS, CommandReply, refuse
 from testbed.config import TestbedConfig
-from testbed.dashboard_http import BadRequest, DashboardHandler, DashboardServer, parse_body
 from testbed.json_payload import encode
-from testbed.listen_guard import ListenRefused, check_http
 from testbed.model.geometry import RobotGeometry
-from testbed.same_origin import CSRF_HEADER, Refusal, SameOrigin
-from testbed.telemetry import TOPICS, alive_key, key, open_session, query_json, send_command
+from testbed.telemetry.commands import COMMANDS, CommandReply, refuse
+from testbed.telemetry.listen_guard import ListenRefused, check_http
+from testbed.telemetry.payloads import TOPICS, alive_key, key, open_session, query_json, send_command
+from testbed.ui.acl_roles import command_role
+from testbed.ui.dashboard_http import BadRequest, DashboardHandler, DashboardServer, parse_body
+from testbed.ui.same_origin import CSRF_HEADER, Refusal, SameOrigin
 
 # Topics the page shows; the others are only counted (their rates are in the stats item).
 FORWARDED = ("state", "truth", "control/phase", "control/setpoint", "control/errors", "health", "events")
@@ -261,7 +261,7 @@ class Dashboard:
         self.acl_file = acl_file or zc.acl_file
         self.lab = bool(lab) or self.acl_file is not None
         if self.lab and self.acl_file is None:
-            from testbed.telemetry import lab_config_path
+            from testbed.telemetry.payloads import lab_config_path
             self.acl_file = lab_config_path()
         self._acl_text = ""
         if self.lab:
@@ -276,7 +276,7 @@ class Dashboard:
         self.insecure_listen = insecure_listen
         self.listen_warning: str | None = None  # set by start() when --insecure-listen let it listen
         self.guard: SameOrigin | None = None  # the same-origin checks, once the port is known
-        self.data_dir = data_dir or Path(str(resources.files("testbed") / "data" / "dashboard"))
+        self.data_dir = data_dir or Path(str(resources.files("testbed.ui") / "static"))
         self.command_timeout = command_timeout
         self.client_queue = client_queue
         self.view = ViewGeometry(cfg)

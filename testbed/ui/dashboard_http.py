@@ -1,5 +1,5 @@
 """The dashboard's HTTP side: the page's files, the SSE stream, the JSON API and the
-same-origin gate in front of every request (testbed.same_origin); testbed.dashboard holds
+same-origin gate in front of every request (testbed.ui.same_origin); testbed.ui.dashboard holds
 what it serves.
 
 Each request runs in its own thread (ThreadingHTTPServer); an SSE stream holds its thread
@@ -15,12 +15,12 @@ from http.cookies import SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING
 
-from testbed.commands import MAX_PAYLOAD
 from testbed.json_payload import encode
-from testbed.same_origin import Refusal
+from testbed.telemetry.commands import MAX_PAYLOAD
+from testbed.ui.same_origin import Refusal
 
 if TYPE_CHECKING:
-    from testbed.dashboard import Dashboard
+    from testbed.ui.dashboard import Dashboard
 
 STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
           "/index.html": ("index.html", "text/html; charset=utf-8"),

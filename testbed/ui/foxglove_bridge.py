@@ -26,7 +26,7 @@ typed record).
 Read only, and only for pages it trusts. The server advertises no capability: no client
 publishing, no services, no parameters, so nothing a Foxglove client sends can reach zenoh
 or command the robot (commands are `testbed ctl` and the dashboard's). Its WebSocket is
-behind testbed.origin_gate: a browser page whose Origin is not allowed (by default only
+behind testbed.ui.origin_gate: a browser page whose Origin is not allowed (by default only
 Foxglove's web app, https://app.foxglove.dev) is refused 403, counted in `stats.refused`.
 
 Log time: "wall" (default) stamps each message with the wall clock when the bridge got it,
@@ -47,8 +47,8 @@ from typing import Literal
 import foxglove
 import zenoh
 
-from testbed.origin_gate import OriginGate, hidden_loopback
-from testbed.telemetry import TOPICS, key, schema_names, schema_text
+from testbed.telemetry.payloads import TOPICS, key, schema_names, schema_text
+from testbed.ui.origin_gate import OriginGate, hidden_loopback
 
 DEFAULT_PORT = 8765
 DEFAULT_CAPACITY = 1024  # samples the zenoh ring holds while the pump is busy

@@ -28,7 +28,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from testbed.listen_guard import is_loopback
+from testbed.telemetry.listen_guard import is_loopback
 
 CSRF_HEADER = "X-Testbed-CSRF"
 WILDCARDS = ("", "0.0.0.0", "::")

@@ -449,7 +449,7 @@
 
   // -- operator ------------------------------------------------------------------------------
   // Every POST carries this page's CSRF token and a JSON body: the server takes commands only
-  // from its own page (testbed/same_origin.py).
+  // from its own page (testbed/ui/same_origin.py).
   const CSRF = (document.querySelector('meta[name="testbed-csrf"]') || {}).content || "";
   function post(path, payload) {
     return fetch(path, {
