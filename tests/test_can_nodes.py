@@ -11,11 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_cia402 import DT, Rig
 
-from testbed.backends.mock import ValveWatch, device_safety_inputs
 from testbed.canproto import od
 from testbed.config import with_overrides
 from testbed.drivers.bus import BadFrames
 from testbed.drivers.canio import CanCodec, CanNodes, EstopState
+from testbed.loop.can_io import ValveWatch, device_safety_inputs
 from testbed.messages import GripperCommand, GripperState, GyroMeasurement, ValveCommand, ValveState
 
 

@@ -19,7 +19,6 @@ import queue
 import threading
 import time
 
-from testbed.backends.mock import CanLoopIO
 from testbed.canproto.od import Mode
 from testbed.config import TestbedConfig
 from testbed.drivers import bringup
@@ -27,6 +26,7 @@ from testbed.drivers.bus import CanBus
 from testbed.drivers.cameras import open_camera
 from testbed.drivers.canio import CanNodes
 from testbed.estimation.vision import VisionPipeline, VisionResult
+from testbed.loop.can_io import CanLoopIO
 from testbed.loop.timing import sleep_until
 from testbed.model.camera_geometry import FrameSource
 

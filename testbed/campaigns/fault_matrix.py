@@ -157,7 +157,7 @@ def demand_on_time(cfg: TestbedConfig) -> float:
     """The on-time (s) a command must exceed for the valve to be due open at all (ValveWatch:
     after the open delay and the inner slack, before the on-time's end less that slack): the
     first such command is a closed valve's first chance to show in a VALVE_STATUS frame."""
-    from testbed.backends.mock import ValveWatch  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.loop.can_io import ValveWatch  # noqa: PLC0415  keeps `testbed --help` fast
 
     w = ValveWatch(cfg)
     return w.open_delay + 2 * w.inner

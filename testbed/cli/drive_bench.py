@@ -16,12 +16,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from testbed.backends.mock import BusIO, CanLoopIO
+from testbed.backends.mock import BusIO
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus, monotonic_clock
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.drive_setup import INCREMENTAL
+from testbed.loop.can_io import CanLoopIO
 from testbed.loop.realtime import PacedIO
 from testbed.loop.timing import sleep_until
 

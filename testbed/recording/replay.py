@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.backends.mock import CanLoopIO
 from testbed.backends.replay_bus import RecordedFrame, ReplayBus
 from testbed.canproto.od import Mode
 from testbed.config import TestbedConfig, parse_config
@@ -39,6 +38,7 @@ from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.canio import CanNodes
 from testbed.json_payload import encode
+from testbed.loop.can_io import CanLoopIO
 from testbed.loop.fusion import FusedState, SensorFusion
 from testbed.loop.runtime import Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
