@@ -26,9 +26,10 @@ import time
 import can
 import numpy as np
 
+from testbed.canproto.frames import frame_bits
 from testbed.canproto.od import Mode
 from testbed.config import default_config
-from testbed.drivers.bus import CanBus, VirtualClock, frame_bits
+from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanNodes
 from testbed.messages import JointCommand, JointMode
 from testbed.mocksim.can_devices import MockCanNetwork

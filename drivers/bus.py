@@ -37,9 +37,9 @@ from pathlib import Path
 
 import can
 
+from testbed.canproto.frames import frame_bits
 from testbed.config import TestbedConfig
 from testbed.drivers.stamps import StampMap, usable
-from testbed.messages import frame_bits as frame_bits  # the bus load counts with it
 
 LOG_SUFFIXES = (".log", ".blf", ".asc")
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import can
 
 from testbed.canproto import od
+from testbed.canproto.dbc import load_dbc
 from testbed.config import TestbedConfig
-from testbed.drivers.canio import load_dbc
 from testbed.drivers.cia402 import PDO_LAYOUT
 
 NMT_COMMANDS = {0x01: "start", 0x02: "stop", 0x80: "enter pre-operational", 0x81: "reset node",

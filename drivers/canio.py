@@ -25,13 +25,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import can
 import cantools
 import numpy as np
 
+from testbed.canproto.dbc import load_dbc
 from testbed.canproto.od import Mode
 from testbed.config import VALVE_CMD_MAX_ON, VALVE_CMD_UNIT, TestbedConfig
 from testbed.drivers.bus import BadFrames, BusHealth, CanBus, check_frame_length
@@ -46,7 +46,6 @@ from testbed.messages import (
     ValveState,
 )
 
-DBC_FILE = "testbed.dbc"
 ESTOP_STALE = 0.150  # s: 3 periods of the e-stop node
 
 
@@ -57,15 +56,6 @@ class EstopState:
     t: float
     pressed: bool
     counter: int = 0
-
-
-def load_dbc(cfg: TestbedConfig) -> cantools.database.can.Database:
-    """The testbed DBC, with the IMU frame on `cfg.imu.can_id`."""
-    text = resources.files("testbed.canproto").joinpath(DBC_FILE).read_text(encoding="utf-8")
-    db = cantools.database.load_string(text, database_format="dbc")
-    db.get_message_by_name("IMU_RATE").frame_id = cfg.imu.can_id
-    db.refresh()
-    return db
 
 
 class CanCodec:

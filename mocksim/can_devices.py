@@ -2,7 +2,7 @@
 
 `MockCanNetwork` owns one python-can bus and, on it, the four CiA 402 drives
 (`cia402_device.MockDrive`), the valve board, the IMU, the grippers and the
-hardware e-stop node of the DBC in `testbed.drivers` (the one definition
+hardware e-stop node of the DBC in `testbed.canproto` (the one definition
 both sides use). It is stepped in lockstep with the plant (DESIGN §5):
 `step(t)` reads every frame the master sent, lets the drives answer the
 SYNC with TPDOs sampled from the plant at `t`, applies their torques, sends
@@ -25,7 +25,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from importlib import resources
 from typing import Protocol
 
 import can
@@ -33,8 +32,9 @@ import canopen
 import cantools
 import numpy as np
 
+from testbed.canproto.dbc import load_dbc
+from testbed.canproto.frames import frame_bits
 from testbed.config import JOINT_NAMES, TestbedConfig
-from testbed.messages import frame_bits
 from testbed.mocksim.can_faults import CanFaults
 from testbed.mocksim.cia402_device import MockDrive, effective_joint_inertia, position_gains
 
@@ -73,15 +73,6 @@ class PlantPort(Protocol):
     def set_gripper(self, arm: int, close: bool) -> None: ...
     def gripper_state(self) -> tuple[tuple[bool, bool], tuple[bool, bool]]:
         """((closed1, closed2), (holding1, holding2))."""
-
-
-def load_dbc(cfg: TestbedConfig) -> cantools.database.can.Database:
-    """The DBC of `testbed.drivers`, with the IMU frame on `cfg.imu.can_id`."""
-    text = resources.files("testbed.canproto").joinpath("testbed.dbc").read_text(encoding="utf-8")
-    db = cantools.database.load_string(text, database_format="dbc")
-    db.get_message_by_name("IMU_RATE").frame_id = cfg.imu.can_id
-    db.refresh()
-    return db
 
 
 class _VirtualTask:

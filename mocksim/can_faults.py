@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
-from testbed.messages import frame_bits
+from testbed.canproto.frames import frame_bits
 
 if TYPE_CHECKING:
     from testbed.mocksim.can_devices import MockCanNetwork

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from test_cia402 import DT, FakePlant, Rig
 
+from testbed.canproto.dbc import load_dbc
+from testbed.canproto.frames import frame_bits
 from testbed.canproto.od import Mode
 from testbed.config import with_overrides
 from testbed.drivers.bus import (
@@ -23,9 +25,8 @@ from testbed.drivers.bus import (
     PASSIVE,
     CanBus,
     VirtualClock,
-    frame_bits,
 )
-from testbed.drivers.canio import CanNodes, load_dbc
+from testbed.drivers.canio import CanNodes
 from testbed.messages import JointCommand, JointMode, ValveCommand
 from testbed.mocksim.can_devices import MockCanNetwork
 

@@ -12,10 +12,10 @@ from typer.testing import CliRunner
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command
 from testbed.backends.bench import Bench
+from testbed.canproto.dbc import load_dbc
 from testbed.cli.devices import fire
 from testbed.cli.main import app
 from testbed.config import default_config
-from testbed.drivers.canio import load_dbc
 
 runner = CliRunner()
 CFG = default_config()

@@ -10,8 +10,8 @@ import can
 import pytest
 from mission_checks import assert_placed_within_limits
 
+from testbed.canproto.dbc import load_dbc
 from testbed.config import default_config
-from testbed.drivers.canio import load_dbc
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 

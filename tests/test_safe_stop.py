@@ -20,8 +20,8 @@ import can
 import numpy as np
 import pytest
 
+from testbed.canproto.dbc import load_dbc
 from testbed.config import default_config
-from testbed.drivers.canio import load_dbc
 from testbed.loop.safety import SafetySupervisor
 from testbed.mission.scenario import Fault, load_scenario, parse_scenario
 from testbed.mission.sim import RunOptions, run_mission

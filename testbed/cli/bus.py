@@ -15,10 +15,10 @@ from pathlib import Path
 import can
 import typer
 
+from testbed.canproto.frames import frame_bits
 from testbed.cli.devices import CONFIG_HELP, MOCK_HELP, open_bench
 from testbed.cli.main import app, console, fail, load_or_fail
 from testbed.drivers.can_names import FrameNamer
-from testbed.messages import frame_bits
 
 bus_app = typer.Typer(no_args_is_help=True, add_completion=False, help="The CAN bus: what is on it.")
 app.add_typer(bus_app, name="bus")
