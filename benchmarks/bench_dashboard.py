@@ -29,7 +29,8 @@ from background_mission import Mission, estop_if_running  # noqa: E402
 
 from testbed.config import default_config, with_overrides  # noqa: E402
 from testbed.mission.sim import RunOptions  # noqa: E402
-from testbed.telemetry.payloads import Inbox, free_port, loopback, open_session  # noqa: E402
+from testbed.telemetry.client import Inbox  # noqa: E402
+from testbed.telemetry.session import free_port, loopback, open_session  # noqa: E402
 from testbed.ui.dashboard import Dashboard  # noqa: E402
 
 CFG = default_config()

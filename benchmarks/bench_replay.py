@@ -36,7 +36,8 @@ from testbed.mission.sim import RunOptions, run_mission
 from testbed.recording import run_tap
 from testbed.recording.mcap_file import read_recording
 from testbed.recording.replay import replay, republish
-from testbed.telemetry.payloads import free_port, key, loopback, open_session
+from testbed.telemetry.keys import key
+from testbed.telemetry.session import free_port, loopback, open_session
 
 WAIT = 10.0  # s, bound of the subscriber's connection and of the last samples' arrival
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from testbed.config import default_config
 from testbed.control.laws import Setpoint
+from testbed.json_payload import encode
 from testbed.messages import (
     BaseWrench,
     GripperState,
@@ -44,29 +45,22 @@ from testbed.messages import (
     ValveState,
 )
 from testbed.recording.mcap_file import Recorder
+from testbed.telemetry.keys import EVERY, ON_CHANGE, topic_rates
 from testbed.telemetry.payloads import (
-    EVERY,
-    ON_CHANGE,
-    ChangeFilter,
-    RateLimiter,
-    Telemetry,
     can_frame_payload,
     commands_payload,
-    encode,
     errors_payload,
-    free_port,
     grippers_payload,
     gyro_payload,
     health_payload,
     joints_payload,
-    loopback,
-    open_session,
     phase_payload,
     setpoint_payload,
     state_payload,
-    topic_rates,
     valves_payload,
 )
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
+from testbed.telemetry.session import free_port, loopback, open_session
 
 CFG = default_config()
 DT = 1.0 / CFG.rates.joint_loop

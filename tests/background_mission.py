@@ -11,7 +11,8 @@ from zenoh_nodes import eventually
 from testbed.config import TestbedConfig
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
-from testbed.telemetry.payloads import loopback, open_session, query_json, send_command
+from testbed.telemetry.client import query_json, send_command
+from testbed.telemetry.session import loopback, open_session
 
 
 class Mission:

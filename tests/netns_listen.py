@@ -129,7 +129,9 @@ def sim_insecure(seen: dict) -> None:
     import zenoh
 
     from testbed.config import default_config
-    from testbed.telemetry.payloads import key, open_session, query_json, send_command
+    from testbed.telemetry.client import query_json, send_command
+    from testbed.telemetry.keys import key
+    from testbed.telemetry.session import open_session
 
     cfg = default_config()
     port = free_port()

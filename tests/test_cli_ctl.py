@@ -22,14 +22,8 @@ import testbed.cli.ctl  # noqa: F401  registers `testbed ctl`
 from testbed.cli.ctl import client_zenoh, parse_endpoint, status_lines
 from testbed.cli.main import app
 from testbed.config import default_toml_text
-from testbed.telemetry.payloads import (
-    free_port,
-    lab_config_path,
-    loopback,
-    open_session,
-    status_payload,
-    zenoh_config,
-)
+from testbed.telemetry.payloads import status_payload
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session, zenoh_config
 
 RUNNER = CliRunner()
 DEFAULT = default_toml_text()

@@ -21,7 +21,7 @@ from testbed.telemetry.commands import (
     parse_target,
     refuse,
 )
-from testbed.telemetry.payloads import load_schema
+from testbed.telemetry.schemas import load_schema
 
 
 @pytest.fixture

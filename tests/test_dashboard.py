@@ -30,21 +30,10 @@ from testbed.model import DualArmModel, RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.recording.replay import republish
 from testbed.telemetry.commands import accept, parse_target
-from testbed.telemetry.payloads import (
-    EVERY,
-    TOPICS,
-    Telemetry,
-    errors_payload,
-    event_payload,
-    free_port,
-    key,
-    lab_config_path,
-    loopback,
-    open_session,
-    phase_payload,
-    state_payload,
-    status_payload,
-)
+from testbed.telemetry.keys import EVERY, TOPICS, key
+from testbed.telemetry.payloads import errors_payload, event_payload, phase_payload, state_payload, status_payload
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session
 from testbed.ui.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 
 CFG = default_config()

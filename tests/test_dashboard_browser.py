@@ -22,7 +22,7 @@ from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
 from testbed.mission.sim import RunOptions
-from testbed.telemetry.payloads import free_port, lab_config_path, loopback
+from testbed.telemetry.session import free_port, lab_config_path, loopback
 from testbed.ui.dashboard import Dashboard
 
 CFG = default_config()

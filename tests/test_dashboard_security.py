@@ -18,7 +18,7 @@ from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
 from testbed.mission.sim import RunOptions
-from testbed.telemetry.payloads import free_port, loopback
+from testbed.telemetry.session import free_port, loopback
 from testbed.ui.dashboard import Dashboard
 from testbed.ui.same_origin import CSRF_HEADER, CsrfTokens, SameOrigin, split_host
 

@@ -1,7 +1,7 @@
 """The operator documentation in docs/ against the code it describes.
 
 - docs/configuration.md is exactly what tools/gen_config_reference.py generates now;
-- every telemetry topic (testbed.telemetry.payloads.TOPICS), queryable, payload schema and operator
+- every telemetry topic (testbed.telemetry.keys.TOPICS), queryable, payload schema and operator
   command (testbed.telemetry.commands.COMMANDS) is in docs/telemetry.md, every safety trip reason in
   docs/troubleshooting.md, every CLI command registered on the app in docs/README.md;
 - every relative link in docs/*.md points at a file that exists (and a heading that exists,
@@ -20,7 +20,8 @@ import testbed.cli.commands  # noqa: F401  registers every sub-command on the ap
 from testbed.cli.main import app
 from testbed.loop.safety import TripReason
 from testbed.telemetry.commands import COMMANDS
-from testbed.telemetry.payloads import QUERYABLES, TOPICS, schema_names
+from testbed.telemetry.keys import QUERYABLES, TOPICS
+from testbed.telemetry.schemas import schema_names
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"

@@ -40,30 +40,26 @@ from testbed.messages import (
     RobotState,
     ValveState,
 )
+from testbed.telemetry.keys import EVERY, TOPICS, key
 from testbed.telemetry.payloads import (
-    EVERY,
-    TOPICS,
-    Telemetry,
     commands_payload,
     errors_payload,
     event_payload,
-    free_port,
     grip_points_payload,
     grippers_payload,
     gyro_payload,
     health_payload,
     joints_payload,
-    key,
-    loopback,
-    open_session,
     phase_payload,
     pose_observation_payload,
     safety_payload,
-    schema_text,
     setpoint_payload,
     state_payload,
     valves_payload,
 )
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.schemas import schema_text
+from testbed.telemetry.session import free_port, loopback, open_session
 from testbed.ui.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT, FoxgloveBridge
 
 websockets_sync = pytest.importorskip("websockets.sync.client")

@@ -33,7 +33,7 @@ from testbed.telemetry.listen_guard import (
     is_loopback,
     off_loopback,
 )
-from testbed.telemetry.payloads import free_port, lab_config_path, loopback
+from testbed.telemetry.session import free_port, lab_config_path, loopback
 
 CFG = default_config()
 RUNNER = CliRunner()

@@ -23,7 +23,8 @@ from testbed.recording.mcap_file import (
     open_run_recording,
     read_recording,
 )
-from testbed.telemetry.payloads import joints_payload, schema_text, state_payload
+from testbed.telemetry.payloads import joints_payload, state_payload
+from testbed.telemetry.schemas import schema_text
 
 
 def _state(i: int) -> RobotState:

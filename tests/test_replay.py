@@ -27,12 +27,15 @@ import testbed.cli.replay  # noqa: F401  registers the command
 import testbed.recording.replay as replay_mod
 from testbed.cli.main import app
 from testbed.config import default_config
+from testbed.json_payload import encode
 from testbed.messages import RobotState
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.recording.mcap_file import Recorder, RecordingError, read_recording
 from testbed.recording.replay import ReplayError, into_mock, load_run, replay, republish
-from testbed.telemetry.payloads import encode, free_port, key, loopback, state_payload
+from testbed.telemetry.keys import key
+from testbed.telemetry.payloads import state_payload
+from testbed.telemetry.session import free_port, loopback
 
 RUN_TIME = 8.0  # s of run time: start-up, then the approach
 WAIT = 10.0  # s, bound of any wait on the network; normally milliseconds

@@ -19,17 +19,10 @@ from zenoh_nodes import eventually, status_when_ready
 from testbed.config import default_config, with_overrides
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
+from testbed.telemetry.client import query_json, send_command
 from testbed.telemetry.commands import accept
-from testbed.telemetry.payloads import (
-    TOPICS,
-    free_port,
-    lab_config_path,
-    loopback,
-    open_session,
-    query_json,
-    send_command,
-    topic_rates,
-)
+from testbed.telemetry.keys import TOPICS, topic_rates
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session
 
 CFG = default_config()
 ROBOT = CFG.robot.name
@@ -62,7 +55,7 @@ def status_when(s: zenoh.Session, pred) -> dict | None:
 # span of their t per key, and ends when the runtime's liveliness token goes away.
 _SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh, jsonschema
-    from testbed.telemetry.payloads import load_schema
+    from testbed.telemetry.schemas import load_schema
     endpoint, robot = sys.argv[1], sys.argv[2]
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -206,7 +199,8 @@ def test_remote_vision_results_keep_their_capture_time_and_frame():
     from testbed.estimation.vision import VisionResult
     from testbed.json_payload import encode
     from testbed.messages import PoseObservation
-    from testbed.telemetry.payloads import key, vision_result_payload
+    from testbed.telemetry.keys import key
+    from testbed.telemetry.payloads import vision_result_payload
 
     port = free_port()
     zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})

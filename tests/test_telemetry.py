@@ -24,6 +24,7 @@ from zenoh_nodes import WAIT, CommandNode, client_cfg, eventually, node_cfg, ses
 
 from testbed.config import default_config
 from testbed.control.laws import Setpoint
+from testbed.json_payload import encode
 from testbed.loop.safety import ProposedActuation, SafetyInputs, SafetySupervisor
 from testbed.messages import (
     BaseWrench,
@@ -40,41 +41,30 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
+from testbed.telemetry.client import Inbox, query_json, send_command
 from testbed.telemetry.commands import accept, refuse
+from testbed.telemetry.keys import TOPICS, key
 from testbed.telemetry.payloads import (
-    TOPICS,
-    ChangeFilter,
-    Inbox,
-    RateLimiter,
-    Telemetry,
     commands_payload,
     config_payload,
-    encode,
     errors_payload,
     event_payload,
-    free_port,
     grippers_payload,
     gyro_payload,
     health_payload,
     joints_payload,
-    key,
-    lab_config_path,
-    load_schema,
-    loopback,
     observation_payload,
-    open_session,
     phase_payload,
-    query_json,
     record_from_payload,
     safety_payload,
-    schema_names,
-    send_command,
     setpoint_payload,
     state_payload,
     status_payload,
     valves_payload,
-    zenoh_config,
 )
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
+from testbed.telemetry.schemas import load_schema, schema_names
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session, zenoh_config
 
 BUILDERS = {"testbed.state": state_payload, "testbed.joints": joints_payload, "testbed.gyro": gyro_payload,
             "testbed.valves": valves_payload, "testbed.grippers": grippers_payload,

@@ -1,6 +1,6 @@
 """Zenoh helpers shared by the tests: loopback sessions and a stand-in command node.
 
-Every session is loopback-only with multicast scouting off (testbed.telemetry.payloads.open_session
+Every session is loopback-only with multicast scouting off (testbed.telemetry.session.open_session
 forces it) and is closed; waits are bounded.
 """
 
@@ -12,8 +12,11 @@ from collections.abc import Callable, Mapping
 from contextlib import contextmanager
 from typing import TypeVar
 
+from testbed.telemetry.client import query_json
 from testbed.telemetry.commands import COMMANDS, Command, CommandReply, accept, refuse
-from testbed.telemetry.payloads import Telemetry, loopback, open_session, query_json, status_payload
+from testbed.telemetry.payloads import status_payload
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.session import loopback, open_session
 
 WAIT = 10.0  # s, upper bound of any wait on the network; normally milliseconds
 

@@ -27,7 +27,9 @@ import zenoh
 
 from testbed.estimation.vision import VisionResult
 from testbed.model.camera_geometry import Frame
-from testbed.telemetry.payloads import Inbox, key, record_from_payload
+from testbed.telemetry.client import Inbox
+from testbed.telemetry.keys import key
+from testbed.telemetry.payloads import record_from_payload
 
 FRAMES = "camera/frames"
 RESULTS = "vision/results"

@@ -51,7 +51,7 @@ def foxglove_bridge_cmd(
 ) -> None:
     """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
     from testbed.telemetry.listen_guard import ListenRefused, acl_enabled, check_http
-    from testbed.telemetry.payloads import open_session
+    from testbed.telemetry.session import open_session
     from testbed.ui.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
 
     if log_time not in ("wall", "run"):

@@ -2,7 +2,7 @@
 
 Registered on `testbed.cli.main.app` when imported. Each call opens a zenoh session
 in CLIENT mode (it connects, it never listens), multicast scouting off (forced by
-`testbed.telemetry.payloads.zenoh_config`), to explicit endpoints only, sends one query and
+`testbed.telemetry.session.zenoh_config`), to explicit endpoints only, sends one query and
 closes. Exit codes: 0 accepted (or status read), 1 refused, no reply, or no node to
 connect to, 2 bad usage or a bad configuration. Errors are one line, never a traceback.
 """
@@ -22,8 +22,10 @@ import zenoh
 
 from testbed.cli.main import app, fail, load_or_fail
 from testbed.config import JOINT_NAMES, TestbedConfig, ZenohConfig
+from testbed.telemetry.client import query_json, send_command
 from testbed.telemetry.commands import CommandReply
-from testbed.telemetry.payloads import key, open_session, query_json, send_command
+from testbed.telemetry.keys import key
+from testbed.telemetry.session import open_session
 
 ctl_app = typer.Typer(no_args_is_help=True, add_completion=False,
                       help="Command a running testbed node over zenoh: start, abort, estop, target, "

@@ -36,7 +36,7 @@ def replay_cmd(
             s = 1.0 if realtime else speed
             if not (s > 0 and math.isfinite(s)):
                 fail(f"--speed {speed}: must be a positive number")
-            from testbed.telemetry.payloads import open_session
+            from testbed.telemetry.session import open_session
 
             cfg = load_or_fail(config)
             session = open_session(cfg.zenoh, listen=[listen] if listen else None)

@@ -67,7 +67,9 @@ def run(
     from testbed.model.geometry import RobotGeometry
     from testbed.recording.mcap_file import open_run_recording
     from testbed.recording.run_tap import RunTap
-    from testbed.telemetry.payloads import EVERY, TOPICS, Telemetry, open_session
+    from testbed.telemetry.keys import EVERY, TOPICS
+    from testbed.telemetry.publisher import Telemetry
+    from testbed.telemetry.session import open_session
 
     cfg = load_or_fail(config)
     # endpoints and users file before any bus, device or session is opened

@@ -35,7 +35,8 @@ from testbed.estimation.camera_model import (
 from testbed.estimation.markers import MarkerDetector, dictionary_by_name
 from testbed.estimation.vision import VisionPipeline, observation_to_json
 from testbed.json_payload import encode
-from testbed.telemetry.payloads import key, observation_payload, vision_result_payload
+from testbed.telemetry.keys import key
+from testbed.telemetry.payloads import observation_payload, vision_result_payload
 
 calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
                             help="Camera calibration: intrinsics from ChArUco photos, pose from the table markers.")
@@ -158,7 +159,9 @@ def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
 
 def _vision_node(cfg, connect: str | None):
     """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
-    from testbed.telemetry.payloads import EVERY, Telemetry, open_session
+    from testbed.telemetry.keys import EVERY
+    from testbed.telemetry.publisher import Telemetry
+    from testbed.telemetry.session import open_session
 
     if connect is not None and not connect.startswith("tcp/"):
         fail(f"--connect {connect!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7447")

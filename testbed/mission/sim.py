@@ -43,7 +43,9 @@ from testbed.model import RobotParams, rot
 from testbed.model.geometry import RobotGeometry
 from testbed.recording.mcap_file import open_run_recording
 from testbed.recording.run_tap import RunTap
-from testbed.telemetry.payloads import EVERY, TOPICS, Telemetry, open_session
+from testbed.telemetry.keys import EVERY, TOPICS
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.session import open_session
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,9 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Sch
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
-from testbed.telemetry.payloads import can_frame_payload, encode, schema_text
+from testbed.json_payload import encode
+from testbed.telemetry.payloads import can_frame_payload
+from testbed.telemetry.schemas import schema_text
 
 CAN_TOPIC = "can/frames"
 MAGIC = b"\x89MCAP0\r\n"

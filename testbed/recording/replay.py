@@ -48,7 +48,8 @@ from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.recording.mcap_file import CAN_TOPIC, Recording, RecordingError, read_recording
 from testbed.recording.run_tap import VISION_RESULTS
-from testbed.telemetry.payloads import commands_payload, key, record_from_payload
+from testbed.telemetry.keys import key
+from testbed.telemetry.payloads import commands_payload, record_from_payload
 
 MAX_DIFFERENCES = 20  # kept in the report (all are counted)
 

@@ -35,13 +35,8 @@ from testbed.json_payload import encode
 from testbed.messages import Event, GripperCommand, JointCommand, RobotState, ValveCommand
 from testbed.recording.mcap_file import CAN_TOPIC, Recorder
 from testbed.telemetry.commands import Command, CommandReply, accept, refuse
+from testbed.telemetry.keys import EVERY, ON_CHANGE, TOPICS, topic_rates
 from testbed.telemetry.payloads import (
-    EVERY,
-    ON_CHANGE,
-    TOPICS,
-    ChangeFilter,
-    RateLimiter,
-    Telemetry,
     can_frame_payload,
     commands_payload,
     errors_payload,
@@ -56,10 +51,10 @@ from testbed.telemetry.payloads import (
     setpoint_payload,
     state_payload,
     status_payload,
-    topic_rates,
     valves_payload,
     vision_result_payload,
 )
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
 
 if TYPE_CHECKING:
     from testbed.control.supervisor import Supervisor, SupervisorStatus

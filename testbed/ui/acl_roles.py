@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import zenoh
 
-from testbed.telemetry.payloads import key
+from testbed.telemetry.keys import key
 
 
 def command_role(acl_text: str, user: str, robot: str) -> str:

@@ -56,9 +56,11 @@ import zenoh
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
 from testbed.model.geometry import RobotGeometry
+from testbed.telemetry.client import query_json, send_command
 from testbed.telemetry.commands import COMMANDS, CommandReply, refuse
+from testbed.telemetry.keys import TOPICS, alive_key, key
 from testbed.telemetry.listen_guard import ListenRefused, check_http
-from testbed.telemetry.payloads import TOPICS, alive_key, key, open_session, query_json, send_command
+from testbed.telemetry.session import open_session
 from testbed.ui.acl_roles import command_role
 from testbed.ui.dashboard_http import BadRequest, DashboardHandler, DashboardServer, parse_body
 from testbed.ui.same_origin import CSRF_HEADER, Refusal, SameOrigin
@@ -261,7 +263,7 @@ class Dashboard:
         self.acl_file = acl_file or zc.acl_file
         self.lab = bool(lab) or self.acl_file is not None
         if self.lab and self.acl_file is None:
-            from testbed.telemetry.payloads import lab_config_path
+            from testbed.telemetry.session import lab_config_path
             self.acl_file = lab_config_path()
         self._acl_text = ""
         if self.lab:

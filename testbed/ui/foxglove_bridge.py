@@ -47,7 +47,8 @@ from typing import Literal
 import foxglove
 import zenoh
 
-from testbed.telemetry.payloads import TOPICS, key, schema_names, schema_text
+from testbed.telemetry.keys import TOPICS, key
+from testbed.telemetry.schemas import schema_names, schema_text
 from testbed.ui.origin_gate import OriginGate, hidden_loopback
 
 DEFAULT_PORT = 8765
