@@ -1,7 +1,7 @@
 """Bring-up procedures on the drives: scan, homing, jog with a deadman, monitor, orderly shutdown.
 
-Each one works through a `CycleIO`, the loop's own view of the devices (`plant_io.BusIO` on
-the mock in lockstep, a bench on the lab's bus): `measurements(t)` polls the bus once per
+Each one works through a `CycleIO`, the loop's own view of the devices (the mock backend's
+BusIO in lockstep, a bench on the lab's bus): `measurements(t)` polls the bus once per
 tick, `send_joint(cmd)` sends the RPDOs and the SYNC, `advance(t_next)` lets time pass
 (steps the mock, or sleeps to the deadline). So the same code runs in tests, with
 `testbed ... --mock`, and on hardware, and everything it does is on the wire.

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from testbed.backends import open_camera  # the drivers' table with the mock's camera, as the CLI opens it
 from testbed.config import default_config, with_overrides
 from testbed.drivers.cameras import (
     BACKENDS,
@@ -14,7 +15,6 @@ from testbed.drivers.cameras import (
     CameraError,
     CameraSettings,
     FrameSource,
-    open_camera,
     parse_spec,
     refused_lines,
 )
@@ -164,6 +164,7 @@ def test_clamped_settings_show_the_value_asked_and_the_value_got():
 
 
 def test_the_registry_names_every_backend_and_infers_specs(tmp_path):
+    # the drivers' five and the mock's, which the composition layer (testbed.backends) registers
     assert set(BACKENDS) == {"opencv", "genicam", "video", "images", "mock"}
     (tmp_path / "frames").mkdir()
     assert [parse_spec(s) for s in ("0", "/dev/video2", "a ! appsink", "genicam:2131", "mock", "mock:board",

@@ -1,9 +1,10 @@
 """Camera backends, picked by name from one table (as python-can's interface table).
 
 `BACKENDS` maps a backend name to (module, class); adding a backend is one
-module meeting `base.Camera` and one line here. Modules are imported when
-their backend is opened, so an optional one (genicam: harvesters) costs
-nothing unless used, and the mock's module is only loaded for "mock".
+module meeting `base.Camera` and one line here, or a `register(name, module,
+class)` call from outside the drivers (the composition layer, testbed.backends,
+adds the mock's camera this way). Modules are imported when their backend is
+opened, so an optional one (genicam: harvesters) costs nothing unless used.
 
 A camera spec (`testbed run --camera`, `testbed vision --source`,
 `testbed camera ... --camera`) is `BACKEND:DEVICE` or, without a backend
@@ -34,15 +35,19 @@ from testbed.drivers.cameras.base import (
 from testbed.drivers.cameras.files import IMAGE_SUFFIXES
 
 __all__ = ["BACKENDS", "Camera", "CameraError", "CameraSettings", "CaptureClock", "Frame", "FrameSource",
-           "IMAGE_SUFFIXES", "Setting", "backend_class", "open_camera", "parse_spec", "refused_lines"]
+           "IMAGE_SUFFIXES", "Setting", "backend_class", "open_camera", "parse_spec", "refused_lines", "register"]
 
 BACKENDS: dict[str, tuple[str, str]] = {
     "opencv": ("testbed.drivers.cameras.opencv", "OpenCVCamera"),
     "genicam": ("testbed.drivers.cameras.genicam", "GenICamCamera"),
     "video": ("testbed.drivers.cameras.files", "VideoFileSource"),
     "images": ("testbed.drivers.cameras.files", "ImageFolderSource"),
-    "mock": ("testbed.mocksim.camera_source", "MockCameraSource"),
 }
+
+
+def register(name: str, module: str, cls: str) -> None:
+    """Add a backend to the table: `module`.`cls` meets `base.Camera`, imported when opened."""
+    BACKENDS[name] = (module, cls)
 
 
 def parse_spec(spec: str) -> tuple[str, str]:

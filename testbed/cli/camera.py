@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 import typer
 
+from testbed.backends import open_camera  # the drivers' camera table with the mock's camera
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
 from testbed.cli.vision import calibrate_app
-from testbed.drivers.cameras import CameraError, open_camera, parse_spec, refused_lines
+from testbed.drivers.cameras import CameraError, parse_spec, refused_lines
 from testbed.estimation.calibration import CalibrationError, charuco_board, parse_board
 
 camera_app = typer.Typer(no_args_is_help=True, add_completion=False,

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from testbed.backends.mock import BusIO
+from testbed.backends import backend_for
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus, monotonic_clock
@@ -91,7 +91,7 @@ def open_bench(cfg: TestbedConfig, *, mock: bool, can_log: str | Path | None = N
     scen = load_scenario("default", cfg)
     plant = MockPlant(cfg, seed=seed)
     plant.reset(scen.q0(), scen.object_pose)
-    busio = BusIO(cfg, plant, seed, can_log=can_log)
+    busio = backend_for("mock-bus")(cfg, plant, seed, can_log=can_log)
     for d in busio.mock.drives:  # powered on now that the master listens: their boot-ups are heard
         d.power_on()
     io = PacedIO(busio, 1.0) if realtime else busio

@@ -53,7 +53,7 @@ def run(
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
 
-    from testbed.backends.hardware import HardwareIO
+    from testbed.backends import backend_for
     from testbed.canproto.od import DictionaryError
     from testbed.cli.sim import check_recording_path, default_recording_path
     from testbed.drivers.cameras import CameraError, refused_lines
@@ -92,8 +92,8 @@ def run(
         except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
             fail(f"{config}: zenoh: {e}")
     try:
-        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
-                        config_dir=str(config.parent), reset_faults=reset_faults)
+        io = backend_for("hardware")(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
+                                     config_dir=str(config.parent), reset_faults=reset_faults)
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
     except DictionaryError as e:

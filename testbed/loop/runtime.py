@@ -75,7 +75,7 @@ STAGES = ("estimator", "control", "safety", "actuation", "estimator+control+safe
 
 
 class LoopIO(Protocol):
-    """What the loop needs of the testbed (plant_io.BusIO / TruthIO, hardware.HardwareIO)."""
+    """What the loop needs of the testbed; the backends of `testbed.backends.BACKENDS` meet it."""
 
     name: str
 

@@ -22,7 +22,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import tomli_w
 
-from testbed.backends.mock import BusIO, TruthIO, TruthSource, truth_state
+from testbed.backends import backend_for
+from testbed.backends.mock import TruthSource, truth_state
 from testbed.backends.remote_vision import RemotePipeline
 from testbed.config import TestbedConfig
 from testbed.control.phases import Phase
@@ -142,8 +143,10 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
             session.close()
             raise ValueError("--vision remote: no vision node (testbed vision --source zenoh --publish) "
                              f"alive under testbed/{cfg.robot.name}/alive/vision within 10 s")
-    io = BusIO(cfg, plant, opts.seed, opts.can_log, camera=full, pipeline=remote) if opts.io == "bus" \
-        else TruthIO(cfg, plant)
+    if opts.io == "bus":
+        io = backend_for("mock-bus")(cfg, plant, opts.seed, opts.can_log, camera=full, pipeline=remote)
+    else:
+        io = backend_for("mock-truth")(cfg, plant)
     fusion = SensorFusion(cfg, params) if full else None
     source = FusedState(fusion, io) if fusion is not None else TruthSource(io)
     faults = FaultSchedule(cfg, scenario.faults, io) if scenario.faults else None

@@ -1,7 +1,8 @@
 """`testbed replay RUN.mcap`: a recorded run through the estimator and the controller again.
 
 Closed-loop replay (the default, PX4's replay on logs): the recording's raw CAN frames
-go into the real drivers through a `ReplayBus`, its vision results reach the EKF at the
+go into the real drivers through a `ReplayBus` (the loop's I/O is the replay backend,
+`testbed.backends.replay.ReplayIO`), its vision results reach the EKF at the
 tick they reached it in the run, its operator commands act at the tick they acted, and
 the same Runtime (drivers → EKF → supervisor → safety → allocation) runs on a virtual
 clock as fast as it can, on the recorded tick times. Every tick's commands are compared
@@ -24,21 +25,16 @@ import json
 import math
 import time
 import tomllib
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from testbed.backends.replay_bus import RecordedFrame, ReplayBus
-from testbed.canproto.od import Mode
+from testbed.backends import backend_for
+from testbed.backends.replay import EndOfRecording
+from testbed.backends.replay_bus import RecordedFrame
 from testbed.config import TestbedConfig, parse_config
-from testbed.drivers import bringup
-from testbed.drivers.bus import CanBus
-from testbed.drivers.canio import CanNodes
-from testbed.json_payload import encode
-from testbed.loop.can_io import CanLoopIO
 from testbed.loop.fusion import FusedState, SensorFusion
 from testbed.loop.runtime import Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
@@ -49,9 +45,7 @@ from testbed.model.geometry import RobotGeometry
 from testbed.recording.mcap_file import CAN_TOPIC, Recording, RecordingError, read_recording
 from testbed.recording.run_tap import VISION_RESULTS
 from testbed.telemetry.keys import key
-from testbed.telemetry.payloads import commands_payload, record_from_payload
-
-MAX_DIFFERENCES = 20  # kept in the report (all are counted)
+from testbed.telemetry.payloads import record_from_payload
 
 
 class ReplayError(Exception):
@@ -130,134 +124,6 @@ def _messages(rec: Recording, topics):
         raise ReplayError(str(e)) from None
 
 
-class EndOfRecording(Exception):
-    """The recorded ticks ran out (a truncated file, or a replay that runs longer)."""
-
-
-class ReplayIO(CanLoopIO):
-    """The loop's io on a recording: frames from a ReplayBus, vision results at their
-    recorded arrival, the recorded tick times; every tick's commands compared."""
-
-    name = "replay"
-
-    def __init__(self, run: RunRecord):
-        self.run = run
-        self._ticks = deque(float(c["t"]) for c in run.commands)
-        self._recorded = deque(run.commands)
-        self._t = self._ticks[0]
-        self.replay_bus = ReplayBus(run.frames, lambda: self._t)
-        super().__init__(run.cfg, CanNodes(run.cfg, CanBus(self.replay_bus, run.cfg.can.bitrate, lambda: self._t)))
-        self._vision = deque(run.vision)
-        self._operator = deque(run.operator)
-        self._sent: dict = {}
-        self.runtime: Runtime | None = None
-        self.ticks = 0
-        self.differing = 0
-        self.differences: list[dict] = []
-        self._loop_ended = False
-        self._shutting_down = False
-        self._t_next: float | None = None  # shutdown: the next instant, the bus's clock at the next poll
-
-    def start(self, t: float) -> None:
-        # The master's start-up SDO exchange, request by request from the recording.
-        self.nodes.start(t, mode=Mode.CST, peer=lambda: None)
-
-    def now(self) -> float:
-        return self._t if self._t_next is None else self._t_next
-
-    def _poll_nodes(self, t: float):
-        if self._t_next is not None:
-            self._t, self._t_next = self._t_next, None
-        return self.nodes.poll(t)
-
-    def vision_results(self, t: float) -> list:
-        out = []
-        while self._vision and self._vision[0][0] <= t:
-            out.append(self._vision.popleft()[1])
-        return out
-
-    def send_joint(self, cmd: JointCommand) -> None:
-        self._sent["joints"] = cmd
-        super().send_joint(cmd)
-
-    def send_valves(self, cmd: ValveCommand) -> None:
-        self._sent["valves"] = cmd
-        super().send_valves(cmd)
-
-    def send_grippers(self, cmd: GripperCommand) -> None:
-        self._sent["grippers"] = cmd
-        super().send_grippers(cmd)
-
-    def advance(self, t_next: float) -> None:
-        if self._shutting_down:
-            # After the recorded ticks, the drives' shutdown on the joint period. As on the mock,
-            # the bus's clock moves at the next poll: frames sent before it keep this instant's.
-            self._t_next = t_next
-            return
-        t = self._t
-        self._compare(t)
-        self._apply_operator(t)
-        self._ticks.popleft()
-        if not self._ticks:
-            raise EndOfRecording(f"the recording's ticks end at t = {t:.3f} s")
-        self._t = self._ticks[0]
-
-    def finish(self) -> None:
-        """The loop ended: its last tick (and the shutdown's commands) against the recording's;
-        recorded ticks left over mean the replayed loop ended earlier."""
-        self._loop_ended = True
-        self._compare(self._t)
-        left = len(self._recorded)
-        if left:
-            self.differing += left
-            self.differences.append({"t": self._t, "fields": {"ticks": {"recorded": self.ticks + left,
-                                                                         "replayed": self.ticks}}})
-
-    def _compare(self, t: float) -> None:
-        rt = self.runtime
-        mine = commands_payload(t, self._sent.get("joints"), rt.wrench if rt else None,
-                                self._sent.get("valves"), self._sent.get("grippers"))
-        self._sent = {}
-        rec = self._recorded.popleft() if self._recorded else None
-        self.ticks += 1
-        if rec is not None and encode(mine) == encode(rec):
-            return
-        self.differing += 1
-        if len(self.differences) < MAX_DIFFERENCES:
-            fields = [k for k in mine if rec is None or mine.get(k) != rec.get(k)]
-            self.differences.append({"t": t, "fields": {k: {"recorded": None if rec is None else rec.get(k),
-                                                           "replayed": mine.get(k)} for k in fields}})
-
-    def _apply_operator(self, t: float) -> None:
-        """Operator commands act where they acted: polled at the end of the tick at t."""
-        rt = self.runtime
-        while self._operator and float(self._operator[0]["t"]) <= t:
-            e = self._operator.popleft()
-            what, d = e["reason"], e.get("detail", {})
-            if what == "estop":
-                rt.estop_requested = True
-            elif what == "abort":
-                rt.abort_requested = d.get("note") or "operator"
-            elif what == "start":
-                rt.start_requested = True
-            elif what == "target" and d.get("target") is not None:
-                rt.ctl.supervisor.target = np.asarray(d["target"], float)
-            elif what == "fault_reset":
-                rt.request_fault_reset(d.get("joint"))
-            rt.events.append(record_from_payload(e))
-
-    def close(self) -> None:
-        """After a loop that ended, the drives' orderly shutdown as the recorded run made it (its
-        frames follow the last tick; a recording without them has nothing pending), then the bus."""
-        try:
-            if self._loop_ended and self.replay_bus.report().tx_pending \
-                    and any(d.started for d in self.nodes.drives.drives):
-                self._shutting_down = True
-                bringup.shutdown(self, peer=lambda: None)
-        finally:
-            self.nodes.close()
-
-
 @dataclass
 class ReplaySummary:
     path: str
@@ -291,7 +157,7 @@ def replay(path: str | Path) -> ReplaySummary:
     cfg, opts = run.cfg, run.options
     geom = RobotGeometry(cfg)
     target = run.target
-    io = ReplayIO(run)
+    io = backend_for("replay")(run)
     fusion = SensorFusion(cfg, run.params)
     runtime = Runtime(cfg, io, FusedState(fusion, io), build_controller(cfg, run.params, target, geom),
                       SafetySupervisor(cfg, run.params, geometry=geom),
@@ -362,8 +228,7 @@ def into_mock(path: str | Path) -> dict:
     """Send the recorded commands, tick by tick, through the real drivers into a mock testbed
     built like the run's (scenario, seed, imperfections); compare its trajectory with the
     recorded estimates (base position and attitude, at the recorded state samples)."""
-    from testbed.backends.mock import BusIO
-    from testbed.mission.sim import RunOptions, make_plant
+    from testbed.mission.sim import RunOptions, make_plant  # noqa: PLC0415  the mock (MuJoCo) only for --into-mock
 
     run = load_run(path)
     if run.scenario is None:
@@ -372,7 +237,7 @@ def into_mock(path: str | Path) -> dict:
     o = run.options
     opts = RunOptions(seed=int(o.get("seed", 0)), imperfections=bool(o.get("imperfections", True)))
     plant = make_plant(cfg, run.scenario, opts)
-    io = BusIO(cfg, plant, opts.seed)
+    io = backend_for("mock-bus")(cfg, plant, opts.seed)
     rec = read_recording(path, tolerant=True)
     est = {round(float(m.data["t"]), 6): m.data for m in _messages(rec, "state")}
     errs, angs = [], []
@@ -413,5 +278,5 @@ def _commands_from(c: dict, t: float) -> list:
     return out
 
 
-__all__ = ["EndOfRecording", "ReplayError", "ReplayIO", "ReplaySummary", "RunRecord", "into_mock", "load_run",
+__all__ = ["ReplayError", "ReplaySummary", "RunRecord", "into_mock", "load_run",
            "replay", "republish"]
