@@ -20,6 +20,7 @@ Run it as its own process, as a socketcand daemon is:
 
 from __future__ import annotations
 
+import argparse
 import ipaddress
 import re
 import selectors
@@ -175,8 +176,6 @@ class SocketcandHub:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import argparse
-
     ap = argparse.ArgumentParser(description="A loopback CAN hub speaking socketcand's raw mode.")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0)

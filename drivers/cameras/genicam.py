@@ -90,7 +90,7 @@ class GenICamCamera(ThreadedCamera):
     def __init__(self, device: str = "", settings: CameraSettings = CameraSettings(), *,
                  clock: Callable[[], float] = time.monotonic, harvester_factory: Callable | None = None):
         try:
-            from harvesters.core import Harvester
+            from harvesters.core import Harvester  # the optional genicam extra
         except ImportError:
             raise CameraError("the genicam backend needs harvesters: pip install .[genicam]") from None
         super().__init__(f"genicam:{device or 0}", settings, clock)

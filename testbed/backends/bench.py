@@ -37,6 +37,7 @@ class Bench:
         self.plant = None
         self.on_step: Callable[[float], None] | None = None  # mock: called after every step (tests)
         if mock:
+            # the mock (MuJoCo) only for --mock: the bench on the lab's bus imports none of it
             from testbed.mission.scenario import builtin
             from testbed.mocksim.can_devices import MockCanNetwork
             from testbed.mocksim.plant import MockPlant

@@ -1,4 +1,4 @@
-"""The physical testbed behind the loop's interface (`testbed run`, issue 7).
+"""The physical testbed behind the loop's interface (`testbed run`).
 
 Same drivers as on the mock (`CanNodes`: CiA 402 drives, DBC nodes), but on
 the configured python-can interface (`cfg.can`: socketcan, pcan, kvaser, ...)
@@ -19,12 +19,14 @@ import queue
 import threading
 import time
 
+from testbed.backends.remote_vision import RemoteVision
 from testbed.canproto.od import Mode
 from testbed.config import TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.cameras import open_camera
 from testbed.drivers.canio import CanNodes
+from testbed.estimation.camera_model import camera_model
 from testbed.estimation.vision import VisionPipeline, VisionResult
 from testbed.loop.can_io import CanLoopIO
 from testbed.loop.timing import sleep_until
@@ -104,8 +106,6 @@ class HardwareIO(CanLoopIO):
             if session is None:
                 self.nodes.close()
                 raise ValueError("--camera remote needs a zenoh session")
-            from testbed.backends.remote_vision import RemoteVision
-
             self.vision = RemoteVision(session, cfg.robot.name)
         else:
             try:
@@ -113,8 +113,6 @@ class HardwareIO(CanLoopIO):
             except Exception:
                 self.nodes.close()
                 raise
-            from testbed.estimation.camera_model import camera_model
-
             try:
                 cam = camera_model(cfg, config_dir)
             except Exception:

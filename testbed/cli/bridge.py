@@ -50,6 +50,7 @@ def foxglove_bridge_cmd(
                                   "port reads the telemetry (a closed lab network only)")] = False,
 ) -> None:
     """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.telemetry.listen_guard import ListenRefused, acl_enabled, check_http
     from testbed.telemetry.session import open_session
     from testbed.ui.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
@@ -127,6 +128,7 @@ def report_cmd(
         "--out", "-o", help="PNG to write (default: RUN.png beside the file)")] = None,
 ) -> None:
     """A PNG report of a recorded run: top-down trajectory, errors over time with phases, gas used."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.recording.mcap_file import RecordingError
     from testbed.recording.report import ReportError, make_report
 

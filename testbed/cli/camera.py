@@ -42,6 +42,7 @@ def board_or_fail(board: str, square: float, marker: float, dictionary: str, leg
 
 def mock_state(cfg) -> tuple[np.ndarray, np.ndarray]:
     """The default scenario's start: what the mock camera's default scene shows."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.mission.scenario import builtin
 
     scn = builtin("default", cfg)

@@ -39,6 +39,7 @@ def dashboard_cmd(
                                   "port can command the robot (a closed lab network only)")] = False,
 ) -> None:
     """Serve a live web view of a running testbed (or a `testbed replay --realtime`) from its telemetry."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.ui.dashboard import Dashboard, DashboardError
 
     if not 0 <= port <= 65535:

@@ -34,6 +34,7 @@ IMU_STATUS = {0: "self-test failed", 1: "rate saturated"}
 
 def open_bench(config: Path | None, mock: bool, can_log: Path | None = None):
     """(cfg, Bench) for a command, or a one-line failure."""
+    # imported when the command runs: off the CLI's start-up path
     import can
 
     from testbed.backends.bench import Bench

@@ -85,8 +85,9 @@ def open_bench(cfg: TestbedConfig, *, mock: bool, can_log: str | Path | None = N
     if not mock:
         hw = HardwareBench(cfg, can_log)
         return Bench(hw, None, None, hw.close)
+    # the mock (MuJoCo) only for --mock: the bench on the lab's bus imports none of it
     from testbed.mission.scenario import load_scenario  # noqa: PLC0415
-    from testbed.mocksim.plant import MockPlant  # noqa: PLC0415 - MuJoCo only for --mock
+    from testbed.mocksim.plant import MockPlant  # noqa: PLC0415
 
     scen = load_scenario("default", cfg)
     plant = MockPlant(cfg, seed=seed)

@@ -48,6 +48,7 @@ def _joint(name: str) -> str:
 def _bench(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bool = False,
            mock_homed: bool = False, mock_faults: list[str] | None = None):
     """The bench, or a one-line failure naming the interface."""
+    # imported when the command runs: off the CLI's start-up path
     import can
 
     from testbed.canproto.od import DictionaryError
@@ -70,6 +71,7 @@ def _bench(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bo
 
 
 def _start(bench, **kw) -> None:
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers.cia402 import DriveStartError
 
     try:
@@ -87,6 +89,7 @@ def scan(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_l
          all_ids: bool = typer.Option(False, "--all", help="ask every node id 1-127, not only the configured")):
     """Heartbeats and boot-ups heard, then per node 0x1000, 0x1018, 0x1008, 0x100A, 0x6502 over SDO;
     node ids, identities or bitrates that do not match the config, named."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers import bringup
 
     cfg = load_or_fail(config)
@@ -141,6 +144,7 @@ def sdo(action: str = typer.Argument(..., help="read or write"),
                                                        "does not describe"),
         config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_log: Path = CAN_LOG):
     """Read or write one object over SDO, decoded with the drive's dictionary (EDS or built-in)."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers.drive_setup import find_variable
 
     if action not in ("read", "write"):
@@ -157,6 +161,7 @@ def sdo(action: str = typer.Argument(..., help="read or write"),
     configured = next((d for d in drives.drives if d.node_id == node_id), None)
     var = find_variable(configured.dic, idx, sb) if configured is not None else None
     where = f"node {node_id} 0x{idx:04X}:{sb:02X}" + (f" {var.name}" if var is not None else "")
+    # imported when the command runs: off the CLI's start-up path
     import canopen
 
     try:
@@ -214,6 +219,7 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
               pdo: bool = typer.Option(False, "--pdo", help="list the PDO mapping writes too")):
     """Every SDO write start-up makes per drive, with the dictionary's name of each object; without
     --dry-run, make them (and read them back) and leave the drives disabled in PRE-OPERATIONAL."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.canproto.od import DictionaryError
     from testbed.drivers.cia402 import dry_run_plans
 
@@ -276,6 +282,7 @@ def monitor(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, ca
             refresh: float = typer.Option(10.0, "--refresh", help="table refreshes per second")):
     """Live angle, velocity, torque, statusword state and EMCY per joint, the drives disabled: move
     each joint by hand and check its sign and zero."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers import bringup
 
     cfg = load_or_fail(config)
@@ -328,6 +335,7 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
                                                      help="with --mock: latch a fault first, JOINT:CODE")):
     """Show each drive's fault (statusword, 0x603F) and reset it (controlword 0x0000, then the 0x0080
     edge) over SDO; the drives stay disabled."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.canproto import od
     from testbed.canproto.od import State402
 
@@ -337,6 +345,7 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
     bench = _bench(cfg, mock, can_log, mock_faults=mock_fault)
     drives = bench.nodes.drives
     out = []
+    # imported when the command runs: off the CLI's start-up path
     import canopen
 
     try:
@@ -383,6 +392,7 @@ def home(joint: str = typer.Argument(None, help="the joint (default: every incre
          config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_log: Path = CAN_LOG):
     """Home the incremental axes with their configured method (CiA 402 homing mode 6), or check an
     absolute encoder against its window."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers import bringup
     from testbed.drivers.drive_setup import INCREMENTAL, homing_window
 
@@ -442,6 +452,7 @@ def jog(joint: str = typer.Argument(..., help="the joint to move"),
     """Move one joint by a torque or an angle, only while the deadman is held (the space bar, in a
     terminal) and at most --for seconds; the motion stops when either stops. Soft limits from the
     config, the drive-side limits (0x607D, 0x6080, 0x6072) active."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers import bringup
 
     _joint(joint)
@@ -478,11 +489,13 @@ def jog(joint: str = typer.Argument(..., help="the joint to move"),
 
 
 def _deadman(interactive: bool, t0: float, for_s: float | None):
+    # imported when the command runs: off the CLI's start-up path
     from testbed.drivers.bringup import ScriptedDeadman
 
     until = ScriptedDeadman(t0 + for_s if for_s is not None else math.inf)
     if not interactive:
         return until
+    # imported when the command runs: off the CLI's start-up path
     from testbed.cli.keys import KeyDeadman
 
     err_console.print("hold the space bar to move; let go to stop", highlight=False)

@@ -57,6 +57,7 @@ INSECURE_LISTEN_HELP = ("listen off loopback without the lab config: any host th
 def check_node_listen(zc: ZenohConfig, listen: list[str] | None, insecure: bool) -> bool:
     """A serving node's zenoh endpoints and users file (testbed.telemetry.listen_guard.check_node): the
     refusal in one line and exit 2, else True when --insecure-listen let it listen (warned)."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.telemetry.listen_guard import ListenRefused, check_node
 
     try:
@@ -119,6 +120,7 @@ def check_config(file: Path = typer.Argument(None, help="TOML file; the embedded
     """Validate a testbed configuration and print a summary, or every problem."""
     cfg = load_or_fail(file)
     console.print(config_summary(cfg))
+    # imported when the command runs: off the CLI's start-up path
     from testbed.model import DualArmModel, RobotParams
 
     model = DualArmModel(RobotParams.from_config(cfg))

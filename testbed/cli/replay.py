@@ -23,6 +23,7 @@ def replay_cmd(
     json_path: Path = typer.Option(None, "--json", help="write the replay report here"),
 ) -> None:
     """Replay a recorded run; by default through the estimator and the controller again."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.recording.mcap_file import RecordingError
     from testbed.recording.replay import ReplayError, replay, republish
     from testbed.recording.replay import into_mock as run_into_mock
@@ -36,6 +37,7 @@ def replay_cmd(
             s = 1.0 if realtime else speed
             if not (s > 0 and math.isfinite(s)):
                 fail(f"--speed {speed}: must be a positive number")
+            # imported when the command runs: off the CLI's start-up path
             from testbed.telemetry.session import open_session
 
             cfg = load_or_fail(config)

@@ -51,6 +51,7 @@ def run(
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
+    # imported when the command runs: off the CLI's start-up path
     import can
 
     from testbed.backends import backend_for

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 from pathlib import Path
 
@@ -72,8 +73,6 @@ def print_summary(res: dict) -> None:
 
 def default_recording_path(scenario: str) -> Path:
     """runs/<UTC time>-<scenario>.mcap in the working directory."""
-    import datetime as dt
-
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     return Path("runs") / f"{stamp}-{scenario.replace(':', '-').replace('/', '_')}.mcap"
 
@@ -114,6 +113,7 @@ def sim(
                                                          "`testbed vision --source zenoh --publish` node"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.mission.scenario import ScenarioError, load_scenario
     from testbed.mission.sim import RunOptions, run_mission
 

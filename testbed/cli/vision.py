@@ -137,6 +137,7 @@ class _MarkersOnly:
         self.detector = MarkerDetector(dictionary, track=False)
 
     def process(self, frame):
+        # imported when the command runs: off the CLI's start-up path
         from testbed.estimation.vision import VisionResult
 
         if frame.image is None:
@@ -148,6 +149,7 @@ class _MarkersOnly:
 
 def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
     """The frame annotated (testbed.estimation.annotate), replacing the file atomically."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.estimation.annotate import annotate
 
     img, _ = annotate(image, result, cfg, cam)
@@ -159,6 +161,7 @@ def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
 
 def _vision_node(cfg, connect: str | None):
     """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.telemetry.keys import EVERY
     from testbed.telemetry.publisher import Telemetry
     from testbed.telemetry.session import open_session
@@ -217,10 +220,12 @@ def vision_cmd(
         fail(str(e))
     try:
         if source == "zenoh":
+            # imported when the command runs: off the CLI's start-up path
             from testbed.backends.remote_vision import ZenohFrameSource
 
             src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
         else:  # the camera as `testbed run` opens it: same code, same config
+            # imported when the command runs: off the CLI's start-up path
             from testbed.cli.camera import open_cli_camera
 
             src = open_cli_camera(source, False, cfg, fps=fps)
@@ -229,6 +234,7 @@ def vision_cmd(
     pipeline = None
     n = 0
     if tel is not None:
+        # imported when the command runs: off the CLI's start-up path
         from testbed.backends.remote_vision import RESULTS
 
         results = tel.session.declare_publisher(key(cfg.robot.name, RESULTS))

@@ -1,4 +1,4 @@
-"""Scenarios: the initial state of a mission and where the rod must go (DESIGN §6).
+"""Scenarios: the initial state of a mission and where the rod must go (docs/architecture.md §6).
 
 A scenario file is TOML, SI units (angles in radians):
 
@@ -6,7 +6,7 @@ A scenario file is TOML, SI units (angles in radians):
     seed = 7                      # optional, default 0
     [robot]
     pose = [X, Y, θ0]             # joint O in the table frame, θ0 the angle of e_x
-    joints = [θ1, θ2, θ1', θ2']   # body-referenced (DESIGN §3)
+    joints = [θ1, θ2, θ1', θ2']   # body-referenced (docs/architecture.md §3)
     [object]
     pose = [x, y, θ]              # rod centre and the angle of its long axis
     [target]
@@ -53,6 +53,9 @@ from testbed.config import (
     pydantic_problems,
     read_toml,
 )
+from testbed.control.retreat import classify_case, plan_retreat
+from testbed.control.supervisor import Supervisor
+from testbed.mocksim.imperfections import Imperfections
 from testbed.model.frames import body_to_table, rot, wrap
 from testbed.model.geometry import RobotGeometry
 
@@ -160,7 +163,7 @@ class Scenario:
     kind: int | None = None  # the §4.1 case a built-in or random scenario was made as
 
     def q0(self) -> np.ndarray:
-        """Initial q = (θ1, θ2, θ1', θ2', θ0, X0, Y0) (DESIGN §3)."""
+        """Initial q = (θ1, θ2, θ1', θ2', θ0, X0, Y0) (docs/architecture.md §3)."""
         X, Y, th0 = self.robot_pose
         return np.array([*self.joints, th0, X, Y], float)
 
@@ -232,8 +235,6 @@ def _disturbance_problems(dist: dict[str, Any]) -> list[Problem]:
     if not dist:
         return []
     # The mock owns the imperfection set; its validation names the key and what it expects.
-    from testbed.mocksim.imperfections import Imperfections  # noqa: PLC0415
-
     try:
         Imperfections.none().with_overrides(**dist)
     except ValueError as e:
@@ -375,8 +376,6 @@ def room_problems(scn: Scenario, cfg: TestbedConfig, geom: RobotGeometry | None 
     RetreatPlan (computed when None). Straight moves between these stay inside
     because the allowed area is convex and the footprint only translates.
     """
-    from testbed.control.retreat import plan_retreat  # noqa: PLC0415 - composition-level check
-
     geom = geom or RobotGeometry(cfg)
     box = _table_box(cfg, margin)
     out = []
@@ -386,8 +385,6 @@ def room_problems(scn: Scenario, cfg: TestbedConfig, geom: RobotGeometry | None 
         out.append(f"start: {member} {ex * 1e3:.0f} mm too close to the edge")
     plan = plan or plan_retreat(geom, q, scn.object_pose, cfg.control.eps_A, cfg.control.boundary_layer)
     if plan.feasible:
-        from testbed.control.supervisor import Supervisor  # noqa: PLC0415 - composition-level check
-
         if not Supervisor(cfg, geom.params, np.asarray(scn.target_pose, float), geom).alignment_feasible(
                 plan.final_q, scn.object_pose):
             out.append("alignment: no straight-line path on the table to the pre-approach point")
@@ -490,8 +487,6 @@ def random_scenario(seed: int, cfg: TestbedConfig | None = None, max_draws: int 
     then the robot pose and the target on the table until everything is valid
     and `room_problems` is empty.
     """
-    from testbed.control.retreat import classify_case, plan_retreat  # noqa: PLC0415
-
     cfg = cfg or default_config()
     geom = RobotGeometry(cfg)
     rng = np.random.default_rng(seed)

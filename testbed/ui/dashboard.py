@@ -60,7 +60,7 @@ from testbed.telemetry.client import query_json, send_command
 from testbed.telemetry.commands import COMMANDS, CommandReply, refuse
 from testbed.telemetry.keys import TOPICS, alive_key, key
 from testbed.telemetry.listen_guard import ListenRefused, check_http
-from testbed.telemetry.session import open_session
+from testbed.telemetry.session import lab_config_path, open_session
 from testbed.ui.acl_roles import command_role
 from testbed.ui.dashboard_http import BadRequest, DashboardHandler, DashboardServer, parse_body
 from testbed.ui.same_origin import CSRF_HEADER, Refusal, SameOrigin
@@ -263,7 +263,6 @@ class Dashboard:
         self.acl_file = acl_file or zc.acl_file
         self.lab = bool(lab) or self.acl_file is not None
         if self.lab and self.acl_file is None:
-            from testbed.telemetry.session import lab_config_path
             self.acl_file = lab_config_path()
         self._acl_text = ""
         if self.lab:
@@ -636,7 +635,7 @@ class Dashboard:
         except BadRequest:
             if name != "estop":
                 raise
-            payload = {}  # an e-stop is sent whatever its body (DESIGN §7)
+            payload = {}  # an e-stop is sent whatever its body (docs/architecture.md §7)
         if self.lab:
             lg = self._logins.get(token or "")
             if lg is None:
