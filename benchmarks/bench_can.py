@@ -1,4 +1,4 @@
-"""Driver cost per cycle and bus load at 250 Hz with 4 CiA 402 drives (issue 5).
+"""Driver cost per cycle and bus load at 250 Hz with 4 CiA 402 drives.
 
     .venv/bin/python benchmarks/bench_can.py [--seconds 10] [--repeats 3]
 

@@ -1,4 +1,4 @@
-"""The real-time loop on the full stack (issue 7): per 250 Hz tick, the estimator (bus poll and
+"""The real-time loop on the full stack: per 250 Hz tick, the estimator (bus poll and
 EKF), control (supervisor 1 tick in 5, computed torque), safety and actuation (allocation,
 modulation, frames out), p50/p99, with the estimator+control+safety sum; deadline overruns
 (tick > 4 ms) over full missions back to back until `--minutes` of loop time; and the

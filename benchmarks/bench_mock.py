@@ -1,4 +1,4 @@
-"""Real-time factor of the mock's physics (issue 3: target >= 500x on one core).
+"""Real-time factor of the mock's physics (target >= 500x on one core).
 
 Prints the MockPlant's real-time factor in the way the runtime drives it
 (step(1/joint_loop) in lockstep, valve commands every PWM period, joint torques

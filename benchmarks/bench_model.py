@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_model.py [--n 5000]
 
-Targets (issue 2): mass matrix + bias ≤ 30 µs, full clearance set ≤ 200 µs
+Targets: mass matrix + bias ≤ 30 µs, full clearance set ≤ 200 µs
 on one core. Baselines: a plain numpy matrix product of the same size (the
 floor of any numpy call sequence) for the dynamics, and the same clearance
 set done naively with shapely (parts built and `distance` on unprepared

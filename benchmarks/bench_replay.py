@@ -1,4 +1,4 @@
-"""Recording and replay of a full-stack mock mission (issue 8): size, cost, replay speeds.
+"""Recording and replay of a full-stack mock mission: size, cost, replay speeds.
 
     .venv/bin/python benchmarks/bench_replay.py [--minutes 3] [--speed 50] [--keep FILE]
 

@@ -1,4 +1,4 @@
-"""Telemetry and recording cost per control tick, and loopback latency (issue 8).
+"""Telemetry and recording cost per control tick, and loopback latency.
 
     .venv/bin/python benchmarks/bench_telemetry.py [--ticks 5000] [--repeats 3]
 

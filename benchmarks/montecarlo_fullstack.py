@@ -1,4 +1,4 @@
-"""Full-stack missions (issue 7) on `random:0..N-1`, on both cores, with every mock imperfection
+"""Full-stack missions on `random:SEED` for SEED in 0..N-1, on both cores, with every mock imperfection
 and ±10 % model error.
 
     .venv/bin/python benchmarks/montecarlo_fullstack.py [--n 20] [--workers 2] [--out DIR] [--resume]

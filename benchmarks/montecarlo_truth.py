@@ -1,4 +1,4 @@
-"""Monte Carlo of truth-state missions on `random:SEED` scenarios (issue 4 benchmark).
+"""Monte Carlo of truth-state missions on `random:SEED` scenarios.
 
     .venv/bin/python benchmarks/montecarlo_truth.py --n 200 [--workers 2] [--model-error 0.1] [--out DIR]
 

@@ -1,4 +1,4 @@
-"""Every benchmark of the earlier issues in one run, one table (issue 10).
+"""Every benchmark in one run, one table.
 
     .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME,...] [--out benchmarks/results.json]
 
@@ -232,7 +232,7 @@ def bench_mock(s: dict) -> list[Row]:
     return [Row("mock", "MockPlant ideal, joints + valves", bench_mock.plant_rtf(sec, rep, Imperfections.none(), True),
                 "× real time", bare, base),
             Row("mock", "MockPlant all imperfections", bench_mock.plant_rtf(sec, rep, None, True),
-                "× real time", bare, base, "≥ 500× (issue 3)")]
+                "× real time", bare, base, "≥ 500×")]
 
 
 def bench_can(s: dict) -> list[Row]:

@@ -1,4 +1,4 @@
-"""Soak of the mock (issue 10): full-stack missions back to back, memory and tick time tracked.
+"""Soak of the mock: full-stack missions back to back, memory and tick time tracked.
 
     .venv/bin/python benchmarks/soak.py [--minutes 60] [--seed 0] [--gate measured|safety]
                                         [--rt-priority 20] [--pace 1.0] [--no-trim] [--out FILE]

@@ -1,7 +1,7 @@
 """Thruster allocation: the base wrench (fx, fy, τz) to per-valve thrusts, minimum gas.
 
 The control laws ask for a force in body components at the base centroid and a
-torque about it (u's fcx, fcy, τc, DESIGN §3). The valves can only push, each
+torque about it (u's fcx, fcy, τc, docs/architecture.md §3). The valves can only push, each
 up to its own force F_i, so the allocation is the linear programme
 
     minimise Σ t_i   subject to   B t = w,   0 <= t <= F                  (LP)

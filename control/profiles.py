@@ -1,4 +1,4 @@
-"""Smooth reference profiles: bounded velocity and acceleration (issue 4).
+"""Smooth reference profiles: bounded velocity and acceleration.
 
 A `RestToRest` profile moves a scalar from 0 to `distance` along a trapezoidal
 velocity with cosine-blended corners, so the acceleration is continuous and

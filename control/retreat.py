@@ -414,7 +414,7 @@ def _domains_grow(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, samples: 
 def plan_retreat(geom: RobotGeometry, q, obj_pose: Pose, eps_A: float, layer: float,
                  bounds: JointBounds | None = None, n_dirs: int = N_DIRECTIONS,
                  max_joint_targets: int = MAX_JOINT_CANDIDATES) -> RetreatPlan:
-    """Plan the P1 retreat (§4.1) from joint and base state q (DESIGN §3) for the rod at obj_pose.
+    """Plan the P1 retreat (§4.1) from joint and base state q (docs/architecture.md §3) for the rod at obj_pose.
 
     `bounds`: the admissible joint set for Case 4 moves (default C2 of the
     geometry without layer); `max_joint_targets` caps the Case 4 search. Every returned feasible plan has been verified

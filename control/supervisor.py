@@ -470,7 +470,7 @@ class Supervisor:
         """The leg onto the pre-approach point, led by the rod's drift over the leg and the
         preset: on its air bearing the rod keeps moving (a table tilt of 5 µrad brings it to
         4 mm/s within a long alignment), and a robot that stops where the point was when the
-        leg began finds Γ inside ε_A of the rod (random:64: 9 cm closer after a 23 s leg).
+        leg began finds Γ inside ε_A of the rod (9 cm closer after a 23 s leg in one random scenario).
         Led as far as the table allows, and not at all where the led path is not clear."""
         c_pre = self._pre_approach(state)[0]
         vel = self._goal(state)[3]

@@ -7,11 +7,11 @@ needs on top of it:
   virtual clock in simulation, `time.monotonic` on hardware), so logs and
   measurements share one time base;
 - two receive paths feeding the same `receive()`:
-  *lockstep* (simulation, DESIGN §5): `recv(timeout=0)` until empty, called
+  *lockstep* (simulation, docs/architecture.md §5): `recv(timeout=0)` until empty, called
   by the loop after the mock has stepped, so nothing depends on thread
   timing; *notifier* (hardware): one `can.Notifier` thread buffers frames,
   `notifier.exception` is checked on every `receive()` (the thread dies
-  silently on the first receive error, DESIGN §8);
+  silently on the first receive error, docs/architecture.md §8);
 - bus health: bus-off and error-passive from error frames (SocketCAN error
   classes) and from `bus.state`, recovery after `recovery_time` (re-opening
   the bus when it was made from a factory), ENOBUFS on send retried a bounded

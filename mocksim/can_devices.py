@@ -3,7 +3,7 @@
 `MockCanNetwork` owns one python-can bus and, on it, the four CiA 402 drives
 (`cia402_device.MockDrive`), the valve board, the IMU, the grippers and the
 hardware e-stop node of the DBC in `testbed.canproto` (the one definition
-both sides use). It is stepped in lockstep with the plant (DESIGN §5):
+both sides use). It is stepped in lockstep with the plant (docs/architecture.md §5):
 `step(t)` reads every frame the master sent, lets the drives answer the
 SYNC with TPDOs sampled from the plant at `t`, applies their torques, sends
 the heartbeats, IMU samples and status frames that are due at `t`. Every

@@ -1,8 +1,8 @@
-"""What a real air-bearing table differs in from the ideal model (DESIGN §4), seeded.
+"""What a real air-bearing table differs in from the ideal model (docs/architecture.md §4), seeded.
 
 `Imperfections.none()` switches every one of them off: the mock is then the
 project's `DualArmModel` exactly (tests/test_model_vs_mujoco.py checks that).
-`Imperfections.default(seed)` draws DESIGN §4's magnitudes from one seed, so a
+`Imperfections.default(seed)` draws docs/architecture.md §4's magnitudes from one seed, so a
 seed gives one table, bit for bit:
 
 | imperfection | draw |
@@ -38,7 +38,7 @@ from testbed.config import JOINT_NAMES, TestbedConfig, default_config
 _STREAM = 0x1A1B_7E57
 DRAG_BASE = (0.03, 0.002)  # N s/m, N m s/rad
 DRAG_OBJECT = (0.01, 1e-4)
-MAX_TILT = 1e-4  # sin(tilt): in-plane gravity ≤ 1e-4 g (DESIGN §4 bound)
+MAX_TILT = 1e-4  # sin(tilt): in-plane gravity ≤ 1e-4 g (docs/architecture.md §4 bound)
 # Default draws: a well-levelled table. At the bound the free rod would slide
 # ½·1e-3 m/s²·t², metres over a mission, off any 4 × 3 m table.
 DEFAULT_TILT = 5e-6
@@ -80,7 +80,7 @@ class Imperfections:
 
     @classmethod
     def default(cls, seed: int, cfg: TestbedConfig | None = None) -> Imperfections:
-        """DESIGN §4's magnitudes, drawn from `seed` (same seed, same table)."""
+        """docs/architecture.md §4's magnitudes, drawn from `seed` (same seed, same table)."""
         cfg = cfg or default_config()
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM]))
         n = len(cfg.thrusters.valve)

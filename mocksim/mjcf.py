@@ -1,11 +1,11 @@
 """The mock testbed as a MuJoCo model, built from the same `TestbedConfig` (no second copy).
 
-Planar by construction (DESIGN §8 pitfall): every free body moves on slide x,
+Planar by construction (docs/architecture.md §8 pitfall): every free body moves on slide x,
 slide y and hinge z joints, and gravity is the in-plane part of the table tilt
 only, g sin(tilt), never -9.81 along z: the planar joints take the normal load
 of the air film.
 
-The base body frame is O with e_x toward O' (DESIGN §3), and its joints are
+The base body frame is O with e_x toward O' (docs/architecture.md §3), and its joints are
 slide x, slide y, hinge z *in that order*, so that its qpos is exactly
 (X0, Y0, θ0): MuJoCo applies a body's joints in order, and a hinge after the
 slides turns about the already translated O. Joint angles are body-referenced
@@ -13,7 +13,7 @@ like the model's (θ1 from e_x, θ2 from link 1). MuJoCo's tree order makes
 
     qpos = (X0, Y0, θ0, θ1, θ2, θ1', θ2', x_obj, y_obj, θ_obj)
 
-so `Q_TO_QPOS` maps q of DESIGN §3 into it (q[i] = qpos[Q_TO_QPOS[i]]).
+so `Q_TO_QPOS` maps q of docs/architecture.md §3 into it (q[i] = qpos[Q_TO_QPOS[i]]).
 
 Inputs: joint torques go to `qfrc_applied` on the joint dofs (generalized
 forces conjugate to the relative joint angles, exactly the model's τ); the
@@ -61,7 +61,7 @@ PROBE_MARGIN = 0.05  # m per geom: the plant's probe sees pairs closer than 0.1 
 Z = 0.05  # m, height of the plane all collision geometry shares
 HALF_HEIGHT = 0.04  # m, half-height of boxes and cylinders
 WALL_THICKNESS = 0.10  # m
-# q of DESIGN §3 = (θ1, θ2, θ1', θ2', θ0, X0, Y0) in MuJoCo's qpos (and dof) order.
+# q of docs/architecture.md §3 = (θ1, θ2, θ1', θ2', θ0, X0, Y0) in MuJoCo's qpos (and dof) order.
 Q_TO_QPOS = np.array([3, 4, 5, 6, 2, 0, 1])
 OBJECT_QPOS = np.array([7, 8, 9])
 DOF_JOINTS = Q_TO_QPOS[:4]  # hinge joints: qpos index = dof index here
@@ -259,7 +259,7 @@ def build_model(cfg: TestbedConfig, imperfections: Imperfections | None = None,
 def set_state(m: mujoco.MjModel, d: mujoco.MjData, q: np.ndarray, qd: np.ndarray,
               object_pose: np.ndarray | None = None,
               object_vel: np.ndarray | None = None) -> None:
-    """Write q, q̇ of DESIGN §3 (and the object's planar pose/velocity) into MuJoCo's state."""
+    """Write q, q̇ of docs/architecture.md §3 (and the object's planar pose/velocity) into MuJoCo's state."""
     d.qpos[Q_TO_QPOS] = q
     d.qvel[Q_TO_QPOS] = qd
     if object_pose is not None:
@@ -269,7 +269,7 @@ def set_state(m: mujoco.MjModel, d: mujoco.MjData, q: np.ndarray, qd: np.ndarray
 
 
 def robot_q(d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-    """(q, q̇) of DESIGN §3 from MuJoCo's state."""
+    """(q, q̇) of docs/architecture.md §3 from MuJoCo's state."""
     return d.qpos[Q_TO_QPOS].copy(), d.qvel[Q_TO_QPOS].copy()
 
 

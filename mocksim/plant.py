@@ -59,7 +59,7 @@ class Truth:
     """Ground truth for tests and result metrics only (never for the controller)."""
 
     t: float
-    q: np.ndarray  # (7,) DESIGN §3; θ0 wrapped to (-π, π], joint angles as they are
+    q: np.ndarray  # (7,) docs/architecture.md §3; θ0 wrapped to (-π, π], joint angles as they are
     qd: np.ndarray  # (7,)
     object_pose: np.ndarray  # (3,) rod centre and long-axis angle (wrapped)
     object_vel: np.ndarray  # (3,)
@@ -227,7 +227,7 @@ class MockPlant:
 
     # -- state ------------------------------------------------------------------
     def reset(self, q: np.ndarray, object_pose: np.ndarray, qd: np.ndarray | None = None) -> None:
-        """Initial state (q of DESIGN §3, object (x, y, θ) at rest).
+        """Initial state (q of docs/architecture.md §3, object (x, y, θ) at rest).
 
         Clock, gas, events, faults, valve commands and joint torques go back to
         zero; grippers open.

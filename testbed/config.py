@@ -3,7 +3,7 @@
 `load_config(path)` returns a `TestbedConfig` or raises `ConfigError`, whose
 `problems` name the file, the key path and what was expected, one per problem
 (`robot.arm1.l1: must be > robot.arm1.l2 (C1)`). The embedded default testbed
-of DESIGN §4 is `default_config()`.
+of docs/architecture.md §4 is `default_config()`.
 
 Validation runs in two stages: pydantic checks shape, types and ranges; then
 `_rule_problems` checks what spans several keys (C1, mounting, rates), so a

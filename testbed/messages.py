@@ -1,4 +1,4 @@
-"""Typed records that cross subsystem boundaries (DESIGN §5), each time-stamped.
+"""Typed records that cross subsystem boundaries (docs/architecture.md §5), each time-stamped.
 
 `t` is always the time the quantity was *measured* (or commanded) on the run's
 clock, in seconds, never the time it arrived. Arrays are numpy, SI units.
@@ -84,7 +84,7 @@ class RobotState:
     """What the controller believes: from the EKF, or from the mock's truth."""
 
     t: float
-    q: np.ndarray  # (7,) DESIGN §3
+    q: np.ndarray  # (7,) docs/architecture.md §3
     qd: np.ndarray  # (7,)
     object_pose: np.ndarray  # (3,) rod centre and long-axis angle
     object_vel: np.ndarray  # (3,)

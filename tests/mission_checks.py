@@ -1,4 +1,4 @@
-"""The mission limits of issue 4, shared by the truth, bus and full-stack mission tests."""
+"""The mission limits, shared by the truth, bus and full-stack mission tests."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A babbling node (issue 10, "malformed CAN frames at full bus rate"): the mock fills every bit
+"""A babbling node (malformed CAN frames at full bus rate): the mock fills every bit
 the other nodes leave on the 1 Mbit/s bus with malformed frames; the full stack must refuse and
 count each one, name its CAN id, trip nothing and lose nothing."""
 

@@ -270,7 +270,7 @@ def test_commands_are_the_nodes_replies_and_bad_bodies_get_400(node_and_dash):
     assert post(url + "fly", b"{}") == (
         400, {"error": "unknown command 'fly' (known: start, abort, estop, target, fault_reset)"})
     assert post(url + "target", b'{"x": NaN, "y": 0, "theta": 0}')[0] == 400
-    # an e-stop goes out whatever its body (DESIGN §7)
+    # an e-stop goes out whatever its body (docs/architecture.md §7)
     assert post(url + "estop", b"garbage") == (200, {"command": "estop", "accepted": True, "reason": "e-stop latched"})
     assert len(got) == 1
     # a command the node does not serve is its refusal, not the dashboard's

@@ -4,6 +4,7 @@
 - every telemetry topic (testbed.telemetry.keys.TOPICS), queryable, payload schema and operator
   command (testbed.telemetry.commands.COMMANDS) is in docs/telemetry.md, every safety trip reason in
   docs/troubleshooting.md, every CLI command registered on the app in docs/README.md;
+- every folder of the package has a README.md;
 - every relative link in docs/*.md points at a file that exists (and a heading that exists,
   for links with an anchor).
 """
@@ -25,8 +26,10 @@ from testbed.telemetry.schemas import schema_names
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
-PAGES = ("README.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md", "fault-matrix.md",
-         "security.md")
+PAGES = ("README.md", "architecture.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md",
+         "fault-matrix.md", "security.md")
+# package folders whose contents are described by the folder above (served or shipped as they are)
+DATA_ONLY = {"testbed/ui/static", "testbed/data/schemas"}
 
 
 def _generator():
@@ -42,6 +45,13 @@ def _text(name: str) -> str:
 
 def test_every_page_exists():
     assert sorted(p.name for p in DOCS.glob("*.md")) == sorted(PAGES)
+
+
+def test_every_folder_of_the_package_has_its_readme():
+    folders = [d for top in ("testbed", "drivers", "estimation", "control", "mocksim")
+               for d in [ROOT / top, *(ROOT / top).rglob("*")]
+               if d.is_dir() and d.name != "__pycache__" and d.relative_to(ROOT).as_posix() not in DATA_ONLY]
+    assert [d.relative_to(ROOT).as_posix() for d in folders if not (d / "README.md").is_file()] == []
 
 
 def test_the_configuration_reference_is_what_the_generator_gives():

@@ -1,4 +1,4 @@
-"""The fault matrix (issue 10, `testbed faults`): the row logic on canned results, the recording
+"""The fault matrix (`testbed faults`): the row logic on canned results, the recording
 check on small MCAP files, and a real two-row matrix through the CLI (2 workers)."""
 
 from __future__ import annotations

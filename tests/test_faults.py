@@ -1,4 +1,4 @@
-"""Faults on the mock, full stack (issue 7): each reaches its documented safe state within its
+"""Faults on the mock, full stack: each reaches its documented safe state within its
 stated time and the run ends `aborted` with that reason; no exception, no contact.
 
 Every fault is injected 6 s into the default mission (the base is turning and translating in

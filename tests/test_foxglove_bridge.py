@@ -1,4 +1,4 @@
-"""`testbed foxglove-bridge` (issue 9): a Foxglove WebSocket client sees one advertised
+"""`testbed foxglove-bridge`: a Foxglove WebSocket client sees one advertised
 channel per published key (per schema on vision/observations) with the telemetry's JSON
 Schemas, and the messages it receives validate against them.
 

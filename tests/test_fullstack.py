@@ -1,4 +1,4 @@
-"""The full stack in the loop (issue 7): drivers on the bus, the rendered camera, the vision
+"""The full stack in the loop: drivers on the bus, the rendered camera, the vision
 pipeline and the EKF give the controller its state; the runtime loop with the safety stage
 between control and actuation. Truth only scores.
 

@@ -1,6 +1,6 @@
-"""Issue 4: the three-phase strategy end to end on the mock, state from ground truth.
+"""The three-phase strategy end to end on the mock, state from ground truth.
 
-Every mission is scored from the mock's truth (result JSON of DESIGN §6). The
+Every mission is scored from the mock's truth (result JSON of docs/architecture.md §6). The
 limits are those of the issue: grasp ≤ 3 mm at each point, heading ≤ 0.5°,
 contact speed ≤ 5 mm/s, monotone final approach; placement ≤ 5 mm and ≤ 1°;
 no collision and no table violation.

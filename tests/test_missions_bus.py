@@ -1,7 +1,8 @@
-"""Issue 5: missions through CAN frames (CiA 402 drives, valve board, IMU, grippers).
+"""Missions through CAN frames (CiA 402 drives, valve board, IMU, grippers).
 
 The real drivers talk to the mock's devices on python-can's virtual bus; the
-base and object poses still come from truth until the estimator (issue 7).
+controller's state is the mock's truth (truth mode), so only the CAN path differs from
+the truth missions.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The mock testbed's physics (issue 3): thrusters, tilt, grasp, contacts, determinism."""
+"""The mock testbed's physics: thrusters, tilt, grasp, contacts, determinism."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Two independent integrations: the project's DualArmModel under RK4 (written
 here), and MuJoCo stepping the mock's MJCF (zero tilt, zero drag, no
-friction), each for 10 s from random states. Issue 2/3: 1e-8 relative.
+friction), each for 10 s from random states: 1e-8 relative.
 """
 
 from __future__ import annotations

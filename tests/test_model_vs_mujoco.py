@@ -3,7 +3,7 @@
 Both are built from the same TestbedConfig (mocksim.mjcf reads the config, the
 model reads RobotParams.from_config), with every imperfection off, so the
 two must agree to rounding: mass matrix and bias on 1,000 random states
-(issue 2: 1e-9 relative), the generalized-force map of u, and the thrusters'
+(1e-9 relative), the generalized-force map of u, and the thrusters'
 wrench.
 """
 

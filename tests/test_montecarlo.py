@@ -1,4 +1,4 @@
-"""`testbed montecarlo` (issue 10): statistics and acceptance on canned results, resume,
+"""`testbed montecarlo`: statistics and acceptance on canned results, resume,
 failures saved as scenario files that reproduce their runs, and one real campaign end to end."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ QUIET = Console(file=open("/dev/null", "w"))  # noqa: SIM115  the progress bar, 
 
 def good(seed: int, grasp_mm: float = 1.0, heading_deg: float = 0.1, place_mm: float = 1.0,
          angle_deg: float = 0.2, **kw) -> dict:
-    """A canned result of a placed run (the DESIGN §6 keys the campaign reads)."""
+    """A canned result of a placed run (the docs/architecture.md §6 keys the campaign reads)."""
     return {"seed": seed, "scenario": f"random:{seed}", "kind": seed % 4 + 1, "outcome": "placed",
             "reason": "backed_away", "success": True,
             "grasp": {"position_error_m": [0.5 * grasp_mm * 1e-3, grasp_mm * 1e-3],

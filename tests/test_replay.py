@@ -1,4 +1,4 @@
-"""Recording + replay of a full-stack mock mission (issue 8): bit-identical closed-loop replay,
+"""Recording + replay of a full-stack mock mission: bit-identical closed-loop replay,
 a changed controller located, truncated / killed / corrupt files, into-mock, republishing.
 
 One short mission (default scenario, 8 s of run time) is recorded once for the module and reused.

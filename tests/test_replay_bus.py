@@ -1,4 +1,4 @@
-"""Issue 8, replay: a recorded CAN stream replayed into the real drivers in lockstep.
+"""Replay: a recorded CAN stream replayed into the real drivers in lockstep.
 
 Synthetic streams check the delivery rule and the comparison of the sends; the end-to-end
 test records the mock testbed's traffic as the master saw it and replays it through a

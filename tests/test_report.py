@@ -1,4 +1,4 @@
-"""`testbed report RUN.mcap` (issue 9): the PNG report of a recorded run, its summary
+"""`testbed report RUN.mcap`: the PNG report of a recorded run, its summary
 against the recording's own counts, a recording cut short, and bad input."""
 
 from __future__ import annotations

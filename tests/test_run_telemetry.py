@@ -1,4 +1,4 @@
-"""A running mock mission on zenoh (issue 8): the telemetry contract seen from another
+"""A running mock mission on zenoh: the telemetry contract seen from another
 process, and operator commands (with the lab config's access control) acting on the loop.
 
 Loopback only, multicast scouting off, free ports; waits are bounded by process timeouts
@@ -121,7 +121,7 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
     assert res["outcome"] == "timeout"
     assert got["bad"] == []
     stats = {k.removeprefix(f"testbed/{ROBOT}/"): v for k, v in got["stats"].items()}
-    assert set(stats) == set(TOPICS)  # every key of DESIGN §6, the mock's truth included
+    assert set(stats) == set(TOPICS)  # every key of docs/architecture.md §6, the mock's truth included
     rates = topic_rates(CFG)
     for rel, st in stats.items():
         assert set(st["schemas"]) <= set(TOPICS[rel])

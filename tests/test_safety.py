@@ -1,4 +1,4 @@
-"""Safety supervisor (DESIGN §7, issue 7): trips at their exact thresholds, latching
+"""Safety supervisor (docs/architecture.md §7): trips at their exact thresholds, latching
 and reset, the safe state (valves closed or a bounded braking burn, joints holding,
 grippers unchanged), limits that clamp without tripping."""
 

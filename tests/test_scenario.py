@@ -233,8 +233,9 @@ def test_bad_specs(cfg, tmp_path):
 def test_random_is_deterministic_and_cycles_the_kinds(cfg, geom):
     a = [load_scenario(f"random:{s}", cfg) for s in range(4)]
     assert [s.kind for s in a] == [1, 2, 3, 4]
-    assert load_scenario("random:2", cfg) == a[2]
-    assert a[0].name == "random:0" and a[0].seed == 0
+    for seed in (0, 2):  # a name names one scenario, whenever it is loaded
+        again = load_scenario(f"random:{seed}", cfg)
+        assert again == a[seed] and again.name == f"random:{seed}" and again.seed == seed
     for s in a:
         assert classify_case(geom, s.q0(), s.object_pose, cfg.control.boundary_layer) == s.kind
         assert room_problems(s, cfg, geom) == []

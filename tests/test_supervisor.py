@@ -87,7 +87,7 @@ def _drifting(st: RobotState, v: np.ndarray, q: np.ndarray | None = None,
 
 
 def test_the_last_alignment_leg_leads_a_drifting_rod_as_far_as_the_table_allows():
-    """random:64: the rod drifting at 3 mm/s toward the robot. The leg onto the pre-approach
+    """A random scenario's rod drifting at 3 mm/s toward the robot. The leg onto the pre-approach
     point ends where that point will be when the leg and the arm preset are over; a drift that
     would lead it off the table is followed up to the table's keep-out, not past it."""
     sup, st = _start("default")

@@ -1,4 +1,4 @@
-"""Deadline monitoring and fixed-rate scheduling (issue 7): histogram percentiles on
+"""Deadline monitoring and fixed-rate scheduling: histogram percentiles on
 known data, overrun counting, the scheduler's pattern over 1 s, hardware pacing
 with injected clocks (no sleeps)."""
 

@@ -36,7 +36,7 @@ from testbed.config import TestbedConfig, default_toml_text
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "docs" / "configuration.md"
 
-# Units per (model, field). SI inside (DESIGN §3); `_deg` keys are degrees at the edge.
+# Units per (model, field). SI inside (docs/architecture.md §3); `_deg` keys are degrees at the edge.
 UNITS: dict[tuple[str, str], str] = {
     **{("ArmConfig", k): "m" for k in ("l1", "l2", "lc1", "lc2")},
     **{("ArmConfig", k): "kg" for k in ("m1", "m2")},

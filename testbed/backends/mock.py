@@ -134,7 +134,7 @@ class BusIO(CanLoopIO):
                  camera: bool = False, pipeline=None):
         self.plant = plant
         # The overhead camera: frames rendered from truth at the frame times and
-        # delivered after their latency (DESIGN §5, determinism).
+        # delivered after their latency (docs/architecture.md §5, determinism).
         self.camera = MockCamera(cfg, seed) if camera else None
         # the frames' processing: here, or a vision node in another process (remote_vision)
         self.pipeline = (pipeline or VisionPipeline(cfg)) if camera else None
@@ -178,7 +178,7 @@ class BusIO(CanLoopIO):
 
     def advance(self, t_next: float) -> None:
         """The mock's devices answer (frames on the virtual bus), the camera exposes, then the
-        plant steps to the next tick: lockstep on the virtual clock (DESIGN §5, determinism)."""
+        plant steps to the next tick: lockstep on the virtual clock (docs/architecture.md §5, determinism)."""
         t = self.plant.t
         self.mock.step(t)
         if self.camera is not None and not self._closing and t >= self._next_frame - 1e-9:
@@ -240,7 +240,7 @@ class BusIO(CanLoopIO):
 
 
 class TruthSource:
-    """The loop's state source in truth mode (issue 4): `io.state(t)`, always trusted."""
+    """The loop's state source in truth mode: `io.state(t)`, always trusted."""
 
     def __init__(self, io: TruthIO | BusIO):
         self.io = io

@@ -1,4 +1,4 @@
-"""Vision in another process or on the camera PC (DESIGN §5 "Processes"), over zenoh.
+"""Vision in another process or on the camera PC (docs/architecture.md §5 "Processes"), over zenoh.
 
 The vision node (`testbed vision --publish`) puts each frame's result on
 `testbed/<robot>/vision/results` (a testbed.vision_result payload: the frame index, the

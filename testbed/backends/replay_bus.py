@@ -1,4 +1,4 @@
-"""A python-can bus that replays a recorded CAN stream into the real drivers (issue 8, replay).
+"""A python-can bus that replays a recorded CAN stream into the real drivers.
 
 The recording is the bus traffic in the order the master saw it: every frame with its
 time `t` on the run's clock and its direction (`is_rx`: received by the master, or sent
@@ -6,7 +6,7 @@ by it). `ReplayBus` stands in for the master's python-can bus (`CanBus(ReplayBus
 in lockstep with the replay's virtual clock it hands the recorded received frames back to
 `recv`, and checks every frame the replayed master `send`s against the recorded ones.
 
-Delivery rule (why it works in lockstep, DESIGN §5): a recorded RX frame comes out of
+Delivery rule (why it works in lockstep, docs/architecture.md §5): a recorded RX frame comes out of
 `recv` once (a) its `t` <= clock() and (b) every recorded TX frame before it in the stream
 is matched by a send or is in the past (t < clock(): the replay did not send it, it is
 counted missing). In the loop the master drains its RX frames, then sends the tick's

@@ -1,4 +1,4 @@
-"""The fault matrix of issue 10 (`testbed faults`): every fault the mock can inject, at each
+"""The fault matrix (`testbed faults`): every fault the mock can inject, at each
 phase of the default mission, full stack; per row: detected (and when), the trip reason
 against the expected one, the safe state reached (and when), the outcome, the recording
 complete and readable, no exception.
@@ -542,7 +542,7 @@ def markdown(doc: dict, rows: Iterable[Row], cfg: TestbedConfig) -> str:
     lines = [
         "# Fault matrix",
         "",
-        "Written by `testbed faults --doc` (issue 10); do not edit by hand.",
+        "Written by `testbed faults --doc`; do not edit by hand.",
         "",
         f"- date: {doc['date']}",
         f"- git revision: `{doc['git_revision']}`",

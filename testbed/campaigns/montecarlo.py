@@ -1,4 +1,4 @@
-"""Monte Carlo campaigns of missions on the mock (issue 10, `testbed montecarlo`).
+"""Monte Carlo campaigns of missions on the mock (`testbed montecarlo`).
 
 A campaign runs `random:SEED` for SEED in seed0 .. seed0+N-1: feasible random
 scenarios, kind SEED % 4 + 1, so any four consecutive seeds cover the four
@@ -6,10 +6,10 @@ cases of the paper's §4.1. Every mock imperfection is on (drawn from the
 seed) and the controller's masses and inertias are off by a factor drawn
 within ±model_error from the seed (`testbed.mission.sim.controller_params`), so
 `testbed sim --scenario FILE --seed SEED --model-error E` repeats a run bit
-for bit (DESIGN §5 "Determinism").
+for bit (docs/architecture.md §5 "Determinism").
 
 Mode "full-stack": the EKF's state, every device on the CAN bus, the rendered
-camera (issue 7). Mode "truth": the mock's truth by direct calls (issue 4).
+camera. Mode "truth": the mock's truth by direct calls.
 
 Resumable: each finished run is one JSON line appended to DIR/results.jsonl
 and flushed at once, so a killed campaign loses only the runs in flight;
@@ -17,7 +17,7 @@ and flushed at once, so a killed campaign loses only the runs in flight;
 runs depend on (mode, model error, max time, config); a resume with other
 values is refused rather than mixing two campaigns in one file.
 
-Outputs: summary.json (figures and the acceptance of issue 10), PNG plots,
+Outputs: summary.json (figures and the campaign's acceptance), PNG plots,
 and each failed run as DIR/failures/<name>.toml with the command that
 reproduces it (<name>.cmd and failures/README).
 """
@@ -48,7 +48,7 @@ MODES = ("full-stack", "truth")
 MODE_OPTIONS = {"full-stack": ("ekf", "bus"), "truth": ("truth", "truth")}
 DEFAULT_MAX_TIME = 900.0  # s, as `testbed sim --max-time`
 
-# Issue 10 "Show": per-run limits (a run beyond any is a failure) and the campaign's acceptance.
+# Per-run limits (a run beyond any is a failure) and the campaign's acceptance.
 GRASP_LIMIT_M = 3e-3
 GRASP_HEADING_LIMIT_DEG = 0.5
 PLACEMENT_LIMIT_M = 5e-3
@@ -110,7 +110,7 @@ def _config(path: str | None) -> TestbedConfig:
 
 
 def run_one(job: tuple[Campaign, int], pace: float = 0.0) -> dict:
-    """One mission of the campaign: the result dict of DESIGN §6 plus the scenario's document.
+    """One mission of the campaign: the result dict of docs/architecture.md §6 plus the scenario's document.
 
     Never raises: a crash is a failed run to report (outcome "exception"), not a lost one.
     `pace` (RunOptions.pace) only slows the wall clock; the run is the same bit for bit.
@@ -251,7 +251,7 @@ def grasp_error_m(r: dict) -> float | None:
 
 
 def failure_reasons(r: dict) -> list[str]:
-    """Why a run counts as failed (issue 10's limits); empty for a good run."""
+    """Why a run counts as failed (the campaign's limits); empty for a good run."""
     why = []
     if r.get("outcome") != "placed":
         why.append(f"outcome {r.get('outcome')}: {r.get('reason')}")
@@ -316,7 +316,7 @@ def _criterion(name: str, value: float | None, limit: float, unit: str, at_least
 
 
 def summarize(results: list[dict], campaign: Campaign, failure_files: dict[int, dict] | None = None) -> dict:
-    """Campaign figures (mm, degrees, N s, s), the failures, and issue 10's acceptance.
+    """Campaign figures (mm, degrees, N s, s), the failures, and the campaign's acceptance.
 
     Grasp figures over the runs that grasped, placement over those that placed, clearance
     over those with a pre-grasp clearance; percentiles are numpy's (linear interpolation).
@@ -387,7 +387,7 @@ def estimation_summary(results: list[dict]) -> dict | None:
 
 
 def exit_code(summary: dict) -> int:
-    """0 when issue 10's acceptance holds, 1 otherwise."""
+    """0 when the campaign's acceptance holds, 1 otherwise."""
     return 0 if summary["acceptance"]["passed"] else 1
 
 

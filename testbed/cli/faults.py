@@ -1,4 +1,4 @@
-"""`testbed faults`: the fault matrix of issue 10 (testbed.campaigns.fault_matrix).
+"""`testbed faults`: the fault matrix (testbed.campaigns.fault_matrix).
 
 Exit code 0 when every row passes, 1 when any fails (the table and matrix.json say which and
 why), 2 on bad usage, 130 when interrupted.

@@ -1,4 +1,4 @@
-"""`testbed montecarlo`: a resumable Monte Carlo campaign of random missions (issue 10).
+"""`testbed montecarlo`: a resumable Monte Carlo campaign of random missions.
 
 Exit code 0 when the issue's acceptance holds, 1 when it does not (the summary names the
 criteria that failed), 2 on bad usage, 130 when interrupted (the finished runs are kept:
@@ -18,8 +18,8 @@ from testbed.cli.main import app, console, err_console, fail, load_or_fail
 def montecarlo(
     n: int = typer.Option(..., "--n", help="number of missions: random:SEED for SEED in seed0 .. seed0+N-1"),
     full_stack: bool = typer.Option(False, "--full-stack", help="the EKF's state, devices on the CAN bus, "
-                                                                "rendered camera (issue 7)"),
-    truth: bool = typer.Option(False, "--truth", help="the mock's truth by direct calls (issue 4)"),
+                                                                "rendered camera"),
+    truth: bool = typer.Option(False, "--truth", help="the mock's truth by direct calls"),
     workers: int = typer.Option(2, "--workers", help="processes running missions"),
     out: Path = typer.Option(None, "--out", help="output folder (default runs/montecarlo-<mode>)"),
     resume: bool = typer.Option(False, "--resume", help="skip the runs already in OUT/results.jsonl"),

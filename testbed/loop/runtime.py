@@ -1,12 +1,12 @@
-"""The real-time loop (issue 7): one loop for the physical testbed and the mock.
+"""The real-time loop: one loop for the physical testbed and the mock.
 
-Per tick of the joint loop (cfg.rates.joint_loop, 250 Hz), DESIGN §5:
+Per tick of the joint loop (cfg.rates.joint_loop, 250 Hz), docs/architecture.md §5:
 
     measurements in (SYNC → TPDOs, gyro, valve board, grippers, e-stop)
     → estimator: predict to the tick time, fuse them (vision in the past)
     → supervisor and base control (50 Hz): phase, maneuver, setpoint, wrench
     → joint torques (computed torque, every tick)
-    → safety supervisor: may only remove or limit actuation (DESIGN §7)
+    → safety supervisor: may only remove or limit actuation (docs/architecture.md §7)
     → allocation and modulation of the wrench (valve slots, 10 Hz)
     → commands out (RPDOs + SYNC, valve frame, grippers) → observers.
 

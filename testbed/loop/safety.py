@@ -1,4 +1,4 @@
-"""The safety supervisor of DESIGN §7: a stage between control and actuation.
+"""The safety supervisor of docs/architecture.md §7: a stage between control and actuation.
 
 It only REMOVES or LIMITS actuation, never adds any (the one exception is the
 bounded braking burn of the safe state, which only opposes the estimated
@@ -262,7 +262,7 @@ class _Brake:
 
 
 class SafetySupervisor:
-    """DESIGN §7 safety stage. `step(t, inputs, proposed) -> SafetyOutput`.
+    """docs/architecture.md §7 safety stage. `step(t, inputs, proposed) -> SafetyOutput`.
 
     Starts DISARMED (safe-state output); `arm(t)` arms it once no trip
     condition holds. `thrust_margin` derates the thrusters' force for the

@@ -1,4 +1,4 @@
-"""Deadline monitoring and fixed-rate scheduling of the real-time loop (issue 7).
+"""Deadline monitoring and fixed-rate scheduling of the real-time loop.
 
 Nothing here reads a clock by itself: `TickTimer` takes a clock callable
 (seconds), `sleep_until` takes `now_ns` and `sleep` callables (on hardware

@@ -1,4 +1,4 @@
-"""A scenario's `[[faults]]` injected into the mock testbed at their times (issue 7).
+"""A scenario's `[[faults]]` injected into the mock testbed at their times.
 
 Each fault starts at its time `t` (s on the run's clock) or `after` seconds into
 a phase (P1 alignment, P2 acquisition, P3 task), and ends after its `duration`

@@ -1,4 +1,4 @@
-"""Mission scoring from the mock's ground truth (result JSON of DESIGN §6).
+"""Mission scoring from the mock's ground truth (result JSON of docs/architecture.md §6).
 
 Only the composition layer and tests use this: the controller never sees
 truth. `MissionScore` accumulates per supervisor tick and at the grasp and

@@ -6,7 +6,7 @@ thruster allocation and modulation), the safety stage and the scorer into
 `testbed.loop.runtime.Runtime`, the same loop as on the physical testbed, in
 lockstep on the virtual clock. By default the controller's state is the EKF's
 (drivers, rendered camera, vision, EKF: the full stack); in truth mode it is
-the mock's truth (issue 4). Truth is read here only to score the run.
+the mock's truth. Truth is read here only to score the run.
 
 Rates (cfg.rates): joint loop 250 Hz (torques), supervisor and base control
 50 Hz (model terms refreshed, wrench allocated), valve PWM period 100 ms.
@@ -52,7 +52,7 @@ from testbed.telemetry.session import open_session
 @dataclass(frozen=True)
 class RunOptions:
     seed: int = 0
-    estimator: str = "ekf"  # "ekf": the full stack (issue 7); "truth": the mock's truth (issue 4)
+    estimator: str = "ekf"  # "ekf": the full stack; "truth": the mock's truth
     io: str = "bus"  # "bus": every device exchange in CAN frames; "truth": direct calls
     can_log: str | None = None  # write every CAN frame here (.log, .blf, .asc)
     imperfections: bool = True
@@ -60,7 +60,7 @@ class RunOptions:
     max_time: float = 900.0  # s of simulated time
     settle_after_end: float = 1.0  # s the base stays at rest (on the estimate) after DONE/ABORT
     rest_timeout: float = 10.0  # s after a stop began at most (a base that never shows rest)
-    record: str | None = None  # write the run's MCAP here (DESIGN §6 "Recording")
+    record: str | None = None  # write the run's MCAP here (docs/architecture.md §6 "Recording")
     telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
@@ -116,7 +116,7 @@ def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: R
 
 
 def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None) -> dict:
-    """Run one mission to its end; return the result dictionary of DESIGN §6."""
+    """Run one mission to its end; return the result dictionary of docs/architecture.md §6."""
     opts = opts or RunOptions(seed=scenario.seed or 0)
     wall0 = time.perf_counter()
     geom = RobotGeometry(cfg)

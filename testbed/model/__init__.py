@@ -1,6 +1,6 @@
 """The robot model shared by every subsystem: parameters, kinematics, dynamics, geometry.
 
-Pure numpy/shapely, no I/O (DESIGN §5).
+Pure numpy/shapely, no I/O (docs/architecture.md §5).
 """
 
 from testbed.model.dynamics import DualArmModel

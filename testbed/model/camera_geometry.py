@@ -5,7 +5,7 @@ The math lives here once: `testbed.estimation` measures with it and
 `testbed.mocksim` renders with it, so a frame rendered and then measured
 goes through the same projection both ways (no second copy to drift).
 
-Camera frame (DESIGN §3 conventions, chosen so the image is not mirrored):
+Camera frame (docs/architecture.md §3 conventions, chosen so the image is not mirrored):
 the camera looks straight down; at yaw ψ its axes in the table frame are
 
     x_c = ( cos ψ,  sin ψ, 0)     image x (columns, to the right)

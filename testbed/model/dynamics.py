@@ -1,6 +1,6 @@
 """Kinematics and dynamics of the planar dual-arm robot, derived (not transcribed).
 
-Coordinates (DESIGN §3): q = (θ1, θ2, θ1', θ2', θ0, X0, Y0), where (X0, Y0) is
+Coordinates (docs/architecture.md §3): q = (θ1, θ2, θ1', θ2', θ0, X0, Y0), where (X0, Y0) is
 O in the table frame. The model is Lagrangian: every body's centroid is
 
     c_b(q) = (X0, Y0) + Σ_{k ∈ b} r_k u(a_k·q + α_k),   u(φ) = (cos φ, sin φ),
@@ -92,7 +92,7 @@ class DualArmModel:
         return np.cos(phi), np.sin(phi)
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """Symmetric positive-definite M(q), 7×7, coordinates of DESIGN §3."""
+        """Symmetric positive-definite M(q), 7×7, coordinates of docs/architecture.md §3."""
         c, s = self._trig(np.asarray(q, dtype=float))
         C = np.outer(c, c) + np.outer(s, s)
         M = self._M_const + self._A.T @ (self._W * C) @ self._A
@@ -171,7 +171,7 @@ class DualArmModel:
         return T
 
     def paper_form(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, V) of (23): H q̈_p + V = u, with u of DESIGN §3 (forces in body axes)."""
+        """(H, V) of (23): H q̈_p + V = u, with u of docs/architecture.md §3 (forces in body axes)."""
         q, qd = np.asarray(q, float), np.asarray(qd, float)
         _, qpd = self.to_paper(q, qd)
         M, b = self.mass_matrix(q), self.bias(q, qd)

@@ -1,4 +1,4 @@
-"""Planar frames and angles: rotations, wrapping (DESIGN §3)."""
+"""Planar frames and angles: rotations, wrapping (docs/architecture.md §3)."""
 
 from __future__ import annotations
 

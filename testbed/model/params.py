@@ -1,4 +1,4 @@
-"""Robot parameters in the names of the paper and DESIGN §6."""
+"""Robot parameters in the names of the paper and docs/architecture.md §6."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ class RobotParams:
 
     @classmethod
     def default(cls) -> RobotParams:
-        """The default testbed of DESIGN §4 (from the embedded config)."""
+        """The default testbed of docs/architecture.md §4 (from the embedded config)."""
         return cls.from_config(default_config())
 
     @property

@@ -1,4 +1,4 @@
-"""One MCAP file per run (DESIGN §6 "Recording"): writer and reader.
+"""One MCAP file per run (docs/architecture.md §6 "Recording"): writer and reader.
 
 Channels carry the telemetry JSON payloads (message encoding "json") with the
 shipped JSON Schemas as channel schemas (encoding "jsonschema"), so Foxglove opens

@@ -1,4 +1,4 @@
-"""A PNG report of a recorded run (issue 9, `testbed report RUN.mcap`).
+"""A PNG report of a recorded run (`testbed report RUN.mcap`).
 
 Left: the table seen from above, to scale: the base centroid's path (the estimate on
 `state`; for mock runs also the truth on `truth`, dashed), the robot drawn at a few

@@ -1,4 +1,4 @@
-"""A copy of every run for the zenoh telemetry and the MCAP recording (DESIGN §5: "telemetry
+"""A copy of every run for the zenoh telemetry and the MCAP recording (docs/architecture.md §5: "telemetry
 and recorder take a copy"; §6 key tree), and the operator's commands into the loop.
 
 The tap sits in the composition layer around the unchanged cores:

@@ -5,7 +5,7 @@ from a dashboard, the `testbed ctl` client, a replay or a test.
 Every request gets a `CommandReply` (accepted or refused, with its reason); malformed
 input is a refusal, never an exception. The runtime supplies one handler per command
 (`Command -> CommandReply`); `dispatch` validates first, so a handler only ever sees a
-well-formed command. E-stop is accepted whatever its payload (DESIGN §7: safety must
+well-formed command. E-stop is accepted whatever its payload (docs/architecture.md §7: safety must
 not depend on the operator typing valid JSON).
 """
 

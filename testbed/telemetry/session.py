@@ -57,7 +57,7 @@ def zenoh_config(zc: ZenohConfig, *, listen: list[str] | None = None, connect: l
         conf = zenoh.Config()
     mode = mode or zc.mode
     conf.insert_json5("mode", json.dumps(mode))
-    # never scout by multicast: it would reach every host on the LAN (DESIGN §8)
+    # never scout by multicast: it would reach every host on the LAN (docs/architecture.md §8)
     conf.insert_json5("scouting/multicast/enabled", "false")
     # a DROP put waits this long for room in a full queue before dropping (zenoh's
     # defaults, 1 ms and 50 ms for fragmented samples, would eat a 4 ms tick)

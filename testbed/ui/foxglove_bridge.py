@@ -1,6 +1,6 @@
-"""The zenoh telemetry (DESIGN §6 key tree) republished on a Foxglove WebSocket server
+"""The zenoh telemetry (docs/architecture.md §6 key tree) republished on a Foxglove WebSocket server
 (foxglove-sdk), with the shipped JSON Schemas, so Foxglove's Plot, State Transitions and
-Raw Messages panels work on a live run (issue 9).
+Raw Messages panels work on a live run.
 
 Channels. One Foxglove channel per zenoh key, created the first time a valid payload
 arrives on it: topic "/" + the key (e.g. "/testbed/dualarm/state"), message encoding
