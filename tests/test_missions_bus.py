@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import can
 import pytest
-from mission_checks import assert_placed_within_limits
+from mission_checks import assert_placed_within_limits, breadth
 
 from testbed.canproto.dbc import load_dbc
 from testbed.config import default_config
@@ -19,7 +19,8 @@ from testbed.mission.sim import RunOptions, run_mission
 CFG = default_config()
 
 
-@pytest.mark.parametrize("case", ["case1", "case2", "case3", "case4"])
+# the bus adds nothing case-specific: CI runs case4 (the most maneuvers), the others are breadth
+@pytest.mark.parametrize("case", ["case4"] + breadth("case1", "case2", "case3"))
 def test_builtin_cases_placed_through_the_bus(case):
     scen = load_scenario(case, CFG)
     r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
