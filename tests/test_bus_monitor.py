@@ -21,7 +21,8 @@ CFG = default_config()
 
 def test_the_monitor_names_every_frame_of_a_missions_first_second(tmp_path):
     log = tmp_path / "first.log"
-    r = runner.invoke(app, ["sim", "--truth", "--bus", "--max-time", "1", "--can-log", str(log), "--no-record"])
+    r = runner.invoke(app, ["sim", "--truth", "--bus", "--max-time", "1", "--can-log", str(log), "--no-record",
+                            "--no-telemetry"])
     assert log.is_file(), r.output
     r = runner.invoke(app, ["bus", "monitor", "--log", str(log), "--json"])
     assert r.exit_code == 0, r.output

@@ -148,17 +148,19 @@ def test_run_with_a_world_readable_users_file_is_refused_before_any_bus_or_devic
 
 
 def test_sim_and_run_refuse_a_zenoh_endpoint_off_loopback_without_the_lab_config(tmp_path):
-    r = RUNNER.invoke(app, ["sim", "--truth", "--listen", "tcp/0.0.0.0:7447", "--no-record"])
+    # a free port, not the default 7447: were the refusal to regress, no one else's run is joined
+    port = free_port()
+    r = RUNNER.invoke(app, ["sim", "--truth", "--listen", f"tcp/0.0.0.0:{port}", "--no-record"])
     assert r.exit_code == 2
-    assert r.output.strip() == ("error: zenoh endpoint tcp/0.0.0.0:7447 is not on loopback: any host on the "
+    assert r.output.strip() == (f"error: zenoh endpoint tcp/0.0.0.0:{port} is not on loopback: any host on the "
                                 "network could command the robot; give the lab config (zenoh.acl_file and "
                                 "zenoh.users_file, docs/security.md), or --insecure-listen on a closed lab network")
     cfg = tmp_path / "lab.toml"
-    cfg.write_text(default_toml_text().replace('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/0.0.0.0:7447"]'))
+    cfg.write_text(default_toml_text().replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/0.0.0.0:{port}"]'))
     r = RUNNER.invoke(app, ["run", "--config", str(cfg), "--camera", "0", "--target", "0.5", "0.2", "0",
                             "--no-record"])
     assert r.exit_code == 2
-    assert r.output.startswith("error: zenoh endpoint tcp/0.0.0.0:7447 is not on loopback")
+    assert r.output.startswith(f"error: zenoh endpoint tcp/0.0.0.0:{port} is not on loopback")
 
 
 def test_dashboard_and_bridge_off_loopback_exit_2_in_one_line():

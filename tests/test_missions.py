@@ -18,6 +18,7 @@ from mission_checks import assert_placed_within_limits
 from testbed.config import default_config
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
+from testbed.telemetry.session import free_port, loopback
 
 CFG = default_config()
 
@@ -59,25 +60,28 @@ def test_infeasible_case4_ends_infeasible_without_moving_into_contact():
 
 
 def test_sim_cli_writes_the_result_json(tmp_path):
-    out = tmp_path / "result.json"
+    out, rec = tmp_path / "result.json", tmp_path / "case2.mcap"
+    # no zenoh node (the default 7447 may hold someone's run) and the recording under tmp_path
     p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--scenario", "case2", "--truth",
-                        "--json", str(out)], capture_output=True, text=True, timeout=600)
+                        "--no-telemetry", "--record", str(rec), "--json", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
+    assert rec.is_file() and not (tmp_path / "runs").exists()
     assert "placed" in p.stdout and "grasp error" in p.stdout
     r = json.loads(out.read_text())
     for key in ("success", "outcome", "reason", "seed", "scenario", "phases", "grasp", "placement",
                 "min_clearance_m", "collisions", "table_violations", "fuel_Ns", "sim_time_s", "wall_time_s",
                 "realtime_factor", "log", "estimator", "estimation_error"):
         assert key in r
-    assert r["estimator"] == "truth" and r["scenario"] == "case2"
+    assert r["estimator"] == "truth" and r["scenario"] == "case2" and r["log"] == str(rec)
 
 
 def test_sim_cli_refuses_a_bad_scenario(tmp_path):
     bad = tmp_path / "s.toml"
     bad.write_text("[robot]\npose = [9.0, 0.0, 0.0]\njoints = [1.5, 0.0, 1.5, 0.0]\n"
                    "[object]\npose = [0.0, 0.0, 0.0]\n[target]\npose = [0.5, 0.5, 0.0]\n")
-    p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--scenario", str(bad)],
-                       capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--scenario", str(bad), "--no-telemetry",
+                        "--no-record"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert p.returncode == 2
     assert "robot.pose" in p.stderr and "Traceback" not in p.stderr
 
@@ -89,8 +93,9 @@ def test_sim_cli_names_an_unreadable_users_file(tmp_path):
     cfg = tmp_path / "lab.toml"
     users = f"connect = []\nusers_file = {json.dumps(str(missing))}"
     cfg.write_text(default_toml_text().replace("connect = []", users, 1))
-    p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--config", str(cfg), "--no-record"],
-                       capture_output=True, text=True, timeout=120)
+    # a free loopback port: had the users file passed, the node would not take the default 7447
+    p = subprocess.run([sys.executable, "-m", "testbed.cli", "sim", "--config", str(cfg), "--no-record",
+                        "--listen", loopback(free_port())], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     assert f"error: zenoh.users_file: cannot read {missing}: No such file or directory" in p.stderr
     assert "Traceback" not in p.stderr
