@@ -69,7 +69,7 @@ def run(
     from testbed.recording.run_tap import RunTap
     from testbed.telemetry.keys import EVERY, TOPICS
     from testbed.telemetry.publisher import Telemetry
-    from testbed.telemetry.session import open_session
+    from testbed.telemetry.robot_claim import RobotTaken, open_as_robot
 
     cfg = load_or_fail(config)
     # endpoints and users file before any bus, device or session is opened
@@ -88,7 +88,9 @@ def run(
     session = None
     if telemetry or camera == "remote":
         try:
-            session = open_session(cfg.zenoh)
+            session = open_as_robot(cfg.zenoh, cfg.robot.name, port_hint=f"zenoh.listen in {config}")
+        except RobotTaken as e:
+            fail(f"{config}: {e}")
         except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
             fail(f"{config}: zenoh: {e}")
     try:

@@ -45,6 +45,7 @@ from testbed.recording.mcap_file import open_run_recording
 from testbed.recording.run_tap import RunTap
 from testbed.telemetry.keys import EVERY, TOPICS
 from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.robot_claim import open_as_robot
 from testbed.telemetry.session import open_session
 
 
@@ -134,7 +135,9 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         raise ValueError(f"vision must be 'local' or 'remote', got {opts.vision!r}")
     session = remote = None
     if opts.telemetry or opts.vision == "remote":
-        session = open_session(cfg.zenoh, listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None)
+        session = open_as_robot(cfg.zenoh, cfg.robot.name, opener=open_session,
+                                listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None,
+                                port_hint="--listen tcp/127.0.0.1:PORT, or zenoh.listen in the config")
     if opts.vision == "remote" and full:
         remote = RemotePipeline(session, cfg.robot.name)
         if not remote.wait_for_node():
