@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from testbed.backends.mock import TruthIO, TruthSource
-from testbed.config import default_config
+from testbed.config import default_config, default_toml_text
 from testbed.loop.runtime import RunEnd, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.messages import ValveCommand
@@ -105,6 +105,52 @@ def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
                                               f"(drive fault: {fault})")
 
 
+def _waiting_on_a_clock(start_timeout: float, wall_per_tick: float, start_at_wall: float | None = None):
+    """A run armed and waiting for its start, whose wall clock moves `wall_per_tick` s at each
+    tick of the loop (as a run paced to real time at 1 / (wall_per_tick / dt)); the operator's
+    start comes once the wall clock reaches `start_at_wall` (None: never)."""
+    scen = load_scenario("default", CFG)
+    plant = make_plant(CFG, scen, RunOptions(seed=1, io="truth", estimator="truth"))
+    io = _RecordingIO(CFG, plant)
+    params = RobotParams.from_config(CFG)
+    geom = RobotGeometry(CFG)
+    wall, waited = [0.0], [0]
+    rt = Runtime(CFG, io, TruthSource(io), build_controller(CFG, params, np.asarray(scen.target_pose), geom),
+                 SafetySupervisor(CFG, params, geometry=geom), wall=lambda: wall[0], cpu=None,
+                 wait_for_start=True, start_timeout=start_timeout)
+    advance = io.advance
+
+    def ticking(t_next: float) -> None:
+        wall[0] += wall_per_tick
+        waited[0] += rt.state == "waiting"
+        if start_at_wall is not None and wall[0] >= start_at_wall and rt.state == "waiting":
+            rt.start_requested = True
+        if rt.state == "running" and io.now() > 2.0:
+            rt.stop_requested = "sigterm"
+        advance(t_next)
+
+    io.advance = ticking
+    end = rt.run(max_time=60.0)
+    return rt, io, end, waited[0]
+
+
+def test_a_run_waiting_for_its_start_ends_aborted_when_the_start_timeout_expires():
+    # 0.5 s of wall time per tick: the wall clock, not the run's (2 s would be 500 ticks of 4 ms),
+    # is past 2 s after the 5th tick of waiting
+    rt, io, end, waited = _waiting_on_a_clock(start_timeout=2.0, wall_per_tick=0.5)
+    assert (end.outcome, end.reason) == ("aborted", "start_timeout")
+    assert end.events[-1].detail["error"] == ("no operator's start within 2 s of waiting armed (--start-timeout); "
+                                              "the run ends without moving")
+    assert end.t_end is None and rt.state == "ended" and waited == 5
+    assert np.all(io.valves[-1].on_times == 0.0)  # never fired: the stop closed the valves
+
+
+def test_a_start_within_the_start_timeout_runs_the_mission():
+    rt, _, end, waited = _waiting_on_a_clock(start_timeout=2.0, wall_per_tick=0.5, start_at_wall=1.5)
+    assert (end.outcome, end.reason) == ("aborted", "operator_abort")  # the stop request, 2 s in
+    assert end.t_end is not None and end.t_end > 2.0 and 0 < waited < 5
+
+
 def test_the_laws_integrators_start_from_zero_at_each_maneuver():
     """Each step of the plan is a new reference: the integrals start from zero there, not from
     what the last maneuver wound up (they do integrate in between)."""
@@ -164,3 +210,23 @@ def test_the_first_ctrl_c_is_an_orderly_stop_the_second_one_closes_at_once():
     end = rt.run(max_time=60.0)
     assert len(hits) == 2 and end.reason == "operator_abort" and end.t_stop < 6.2
     assert np.all(io.valves[-1].on_times == 0.0) and not end.rest["reached"]
+
+
+def test_sim_and_run_refuse_a_start_timeout_that_is_not_a_positive_number(tmp_path):
+    from typer.testing import CliRunner
+
+    import testbed.cli.run  # noqa: F401  registers the commands
+    import testbed.cli.sim  # noqa: F401
+    from testbed.cli.main import app
+
+    runner = CliRunner()
+    for value in ("0", "-5", "nan"):
+        r = runner.invoke(app, ["sim", "--truth", "--wait-start", "--start-timeout", value, "--no-telemetry",
+                                "--no-record"])
+        assert (r.exit_code, r.output) == (2, f"error: --start-timeout {float(value):g}: must be a number of "
+                                              "seconds > 0\n")
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text(default_toml_text())
+    r = runner.invoke(app, ["run", "--config", str(cfg), "--camera", "0", "--target", "0", "0", "0",
+                            "--start-timeout", "0", "--no-telemetry", "--no-record"])
+    assert (r.exit_code, r.output) == (2, "error: --start-timeout 0: must be a number of seconds > 0\n")

@@ -42,6 +42,8 @@ def run(
     telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry", help="publish on zenoh, serve cmd/*"),
     wait_start: bool = typer.Option(True, "--wait-start/--no-wait-start",
                                     help="armed, then wait for an operator's `testbed ctl start`"),
+    start_timeout: float = typer.Option(None, "--start-timeout", help="seconds to wait for the start, then "
+                                                                      "aborted (default 600)"),
     reset_faults: bool = typer.Option(False, "--reset-faults",
                                       help="a drive found in FAULT at start-up is reset once (else start-up "
                                            "stops, naming it and its error code)"),
@@ -55,13 +57,13 @@ def run(
 
     from testbed.backends.hardware import HardwareIO
     from testbed.canproto.od import DictionaryError
-    from testbed.cli.sim import check_recording_path, default_recording_path
+    from testbed.cli.sim import check_recording_path, check_start_timeout, default_recording_path
     from testbed.drivers.cameras import CameraError, refused_lines
     from testbed.estimation.camera_model import CalibrationFileError
     from testbed.json_payload import plain
     from testbed.loop.fusion import FusedState, SensorFusion
     from testbed.loop.realtime import request_realtime
-    from testbed.loop.runtime import Runtime, build_controller
+    from testbed.loop.runtime import START_TIMEOUT, Runtime, build_controller
     from testbed.loop.safety import SafetySupervisor
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
@@ -72,6 +74,7 @@ def run(
     from testbed.telemetry.robot_claim import RobotTaken, open_as_robot
 
     cfg = load_or_fail(config)
+    check_start_timeout(start_timeout)
     # endpoints and users file before any bus, device or session is opened
     insecure = check_node_listen(cfg.zenoh, None, insecure_listen) if telemetry or camera == "remote" else False
     check_can_log(can_log)
@@ -112,6 +115,7 @@ def run(
     rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
                              extra={"source": "hardware", "target_json": json.dumps(list(target)),
                                     "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,
+                                                                "start_timeout": start_timeout or START_TIMEOUT,
                                                                 "settle_after_end": 1.0}),
                                     "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
@@ -121,7 +125,8 @@ def run(
     loop_io = tap.wrap(io)
     runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
                       build_controller(cfg, params, target, geom), SafetySupervisor(cfg, params, geometry=geom),
-                      measured_overruns_trip=True, observers=[tap], wait_for_start=wait_start)
+                      measured_overruns_trip=True, observers=[tap], wait_for_start=wait_start,
+                      start_timeout=start_timeout or START_TIMEOUT)
     tap.bind(runtime)
 
     def on_sigterm(signum, frame) -> None:  # orderly shutdown from the loop, not from here

@@ -78,6 +78,11 @@ def default_recording_path(scenario: str) -> Path:
     return Path("runs") / f"{stamp}-{scenario.replace(':', '-').replace('/', '_')}.mcap"
 
 
+def check_start_timeout(seconds: float | None) -> None:
+    if seconds is not None and not (seconds > 0 and math.isfinite(seconds)):
+        fail(f"--start-timeout {seconds:g}: must be a number of seconds > 0")
+
+
 def check_recording_path(path: Path) -> None:
     if path.suffix != ".mcap":
         fail(f"recording {str(path)!r}: the file name must end in .mcap")
@@ -109,6 +114,8 @@ def sim(
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
                                                       "(overrides the config's)"),
     wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),
+    start_timeout: float = typer.Option(None, "--start-timeout", help="with --wait-start: seconds to wait for "
+                                                                      "the start, then aborted (default 600)"),
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
     vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
                                                          "`testbed vision --source zenoh --publish` node"),
@@ -133,6 +140,7 @@ def sim(
         fail(f"--vision {vision!r}: expected local or remote")
     if vision == "remote" and truth:
         fail("--vision remote needs the full stack (drop --truth)")
+    check_start_timeout(start_timeout)
     if record is not None and no_record:
         fail("--record and --no-record contradict each other")
     if listen is not None and not listen.startswith("tcp/"):
@@ -146,7 +154,8 @@ def sim(
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
                       record=log, telemetry=telemetry, wait_for_start=wait_start,
-                      zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure)
+                      zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure,
+                      **({} if start_timeout is None else {"start_timeout": start_timeout}))
     try:
         res = run_mission(cfg, scen, opts)
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file

@@ -72,6 +72,9 @@ from testbed.model.geometry import RobotGeometry
 
 # The parts of a tick timed on their own (the deadline monitor times the whole tick).
 STAGES = ("estimator", "control", "safety", "actuation", "estimator+control+safety")
+# s of wall time a run armed and waiting for the operator's start holds before it ends: a
+# forgotten run does not stay armed (drives enabled, valves live) for ever.
+START_TIMEOUT = 600.0
 
 
 class LoopIO(Protocol):
@@ -151,6 +154,10 @@ class StartupError(RuntimeError):
     """Start-up did not complete (devices silent, no vision fix, safety not armable)."""
 
 
+class StartTimeout(StartupError):
+    """Armed, but no operator's start came within the run's start timeout."""
+
+
 class Runtime:
     """The fixed-rate loop: drivers → estimator → supervisor → safety → actuation."""
 
@@ -160,7 +167,7 @@ class Runtime:
                  measured_overruns_trip: bool = False,
                  tick_load: Callable[[float], float] | None = None,
                  on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0,
-                 wait_for_start: bool = False):
+                 wait_for_start: bool = False, start_timeout: float = START_TIMEOUT):
         self.cfg, self.io, self.source, self.ctl, self.safety = cfg, io, source, ctl, safety
         self.observers = list(observers or [])
         self.sched = FixedRateScheduler.from_config(cfg)
@@ -173,6 +180,11 @@ class Runtime:
         self.startup_timeout = startup_timeout
         self.n_valves = len(cfg.thrusters.valve)
         self.wait_for_start = wait_for_start  # armed, then wait for an operator's cmd/start
+        if not start_timeout > 0:
+            raise ValueError(f"start timeout must be > 0 s, got {start_timeout}")
+        # on the wall clock: the operator's time, whatever pace the run's clock keeps (the
+        # mock's lockstep runs it many times faster while nothing moves)
+        self.start_timeout = start_timeout
         self.start_requested = False
         # starting (bus, drives, estimator, arming) → waiting (for cmd/start) → running →
         # stopping (mission over: settle, braking) → ended; the status queryable reports it.
@@ -221,13 +233,18 @@ class Runtime:
             io.advance(t + self.dt)
 
     def _wait_for_start(self, t: float) -> float:
-        """Armed and holding until an operator's start (or abort, e-stop, stop request)."""
+        """Armed and holding until an operator's start (or abort, e-stop, stop request), at
+        most `start_timeout` s of the wall clock."""
         self.state = "waiting"
         io = self.io
+        wall0 = self.wall()
         while not self.start_requested:
             if self.estop_requested or self.abort_requested or self.stop_requested:
                 what = "e-stop" if self.estop_requested else "abort" if self.abort_requested else "stop request"
                 raise StartupError(f"{what} while waiting for the operator's start")
+            if self.wall() - wall0 > self.start_timeout:
+                raise StartTimeout(f"no operator's start within {self.start_timeout:g} s of waiting armed "
+                                   f"(--start-timeout); the run ends without moving")
             io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
             t = io.now()
@@ -311,7 +328,8 @@ class Runtime:
         except StartupError as e:
             self._shutdown(self.io.now())
             self.state = "ended"
-            return RunEnd("aborted", "startup", None, self.io.now(), self.timing(),
+            return RunEnd("aborted", "start_timeout" if isinstance(e, StartTimeout) else "startup", None,
+                          self.io.now(), self.timing(),
                           events=[Event(self.io.now(), "safety", "startup", {"error": str(e)})])
         sup = self.ctl.supervisor
         state = self.source.sense(t_start)
@@ -542,5 +560,5 @@ class Runtime:
             self.events.append(Event(t, "safety", "shutdown_error", {"error": repr(e)}))
 
 
-__all__ = ["Controller", "LoopIO", "Observer", "RunEnd", "Runtime", "StartupError",
+__all__ = ["START_TIMEOUT", "Controller", "LoopIO", "Observer", "RunEnd", "Runtime", "StartTimeout", "StartupError",
            "StateSource"]

@@ -32,7 +32,7 @@ from testbed.json_payload import plain
 from testbed.loop.fusion import FusedState, SensorFusion
 from testbed.loop.realtime import PacedIO
 from testbed.loop.rest import RestWatch
-from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.runtime import START_TIMEOUT, RunEnd, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.mission.fault_schedule import FaultSchedule
 from testbed.mission.scenario import Scenario
@@ -64,6 +64,7 @@ class RunOptions:
     telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
+    start_timeout: float = START_TIMEOUT  # s of wall time that wait lasts at most (then aborted)
     vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
     pace: float = 0.0  # > 0: at most this x real time (testbed.loop.realtime.PacedIO); 0: as fast as it goes
     insecure_listen: bool = False  # zenoh off loopback without the lab config (--insecure-listen): in health
@@ -161,7 +162,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     runtime = Runtime(cfg, loop_io, source, controller, safety,
                       observers=[scorer] + ([tap] if tap is not None else []),
                       tick_load=faults.tick_load if faults is not None else None,
-                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start)
+                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start,
+                      start_timeout=opts.start_timeout)
     if tap is not None:
         tap.bind(runtime)
     try:
