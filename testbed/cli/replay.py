@@ -76,10 +76,13 @@ def _print_report(rep) -> None:
     if rep.identical:
         console.print("[green]identical: every command of every tick as recorded[/]")
         return
+    if rep.unreplayed_ticks:
+        console.print(f"[red]the replayed loop ended {rep.unreplayed_ticks} recorded ticks early[/]")
     if not rep.differing_ticks:
-        console.print("not identical: every replayed tick has the recorded commands, but the recording ends "
-                      f"before the run's end ({rep.end}; recorded outcome: {rep.recorded_outcome})")
+        if not rep.unreplayed_ticks:
+            console.print("not identical: every replayed tick has the recorded commands, but the recording ends "
+                          f"before the run's end ({rep.end}; recorded outcome: {rep.recorded_outcome})")
         return
-    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} ticks with other commands[/]; first:")
+    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} replayed ticks with other commands[/]; first:")
     for d in rep.differences[:5]:
         console.print(f"  t = {d['t']:.3f} s: " + json.dumps(d["fields"])[:300], highlight=False)

@@ -159,6 +159,8 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         loop_io = PacedIO(loop_io, opts.pace)
     if fusion is not None:
         source = FusedState(fusion, loop_io)
+    elif tap is not None:
+        source = tap.record_source(source)  # what a replay needs in place of the truth
     runtime = Runtime(cfg, loop_io, source, controller, safety,
                       observers=[scorer] + ([tap] if tap is not None else []),
                       tick_load=faults.tick_load if faults is not None else None,

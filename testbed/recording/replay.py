@@ -48,6 +48,7 @@ from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 from testbed.recording.mcap_file import CAN_TOPIC, Recording, RecordingError, read_recording
 from testbed.recording.run_tap import VISION_RESULTS
+from testbed.recording.truth_states import TRUTH_STATES, RecordedTruthSource, is_truth_mode, replay_refusal
 from testbed.telemetry.keys import key
 from testbed.telemetry.payloads import commands_payload, record_from_payload
 
@@ -74,6 +75,7 @@ class RunRecord:
     operator: list[dict]  # operator events (start, abort, estop, target, fault_reset)
     result: dict | None  # the run's result JSON (None: the run did not finish writing)
     damage: str | None  # where a truncated or damaged file stopped
+    states: list[tuple[float, object]] = field(default_factory=list)  # truth modes: (tick, RobotState)
 
 
 def load_run(path: str | Path) -> RunRecord:
@@ -101,9 +103,12 @@ def load_run(path: str | Path) -> RunRecord:
     vision: list[tuple[float, object]] = []
     commands: list[dict] = []
     operator: list[dict] = []
-    for m in _messages(rec, (CAN_TOPIC, VISION_RESULTS, "control/commands", "events")):
+    states: list[tuple[float, object]] = []
+    for m in _messages(rec, (CAN_TOPIC, VISION_RESULTS, "control/commands", "events", TRUTH_STATES)):
         d = m.data
-        if m.topic == CAN_TOPIC:
+        if m.topic == TRUTH_STATES:
+            states.append((m.t, record_from_payload(d)))
+        elif m.topic == CAN_TOPIC:
             try:
                 f = RecordedFrame.from_payload(d)
             except ValueError as e:
@@ -120,7 +125,7 @@ def load_run(path: str | Path) -> RunRecord:
     result = json.loads(rec.metadata["result"]["json"]) if "result" in rec.metadata else None
     damage = f"offset {rec.damage.offset}: {rec.damage.problem}" if rec.damage else None
     return RunRecord(Path(path), cfg, scenario, target, options, params, frames, vision, commands, operator, result,
-                     damage)
+                     damage, states)
 
 
 def _messages(rec: Recording, topics):
@@ -151,8 +156,9 @@ class ReplayIO(CanLoopIO):
         self._operator = deque(run.operator)
         self._sent: dict = {}
         self.runtime: Runtime | None = None
-        self.ticks = 0
-        self.differing = 0
+        self.ticks = 0  # replayed ticks, each compared with its recorded one (if any)
+        self.differing = 0  # of those, the ticks whose commands differ
+        self.unreplayed = 0  # recorded ticks after the replayed loop ended
         self.differences: list[dict] = []
         self._loop_ended = False
         self._shutting_down = False
@@ -209,7 +215,7 @@ class ReplayIO(CanLoopIO):
         self._compare(self._t)
         left = len(self._recorded)
         if left:
-            self.differing += left
+            self.unreplayed = left
             self.differences.append({"t": self._t, "fields": {"ticks": {"recorded": self.ticks + left,
                                                                          "replayed": self.ticks}}})
 
@@ -274,10 +280,11 @@ class ReplaySummary:
     end: str  # "loop ended" / why it stopped early
     damage: str | None = None
     extra: dict = field(default_factory=dict)
+    unreplayed_ticks: int = 0  # recorded ticks after the replayed loop ended (not in `ticks`)
 
     @property
     def identical(self) -> bool:
-        return (self.differing_ticks == 0 and self.can.get("identical", False)
+        return (self.differing_ticks == 0 and self.unreplayed_ticks == 0 and self.can.get("identical", False)
                 and self.outcome == self.recorded_outcome and self.reason == self.recorded_reason)
 
     def as_dict(self) -> dict:
@@ -289,11 +296,16 @@ def replay(path: str | Path) -> ReplaySummary:
     wall0 = time.perf_counter()
     run = load_run(path)
     cfg, opts = run.cfg, run.options
+    refusal = replay_refusal(opts, bool(run.states))
+    if refusal is not None:
+        raise ReplayError(f"{path}: {refusal}")
     geom = RobotGeometry(cfg)
     target = run.target
     io = ReplayIO(run)
-    fusion = SensorFusion(cfg, run.params)
-    runtime = Runtime(cfg, io, FusedState(fusion, io), build_controller(cfg, run.params, target, geom),
+    # the run's state source: its EKF on the recorded sensors, or the states recorded in truth mode
+    source = (RecordedTruthSource(run.states, io) if is_truth_mode(opts)
+              else FusedState(SensorFusion(cfg, run.params), io))
+    runtime = Runtime(cfg, io, source, build_controller(cfg, run.params, target, geom),
                       SafetySupervisor(cfg, run.params, geometry=geom),
                       wait_for_start=bool(opts.get("wait_for_start", False)))
     io.runtime = runtime
@@ -317,11 +329,12 @@ def replay(path: str | Path) -> ReplaySummary:
         "differences": [str(d) for d in can_rep.differences]}
     return ReplaySummary(str(path), io.ticks, io.differing, io.differences, can_doc,
                         outcome, reason, rec.get("outcome"), rec.get("reason"),
-                        t_end - run.commands[0]["t"], time.perf_counter() - wall0, why, run.damage)
+                        t_end - run.commands[0]["t"], time.perf_counter() - wall0, why, run.damage,
+                        unreplayed_ticks=io.unreplayed)
 
 
 # -- republishing for dashboards -----------------------------------------------------------
-REPLAY_ONLY = (CAN_TOPIC, VISION_RESULTS)  # recording channels that are not telemetry
+REPLAY_ONLY = (CAN_TOPIC, VISION_RESULTS, TRUTH_STATES)  # recording channels that are not telemetry
 
 
 def republish(path: str | Path, session, speed: float = 1.0, *,

@@ -130,6 +130,15 @@ class RunTap:
             listeners.append(self.on_measurements)
         return self._io
 
+    def record_source(self, source):
+        """The state source with each state it gives the loop in the recording (the truth
+        modes: the poses no recorded sensor saw; testbed.recording.truth_states)."""
+        if self.recorder is None:
+            return source
+        from testbed.recording.truth_states import RecordingSource
+
+        return RecordingSource(source, lambda rel, payload, t: self._record(rel, payload, log_time=t))
+
     def can_listener(self, clock: Callable[[], float], bus: str = "can0") -> can.Listener:
         return _CanTap(self, clock, bus)
 
