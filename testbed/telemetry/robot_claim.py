@@ -3,10 +3,10 @@
 A node that acts as the robot (`testbed sim`, `testbed run`, a republishing replay)
 declares a liveliness token testbed/<robot>/alive/<node>. Two such nodes on one network
 would both answer the robot's cmd/* and status queryables and interleave on its topics:
-an e-stop would reach both, a dashboard would show either. So before serving, a node
-asks the network for those tokens (a liveliness query, bounded by a timeout: it returns
-as soon as every connected peer has answered) and refuses to start if one is alive,
-naming where it was reached and how to keep the two apart.
+an e-stop would reach both, a dashboard would show either. So before serving, `testbed
+sim` and `testbed run` ask the network for those tokens (a liveliness query, bounded by a
+timeout: it returns as soon as every connected peer has answered) and refuse to start if
+one is alive, naming where it was reached and how to keep the two apart.
 """
 
 from __future__ import annotations
