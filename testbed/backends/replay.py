@@ -53,8 +53,9 @@ class ReplayIO(CanLoopIO):
         self._operator = deque(run.operator)
         self._sent: dict = {}
         self.runtime: Runtime | None = None
-        self.ticks = 0
-        self.differing = 0
+        self.ticks = 0  # replayed ticks, each compared with its recorded one (if any)
+        self.differing = 0  # of those, the ticks whose commands differ
+        self.unreplayed = 0  # recorded ticks after the replayed loop ended
         self.differences: list[dict] = []
         self._loop_ended = False
         self._shutting_down = False
@@ -111,7 +112,7 @@ class ReplayIO(CanLoopIO):
         self._compare(self._t)
         left = len(self._recorded)
         if left:
-            self.differing += left
+            self.unreplayed = left
             self.differences.append({"t": self._t, "fields": {"ticks": {"recorded": self.ticks + left,
                                                                          "replayed": self.ticks}}})
 

@@ -33,7 +33,7 @@ from testbed.json_payload import plain
 from testbed.loop.fusion import FusedState, SensorFusion
 from testbed.loop.realtime import PacedIO
 from testbed.loop.rest import RestWatch
-from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.runtime import START_TIMEOUT, RunEnd, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.mission.fault_schedule import FaultSchedule
 from testbed.mission.scenario import Scenario
@@ -46,6 +46,7 @@ from testbed.recording.mcap_file import open_run_recording
 from testbed.recording.run_tap import RunTap
 from testbed.telemetry.keys import EVERY, TOPICS
 from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.robot_claim import open_as_robot
 from testbed.telemetry.session import open_session
 
 
@@ -64,6 +65,7 @@ class RunOptions:
     telemetry: bool = False  # publish on zenoh (cfg.zenoh) and serve config/status/cmd/*
     zenoh_listen: tuple[str, ...] | None = None  # overrides cfg.zenoh.listen (tests: a free port)
     wait_for_start: bool = False  # armed, then wait for an operator's cmd/start
+    start_timeout: float = START_TIMEOUT  # s of wall time that wait lasts at most (then aborted)
     vision: str = "local"  # "remote": the frames to a `testbed vision --source zenoh --publish` node
     pace: float = 0.0  # > 0: at most this x real time (testbed.loop.realtime.PacedIO); 0: as fast as it goes
     insecure_listen: bool = False  # zenoh off loopback without the lab config (--insecure-listen): in health
@@ -135,7 +137,9 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         raise ValueError(f"vision must be 'local' or 'remote', got {opts.vision!r}")
     session = remote = None
     if opts.telemetry or opts.vision == "remote":
-        session = open_session(cfg.zenoh, listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None)
+        session = open_as_robot(cfg.zenoh, cfg.robot.name, opener=open_session,
+                                listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None,
+                                port_hint="--listen tcp/127.0.0.1:PORT, or zenoh.listen in the config")
     if opts.vision == "remote" and full:
         remote = RemotePipeline(session, cfg.robot.name)
         if not remote.wait_for_node():
@@ -158,10 +162,13 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
         loop_io = PacedIO(loop_io, opts.pace)
     if fusion is not None:
         source = FusedState(fusion, loop_io)
+    elif tap is not None:
+        source = tap.record_source(source)  # what a replay needs in place of the truth
     runtime = Runtime(cfg, loop_io, source, controller, safety,
                       observers=[scorer] + ([tap] if tap is not None else []),
                       tick_load=faults.tick_load if faults is not None else None,
-                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start)
+                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start,
+                      start_timeout=opts.start_timeout)
     if tap is not None:
         tap.bind(runtime)
     try:
