@@ -44,6 +44,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from testbed.campaigns.montecarlo import campaign_progress, imap_runs  # the campaign's process pool and progress bar
 from testbed.config import TestbedConfig, load_config
@@ -529,7 +530,7 @@ def rich_table(rows: Iterable[Row]) -> Table:
         t.add_column(h, no_wrap=i < 2)
     for r in rows:
         cells = _cells(r)
-        cells[-1] = "[green]pass[/]" if r.passed else "[bold red]FAIL[/]"
+        cells[-1] = Text("pass", style="green") if r.passed else Text("FAIL", style="bold red")
         t.add_row(*cells)
     return t
 

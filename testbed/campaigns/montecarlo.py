@@ -39,6 +39,7 @@ import tomli_w
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
@@ -420,7 +421,8 @@ def summary_table(summary: dict) -> Table:
                        ("wall time per run [s]", "wall_time_s")):
         t.add_row(label, _fmt(summary[key]["p50"], 2), _fmt(summary[key]["p99"], 2), "", "")
     acc = summary["acceptance"]
-    t.add_row("acceptance", "[green]passed[/]" if acc["passed"] else "[red]FAILED[/]: " + ", ".join(acc["failed"]),
+    t.add_row("acceptance", Text("passed", style="green") if acc["passed"]
+              else Text.assemble(("FAILED", "red"), ": " + ", ".join(acc["failed"])),
               "", "", "")
     t.add_row("failed runs", str(len(summary["failures"])), "", "", "")
     return t

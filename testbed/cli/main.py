@@ -8,25 +8,30 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from testbed.config import ConfigError, TestbedConfig, ZenohConfig, load_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Controller of the dual-arm air-bearing testbed (Wang's three-phase strategy).")
-console = Console()
+# Messages echo what the user typed (paths, scenario names, keys, values): no markup and no
+# emoji codes by default, so "[bold]" or ":smile:" in a name comes out as typed; the few
+# styled lines ask for markup and escape what they interpolate.
+console = Console(markup=False, emoji=False)
 
 
 @app.callback()
 def _root() -> None:
     """Controller of the dual-arm air-bearing testbed."""
 
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, markup=False, emoji=False)
 
 
 def fail(message: str, code: int = 2) -> None:
-    """Print one clear error line (or several) and exit non-zero, no traceback."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, markup=True, soft_wrap=True)
+    """Print one clear error line (or several) and exit non-zero, no traceback; `message` is
+    plain text, printed as it is."""
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, markup=True, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -126,7 +131,7 @@ def check_config(file: Path = typer.Argument(None, help="TOML file; the embedded
     eig = min(__import__("numpy").linalg.eigvalsh(model.mass_matrix(q)))
     console.print(f"model: total mass {model.total_mass:.3f} kg, M(q) positive definite "
                   f"(smallest eigenvalue {eig:.3g}) — C1 holds")
-    console.print(f"[green]{file or 'embedded default'}: OK[/]")
+    console.print(f"[green]{escape(str(file or 'embedded default'))}: OK[/]", markup=True, soft_wrap=True)
 
 
 def main() -> None:

@@ -74,12 +74,12 @@ def _print_report(rep) -> None:
                   f"sent frames identical, {can['tx_differing']} differing, {can['tx_missing']} missing, "
                   f"{can['tx_extra']} extra")
     if rep.identical:
-        console.print("[green]identical: every command of every tick as recorded[/]")
+        console.print("[green]identical: every command of every tick as recorded[/]", markup=True)
         return
     if not rep.differing_ticks:
         console.print("not identical: every replayed tick has the recorded commands, but the recording ends "
                       f"before the run's end ({rep.end}; recorded outcome: {rep.recorded_outcome})")
         return
-    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} ticks with other commands[/]; first:")
+    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} ticks with other commands[/]; first:", markup=True)
     for d in rep.differences[:5]:
         console.print(f"  t = {d['t']:.3f} s: " + json.dumps(d["fields"])[:300], highlight=False)
