@@ -88,6 +88,11 @@ def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tm
     page = browser.new_page(viewport={"width": 1400, "height": 1200})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
+    # an asset that fails to load (the favicon a browser asks for on its own too) is a console error
+    console_errors: list[str] = []
+    page.on("console", lambda m: console_errors.append(m.text) if m.type == "error" else None)
+    not_ok: list[str] = []
+    page.on("response", lambda r: not_ok.append(f"{r.status} {r.url}") if r.status >= 400 else None)
     try:
         page.goto(dash.url)
         _wait(page, "document.body.dataset.runState === 'waiting'", 40)  # armed, waiting for a start
@@ -133,6 +138,7 @@ def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tm
         assert [t["reason"] for t in res["safety_trips"]][:1] == ["estop_operator"]
         assert [c["command"] for c in res["operator_commands"]] == ["start", "estop"]
         assert dash.stats.malformed == 0 and errors == []
+        assert console_errors == [] and not_ok == []
     finally:
         page.close()
         dash.close()

@@ -25,7 +25,10 @@ if TYPE_CHECKING:
 STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
           "/index.html": ("index.html", "text/html; charset=utf-8"),
           "/app.js": ("app.js", "text/javascript; charset=utf-8"),
-          "/style.css": ("style.css", "text/css; charset=utf-8")}
+          "/style.css": ("style.css", "text/css; charset=utf-8"),
+          # index.html links the SVG; /favicon.ico is what a browser asks for without (or before) it
+          "/favicon.svg": ("favicon.svg", "image/svg+xml"),
+          "/favicon.ico": ("favicon.svg", "image/svg+xml")}
 COOKIE = "testbed_dashboard"
 CSRF_META = b'<meta name="testbed-csrf" content="">'  # index.html's placeholder, filled per page
 # on every response: no other site may frame the page (a click on Start through an invisible frame)
