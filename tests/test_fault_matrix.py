@@ -237,6 +237,13 @@ def test_two_faults_at_alignment_through_the_cli(tmp_path):
     m = json.loads((out / "matrix.json").read_text())
     assert m["passed"] and [(x["kind"], x["phase"]) for x in m["rows"]] == [("imu_silent", "alignment"),
                                                                             ("estop", "alignment")]
+    # off a terminal: each row as it finishes (in the order the workers end them), then 50 %, 100 %
+    said = [line for line in r.output.splitlines() if re.match(r"^ *([12]/2|\d+ %) ", line)]
+    rows = {x["kind"]: x for x in m["rows"]}
+    assert sorted(line[7:] for line in said[0:3:2]) == sorted(
+        f"{k} at alignment: trip {x['reason']} {x['detect_s'] * 1e3:.0f} ms after the injection; pass"
+        for k, x in rows.items())
+    assert [line[:5] for line in said] == ["  1/2", " 50 %", "  2/2", "100 %"]
     assert m["command"] == (f"testbed faults --phases alignment --kinds imu_silent,estop --workers 2 "
                             f"--out {out} --doc {doc}")
     for x in m["rows"]:

@@ -423,8 +423,10 @@ def run_row(job: Job) -> Row:
 
 def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, workers: int = 2,
                seed: int = SEED, config: str | None = None, console: Console | None = None,
-               runner: Callable[[Job], Row] | None = None) -> list[Row]:
-    """Every (kind, phase) row, in (kind, phase) order; `runner` (default run_row) runs one."""
+               runner: Callable[[Job], Row] | None = None,
+               on_row: Callable[[Row], None] | None = None) -> list[Row]:
+    """Every (kind, phase) row, in (kind, phase) order; `runner` (default run_row) runs one;
+    `on_row` is told of each row as it finishes (the CLI's progress)."""
     runner = runner or run_row
     out.mkdir(parents=True, exist_ok=True)
     jobs = [Job(k, ph, str(out), seed, config) for k in kinds for ph in phases]
@@ -439,6 +441,8 @@ def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, worker
             rows[row.kind, row.phase] = row
             failed += not row.passed
             prog.update(task, advance=1, status=f"{failed} failed")
+            if on_row is not None:
+                on_row(row)
     return [rows[j.kind, j.phase] for j in jobs]
 
 

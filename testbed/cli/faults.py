@@ -8,10 +8,16 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+from rich.console import Console
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
+from testbed.cli.progress import RunsProgress, progress_mode
+
+if TYPE_CHECKING:
+    from testbed.campaigns.fault_matrix import Row
 
 
 def _choices(value: str | None, known: tuple[str, ...], option: str) -> list[str]:
@@ -27,6 +33,13 @@ def _choices(value: str | None, known: tuple[str, ...], option: str) -> list[str
     return list(dict.fromkeys(names))
 
 
+def row_line(r: Row) -> str:
+    """A finished row of the matrix in one line: the fault, its trip, pass or not."""
+    trip = "no trip" if not r.detected else f"trip {r.reason}" + (
+        "" if r.detect_s is None else f" {r.detect_s * 1e3:.0f} ms after the injection")
+    return f"{r.kind} at {r.phase}: {trip}; " + ("pass" if r.passed else "FAIL: " + "; ".join(r.problems))
+
+
 @app.command("faults")
 def faults(
     phases: str = typer.Option(None, "--phases", help="comma list of alignment, acquisition, task (default all)"),
@@ -38,6 +51,7 @@ def faults(
                                                  "(docs/fault-matrix.md)"),
     seed: int = typer.Option(1, "--seed", help="seed of the missions (mock imperfections, noise)"),
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the table"),
 ) -> None:
     """Inject every fault at each mission phase, full stack; table of detection, safe state, recording."""
     from testbed.campaigns import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
@@ -55,9 +69,13 @@ def faults(
     command = fm.command_line(kind_list, phase_list, out, workers, doc, seed,
                               str(config) if config is not None else None)
     wall0 = time.perf_counter()
+    mode = progress_mode(err_console, quiet)
+    progress = RunsProgress(err_console, mode, len(kind_list) * len(phase_list), "rows")
     try:
         rows = fm.run_matrix(kind_list, phase_list, out, workers=workers, seed=seed,
-                             config=str(config) if config is not None else None, console=err_console)
+                             config=str(config) if config is not None else None,
+                             console=err_console if mode == "live" else Console(stderr=True, quiet=True),
+                             on_row=lambda r: progress.finished(row_line(r)))
     except KeyboardInterrupt:
         err_console.print("interrupted: no matrix written", highlight=False)
         raise typer.Exit(130) from None

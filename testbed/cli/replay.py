@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail, write_json
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 @app.command("replay")
@@ -21,6 +22,7 @@ def replay_cmd(
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML for the zenoh section (republishing)"),
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint when republishing"),
     json_path: Path = typer.Option(None, "--json", help="write the replay report here"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it replays, only the report"),
 ) -> None:
     """Replay a recorded run; by default through the estimator and the controller again."""
     from testbed.recording.mcap_file import RecordingError
@@ -53,7 +55,8 @@ def replay_cmd(
                           f"{doc['base_position_max_m'] * 1e3:.3f} mm; attitude max "
                           f"{math.degrees(doc['base_attitude_max_rad']):.4f}°")
         else:
-            rep = replay(path)
+            with MissionProgress(console, progress_mode(console, quiet)) as progress:
+                rep = replay(path, observers=[progress])
             doc = rep.as_dict()
             _print_report(rep)
     except (ReplayError, RecordingError) as e:

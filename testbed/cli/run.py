@@ -20,6 +20,7 @@ from testbed.cli.main import (
     load_or_fail,
     write_json,
 )
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 def _known(n: int | None) -> str:
@@ -49,6 +50,7 @@ def run(
                                     help="run the loop under SCHED_FIFO at this priority (1-99; needs "
                                          "CAP_SYS_NICE or `ulimit -r`); 0: the normal scheduler"),
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the summary"),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     import can
@@ -117,17 +119,20 @@ def run(
     if rec is not None:
         io.nodes.bus.add_listener(tap.can_listener(io.clock))
     loop_io = tap.wrap(io)
+    progress = MissionProgress(console, progress_mode(console, quiet), limit_s=max_time)
     runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
                       build_controller(cfg, params, target, geom), SafetySupervisor(cfg, params, geometry=geom),
-                      measured_overruns_trip=True, observers=[tap], wait_for_start=wait_start)
+                      measured_overruns_trip=True, observers=[tap, progress], wait_for_start=wait_start)
     tap.bind(runtime)
+    progress.bind(runtime)
 
     def on_sigterm(signum, frame) -> None:  # orderly shutdown from the loop, not from here
         runtime.stop_requested = "sigterm"
 
     old = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        end = runtime.run(max_time)
+        with progress:
+            end = runtime.run(max_time)
     finally:
         signal.signal(signal.SIGTERM, old)
         io.close()

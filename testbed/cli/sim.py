@@ -18,6 +18,7 @@ from testbed.cli.main import (
     load_or_fail,
     write_json,
 )
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 def print_summary(res: dict) -> None:
@@ -112,6 +113,7 @@ def sim(
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
     vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
                                                          "`testbed vision --source zenoh --publish` node"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the summary"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
     from testbed.mission.scenario import ScenarioError, load_scenario
@@ -148,7 +150,8 @@ def sim(
                       record=log, telemetry=telemetry, wait_for_start=wait_start,
                       zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure)
     try:
-        res = run_mission(cfg, scen, opts)
+        with MissionProgress(console, progress_mode(console, quiet), limit_s=max_time) as progress:
+            res = run_mission(cfg, scen, opts, observers=[progress])
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
         fail(str(e))
     print_summary(res)

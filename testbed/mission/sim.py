@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -32,7 +33,7 @@ from testbed.json_payload import plain
 from testbed.loop.fusion import FusedState, SensorFusion
 from testbed.loop.realtime import PacedIO
 from testbed.loop.rest import RestWatch
-from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.runtime import Observer, RunEnd, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.mission.fault_schedule import FaultSchedule
 from testbed.mission.scenario import Scenario
@@ -114,8 +115,12 @@ def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: R
     return tap
 
 
-def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None) -> dict:
-    """Run one mission to its end; return the result dictionary of DESIGN §6."""
+def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None,
+                observers: Sequence[Observer] = ()) -> dict:
+    """Run one mission to its end; return the result dictionary of DESIGN §6.
+
+    `observers` also watch the loop (the CLI's progress); one with a `bind(runtime)` method is
+    given the runtime before it starts."""
     opts = opts or RunOptions(seed=scenario.seed or 0)
     wall0 = time.perf_counter()
     geom = RobotGeometry(cfg)
@@ -156,11 +161,14 @@ def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None 
     if fusion is not None:
         source = FusedState(fusion, loop_io)
     runtime = Runtime(cfg, loop_io, source, controller, safety,
-                      observers=[scorer] + ([tap] if tap is not None else []),
+                      observers=[scorer] + ([tap] if tap is not None else []) + list(observers),
                       tick_load=faults.tick_load if faults is not None else None,
                       on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start)
     if tap is not None:
         tap.bind(runtime)
+    for obs in observers:
+        if callable(getattr(obs, "bind", None)):
+            obs.bind(runtime)
     try:
         end = runtime.run(opts.max_time, opts.settle_after_end, opts.rest_timeout)
         bus = io.bus_report()

@@ -25,7 +25,7 @@ import math
 import time
 import tomllib
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -40,7 +40,7 @@ from testbed.drivers.canio import CanNodes
 from testbed.json_payload import encode
 from testbed.loop.can_io import CanLoopIO
 from testbed.loop.fusion import FusedState, SensorFusion
-from testbed.loop.runtime import Runtime, build_controller
+from testbed.loop.runtime import Observer, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.messages import GripperCommand, JointCommand, JointMode, ValveCommand
 from testbed.mission.scenario import Scenario, parse_scenario
@@ -284,8 +284,11 @@ class ReplaySummary:
         return {k: v for k, v in vars(self).items()} | {"identical": self.identical}
 
 
-def replay(path: str | Path) -> ReplaySummary:
-    """Closed-loop replay of a recorded mock run; see the module docstring."""
+def replay(path: str | Path, observers: Sequence[Observer] = ()) -> ReplaySummary:
+    """Closed-loop replay of a recorded mock run; see the module docstring.
+
+    `observers` also watch the loop (the CLI's progress): one with `bind(runtime)` is given the
+    runtime, one with `expect(t_end)` the recording's last tick, where the replay should end."""
     wall0 = time.perf_counter()
     run = load_run(path)
     cfg, opts = run.cfg, run.options
@@ -295,8 +298,13 @@ def replay(path: str | Path) -> ReplaySummary:
     fusion = SensorFusion(cfg, run.params)
     runtime = Runtime(cfg, io, FusedState(fusion, io), build_controller(cfg, run.params, target, geom),
                       SafetySupervisor(cfg, run.params, geometry=geom),
-                      wait_for_start=bool(opts.get("wait_for_start", False)))
+                      observers=list(observers), wait_for_start=bool(opts.get("wait_for_start", False)))
     io.runtime = runtime
+    for obs in observers:
+        if callable(getattr(obs, "bind", None)):
+            obs.bind(runtime)
+        if callable(getattr(obs, "expect", None)):
+            obs.expect(float(run.commands[-1]["t"]))
     why = "loop ended"
     outcome = reason = None
     try:
