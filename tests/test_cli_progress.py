@@ -72,11 +72,14 @@ class Clock:
 
 
 def _mission(progress: MissionProgress, clock: Clock, runtime) -> None:
-    """20 s of run time at 4x real time: alignment, acquisition, a trip at 12.5 s, abort."""
+    """20 s of run time at 4x real time: alignment, acquisition, task (contact, then a grasp,
+    which is no phase change), a trip at 12.5 s, abort."""
     plan = {0.0: (Phase.P1_ALIGNMENT, "rotate", [_phase(0.0, Phase.INIT, Phase.P1_ALIGNMENT, "start")]),
             8.0: (Phase.P2_ACQUISITION, "approach", [_phase(8.0, Phase.P1_ALIGNMENT, Phase.P2_ACQUISITION,
                                                                 "aligned")]),
-            12.6: (Phase.ABORT, "approach", [_phase(12.6, Phase.P2_ACQUISITION, Phase.ABORT, "stale_gyro")])}
+            10.0: (Phase.P3_TASK, "close", [_phase(10.0, Phase.P2_ACQUISITION, Phase.P3_TASK, "contact_reached")]),
+            10.5: (Phase.P3_TASK, "carry", [_phase(10.5, Phase.P3_TASK, Phase.P3_TASK, "grasped")]),
+            12.6: (Phase.ABORT, "carry", [_phase(12.6, Phase.P3_TASK, Phase.ABORT, "stale_gyro")])}
     phase, step = Phase.INIT, "init"
     state = np.zeros(7)
     for k in range(0, 1001):  # the supervisor's 50 Hz
@@ -101,7 +104,8 @@ def test_plain_lines_phase_by_phase_with_tenths_of_the_expected_end_and_the_eta(
     lines = out.getvalue().splitlines()
     said = [LINE.match(line).group(2) for line in lines]
     assert [w for w in said if "%" not in w] == ["phase alignment (start)", "phase acquisition (aligned)",
-                                                 "safety trip: stale_gyro", "phase abort (stale_gyro)"]
+                                                 "phase task (contact_reached)", "safety trip: stale_gyro",
+                                                 "phase abort (stale_gyro)"]
     tenths = [w for w in said if "%" in w]
     assert [int(w.split("%")[0]) for w in tenths] == list(range(10, 101, 10))
     assert tenths[0] == " 10 % of the expected run, real time ×4.0, ETA 0:04"  # 18 s of run at 4x
@@ -119,13 +123,14 @@ def test_the_terminal_gets_a_live_line_and_the_same_phase_lines():
     _mission(progress, clock, runtime)
     text = out.getvalue()
     assert "\x1b[" in text  # the line redrawn in place
-    for said in ("phase alignment (start)", "phase acquisition (aligned)", "safety trip: stale_gyro",
-                 "phase abort (stale_gyro)"):
+    for said in ("phase alignment (start)", "phase acquisition (aligned)", "phase task (contact_reached)",
+                 "safety trip: stale_gyro", "phase abort (stale_gyro)"):
         assert text.count(said) == 1, said
     assert "alignment · rotate  t " in text and "acquisition · approach  t " in text
     assert "real time ×4.0  limit 60 s  trips 1" in text
     assert "%" not in text  # the percentages are for logs; the live line has the figures
-    assert progress.line(20.0).startswith("abort · approach  t   20.00 s  real time ×4.0  limit 60 s  trips 1")
+    assert "grasped" not in text
+    assert progress.line(20.0).startswith("abort · carry  t   20.00 s  real time ×4.0  limit 60 s  trips 1")
 
 
 def test_quiet_observer_prints_nothing():

@@ -82,9 +82,10 @@ class MissionProgress:
         self._t = t
         self._step = status.step
         for e in status.events:  # every transition, also two within one tick (alignment → abort)
-            if e.kind == "phase":
-                self._phase = e.detail.get("to", status.phase.value)
-                self._say(e.t, f"phase {self._phase} ({e.reason})")
+            to = e.detail.get("to", status.phase.value) if e.kind == "phase" else None
+            if to is not None and to != self._phase:  # not task → task (grasped, released)
+                self._phase = to
+                self._say(e.t, f"phase {to} ({e.reason})")
         if status.phase.value != self._phase:  # a transition without its event
             self._phase = status.phase.value
             self._say(t, f"phase {self._phase}")
