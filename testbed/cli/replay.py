@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail, write_json
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 @app.command("replay")
@@ -21,6 +22,7 @@ def replay_cmd(
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML for the zenoh section (republishing)"),
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint when republishing"),
     json_path: Path = typer.Option(None, "--json", help="write the replay report here"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it replays, only the report"),
 ) -> None:
     """Replay a recorded run; by default through the estimator and the controller again."""
     # imported when the command runs: off the CLI's start-up path
@@ -55,7 +57,8 @@ def replay_cmd(
                           f"{doc['base_position_max_m'] * 1e3:.3f} mm; attitude max "
                           f"{math.degrees(doc['base_attitude_max_rad']):.4f}°")
         else:
-            rep = replay(path)
+            with MissionProgress(console, progress_mode(console, quiet)) as progress:
+                rep = replay(path, observers=[progress])
             doc = rep.as_dict()
             _print_report(rep)
     except (ReplayError, RecordingError) as e:
@@ -76,7 +79,7 @@ def _print_report(rep) -> None:
                   f"sent frames identical, {can['tx_differing']} differing, {can['tx_missing']} missing, "
                   f"{can['tx_extra']} extra")
     if rep.identical:
-        console.print("[green]identical: every command of every tick as recorded[/]")
+        console.print("[green]identical: every command of every tick as recorded[/]", markup=True)
         return
     if rep.unreplayed_ticks:
         console.print(f"[red]the replayed loop ended {rep.unreplayed_ticks} recorded ticks early[/]")
@@ -85,6 +88,7 @@ def _print_report(rep) -> None:
             console.print("not identical: every replayed tick has the recorded commands, but the recording ends "
                           f"before the run's end ({rep.end}; recorded outcome: {rep.recorded_outcome})")
         return
-    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} replayed ticks with other commands[/]; first:")
+    console.print(f"[red]{rep.differing_ticks} of {rep.ticks} replayed ticks with other commands[/]; first:",
+                  markup=True)
     for d in rep.differences[:5]:
         console.print(f"  t = {d['t']:.3f} s: " + json.dumps(d["fields"])[:300], highlight=False)

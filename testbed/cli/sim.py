@@ -19,6 +19,7 @@ from testbed.cli.main import (
     load_or_fail,
     write_json,
 )
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 def print_summary(res: dict) -> None:
@@ -118,6 +119,7 @@ def sim(
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
     vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
                                                          "`testbed vision --source zenoh --publish` node"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the summary"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
     # imported when the command runs: off the CLI's start-up path
@@ -157,7 +159,8 @@ def sim(
                       zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure,
                       **({} if start_timeout is None else {"start_timeout": start_timeout}))
     try:
-        res = run_mission(cfg, scen, opts)
+        with MissionProgress(console, progress_mode(console, quiet), limit_s=max_time) as progress:
+            res = run_mission(cfg, scen, opts, observers=[progress])
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
         fail(str(e))
     print_summary(res)
