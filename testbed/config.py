@@ -290,6 +290,25 @@ class ZenohConfig(_Section):
     users_file: str | None = None
 
 
+class ClusterConfig(_Section):
+    """The SLURM cluster of `--cluster slurm` campaigns (dask-jobqueue's SLURMCluster)."""
+
+    jobs: Annotated[int, Field(ge=1)] = 2
+    cores: Annotated[int, Field(ge=1)] = 2
+    processes: Annotated[int, Field(ge=1)] = 2  # one thread each: a mission holds the GIL
+    memory: Annotated[str, Field(pattern=r"^[0-9]+(\.[0-9]+)? ?[KMGT]i?B$")] = "4GiB"
+    walltime: Annotated[str, Field(pattern=r"^([0-9]+-)?[0-9]+:[0-5][0-9]:[0-5][0-9]$")] = "04:00:00"
+    job_extra_directives: list[str] = []
+    job_script_prologue: list[str] = []
+
+    queue: str | None = None  # partition (sbatch -p); the site's default when absent
+    account: str | None = None  # account charged (sbatch -A); the user's default when absent
+    python: str | None = None  # the nodes' python; the campaign's own interpreter path when absent
+    interface: str | None = None  # network interface of the scheduler and workers, e.g. ib0
+    local_directory: str | None = None  # the workers' scratch space, e.g. /scratch
+    log_directory: str | None = None  # where the jobs' output files go; the working folder when absent
+
+
 class TestbedConfig(_Section):
     robot: RobotConfig
     base: BaseShapeConfig
@@ -309,6 +328,7 @@ class TestbedConfig(_Section):
     control: ControlConfig
     safety: SafetyConfig
     zenoh: ZenohConfig
+    cluster: ClusterConfig = ClusterConfig()
 
     def drive_for(self, joint: str) -> DriveConfig:
         return next(d for d in self.drives if d.joint == joint)
@@ -462,6 +482,10 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("rates.supervisor", "rates.joint_loop must be a whole multiple of it"))
     if abs(cfg.rates.physics / cfg.rates.joint_loop - round(cfg.rates.physics / cfg.rates.joint_loop)) > 1e-9:
         p.append(Problem("rates.physics", "must be a whole multiple of rates.joint_loop"))
+    c = cfg.cluster
+    if c.cores % c.processes:
+        p.append(Problem("cluster.processes", "must divide cluster.cores (each worker process gets "
+                                              "cores / processes threads)"))
     return p
 
 
