@@ -295,7 +295,7 @@ class ClusterConfig(_Section):
 
     jobs: Annotated[int, Field(ge=1)] = 2
     cores: Annotated[int, Field(ge=1)] = 2
-    processes: Annotated[int, Field(ge=1)] = 2  # one thread each: a mission holds the GIL
+    processes: Annotated[int, Field(ge=1)] = 2  # cores / processes threads each: = cores suits missions (GIL-bound)
     memory: Annotated[str, Field(pattern=r"^[0-9]+(\.[0-9]+)? ?[KMGT]i?B$")] = "4GiB"
     walltime: Annotated[str, Field(pattern=r"^([0-9]+-)?[0-9]+:[0-5][0-9]:[0-5][0-9]$")] = "04:00:00"
     job_extra_directives: list[str] = []

@@ -45,7 +45,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from testbed.campaigns.montecarlo import campaign_progress, imap_runs  # the campaign's process pool and progress bar
+from testbed.campaigns.engine import Engine, LocalPool
+from testbed.campaigns.montecarlo import campaign_progress  # the campaigns' progress bar
 from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
 from testbed.mission.scenario import FAULT_KINDS, Fault
@@ -213,6 +214,8 @@ class Row:
     wall_time_s: float | None = None
     problems: list[str] = field(default_factory=list)
     note: str = ""
+    revision: str | None = None  # the code that ran the row (testbed.campaigns.engine.code_revision)
+    worker: str | None = None  # the worker that ran it
 
     @property
     def passed(self) -> bool:
@@ -422,9 +425,13 @@ def run_row(job: Job) -> Row:
 
 def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, workers: int = 2,
                seed: int = SEED, config: str | None = None, console: Console | None = None,
-               runner: Callable[[Job], Row] | None = None) -> list[Row]:
-    """Every (kind, phase) row, in (kind, phase) order; `runner` (default run_row) runs one."""
+               runner: Callable[[Job], Row] | None = None, engine: Engine | None = None) -> list[Row]:
+    """Every (kind, phase) row, in (kind, phase) order; `runner` (default run_row) runs one,
+    on `engine` (default this machine's pool of `workers` processes). Each row carries the
+    code revision and the worker that ran it. Recordings go to `out` as the worker sees it:
+    on a cluster, a folder every worker shares."""
     runner = runner or run_row
+    engine = engine or LocalPool(workers)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [Job(k, ph, str(out), seed, config) for k in kinds for ph in phases]
     # Longest rows first (the later the phase, the longer the run): the pool's workers finish
@@ -434,7 +441,8 @@ def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, worker
     failed = 0
     with campaign_progress(console or Console(stderr=True)) as prog:
         task = prog.add_task("fault matrix", total=len(jobs), status="")
-        for row in imap_runs(runner, order, workers):
+        for row, who in engine.imap(runner, order):
+            row.revision, row.worker = who.revision, who.worker
             rows[row.kind, row.phase] = row
             failed += not row.passed
             prog.update(task, advance=1, status=f"{failed} failed")
@@ -443,10 +451,13 @@ def run_matrix(kinds: Sequence[str], phases: Sequence[str], out: Path, *, worker
 
 # -- outputs --------------------------------------------------------------------------------
 def command_line(kinds: Sequence[str], phases: Sequence[str], out: Path, workers: int,
-                 doc: Path | None, seed: int = SEED, config: str | None = None) -> str:
+                 doc: Path | None, seed: int = SEED, config: str | None = None, *,
+                 scheduler: str | None = None, cluster: str | None = None) -> str:
     """The `testbed faults` command that runs this matrix again."""
-    args = ["testbed", "faults", "--phases", ",".join(phases), "--kinds", ",".join(kinds),
-            "--workers", str(workers), "--out", str(out)]
+    where = (["--scheduler", scheduler] if scheduler else ["--cluster", cluster] if cluster
+             else ["--workers", str(workers)])
+    args = ["testbed", "faults", "--phases", ",".join(phases), "--kinds", ",".join(kinds), *where,
+            "--out", str(out)]
     if seed != SEED:
         args += ["--seed", str(seed)]
     if config is not None:

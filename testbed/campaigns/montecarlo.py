@@ -31,7 +31,6 @@ import shlex
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from testbed.campaigns.engine import Engine, EngineError, LocalPool
 from testbed.config import TestbedConfig, load_config
 from testbed.json_payload import encode
 
@@ -205,15 +205,19 @@ def campaign_progress(console: Console) -> Progress:
 
 def run_campaign(campaign: Campaign, out: Path, *, resume: bool = False, workers: int = 2,
                  console: Console | None = None,
-                 runner: Callable[[tuple[Campaign, int]], dict] | None = None) -> list[dict]:
+                 runner: Callable[[tuple[Campaign, int]], dict] | None = None,
+                 engine: Engine | None = None) -> list[dict]:
     """Run the campaign's missing seeds into out/results.jsonl; all its runs, sorted by seed.
 
-    workers = 1 runs in this process (no Pool); more, a multiprocessing Pool of that size.
-    `runner` (default `run_one`, looked up at call time) maps (campaign, seed) to a result.
+    `engine` runs the missions (testbed.campaigns.engine; default this machine's pool of
+    `workers` processes, 1: in this process); each line is written as its mission finishes,
+    with the code revision and the worker that ran it. `runner` (default `run_one`, looked up
+    at call time) maps (campaign, seed) to a result.
     """
     runner = runner or run_one
     if workers < 1:
         raise CampaignError(f"--workers {workers}: need at least one")
+    engine = engine or LocalPool(workers)
     out = Path(out)
     done = {r["seed"]: r for r in _prepare(campaign, out, resume)}
     todo = [s for s in campaign.seeds if s not in done]
@@ -225,22 +229,18 @@ def run_campaign(campaign: Campaign, out: Path, *, resume: bool = False, workers
     failed = 0
     with open(out / RESULTS, "a", encoding="utf-8") as f, campaign_progress(console) as prog:
         task = prog.add_task(f"{campaign.mode} missions", total=len(jobs), status="")
-        for r in imap_runs(runner, jobs, workers):
-            f.write(encode(r).decode() + "\n")
-            f.flush()
-            os.fsync(f.fileno())  # on disk before the next run is counted: a kill loses only runs in flight
-            done[r["seed"]] = json.loads(encode(r))
-            failed += bool(failure_reasons(r))
-            prog.update(task, advance=1, status=f"{failed} failed")
+        try:
+            for r, who in engine.imap(runner, jobs):
+                r = r | {"revision": who.revision, "worker": who.worker}
+                f.write(encode(r).decode() + "\n")
+                f.flush()
+                os.fsync(f.fileno())  # on disk before the next run is counted: a kill loses only runs in flight
+                done[r["seed"]] = json.loads(encode(r))
+                failed += bool(failure_reasons(r))
+                prog.update(task, advance=1, status=f"{failed} failed")
+        except EngineError as e:
+            raise CampaignError(f"{e}; the finished runs are in {out / RESULTS}: --resume continues") from None
     return [done[s] for s in campaign.seeds if s in done]
-
-
-def imap_runs(runner, jobs: list, workers: int) -> Iterable[dict]:
-    if workers == 1 or len(jobs) <= 1:
-        yield from map(runner, jobs)
-        return
-    with Pool(min(workers, len(jobs))) as pool:
-        yield from pool.imap_unordered(runner, jobs)
 
 
 # -- statistics ---------------------------------------------------------------------

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
 
@@ -32,7 +33,12 @@ def faults(
     phases: str = typer.Option(None, "--phases", help="comma list of alignment, acquisition, task (default all)"),
     kinds: str = typer.Option(None, "--kinds", help="comma list of fault kinds (default every kind the mock "
                                                     "injects)"),
-    workers: int = typer.Option(2, "--workers", help="processes running missions"),
+    workers: int = typer.Option(2, "--workers", help="processes running missions on this machine"),
+    scheduler: str = typer.Option(None, "--scheduler", help="run on a Dask cluster: its scheduler's address, "
+                                                            "tcp://HOST:8786; --out on a folder the workers "
+                                                            "share (docs/campaigns.md)"),
+    cluster: str = typer.Option(None, "--cluster", help="run on a cluster that dask-jobqueue starts: slurm, "
+                                                        "with the config's [cluster] section"),
     out: Path = typer.Option(Path("runs/faults"), "--out", help="folder of the recordings and matrix.json"),
     doc: Path = typer.Option(None, "--doc", help="also write the table as markdown here "
                                                  "(docs/fault-matrix.md)"),
@@ -41,6 +47,7 @@ def faults(
 ) -> None:
     """Inject every fault at each mission phase, full stack; table of detection, safe state, recording."""
     from testbed.campaigns import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.campaigns.engine import EngineError, open_engine  # noqa: PLC0415
     from testbed.mission.scenario import FAULT_KINDS  # noqa: PLC0415
 
     phase_list = _choices(phases, tuple(fm.PHASES), "--phases")
@@ -53,11 +60,16 @@ def faults(
     except OSError as e:
         fail(f"--out {out}: cannot create the folder: {e.strerror}")
     command = fm.command_line(kind_list, phase_list, out, workers, doc, seed,
-                              str(config) if config is not None else None)
+                              str(config) if config is not None else None, scheduler=scheduler, cluster=cluster)
     wall0 = time.perf_counter()
     try:
-        rows = fm.run_matrix(kind_list, phase_list, out, workers=workers, seed=seed,
-                             config=str(config) if config is not None else None, console=err_console)
+        with open_engine(workers=workers, scheduler=scheduler, cluster=cluster,
+                         cluster_config=cfg.cluster) as engine:
+            rows = fm.run_matrix(kind_list, phase_list, out, workers=workers, seed=seed,
+                                 config=str(config) if config is not None else None, console=err_console,
+                                 engine=engine)
+    except EngineError as e:
+        fail(escape(f"{e}; no matrix written"))
     except KeyboardInterrupt:
         err_console.print("interrupted: no matrix written", highlight=False)
         raise typer.Exit(130) from None

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
 
@@ -20,7 +21,11 @@ def montecarlo(
     full_stack: bool = typer.Option(False, "--full-stack", help="the EKF's state, devices on the CAN bus, "
                                                                 "rendered camera (issue 7)"),
     truth: bool = typer.Option(False, "--truth", help="the mock's truth by direct calls (issue 4)"),
-    workers: int = typer.Option(2, "--workers", help="processes running missions"),
+    workers: int = typer.Option(2, "--workers", help="processes running missions on this machine"),
+    scheduler: str = typer.Option(None, "--scheduler", help="run on a Dask cluster: its scheduler's address, "
+                                                            "tcp://HOST:8786 (docs/campaigns.md)"),
+    cluster: str = typer.Option(None, "--cluster", help="run on a cluster that dask-jobqueue starts: slurm, "
+                                                        "with the config's [cluster] section"),
     out: Path = typer.Option(None, "--out", help="output folder (default runs/montecarlo-<mode>)"),
     resume: bool = typer.Option(False, "--resume", help="skip the runs already in OUT/results.jsonl"),
     seed0: int = typer.Option(0, "--seed0", help="first seed"),
@@ -30,7 +35,8 @@ def montecarlo(
     config: Path = typer.Option(None, "--config", "-c", help="testbed TOML (embedded default when omitted)"),
 ) -> None:
     """Run randomized feasible missions of all four cases; a table, plots, and failures as scenario files."""
-    from testbed.campaigns.montecarlo import (  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.campaigns.engine import EngineError, open_engine  # noqa: PLC0415  keeps `testbed --help` fast
+    from testbed.campaigns.montecarlo import (  # noqa: PLC0415
         SUMMARY,
         Campaign,
         CampaignError,
@@ -45,14 +51,17 @@ def montecarlo(
     if workers < 1:
         fail(f"--workers {workers}: need at least one")
     mode = "truth" if truth else "full-stack"
-    load_or_fail(config)  # every problem of a bad config now, not once per worker
+    cfg = load_or_fail(config)  # every problem of a bad config now, not once per worker
     out = out if out is not None else Path("runs") / f"montecarlo-{mode}"
     try:
         campaign = Campaign(n=n, mode=mode, seed0=seed0, model_error=model_error, max_time=max_time,
                             config=str(config) if config is not None else None)
-        results = run_campaign(campaign, out, resume=resume, workers=workers, console=err_console)
-    except CampaignError as e:
-        fail(str(e))
+        with open_engine(workers=workers, scheduler=scheduler, cluster=cluster,
+                         cluster_config=cfg.cluster) as engine:
+            results = run_campaign(campaign, out, resume=resume, workers=workers, console=err_console,
+                                   engine=engine)
+    except (CampaignError, EngineError) as e:
+        fail(escape(str(e)))
     except KeyboardInterrupt:
         err_console.print(f"interrupted: the finished runs are in {out / 'results.jsonl'}; "
                           "continue with the same command and --resume", highlight=False)
