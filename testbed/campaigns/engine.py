@@ -172,7 +172,7 @@ def slurm_options(cluster: ClusterConfig) -> dict:
             "job_script_prologue": list(cluster.job_script_prologue), "python": cluster.python,
             "interface": cluster.interface, "local_directory": cluster.local_directory,
             "log_directory": cluster.log_directory, "job_name": "testbed-campaign",
-            "scheduler_options": {"dashboard_address": None}}  # no dashboard: nothing listens but the scheduler
+            "scheduler_options": {"dashboard": False}}  # no dashboard pages on the cluster's scheduler
     return {k: v for k, v in opts.items() if v is not None}
 
 
