@@ -8,13 +8,16 @@ from __future__ import annotations
 import json
 import os
 import signal
+from pathlib import Path
 
 import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
 import testbed.campaigns.engine as engine
+import testbed.campaigns.fault_matrix as fm
 import testbed.campaigns.montecarlo as mc
+from testbed.campaigns.fault_matrix import SEED
 from testbed.cli import faults, montecarlo  # noqa: F401  registers the commands
 from testbed.cli.main import app
 from testbed.config import ClusterConfig, default_config
@@ -35,6 +38,11 @@ def lines(out) -> dict[int, dict]:
     runs = [json.loads(x) for x in (out / mc.RESULTS).read_text().splitlines()]
     assert len(runs) == len({r["seed"] for r in runs}), "a seed written twice"
     return {r["seed"]: {k: v for k, v in r.items() if k not in VOLATILE} for r in runs}
+
+
+def canned_row(job: fm.Job) -> fm.Row:
+    """A fault-matrix row without its mission (the engine is under test, not the row)."""
+    return fm.Row(job.kind, job.phase, None, 0.0, note=f"ran with seed {job.seed}")
 
 
 class KillAfterFirst:
@@ -88,6 +96,15 @@ def test_a_campaign_on_a_dask_cluster(tmp_path, monkeypatch):
         after_kill = [json.loads(x) for x in (tmp_path / "kill" / mc.RESULTS).read_text().splitlines()][1:]
         assert len(after_kill) == 3 and all(r["worker"] != kill.killed for r in after_kill)
 
+        # The fault matrix on the same engine: every row back, in its order, stamped.
+        with distributed.Client(address, set_as_default=False) as client:
+            rows = fm.run_matrix(["estop", "imu_silent"], ["alignment", "task"], tmp_path / "faults",
+                                 console=QUIET, runner=canned_row, engine=engine.DaskEngine(client, "test"))
+        assert [(x.kind, x.phase) for x in rows] == [("estop", "alignment"), ("estop", "task"),
+                                                      ("imu_silent", "alignment"), ("imu_silent", "task")]
+        assert {x.revision for x in rows} == {here} and all(x.worker.startswith("tcp://127.0.0.1:") for x in rows)
+        assert all(x.note == f"ran with seed {SEED}" for x in rows)
+
         # The campaign's side believes it runs other code; the workers check against it and refuse.
         monkeypatch.setattr(engine, "code_revision", lambda: "v0.0-other")
         out = tmp_path / "other"
@@ -113,6 +130,10 @@ def test_engine_options_are_checked_in_one_line(tmp_path):
             assert r.exit_code == 2, (cmd, args, r.output)
             assert message in " ".join(r.output.split()), (cmd, args, r.output)
             assert "Traceback" not in r.output
+    assert fm.command_line(["estop"], ["task"], Path("runs/f"), 2, None, scheduler="tcp://lab-1:8786") == (
+        "testbed faults --phases task --kinds estop --scheduler tcp://lab-1:8786 --out runs/f")
+    assert fm.command_line(["estop"], ["task"], Path("runs/f"), 2, None, cluster="slurm") == (
+        "testbed faults --phases task --kinds estop --cluster slurm --out runs/f")
 
 
 def test_the_slurm_job_follows_the_cluster_section():
