@@ -26,7 +26,7 @@ from testbed.telemetry.schemas import schema_names
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 PAGES = ("README.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md", "fault-matrix.md",
-         "security.md")
+         "security.md", "campaigns.md")
 
 
 def _generator():

@@ -38,7 +38,7 @@ def faults(
                                                             "tcp://HOST:8786; --out on a folder the workers "
                                                             "share (docs/campaigns.md)"),
     cluster: str = typer.Option(None, "--cluster", help="run on a cluster that dask-jobqueue starts: slurm, "
-                                                        "with the config's [cluster] section"),
+                                                        "with the config's cluster section"),
     out: Path = typer.Option(Path("runs/faults"), "--out", help="folder of the recordings and matrix.json"),
     doc: Path = typer.Option(None, "--doc", help="also write the table as markdown here "
                                                  "(docs/fault-matrix.md)"),

@@ -25,7 +25,7 @@ def montecarlo(
     scheduler: str = typer.Option(None, "--scheduler", help="run on a Dask cluster: its scheduler's address, "
                                                             "tcp://HOST:8786 (docs/campaigns.md)"),
     cluster: str = typer.Option(None, "--cluster", help="run on a cluster that dask-jobqueue starts: slurm, "
-                                                        "with the config's [cluster] section"),
+                                                        "with the config's cluster section"),
     out: Path = typer.Option(None, "--out", help="output folder (default runs/montecarlo-<mode>)"),
     resume: bool = typer.Option(False, "--resume", help="skip the runs already in OUT/results.jsonl"),
     seed0: int = typer.Option(0, "--seed0", help="first seed"),
