@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 from pathlib import Path
 
 import pytest
@@ -130,6 +131,23 @@ def test_engine_options_are_checked_in_one_line(tmp_path):
             assert r.exit_code == 2, (cmd, args, r.output)
             assert message in " ".join(r.output.split()), (cmd, args, r.output)
             assert "Traceback" not in r.output
+
+
+def test_without_dask_the_options_say_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed raises ImportError
+    for cmd in (["montecarlo", "--n", "2", "--truth"], ["faults", "--kinds", "estop", "--phases", "alignment"]):
+        r = RUNNER.invoke(app, [*cmd, "--scheduler", "tcp://127.0.0.1:8786", "--out", str(tmp_path / "x")])
+        assert r.exit_code == 2, r.output
+        assert "--scheduler needs Dask distributed: pip install 'testbed[campaigns]'" in " ".join(r.output.split())
+    assert not (tmp_path / "x" / mc.RESULTS).exists()
+
+
+def test_a_summary_names_the_revisions_behind_its_figures():
+    runs = [{"seed": s, "outcome": "timeout", "revision": rev} for s, rev in enumerate(("abc", "abc", "def"))]
+    assert mc.summarize(runs, mc.Campaign(n=3))["revisions"] == {"abc": 2, "def": 1}
+
+
+def test_faults_repeats_its_engine_option():
     assert fm.command_line(["estop"], ["task"], Path("runs/f"), 2, None, scheduler="tcp://lab-1:8786") == (
         "testbed faults --phases task --kinds estop --scheduler tcp://lab-1:8786 --out runs/f")
     assert fm.command_line(["estop"], ["task"], Path("runs/f"), 2, None, cluster="slurm") == (

@@ -333,6 +333,8 @@ def summarize(results: list[dict], campaign: Campaign, failure_files: dict[int, 
         "placed": outcomes.get("placed", 0), "placed_pct": placed_pct,
         "collisions": sum(r.get("collisions", 0) for r in results),
         "table_violations": sum(r.get("table_violations", 0) for r in results),
+        # The code behind the figures: more than one revision means a campaign resumed on other code.
+        "revisions": dict(Counter(str(r.get("revision")) for r in results)),
         "grasp_error_mm": _pcts(s["grasp_m"], ("p50", "p99", "max"), 1e3),
         "grasp_heading_deg": _pcts(s["grasp_heading_deg"], ("p50", "p99", "max")),
         "placement_error_mm": _pcts(s["placement_m"], ("p50", "p99", "max"), 1e3),
@@ -423,6 +425,9 @@ def summary_table(summary: dict) -> Table:
     t.add_row("acceptance", "[green]passed[/]" if acc["passed"] else "[red]FAILED[/]: " + ", ".join(acc["failed"]),
               "", "", "")
     t.add_row("failed runs", str(len(summary["failures"])), "", "", "")
+    revisions = summary.get("revisions") or {}
+    if len(revisions) > 1:
+        t.add_row("[yellow]code revisions[/]", ", ".join(f"{k} {v}" for k, v in revisions.items()), "", "", "one")
     return t
 
 
