@@ -1,4 +1,4 @@
-"""Driver cost per cycle and bus load at 250 Hz with 4 CiA 402 drives (issue 5).
+"""Driver cost per cycle and bus load at 250 Hz with 4 CiA 402 drives.
 
     .venv/bin/python benchmarks/bench_can.py [--seconds 10] [--repeats 3]
 
@@ -26,10 +26,11 @@ import time
 import can
 import numpy as np
 
+from testbed.canproto.frames import frame_bits
+from testbed.canproto.od import Mode
 from testbed.config import default_config
-from testbed.drivers.bus import CanBus, VirtualClock, frame_bits
+from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanNodes
-from testbed.drivers.od import Mode
 from testbed.messages import JointCommand, JointMode
 from testbed.mocksim.can_devices import MockCanNetwork
 

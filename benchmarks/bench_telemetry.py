@@ -1,4 +1,4 @@
-"""Telemetry and recording cost per control tick, and loopback latency (issue 8).
+"""Telemetry and recording cost per control tick, and loopback latency.
 
     .venv/bin/python benchmarks/bench_telemetry.py [--ticks 5000] [--repeats 3]
 
@@ -32,6 +32,7 @@ import numpy as np
 
 from testbed.config import default_config
 from testbed.control.laws import Setpoint
+from testbed.json_payload import encode
 from testbed.messages import (
     BaseWrench,
     GripperState,
@@ -43,30 +44,23 @@ from testbed.messages import (
     ValveCommand,
     ValveState,
 )
-from testbed.recording import Recorder
-from testbed.telemetry import (
-    EVERY,
-    ON_CHANGE,
-    ChangeFilter,
-    RateLimiter,
-    Telemetry,
+from testbed.recording.mcap_file import Recorder
+from testbed.telemetry.keys import EVERY, ON_CHANGE, topic_rates
+from testbed.telemetry.payloads import (
     can_frame_payload,
     commands_payload,
-    encode,
     errors_payload,
-    free_port,
     grippers_payload,
     gyro_payload,
     health_payload,
     joints_payload,
-    loopback,
-    open_session,
     phase_payload,
     setpoint_payload,
     state_payload,
-    topic_rates,
     valves_payload,
 )
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
+from testbed.telemetry.session import free_port, loopback, open_session
 
 CFG = default_config()
 DT = 1.0 / CFG.rates.joint_loop

@@ -1,4 +1,4 @@
-"""Every benchmark of the earlier issues in one run, one table (issue 10).
+"""Every benchmark in one run, one table.
 
     .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME,...] [--out benchmarks/results.json]
 
@@ -39,7 +39,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from testbed.recording import git_revision
+from testbed.recording.mcap_file import git_revision
 
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:  # the bench_* modules import each other by their plain names
@@ -232,13 +232,13 @@ def bench_mock(s: dict) -> list[Row]:
     return [Row("mock", "MockPlant ideal, joints + valves", bench_mock.plant_rtf(sec, rep, Imperfections.none(), True),
                 "× real time", bare, base),
             Row("mock", "MockPlant all imperfections", bench_mock.plant_rtf(sec, rep, None, True),
-                "× real time", bare, base, "≥ 500× (issue 3)")]
+                "× real time", bare, base, "≥ 500×")]
 
 
 def bench_can(s: dict) -> list[Row]:
     import bench_can
 
-    from testbed.drivers.od import Mode
+    from testbed.canproto.od import Mode
 
     rows = []
     for mode in (Mode.CST, Mode.CSP):

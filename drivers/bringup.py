@@ -1,7 +1,7 @@
 """Bring-up procedures on the drives: scan, homing, jog with a deadman, monitor, orderly shutdown.
 
-Each one works through a `CycleIO`, the loop's own view of the devices (`plant_io.BusIO` on
-the mock in lockstep, a bench on the lab's bus): `measurements(t)` polls the bus once per
+Each one works through a `CycleIO`, the loop's own view of the devices (the mock backend's
+BusIO in lockstep, a bench on the lab's bus): `measurements(t)` polls the bus once per
 tick, `send_joint(cmd)` sends the RPDOs and the SYNC, `advance(t_next)` lets time pass
 (steps the mock, or sleeps to the deadline). So the same code runs in tests, with
 `testbed ... --mock`, and on hardware, and everything it does is on the wire.
@@ -22,11 +22,11 @@ import can
 import canopen
 import numpy as np
 
+from testbed.canproto import od
+from testbed.canproto.od import State402
 from testbed.config import JOINT_NAMES, TestbedConfig
-from testbed.drivers import od
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.drive_setup import default_position_limits
-from testbed.drivers.od import State402
 from testbed.messages import JointCommand, JointMode
 
 SCAN_OBJECTS: tuple[tuple[int, int, str, str], ...] = (

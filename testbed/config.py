@@ -3,7 +3,7 @@
 `load_config(path)` returns a `TestbedConfig` or raises `ConfigError`, whose
 `problems` name the file, the key path and what was expected, one per problem
 (`robot.arm1.l1: must be > robot.arm1.l2 (C1)`). The embedded default testbed
-of DESIGN §4 is `default_config()`.
+of docs/architecture.md §4 is `default_config()`.
 
 Validation runs in two stages: pydantic checks shape, types and ranges; then
 `_rule_problems` checks what spans several keys (C1, mounting, rates), so a
@@ -26,7 +26,7 @@ Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 Vec2 = tuple[float, float]
 JOINT_NAMES = ("theta1", "theta2", "theta1p", "theta2p")
-VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (drivers/testbed.dbc)
+VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (testbed/canproto/testbed.dbc)
 VALVE_CMD_MAX_ON = 0.100  # s: the largest on-time VALVE_CMD's ON_TIME_k fields carry
 
 
@@ -137,7 +137,7 @@ class DriveConfig(_Section):
     position_limits: tuple[float, float] | None = None
 
     # The drive's device description (EDS or DCF), relative to this file; default: the
-    # built-in dictionary of drivers/od.py.
+    # built-in dictionary of testbed/canproto/od.py.
     eds: str | None = None
 
     # Extra start-up writes [index, subindex, value], after the standard ones.
@@ -290,6 +290,25 @@ class ZenohConfig(_Section):
     users_file: str | None = None
 
 
+class ClusterConfig(_Section):
+    """The SLURM cluster of `--cluster slurm` campaigns (dask-jobqueue's SLURMCluster)."""
+
+    jobs: Annotated[int, Field(ge=1)] = 2
+    cores: Annotated[int, Field(ge=1)] = 2
+    processes: Annotated[int, Field(ge=1)] = 2  # cores / processes threads each: = cores suits missions (GIL-bound)
+    memory: Annotated[str, Field(pattern=r"^[0-9]+(\.[0-9]+)? ?[KMGT]i?B$")] = "4GiB"
+    walltime: Annotated[str, Field(pattern=r"^([0-9]+-)?[0-9]+:[0-5][0-9]:[0-5][0-9]$")] = "04:00:00"
+    job_extra_directives: list[str] = []
+    job_script_prologue: list[str] = []
+
+    queue: str | None = None  # partition (sbatch -p); the site's default when absent
+    account: str | None = None  # account charged (sbatch -A); the user's default when absent
+    python: str | None = None  # the nodes' python; the campaign's own interpreter path when absent
+    interface: str | None = None  # network interface of the scheduler and workers, e.g. ib0
+    local_directory: str | None = None  # the workers' scratch space, e.g. /scratch
+    log_directory: str | None = None  # where the jobs' output files go; the working folder when absent
+
+
 class TestbedConfig(_Section):
     robot: RobotConfig
     base: BaseShapeConfig
@@ -309,6 +328,7 @@ class TestbedConfig(_Section):
     control: ControlConfig
     safety: SafetyConfig
     zenoh: ZenohConfig
+    cluster: ClusterConfig = ClusterConfig()
 
     def drive_for(self, joint: str) -> DriveConfig:
         return next(d for d in self.drives if d.joint == joint)
@@ -413,7 +433,7 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("thrusters.min_on_time", "must be <= thrusters.pwm_period"))
     if t.resolution > t.pwm_period:
         p.append(Problem("thrusters.resolution", "must be <= thrusters.pwm_period"))
-    # VALVE_CMD (drivers/testbed.dbc) carries each on-time in whole milliseconds, 0-100 ms.
+    # VALVE_CMD (testbed/canproto/testbed.dbc) carries each on-time in whole milliseconds, 0-100 ms.
     if t.pwm_period > VALVE_CMD_MAX_ON + 1e-12:
         p.append(Problem("thrusters.pwm_period", f"{t.pwm_period * 1e3:g} ms is longer than VALVE_CMD can carry: "
                                                  "on-times are 7-bit milliseconds, at most 100 ms"))
@@ -462,6 +482,10 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("rates.supervisor", "rates.joint_loop must be a whole multiple of it"))
     if abs(cfg.rates.physics / cfg.rates.joint_loop - round(cfg.rates.physics / cfg.rates.joint_loop)) > 1e-9:
         p.append(Problem("rates.physics", "must be a whole multiple of rates.joint_loop"))
+    c = cfg.cluster
+    if c.cores % c.processes:
+        p.append(Problem("cluster.processes", "must divide cluster.cores (each worker process gets "
+                                              "cores / processes threads)"))
     return p
 
 

@@ -1,4 +1,4 @@
-"""Typed records that cross subsystem boundaries (DESIGN §5), each time-stamped.
+"""Typed records that cross subsystem boundaries (docs/architecture.md §5), each time-stamped.
 
 `t` is always the time the quantity was *measured* (or commanded) on the run's
 clock, in seconds, never the time it arrived. Arrays are numpy, SI units.
@@ -84,7 +84,7 @@ class RobotState:
     """What the controller believes: from the EKF, or from the mock's truth."""
 
     t: float
-    q: np.ndarray  # (7,) DESIGN §3
+    q: np.ndarray  # (7,) docs/architecture.md §3
     qd: np.ndarray  # (7,)
     object_pose: np.ndarray  # (3,) rod centre and long-axis angle
     object_vel: np.ndarray  # (3,)
@@ -138,16 +138,3 @@ class Event:
     kind: str  # "phase", "safety", "fault", "contact", "grasp", "info", ...
     reason: str
     detail: dict = field(default_factory=dict)
-
-
-# -- the wire ---------------------------------------------------------------------
-def frame_bits(dlc: int, extended: bool = False) -> int:
-    """Bits of one data frame on the CAN wire, with worst-case stuffing (+ 3 bits IFS).
-
-    Standard frame: 47 + 8n bits, of which the 34 + 8n from SOF to the CRC are
-    subject to stuffing, worst case one stuff bit per 4 (Tindell's bound).
-    """
-    n = min(dlc, 8)
-    if extended:
-        return 67 + 8 * n + (54 + 8 * n - 1) // 4
-    return 47 + 8 * n + (34 + 8 * n - 1) // 4

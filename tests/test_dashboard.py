@@ -22,30 +22,19 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from testbed.commands import accept, parse_target
 from testbed.config import default_config
-from testbed.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 from testbed.messages import Event, RobotState
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 from testbed.model import DualArmModel, RobotParams
 from testbed.model.geometry import RobotGeometry
-from testbed.replay import republish
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import (
-    EVERY,
-    TOPICS,
-    Telemetry,
-    errors_payload,
-    event_payload,
-    free_port,
-    key,
-    lab_config_path,
-    loopback,
-    open_session,
-    phase_payload,
-    state_payload,
-    status_payload,
-)
+from testbed.recording.replay import republish
+from testbed.telemetry.commands import accept, parse_target
+from testbed.telemetry.keys import EVERY, TOPICS, key
+from testbed.telemetry.payloads import errors_payload, event_payload, phase_payload, state_payload, status_payload
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session
+from testbed.ui.dashboard import CSRF_HEADER, Dashboard, DashboardError, command_role
 
 CFG = default_config()
 ROBOT = CFG.robot.name
@@ -281,7 +270,7 @@ def test_commands_are_the_nodes_replies_and_bad_bodies_get_400(node_and_dash):
     assert post(url + "fly", b"{}") == (
         400, {"error": "unknown command 'fly' (known: start, abort, estop, target, fault_reset)"})
     assert post(url + "target", b'{"x": NaN, "y": 0, "theta": 0}')[0] == 400
-    # an e-stop goes out whatever its body (DESIGN §7)
+    # an e-stop goes out whatever its body (docs/architecture.md §7)
     assert post(url + "estop", b"garbage") == (200, {"command": "estop", "accepted": True, "reason": "e-stop latched"})
     assert len(got) == 1
     # a command the node does not serve is its refusal, not the dashboard's

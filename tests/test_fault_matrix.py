@@ -1,4 +1,4 @@
-"""The fault matrix (issue 10, `testbed faults`): the row logic on canned results, the recording
+"""The fault matrix (`testbed faults`): the row logic on canned results, the recording
 check on small MCAP files, and a real two-row matrix through the CLI (2 workers)."""
 
 from __future__ import annotations
@@ -10,10 +10,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from testbed.cli import faults  # noqa: F401  registers `testbed faults`
-from testbed.cli.main import app
-from testbed.config import default_config
-from testbed.fault_matrix import (
+from testbed.campaigns.fault_matrix import (
     AFTER,
     DEMAND_WAIT_S,
     PHASE_MARGIN,
@@ -26,10 +23,13 @@ from testbed.fault_matrix import (
     first_demand,
     max_time,
 )
+from testbed.cli import faults  # noqa: F401  registers `testbed faults`
+from testbed.cli.main import app
+from testbed.config import default_config
 from testbed.messages import Event, ValveCommand
-from testbed.recording import open_run_recording, read_recording
-from testbed.scenario import FAULT_KINDS
-from testbed.telemetry import commands_payload, event_payload
+from testbed.mission.scenario import FAULT_KINDS
+from testbed.recording.mcap_file import open_run_recording, read_recording
+from testbed.telemetry.payloads import commands_payload, event_payload
 
 CFG = default_config()
 EXP = expectations(CFG)
@@ -237,6 +237,13 @@ def test_two_faults_at_alignment_through_the_cli(tmp_path):
     m = json.loads((out / "matrix.json").read_text())
     assert m["passed"] and [(x["kind"], x["phase"]) for x in m["rows"]] == [("imu_silent", "alignment"),
                                                                             ("estop", "alignment")]
+    # off a terminal: each row as it finishes (in the order the workers end them), then 50 %, 100 %
+    said = [line for line in r.output.splitlines() if re.match(r"^ *([12]/2|\d+ %) ", line)]
+    rows = {x["kind"]: x for x in m["rows"]}
+    assert sorted(line[7:] for line in said[0:3:2]) == sorted(
+        f"{k} at alignment: trip {x['reason']} {x['detect_s'] * 1e3:.0f} ms after the injection; pass"
+        for k, x in rows.items())
+    assert [line[:5] for line in said] == ["  1/2", " 50 %", "  2/2", "100 %"]
     assert m["command"] == (f"testbed faults --phases alignment --kinds imu_silent,estop --workers 2 "
                             f"--out {out} --doc {doc}")
     for x in m["rows"]:
@@ -252,13 +259,13 @@ def test_two_faults_at_alignment_through_the_cli(tmp_path):
 
 
 def test_a_run_that_raises_is_a_failed_row_not_a_crash(tmp_path, monkeypatch):
-    import testbed.sim
+    import testbed.mission.sim
 
     def boom(cfg, scenario, opts):
         f = scenario.faults[0]
         raise RuntimeError(f"the plant exploded {f.after:g} s into {f.phase}")
 
-    monkeypatch.setattr(testbed.sim, "run_mission", boom)
+    monkeypatch.setattr(testbed.mission.sim, "run_mission", boom)
     out = tmp_path / "faults"
     r = CliRunner().invoke(app, ["faults", "--phases", "task,alignment", "--kinds", "bus_off", "--workers", "1",
                                  "--out", str(out)])

@@ -1,4 +1,4 @@
-"""Faults on the mock, full stack (issue 7): each reaches its documented safe state within its
+"""Faults on the mock, full stack: each reaches its documented safe state within its
 stated time and the run ends `aborted` with that reason; no exception, no contact.
 
 Every fault is injected 6 s into the default mission (the base is turning and translating in
@@ -25,8 +25,8 @@ from dataclasses import replace
 import pytest
 
 from testbed.config import default_config
-from testbed.scenario import Fault, load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import Fault, load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 T_FAULT = 6.0

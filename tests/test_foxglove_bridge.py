@@ -1,4 +1,4 @@
-"""`testbed foxglove-bridge` (issue 9): a Foxglove WebSocket client sees one advertised
+"""`testbed foxglove-bridge`: a Foxglove WebSocket client sees one advertised
 channel per published key (per schema on vision/observations) with the telemetry's JSON
 Schemas, and the messages it receives validate against them.
 
@@ -28,8 +28,8 @@ from testbed.cli import bridge as _bridge_cli  # noqa: F401  registers the comma
 from testbed.cli.ctl import client_zenoh
 from testbed.cli.main import app
 from testbed.config import default_config
-from testbed.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT, FoxgloveBridge
 from testbed.json_payload import encode
+from testbed.loop.safety import SafetySupervisor
 from testbed.messages import (
     Event,
     GripperState,
@@ -40,31 +40,27 @@ from testbed.messages import (
     RobotState,
     ValveState,
 )
-from testbed.safety import SafetySupervisor
-from testbed.telemetry import (
-    EVERY,
-    TOPICS,
-    Telemetry,
+from testbed.telemetry.keys import EVERY, TOPICS, key
+from testbed.telemetry.payloads import (
     commands_payload,
     errors_payload,
     event_payload,
-    free_port,
     grip_points_payload,
     grippers_payload,
     gyro_payload,
     health_payload,
     joints_payload,
-    key,
-    loopback,
-    open_session,
     phase_payload,
     pose_observation_payload,
     safety_payload,
-    schema_text,
     setpoint_payload,
     state_payload,
     valves_payload,
 )
+from testbed.telemetry.publisher import Telemetry
+from testbed.telemetry.schemas import schema_text
+from testbed.telemetry.session import free_port, loopback, open_session
+from testbed.ui.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT, FoxgloveBridge
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 

@@ -1,4 +1,4 @@
-"""The full stack in the loop (issue 7): drivers on the bus, the rendered camera, the vision
+"""The full stack in the loop: drivers on the bus, the rendered camera, the vision
 pipeline and the EKF give the controller its state; the runtime loop with the safety stage
 between control and actuation. Truth only scores.
 
@@ -14,8 +14,8 @@ import pytest
 from mission_checks import assert_placed_within_limits
 
 from testbed.config import default_config
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
 
 CFG = default_config()
 

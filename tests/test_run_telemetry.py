@@ -1,4 +1,4 @@
-"""A running mock mission on zenoh (issue 8): the telemetry contract seen from another
+"""A running mock mission on zenoh: the telemetry contract seen from another
 process, and operator commands (with the lab config's access control) acting on the loop.
 
 Loopback only, multicast scouting off, free ports; waits are bounded by process timeouts
@@ -16,20 +16,13 @@ import threading
 import zenoh
 from zenoh_nodes import eventually, status_when_ready
 
-from testbed.commands import accept
 from testbed.config import default_config, with_overrides
-from testbed.scenario import load_scenario
-from testbed.sim import RunOptions, run_mission
-from testbed.telemetry import (
-    TOPICS,
-    free_port,
-    lab_config_path,
-    loopback,
-    open_session,
-    query_json,
-    send_command,
-    topic_rates,
-)
+from testbed.mission.scenario import load_scenario
+from testbed.mission.sim import RunOptions, run_mission
+from testbed.telemetry.client import query_json, send_command
+from testbed.telemetry.commands import accept
+from testbed.telemetry.keys import TOPICS, topic_rates
+from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session
 
 CFG = default_config()
 ROBOT = CFG.robot.name
@@ -62,7 +55,7 @@ def status_when(s: zenoh.Session, pred) -> dict | None:
 # span of their t per key, and ends when the runtime's liveliness token goes away.
 _SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh, jsonschema
-    from testbed.telemetry import load_schema
+    from testbed.telemetry.schemas import load_schema
     endpoint, robot = sys.argv[1], sys.argv[2]
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -128,7 +121,7 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
     assert res["outcome"] == "timeout"
     assert got["bad"] == []
     stats = {k.removeprefix(f"testbed/{ROBOT}/"): v for k, v in got["stats"].items()}
-    assert set(stats) == set(TOPICS)  # every key of DESIGN §6, the mock's truth included
+    assert set(stats) == set(TOPICS)  # every key of docs/architecture.md §6, the mock's truth included
     rates = topic_rates(CFG)
     for rel, st in stats.items():
         assert set(st["schemas"]) <= set(TOPICS[rel])
@@ -175,7 +168,7 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     def node_session(zc, **kw):  # the mission's session checks the lab accounts
         return original(zc, users_file=lab_users, **kw)
 
-    import testbed.sim as sim
+    import testbed.mission.sim as sim
 
     sim.open_session, saved = node_session, sim.open_session
     try:
@@ -202,11 +195,12 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
 def test_remote_vision_results_keep_their_capture_time_and_frame():
     import numpy as np
 
+    from testbed.backends.remote_vision import RESULTS, RemoteVision
     from testbed.estimation.vision import VisionResult
     from testbed.json_payload import encode
     from testbed.messages import PoseObservation
-    from testbed.remote_vision import RESULTS, RemoteVision
-    from testbed.telemetry import key, vision_result_payload
+    from testbed.telemetry.keys import key
+    from testbed.telemetry.payloads import vision_result_payload
 
     port = free_port()
     zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})

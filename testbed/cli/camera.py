@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 import typer
 
+from testbed.backends import open_camera  # the drivers' camera table with the mock's camera
 from testbed.cli.main import app, console, err_console, fail, load_or_fail
 from testbed.cli.vision import calibrate_app
-from testbed.drivers.cameras import CameraError, open_camera, parse_spec, refused_lines
+from testbed.drivers.cameras import CameraError, parse_spec, refused_lines
 from testbed.estimation.calibration import CalibrationError, charuco_board, parse_board
 
 camera_app = typer.Typer(no_args_is_help=True, add_completion=False,
@@ -41,7 +42,8 @@ def board_or_fail(board: str, square: float, marker: float, dictionary: str, leg
 
 def mock_state(cfg) -> tuple[np.ndarray, np.ndarray]:
     """The default scenario's start: what the mock camera's default scene shows."""
-    from testbed.scenario import builtin
+    # imported when the command runs: off the CLI's start-up path
+    from testbed.mission.scenario import builtin
 
     scn = builtin("default", cfg)
     return scn.q0(), np.asarray(scn.object_pose, float)

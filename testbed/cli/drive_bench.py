@@ -16,14 +16,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from testbed.backends import backend_for
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus, monotonic_clock
 from testbed.drivers.canio import CanNodes
 from testbed.drivers.drive_setup import INCREMENTAL
-from testbed.plant_io import BusIO, CanLoopIO
-from testbed.realtime import PacedIO
-from testbed.timing import sleep_until
+from testbed.loop.can_io import CanLoopIO
+from testbed.loop.realtime import PacedIO
+from testbed.loop.timing import sleep_until
 
 
 class HardwareBench(CanLoopIO):
@@ -84,13 +85,14 @@ def open_bench(cfg: TestbedConfig, *, mock: bool, can_log: str | Path | None = N
     if not mock:
         hw = HardwareBench(cfg, can_log)
         return Bench(hw, None, None, hw.close)
-    from testbed.mocksim.plant import MockPlant  # noqa: PLC0415 - MuJoCo only for --mock
-    from testbed.scenario import load_scenario  # noqa: PLC0415
+    # the mock (MuJoCo) only for --mock: the bench on the lab's bus imports none of it
+    from testbed.mission.scenario import load_scenario  # noqa: PLC0415
+    from testbed.mocksim.plant import MockPlant  # noqa: PLC0415
 
     scen = load_scenario("default", cfg)
     plant = MockPlant(cfg, seed=seed)
     plant.reset(scen.q0(), scen.object_pose)
-    busio = BusIO(cfg, plant, seed, can_log=can_log)
+    busio = backend_for("mock-bus")(cfg, plant, seed, can_log=can_log)
     for d in busio.mock.drives:  # powered on now that the master listens: their boot-ups are heard
         d.power_on()
     io = PacedIO(busio, 1.0) if realtime else busio

@@ -20,6 +20,7 @@ from testbed.cli.main import (
     load_or_fail,
     write_json,
 )
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 def _known(n: int | None) -> str:
@@ -42,6 +43,8 @@ def run(
     telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry", help="publish on zenoh, serve cmd/*"),
     wait_start: bool = typer.Option(True, "--wait-start/--no-wait-start",
                                     help="armed, then wait for an operator's `testbed ctl start`"),
+    start_timeout: float = typer.Option(None, "--start-timeout", help="seconds to wait for the start, then "
+                                                                      "aborted (default 600)"),
     reset_faults: bool = typer.Option(False, "--reset-faults",
                                       help="a drive found in FAULT at start-up is reset once (else start-up "
                                            "stops, naming it and its error code)"),
@@ -49,27 +52,32 @@ def run(
                                     help="run the loop under SCHED_FIFO at this priority (1-99; needs "
                                          "CAP_SYS_NICE or `ulimit -r`); 0: the normal scheduler"),
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the summary"),
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
+    # imported when the command runs: off the CLI's start-up path
     import can
 
-    from testbed.cli.sim import check_recording_path, default_recording_path
+    from testbed.backends import backend_for
+    from testbed.canproto.od import DictionaryError
+    from testbed.cli.sim import check_recording_path, check_start_timeout, default_recording_path
     from testbed.drivers.cameras import CameraError, refused_lines
-    from testbed.drivers.od import DictionaryError
     from testbed.estimation.camera_model import CalibrationFileError
-    from testbed.fusion import FusedState, SensorFusion
-    from testbed.hardware import HardwareIO
     from testbed.json_payload import plain
+    from testbed.loop.fusion import FusedState, SensorFusion
+    from testbed.loop.realtime import request_realtime
+    from testbed.loop.runtime import START_TIMEOUT, Runtime, build_controller
+    from testbed.loop.safety import SafetySupervisor
     from testbed.model import RobotParams
     from testbed.model.geometry import RobotGeometry
-    from testbed.realtime import request_realtime
-    from testbed.recording import open_run_recording
-    from testbed.run_tap import RunTap
-    from testbed.runtime import Runtime, build_controller
-    from testbed.safety import SafetySupervisor
-    from testbed.telemetry import EVERY, TOPICS, Telemetry, open_session
+    from testbed.recording.mcap_file import open_run_recording
+    from testbed.recording.run_tap import RunTap
+    from testbed.telemetry.keys import EVERY, TOPICS
+    from testbed.telemetry.publisher import Telemetry
+    from testbed.telemetry.robot_claim import RobotTaken, open_as_robot
 
     cfg = load_or_fail(config)
+    check_start_timeout(start_timeout)
     # endpoints and users file before any bus, device or session is opened
     insecure = check_node_listen(cfg.zenoh, None, insecure_listen) if telemetry or camera == "remote" else False
     check_can_log(can_log)
@@ -86,12 +94,14 @@ def run(
     session = None
     if telemetry or camera == "remote":
         try:
-            session = open_session(cfg.zenoh)
+            session = open_as_robot(cfg.zenoh, cfg.robot.name, port_hint=f"zenoh.listen in {config}")
+        except RobotTaken as e:
+            fail(f"{config}: {e}")
         except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
             fail(f"{config}: zenoh: {e}")
     try:
-        io = HardwareIO(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
-                        config_dir=str(config.parent), reset_faults=reset_faults)
+        io = backend_for("hardware")(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
+                                     config_dir=str(config.parent), reset_faults=reset_faults)
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
     except DictionaryError as e:
@@ -104,10 +114,11 @@ def run(
         err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
-    # what a replay needs to rebuild this run's controller (testbed.replay.load_run)
+    # what a replay needs to rebuild this run's controller (testbed.recording.replay.load_run)
     rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
                              extra={"source": "hardware", "target_json": json.dumps(list(target)),
                                     "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,
+                                                                "start_timeout": start_timeout or START_TIMEOUT,
                                                                 "settle_after_end": 1.0}),
                                     "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
@@ -115,17 +126,21 @@ def run(
     if rec is not None:
         io.nodes.bus.add_listener(tap.can_listener(io.clock))
     loop_io = tap.wrap(io)
+    progress = MissionProgress(console, progress_mode(console, quiet), limit_s=max_time)
     runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
                       build_controller(cfg, params, target, geom), SafetySupervisor(cfg, params, geometry=geom),
-                      measured_overruns_trip=True, observers=[tap], wait_for_start=wait_start)
+                      measured_overruns_trip=True, observers=[tap, progress], wait_for_start=wait_start,
+                      start_timeout=start_timeout or START_TIMEOUT)
     tap.bind(runtime)
+    progress.bind(runtime)
 
     def on_sigterm(signum, frame) -> None:  # orderly shutdown from the loop, not from here
         runtime.stop_requested = "sigterm"
 
     old = signal.signal(signal.SIGTERM, on_sigterm)
     try:
-        end = runtime.run(max_time)
+        with progress:
+            end = runtime.run(max_time)
     finally:
         signal.signal(signal.SIGTERM, old)
         io.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from testbed.cli.main import (
     load_or_fail,
     write_json,
 )
+from testbed.cli.progress import MissionProgress, progress_mode
 
 
 def print_summary(res: dict) -> None:
@@ -72,10 +74,13 @@ def print_summary(res: dict) -> None:
 
 def default_recording_path(scenario: str) -> Path:
     """runs/<UTC time>-<scenario>.mcap in the working directory."""
-    import datetime as dt
-
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     return Path("runs") / f"{stamp}-{scenario.replace(':', '-').replace('/', '_')}.mcap"
+
+
+def check_start_timeout(seconds: float | None) -> None:
+    if seconds is not None and not (seconds > 0 and math.isfinite(seconds)):
+        fail(f"--start-timeout {seconds:g}: must be a number of seconds > 0")
 
 
 def check_recording_path(path: Path) -> None:
@@ -109,13 +114,17 @@ def sim(
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
                                                       "(overrides the config's)"),
     wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),
+    start_timeout: float = typer.Option(None, "--start-timeout", help="with --wait-start: seconds to wait for "
+                                                                      "the start, then aborted (default 600)"),
     insecure_listen: bool = typer.Option(False, "--insecure-listen", help=INSECURE_LISTEN_HELP),
     vision: str = typer.Option("local", "--vision", help="local, or remote: the rendered frames to a "
                                                          "`testbed vision --source zenoh --publish` node"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress while it runs, only the summary"),
 ) -> None:
     """Run a mission on the mock testbed and print its summary."""
-    from testbed.scenario import ScenarioError, load_scenario
-    from testbed.sim import RunOptions, run_mission
+    # imported when the command runs: off the CLI's start-up path
+    from testbed.mission.scenario import ScenarioError, load_scenario
+    from testbed.mission.sim import RunOptions, run_mission
 
     cfg = load_or_fail(config)
     try:
@@ -133,6 +142,7 @@ def sim(
         fail(f"--vision {vision!r}: expected local or remote")
     if vision == "remote" and truth:
         fail("--vision remote needs the full stack (drop --truth)")
+    check_start_timeout(start_timeout)
     if record is not None and no_record:
         fail("--record and --no-record contradict each other")
     if listen is not None and not listen.startswith("tcp/"):
@@ -146,9 +156,11 @@ def sim(
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
                       record=log, telemetry=telemetry, wait_for_start=wait_start,
-                      zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure)
+                      zenoh_listen=(listen,) if listen else None, vision=vision, insecure_listen=insecure,
+                      **({} if start_timeout is None else {"start_timeout": start_timeout}))
     try:
-        res = run_mission(cfg, scen, opts)
+        with MissionProgress(console, progress_mode(console, quiet), limit_s=max_time) as progress:
+            res = run_mission(cfg, scen, opts, observers=[progress])
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
         fail(str(e))
     print_summary(res)

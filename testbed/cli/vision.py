@@ -35,7 +35,8 @@ from testbed.estimation.camera_model import (
 from testbed.estimation.markers import MarkerDetector, dictionary_by_name
 from testbed.estimation.vision import VisionPipeline, observation_to_json
 from testbed.json_payload import encode
-from testbed.telemetry import key, observation_payload, vision_result_payload
+from testbed.telemetry.keys import key
+from testbed.telemetry.payloads import observation_payload, vision_result_payload
 
 calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
                             help="Camera calibration: intrinsics from ChArUco photos, pose from the table markers.")
@@ -136,6 +137,7 @@ class _MarkersOnly:
         self.detector = MarkerDetector(dictionary, track=False)
 
     def process(self, frame):
+        # imported when the command runs: off the CLI's start-up path
         from testbed.estimation.vision import VisionResult
 
         if frame.image is None:
@@ -147,6 +149,7 @@ class _MarkersOnly:
 
 def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
     """The frame annotated (testbed.estimation.annotate), replacing the file atomically."""
+    # imported when the command runs: off the CLI's start-up path
     from testbed.estimation.annotate import annotate
 
     img, _ = annotate(image, result, cfg, cam)
@@ -158,7 +161,10 @@ def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
 
 def _vision_node(cfg, connect: str | None):
     """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
-    from testbed.telemetry import EVERY, Telemetry, open_session
+    # imported when the command runs: off the CLI's start-up path
+    from testbed.telemetry.keys import EVERY
+    from testbed.telemetry.publisher import Telemetry
+    from testbed.telemetry.session import open_session
 
     if connect is not None and not connect.startswith("tcp/"):
         fail(f"--connect {connect!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7447")
@@ -214,10 +220,12 @@ def vision_cmd(
         fail(str(e))
     try:
         if source == "zenoh":
-            from testbed.remote_vision import ZenohFrameSource
+            # imported when the command runs: off the CLI's start-up path
+            from testbed.backends.remote_vision import ZenohFrameSource
 
             src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
         else:  # the camera as `testbed run` opens it: same code, same config
+            # imported when the command runs: off the CLI's start-up path
             from testbed.cli.camera import open_cli_camera
 
             src = open_cli_camera(source, False, cfg, fps=fps)
@@ -226,7 +234,8 @@ def vision_cmd(
     pipeline = None
     n = 0
     if tel is not None:
-        from testbed.remote_vision import RESULTS
+        # imported when the command runs: off the CLI's start-up path
+        from testbed.backends.remote_vision import RESULTS
 
         results = tel.session.declare_publisher(key(cfg.robot.name, RESULTS))
     try:
