@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 PAGES = ("README.md", "architecture.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md",
          "fault-matrix.md", "security.md",
-         "campaigns.md")
+         "campaigns.md", "tutorial.md")
 # package folders whose contents are described by the folder above (served or shipped as they are)
 DATA_ONLY = {"testbed/ui/static", "testbed/data/schemas"}
 
