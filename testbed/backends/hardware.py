@@ -8,6 +8,11 @@ the vision pipeline runs in another (`VisionThread`), so a frame's 4-13 ms of
 processing never sits inside a 4 ms control tick. Results keep their capture
 time; the EKF fuses them in the past.
 
+Dry runs: with `valves_closed` every VALVE_CMD that leaves carries zero on-times, whatever
+the loop asked (the board is commanded closed: the last gate before the bus); with
+`camera=None` there is no camera and no vision results (encoders, IMU and the other CAN
+nodes only).
+
 Time: `now()` is the monotonic clock since start; `advance(t_next)` sleeps
 until that deadline (sleep, then a short spin). A tick that ends after its
 deadline is late: the loop's deadline monitor counts it.
@@ -18,6 +23,8 @@ from __future__ import annotations
 import queue
 import threading
 import time
+
+import numpy as np
 
 from testbed.backends.remote_vision import RemoteVision
 from testbed.canproto.od import Mode
@@ -30,6 +37,7 @@ from testbed.estimation.camera_model import camera_model
 from testbed.estimation.vision import VisionPipeline, VisionResult
 from testbed.loop.can_io import CanLoopIO
 from testbed.loop.timing import sleep_until
+from testbed.messages import ValveCommand
 from testbed.model.camera_geometry import FrameSource
 
 
@@ -84,15 +92,28 @@ class VisionThread:
         self.source.close()
 
 
+class NoVision:
+    """No camera (a dry run of the bus): no frames, no results."""
+
+    source = None
+
+    def take(self) -> list[VisionResult]:
+        return []
+
+    def close(self) -> None:
+        pass
+
+
 class HardwareIO(CanLoopIO):
     """The real bus and camera on the monotonic clock; the loop's `LoopIO`."""
 
     name = "hardware"
 
-    def __init__(self, cfg: TestbedConfig, camera: str, *, can_log: str | None = None,
+    def __init__(self, cfg: TestbedConfig, camera: str | None, *, can_log: str | None = None,
                  monotonic=time.monotonic, session=None, config_dir: str | None = None,
-                 reset_faults: bool = False):
+                 reset_faults: bool = False, valves_closed: bool = False):
         self._mono = monotonic
+        self.valves_closed = valves_closed
         self.reset_faults = reset_faults  # a drive found in FAULT at start-up: reset it once
         # The run's clock is the machine's monotonic clock itself: a vision node in another
         # process (`testbed vision --publish`) stamps its frames on the same clock.
@@ -102,7 +123,9 @@ class HardwareIO(CanLoopIO):
         super().__init__(cfg, CanNodes(cfg, bus, clock=self.clock))
         # The camera stamps its frames on the run's clock (drivers.cameras maps the device's
         # own stamps onto it), so vision results need no shifting.
-        if camera == "remote":  # observations from `testbed vision --publish` over zenoh
+        if camera is None:
+            self.vision = NoVision()
+        elif camera == "remote":  # observations from `testbed vision --publish` over zenoh
             if session is None:
                 self.nodes.close()
                 raise ValueError("--camera remote needs a zenoh session")
@@ -133,6 +156,12 @@ class HardwareIO(CanLoopIO):
         lateness = sleep_until(deadline, lambda: int(self._mono() * 1e9))
         if lateness > 0:
             self.late += 1
+
+    def send_valves(self, cmd: ValveCommand) -> None:
+        if self.valves_closed:
+            # the last gate before the bus: whatever the loop and the safety stage asked
+            cmd = ValveCommand(cmd.t, np.zeros(len(cmd.on_times)), cmd.period)
+        super().send_valves(cmd)
 
     def vision_results(self, t: float) -> list[VisionResult]:
         return self.vision.take()

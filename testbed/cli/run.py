@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 from dataclasses import asdict
 from pathlib import Path
@@ -27,14 +28,56 @@ def _known(n: int | None) -> str:
     return "?" if n is None else str(n)
 
 
+def dry_run_mode(camera: str | None, target: tuple | None, no_valves: bool, joints_only: bool, no_camera: bool,
+                 joints: Path | None) -> str | None:
+    """The dry run asked for (None: the mission), or a one-line refusal of what it cannot do."""
+    if joints_only and no_camera:
+        fail("--joints-only and --no-camera: give one of them (neither uses the camera)")
+    if joints is not None and not joints_only:
+        fail("--joints: the trajectory of --joints-only; give --joints-only with it")
+    without = "--joints-only" if joints_only else "--no-camera" if no_camera else None
+    if without is not None:
+        if target is not None:
+            fail(f"{without}: the mission needs the camera for the base and object pose and the valves for the "
+                 f"base; drop --target (or run the mission with --no-valves)")
+        if camera is not None:
+            fail(f"--camera {camera}: {without} runs without the camera")
+        return "joints_only" if joints_only else "no_camera"
+    if target is None:
+        fail("--target X Y THETA: the mission needs it (or a dry run without one: --joints-only, --no-camera)")
+    if camera is None:
+        fail("--camera: the mission needs the camera for the base and object pose (or a dry run without one: "
+             "--joints-only, --no-camera)")
+    return "no_valves" if no_valves else None
+
+
+def load_trajectory(path: Path | None):
+    """--joints-only's trajectory (the built-in one without --joints), or a one-line refusal."""
+    from testbed.loop.dry_run import JointTrajectory, TrajectoryError
+
+    try:
+        return JointTrajectory.from_csv(path) if path is not None else JointTrajectory.builtin()
+    except TrajectoryError as e:
+        fail(f"--joints {e}")
+
+
 @app.command("run")
 def run(
     config: Path = typer.Option(..., "--config", "-c", help="the lab's testbed TOML (bus, drives, camera)"),
-    camera: str = typer.Option(..., "--camera", help="camera: device index, /dev/videoN, a GStreamer pipeline "
-                                                     "(with '!'), a video file / image folder to replay, or "
-                                                     "'remote' (observations from `testbed vision --publish`)"),
-    target: tuple[float, float, float] = typer.Option(..., "--target", help="where to place the rod: X Y THETA "
-                                                                            "(m, m, rad, table frame)"),
+    camera: str = typer.Option(None, "--camera", help="camera: device index, /dev/videoN, a GStreamer pipeline "
+                                                      "(with '!'), a video file / image folder to replay, or "
+                                                      "'remote' (observations from `testbed vision --publish`)"),
+    target: tuple[float, float, float] = typer.Option(None, "--target", help="where to place the rod: X Y THETA "
+                                                                             "(m, m, rad, table frame)"),
+    no_valves: bool = typer.Option(False, "--no-valves", help="dry run: the mission with the valve board "
+                                                              "commanded closed (zero on-times all run)"),
+    joints_only: bool = typer.Option(False, "--joints-only", help="dry run: no camera, no base control, valves "
+                                                                  "closed; the arms follow --joints"),
+    joints: Path = typer.Option(None, "--joints", help="--joints-only's trajectory: CSV t,theta1,theta2,theta1p,"
+                                                       "theta2p (s, rad from the pose at start; default: each "
+                                                       "joint out 5 deg and back over 10 s)"),
+    no_camera: bool = typer.Option(False, "--no-camera", help="dry run: no camera, no mission; drives holding, "
+                                                              "valves closed, encoders and IMU watched"),
     can_log: Path = typer.Option(None, "--can-log", help="log every CAN frame (.log, .blf, .asc)"),
     json_path: Path = typer.Option(None, "--json", help="write the result JSON here"),
     max_time: float = typer.Option(900.0, "--max-time", help="seconds before 'timeout'"),
@@ -64,6 +107,7 @@ def run(
     from testbed.drivers.cameras import CameraError, refused_lines
     from testbed.estimation.camera_model import CalibrationFileError
     from testbed.json_payload import plain
+    from testbed.loop.dry_run import ClosedValves
     from testbed.loop.fusion import FusedState, SensorFusion
     from testbed.loop.realtime import request_realtime
     from testbed.loop.runtime import START_TIMEOUT, Runtime, build_controller
@@ -76,8 +120,13 @@ def run(
     from testbed.telemetry.publisher import Telemetry
     from testbed.telemetry.robot_claim import RobotTaken, open_as_robot
 
+    dry = dry_run_mode(camera, target, no_valves, joints_only, no_camera, joints)
     cfg = load_or_fail(config)
+    trajectory = load_trajectory(joints) if joints_only else None
     check_start_timeout(start_timeout)
+    mission = dry in (None, "no_valves")
+    if not mission:  # no mission: nothing to publish or record but the bus (--can-log)
+        telemetry, no_record = False, True
     # endpoints and users file before any bus, device or session is opened
     insecure = check_node_listen(cfg.zenoh, None, insecure_listen) if telemetry or camera == "remote" else False
     check_can_log(can_log)
@@ -101,7 +150,8 @@ def run(
             fail(f"{config}: zenoh: {e}")
     try:
         io = backend_for("hardware")(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
-                                     config_dir=str(config.parent), reset_faults=reset_faults)
+                                     config_dir=str(config.parent), reset_faults=reset_faults,
+                                     valves_closed=dry is not None)
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
     except DictionaryError as e:
@@ -112,6 +162,9 @@ def run(
         fail(f"--camera {camera}: {e}")
     for line in refused_lines(getattr(io.vision, "source", None)):  # once, at start-up
         err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
+    if not mission:
+        _dry_loop(cfg, io, dry, trajectory, max_time, grant.describe(), json_path)
+        return
     params = RobotParams.from_config(cfg)
     geom = RobotGeometry(cfg)
     # what a replay needs to rebuild this run's controller (testbed.recording.replay.load_run)
@@ -127,8 +180,11 @@ def run(
         io.nodes.bus.add_listener(tap.can_listener(io.clock))
     loop_io = tap.wrap(io)
     progress = MissionProgress(console, progress_mode(console, quiet), limit_s=max_time)
+    ctl = build_controller(cfg, params, target, geom)
+    if dry == "no_valves":  # the loop told zero on-times, so the estimator and safety stage know no thrust
+        ctl.modulator = ClosedValves(ctl.modulator)
     runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
-                      build_controller(cfg, params, target, geom), SafetySupervisor(cfg, params, geometry=geom),
+                      ctl, SafetySupervisor(cfg, params, geometry=geom),
                       measured_overruns_trip=True, observers=[tap, progress], wait_for_start=wait_start,
                       start_timeout=start_timeout or START_TIMEOUT)
     tap.bind(runtime)
@@ -149,6 +205,10 @@ def run(
            "estimator": "ekf", "io": "hardware",
            "scheduler": grant.describe(),
            "log": str(log) if log else None}
+    if dry == "no_valves":
+        # the mission's own end is kept apart: no air, so it placed nothing whatever it says
+        res |= {"outcome": "dry_run", "reason": "no_valves", "mission": {"outcome": end.outcome, "reason": end.reason},
+                "dry_run": {"mode": "no_valves", "base_actuated": False, "burns_asked": ctl.modulator.asked}}
     tap.finish(end, res)
     tap.close()
     if session is not None:
@@ -159,6 +219,50 @@ def run(
     console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
                   f"{end.timing.get('overruns_total', 0)} overruns, {_known(end.timing.get('overruns_cpu'))} of them "
                   f"the code's own (CPU time over budget), {io.late} late ticks)")
+    if dry == "no_valves":
+        console.print(f"dry run (--no-valves): the base was never actuated (valves commanded closed all run; "
+                      f"the mission asked for a burn in {ctl.modulator.asked} valve periods); the mission's own "
+                      f"end: {end.outcome}: {end.reason}", highlight=False, markup=False, soft_wrap=True)
     write_json(json_path, res)
+    started = not any(e.kind == "safety" and e.reason == "startup" for e in end.events)
+    if dry == "no_valves" and started and not end.trips:
+        return
     if end.outcome != "placed":
+        raise typer.Exit(3)
+
+
+def _dry_loop(cfg, io, mode: str, trajectory, max_time: float, scheduler: str, json_path: Path | None) -> None:
+    """--joints-only / --no-camera: the dry loop, the drives' orderly shutdown, the summary."""
+    from testbed.loop.dry_run import dry_loop
+
+    stop: dict[str, str | None] = {"why": None}
+
+    def on_sigterm(signum, frame) -> None:
+        stop["why"] = "sigterm"
+
+    old = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        end = dry_loop(cfg, io, mode, max_time, trajectory=trajectory, stop=lambda: stop["why"])
+    except KeyboardInterrupt:
+        end = None
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        io.close()
+    if end is None:
+        fail("interrupted (sigint): drives shut down", code=3)
+    flag = "--" + mode.replace("_", "-")
+    if end.reason.startswith("startup"):
+        err_console.print(f"start-up: {end.reason.removeprefix('startup: ')}", highlight=False, markup=False)
+    gyro = "no IMU samples" if end.gyro_rate_hz is None else f"IMU {end.gyro_rate_hz:.1f} Hz"
+    line = (f"dry run ({flag}): {end.reason} after {end.t_run:.2f} s: {end.joint_samples} of {end.ticks} ticks with "
+            f"every joint's sample, {end.gyro_samples} gyro samples ({gyro}), {end.valve_commands} valve commands, "
+            f"all closed; the base was never actuated")
+    if end.max_tracking_error:
+        line += "; largest |measured - commanded| " + ", ".join(
+            f"{j} {math.degrees(e):.2f} deg" for j, e in end.max_tracking_error.items())
+    console.print(line, highlight=False, markup=False, soft_wrap=True)
+    write_json(json_path, {"outcome": "dry_run", "reason": end.reason, "io": "hardware", "scheduler": scheduler,
+                           "late_ticks": io.late, "dry_run": asdict(end) | {"base_actuated": False},
+                           "trajectory": None if trajectory is None else trajectory.source})
+    if not end.completed:
         raise typer.Exit(3)
