@@ -1,0 +1,106 @@
+"""`testbed run --no-valves` against the mock devices, as in a lab without air.
+
+Three processes and this one: a loopback socketcand hub (mocksim.can_hub), the mock lab
+(tests/mock_lab_child.py: the mock's CAN devices on a real-time MuJoCo plant, and a vision
+node publishing on zenoh what the mock camera sees), and `testbed run` itself, on the
+config's bus (python-can's socketcand interface to the hub) with `--camera remote`. What the
+run did is read from its CAN log, which the run writes as the master sees the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import pytest
+from drive_helpers import write_config
+from test_drive_master_loss import hub_process
+from zenoh_nodes import eventually
+
+from testbed.canproto import od
+from testbed.canproto.dbc import load_dbc
+from testbed.config import load_config
+from testbed.mission.scenario import load_scenario
+from testbed.telemetry.session import free_port, loopback
+
+CHILD = Path(__file__).parent / "mock_lab_child.py"
+RUN_S = 6.0  # s of the mission after start-up
+
+
+@pytest.mark.slow  # real time across four processes: ~15-25 s on a loaded machine, and its timing
+@pytest.mark.timeout(180)
+def test_run_no_valves_starts_up_runs_the_arms_and_keeps_every_valve_command_closed(tmp_path, default_doc):
+    with hub_process() as options:
+        port, vision_port = free_port(), free_port()
+        doc = default_doc
+        doc["can"] = {"interface": "socketcand", "channel": "vcan0", "bitrate": 1_000_000, "options": options}
+        doc["zenoh"] = {**doc["zenoh"], "listen": [loopback(port)], "connect": [loopback(vision_port)]}
+        # A shared test machine's timing, not a lab's: four real-time processes on two busy
+        # cores see frames tens to hundreds of ms late, which a lab's limits (rightly) trip on:
+        # the drives' RPDO timeout is 3 cycles of the joint loop, 12 ms at 250 Hz, 60 ms at 50.
+        doc["rates"] |= {"joint_loop": 50.0, "estimator": 50.0, "supervisor": 25.0, "telemetry_state": 25.0}
+        doc["drive_timing"] |= {"heartbeat_consumer": 1.5}
+        doc["safety"] |= {"stale_joints_cycles": 250, "stale_gyro": 1.0, "stale_vision": 1.5,
+                          "overrun_budget": 100000}
+        path = write_config(doc, tmp_path / "lab.toml")
+        cfg = load_config(path)
+        child = subprocess.Popen([sys.executable, str(CHILD), str(path), loopback(vision_port)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+        try:
+            line = eventually(lambda: child.stdout.readline().strip() or None, timeout=60.0)
+            assert line == "ready", child.stderr.read()
+            target = load_scenario("default", cfg).target_pose
+            log, res_path = tmp_path / "run.log", tmp_path / "run.json"
+            run = subprocess.run([sys.executable, "-m", "testbed.cli", "run", "--config", str(path),
+                                  "--camera", "remote", "--target", *map(str, target), "--no-valves",
+                                  "--no-wait-start", "--max-time", str(RUN_S), "--can-log", str(log),
+                                  "--json", str(res_path), "--no-record", "--quiet"],
+                                 capture_output=True, text=True, timeout=120)
+        finally:
+            child.kill()
+            child.wait(timeout=5.0)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "dry run (--no-valves): the base was never actuated" in run.stdout
+    res = json.loads(res_path.read_text())
+    assert res["outcome"] == "dry_run" and res["dry_run"]["base_actuated"] is False
+    assert res["mission"]["outcome"] != "placed" and not res["safety_trips"], res
+    # -- the CAN log ----------------------------------------------------------------------------
+    db = load_dbc(cfg)
+    vcmd = db.get_message_by_name("VALVE_CMD")
+    frames = list(can.LogReader(str(log)))
+    valves = [f for f in frames if f.arbitration_id == vcmd.frame_id]
+    on_times = [v for f in valves for k, v in db.decode_message(f.arbitration_id, f.data).items()
+                if k.startswith("ON_TIME_")]
+    span = valves[-1].timestamp - valves[0].timestamp
+    # the whole run: one command per valve period (10 Hz) from the mission's start to the
+    # shutdown's close, every one closed (during start-up the loop sends none: the board's
+    # watchdog holds it closed)
+    assert span >= RUN_S - 2 / cfg.rates.valves and len(valves) >= 0.9 * span * cfg.rates.valves, (len(valves), span)
+    assert on_times and set(on_times) == {0}
+    # the mission wanted the base moved (it is away from the target) and was never let
+    assert res["dry_run"]["burns_asked"] > 0
+    # start-up and the arms: every drive enabled (statusword in its TPDO1) and commanded each
+    # SYNC (RPDO1: the torque of computed torque) over the run
+    syncs = [f.timestamp for f in frames if f.arbitration_id == od.SYNC_ID]
+    commanded: dict[str, tuple[int, int, int]] = {}
+    for d in cfg.drives:
+        rpdo = [f for f in frames if f.arbitration_id == od.RPDO_BASE[0] + d.node_id]
+        tpdo = [f for f in frames if f.arbitration_id == od.TPDO_BASE[0] + d.node_id]
+        assert len(rpdo) >= 0.9 * RUN_S * cfg.rates.joint_loop, (d.joint, len(rpdo))
+        # RPDO1: controlword, mode, target torque (per mille of rated): cyclic synchronous torque
+        # from the arms' law (a planar arm at rest needs next to none: most round to 0)
+        assert {f.data[2] for f in rpdo} == {od.Mode.CST.value}, d.joint
+        torques = [int.from_bytes(f.data[3:5], "little", signed=True) for f in rpdo]
+        assert any(x != 0 for x in torques), d.joint
+        enabled = [f for f in tpdo if od.state_from_statusword(int.from_bytes(f.data[:2], "little"))
+                   is od.State402.OPERATION_ENABLED]
+        assert enabled and enabled[-1].timestamp - enabled[0].timestamp >= RUN_S - 0.1, d.joint
+        commanded[d.joint] = (len(rpdo), sum(1 for x in torques if x), max(abs(x) for x in torques))
+    print(f"--no-valves against the mock devices: {len(valves)} VALVE_CMD over {span:.2f} s, every on-time 0; "
+          f"{len(syncs)} SYNC; the mission asked for a burn in {res['dry_run']['burns_asked']} valve periods; "
+          f"the mission's own end: {res['mission']['outcome']}: {res['mission']['reason']}; RPDO1 per drive "
+          f"(count, non-zero, largest |torque| per mille): {commanded}")
