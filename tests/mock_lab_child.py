@@ -3,7 +3,7 @@
 What `testbed run` finds in a lab, on the config's bus (python-can's socketcand interface to
 a loopback hub, mocksim.can_hub) and on zenoh: the mock's CAN devices (the four drives, the
 IMU, the valve board, the grippers, the e-stop node) on a MuJoCo plant of the default
-scenario, stepped in real time at the joint-loop rate; and a vision node: the mock camera
+scenario, stepped in real time at the drives' own rate (DRIVE_HZ); and a vision node: the mock camera
 renders the plant's truth every `1 / VISION_HZ` s of the wall clock, the vision pipeline
 processes the frame, and its result goes out on `vision/results` stamped with the
 monotonic time of the render (one machine: the run's clock), as `testbed vision --publish`
@@ -36,6 +36,9 @@ from testbed.telemetry.payloads import vision_result_payload
 # The drives' RPDO timeout (3 communication cycles: 60 ms at 50 Hz) stretched this many times:
 # four real-time processes on a shared machine's two cores see frames late by more than that.
 RPDO_TIMEOUT_SLACK = 10.0
+# The drives' own loop (their torque and position laws between SYNCs), whatever rate the
+# master's joint loop runs at: a drive's loop does not slow down with its master's.
+DRIVE_HZ = 250.0
 VISION_HZ = 8.0  # inside a lab's stale-vision limit (0.25 s), light enough for a shared machine
 
 
@@ -80,7 +83,7 @@ def main() -> None:
 
     threading.Thread(target=vision, name="vision", daemon=True).start()
     print("ready", flush=True)
-    dt = 1.0 / cfg.rates.joint_loop
+    dt = 1.0 / DRIVE_HZ
     t0, k, t_last = time.monotonic(), 0, 0.0
     while True:
         while (delay := t0 + k * dt - time.monotonic()) > 0:

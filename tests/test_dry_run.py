@@ -155,3 +155,27 @@ def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_c
             assert all(v == 0 for k, v in db.decode_message(msg.arbitration_id, msg.data).items()
                        if k.startswith("ON_TIME_")), msg
     assert n_frames >= end.valve_commands
+
+
+def test_no_camera_holds_the_drives_and_hears_the_imu_with_the_valves_closed(tmp_path):
+    """The bus check on the mock's drives (lockstep): every tick's joint samples, the IMU at
+    the rate its frames come, the joints held where they stood, every VALVE_CMD closed."""
+    scen = load_scenario("default", CFG)
+    plant = make_plant(CFG, scen, RunOptions(seed=1, io="bus", estimator="truth"))
+    log = tmp_path / "bus.log"
+    io = BusIO(CFG, plant, seed=1, can_log=log)
+    q0 = plant.truth().q[:4].copy()
+    try:
+        end = dry_loop(CFG, io, "no_camera", 1.0)
+    finally:
+        io.close()
+    assert end.reason == "done" and end.t_run == pytest.approx(1.0, abs=2 / CFG.rates.joint_loop)
+    assert end.joint_samples == end.ticks and end.max_tracking_error == {}
+    assert end.gyro_rate_hz == pytest.approx(CFG.imu.rate, rel=0.05), end
+    assert np.allclose(plant.truth().q[:4], q0, atol=math.radians(0.2))
+    db = load_dbc(CFG)
+    vcmd = db.get_message_by_name("VALVE_CMD")
+    sent = [m for m in can.LogReader(str(log)) if m.arbitration_id == vcmd.frame_id]
+    assert len(sent) == end.valve_commands >= CFG.rates.valves
+    assert all(v == 0 for m in sent for k, v in db.decode_message(m.arbitration_id, m.data).items()
+               if k.startswith("ON_TIME_"))

@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -23,6 +24,7 @@ from zenoh_nodes import eventually
 
 from testbed.canproto import od
 from testbed.canproto.dbc import load_dbc
+from testbed.canproto.units import DriveScaling
 from testbed.config import load_config
 from testbed.mission.scenario import load_scenario
 from testbed.telemetry.session import free_port, loopback
@@ -31,9 +33,9 @@ CHILD = Path(__file__).parent / "mock_lab_child.py"
 RUN_S = 6.0  # s of the mission after start-up
 
 
-@pytest.mark.slow  # real time across four processes: ~15-25 s on a loaded machine, and its timing
-@pytest.mark.timeout(180)
-def test_run_no_valves_starts_up_runs_the_arms_and_keeps_every_valve_command_closed(tmp_path, default_doc):
+@contextmanager
+def mock_lab(tmp_path: Path, default_doc: dict):
+    """The hub and the mock lab running; yields (config path, config)."""
     with hub_process() as options:
         port, vision_port = free_port(), free_port()
         doc = default_doc
@@ -47,34 +49,46 @@ def test_run_no_valves_starts_up_runs_the_arms_and_keeps_every_valve_command_clo
         doc["safety"] |= {"stale_joints_cycles": 250, "stale_gyro": 1.0, "stale_vision": 1.5,
                           "overrun_budget": 100000}
         path = write_config(doc, tmp_path / "lab.toml")
-        cfg = load_config(path)
         child = subprocess.Popen([sys.executable, str(CHILD), str(path), loopback(vision_port)], stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
         try:
             line = eventually(lambda: child.stdout.readline().strip() or None, timeout=60.0)
             assert line == "ready", child.stderr.read()
-            target = load_scenario("default", cfg).target_pose
-            log, res_path = tmp_path / "run.log", tmp_path / "run.json"
-            run = subprocess.run([sys.executable, "-m", "testbed.cli", "run", "--config", str(path),
-                                  "--camera", "remote", "--target", *map(str, target), "--no-valves",
-                                  "--no-wait-start", "--max-time", str(RUN_S), "--can-log", str(log),
-                                  "--json", str(res_path), "--no-record", "--quiet"],
-                                 capture_output=True, text=True, timeout=120)
+            yield path, load_config(path)
         finally:
             child.kill()
             child.wait(timeout=5.0)
+
+
+def _run(path: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "testbed.cli", "run", "--config", str(path), *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _valve_on_times(cfg, frames: list[can.Message]) -> tuple[list[can.Message], list[int]]:
+    db = load_dbc(cfg)
+    vcmd = db.get_message_by_name("VALVE_CMD")
+    valves = [f for f in frames if f.arbitration_id == vcmd.frame_id]
+    return valves, [v for f in valves for k, v in db.decode_message(f.arbitration_id, f.data).items()
+                    if k.startswith("ON_TIME_")]
+
+
+@pytest.mark.slow  # real time across four processes: ~20 s on a loaded machine, and its timing
+@pytest.mark.timeout(180)
+def test_run_no_valves_starts_up_runs_the_arms_and_keeps_every_valve_command_closed(tmp_path, default_doc):
+    log, res_path = tmp_path / "run.log", tmp_path / "run.json"
+    with mock_lab(tmp_path, default_doc) as (path, cfg):
+        target = load_scenario("default", cfg).target_pose
+        run = _run(path, "--camera", "remote", "--target", *map(str, target), "--no-valves", "--no-wait-start",
+                   "--max-time", str(RUN_S), "--can-log", str(log), "--json", str(res_path), "--no-record", "--quiet")
     assert run.returncode == 0, run.stdout + run.stderr
     assert "dry run (--no-valves): the base was never actuated" in run.stdout
     res = json.loads(res_path.read_text())
     assert res["outcome"] == "dry_run" and res["dry_run"]["base_actuated"] is False
     assert res["mission"]["outcome"] != "placed" and not res["safety_trips"], res
     # -- the CAN log ----------------------------------------------------------------------------
-    db = load_dbc(cfg)
-    vcmd = db.get_message_by_name("VALVE_CMD")
     frames = list(can.LogReader(str(log)))
-    valves = [f for f in frames if f.arbitration_id == vcmd.frame_id]
-    on_times = [v for f in valves for k, v in db.decode_message(f.arbitration_id, f.data).items()
-                if k.startswith("ON_TIME_")]
+    valves, on_times = _valve_on_times(cfg, frames)
     span = valves[-1].timestamp - valves[0].timestamp
     # the whole run: one command per valve period (10 Hz) from the mission's start to the
     # shutdown's close, every one closed (during start-up the loop sends none: the board's
@@ -104,3 +118,54 @@ def test_run_no_valves_starts_up_runs_the_arms_and_keeps_every_valve_command_clo
           f"{len(syncs)} SYNC; the mission asked for a burn in {res['dry_run']['burns_asked']} valve periods; "
           f"the mission's own end: {res['mission']['outcome']}: {res['mission']['reason']}; RPDO1 per drive "
           f"(count, non-zero, largest |torque| per mille): {commanded}")
+
+
+@pytest.mark.slow  # real time across three processes: ~15 s on a loaded machine
+@pytest.mark.timeout(180)
+def test_run_joints_only_and_no_camera_on_the_mock_devices(tmp_path, default_doc):
+    """--joints-only: the encoders (TPDO1, in the CAN log) follow the trajectory's offsets and
+    hold them; --no-camera: the drives holding, the IMU heard at its rate; valves closed in both."""
+    traj = tmp_path / "arms.csv"
+    offsets = (0.05, -0.04, 0.03, -0.02)  # rad
+    traj.write_text("t,theta1,theta2,theta1p,theta2p\n0,0,0,0,0\n1.5," + ",".join(map(str, offsets))
+                    + "\n3.0," + ",".join(map(str, offsets)) + "\n")
+    arms_log, bus_log = tmp_path / "arms.log", tmp_path / "bus.log"
+    arms_json, bus_json = tmp_path / "arms.json", tmp_path / "bus.json"
+    with mock_lab(tmp_path, default_doc) as (path, cfg):
+        arms = _run(path, "--joints-only", "--joints", str(traj), "--can-log", str(arms_log), "--json", str(arms_json))
+        bus = _run(path, "--no-camera", "--max-time", "3", "--can-log", str(bus_log), "--json", str(bus_json))
+    print(arms.stdout.strip())
+    print(bus.stdout.strip())
+    assert arms.returncode == 0, arms.stdout + arms.stderr
+    assert bus.returncode == 0, bus.stdout + bus.stderr
+    # -- --joints-only: the encoders as the master saw them --------------------------------------
+    frames = list(can.LogReader(str(arms_log)))
+    valves, on_times = _valve_on_times(cfg, frames)
+    assert len(valves) >= 0.9 * 3.0 * cfg.rates.valves and set(on_times) == {0}
+    doc = json.loads(arms_json.read_text())["dry_run"]
+    assert doc["reason"] == "done" and doc["base_actuated"] is False and doc["clipped"] == 0
+    moved = []
+    for d, want in zip(cfg.drives, offsets, strict=True):
+        scale = DriveScaling.from_config(d)
+        rpdo2 = [f for f in frames if f.arbitration_id == od.RPDO_BASE[1] + d.node_id]  # CSP target position
+        tpdo = [f for f in frames if f.arbitration_id == od.TPDO_BASE[0] + d.node_id]
+        assert len(rpdo2) >= 0.9 * 3.0 * cfg.rates.joint_loop, d.joint
+        first_cmd = rpdo2[0].timestamp
+        q = [(f.timestamp, scale.angle(int.from_bytes(f.data[2:6], "little", signed=True))) for f in tpdo]
+        q_start = [a for t, a in q if t <= first_cmd][-1]
+        q_end = q[-1][1]
+        moved.append(q_end - q_start)
+        assert q_end - q_start == pytest.approx(want, abs=2e-3), d.joint
+    print("--joints-only: moved (rad, measured from TPDO1)", [round(m, 4) for m in moved], "asked", offsets)
+    # -- --no-camera: the drives holding, the IMU at its rate ----------------------------------
+    frames = list(can.LogReader(str(bus_log)))
+    valves, on_times = _valve_on_times(cfg, frames)
+    assert len(valves) >= 0.9 * 3.0 * cfg.rates.valves and set(on_times) == {0}
+    doc = json.loads(bus_json.read_text())["dry_run"]
+    assert doc["reason"] == "done" and doc["joint_samples"] >= 0.9 * doc["ticks"]
+    # the IMU's rate as the dry run reports it is the rate of IMU_RATE frames in the log (the
+    # mock's IMU sends one per step of its real-time loop: short of 200 Hz on a busy machine)
+    imu = [f.timestamp for f in frames if f.arbitration_id == load_dbc(cfg).get_message_by_name("IMU_RATE").frame_id]
+    on_wire = (len(imu) - 1) / (imu[-1] - imu[0])
+    assert doc["gyro_rate_hz"] == pytest.approx(on_wire, rel=0.05) and doc["gyro_rate_hz"] > 50.0
+    print(f"--no-camera: IMU {doc['gyro_rate_hz']:.1f} Hz in the dry run, {on_wire:.1f} Hz of IMU_RATE on the wire")
