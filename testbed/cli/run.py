@@ -172,7 +172,7 @@ def run(
                              extra={"source": "hardware", "target_json": json.dumps(list(target)),
                                     "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,
                                                                 "start_timeout": start_timeout or START_TIMEOUT,
-                                                                "settle_after_end": 1.0}),
+                                                                "settle_after_end": 1.0, "dry_run": dry}),
                                     "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
     tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
                  recorder=rec, insecure_listen=insecure)
