@@ -4,6 +4,7 @@ refusals of what a dry run cannot do."""
 
 from __future__ import annotations
 
+import json
 import math
 from importlib import resources
 
@@ -179,3 +180,17 @@ def test_no_camera_holds_the_drives_and_hears_the_imu_with_the_valves_closed(tmp
     assert len(sent) == end.valve_commands >= CFG.rates.valves
     assert all(v == 0 for m in sent for k, v in db.decode_message(m.arbitration_id, m.data).items()
                if k.startswith("ON_TIME_"))
+
+
+def test_a_dry_run_whose_drives_do_not_answer_ends_at_start_up_in_one_line(tmp_path):
+    """The virtual bus with nobody on it: --no-camera's start-up names the first drive."""
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text(DEFAULT.replace('channel = "testbed0"', f'channel = "nobody-{tmp_path.name}"'))
+    r = RUNNER.invoke(app, ["run", "--config", str(cfg), "--no-camera", "--max-time", "1", "--json",
+                            str(tmp_path / "res.json")])
+    assert r.exit_code == 3, r.output
+    assert "start-up: bus and drives: drive theta1 (node 1):" in r.output
+    assert "dry run (--no-camera): aborted at start-up; the base was never actuated" in r.output
+    assert "Traceback" not in r.output
+    res = json.loads((tmp_path / "res.json").read_text())
+    assert res["outcome"] == "dry_run" and res["reason"].startswith("startup: bus and drives: drive theta1")

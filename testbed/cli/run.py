@@ -252,7 +252,13 @@ def _dry_loop(cfg, io, mode: str, trajectory, max_time: float, scheduler: str, j
         fail("interrupted (sigint): drives shut down", code=3)
     flag = "--" + mode.replace("_", "-")
     if end.reason.startswith("startup"):
-        err_console.print(f"start-up: {end.reason.removeprefix('startup: ')}", highlight=False, markup=False)
+        err_console.print(f"start-up: {end.reason.removeprefix('startup: ')}", highlight=False, markup=False,
+                          soft_wrap=True)
+        console.print(f"dry run ({flag}): aborted at start-up; the base was never actuated", highlight=False,
+                      markup=False)
+        write_json(json_path, {"outcome": "dry_run", "reason": end.reason, "io": "hardware", "scheduler": scheduler,
+                               "dry_run": asdict(end) | {"base_actuated": False}})
+        raise typer.Exit(3)
     gyro = "no IMU samples" if end.gyro_rate_hz is None else f"IMU {end.gyro_rate_hz:.1f} Hz"
     line = (f"dry run ({flag}): {end.reason} after {end.t_run:.2f} s: {end.joint_samples} of {end.ticks} ticks with "
             f"every joint's sample, {end.gyro_samples} gyro samples ({gyro}), {end.valve_commands} valve commands, "
