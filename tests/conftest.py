@@ -49,7 +49,8 @@ def lab_users(tmp_path):
 # The suite runs on two xdist workers, which take tests in collection order: the files of long
 # missions go first, so neither worker is left running one alone at the end.
 LONG_FIRST = ("test_fullstack.py", "test_missions_drives.py", "test_faults.py", "test_babble.py",
-              "test_safe_stop.py", "test_run_telemetry.py", "test_replay.py", "test_missions_bus.py")
+              "test_safe_stop.py", "test_run_telemetry.py", "test_replay.py", "test_missions_bus.py",
+              "test_tutorial.py", "test_campaign_engine.py")
 
 
 def pytest_collection_modifyitems(config, items):
