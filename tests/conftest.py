@@ -50,7 +50,7 @@ def lab_users(tmp_path):
 # missions go first, so neither worker is left running one alone at the end.
 LONG_FIRST = ("test_fullstack.py", "test_missions_drives.py", "test_faults.py", "test_babble.py",
               "test_safe_stop.py", "test_run_telemetry.py", "test_replay.py", "test_missions_bus.py",
-              "test_tutorial.py", "test_campaign_engine.py")
+              "test_tutorial.py", "test_campaign_engine.py", "test_fault_matrix.py", "test_missions.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -2,8 +2,10 @@
 pipeline and the EKF give the controller its state; the runtime loop with the safety stage
 between control and actuation. Truth only scores.
 
-CI runs the default mission and a short tracking check; the built-in cases and the random
-draws (about 100 s wall each here) are `slow` (benchmarks/montecarlo_fullstack.py runs them).
+CI runs a short tracking check here; the full stack to the end of a mission runs in CI through
+the fault rows (test_faults), the babble, replay and remote-vision runs. Whole missions placed on
+the full stack (about 150 s wall each here, the default one too) are `slow`:
+benchmarks/montecarlo_fullstack.py runs them as a campaign.
 """
 
 from __future__ import annotations
@@ -44,11 +46,7 @@ def _full_stack_mission(name: str) -> dict:
     return r
 
 
-def test_default_mission_placed_on_the_full_stack():
-    _full_stack_mission("default")
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["case1", "case2", "case3", "case4"] + [f"random:{s}" for s in range(20)])
+@pytest.mark.parametrize("name", ["default", "case1", "case2", "case3", "case4"] + [f"random:{s}" for s in range(20)])
 def test_missions_placed_on_the_full_stack(name):
     _full_stack_mission(name)

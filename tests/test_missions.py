@@ -29,8 +29,8 @@ def _run(spec: str, imperfections: bool, model_error: float, seed: int | None = 
                                              imperfections=imperfections, model_error=model_error))
 
 
-# CI keeps one ideal-mock case (the imperfect runs below cover every case); the rest are breadth
-@pytest.mark.parametrize("case", ["case1"] + breadth("case2", "case3", "case4"))
+# the ideal mock is breadth: the imperfect runs below place every case with more to overcome
+@pytest.mark.parametrize("case", breadth("case1", "case2", "case3", "case4"))
 def test_builtin_cases_placed_on_the_ideal_mock(case):
     assert_placed_within_limits(_run(case, imperfections=False, model_error=0.0))
 
@@ -40,8 +40,8 @@ def test_builtin_cases_placed_with_imperfections_and_model_error(case):
     assert_placed_within_limits(_run(case, imperfections=True, model_error=0.10))
 
 
-# three draws in CI, the other seventeen as breadth (the Monte Carlo campaigns run hundreds)
-@pytest.mark.parametrize("seed", [0, 1, 2] + breadth(*range(3, 20)))
+# one draw in CI, the other nineteen as breadth (the Monte Carlo campaigns run hundreds)
+@pytest.mark.parametrize("seed", [0] + breadth(*range(1, 20)))
 def test_random_scenarios_placed_with_imperfections_and_model_error(seed):
     assert_placed_within_limits(_run(f"random:{seed}", imperfections=True, model_error=0.10))
 
