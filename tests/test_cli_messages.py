@@ -67,3 +67,23 @@ def test_check_config_bad_value_as_typed(tmp_path):
 @pytest.mark.parametrize("source", [NAME, f"opencv:{NAME}"])
 def test_vision_source_as_typed(source):
     _refused(["vision", "--source", source, "--frames", "1"], NAME)
+
+
+def _commands(group, path=()):
+    for name, cmd in getattr(group, "commands", {}).items():
+        yield (*path, name), cmd
+        yield from _commands(cmd, (*path, name))
+
+
+def test_every_help_text_renders_every_character_it_holds():
+    """Typer renders help with rich markup: a bracketed word ("[zenoh] of the config") is taken
+    for a style tag and vanishes unless escaped (\\[)."""
+    from rich.text import Text
+    from typer.main import get_command
+
+    lost = []
+    for path, cmd in _commands(get_command(app)):
+        for text in [cmd.help or ""] + [getattr(p, "help", None) or "" for p in cmd.params]:
+            if Text.from_markup(text).plain != text.replace("\\[", "["):
+                lost.append(f"{' '.join(path)}: {text!r}")
+    assert not lost, "\n".join(lost)

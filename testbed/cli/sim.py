@@ -110,7 +110,8 @@ def sim(
     record: Path = typer.Option(None, "--record", help="the run's MCAP (default runs/<time>-<scenario>.mcap)"),
     no_record: bool = typer.Option(False, "--no-record", help="write no recording"),
     telemetry: bool = typer.Option(True, "--telemetry/--no-telemetry",
-                                   help="publish on zenoh and serve config/status/cmd/* ([zenoh] of the config)"),
+                                   help="publish on zenoh and serve config/status/cmd/* "
+                                        "(the config's \\[zenoh] section)"),
     listen: str = typer.Option(None, "--listen", help="zenoh listen endpoint, e.g. tcp/127.0.0.1:7448 "
                                                       "(overrides the config's)"),
     wait_start: bool = typer.Option(False, "--wait-start", help="armed, then wait for `testbed ctl start`"),

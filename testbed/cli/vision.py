@@ -190,7 +190,8 @@ def vision_cmd(
     frames: int = typer.Option(0, help="stop after this many frames (0: until the source ends)"),
     fps: float = typer.Option(None, help="frame rate of an image folder (default 1) or a video"),
     publish: bool = typer.Option(False, "--publish", help="publish the observations on zenoh for a `testbed run "
-                                                          "--camera remote` elsewhere ([zenoh] of the config)"),
+                                                          "--camera remote` elsewhere "
+                                                          "(the config's \\[zenoh] section)"),
     connect: str = typer.Option(None, "--connect", help="with --publish: zenoh endpoint of the runtime, "
                                                         "e.g. tcp/10.0.0.2:7447"),
     mock: bool = typer.Option(False, "--mock", help="the mock camera on the default scene (as --source mock)"),
