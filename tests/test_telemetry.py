@@ -43,7 +43,7 @@ from testbed.messages import (
 )
 from testbed.telemetry.client import Inbox, query_json, send_command
 from testbed.telemetry.commands import accept, refuse
-from testbed.telemetry.keys import TOPICS, key
+from testbed.telemetry.keys import ON_CHANGE, TOPICS, key
 from testbed.telemetry.payloads import (
     commands_payload,
     config_payload,
@@ -62,7 +62,7 @@ from testbed.telemetry.payloads import (
     status_payload,
     valves_payload,
 )
-from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry, limiter_for
 from testbed.telemetry.schemas import load_schema, schema_names
 from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session, zenoh_config
 
@@ -161,6 +161,15 @@ def test_change_filter_ignores_time():
     f = ChangeFilter()
     a, b = phase_payload(0.0, "alignment"), phase_payload(0.5, "alignment")
     assert [f.admit(a), f.admit(b), f.admit(phase_payload(0.6, "acquisition"))] == [True, False, True]
+
+
+def test_the_safety_state_is_repeated_for_a_viewer_that_joins_late():
+    f = limiter_for("safety", ON_CHANGE)
+    same = [{"t": t, "state": "armed"} for t in (0.0, 0.5, 0.99, 1.0, 1.5, 2.1)]
+    assert [f.admit(p) for p in same] == [True, False, False, True, False, True]  # once a second
+    assert f.admit({"t": 2.2, "state": "tripped"})  # a change at once
+    phase = limiter_for("control/phase", ON_CHANGE)  # the dashboard seeds the phase itself
+    assert [phase.admit(phase_payload(t, "alignment")) for t in (0.0, 5.0)] == [True, False]
 
 
 def test_configs_never_scout_by_multicast(cfg):

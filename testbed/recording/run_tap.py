@@ -35,7 +35,7 @@ from testbed.json_payload import encode
 from testbed.messages import Event, GripperCommand, JointCommand, RobotState, ValveCommand
 from testbed.recording.mcap_file import CAN_TOPIC, Recorder
 from testbed.telemetry.commands import Command, CommandReply, accept, refuse
-from testbed.telemetry.keys import EVERY, ON_CHANGE, TOPICS, topic_rates
+from testbed.telemetry.keys import TOPICS, topic_rates
 from testbed.telemetry.payloads import (
     can_frame_payload,
     commands_payload,
@@ -54,7 +54,7 @@ from testbed.telemetry.payloads import (
     valves_payload,
     vision_result_payload,
 )
-from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry
+from testbed.telemetry.publisher import ChangeFilter, RateLimiter, Telemetry, limiter_for
 
 if TYPE_CHECKING:
     from testbed.control.supervisor import Supervisor, SupervisorStatus
@@ -81,8 +81,7 @@ class RunTap:
         self.runtime: Runtime | None = None
         self.sink_errors: dict[str, int] = {}
         self._limits: dict[str, RateLimiter | ChangeFilter | None] = {
-            rel: ChangeFilter() if r == ON_CHANGE else None if r == EVERY else RateLimiter(float(r))
-            for rel, r in topic_rates(cfg).items()}
+            rel: limiter_for(rel, r) for rel, r in topic_rates(cfg).items()}
         self._sent: dict[str, object] = {}
         self._t_tick: float | None = None
         self._force = np.array([v.force for v in cfg.thrusters.valve])

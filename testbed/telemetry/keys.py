@@ -28,6 +28,9 @@ TOPICS: dict[str, tuple[str, ...]] = {
 QUERYABLES = tuple(f"cmd/{c}" for c in COMMANDS) + ("config", "status")
 ON_CHANGE = "change"  # rate of a topic published only when its content changes
 EVERY = "every"  # rate of a topic published on every occurrence (events, observations)
+# s between repeats of an unchanged on-change topic: the safety state is what a viewer must
+# never be without, however late it joined (the dashboard seeds the phase itself)
+REFRESH = {"safety": 1.0}
 
 
 def key(robot: str, rel: str) -> str:

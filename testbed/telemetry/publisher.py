@@ -9,6 +9,7 @@ loop's thread, between ticks, and an e-stop is acted on within one tick.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -17,7 +18,7 @@ import zenoh
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
 from testbed.telemetry.commands import Handler, dispatch
-from testbed.telemetry.keys import EVERY, ON_CHANGE, QUERYABLES, TOPICS, alive_key, key, topic_rates
+from testbed.telemetry.keys import EVERY, ON_CHANGE, QUERYABLES, REFRESH, TOPICS, alive_key, key, topic_rates
 from testbed.telemetry.payloads import config_payload, status_payload
 
 
@@ -49,17 +50,29 @@ class RateLimiter:
 
 
 class ChangeFilter:
-    """Admits a sample only when its content (all but `t`) differs from the last one."""
+    """Admits a sample only when its content (all but `t`) differs from the last one, or,
+    with `refresh`, when the last admitted one is `refresh` seconds old."""
 
-    def __init__(self):
+    def __init__(self, refresh: float | None = None):
+        self.refresh = refresh
         self._last: object = None
+        self._t_last = -math.inf
 
     def admit(self, payload: Mapping) -> bool:
         content = {k: v for k, v in payload.items() if k != "t"}
-        if content == self._last:
+        if content == self._last and not (self.refresh is not None and payload["t"] - self._t_last >= self.refresh):
             return False
-        self._last = content
+        self._last, self._t_last = content, payload["t"]
         return True
+
+
+def limiter_for(rel: str, rate: float | str) -> RateLimiter | ChangeFilter | None:
+    """The filter a topic's samples pass (None: every one). A topic published on change is
+    repeated every REFRESH[rel] seconds where one is set, so a viewer that joins late (or
+    whose first sample was lost while its subscription was still on its way) learns it."""
+    if rate == ON_CHANGE:
+        return ChangeFilter(REFRESH.get(rel))
+    return None if rate == EVERY else RateLimiter(float(rate))
 
 
 @dataclass
@@ -91,8 +104,7 @@ class Telemetry:
         for rel, rate in (rates or topic_rates(cfg)).items():
             if rel not in TOPICS:
                 raise KeyError(f"unknown telemetry topic {rel!r} (known: {', '.join(TOPICS)})")
-            self._limits[rel] = (ChangeFilter() if rate == ON_CHANGE else None if rate == EVERY
-                                 else RateLimiter(float(rate)))
+            self._limits[rel] = limiter_for(rel, rate)
             self._pubs[rel] = session.declare_publisher(
                 key(self.robot, rel), encoding=zenoh.Encoding.APPLICATION_JSON,
                 congestion_control=zenoh.CongestionControl.DROP, express=True,
