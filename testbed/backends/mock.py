@@ -30,6 +30,7 @@ from testbed.drivers.cia402 import DriveStartError
 from testbed.drivers.drive_setup import INCREMENTAL
 from testbed.estimation.vision import VisionPipeline
 from testbed.loop.can_io import CanLoopIO
+from testbed.loop.runtime import MeasuredState
 from testbed.messages import (
     GripperCommand,
     GripperState,
@@ -239,7 +240,7 @@ class BusIO(CanLoopIO):
             self.mock.close()
 
 
-class TruthSource:
+class TruthSource(MeasuredState):
     """The loop's state source in truth mode: `io.state(t)`, always trusted."""
 
     def __init__(self, io: TruthIO | BusIO):
@@ -253,12 +254,3 @@ class TruthSource:
 
     def t_vision(self) -> float | None:
         return self.io.t_vision()
-
-    def on_valves(self, cmd: ValveCommand) -> None:
-        pass
-
-    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
-        pass
-
-    def on_grasp(self, t: float, grasped: bool) -> None:
-        pass

@@ -108,6 +108,20 @@ class StateSource(Protocol):
     def on_grasp(self, t: float, grasped: bool) -> None: ...
 
 
+class MeasuredState:
+    """Base of a state source whose state is given, not predicted (the mock's truth, or the
+    states a run recorded): the commands that feed an estimator's prediction change nothing."""
+
+    def on_valves(self, cmd: ValveCommand) -> None:
+        pass
+
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        pass
+
+    def on_grasp(self, t: float, grasped: bool) -> None:
+        pass
+
+
 class Observer(Protocol):
     """Takes a copy of each supervisor tick (scoring, telemetry, recording), and of the tick a
     stop of the base began (`on_stop`, optional: a trip or the mission's end)."""

@@ -19,9 +19,8 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Mapping
 
-import numpy as np
-
-from testbed.messages import RobotState, ValveCommand
+from testbed.loop.runtime import MeasuredState
+from testbed.messages import RobotState
 from testbed.telemetry.payloads import state_payload
 
 TRUTH_STATES = "source/states"  # recording only: the state the loop was given, at each call
@@ -64,7 +63,7 @@ class RecordingSource:
         return s
 
 
-class RecordedTruthSource:
+class RecordedTruthSource(MeasuredState):
     """The replay's state source for a `--truth --bus` run: at each call the state the run's
     source gave at that tick, in the recorded order, after the tick's CAN poll (the bus+truth
     state reads the drives and the IMU from it, so the drivers see the frames when they did)."""
@@ -96,15 +95,6 @@ class RecordedTruthSource:
     def t_vision(self) -> float | None:
         # the truth modes' poses are always fresh: as of the state's own time
         return None if self._last is None else self._last.t
-
-    def on_valves(self, cmd: ValveCommand) -> None:
-        pass
-
-    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
-        pass
-
-    def on_grasp(self, t: float, grasped: bool) -> None:
-        pass
 
 
 __all__ = ["SAME_TICK", "TRUTH_STATES", "RecordedTruthSource", "RecordingSource", "is_truth_mode",
