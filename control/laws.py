@@ -10,7 +10,7 @@ fcx, fcy) by computed torque on the model,
 which is the paper's (29)-(30) when the reference is a pure rotation: with the
 joints and the centroid held, q̈_des = e_θ0 (Kp Δθ0 + Kr Δθ̇0) and the rows of
 B⁻¹ M give h_i5 (Kp Δθ0 + Kr Δθ̇0) and B⁻¹ bias gives V_i
-(tests/test_control_laws.py checks this against `DualArmModel.paper_form`).
+(tests/unit/test_control_laws.py checks this against `DualArmModel.paper_form`).
 The base reference is for its centroid (the point a rotation in place keeps
 still, and the one thrust acts on) rather than O.
 

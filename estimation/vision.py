@@ -47,7 +47,7 @@ from testbed.model.frames import body_to_table, rot, wrap
 # 4 px per cell, and how it grows on smaller markers: σ = σ0 (cell_px / 4)^-p.
 # Measured on mock-rendered frames of the default camera (noise 2 grey levels,
 # PSF 0.6 px, blur on) as the σ that makes the pose errors consistent (see
-# tests/test_vision_pipeline.py); a lab re-measures it on its own camera (the
+# tests/integration/test_vision_pipeline.py); a lab re-measures it on its own camera (the
 # spread of the poses of static markers). The effective σ is what reaches the
 # pose: it leaves out error modes that only scale a marker about its centre.
 CORNER_SIGMA_PX = 0.0164

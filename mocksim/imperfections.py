@@ -1,7 +1,7 @@
 """What a real air-bearing table differs in from the ideal model (docs/architecture.md §4), seeded.
 
 `Imperfections.none()` switches every one of them off: the mock is then the
-project's `DualArmModel` exactly (tests/test_model_vs_mujoco.py checks that).
+project's `DualArmModel` exactly (tests/unit/test_model_vs_mujoco.py checks that).
 `Imperfections.default(seed)` draws docs/architecture.md §4's magnitudes from one seed, so a
 seed gives one table, bit for bit:
 

@@ -20,7 +20,7 @@ Stepping is exact where it matters and cheap where nothing happens:
   (2V + V_ACC) t + A t² < g - NEAR: for that long (at most CLEAR_MAX; a joint
   torque step or a grasp change ends it) the plant skips the collision
   pipeline, which changes no number because no contact would have acted
-  (tests/test_mocksim.py checks bit-identity with plain mj_step through a
+  (tests/unit/test_mocksim.py checks bit-identity with plain mj_step through a
   collision). When g < NEAR it steps one step at a time with collision on and
   records every contact that touches;
 - the table keep-out margin is checked every `TABLE_CHECK_PERIOD`.

@@ -16,7 +16,7 @@ a whole mission uses tens of N s, i.e. a few percent of the pressure).
 Everything here is exact in time: `next_change` gives the next valve edge so
 the plant can step whole physics steps between edges, and `fractions` the
 open fraction of each valve in a step that contains an edge, so the impulse
-is force × effective on-time to rounding (tests/test_mocksim.py).
+is force × effective on-time to rounding (tests/unit/test_mocksim.py).
 """
 
 from __future__ import annotations

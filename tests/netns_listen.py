@@ -7,7 +7,7 @@ Brings `lo` up, then starts the real commands bound to the wildcard address (0.0
 talks to them through 127.0.0.1: `testbed dashboard --insecure-listen` and `--lab`,
 `testbed foxglove-bridge --insecure-listen`, and `testbed sim --listen tcp/0.0.0.0:PORT
 --insecure-listen` (whose health topic must say so). Prints one JSON line of what it saw
-for tests/test_listen_netns.py to judge. Every wait is bounded by a deadline.
+for tests/integration/test_listen_netns.py to judge. Every wait is bounded by a deadline.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ description (the key's comment in default.toml, the comment above the field in
 config.py, else `NOTES` below). The cross-key rules are read from the `Problem(...)`
 calls of `_c1_problems` and `_rule_problems` in config.py, so their messages are the
 ones `testbed check-config` prints. The output depends only on those two files:
-running this twice gives the same bytes (tests/test_docs.py checks the file is current).
+running this twice gives the same bytes (tests/integration/test_docs.py checks the file is current).
 
     .venv/bin/python tools/gen_config_reference.py           # writes docs/configuration.md
     .venv/bin/python tools/gen_config_reference.py --check   # exit 1 if it is out of date

@@ -9,7 +9,7 @@ mock imperfections on, seeded) with one `[[faults]]` entry `phase = P<n>, after 
 DIR/<kind>-<phase>.mcap. A detected fault ends the run by itself (abort, the settle time, any
 braking burn to its bounded end); `max_time` only bounds a fault that is not detected.
 
-`EXPECTED` (via `expectations(cfg)`) is the table of tests/test_faults.py, completed for the
+`EXPECTED` (via `expectations(cfg)`) is the table of tests/missions/test_faults.py, completed for the
 kinds that file does not inject: what each fault is injected as, the trip reason it must cause
 first and the detection bound after the injection. A row passes when all of these hold:
 
@@ -56,7 +56,7 @@ from testbed.recording.mcap_file import RecordingError, git_revision, read_recor
 # Mission phase (the result's `phases[].name`) -> the scenario's fault `phase` key.
 PHASES = {"alignment": "P1", "acquisition": "P2", "task": "P3"}
 # Seconds into the phase the fault starts. Alignment: 6 s, the base turning and translating
-# (the instant tests/test_faults.py validated); acquisition and task: 2 s, the approach under
+# (the instant tests/missions/test_faults.py validated); acquisition and task: 2 s, the approach under
 # way and the carry just started (the grasp closes the acquisition phase).
 AFTER = {"alignment": 6.0, "acquisition": 2.0, "task": 2.0}
 # Phase starts (s, run clock) of the default mission, full stack, seed 1, measured once

@@ -13,7 +13,7 @@ mass matrix and the velocity-product terms have closed forms:
 
 (A: rows a_k; W_kl = m_b r_k r_l for terms of one body b; E selects X0, Y0;
 G = Σ_k w_k u'_k a_kᵀ with w_k = m_b r_k). They are checked against MuJoCo and
-against conservation of momentum and energy in tests/test_model_dynamics.py.
+against conservation of momentum and energy in tests/unit/test_model_conservation.py.
 
 The paper's body-referenced form (23)-(24), H q̈_p + V = u with
 q_p = (θ1, θ2, θ1', θ2', θ0, x0, y0) and (x0, y0) the body components of O,

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from paths import REAL_PHOTOS
 from typer.testing import CliRunner
 
 import testbed.cli.vision  # noqa: F401  registers the commands
@@ -31,7 +31,7 @@ from testbed.estimation.camera_model import (
 )
 from testbed.mocksim.camera import MockCamera
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "vision" / "real"
+REAL = REAL_PHOTOS
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real photographs not present at {REAL}")
 PHOTOS = [REAL / f"img_0{i}.jpg" for i in range(4)]
 CFG = default_config()

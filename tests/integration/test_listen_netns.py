@@ -11,11 +11,11 @@ import json
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from paths import TESTS
 
-SCRIPT = Path(__file__).with_name("netns_listen.py")
+SCRIPT = TESTS / "netns_listen.py"
 
 
 def _netns_unavailable() -> str | None:

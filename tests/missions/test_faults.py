@@ -52,7 +52,7 @@ def test_fault_reaches_its_safe_state_and_aborts_with_its_reason(kind):
     params, reason, bound = CASES[kind]
     scen = replace(load_scenario("default", CFG), faults=(Fault(kind, t=T_FAULT, params=params),))
     # the stop is bounded at 2 s here (10 s by default): a base that may not be braked coasts
-    # on, and where it comes to rest is tests/test_safe_stop.py's and the fault matrix's matter
+    # on, and where it comes to rest is tests/missions/test_safe_stop.py's and the fault matrix's matter
     r = run_mission(CFG, scen, RunOptions(seed=1, max_time=T_FAULT + 4.0, rest_timeout=2.0))
     assert r["outcome"] == "aborted", r["outcome"]
     assert r["reason"] == reason

@@ -2,7 +2,7 @@
 the lab config or --insecure-listen; a users file of the node's own, mode 0600.
 
 Nothing here binds an address off loopback: the refusals happen before any bind, and the
-accept path off loopback is in tests/test_listen_netns.py (inside a network namespace of
+accept path off loopback is in tests/integration/test_listen_netns.py (inside a network namespace of
 its own with only a loopback interface).
 """
 

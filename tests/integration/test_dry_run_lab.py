@@ -19,6 +19,7 @@ from pathlib import Path
 import can
 import pytest
 from drive_helpers import write_config
+from paths import TESTS
 from test_drive_master_loss import hub_process
 from zenoh_nodes import eventually
 
@@ -29,7 +30,7 @@ from testbed.config import load_config
 from testbed.mission.scenario import load_scenario
 from testbed.telemetry.session import free_port, loopback
 
-CHILD = Path(__file__).parent / "mock_lab_child.py"
+CHILD = TESTS / "mock_lab_child.py"
 RUN_S = 6.0  # s of the mission after start-up
 
 

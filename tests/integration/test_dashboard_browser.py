@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from background_mission import Mission, estop_if_running, status_of
+from paths import REPO
 from zenoh_nodes import eventually
 
 from testbed.config import default_config, with_overrides
@@ -27,7 +28,6 @@ from testbed.ui.dashboard import Dashboard
 
 CFG = default_config()
 ROBOT = CFG.robot.name
-REPO = Path(__file__).resolve().parents[1]
 MS = 1000  # Playwright timeouts are in ms
 REBIND = "rebind.test"  # a DNS-rebinding page's name: Chromium resolves it to 127.0.0.1 (CHROMIUM_ARGS)
 # --no-sandbox: Chromium's sandbox needs user namespaces, which containers often lack; nothing

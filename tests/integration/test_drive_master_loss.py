@@ -26,6 +26,7 @@ import can
 import canopen
 import pytest
 from drive_helpers import VENDOR_EDS, vendor_doc, write_config
+from paths import TESTS
 from test_cia402 import FakePlant
 from zenoh_nodes import eventually
 
@@ -35,7 +36,7 @@ from testbed.config import load_config
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia
 
-CHILD = Path(__file__).parent / "drive_master_child.py"
+CHILD = TESTS / "drive_master_child.py"
 CHANNEL = "vcan0"
 TORQUES = (0.06, -0.012, 0.06, 0.012)  # N m (10, -2, 10, 2 per-mille of 6 N m), theta1 ... theta2p
 ACTIONS = {"theta1": "quick_stop", "theta2": "disable", "theta1p": "fault", "theta2p": "unset"}

@@ -16,6 +16,7 @@ import re
 from pathlib import Path
 
 import pytest
+from paths import REPO
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command on the app
 from testbed.cli.main import app
@@ -24,7 +25,7 @@ from testbed.telemetry.commands import COMMANDS
 from testbed.telemetry.keys import QUERYABLES, TOPICS
 from testbed.telemetry.schemas import schema_names
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO
 DOCS = ROOT / "docs"
 PAGES = ("README.md", "architecture.md", "bring-up.md", "telemetry.md", "configuration.md", "troubleshooting.md",
          "fault-matrix.md", "security.md",

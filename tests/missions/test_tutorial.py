@@ -26,11 +26,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from paths import REPO
 from zenoh_nodes import WAIT, eventually
 
 from testbed.telemetry.session import free_port
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO
 TUTORIAL = ROOT / "docs" / "tutorial.md"
 SIM_SHORT = "--truth --bus --max-time 6"
 MC_SHORT = "--max-time 1"

@@ -4,11 +4,11 @@ outlier rejection and bad input; and on real photographs."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from paths import REAL_PHOTOS
 from scipy.stats import chi2
 
 from testbed.config import default_config, with_overrides
@@ -21,7 +21,7 @@ from testbed.model import body_to_table, wrap
 from testbed.model.camera_geometry import Frame
 
 CFG = default_config()
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "vision" / "real"
+REAL = REAL_PHOTOS
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real photographs not present at {REAL}")
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import pytest
+from paths import REPO
 from typer.testing import CliRunner
 
 from testbed.campaigns.fault_matrix import (
@@ -60,7 +60,7 @@ def row(res, recording_problem=None, kind="imu_silent"):
 def test_every_kind_has_an_expectation_and_the_matrix_covers_the_phases():
     assert list(EXP) == list(FAULT_KINDS)
     assert set(PHASES) == {"alignment", "acquisition", "task"} == set(AFTER)
-    # the bounds of tests/test_faults.py
+    # the bounds of tests/missions/test_faults.py
     assert EXP["estop"].detect_bound_s == pytest.approx(0.05 + 2 * TICK)
     assert EXP["imu_silent"].detect_bound_s == pytest.approx(0.020 + 3 * TICK)
     assert EXP["overrun_storm"].detect_bound_s == pytest.approx((CFG.safety.overrun_budget + 2) * TICK)
@@ -72,7 +72,7 @@ def test_each_row_runs_past_the_injection_and_detection_the_last_matrix_measured
     expected to begin) against the injection times docs/fault-matrix.md measured on the real
     stack: a mission that got slower injects later, and its rows would read "not injected" or
     time out before the fault is detected."""
-    text = (Path(__file__).resolve().parent.parent / "docs" / "fault-matrix.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "fault-matrix.md").read_text(encoding="utf-8")
     rows = re.findall(r"^\| (\w+) \| (alignment|acquisition|task) \| ([\d.]+) s \|", text, re.M)
     assert {(k, ph) for k, ph, _ in rows} == {(k, ph) for k in FAULT_KINDS for ph in PHASES}
     for kind, phase, t in rows:
