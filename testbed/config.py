@@ -5,8 +5,10 @@
 (`robot.arm1.l1: must be > robot.arm1.l2 (C1)`). The embedded default testbed
 of docs/architecture.md §4 is `default_config()`.
 
-Validation runs in two stages: pydantic checks shape, types and ranges; then
-`_rule_problems` checks what spans several keys (C1, mounting, rates), so a
+Validation runs in two stages: pydantic checks shape, types and ranges (the sections
+of testbed/config_schema.py); then the rules below (`RULES`, one function per idea:
+C1, the base and its mounting, the thrusters and VALVE_CMD, the drives, the markers,
+the object, the rates, the tuning, the cluster) check what spans several keys, so a
 file with several cross-key problems reports all of them at once.
 """
 
@@ -14,327 +16,59 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+import annotated_types as at
+from pydantic import BaseModel, ValidationError
+
+from testbed.config_schema import (
+    JOINT_NAMES,
+    VALVE_CMD_MAX_ON,
+    VALVE_CMD_UNIT,
+    ApproachTuning,
+    ArmConfig,
+    BaseShapeConfig,
+    CameraConfig,
+    CanConfig,
+    CarryTuning,
+    ClusterConfig,
+    ControlConfig,
+    DriftTuning,
+    DriveConfig,
+    DriveSafetyConfig,
+    DriveTimingConfig,
+    GripHoldTuning,
+    GrippersConfig,
+    HomingConfig,
+    ImuConfig,
+    LimitsConfig,
+    MarkerConfig,
+    MarkersConfig,
+    ObjectConfig,
+    RatesConfig,
+    RobotConfig,
+    SafetyConfig,
+    TableConfig,
+    TestbedConfig,
+    ThrustersConfig,
+    ValveConfig,
+    ZenohConfig,
+)
+
+__all__ = [
+    "JOINT_NAMES", "VALVE_CMD_MAX_ON", "VALVE_CMD_UNIT", "ApproachTuning", "ArmConfig", "BaseShapeConfig",
+    "CameraConfig", "CanConfig", "CarryTuning", "ClusterConfig", "ConfigError", "ControlConfig", "DriftTuning",
+    "DriveConfig", "DriveSafetyConfig", "DriveTimingConfig", "GripHoldTuning", "GrippersConfig", "HomingConfig",
+    "ImuConfig", "LimitsConfig", "MarkerConfig", "MarkersConfig", "ObjectConfig", "Problem", "RatesConfig",
+    "RobotConfig", "SafetyConfig", "TableConfig", "TestbedConfig", "ThrustersConfig", "ValveConfig",
+    "ZenohConfig", "default_config", "default_toml_text", "load_config", "parse_config", "pydantic_problems",
+    "read_toml", "with_overrides",
+]
 
-Pos = Annotated[float, Field(gt=0)]
-NonNeg = Annotated[float, Field(ge=0)]
-Vec2 = tuple[float, float]
-JOINT_NAMES = ("theta1", "theta2", "theta1p", "theta2p")
-VALVE_CMD_UNIT = 0.001  # s: VALVE_CMD's on-time unit (testbed/canproto/testbed.dbc)
-VALVE_CMD_MAX_ON = 0.100  # s: the largest on-time VALVE_CMD's ON_TIME_k fields carry
-
-
-class _Section(BaseModel):
-    # Unknown keys are errors: a typo in a lab's file must not silently fall
-    # back to a default.
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class ArmConfig(_Section):
-    l1: Pos
-    l2: Pos
-    lc1: Pos
-    lc2: Pos
-    m1: Pos
-    m2: Pos
-    I1: Pos
-    I2: Pos
-
-
-class RobotConfig(_Section):
-    name: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
-    m0: Pos
-    I0: Pos
-    centroid: Vec2
-    w: Pos
-    arm1: ArmConfig
-    arm2: ArmConfig
-
-
-class BaseShapeConfig(_Section):
-    x_range: Vec2
-    y_range: Vec2
-    link_radius: Pos
-    joint_radius: Pos
-
-
-class ValveConfig(_Section):
-    name: str
-    position: Vec2
-    direction: Vec2
-    force: Pos
-
-
-class ThrustersConfig(_Section):
-    pwm_period: Pos
-    resolution: Pos
-    min_on_time: NonNeg
-    open_delay: NonNeg
-    close_delay: NonNeg
-    supply_pressure: Pos
-    isp: Pos
-    valve: list[ValveConfig] = Field(min_length=3)
-
-
-class CanConfig(_Section):
-    interface: str
-    channel: str
-    bitrate: Annotated[int, Field(gt=0)]
-    # Extra keyword arguments of the python-can interface, passed to can.Bus as they are
-    # (docs/bring-up.md, the bus section): e.g. host, port and tcp_tune of socketcand, or
-    # { fd = true, data_bitrate = 2000000, sjw = 1, receive_own_messages = false }.
-    options: dict[str, str | int | float | bool] = {}
-    # whose receive times stamp the frames: the adapter's (mapped onto the run clock) or the host's
-    timestamps: Literal["adapter", "host"] = "adapter"
-
-
-class HomingConfig(_Section):
-    # absolute: the encoder knows the joint angle at power-on (checked against window); drive:
-    # CiA 402 homing mode 6 with method, speeds, acceleration and offset; manual: homing on the
-    # current position (method 37) with the joint held at a known angle (offset, or
-    # `testbed home JOINT --at DEG`).
-    mode: Literal["absolute", "drive", "manual"] = "absolute"
-
-    # absolute: the angle range the encoder must report at start-up (default: the drive's
-    # software position limits, 0x607D).
-    window: tuple[float, float] | None = None
-
-    method: Annotated[int, Field(ge=-128, le=127)] = 37  # 0x6098 (mode drive)
-    speeds: tuple[Pos, Pos] = (0.1, 0.02)  # 0x6099: switch search, zero search
-    acceleration: Pos = 1.0  # 0x609A
-    offset: float = 0.0  # 0x607C: the joint angle the drive's position means right after homing
-    timeout: Pos = 30.0  # testbed home gives up after this
-
-
-class DriveConfig(_Section):
-    joint: Literal["theta1", "theta2", "theta1p", "theta2p"]
-    node_id: Annotated[int, Field(ge=1, le=127)]
-    gear_ratio: Pos
-    encoder_counts: Annotated[int, Field(gt=0)]
-    rated_torque: Pos | None = None
-    max_torque: Pos
-    friction: NonNeg = 0.0
-
-    # Joint torque per motor torque: the gear ratio times its efficiency (default gear_ratio);
-    # the rated torque at the joint is the drive's 0x6076 times this.
-    torque_constant: Pos | None = None
-
-    polarity: Literal[1, -1] = 1  # -1: the drive's positive direction turns the joint negative
-    position_offset: float = 0.0  # the joint angle at which the drive reports position 0
-
-    # How the drive reports velocity (0x606C, checked against its 0x60A9): a unit name, or
-    # drive units per encoder count/s.
-    velocity_unit: Literal["counts/s", "rpm", "0.1rpm", "0.01rpm", "0.001rpm"] | Pos = "counts/s"
-
-    # The drive's software position limits (0x607D); default: the joint's range widened by
-    # drive_safety.limit_margin_deg.
-    position_limits: tuple[float, float] | None = None
-
-    # The drive's device description (EDS or DCF), relative to this file; default: the
-    # built-in dictionary of testbed/canproto/od.py.
-    eds: str | None = None
-
-    # Extra start-up writes [index, subindex, value], after the standard ones.
-    sdo: list[tuple[int, int, int]] = []
-
-    # Standard start-up writes to leave out: an index, or [index, subindex].
-    skip: list[int | tuple[int, int]] = []
-
-    homing: HomingConfig = HomingConfig()
-
-    # The mock drive that stands in for this one in simulation (mocksim DRIVE_PROFILES).
-    mock_profile: str = "builtin"
-
-
-class DriveSafetyConfig(_Section):
-    on_master_loss: Literal["quick_stop", "disable", "fault", "none"] = "quick_stop"
-    quick_stop_option: Annotated[int, Field(ge=-32768, le=32767)] = 6
-    shutdown_option: Annotated[int, Field(ge=-32768, le=32767)] = 1
-    disable_option: Annotated[int, Field(ge=-32768, le=32767)] = 1
-    fault_reaction: Annotated[int, Field(ge=-32768, le=32767)] = 2
-    quick_stop_deceleration: Pos = 20.0
-    max_speed: Pos = 3.0
-    following_error: Pos = 0.05
-    following_error_timeout: Pos = 0.02
-    limit_margin_deg: NonNeg = 3.0
-
-
-class DriveTimingConfig(_Section):
-    heartbeat_period: Pos
-    heartbeat_consumer: Pos
-
-
-class ImuConfig(_Section):
-    rate: Pos
-    noise_density_deg: NonNeg
-    bias_instability_deg_h: NonNeg
-    can_id: Annotated[int, Field(ge=0, le=0x7FF)]
-
-
-class GrippersConfig(_Section):
-    close_time: Pos
-    length: Pos
-    capture_tolerance: Pos
-    capture_tolerance_angle_deg: Pos
-
-
-class CameraConfig(_Section):
-    width: Annotated[int, Field(gt=0)]
-    height: Annotated[int, Field(gt=0)]
-    fps: Pos
-    fx: Pos
-    fy: Pos
-    cx: float
-    cy: float
-    dist: list[float] = Field(min_length=4, max_length=14)
-    height_above_table: Pos
-    position: Vec2
-    yaw_deg: float
-    latency: NonNeg
-    exposure: NonNeg
-
-    gain: float | None = None  # the backend's unit: dB on GenICam, the driver's raw value on V4L2
-    fourcc: str | None = Field(None, pattern=r"^[0-9A-Za-z ]{4}$")  # V4L2/UVC pixel format, e.g. MJPG
-    buffers: Annotated[int, Field(ge=1, le=64)] | None = None  # driver buffers (V4L2 queue, GenTL buffers)
-    pixel_format: str | None = None  # GenICam PixelFormat, e.g. Mono8
-    trigger: str = Field("off", pattern=r"^[A-Za-z0-9_]+$")  # off (free run), or a GenICam TriggerSource: Line0
-    genicam_cti: str | None = None  # the GenTL producer (.cti) of the genicam backend
-
-    pixel_noise: NonNeg
-    drop_rate: Annotated[float, Field(ge=0, lt=1)]
-    # Optional calibration files (`testbed calibrate ...`), relative to this file.
-    intrinsics_file: str | None = None
-    extrinsics_file: str | None = None
-
-
-class MarkerConfig(_Section):
-    id: Annotated[int, Field(ge=0)]
-    body: Literal["base", "object", "table"]
-    position: Vec2
-    size: Pos
-    height: NonNeg
-
-
-class MarkersConfig(_Section):
-    dictionary: str
-    marker: list[MarkerConfig] = Field(min_length=1)
-
-
-class ObjectConfig(_Section):
-    length: Pos
-    width: Pos
-    mass: Pos
-    inertia: Pos
-    gripping_points: tuple[Vec2, Vec2]
-    approach: Vec2
-
-
-class TableConfig(_Section):
-    size: tuple[Pos, Pos]
-    keep_out: NonNeg
-
-
-class RatesConfig(_Section):
-    joint_loop: Pos
-    estimator: Pos
-    supervisor: Pos
-    valves: Pos
-    telemetry_state: Pos
-    telemetry_health: Pos
-    physics: Pos
-
-
-class LimitsConfig(_Section):
-    base_speed: Pos
-    base_rate_deg: Pos
-    approach_speed: Pos
-    joint_speed_deg: Pos
-    angle_margin_deg: Pos
-
-
-class ControlConfig(_Section):
-    boundary_layer: NonNeg
-    eps_A: Pos
-    translation_bandwidth: Pos
-    rotation_bandwidth: Pos
-    joint_bandwidth: Pos
-    damping: Pos
-    approach_standoff: Pos
-    grasp_tolerance: Pos
-    heading_tolerance_deg: Pos
-
-
-class SafetyConfig(_Section):
-    stale_joints_cycles: Annotated[int, Field(ge=1)]
-    stale_gyro: Pos
-    stale_vision: Pos
-    overrun_budget: Annotated[int, Field(ge=0)]
-
-
-class ZenohConfig(_Section):
-    mode: Literal["peer", "client", "router"]
-    listen: list[str]
-    connect: list[str]
-    multicast_scouting: Literal[False] = False
-    # With the lab config: user/password authentication and ACL file.
-    user: str | None = None
-    password: str | None = None
-    acl_file: str | None = None
-    # The serving node's accounts (one user:password per line, mode 600, out of the repo).
-    users_file: str | None = None
-
-
-class ClusterConfig(_Section):
-    """The SLURM cluster of `--cluster slurm` campaigns (dask-jobqueue's SLURMCluster)."""
-
-    jobs: Annotated[int, Field(ge=1)] = 2
-    cores: Annotated[int, Field(ge=1)] = 2
-    processes: Annotated[int, Field(ge=1)] = 2  # cores / processes threads each: = cores suits missions (GIL-bound)
-    memory: Annotated[str, Field(pattern=r"^[0-9]+(\.[0-9]+)? ?[KMGT]i?B$")] = "4GiB"
-    walltime: Annotated[str, Field(pattern=r"^([0-9]+-)?[0-9]+:[0-5][0-9]:[0-5][0-9]$")] = "04:00:00"
-    job_extra_directives: list[str] = []
-    job_script_prologue: list[str] = []
-
-    queue: str | None = None  # partition (sbatch -p); the site's default when absent
-    account: str | None = None  # account charged (sbatch -A); the user's default when absent
-    python: str | None = None  # the nodes' python; the campaign's own interpreter path when absent
-    interface: str | None = None  # network interface of the scheduler and workers, e.g. ib0
-    local_directory: str | None = None  # the workers' scratch space, e.g. /scratch
-    log_directory: str | None = None  # where the jobs' output files go; the working folder when absent
-
-
-class TestbedConfig(_Section):
-    robot: RobotConfig
-    base: BaseShapeConfig
-    thrusters: ThrustersConfig
-    can: CanConfig
-    drives: list[DriveConfig] = Field(min_length=4, max_length=4)
-    drive_timing: DriveTimingConfig
-    drive_safety: DriveSafetyConfig = DriveSafetyConfig()
-    imu: ImuConfig
-    grippers: GrippersConfig
-    camera: CameraConfig
-    markers: MarkersConfig
-    object: ObjectConfig
-    table: TableConfig
-    rates: RatesConfig
-    limits: LimitsConfig
-    control: ControlConfig
-    safety: SafetyConfig
-    zenoh: ZenohConfig
-    cluster: ClusterConfig = ClusterConfig()
-
-    def drive_for(self, joint: str) -> DriveConfig:
-        return next(d for d in self.drives if d.joint == joint)
-
-    def markers_on(self, body: str) -> list[MarkerConfig]:
-        return [m for m in self.markers.marker if m.body == body]
 
 
 @dataclass(frozen=True)
@@ -364,7 +98,13 @@ def _key(loc: tuple[int | str, ...]) -> str:
     return out
 
 
-def pydantic_problems(err: ValidationError) -> list[Problem]:
+_BOUNDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">="),
+           "less_than": ("lt", "<"), "less_than_equal": ("le", "<=")}
+
+
+def pydantic_problems(err: ValidationError, model: type[BaseModel] | None = None) -> list[Problem]:
+    """One Problem per pydantic error. With the `model` validated, a value outside a range
+    bounded on both sides names the whole range: `must be in (0, 1] (got 1.5)`."""
     problems = []
     for e in err.errors(include_url=False):
         kind = e["type"]
@@ -372,14 +112,37 @@ def pydantic_problems(err: ValidationError) -> list[Problem]:
             msg = "missing (required key)"
         elif kind == "extra_forbidden":
             msg = "unknown key"
-        elif kind == "greater_than":
-            msg = f"must be > {e['ctx']['gt']:g} (got {e['input']!r})"
-        elif kind == "greater_than_equal":
-            msg = f"must be >= {e['ctx']['ge']:g} (got {e['input']!r})"
+        elif kind in _BOUNDS:
+            span = _range_text(model, e["loc"]) if model is not None else None
+            name, op = _BOUNDS[kind]
+            msg = f"must be in {span} (got {e['input']!r})" if span else \
+                f"must be {op} {e['ctx'][name]:g} (got {e['input']!r})"
         else:
             msg = f"{e['msg']} (got {e['input']!r})" if "input" in e else e["msg"]
         problems.append(Problem(_key(e["loc"]), msg))
     return problems
+
+
+def _range_text(model: type[BaseModel], loc: tuple[int | str, ...]) -> str | None:
+    """The range of the field at `loc` when bounded below and above (`(0, 1]`), else None."""
+    field = None
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        if not (isinstance(model, type) and issubclass(model, BaseModel)) or part not in model.model_fields:
+            return None
+        field = model.model_fields[part]
+        model = next((a for a in (field.annotation, *getattr(field.annotation, "__args__", ()))
+                      if isinstance(a, type) and issubclass(a, BaseModel)), None)
+    if field is None:
+        return None
+    lo = next((m for m in field.metadata if isinstance(m, at.Gt | at.Ge)), None)
+    hi = next((m for m in field.metadata if isinstance(m, at.Lt | at.Le)), None)
+    if lo is None or hi is None:
+        return None
+    left = f"({lo.gt:g}" if isinstance(lo, at.Gt) else f"[{lo.ge:g}"
+    right = f"{hi.lt:g})" if isinstance(hi, at.Lt) else f"{hi.le:g}]"
+    return f"{left}, {right}"
 
 
 def _c1_problems(robot: dict) -> list[Problem]:
@@ -411,11 +174,10 @@ def _c1_problems(robot: dict) -> list[Problem]:
     return p
 
 
-def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
-    """Constraints that span several keys: the paper's C1, mounting, rates."""
-    p: list[Problem] = _c1_problems(cfg.robot.model_dump())
-    r = cfg.robot
-    b = cfg.base
+def _base_problems(cfg: TestbedConfig) -> list[Problem]:
+    """The base rectangle, and the arms' roots O, O' and the centroid on it."""
+    p: list[Problem] = []
+    r, b = cfg.robot, cfg.base
     if not b.x_range[0] < b.x_range[1]:
         p.append(Problem("base.x_range", "must be [min, max] with min < max"))
     if not b.y_range[0] < b.y_range[1]:
@@ -428,6 +190,12 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
     cx, cy = r.centroid
     if not (b.x_range[0] < cx < b.x_range[1] and b.y_range[0] < cy < b.y_range[1]):
         p.append(Problem("robot.centroid", "must lie inside the base rectangle"))
+    return p
+
+
+def _thruster_problems(cfg: TestbedConfig) -> list[Problem]:
+    """The PWM timing as VALVE_CMD carries it, the valves' directions, the valve rate."""
+    p: list[Problem] = []
     t = cfg.thrusters
     if t.min_on_time > t.pwm_period:
         p.append(Problem("thrusters.min_on_time", "must be <= thrusters.pwm_period"))
@@ -448,6 +216,12 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
             p.append(Problem(f"thrusters.valve[{i}].direction", f"must be a unit vector, |d| = {n:g}"))
     if abs(cfg.rates.valves * t.pwm_period - 1.0) > 1e-9:
         p.append(Problem("rates.valves", "must be 1 / thrusters.pwm_period"))
+    return p
+
+
+def _drive_problems(cfg: TestbedConfig) -> list[Problem]:
+    """One drive per joint on distinct nodes; each drive's torques, ranges and SDO writes."""
+    p: list[Problem] = []
     joints = [d.joint for d in cfg.drives]
     if sorted(joints) != sorted(JOINT_NAMES):
         p.append(Problem("drives", f"need one drive per joint {JOINT_NAMES}, got {joints}"))
@@ -463,6 +237,12 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         for k, (index, sub, _) in enumerate(d.sdo):
             if not (0x1000 <= index <= 0xFFFF and 0 <= sub <= 0xFF):
                 p.append(Problem(f"drives[{i}].sdo[{k}]", "index must be 0x1000-0xFFFF, subindex 0-255"))
+    return p
+
+
+def _marker_problems(cfg: TestbedConfig) -> list[Problem]:
+    """Distinct marker ids, a dictionary OpenCV knows, two markers on the base at least."""
+    p: list[Problem] = []
     mids = [m.id for m in cfg.markers.marker]
     if len(set(mids)) != len(mids):
         p.append(Problem("markers.marker", f"marker ids must be distinct, got {mids}"))
@@ -472,21 +252,62 @@ def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
         p.append(Problem("markers.dictionary", f"unknown OpenCV dictionary {cfg.markers.dictionary!r}"))
     if len(cfg.markers_on("base")) < 2:
         p.append(Problem("markers.marker", "need at least 2 markers on the base"))
-    o = cfg.object
-    an = math.hypot(*o.approach)
+    return p
+
+
+def _object_problems(cfg: TestbedConfig) -> list[Problem]:
+    an = math.hypot(*cfg.object.approach)
     if abs(an - 1.0) > 1e-6:
-        p.append(Problem("object.approach", f"must be a unit vector, |n| = {an:g}"))
+        return [Problem("object.approach", f"must be a unit vector, |n| = {an:g}")]
+    return []
+
+
+def _rate_problems(cfg: TestbedConfig) -> list[Problem]:
+    """The supervisor and the physics on whole multiples of the joint loop."""
+    p: list[Problem] = []
     if not 0.5 * cfg.rates.joint_loop >= cfg.rates.supervisor:
         p.append(Problem("rates.supervisor", "must be at most half of rates.joint_loop"))
     if abs(cfg.rates.joint_loop / cfg.rates.supervisor - round(cfg.rates.joint_loop / cfg.rates.supervisor)) > 1e-9:
         p.append(Problem("rates.supervisor", "rates.joint_loop must be a whole multiple of it"))
     if abs(cfg.rates.physics / cfg.rates.joint_loop - round(cfg.rates.physics / cfg.rates.joint_loop)) > 1e-9:
         p.append(Problem("rates.physics", "must be a whole multiple of rates.joint_loop"))
+    return p
+
+
+def _tuning_problems(cfg: TestbedConfig) -> list[Problem]:
+    """The supervisor's and the safety stage's tuning against the limits it works within."""
+    p: list[Problem] = []
+    c, s, lim = cfg.control, cfg.safety, cfg.limits
+    if not c.approach.contact_trigger <= c.grasp_tolerance:
+        p.append(Problem("control.approach.contact_trigger", f"must be <= control.grasp_tolerance, got "
+                                                             f"{c.approach.contact_trigger:g} > {c.grasp_tolerance:g}"))
+    if not s.stop_speed < lim.base_speed:
+        p.append(Problem("safety.stop_speed", f"must be < limits.base_speed, got {s.stop_speed:g} >= "
+                                              f"{lim.base_speed:g}"))
+    if not s.stop_rate_deg < lim.base_rate_deg:
+        p.append(Problem("safety.stop_rate_deg", f"must be < limits.base_rate_deg, got {s.stop_rate_deg:g} >= "
+                                                 f"{lim.base_rate_deg:g}"))
+    return p
+
+
+def _cluster_problems(cfg: TestbedConfig) -> list[Problem]:
     c = cfg.cluster
     if c.cores % c.processes:
-        p.append(Problem("cluster.processes", "must divide cluster.cores (each worker process gets "
-                                              "cores / processes threads)"))
-    return p
+        return [Problem("cluster.processes", "must divide cluster.cores (each worker process gets "
+                                             "cores / processes threads)")]
+    return []
+
+
+# The rules across keys, in the order their problems are reported.
+RULES: tuple[Callable[[TestbedConfig], list[Problem]], ...] = (
+    lambda cfg: _c1_problems(cfg.robot.model_dump()), _base_problems, _thruster_problems, _drive_problems,
+    _marker_problems, _object_problems, _rate_problems, _tuning_problems, _cluster_problems,
+)
+
+
+def _rule_problems(cfg: TestbedConfig) -> list[Problem]:
+    """Constraints that span several keys: every rule of `RULES`, all at once."""
+    return [x for rule in RULES for x in rule(cfg)]
 
 
 def parse_config(data: dict, source: str = "<config>", base_dir: str | Path | None = None) -> TestbedConfig:
@@ -497,7 +318,7 @@ def parse_config(data: dict, source: str = "<config>", base_dir: str | Path | No
     try:
         cfg = TestbedConfig.model_validate(data)
     except ValidationError as err:
-        problems = pydantic_problems(err)
+        problems = pydantic_problems(err, TestbedConfig)
         seen = {x.key for x in problems}
         robot = data.get("robot") if isinstance(data, dict) else None
         if isinstance(robot, dict):

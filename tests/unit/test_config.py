@@ -152,3 +152,44 @@ def test_valve_on_times_are_encoded_at_the_resolution_and_never_raise(default_do
     v = codec.db.get_message_by_name("VALVE_CMD").decode(bytes(msg.data))
     assert [v[f"ON_TIME_{k}"] for k in range(8)] == [12, 100, 0, 0, 100, 2, 0, 100]
     assert codec.clipped_commands == 1
+
+
+@pytest.mark.parametrize("path, value, message", [
+    ("safety.thrust_margin", 1.2, "must be in (0, 1] (got 1.2)"),
+    ("safety.brake_floor", 1.0, "must be in (0, 1) (got 1.0)"),
+    ("safety.brake_time_factor", 0.9, "must be >= 1 (got 0.9)"),
+    ("safety.stop_speed", 0.0, "must be > 0 (got 0.0)"),
+    ("control.cruise_speed_fraction", 0.0, "must be in (0, 1] (got 0.0)"),
+    ("control.track_margin_share", -0.1, "must be in [0, 1] (got -0.1)"),
+    ("control.accel_headroom", 0.5, "must be >= 1 (got 0.5)"),
+    ("control.approach.end_fraction", 1.5, "must be in (0, 1] (got 1.5)"),
+    ("control.drift.lookahead", -1.0, "must be >= 0 (got -1.0)"),
+    ("control.grip_hold.timeout", 0, "must be > 0 (got 0)"),
+    ("control.carry.rate_fraction", 2, "must be in (0, 1] (got 2)"),
+])
+def test_a_tuning_value_out_of_range_is_one_line_with_its_range(default_doc, path, value, message):
+    *tables, key = path.split(".")
+    section = default_doc
+    for t in tables:
+        section = section[t]
+    section[key] = value
+    assert _problems(default_doc) == [f"lab.toml: {path}: {message}"]
+
+
+def test_the_tuning_may_be_left_out_and_takes_the_defaults(default_doc, cfg):
+    for key in ("thrust_margin", "stop_speed", "max_brake_time"):
+        del default_doc["safety"][key]
+    for table in ("approach", "drift", "grip_hold", "carry"):
+        del default_doc["control"][table]
+    del default_doc["control"]["accel_headroom"]
+    assert parse_config(default_doc) == cfg
+
+
+def test_the_tuning_within_the_limits(default_doc):
+    default_doc["control"]["approach"]["contact_trigger"] = 0.004
+    default_doc["safety"]["stop_speed"] = 0.2
+    default_doc["safety"]["stop_rate_deg"] = 20.0
+    assert _problems(default_doc) == [
+        "lab.toml: control.approach.contact_trigger: must be <= control.grasp_tolerance, got 0.004 > 0.003",
+        "lab.toml: safety.stop_speed: must be < limits.base_speed, got 0.2 >= 0.1",
+        "lab.toml: safety.stop_rate_deg: must be < limits.base_rate_deg, got 20 >= 20"]
