@@ -130,7 +130,7 @@ def test_geofence_includes_stopping_distance(make):
         assert a == pytest.approx(0.9 * 0.5 / 17.0)  # guaranteed 0.5 N × margin 0.9 / 17 kg
         d_stop = v * v / (2 * a)
         st = state(vc=(v, 0.0), sup=s)
-        x_max = s.robot_points(st)[:, 0].max()
+        x_max = s.envelope.robot_points(st)[:, 0].max()
         q = Q0.copy()
         q[5] = (1.9 - d_stop) - x_max + dx  # table half-length 2.0 - keep-out 0.1
         out = s.step(T, inputs(state=state(q, vc=(v, 0.0), sup=s)), ProposedActuation())
@@ -295,14 +295,14 @@ def test_braking_burn_opposes_velocity_bounded_then_zero(make):
     out = s.step(T, inputs(state=state(q, vc=v0, sup=s), estop_operator=True), wrench((0.3, 0.0)))
     assert out.braking and out.state is SafetyState.TRIPPED
     f_table = rot(0.7) @ out.wrench.force
-    assert np.linalg.norm(out.wrench.force) == pytest.approx(s.brake_force)
+    assert np.linalg.norm(out.wrench.force) == pytest.approx(s.envelope.brake_force)
     np.testing.assert_allclose(f_table / np.linalg.norm(f_table), -v0 / np.linalg.norm(v0), atol=1e-12)
     assert s.history[0].t_safe is None  # not safe until the burn ends
     assert not s.history[0].braking  # planned, not yet actuated
     s.on_valves_sent(s.filter_valves(T, ValveCommand(T, np.full(8, 0.09), 0.1)))
     assert s.history[0].braking and s.stop.pulses == 1
     # Integrate the base under the burn: the speed falls, the burn stops at rest.
-    m = s.total_mass(False)
+    m = s.envelope.total_mass(False)
     v, t, dt = v0.copy(), T, 0.02
     n = 0
     while out.braking:
@@ -313,10 +313,10 @@ def test_braking_burn_opposes_velocity_bounded_then_zero(make):
         assert n < 1000
     # Full force down to the speed one valve period of it removes (a T), then what stops the
     # base within a period (m v / T): an exponential with time constant T to the burn's floor.
-    a, T_pwm = s.brake_force / m, s.pwm_period
-    t_nominal = (np.linalg.norm(v0) - a * T_pwm) / a + T_pwm * math.log(a * T_pwm / s.brake_speed)
+    a, T_pwm = s.envelope.brake_force / m, s.envelope.pwm_period
+    t_nominal = (np.linalg.norm(v0) - a * T_pwm) / a + T_pwm * math.log(a * T_pwm / s.brake.brake_speed)
     assert t - T == pytest.approx(t_nominal, abs=2 * dt)
-    assert s.brake_speed < s.stop_speed and np.linalg.norm(v) <= s.brake_speed
+    assert s.brake.brake_speed < s.stop_speed and np.linalg.norm(v) <= s.brake.brake_speed
     assert out.send_valves_now and np.all(out.valves.on_times == 0.0) and np.all(out.wrench.force == 0)
     # the pulse sent at T (90 ms) ended long before: the safe state is the burn's end
     assert s.history[0].t_safe == t and s.status().t_safe == t and s.stop.t_safe == t
@@ -463,7 +463,7 @@ def test_rate_growth_and_accelerating_valves_removed(make, cfg):
     on = np.full(8, 0.03)
     out = s.step(T, inputs(state=st), ProposedActuation(valves=ValveCommand(T, on, 0.1)))
     assert not out.events and out.limited == ("valves",)
-    tau = s.valve_wrench[2]
+    tau = s.envelope.valve_wrench[2]
     np.testing.assert_array_equal(out.valves.on_times, np.where(tau > 1e-12, 0.0, 0.03))
 
 
@@ -483,7 +483,7 @@ def test_filter_valves_is_the_valve_stage_of_the_last_step(make):
     s.step(T, inputs(state=st), wrench((0.0, 0.0)))
     cmd = ValveCommand(T, np.full(8, 0.03), 0.1)
     out = s.filter_valves(T, cmd)
-    pushes_x = s.valve_wrench[0]
+    pushes_x = s.envelope.valve_wrench[0]
     np.testing.assert_array_equal(out.on_times, np.where(pushes_x > 0, 0.0, 0.03))
     assert s.status().state is SafetyState.LIMITING and "valves" in s.status().limited
     # the trip tick of a burn replaces the period under way at once with the burn's valves
@@ -504,6 +504,6 @@ def test_joint_limit_check_agrees_with_exact_c2(make, geom):
     for _ in range(300):
         q = np.r_[rng.uniform(-math.pi, math.pi, 4), rng.uniform(-3, 3), rng.uniform(-1, 1, 2)]
         exact = geom.arm_admissible(q)
-        assert s.arms_admissible(q) is exact, q
+        assert s.envelope.arms_admissible(q) is exact, q
         n_out += not exact
     assert 50 < n_out < 250  # both sides sampled
