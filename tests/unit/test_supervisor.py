@@ -92,17 +92,17 @@ def test_the_last_alignment_leg_leads_a_drifting_rod_as_far_as_the_table_allows(
     would lead it off the table is followed up to the table's keep-out, not past it."""
     sup, st = _start("default")
     n_o = sup.geom.approach_direction(st.object_pose)
-    c_pre = sup._pre_approach(st)[0]
-    preset = sup._joint_move_builder(sup.grasp_cfg.joints)(0.0, st).duration
+    c_pre = sup.goal.pre_approach(st)[0]
+    preset = sup.moves.joint_move(sup.grasp_cfg.joints)(0.0, st).duration
     v = -0.003 * n_o
-    leg = sup._build_last_leg(0.0, _drifting(st, v))
+    leg = sup.alignment.last_leg(0.0, _drifting(st, v))
     end = leg.setpoint(leg.duration, st).centroid
     np.testing.assert_allclose(end, c_pre + v * (leg.duration + preset), atol=1e-3)
     assert np.linalg.norm(end - c_pre) > 0.04  # 3 mm/s over 12 s of leg and 4.6 s of preset
     fast = _drifting(st, -0.08 * n_o)  # would lead the robot ~1.5 m back, past the table edge
-    end = sup._build_last_leg(0.0, fast).setpoint(1e3, fast).centroid
-    assert sup._footprint_on_table(st.q, end)
-    assert not sup._footprint_on_table(st.q, end - 0.005 * n_o)
+    end = sup.alignment.last_leg(0.0, fast).setpoint(1e3, fast).centroid
+    assert sup.clearance.footprint_on_table(st.q, end)
+    assert not sup.clearance.footprint_on_table(st.q, end - 0.005 * n_o)
 
 
 def test_the_preset_spends_eps_a_only_while_the_layer_holds_against_the_table_edge():
@@ -113,21 +113,21 @@ def test_the_preset_spends_eps_a_only_while_the_layer_holds_against_the_table_ed
     sup, st = _start("default")
     n_o = sup.geom.approach_direction(st.object_pose)
     q = st.q.copy()
-    c = sup._pose_now(st).centroid
+    c = sup.moves.pose_now(st).centroid
     lo, hi = -1.0, 0.0  # the robot slid back along -n_o to the last position on the table
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if sup._footprint_on_table(q, c + mid * n_o) else (mid, hi)
+        lo, hi = (lo, mid) if sup.clearance.footprint_on_table(q, c + mid * n_o) else (mid, hi)
     q[5:7] += hi * n_o
     disc = sup.geom.swept_region(q, sup.layer)
     obj = np.asarray(st.object_pose, float).copy()
     obj[:2] -= (disc.distance(sup.geom.object_polygon(obj)) - 0.030) * n_o
     assert abs(disc.distance(sup.geom.object_polygon(obj)) - 0.030) < 1e-4
     still = _drifting(st, np.zeros(2), q, obj)
-    m = sup._build_preset(0.0, still)
+    m = sup.alignment.preset(0.0, still)
     assert sup.phase is not Phase.ABORT and m.name == "joints"
     np.testing.assert_allclose(m.setpoint(m.duration, still).joints, sup.grasp_cfg.joints, atol=1e-9)
-    sup._build_preset(0.0, _drifting(st, -0.010 * n_o, q, obj))
+    sup.alignment.preset(0.0, _drifting(st, -0.010 * n_o, q, obj))
     assert sup.phase is Phase.ABORT and sup.reason == Reason.NO_SAFE_PATH.value
 
 
@@ -135,9 +135,9 @@ def test_the_approach_reports_the_contact_pose_it_is_heading_for():
     """Telemetry's maneuver goal: the approach's end is contact with both gripping points,
     tracked with the rod, not where the approach began."""
     sup, st = _start("default")
-    approach = sup._build_approach(0.0, st)
+    approach = sup.alignment.approach(0.0, st)
     assert approach.end_pose() is approach.start  # nothing tracked yet
-    goal_c, goal_th, n_o, _ = sup._goal(st)
+    goal_c, goal_th, n_o, _ = sup.goal.goal(st)
     sp = approach.setpoint(approach.duration, st)
     end = approach.end_pose()
     np.testing.assert_allclose(end.centroid, goal_c, atol=1e-12)
@@ -163,11 +163,11 @@ def test_a_path_is_held_to_the_monitors_floor_exactly_not_at_samples():
 
     samples = np.linspace(0.0, 1.0, 101)
     assert min(v_dip(0.018)(s) for s in samples) > floor  # sampling every 1 cm misses it
-    assert not sup._clear_along(v_dip(0.018), 1.0, 1.0)
-    assert sup._clear_along(v_dip(0.019), 1.0, 1.0)
+    assert not sup.clearance.clear_along(v_dip(0.018), 1.0, 1.0)
+    assert sup.clearance.clear_along(v_dip(0.019), 1.0, 1.0)
     # a step that starts closer than the layer is held to where it starts, less the slack
-    assert sup._clear_along(lambda s: 0.012 + 0.5 * s, 0.2, 1.0)
-    assert not sup._clear_along(lambda s: 0.012 - 0.5 * s, 0.2, 1.0)
+    assert sup.clearance.clear_along(lambda s: 0.012 + 0.5 * s, 0.2, 1.0)
+    assert not sup.clearance.clear_along(lambda s: 0.012 - 0.5 * s, 0.2, 1.0)
 
 
 def test_the_grasp_configuration_and_the_preset_keep_the_arms_apart():
@@ -177,12 +177,12 @@ def test_the_grasp_configuration_and_the_preset_keep_the_arms_apart():
     q = st.q.copy()
     q[:4] = sup.grasp_cfg.joints
     assert sup.geom.self_clearances(q)[0] >= sup.layer + sup.track_margin
-    assert sup._joint_path_clear(st.q, sup.grasp_cfg.joints)
+    assert sup.clearance.joint_path_clear(st.q, sup.grasp_cfg.joints)
     folded = np.array([0.7, 0.5, 2.4, -0.5])  # both arms reach in toward each other: they cross
     q[:4] = folded
     assert sup.geom.self_clearances(q)[0] == 0.0 and sup.geom.arm_admissible(q)  # C2 alone allows it
-    assert not sup._grasp_admissible(folded)
-    assert not sup._joint_path_clear(st.q, folded)
+    assert not sup.goal.admissible(folded)
+    assert not sup.clearance.joint_path_clear(st.q, folded)
 
 
 def test_the_alignment_rotation_backs_off_a_rod_drifting_into_its_disc():
@@ -194,18 +194,18 @@ def test_the_alignment_rotation_backs_off_a_rod_drifting_into_its_disc():
     q = st.q.copy()
     q[4] += np.pi / 2
     start = RobotState(t=0.0, q=q, qd=st.qd, object_pose=st.object_pose, object_vel=np.zeros(3))
-    c = sup._pose_now(start).centroid
+    c = sup.moves.pose_now(start).centroid
     rod = np.asarray(st.object_pose, float).copy()
     u = (c - rod[:2]) / np.linalg.norm(c - rod[:2])
     r = sup.geom.locked_radius(q, sup.layer)
     for _ in range(3):  # the rod moved along u until its gap to the disc is ε_A + 5 mm
         gap = max(0.0, float(sup.geom.object_polygon(rod).distance(Point(*c))) - r)
         rod[:2] -= (sup.cfg.control.eps_A + 0.005 - gap) * u
-    still = sup._build_align_rotation(0.0, _drifting(start, np.zeros(2), q, rod))
+    still = sup.alignment.rotation(0.0, _drifting(start, np.zeros(2), q, rod))
     assert still.name == "rotate" and still.duration > 5.0 and sup.phase is Phase.P1_ALIGNMENT
     closing = _drifting(start, 0.010 * u, q, rod)
-    m = sup._build_align_rotation(0.0, closing)
-    assert m.name == "standoff" and sup._steps[0].name == "rotate"
+    m = sup.alignment.rotation(0.0, closing)
+    assert m.name == "standoff" and sup.steps[0].name == "rotate"
     end = m.setpoint(m.duration, closing).centroid
     gap_after = float(sup.geom.object_polygon(rod).distance(Point(*end))) - r - sup.cfg.control.eps_A
     assert gap_after > 0.010 * still.duration  # from there the turn keeps ε_A at that closing speed
