@@ -163,14 +163,9 @@ class AlignmentPlanner:
         if gap >= need - dr.tolerance:
             return rotate
         back = start.centroid + (need - gap + closing * dr.lookahead + dr.margin) * away
-        if self.clearance.footprint_on_table(state.q, back):
-            self.queue.insert(0, Step(Phase.P1_ALIGNMENT, "rotate", self.rotation))
-            return self.moves.translate(t0, state, "standoff", back)
-        if dist - need < dr.tolerance:
-            self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into the disc the alignment rotation sweeps "
-                                                "and the table leaves no room to back off")
-            return Hold("abort", start, t0)
-        return rotate
+        first = self._back_off(t0, state, back, Step(Phase.P1_ALIGNMENT, "rotate", self.rotation), dist - need,
+                               "the disc the alignment rotation sweeps")
+        return rotate if first is None else first
 
     def preset_move(self, t0: float, state: RobotState) -> Maneuver:
         """The arm preset from the present joints to the grasp configuration's."""
@@ -190,20 +185,29 @@ class AlignmentPlanner:
         if gap < need - dr.tolerance:
             # back by the shortfall plus what the rod covers during this move (lookahead)
             back = self.moves.pose_now(state).centroid + (gap - need - closing * dr.lookahead - dr.margin) * n_o
-            if self.clearance.footprint_on_table(state.q, back):
-                self.queue.insert(0, Step(Phase.P1_ALIGNMENT, "preset", self.preset))
-                return self.moves.translate(t0, state, "standoff", back)
-            # No room to back off. The preset goes ahead while Γ, with its boundary layer, stays
-            # clear of the rod for the whole move (requirement (a)); only ε_A's margin is spent.
-            if dist - need < dr.tolerance:
-                self.abort(t0, Reason.NO_SAFE_PATH, "the rod drifts into Γ during the arm preset and the "
-                                                    "table leaves no room to back off")
-                return Hold("abort", self.moves.pose_now(state), t0)
+            first = self._back_off(t0, state, back, Step(Phase.P1_ALIGNMENT, "preset", self.preset), dist - need,
+                                   "Γ during the arm preset")
+            if first is not None:
+                return first
         if not self.clearance.joint_path_clear(state.q, self.goal.config.joints):
             self.abort(t0, Reason.NO_SAFE_PATH, "the arm preset's straight line in joint space brings the "
                                                 "arms closer to each other or to the base than the layer")
             return Hold("abort", self.moves.pose_now(state), t0)
         return preset
+
+    def _back_off(self, t0: float, state: RobotState, back: np.ndarray, again: Step, room: float,
+                  swept: str) -> Maneuver | None:
+        """A move the rod closes in on: a standoff to `back` first, then the move `again`. With no
+        room on the table to back off, the move goes ahead (None) while what it sweeps, with its
+        boundary layer, stays clear of the rod for the whole move (`room`, requirement (a)):
+        only ε_A's margin is spent; else the plan aborts (a Hold)."""
+        if self.clearance.footprint_on_table(state.q, back):
+            self.queue.insert(0, again)
+            return self.moves.translate(t0, state, "standoff", back)
+        if room < self.drift.tolerance:
+            self.abort(t0, Reason.NO_SAFE_PATH, f"the rod drifts into {swept} and the table leaves no room to back off")
+            return Hold("abort", self.moves.pose_now(state), t0)
+        return None
 
     # -- P2 ---------------------------------------------------------------------------------
     def approach(self, t0: float, state: RobotState) -> Maneuver:
