@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from testbed.config import with_overrides
 from testbed.loop.safety import (
     ProposedActuation,
     SafetyInputs,
@@ -507,3 +508,21 @@ def test_joint_limit_check_agrees_with_exact_c2(make, geom):
         assert s.envelope.arms_admissible(q) is exact, q
         n_out += not exact
     assert 50 < n_out < 250  # both sides sampled
+
+
+def test_the_burn_follows_the_safety_sections_tuning(cfg, geom):
+    """[safety] sets the rest threshold a burn starts above, and the braking force: a base at
+    3 mm/s is braked with stop_speed 2 mm/s, not with 4 mm/s; half the thrust margin halves the
+    burn's force on a fast base."""
+    def tripped(vc, **safety):
+        s = SafetySupervisor(with_overrides(cfg, safety=safety), geometry=geom)
+        s.step(T - 1.0, inputs(T - 1.0), ProposedActuation())
+        assert s.arm(T - 1.0)
+        return s, s.step(T, inputs(state=state(vc=vc, sup=s), estop_operator=True), ProposedActuation())
+
+    assert tripped((0.003, 0.0))[1].braking
+    s, out = tripped((0.003, 0.0), stop_speed=0.004)
+    assert not out.braking and not s.stop.burn
+    full = np.linalg.norm(tripped((0.06, 0.0))[1].wrench.force)
+    half = np.linalg.norm(tripped((0.06, 0.0), thrust_margin=0.45)[1].wrench.force)
+    assert half == pytest.approx(0.5 * full, rel=1e-9) and full == pytest.approx(0.45, abs=0.005)  # bring-up.md

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from shapely.geometry import Point
 
-from testbed.config import default_config
+from testbed.config import default_config, with_overrides
 from testbed.control.phases import Phase, Reason
 from testbed.control.supervisor import Supervisor
 from testbed.messages import GripperState, RobotState
@@ -16,9 +16,9 @@ from testbed.telemetry.payloads import setpoint_payload
 CFG = default_config()
 
 
-def _start(name: str = "default") -> tuple[Supervisor, RobotState]:
-    scen = load_scenario(name, CFG)
-    sup = Supervisor(CFG, RobotParams.from_config(CFG), np.asarray(scen.target_pose))
+def _start(name: str = "default", cfg=CFG) -> tuple[Supervisor, RobotState]:
+    scen = load_scenario(name, cfg)
+    sup = Supervisor(cfg, RobotParams.from_config(cfg), np.asarray(scen.target_pose))
     st = RobotState(t=0.0, q=scen.q0(), qd=np.zeros(7), object_pose=np.asarray(scen.object_pose),
                     object_vel=np.zeros(3))
     sup.start(0.0, st)
@@ -209,3 +209,22 @@ def test_the_alignment_rotation_backs_off_a_rod_drifting_into_its_disc():
     end = m.setpoint(m.duration, closing).centroid
     gap_after = float(sup.geom.object_polygon(rod).distance(Point(*end))) - r - sup.cfg.control.eps_A
     assert gap_after > 0.010 * still.duration  # from there the turn keeps ε_A at that closing speed
+
+
+def test_the_plans_speed_is_the_configs_fraction_of_the_limit():
+    """[control] cruise_speed_fraction: the retreat's reference moves at most that fraction of
+    limits.base_speed, and a smaller fraction makes the same retreat slower and longer."""
+    peaks, durations = [], []
+    for frac in (0.8, 0.25):
+        cfg = with_overrides(CFG, control={"cruise_speed_fraction": frac})
+        sup, st = _start("case2", cfg)
+        sup.step(0.0, st)
+        assert sup.step_name == "retreat"
+        m = sup.maneuver
+        ts = np.linspace(0.0, m.duration, 2001)
+        c = np.array([sup.setpoint(t, st).centroid for t in ts])
+        v = np.linalg.norm(np.diff(c, axis=0), axis=1) / np.diff(ts)
+        assert v.max() <= frac * cfg.limits.base_speed * (1 + 1e-9)
+        peaks.append(v.max())
+        durations.append(m.duration)
+    assert peaks[1] < peaks[0] and durations[1] > durations[0]
