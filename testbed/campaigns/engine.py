@@ -21,6 +21,7 @@ figures.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import re
 import socket
@@ -29,7 +30,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache, partial
-from multiprocessing import Pool
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -114,7 +114,11 @@ class LocalPool:
         if self.workers == 1 or len(jobs) <= 1:
             yield from map(task, jobs)
             return
-        with Pool(min(self.workers, len(jobs))) as pool:
+        # forkserver, not fork: the campaign may run in a process that already has threads
+        # (zenoh, OpenCV, MuJoCo in an xdist worker or the dashboard); a forked child would
+        # inherit their locks held and their threads gone. The server forks clean workers.
+        ctx = multiprocessing.get_context("forkserver")
+        with ctx.Pool(min(self.workers, len(jobs))) as pool:
             yield from pool.imap_unordered(task, jobs)
 
 

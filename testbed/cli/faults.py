@@ -90,6 +90,14 @@ def faults(
         err_console.print("interrupted: no matrix written", highlight=False)
         raise typer.Exit(130) from None
     doc_json = fm.matrix_doc(rows, command, time.perf_counter() - wall0, seed=seed)
+    _write_matrix(rows, doc_json, cfg, out, doc)
+    raise typer.Exit(0 if doc_json["passed"] else 1)
+
+
+def _write_matrix(rows: list[Row], doc_json: dict, cfg, out: Path, doc: Path | None) -> None:
+    """The table and the failing rows on the console; matrix.json and the markdown written."""
+    from testbed.campaigns import fault_matrix as fm  # noqa: PLC0415  keeps `testbed --help` fast
+
     console.print(fm.rich_table(rows))
     for r in rows:
         if not r.passed:
@@ -103,4 +111,3 @@ def faults(
         fail(f"{e.filename}: cannot write: {e.strerror}")
     console.print(f"written: {out / fm.MATRIX_JSON}" + (f", {doc}" if doc is not None else "")
                   + f" ({doc_json['wall_time_s']:.0f} s)", highlight=False, soft_wrap=True)
-    raise typer.Exit(0 if doc_json["passed"] else 1)

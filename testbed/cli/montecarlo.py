@@ -35,15 +35,7 @@ def montecarlo(
 ) -> None:
     """Run randomized feasible missions of all four cases; a table, plots, and failures as scenario files."""
     from testbed.campaigns.engine import EngineError, open_engine  # noqa: PLC0415  keeps `testbed --help` fast
-    from testbed.campaigns.montecarlo import (  # noqa: PLC0415
-        SUMMARY,
-        Campaign,
-        CampaignError,
-        exit_code,
-        finish,
-        run_campaign,
-        summary_table,
-    )
+    from testbed.campaigns.montecarlo import Campaign, CampaignError, exit_code, finish, run_campaign  # noqa: PLC0415
 
     if full_stack == truth:
         fail("choose exactly one of --full-stack or --truth")
@@ -69,6 +61,14 @@ def montecarlo(
         summary = finish(results, campaign, out)
     except OSError as e:
         fail(f"--out {out}: cannot write the outputs: {e.strerror}")
+    _print_summary(summary, out)
+    raise typer.Exit(exit_code(summary))
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    """The summary table, each failed run with its command, the criteria missed, the files written."""
+    from testbed.campaigns.montecarlo import SUMMARY, summary_table  # noqa: PLC0415  keeps `testbed --help` fast
+
     console.print(summary_table(summary))
     for f in summary["failures"]:
         console.print(f"FAILED {f['scenario']} (case {f['case']}): {'; '.join(f['why'])}\n  {f['command']}",
@@ -82,4 +82,3 @@ def montecarlo(
     console.print(f"written: {out / SUMMARY}, {out / 'results.jsonl'}, {len(summary['plots'])} plots"
                   + (f", {len(summary['failures'])} failure(s) in {out / 'failures'}" if summary["failures"] else ""),
                   highlight=False, soft_wrap=True)
-    raise typer.Exit(exit_code(summary))
