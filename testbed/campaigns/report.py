@@ -6,6 +6,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
@@ -40,12 +41,13 @@ def summary_table(summary: dict) -> Table:
               "", "", "0 / 0")
     for lim in LIMITS:
         v = summary[lim.summary_key]
-        t.add_row(f"{lim.short} [{lim.unit}]", _fmt(v["p50"]), _fmt(v["p99"]), _fmt(v["max"]), f"p99 ≤ {lim.shown:g}")
+        t.add_row(escape(f"{lim.short} [{lim.unit}]"), _fmt(v["p50"]), _fmt(v["p99"]), _fmt(v["max"]),
+                  f"p99 ≤ {lim.shown:g}")
     mc = summary["min_clearance_mm"]
-    t.add_row("min clearance [mm]", "", f"p1 {_fmt(mc['p1'], 1)}", f"min {_fmt(mc['min'], 1)}", "")
+    t.add_row(escape("min clearance [mm]"), "", f"p1 {_fmt(mc['p1'], 1)}", f"min {_fmt(mc['min'], 1)}", "")
     for label, key in (("gas used [N s]", "gas_Ns"), ("mission time [s]", "sim_time_s"),
                        ("wall time per run [s]", "wall_time_s")):
-        t.add_row(label, _fmt(summary[key]["p50"], 2), _fmt(summary[key]["p99"], 2), "", "")
+        t.add_row(escape(label), _fmt(summary[key]["p50"], 2), _fmt(summary[key]["p99"], 2), "", "")
     acc = summary["acceptance"]
     t.add_row("acceptance", Text("passed", style="green") if acc["passed"]
               else Text.assemble(("FAILED", "red"), ": " + ", ".join(acc["failed"])),
