@@ -42,6 +42,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "genicam": ("testbed.drivers.cameras.genicam", "GenICamCamera"),
     "video": ("testbed.drivers.cameras.files", "VideoFileSource"),
     "images": ("testbed.drivers.cameras.files", "ImageFolderSource"),
+    "playback": ("testbed.drivers.cameras.playback", "PlaybackCamera"),
 }
 
 
