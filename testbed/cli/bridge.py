@@ -51,9 +51,44 @@ def foxglove_bridge_cmd(
 ) -> None:
     """Republish testbed/<robot>/** on a Foxglove WebSocket server, with the telemetry's JSON schemas."""
     # imported when the command runs: off the CLI's start-up path
-    from testbed.telemetry.listen_guard import ListenRefused, acl_enabled, check_http
-    from testbed.telemetry.session import open_session
     from testbed.ui.foxglove_bridge import FOXGLOVE_APP, BridgeError, FoxgloveBridge
+
+    cfg, zc = _bridge_client(config, connect, user, password, host, log_time, duration, insecure_listen)
+    robot = cfg.robot.name
+    origins = (FOXGLOVE_APP, *(o.rstrip("/") for o in allow_origin or ()))
+    try:  # the server first: a taken port fails before waiting for any node
+        bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
+                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"),
+                                allowed_origins=origins,
+                                on_refused=lambda why: _say(f"refused a WebSocket client: {why}"))
+    except BridgeError as e:
+        fail(f"--port {port}: {e}")
+    stop = threading.Event()  # never set: Ctrl-C or the duration ends the wait
+    session = None
+    where = ", ".join(zc.connect)
+    end = time.monotonic() + duration if duration is not None else math.inf
+    try:
+        _say(f"Foxglove WebSocket server on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)")
+        session = _wait_for_node(zc, where, end, duration, stop)
+        bridge.subscribe(session)
+        _say(f"republishing testbed/{robot}/** from {where} (client session, multicast scouting off); "
+             "Ctrl-C to stop")
+        stop.wait(None if duration is None else max(0.0, end - time.monotonic()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+        if session is not None:
+            session.close()
+    _say(_stopped_line(bridge.stats))
+
+
+def _bridge_client(config: Path | None, connect: list[str] | None, user: str | None, password: str | None,
+                   host: str, log_time: str, duration: float | None, insecure_listen: bool):
+    """The options checked, the config loaded, the zenoh client settings, the listen check passed
+    (its warning said); (cfg, client settings). Bad input fails here, exit 2."""
+    # imported when the command runs: off the CLI's start-up path
+    from testbed.telemetry.listen_guard import ListenRefused, acl_enabled, check_http
 
     if log_time not in ("wall", "run"):
         fail(f"--log-time {log_time!r}: must be 'wall' or 'run'")
@@ -76,49 +111,33 @@ def foxglove_bridge_cmd(
         fail(str(e))
     if warning is not None:
         _say(warning)
-    robot = cfg.robot.name
-    origins = (FOXGLOVE_APP, *(o.rstrip("/") for o in allow_origin or ()))
-    try:  # the server first: a taken port fails before waiting for any node
-        bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
-                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"),
-                                allowed_origins=origins,
-                                on_refused=lambda why: _say(f"refused a WebSocket client: {why}"))
-    except BridgeError as e:
-        fail(f"--port {port}: {e}")
-    stop = threading.Event()  # never set: Ctrl-C or the duration ends the wait
-    session = None
-    where = ", ".join(zc.connect)
-    end = time.monotonic() + duration if duration is not None else math.inf
-    try:
-        _say(f"Foxglove WebSocket server on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)")
-        waited = False
-        while session is None and time.monotonic() < end:
-            try:
-                session = open_session(zc)
-            except zenoh.ZError:
-                if not waited:
-                    _say(f"waiting for a testbed node at {where} ...")
-                    waited = True
-                stop.wait(min(RETRY_S, max(0.0, end - time.monotonic())))
-            except ValueError as e:
-                fail(str(e))
-        if session is None:
-            fail(f"no testbed node reached at {where} within --duration {duration:g} s", code=1)
-        bridge.subscribe(session)
-        _say(f"republishing testbed/{robot}/** from {where} (client session, multicast scouting off); "
-             "Ctrl-C to stop")
-        stop.wait(None if duration is None else max(0.0, end - time.monotonic()))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        bridge.close()
-        if session is not None:
-            session.close()
-    st = bridge.stats
+    return cfg, zc
+
+
+def _wait_for_node(zc, where: str, end: float, duration: float | None, stop: threading.Event):
+    """A zenoh session to the node, retried every RETRY_S until `end`; fails (exit 1) past it."""
+    from testbed.telemetry.session import open_session  # off the CLI's start-up path
+
+    waited = False
+    while time.monotonic() < end:
+        try:
+            return open_session(zc)
+        except zenoh.ZError:
+            if not waited:
+                _say(f"waiting for a testbed node at {where} ...")
+                waited = True
+            stop.wait(min(RETRY_S, max(0.0, end - time.monotonic())))
+        except ValueError as e:
+            fail(str(e))
+    fail(f"no testbed node reached at {where} within --duration {duration:g} s", code=1)
+
+
+def _stopped_line(st) -> str:
+    """The closing line: what was forwarded, skipped and refused (`FoxgloveBridge.stats`)."""
     skipped = ", ".join(f"{n} {why}" for why, n in sorted(st.malformed.items()))
-    _say(f"bridge stopped: {st.forwarded} messages on {len(st.per_channel)} channels"
-         + (f"; skipped {st.skipped} malformed ({skipped})" if st.skipped else "")
-         + (f"; refused {st.refused} WebSocket client(s) for their Origin" if st.refused else ""))
+    return (f"bridge stopped: {st.forwarded} messages on {len(st.per_channel)} channels"
+            + (f"; skipped {st.skipped} malformed ({skipped})" if st.skipped else "")
+            + (f"; refused {st.refused} WebSocket client(s) for their Origin" if st.refused else ""))
 
 
 @app.command("report")

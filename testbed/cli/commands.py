@@ -10,6 +10,7 @@ from testbed.cli import (  # noqa: F401
     drives,
     faults,
     montecarlo,
+    motion,
     replay,
     run,
     sim,

@@ -1,5 +1,5 @@
-"""Bring-up commands for the joint drives: `testbed drives scan|sdo|configure|monitor|fault-reset`,
-`testbed home`, `testbed jog`.
+"""Bring-up commands for the joint drives: `testbed drives scan|sdo|configure|monitor|fault-reset`
+(`testbed home` and `testbed jog`, which move the axes, are in testbed.cli.motion).
 
 Each takes `--config` (the lab's TOML), `--json PATH` (what it found, for the lab's records),
 `--can-log` and `--mock` (the mock's drives on python-can's virtual bus, so every command can
@@ -10,8 +10,6 @@ homing, a faulted drive).
 
 from __future__ import annotations
 
-import math
-import sys
 from pathlib import Path
 
 import typer
@@ -39,14 +37,14 @@ def _int(text: str, what: str) -> int:
         raise  # unreachable: fail exits
 
 
-def _joint(name: str) -> str:
+def joint_name(name: str) -> str:
     if name not in JOINT_NAMES:
         fail(f"joint {name!r}: expected one of {', '.join(JOINT_NAMES)}")
     return name
 
 
-def _bench(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bool = False,
-           mock_homed: bool = False, mock_faults: list[str] | None = None):
+def bench_or_fail(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bool = False,
+              mock_homed: bool = False, mock_faults: list[str] | None = None):
     """The bench, or a one-line failure naming the interface."""
     # imported when the command runs: off the CLI's start-up path
     import can
@@ -66,11 +64,11 @@ def _bench(cfg: TestbedConfig, mock: bool, can_log: Path | None, *, realtime: bo
             bench.close()
             fail("--mock-fault needs --mock")
         joint, _, code = spec.partition(":")
-        bench.mock.faults.drive_fault(_joint(joint), _int(code or "0x2310", "--mock-fault code"))
+        bench.mock.faults.drive_fault(joint_name(joint), _int(code or "0x2310", "--mock-fault code"))
     return bench
 
 
-def _start(bench, **kw) -> None:
+def start_bench(bench, **kw) -> None:
     # imported when the command runs: off the CLI's start-up path
     from testbed.drivers.cia402 import DriveStartError
 
@@ -93,7 +91,7 @@ def scan(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_l
     from testbed.drivers import bringup
 
     cfg = load_or_fail(config)
-    bench = _bench(cfg, mock, can_log)
+    bench = bench_or_fail(cfg, mock, can_log)
     try:
         rep = bringup.scan(bench.nodes, bench.wait, peer=bench.peer, all_ids=all_ids,
                            listen=listen if listen is not None else 1.5 * cfg.drive_timing.heartbeat_period)
@@ -156,7 +154,7 @@ def sdo(action: str = typer.Argument(..., help="read or write"),
     cfg = load_or_fail(config)
     node_id = next((d.node_id for d in cfg.drives if d.joint == node), None) or _int(node, "NODE")
     idx, sb = _int(index, "INDEX"), _int(sub, "SUB")
-    bench = _bench(cfg, mock, can_log)
+    bench = bench_or_fail(cfg, mock, can_log)
     drives = bench.nodes.drives
     configured = next((d for d in drives.drives if d.node_id == node_id), None)
     var = find_variable(configured.dic, idx, sb) if configured is not None else None
@@ -225,15 +223,15 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
 
     cfg = load_or_fail(config)
     if joint is not None:
-        _joint(joint)
+        joint_name(joint)
     if dry_run:
         try:
             plans = dry_run_plans(cfg)
         except DictionaryError as e:
             fail(str(e))
     else:
-        bench = _bench(cfg, mock, can_log)
-        _start(bench, enable=False, require_homed=False)
+        bench = bench_or_fail(cfg, mock, can_log)
+        start_bench(bench, enable=False, require_homed=False)
         plans = [(d.plan, d.dic, []) for d in bench.nodes.drives.drives]
         log = bench.close()
     doc = {"dry_run": dry_run, "drives": []}
@@ -242,27 +240,9 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
         d = cfg.drive_for(plan.joint)
         if joint is not None and d.joint != joint:
             continue
-        rows = [s for s in plan.steps if pdo or s.source != "PDO mapping"]
-        t = Table(title=f"{d.joint} (node {d.node_id}): {plan.source}; rated torque {plan.scaling.rated_torque:g} N m"
-                        f" at the joint")
-        for col in ("step", "object", "name", "value", "from"):
-            t.add_column(col)
-        for s in rows:
-            t.add_row(s.kind, s.where, plan.name(dic, s), _value(s.value), s.source)
-        console.print(t)
-        for s in plan.skipped:
-            console.print(f"  skipped (drives skip): {s.where} {plan.name(dic, s)} = {s.value}", highlight=False)
-        for note in plan.notes:
-            console.print(f"  note: {note}", highlight=False, markup=False, soft_wrap=True)
-        for p in problems:
-            console.print(f"problem: {p}", highlight=False, markup=False, soft_wrap=True)
+        _print_plan(d, plan, dic, problems, pdo)
         n_problems += len(problems)
-        doc["drives"].append({"joint": d.joint, "node_id": d.node_id, "dictionary": plan.source,
-                              "rated_torque_Nm": plan.scaling.rated_torque,
-                              "steps": [{"kind": s.kind, "index": s.index, "subindex": s.sub, "value": s.value,
-                                         "name": plan.name(dic, s), "from": s.source} for s in plan.steps],
-                              "skipped": [{"index": s.index, "subindex": s.sub} for s in plan.skipped],
-                              "notes": plan.notes, "problems": problems})
+        doc["drives"].append(_plan_record(d, plan, dic, problems))
     writes = sum(1 for e in doc["drives"] for s in e["steps"] if s["kind"] == "write")
     if dry_run:
         console.print(f"dry run: {writes} SDO writes on {len(doc['drives'])} drive(s), nothing sent"
@@ -273,6 +253,34 @@ def configure(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, 
     write_json(json_path, doc)
     if n_problems:
         raise typer.Exit(1)
+
+
+def _print_plan(d, plan, dic, problems: list[str], pdo: bool) -> None:
+    """One drive's start-up plan as a table (PDO mapping writes with --pdo), its skips, notes, problems."""
+    rows = [s for s in plan.steps if pdo or s.source != "PDO mapping"]
+    t = Table(title=f"{d.joint} (node {d.node_id}): {plan.source}; rated torque {plan.scaling.rated_torque:g} N m"
+                    f" at the joint")
+    for col in ("step", "object", "name", "value", "from"):
+        t.add_column(col)
+    for s in rows:
+        t.add_row(s.kind, s.where, plan.name(dic, s), _value(s.value), s.source)
+    console.print(t)
+    for s in plan.skipped:
+        console.print(f"  skipped (drives skip): {s.where} {plan.name(dic, s)} = {s.value}", highlight=False)
+    for note in plan.notes:
+        console.print(f"  note: {note}", highlight=False, markup=False, soft_wrap=True)
+    for p in problems:
+        console.print(f"problem: {p}", highlight=False, markup=False, soft_wrap=True)
+
+
+def _plan_record(d, plan, dic, problems: list[str]) -> dict:
+    """One drive's start-up plan for --json."""
+    return {"joint": d.joint, "node_id": d.node_id, "dictionary": plan.source,
+            "rated_torque_Nm": plan.scaling.rated_torque,
+            "steps": [{"kind": s.kind, "index": s.index, "subindex": s.sub, "value": s.value,
+                       "name": plan.name(dic, s), "from": s.source} for s in plan.steps],
+            "skipped": [{"index": s.index, "subindex": s.sub} for s in plan.skipped],
+            "notes": plan.notes, "problems": problems}
 
 
 # -- monitor --------------------------------------------------------------------------------------
@@ -286,8 +294,8 @@ def monitor(config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, ca
     from testbed.drivers import bringup
 
     cfg = load_or_fail(config)
-    bench = _bench(cfg, mock, can_log, realtime=duration is None, mock_homed=True)
-    _start(bench, enable=False, require_homed=False)
+    bench = bench_or_fail(cfg, mock, can_log, realtime=duration is None, mock_homed=True)
+    start_bench(bench, enable=False, require_homed=False)
     io = bench.io
     t0 = io.now()
     rows: list[dict] = []
@@ -341,8 +349,8 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
 
     cfg = load_or_fail(config)
     if joint is not None:
-        _joint(joint)
-    bench = _bench(cfg, mock, can_log, mock_faults=mock_fault)
+        joint_name(joint)
+    bench = bench_or_fail(cfg, mock, can_log, mock_faults=mock_fault)
     drives = bench.nodes.drives
     out = []
     # imported when the command runs: off the CLI's start-up path
@@ -382,121 +390,3 @@ def fault_reset(joint: str = typer.Argument(None, help="only this joint (default
         err_console.print(f"still in FAULT after the reset: {', '.join(still)} (the cause persists)",
                           highlight=False)
         raise typer.Exit(1)
-
-
-# -- home -----------------------------------------------------------------------------------------
-@app.command("home")
-def home(joint: str = typer.Argument(None, help="the joint (default: every incremental axis)"),
-         at: float = typer.Option(None, "--at", help="manual zero: the joint's angle now, deg "
-                                                     "(default homing.offset)"),
-         config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_log: Path = CAN_LOG):
-    """Home the incremental axes with their configured method (CiA 402 homing mode 6), or check an
-    absolute encoder against its window."""
-    # imported when the command runs: off the CLI's start-up path
-    from testbed.drivers import bringup
-    from testbed.drivers.drive_setup import INCREMENTAL, homing_window
-
-    cfg = load_or_fail(config)
-    joints = [_joint(joint)] if joint is not None else [d.joint for d in cfg.drives]
-    incremental = [j for j in joints if cfg.drive_for(j).homing.mode in INCREMENTAL]
-    if at is not None and len(incremental) != 1:
-        fail("--at names one joint's angle: give the JOINT (an incremental axis)")
-    offsets = {j: math.radians(at) for j in incremental} if at is not None else None
-    bench = _bench(cfg, mock, can_log)
-    _start(bench, require_homed=False, homing_offsets=offsets, enable=bool(incremental))
-    out = []
-    if incremental and not bringup.wait_enabled(bench.io):
-        bench.close()
-        fail("the drives did not enable within 1 s", code=1)
-    results = {r.joint: r for r in bringup.home(bench.io, incremental)}
-    m = bringup.fresh_sample(bench.io)
-    bench.close()
-    ok = True
-    for j in joints:
-        d = cfg.drive_for(j)
-        k = JOINT_NAMES.index(j)
-        if j in results:
-            r = results[j]
-            method = d.homing.method if d.homing.mode == "drive" else 37
-            line = f"{j} (node {d.node_id}): homing {r.state} (method {method}), now at {math.degrees(r.angle):.3f}°"
-            ok &= r.state == "done"
-            out.append({"joint": j, "mode": d.homing.mode, "state": r.state, "angle_deg": math.degrees(r.angle),
-                        "detail": r.detail})
-        else:
-            q = float(m.joints.position[k])
-            lo, hi = homing_window(cfg, d)
-            inside = lo <= q <= hi
-            ok &= inside
-            line = (f"{j} (node {d.node_id}): absolute encoder at {math.degrees(q):.3f}°, "
-                    + ("inside" if inside else "OUTSIDE") + f" its window [{math.degrees(lo):.1f}°, "
-                    f"{math.degrees(hi):.1f}°]")
-            out.append({"joint": j, "mode": "absolute", "state": "inside" if inside else "outside",
-                        "angle_deg": math.degrees(q)})
-        console.print(line + (f": {results[j].detail}" if j in results and results[j].detail else ""),
-                      highlight=False, markup=False, soft_wrap=True)
-    write_json(json_path, {"joints": out})
-    if not ok:
-        raise typer.Exit(1)
-
-
-# -- jog ------------------------------------------------------------------------------------------
-@app.command("jog")
-def jog(joint: str = typer.Argument(..., help="the joint to move"),
-        torque: float = typer.Option(None, "--torque", help="N m at the joint, while the deadman is held"),
-        position: float = typer.Option(None, "--position", help="deg to move by (CSP), while the deadman "
-                                                                 "is held"),
-        speed: float = typer.Option(10.0, "--speed", help="deg/s of a --position move"),
-        for_s: float = typer.Option(None, "--for", help="s: the command stops after this (a deadman "
-                                                        "without a terminal)"),
-        config: Path = CONFIG, json_path: Path = JSON, mock: bool = MOCK, can_log: Path = CAN_LOG):
-    """Move one joint by a torque or an angle, only while the deadman is held (the space bar, in a
-    terminal) and at most --for seconds; the motion stops when either stops. Soft limits from the
-    config, the drive-side limits (0x607D, 0x6080, 0x6072) active."""
-    # imported when the command runs: off the CLI's start-up path
-    from testbed.drivers import bringup
-
-    _joint(joint)
-    if (torque is None) == (position is None):
-        fail("give --torque NM or --position DEG (one of them)")
-    interactive = sys.stdin.isatty()
-    if not interactive and for_s is None:
-        fail("jog needs a deadman: run it in a terminal (hold the space bar) or give --for SECONDS")
-    if speed <= 0:
-        fail(f"--speed {speed}: must be > 0")
-    cfg = load_or_fail(config)
-    bench = _bench(cfg, mock, can_log, realtime=interactive or for_s is None, mock_homed=True)
-    _start(bench, require_homed=position is not None)
-    if not bringup.wait_enabled(bench.io):
-        bench.close()
-        fail("the drives did not enable within 1 s", code=1)
-    t0 = bench.io.now()
-    deadman = _deadman(interactive, t0, for_s)
-    try:
-        res = bringup.jog(bench.io, joint, deadman, torque=torque,
-                          position=None if position is None else math.radians(position),
-                          speed=math.radians(speed))
-    finally:
-        getattr(deadman, "close", lambda: None)()
-        bench.close()
-    lat = res.stop_latency
-    console.print(f"{joint}: {res.reason}; moved {math.degrees(res.moved):+.3f}° (from {math.degrees(res.start):.3f}° "
-                  f"to {math.degrees(res.end):.3f}°)"
-                  + (f"; at rest {lat * 1e3:.0f} ms after the {'deadman' if res.reason == 'deadman' else 'stop'}"
-                     if lat is not None else ""), highlight=False, soft_wrap=True)
-    write_json(json_path, res.as_dict())
-    if res.reason == "fault":
-        raise typer.Exit(1)
-
-
-def _deadman(interactive: bool, t0: float, for_s: float | None):
-    # imported when the command runs: off the CLI's start-up path
-    from testbed.drivers.bringup import ScriptedDeadman
-
-    until = ScriptedDeadman(t0 + for_s if for_s is not None else math.inf)
-    if not interactive:
-        return until
-    # imported when the command runs: off the CLI's start-up path
-    from testbed.cli.keys import KeyDeadman
-
-    err_console.print("hold the space bar to move; let go to stop", highlight=False)
-    return KeyDeadman(until)

@@ -43,11 +43,13 @@ calibrate_app = typer.Typer(no_args_is_help=True, add_completion=False,
 app.add_typer(calibrate_app, name="calibrate")
 
 
-def _check_dictionary(name: str) -> None:
+def _check_dictionary(name: str) -> str:
+    """The marker dictionary's name, or a one-line failure for one OpenCV does not know."""
     try:
         dictionary_by_name(name)
     except ValueError as e:
         fail(str(e))
+    return name
 
 
 def _read_images(paths: list[Path]) -> list[tuple[str, np.ndarray | None]]:
@@ -159,6 +161,12 @@ def _write_annotated(path: Path, image: np.ndarray, result, cfg, cam) -> None:
     tmp.replace(path)
 
 
+def _show(path: Path | None, frame, result, cfg, cam) -> None:
+    """--show: the frame annotated into `path` (nothing without --show or an image)."""
+    if path is not None and frame.image is not None:
+        _write_annotated(path, frame.image, result, cfg, cam)
+
+
 def _vision_node(cfg, connect: str | None):
     """The vision node's telemetry: observations only, liveliness testbed/<robot>/alive/vision."""
     # imported when the command runs: off the CLI's start-up path
@@ -174,6 +182,39 @@ def _vision_node(cfg, connect: str | None):
     except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
         fail(f"zenoh: {e}")
     return Telemetry(session, cfg, node="vision", rates={"vision/observations": EVERY})
+
+
+def _source_spec(source: str | None, mock: bool, publish: bool) -> str:
+    """The --source to open (--mock: the mock camera), or a one-line failure."""
+    if mock:
+        source = "mock"
+    if source is None:
+        fail("give --source SPEC (or --mock for the mock camera)")
+    if source == "zenoh" and not publish:
+        fail("--source zenoh (the mock's frames from `testbed sim --vision remote`) goes with --publish")
+    return source
+
+
+class _Published:
+    """The vision node's outputs on zenoh: each frame's result and its observations."""
+
+    def __init__(self, tel, cfg):
+        # imported when the command runs: off the CLI's start-up path
+        from testbed.backends.remote_vision import RESULTS
+
+        self.tel = tel
+        self.results = tel.session.declare_publisher(key(cfg.robot.name, RESULTS))
+
+    def put(self, frame, result) -> None:
+        # the capture time travels in the payloads
+        self.results.put(encode(vision_result_payload(result, frame.t_available or frame.t)))
+        for o in result.observations:
+            self.tel.publish("vision/observations", observation_payload(o))
+
+    def close(self) -> None:
+        self.results.undeclare()
+        self.tel.close()
+        self.tel.session.close()
 
 
 @app.command("vision")
@@ -200,15 +241,47 @@ def vision_cmd(
 ) -> None:
     """Run the vision pipeline on a camera, a video, an image or a folder of images."""
     cfg = load_or_fail(config)
-    if mock:
-        source = "mock"
-    if source is None:
-        fail("give --source SPEC (or --mock for the mock camera)")
-    if source == "zenoh" and not publish:
-        fail("--source zenoh (the mock's frames from `testbed sim --vision remote`) goes with --publish")
+    source = _source_spec(source, mock, publish)
     tel = _vision_node(cfg, connect) if publish else None
-    name = dictionary or cfg.markers.dictionary
-    _check_dictionary(name)
+    name = _check_dictionary(dictionary or cfg.markers.dictionary)
+    cam = _camera(cfg, config, intrinsics, extrinsics)
+    # imported when the command runs: testbed.cli.camera imports this module
+    from testbed.cli.camera import open_cli_camera
+
+    try:  # the camera as `testbed run` opens it: same code, same config
+        src = _zenoh_source(tel, cfg) if source == "zenoh" else open_cli_camera(source, False, cfg, fps=fps)
+    except CalibrationFileError as e:
+        fail(str(e))
+    pipeline, n = None, 0
+    out = _Published(tel, cfg) if tel is not None else None
+    try:
+        while not frames or n < frames:
+            frame = src.read()
+            if frame is None:
+                if src.exhausted:
+                    break
+                time.sleep(0.001)  # a live camera between frames (the CLI, not the control loop)
+                continue
+            if pipeline is None:
+                pipeline = _pipeline(cfg, cam, name, frame)
+            result = pipeline.process(frame)
+            n += 1
+            _show(show, frame, result, cfg, cam)
+            if out is not None:
+                out.put(frame, result)
+            _print_frame(frame.source or source, result, as_json)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        src.close()
+        if out is not None:
+            out.close()
+    if not as_json:
+        _print_rejected(pipeline)
+
+
+def _camera(cfg, config: Path | None, intrinsics: Path | None, extrinsics: Path | None):
+    """The camera model of the config, with --intrinsics / --extrinsics over it."""
     try:
         cam = camera_model(cfg, config.parent if config else None)
         if intrinsics is not None:
@@ -219,67 +292,43 @@ def vision_cmd(
             cam = cam.replace(R=R, t=t)
     except CalibrationFileError as e:
         fail(str(e))
-    try:
-        if source == "zenoh":
-            # imported when the command runs: off the CLI's start-up path
-            from testbed.backends.remote_vision import ZenohFrameSource
+    return cam
 
-            src: FrameSource = ZenohFrameSource(tel.session, cfg.robot.name)
-        else:  # the camera as `testbed run` opens it: same code, same config
-            # imported when the command runs: off the CLI's start-up path
-            from testbed.cli.camera import open_cli_camera
 
-            src = open_cli_camera(source, False, cfg, fps=fps)
-    except CalibrationFileError as e:
-        fail(str(e))
-    pipeline = None
-    n = 0
-    if tel is not None:
-        # imported when the command runs: off the CLI's start-up path
-        from testbed.backends.remote_vision import RESULTS
+def _zenoh_source(tel, cfg) -> FrameSource:
+    """The mock's frames over zenoh (`testbed sim --vision remote`)."""
+    # imported when the command runs: off the CLI's start-up path
+    from testbed.backends.remote_vision import ZenohFrameSource
 
-        results = tel.session.declare_publisher(key(cfg.robot.name, RESULTS))
-    try:
-        while not frames or n < frames:
-            frame = src.read()
-            if frame is None:
-                if src.exhausted:
-                    break
-                time.sleep(0.001)  # a live camera between frames (the CLI, not the control loop)
-                continue
-            if pipeline is None:
-                pipeline = VisionPipeline(cfg, cam, dictionary=name)
-                img = frame.image
-                if img is not None and img.ndim >= 2 and (img.shape[1], img.shape[0]) != cam.size:
-                    err_console.print(f"note: {img.shape[1]}x{img.shape[0]} images are not the configured "
-                                      f"camera's {cam.size[0]}x{cam.size[1]}: markers only, no "
-                                      f"observations (give --intrinsics and --extrinsics)", highlight=False)
-                    pipeline = _MarkersOnly(name)
-            result = pipeline.process(frame)
-            n += 1
-            if show is not None and frame.image is not None:
-                _write_annotated(show, frame.image, result, cfg, cam)
-            if tel is not None:  # the capture time travels in the payloads
-                results.put(encode(vision_result_payload(result, frame.t_available or frame.t)))
-                for o in result.observations:
-                    tel.publish("vision/observations", observation_payload(o))
-            if as_json:
-                sys.stdout.write(_frame_json(frame.source or source, result) + "\n")
-                sys.stdout.flush()
-            else:
-                ids = [m.id for m in result.markers]
-                obs = ", ".join(f"{o.body} ({o.pose[0]:+.4f}, {o.pose[1]:+.4f}) m {np.degrees(o.pose[2]):+.3f}°"
-                                for o in result.observations if hasattr(o, "body"))
-                console.print(f"frame {result.frame} t={result.t:.3f} s markers {ids} "
-                              f"{obs or ''}{' ' + result.reason if result.reason else ''}", highlight=False)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        src.close()
-        if tel is not None:
-            results.undeclare()
-            tel.close()
-            tel.session.close()
+    return ZenohFrameSource(tel.session, cfg.robot.name)
+
+
+def _pipeline(cfg, cam, name: str, frame):
+    """The pipeline for the source's frames: markers only when its images are not the camera's size."""
+    img = frame.image
+    if img is not None and img.ndim >= 2 and (img.shape[1], img.shape[0]) != cam.size:
+        err_console.print(f"note: {img.shape[1]}x{img.shape[0]} images are not the configured "
+                          f"camera's {cam.size[0]}x{cam.size[1]}: markers only, no "
+                          f"observations (give --intrinsics and --extrinsics)", highlight=False)
+        return _MarkersOnly(name)
+    return VisionPipeline(cfg, cam, dictionary=name)
+
+
+def _print_frame(source: str, result, as_json: bool) -> None:
+    """One frame's result: a JSON line on stdout, or a line of markers and poses."""
+    if as_json:
+        sys.stdout.write(_frame_json(source, result) + "\n")
+        sys.stdout.flush()
+        return
+    ids = [m.id for m in result.markers]
+    obs = ", ".join(f"{o.body} ({o.pose[0]:+.4f}, {o.pose[1]:+.4f}) m {np.degrees(o.pose[2]):+.3f}°"
+                    for o in result.observations if hasattr(o, "body"))
+    console.print(f"frame {result.frame} t={result.t:.3f} s markers {ids} "
+                  f"{obs or ''}{' ' + result.reason if result.reason else ''}", highlight=False)
+
+
+def _print_rejected(pipeline) -> None:
+    """What the pipeline rejected, by reason (none printed when it rejected nothing)."""
     counters = getattr(pipeline, "counters", None)
-    if counters and not as_json:
+    if counters:
         console.print("rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(counters.items())))
