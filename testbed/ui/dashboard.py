@@ -13,7 +13,9 @@ and pushes the telemetry to it with Server-Sent Events:
     POST /api/logout
     POST /api/cmd/<name>   start | abort | estop | target: the node's reply {"command", "accepted", "reason"}
 
-The HTTP side is testbed.ui.dashboard_http; the roles shown come from testbed.ui.acl_roles.
+The HTTP side is testbed.ui.dashboard_http; the logins testbed.ui.dashboard_logins (the roles
+shown come from testbed.ui.acl_roles); the view of each sample and the payload checks
+testbed.ui.dashboard_view; the pages' queues and the run so far testbed.ui.dashboard_feed.
 Only the dashboard's own page commands (testbed.ui.same_origin): every request's Host must
 name this server; the POSTs need the page's Origin, a JSON body and the CSRF token the
 page was served with. A refusal is 403 {"error": reason}, counted in /api/stats, and never
@@ -38,212 +40,58 @@ session opened per login with the user's credentials; zenoh's ACL on the node de
 from __future__ import annotations
 
 import json
-import math
-import secrets
 import threading
 import time
-from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.server import ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
-from testbed.model.geometry import RobotGeometry
-from testbed.telemetry.client import query_json, send_command
+from testbed.telemetry.client import send_command
 from testbed.telemetry.commands import COMMANDS, CommandReply, refuse
 from testbed.telemetry.keys import TOPICS, alive_key, key
 from testbed.telemetry.listen_guard import ListenRefused, check_http
 from testbed.telemetry.session import lab_config_path, open_session
 from testbed.ui.acl_roles import command_role
+from testbed.ui.dashboard_feed import CLIENT_QUEUE, Client, RunMemory, Stats
 from testbed.ui.dashboard_http import BadRequest, DashboardHandler, DashboardServer, parse_body
+from testbed.ui.dashboard_logins import NO_LOGIN, Logins
+from testbed.ui.dashboard_status import StatusPoller
+from testbed.ui.dashboard_view import ViewGeometry, check_payload, vector
 from testbed.ui.same_origin import CSRF_HEADER, Refusal, SameOrigin
 
 # Topics the page shows; the others are only counted (their rates are in the stats item).
 FORWARDED = ("state", "truth", "control/phase", "control/setpoint", "control/errors", "health", "events")
 RING = 4096  # samples waiting in zenoh for the pump (a few seconds of every topic at 10x)
-CLIENT_QUEUE = 256  # batches waiting for one page (several seconds); then the oldest go
-WINDOW_S = 60.0  # s of run time the page plots and the snapshot keeps
-EVENTS_KEPT = 200
-PHASES_KEPT = 500
-MAX_LOGINS = 16
 COMMAND_TIMEOUT = 2.0  # s to wait for the node's reply
-RESTART_JUMP = 1.0  # s: a state t this far behind the last one is a new run (or a replay)
 
 
 class DashboardError(Exception):
     """The dashboard cannot start; the message is one line saying why."""
 
 
-# -- geometry: the view of a state sample ------------------------------------------------
-def _vector(value: object, n: int, name: str) -> np.ndarray:
-    """`n` numbers (null -> NaN, as the schemas allow) or ValueError naming the field."""
-    if not isinstance(value, list) or len(value) != n:
-        raise ValueError(f"{name} must be a list of {n} numbers")
-    out = []
-    for v in value:
-        if v is None:
-            out.append(math.nan)
-        elif isinstance(v, bool) or not isinstance(v, int | float):
-            raise ValueError(f"{name} must be a list of {n} numbers")
-        else:
-            out.append(float(v))
-    return np.array(out)
-
-
-class ViewGeometry:
-    """Table-frame points of everything the page draws, from the testbed's model."""
-
-    def __init__(self, cfg: TestbedConfig):
-        self.cfg = cfg
-        self.geom = RobotGeometry(cfg)
-        self.model = self.geom.model
-        p = self.model.params
-        # the gripper is the last `grippers.length` of link 2 (RobotGeometry's tip)
-        self.tips = (min(self.geom.tip_length, p.l2) / p.l2, min(self.geom.tip_length, p.l2p) / p.l2p)
-
-    def state_view(self, q: np.ndarray, object_pose: np.ndarray) -> dict | None:
-        """joints (6,2: O, elbow1, EE1, O', elbow1', EE2), base outline (4,2), centroid,
-        grippers (2 segments: jaw root, end-effector), rod corners (4,2); None if q is not finite."""
-        if not np.all(np.isfinite(q)):
-            return None
-        P = self.model.joint_points(q)
-        grippers = [[P[e] + (P[el] - P[e]) * f, P[e]] for (el, e), f in zip(((1, 2), (4, 5)), self.tips, strict=True)]
-        view = {"joints": P.tolist(), "base": self.geom.base_vertices(q).tolist(),
-                "centroid": self.geom.centroid(q).tolist(), "grippers": np.array(grippers).tolist()}
-        view["rod"] = self.rod(object_pose) if np.all(np.isfinite(object_pose)) else None
-        return view
-
-    def planned_path(self, maneuver: Mapping, state: Mapping | None) -> list | None:
-        """The planned straight line of the base centroid, [start, goal] (table frame).
-
-        A maneuver whose goal tracks the object (the P2 approach reports its start as its
-        end pose) ends where both end-effectors sit on their gripping points: the
-        centroid moved by the mean remaining offset, from the latest estimate."""
-        a = _vector(maneuver.get("start"), 3, "maneuver.start")[:2]
-        b = _vector(maneuver.get("goal"), 3, "maneuver.goal")[:2]
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-            return None
-        if np.hypot(*(b - a)) < 1e-6 and state is not None and not state.get("grasped"):
-            q = _vector(state["q"], 7, "q")
-            obj = _vector(state["object_pose"], 3, "object_pose")
-            if np.all(np.isfinite(q)) and np.all(np.isfinite(obj)):
-                ee = self.model.joint_points(q)[[2, 5]]
-                b = self.geom.centroid(q) + np.mean(self.geom.grip_points(obj) - ee, axis=0)
-        return [a.tolist(), b.tolist()]
-
-    def rod(self, pose) -> list:
-        return self.geom.object_vertices(np.asarray(pose, float)).tolist()
-
-    def config(self, robot: str, lab: bool, target: list | None) -> dict:
-        """What /api/config gives the page (SI units, table frame)."""
-        cfg, g = self.cfg, self.geom
-        return {
-            "robot": robot, "lab": lab, "window_s": WINDOW_S,
-            "table": {"size": list(cfg.table.size), "keep_out": cfg.table.keep_out},
-            "base": {"outline_body": g.base_body.tolist(), "centroid_body": g.centroid_body.tolist()},
-            "links": {"link_radius": g.link_radius, "joint_radius": g.joint_radius},
-            "gripper_length": cfg.grippers.length,
-            "rod": {"length": cfg.object.length, "width": cfg.object.width,
-                    "grip_points_body": [list(p) for p in cfg.object.gripping_points]},
-            "boundary_layer": cfg.control.boundary_layer,
-            "limits": {"base_speed": cfg.limits.base_speed, "approach_speed": cfg.limits.approach_speed},
-            "rates": {"state": cfg.rates.telemetry_state, "health": cfg.rates.telemetry_health},
-            "target": target, "target_rod": self.rod(target) if target is not None else None,
-        }
-
-
-# -- payload checks ------------------------------------------------------------------------
-def check_payload(rel: str, p: object) -> None:
-    """ValueError saying what is wrong with a payload on testbed/<robot>/<rel> (what the page
-    relies on; the full JSON Schemas are the publishers' contract, tested there)."""
-    if not isinstance(p, dict):
-        raise ValueError("not a JSON object")
-    if p.get("schema") not in TOPICS[rel]:
-        raise ValueError(f"schema {p.get('schema')!r} is not one of {', '.join(TOPICS[rel])}")
-    t = p.get("t")
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
-        raise ValueError("t must be a finite number")
-    if rel in ("state", "truth"):
-        _vector(p.get("q"), 7, "q")
-        _vector(p.get("object_pose"), 3, "object_pose")
-    elif rel == "control/errors":
-        e = p.get("errors")
-        if not isinstance(e, dict) or any(v is not None and (isinstance(v, bool) or not isinstance(v, int | float))
-                                          for v in e.values()):
-            raise ValueError("errors must be an object of numbers")
-    elif rel == "control/phase":
-        if not all(isinstance(p.get(k), str) for k in ("phase", "step", "reason")):
-            raise ValueError("phase, step and reason must be strings")
-    elif rel == "control/setpoint":
-        m = p.get("maneuver")
-        if m is not None:
-            if not isinstance(m, dict):
-                raise ValueError("maneuver must be an object")
-            _vector(m.get("start"), 3, "maneuver.start")
-            _vector(m.get("goal"), 3, "maneuver.goal")
-    elif rel == "events":
-        if not isinstance(p.get("kind"), str) or not isinstance(p.get("reason"), str):
-            raise ValueError("kind and reason must be strings")
-    elif rel == "health":
-        if not isinstance(p.get("checks", {}), dict) or not isinstance(p.get("loop", {}), dict):
-            raise ValueError("loop and checks must be objects")
-
-
-# -- pages ---------------------------------------------------------------------------------
-class Client:
-    """One page's SSE stream: a bounded queue of encoded batches (oldest dropped)."""
-
-    def __init__(self, maxlen: int = CLIENT_QUEUE):
-        self._q: deque[bytes] = deque(maxlen=maxlen)
-        self._lock = threading.Lock()
-        self.ready = threading.Event()
-        self.dropped = 0
-        self.resync = False  # batches were lost: send a snapshot before the next ones
-        self.closed = False
-
-    def put(self, chunk: bytes) -> None:
-        with self._lock:
-            if len(self._q) == self._q.maxlen:
-                self.dropped += 1
-                self.resync = True
-            self._q.append(chunk)
-        self.ready.set()
-
-    def take(self) -> tuple[list[bytes], bool]:
-        with self._lock:
-            out, resync = list(self._q), self.resync
-            self._q.clear()
-            self.resync = False
-            self.ready.clear()
-        return out, resync
-
-
-@dataclass
-class Login:
-    user: str
-    role: str
-    session: zenoh.Session
-
-
-@dataclass
-class Stats:
-    received: int = 0
-    forwarded: int = 0
-    malformed: int = 0
-    last_malformed: str = ""
-    per_key: dict[str, int] = field(default_factory=dict)
-    batches: int = 0
-    pump_errors: int = 0
-    refused: int = 0  # requests refused 403 by the same-origin checks
-    refused_by: dict[str, int] = field(default_factory=dict)  # Refusal.kind -> requests
-    last_refused: str = ""
+def _access(zc, connect: list[str] | None, lab: bool | None, acl_file: str | Path | None):
+    """(endpoints, lab, acl file, its text): where the node is and whether the lab config
+    (an ACL file) applies; DashboardError when there is no endpoint or the ACL cannot be read."""
+    endpoints = list(connect or zc.connect or zc.listen)
+    if not endpoints:
+        raise DashboardError("no endpoint to connect to: give --connect tcp/HOST:PORT or set zenoh.connect")
+    acl_file = acl_file or zc.acl_file
+    lab = bool(lab) or acl_file is not None
+    if lab and acl_file is None:
+        acl_file = lab_config_path()
+    acl_text = ""
+    if lab:
+        try:
+            acl_text = Path(acl_file).read_text(encoding="utf-8")
+        except OSError as e:
+            raise DashboardError(f"zenoh.acl_file: cannot read {acl_file}: {e.strerror}") from None
+    return endpoints, lab, acl_file, acl_text
 
 
 class Dashboard:
@@ -257,22 +105,11 @@ class Dashboard:
         self.cfg = cfg
         self.robot = robot or cfg.robot.name
         zc = cfg.zenoh
-        self.endpoints = list(connect or zc.connect or zc.listen)
-        if not self.endpoints:
-            raise DashboardError("no endpoint to connect to: give --connect tcp/HOST:PORT or set zenoh.connect")
-        self.acl_file = acl_file or zc.acl_file
-        self.lab = bool(lab) or self.acl_file is not None
-        if self.lab and self.acl_file is None:
-            self.acl_file = lab_config_path()
-        self._acl_text = ""
-        if self.lab:
-            try:
-                self._acl_text = Path(self.acl_file).read_text(encoding="utf-8")
-            except OSError as e:
-                raise DashboardError(f"zenoh.acl_file: cannot read {self.acl_file}: {e.strerror}") from None
+        self.endpoints, self.lab, self.acl_file, acl_text = _access(zc, connect, lab, acl_file)
         # client mode, connecting only; the ACL is the node's business (as `testbed ctl`)
         self._zc = zc.model_copy(update={"mode": "client", "listen": [], "connect": self.endpoints,
                                          "acl_file": None, "users_file": None})
+        self.logins = Logins(self._zc, self.robot, acl_text)
         self.host, self.port = host, port
         self.insecure_listen = insecure_listen
         self.listen_warning: str | None = None  # set by start() when --insecure-listen let it listen
@@ -287,16 +124,9 @@ class Dashboard:
         self._sub = self._live = None
         self._stop = threading.Event()
         self._status_now = threading.Event()
-        self._lock = threading.Lock()  # the memory below (read by new pages' snapshots)
+        self._lock = threading.Lock()  # the pages and the view session
         self._clients: set[Client] = set()
-        self._logins: dict[str, Login] = {}
-        self._alive: dict[str, bool] = {}
-        self._last: dict[str, dict] = {}
-        self._phases: deque[dict] = deque(maxlen=PHASES_KEPT)
-        self._events: deque[dict] = deque(maxlen=EVENTS_KEPT)
-        self._errors: deque[dict] = deque(maxlen=int(WINDOW_S * 50 * 2))
-        self._status: dict | None = None
-        self._target: list | None = None
+        self.memory = RunMemory()  # what a new page's snapshot holds
         self._threads: list[threading.Thread] = []
         self._http: ThreadingHTTPServer | None = None
 
@@ -345,10 +175,7 @@ class Dashboard:
             self._http.server_close()
         for th in self._threads:
             th.join(timeout=5)
-        with self._lock:
-            logins, self._logins = list(self._logins.values()), {}
-        for lg in logins:
-            lg.session.close()
+        self.logins.close()
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -434,11 +261,7 @@ class Dashboard:
             if sample is None:
                 break
             node = str(sample.key_expr).rsplit("/", 1)[-1]
-            alive = sample.kind == zenoh.SampleKind.PUT
-            with self._lock:
-                self._alive[node] = alive
-                doc = dict(self._alive)
-            items.append({"k": "alive", "p": doc})
+            items.append({"k": "alive", "p": self.memory.set_alive(node, sample.kind == zenoh.SampleKind.PUT)})
         n = 0
         while n < max_items:
             sample = self._sub.try_recv()
@@ -468,27 +291,11 @@ class Dashboard:
     def _item(self, rel: str, p: dict) -> dict:
         """The page's item for a checked payload; remembers what a new page needs."""
         if rel in ("state", "truth"):
-            p["view"] = self.view.state_view(_vector(p["q"], 7, "q"), _vector(p["object_pose"], 3, "object_pose"))
+            p["view"] = self.view.state_view(vector(p["q"], 7, "q"), vector(p["object_pose"], 3, "object_pose"))
         elif rel == "control/setpoint" and p.get("maneuver") is not None:
-            p["view"] = {"path": self.view.planned_path(p["maneuver"], self._last.get("state"))}
-        with self._lock:
-            last = self._last.get(rel)
-            if rel == "state" and last is not None and p["t"] < last["t"] - RESTART_JUMP:
-                self._reset_run()  # a new run, or a replay started over
-            self._last[rel] = p
-            if rel == "control/phase":
-                self._phases.append(p)
-            elif rel == "events":
-                self._events.append(p)
-            elif rel == "control/errors":
-                self._errors.append(p)
+            p["view"] = {"path": self.view.planned_path(p["maneuver"], self.memory.last.get("state"))}
+        self.memory.remember(rel, p)
         return {"k": rel, "p": p}
-
-    def _reset_run(self) -> None:
-        self._last.clear()
-        self._phases.clear()
-        self._events.clear()
-        self._errors.clear()
 
     def _push(self, items: list[dict]) -> None:
         chunk = encode({"items": items})
@@ -499,78 +306,30 @@ class Dashboard:
             c.put(chunk)
 
     def _poll_status(self) -> None:
-        """The node's status once a second (state, phase, target) to the pages when it changes."""
-        last = None
-        while not self._stop.is_set():
-            s = self._session
-            st = None
-            if s is not None:
-                try:
-                    st = query_json(s, self.robot, "status", timeout=0.5)
-                except (zenoh.ZError, ValueError):
-                    st = None
-            if isinstance(st, dict):
-                target = st.get("detail", {}).get("target") if isinstance(st.get("detail"), dict) else None
-                ok = isinstance(target, list) and len(target) == 3 and all(
-                    isinstance(v, int | float) and not isinstance(v, bool) for v in target)
-                content = {k: v for k, v in st.items() if k != "t"}
-                with self._lock:
-                    self._status = st
-                    if ok:
-                        self._target = [float(v) for v in target]
-                    # started after the run: `control/phase` comes only on change, so the
-                    # phase so far is the status's until the next change
-                    seed = None
-                    if not self._phases and isinstance(st.get("phase"), str) and st["phase"] \
-                            and isinstance(st.get("t"), int | float):
-                        step = st["detail"].get("step", "") if isinstance(st.get("detail"), dict) else ""
-                        seed = {"schema": "testbed.phase", "t": float(st["t"]), "phase": st["phase"],
-                                "step": str(step), "reason": "status"}
-                        self._phases.append(seed)
-                if seed is not None:
-                    self._push([{"k": "control/phase", "p": seed}])
-                if content != last:
-                    last = content
-                    items = [{"k": "status", "p": st}]
-                    if ok:
-                        items.append({"k": "target", "p": self._target_doc()})
-                    self._push(items)
-            self._status_now.wait(1.0)
-            self._status_now.clear()
+        StatusPoller(self.robot, lambda: self._session, self.memory, self._push, self._target_doc).run(
+            self._stop, self._status_now)
 
     def _target_doc(self) -> dict:
-        t = self._target
+        t = self.memory.target
         return {"pose": t, "rod": self.view.rod(t) if t is not None else None}
 
     # -- what the HTTP side asks --
     def config_doc(self) -> dict:
-        with self._lock:
-            target = self._target
-        return self._config(target)
+        return self._config(self.memory.target)
 
     def _config(self, target: list | None) -> dict:
         return self.view.config(self.robot, self.lab, target) | {"insecure_listen": self.listen_warning is not None}
 
     def stats_doc(self, rates: Mapping[str, float] | None = None) -> dict:
-        s = self.stats
         with self._lock:
             clients = [{"dropped": c.dropped} for c in self._clients]
-        doc = {"received": s.received, "forwarded": s.forwarded, "malformed": s.malformed,
-               "last_malformed": s.last_malformed, "per_key": dict(s.per_key), "batches": s.batches,
-               "pump_errors": s.pump_errors, "clients": clients, "connection": self.connection,
-               "refused": s.refused, "refused_by": dict(s.refused_by), "last_refused": s.last_refused,
-               "insecure_listen": self.listen_warning is not None}
-        if rates is not None:
-            doc["rates_hz"] = {k: round(v, 1) for k, v in rates.items()}
-        return doc
+        return self.stats.doc(clients, self.connection, self.listen_warning is not None, rates)
 
     def snapshot(self) -> bytes:
         """Everything a page that (re)connects needs, as one batch."""
-        with self._lock:
-            doc = {"config": self._config(self._target),
-                   "alive": dict(self._alive), "last": dict(self._last), "phases": list(self._phases),
-                   "events": list(self._events), "errors": list(self._errors), "status": self._status,
-                   "connection": {"text": self.connection, "ok": self._session is not None}}
+        target, run = self.memory.snapshot()
+        doc = {"config": self._config(target), **run,
+               "connection": {"text": self.connection, "ok": self._session is not None}}
         return encode({"items": [{"k": "snapshot", "p": doc}]})
 
     def add_client(self) -> Client:
@@ -584,46 +343,25 @@ class Dashboard:
             self._clients.discard(c)
 
     def session_doc(self, token: str | None) -> dict:
-        lg = self._logins.get(token or "")
-        if not self.lab:
-            return {"lab": False, "user": None, "role": "operator", "can_command": True}
-        return {"lab": True, "user": lg.user if lg else None, "role": lg.role if lg else None,
-                "can_command": bool(lg and lg.role == "operator")}
+        return self.logins.session_doc(token) if self.lab else dict(NO_LOGIN)
 
     def login(self, user: str, password: str) -> tuple[str, dict]:
         """A zenoh session with these credentials; (token, session doc). PermissionError
         says why it failed (no node, or the credentials were refused)."""
         if not self.lab:
             raise BadRequest("this dashboard has no login (not a lab config): commands need none")
-        zc = self._zc.model_copy(update={"user": user, "password": password})
-        try:
-            s = open_session(zc, log=lambda line: None)
-        except (zenoh.ZError, ValueError):
-            raise PermissionError(f"cannot connect to {', '.join(self.endpoints)} as {user!r}: no node "
-                                  "listening there, or the user/password was refused") from None
-        token = secrets.token_urlsafe(18)
-        with self._lock:
-            while len(self._logins) >= MAX_LOGINS:
-                old = self._logins.pop(next(iter(self._logins)))
-                old.session.close()
-            self._logins[token] = Login(user, command_role(self._acl_text, user, self.robot), s)
+        token = self.logins.open(user, password)
         if self._session is None and self._zc.user is None:
             self._connect(user, password)
         return token, self.session_doc(token)
 
     def logout(self, token: str | None) -> None:
-        with self._lock:
-            lg = self._logins.pop(token or "", None)
-        if lg is not None:
-            lg.session.close()
+        self.logins.logout(token)
 
     def refused(self, r: Refusal) -> None:
         """Count a request the same-origin checks refused."""
         with self._lock:
-            s = self.stats
-            s.refused += 1
-            s.refused_by[r.kind] = s.refused_by.get(r.kind, 0) + 1
-            s.last_refused = r.reason
+            self.stats.count_refused(r.kind, r.reason)
 
     def command(self, name: str, body: bytes, token: str | None) -> tuple[int, CommandReply]:
         """Send cmd/<name> with `body` (a JSON object, checked) through this browser's
@@ -637,7 +375,7 @@ class Dashboard:
                 raise
             payload = {}  # an e-stop is sent whatever its body (docs/architecture.md §7)
         if self.lab:
-            lg = self._logins.get(token or "")
+            lg = self.logins.get(token)
             if lg is None:
                 return HTTPStatus.FORBIDDEN, refuse(name, "not logged in: log in as an operator to "
                                                           "command (lab config)")
