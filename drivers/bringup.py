@@ -319,18 +319,7 @@ def jog(io: CycleIO, joint: str, deadman: Deadman, *, torque: float | None = Non
     start = float(q0[i])
     target = None if position is None else float(np.clip(start + position, lo, hi))
     res = JogResult(joint, "timeout", start, start, None, None)
-
-    def law(t: float, m: CanMeasurements) -> JointCommand:
-        if torque is not None:
-            tau = np.zeros(4)
-            rate = float(m.joints.velocity[i])
-            tau[i] = torque if abs(rate) < speed or rate * torque < 0 else 0.0
-            return JointCommand(t, JointMode.TORQUE, tau)
-        s = min(1.0, speed * (t - t0) / max(abs(target - start), 1e-9))
-        pos = q0.copy()
-        pos[i] = start + s * (target - start)
-        return JointCommand(t, JointMode.POSITION, np.zeros(4), pos)
-
+    law = _jog_law(i, q0, t0, torque, target, speed)
     v_release = 0.0
     while io.now() - t0 <= timeout:
         t = io.now()
@@ -345,10 +334,39 @@ def jog(io: CycleIO, joint: str, deadman: Deadman, *, torque: float | None = Non
             break
         io.send_joint(law(t, m))
         io.advance(t + _dt(io))
-    # The stop: at the target the drive keeps it; otherwise a quick stop, the drives hold.
-    stop = law if res.reason == "done" else hold
+    if res.reason != "timeout":
+        _jog_stop(io, res, law if res.reason == "done" else hold, i, v_release, target, rest)
+    res.end = float(io.measurements(io.now()).joints.position[i])
+    return res
+
+
+def _jog_law(i: int, q0: np.ndarray, t0: float, torque: float | None, target: float | None,
+             speed: float) -> Callable[[float, CanMeasurements], JointCommand]:
+    """The jog's command law: joint i's torque while slower than `speed` (CST), or a ramp at
+    `speed` from q0 to `target` (CSP, the others holding q0)."""
+    start = float(q0[i])
+
+    def law(t: float, m: CanMeasurements) -> JointCommand:
+        if torque is not None:
+            tau = np.zeros(4)
+            rate = float(m.joints.velocity[i])
+            tau[i] = torque if abs(rate) < speed or rate * torque < 0 else 0.0
+            return JointCommand(t, JointMode.TORQUE, tau)
+        s = min(1.0, speed * (t - t0) / max(abs(target - start), 1e-9))
+        pos = q0.copy()
+        pos[i] = start + s * (target - start)
+        return JointCommand(t, JointMode.POSITION, np.zeros(4), pos)
+
+    return law
+
+
+def _jog_stop(io: CycleIO, res: JogResult, stop, i: int, v_release: float, target: float | None,
+              rest: float) -> None:
+    """The stop after a jog: at the target the drive keeps it (`stop` is the jog's law); otherwise
+    a quick stop, the drives hold. Records when joint i has stopped (rate reversed or below
+    `rest`), for at most 1 s."""
     t_end = io.now() + 1.0
-    while res.reason != "timeout" and io.now() <= t_end:
+    while io.now() <= t_end:
         m = cycle(io, stop)
         qd = float(m.joints.velocity[i])
         res.samples.append((io.now(), float(m.joints.position[i]), qd))
@@ -361,8 +379,6 @@ def jog(io: CycleIO, joint: str, deadman: Deadman, *, torque: float | None = Non
             break
     if res.reason == "done":
         cycle(io, hold)
-    res.end = float(io.measurements(io.now()).joints.position[i])
-    return res
 
 
 def _jog_reason(d, deadman: Deadman, t: float, q: float, qd: float, lo: float, hi: float,
