@@ -446,6 +446,15 @@ def plan_retreat(geom: RobotGeometry, q, obj_pose: Pose, eps_A: float, layer: fl
             f"Case {case}: no straight retreat ({why}), and no admissible joint change exists: the rod "
             f"is {d0 * 1e3:.1f} mm from {member}, inside the {layer * 1e3:.0f} mm boundary layer, so no "
             f"arm movement can keep requirement (a) with the layer"))
+    return _plan_case4(geom, q, obj, eps_A, layer, bounds, n_dirs, max_joint_targets, case, why, d0)
+
+
+def _plan_case4(geom: RobotGeometry, q: np.ndarray, obj: np.ndarray, eps_A: float, layer: float,
+                bounds: JointBounds, n_dirs: int, max_joint_targets: int, case: int, why: str,
+                d0: float) -> RetreatPlan:
+    """Case 4: joint targets within `bounds` that keep the rod outside the boundary layer and
+    the arms apart, each reached by a path along which D grows (D_j ⊂ D_j+1), after which a
+    straight retreat exists: the first such plan, or the infeasible plan saying what was tried."""
     aa0 = geom.self_clearances(q, 0.0)[0]
     aa_required = min(2.0 * layer, aa0)
     targets = [t for t in _joint_candidates(q[:4], bounds)[:max_joint_targets]
