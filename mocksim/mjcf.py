@@ -142,6 +142,52 @@ def _marker_sites(cfg: TestbedConfig, body: str) -> str:
                    f'size="{_f(m.size / 2)}"/>' for m in cfg.markers_on(body))
 
 
+def _base_body(cfg: TestbedConfig, imp: Imperfections) -> str:
+    """The base: planar joints, its mass at the (offset) centroid, the box and the joint
+    housings, the valve and marker sites, and both arms."""
+    r = cfg.robot
+    b = cfg.base
+    cx = r.centroid[0] + imp.centroid_offset[0]
+    cy = r.centroid[1] + imp.centroid_offset[1]
+    bx = (b.x_range[0] + b.x_range[1]) / 2, (b.x_range[1] - b.x_range[0]) / 2
+    by = (b.y_range[0] + b.y_range[1]) / 2, (b.y_range[1] - b.y_range[0]) / 2
+    valves = "".join(
+        f'<site name="valve{i}" pos="{_f(v.position[0], v.position[1], Z)}"/>'
+        for i, v in enumerate(cfg.thrusters.valve))
+    return f"""<body name="base" pos="0 0 0">
+      {_planar_joints("base", imp.drag_base)}
+      {_inertial((cx, cy), r.m0, r.I0)}
+      <geom name="base" type="box" pos="{_f(bx[0], by[0], Z)}"
+            size="{_f(bx[1], by[1], HALF_HEIGHT)}"/>
+      <geom name="housing_O" type="cylinder" pos="{_f(0, 0, Z)}"
+            size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
+      <geom name="housing_Op" type="cylinder" pos="{_f(r.w, 0, Z)}"
+            size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
+      <site name="origin" pos="{_f(0, 0, Z)}"/>
+      <site name="centroid" pos="{_f(cx, cy, Z)}"/>
+      {valves}
+      {_marker_sites(cfg, "base")}
+      {_arm(cfg, 0, imp)}
+      {_arm(cfg, 1, imp)}
+    </body>"""
+
+
+def _object_body(cfg: TestbedConfig, imp: Imperfections) -> str:
+    """The rod: planar joints, its mass, the box, the gripping-point and marker sites."""
+    o = cfg.object
+    grips = "".join(f'<site name="grip{i}" pos="{_f(p[0], p[1], Z)}"/>'
+                    for i, p in enumerate(o.gripping_points))
+    return f"""<body name="object" pos="0 0 0">
+      {_planar_joints("object", imp.drag_object)}
+      {_inertial((0.0, 0.0), o.mass, o.inertia)}
+      <geom name="object" type="box" pos="{_f(0, 0, Z)}"
+            size="{_f(o.length / 2, o.width / 2, HALF_HEIGHT)}"
+            contype="{OBJECT}" conaffinity="{WALL}"/>
+      {grips}
+      {_marker_sites(cfg, "object")}
+    </body>"""
+
+
 def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
                integrator: str = "RK4") -> str:
     """The MJCF text of the mock testbed for `cfg` (imperfections off by default).
@@ -153,18 +199,7 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
     """
     imp = imperfections or Imperfections.none()
     r = cfg.robot
-    b = cfg.base
     gx, gy = imp.gravity(G0)
-    cx = r.centroid[0] + imp.centroid_offset[0]
-    cy = r.centroid[1] + imp.centroid_offset[1]
-    bx = (b.x_range[0] + b.x_range[1]) / 2, (b.x_range[1] - b.x_range[0]) / 2
-    by = (b.y_range[0] + b.y_range[1]) / 2, (b.y_range[1] - b.y_range[0]) / 2
-    o = cfg.object
-    valves = "".join(
-        f'<site name="valve{i}" pos="{_f(v.position[0], v.position[1], Z)}"/>'
-        for i, v in enumerate(cfg.thrusters.valve))
-    grips = "".join(f'<site name="grip{i}" pos="{_f(p[0], p[1], Z)}"/>'
-                    for i, p in enumerate(o.gripping_points))
     # The valves' summed thrust acts as one body-frame force at O (a site
     # transmission turns it with the base inside every RK4 stage) plus its moment
     # about O, which the plant puts on θ0's dof in qfrc_applied with the joint
@@ -186,31 +221,8 @@ def build_mjcf(cfg: TestbedConfig, imperfections: Imperfections | None = None,
           contype="0" conaffinity="0"/>
     {_walls(cfg)}
     {_marker_sites(cfg, "table")}
-    <body name="base" pos="0 0 0">
-      {_planar_joints("base", imp.drag_base)}
-      {_inertial((cx, cy), r.m0, r.I0)}
-      <geom name="base" type="box" pos="{_f(bx[0], by[0], Z)}"
-            size="{_f(bx[1], by[1], HALF_HEIGHT)}"/>
-      <geom name="housing_O" type="cylinder" pos="{_f(0, 0, Z)}"
-            size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
-      <geom name="housing_Op" type="cylinder" pos="{_f(r.w, 0, Z)}"
-            size="{_f(b.joint_radius, HALF_HEIGHT)}"/>
-      <site name="origin" pos="{_f(0, 0, Z)}"/>
-      <site name="centroid" pos="{_f(cx, cy, Z)}"/>
-      {valves}
-      {_marker_sites(cfg, "base")}
-      {_arm(cfg, 0, imp)}
-      {_arm(cfg, 1, imp)}
-    </body>
-    <body name="object" pos="0 0 0">
-      {_planar_joints("object", imp.drag_object)}
-      {_inertial((0.0, 0.0), o.mass, o.inertia)}
-      <geom name="object" type="box" pos="{_f(0, 0, Z)}"
-            size="{_f(o.length / 2, o.width / 2, HALF_HEIGHT)}"
-            contype="{OBJECT}" conaffinity="{WALL}"/>
-      {grips}
-      {_marker_sites(cfg, "object")}
-    </body>
+    {_base_body(cfg, imp)}
+    {_object_body(cfg, imp)}
   </worldbody>
   <equality>
     <weld name="{WELDS[0]}" body1="{EE_BODIES[0]}" body2="object" active="false"/>
