@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from testbed.config import TestbedConfig
-from testbed.mocksim.camera import BoardPrint, MockCamera
+from testbed.mocksim.camera import MockCamera
+from testbed.mocksim.camera_prints import BoardPrint
 from testbed.model.camera_geometry import Frame
 
 BOARD_DISTANCE = 0.7  # m from the camera to the board's centre (varied ±15 % over the sequence)

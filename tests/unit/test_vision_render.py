@@ -134,14 +134,14 @@ def test_fast_renderer_matches_the_former_full_frame_renderer():
         fast = cam.render_image(q, obj, qd, ov).astype(float)
         ref = cam.render_reference(q, obj, qd, ov).astype(float)
         moving = np.zeros(fast.shape, bool)
-        for layer in cam._scene(q, obj):
+        for layer in cam.bodies.layers(q, obj):
             (x0, y0), (x1, y1) = np.floor(layer.lo).astype(int) - 6, np.ceil(layer.hi).astype(int) + 7
             moving[max(y0, 0):y1, max(x0, 0):x1] = True
         assert np.abs(fast - ref)[~moving].max() <= 1  # the static scene: fixed-point rounding only
         dif.append((fast - ref)[moving])
         ids = [m.id for m in CFG.markers.marker if m.body != "table"]
         truth = np.array([_truth(CFG, i, q, obj, cam.geometry) for i in ids])
-        (a, ok_a, _), (b, ok_b, _) = (refine_edges(img.astype(np.uint8), truth, cam._cells) for img in (fast, ref))
+        (a, ok_a, _), (b, ok_b, _) = (refine_edges(img.astype(np.uint8), truth, cam.cells) for img in (fast, ref))
         assert ok_a.all() and ok_b.all()
         corner.append(a - b)
     d = np.concatenate(dif)
@@ -226,3 +226,35 @@ def test_same_seed_same_frames_bit_for_bit():
     assert all(np.array_equal(f.image, g.image) for f, g in zip(a, b, strict=True) if f is not None)
     assert any(f is not None and g is not None and not np.array_equal(f.image, g.image)
                for f, g in zip(a, c, strict=True))
+
+
+def test_the_renderers_projection_is_the_camera_models():
+    # The bodies go through the lens by the renderer's own projector (the model's matrices
+    # kept): it must give the camera model's pixels, distortion and a turned camera included.
+    from testbed.mocksim.camera_bodies import Projector
+    cfg = with_overrides(CFG, camera={"yaw_deg": 17.0, "position": [0.3, -0.2],
+                                      "dist": [-0.1, 0.03, 0.001, -0.002, 0.01]})
+    g = CameraGeometry.from_config(cfg.camera)
+    rng = np.random.default_rng(1)
+    pts = np.column_stack((rng.uniform([-1.5, -1.1], [1.5, 1.1], (300, 2)), rng.uniform(0.0, 0.3, 300)))
+    p = Projector(g)
+    assert np.abs(p(pts) - g.project(pts)).max() < 1e-9
+    assert np.abs(p.at(pts[:, :2], p.offsets(pts[:, 2])) - g.project(pts)).max() < 1e-9
+
+
+def test_the_blur_kernel_is_the_psf_swept_along_the_motion():
+    # Along an axis the 1-D kernel is the PSF averaged over the segment the image moves along:
+    # compare with the PSF sampled at 2000 points of the segment.
+    from testbed.mocksim.camera_motion import axis_kernel
+    for sigma, length in ((0.6, 0.0), (0.6, 0.3), (0.6, 1.7), (0.6, 4.0), (0.0, 1.7)):
+        k = axis_kernel(sigma, length)
+        r = len(k) // 2
+        x = np.arange(-r, r + 1)
+        s = ((np.arange(2000) + 0.5) / 2000 - 0.5) * length
+        u = x[None, :] - s[:, None]
+        w = np.exp(-0.5 * (u / sigma) ** 2) if sigma > 0 else np.maximum(0.0, 1 - np.abs(u))
+        ref = (w / w.sum(axis=1, keepdims=True)).mean(axis=0)
+        assert abs(k.sum() - 1) < 1e-6 and np.abs(k - ref).max() < 2e-3, (sigma, length)
+        assert abs((k * x).sum()) < 1e-6  # centred: the mid-exposure pose stays where it is
+        if sigma > 0:  # variance of the PSF plus that of the segment, L²/12
+            assert abs((k * x * x).sum() - (sigma**2 + length**2 / 12)) < 0.02, (sigma, length)
