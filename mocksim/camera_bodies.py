@@ -59,7 +59,8 @@ class Patch:
     pose: tuple[float, float, float]  # centre (table x, y) and the print's rotation
     size: float  # side of the black square, m
     height: float
-    px: np.ndarray  # (4, 2) corners of the white margin in image pixels (for bounds)
+    px: np.ndarray  # (4, 2) corners of the white margin in image pixels
+    bounds: tuple[int, int, int, int]  # x0, y0, x1, y1: the pixels its print may touch (unclipped)
 
 
 @dataclass(frozen=True)
@@ -253,8 +254,11 @@ class BodyScene:
         wall, face = (OBJECT_WALL, OBJECT_TOP) if body == "object" else (BASE_WALL, BASE_TOP)
         items: list = [polygon(hull, wall), Polygon(px[n:2 * n], face, fixed[n:2 * n])]
         c, s = math.cos(pose[2]), math.sin(pose[2])
+        corners = px[2 * n:].reshape(-1, 4, 2)
+        lo = (np.floor(corners.min(axis=1)) - 2).astype(int).tolist()  # the print's rim: < 2 px
+        hi = (np.ceil(corners.max(axis=1)) + 3).astype(int).tolist()
         for i, m in enumerate(self.markers[body]):
             mx, my = m.position
             centre = (pose[0] + c * mx - s * my, pose[1] + s * mx + c * my, pose[2])
-            items.append(Patch(m.id, centre, m.size, m.height, px[2 * n + 4 * i:2 * n + 4 * i + 4]))
+            items.append(Patch(m.id, centre, m.size, m.height, corners[i], (*lo[i], *hi[i])))
         return items

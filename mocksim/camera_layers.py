@@ -30,7 +30,7 @@ import numpy as np
 from testbed.mocksim import camera_motion
 from testbed.mocksim.camera_bodies import SUB, Layer, Patch, Polygon
 from testbed.mocksim.camera_prints import MarkerPrint, print_map, sample
-from testbed.mocksim.camera_scene import HomographyCache, marker_box
+from testbed.mocksim.camera_scene import HomographyCache
 
 Box = tuple[int, int, int, int]  # y0, y1, x0, x1
 
@@ -63,8 +63,9 @@ class LayerPainter:
 
     def _draw(self, layer: Layer, hidden: set[int], pad: int) -> Box | None:
         w, h = self.size
-        x0, y0 = max(math.floor(layer.lo[0]) - pad, 0), max(math.floor(layer.lo[1]) - pad, 0)
-        x1, y1 = min(math.ceil(layer.hi[0]) + pad + 1, w), min(math.ceil(layer.hi[1]) + pad + 1, h)
+        (xa, ya), (xb, yb) = layer.lo.tolist(), layer.hi.tolist()
+        x0, y0 = max(math.floor(xa) - pad, 0), max(math.floor(ya) - pad, 0)
+        x1, y1 = min(math.ceil(xb) + pad + 1, w), min(math.ceil(yb) + pad + 1, h)
         if x1 <= x0 or y1 <= y0:
             return None
         for item in layer.items:
@@ -75,10 +76,10 @@ class LayerPainter:
         return y0, y1, x0, x1
 
     def _patch(self, patch: Patch) -> None:
-        box = marker_box(patch.px, self.size)
-        if box is None:
+        x0, y0, x1, y1 = patch.bounds
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, self.size[0]), min(y1, self.size[1])
+        if x1 <= x0 or y1 <= y0:
             return
-        y0, y1, x0, x1 = box
         pr = self.prints[patch.id]
         m = print_map(self.norm[y0:y1, x0:x1], self.hinv[patch.height], patch.pose, patch.size, self.cells, pr)
         region = self.canvas[y0:y1, x0:x1]
