@@ -1,14 +1,19 @@
-"""Fiducial-marker detection with region-of-interest tracking.
+"""Fiducial-marker detection with tracking between frames.
 
-`MarkerDetector` wraps `cv2.aruco.ArucoDetector` (the configured dictionary,
-sub-pixel corner refinement). A full detection of a 1280×1024 frame costs
-most of a frame period on one core, so after the first one the detector only
-looks where the markers are predicted to be (their last corners moved on by
-their last image velocity, widened by a margin) and, for markers that were
-lost or never seen, scans one tile of a rolling grid over the whole frame per
-frame: every part of the image is re-searched every `tiles` frames at a
-bounded cost per frame. When nothing is tracked it falls back to a full-frame
-detection.
+`MarkerDetector` finds markers with `cv2.aruco.ArucoDetector` (the configured
+dictionary). A full detection of a 1280×1024 frame costs most of a frame
+period on one core, so it runs only on acquisition (nothing tracked). A
+tracked marker is then followed without a detector pass: its last corners
+moved on by their last image velocity are refined on its outer edges
+(`marker_edges.edge_fit`, a few thousand sub-pixel samples) and its data bits
+read at the refined corners must be its own id's (within the detector's
+error-correction budget). Only a marker that fails that (it moved more than
+its edges' reach, something covers it, it left the image) is searched for with
+the detector in a box round its prediction, widened by a margin; markers lost
+or never seen are searched in one tile of a rolling grid over the whole frame
+per frame: every part of the image is re-searched every `tiles` frames at a
+bounded cost per frame. Nothing in the tracked path passes over the whole
+frame (a colour frame excepted: it is converted to grey first).
 
 Corners are in OpenCV's pixel convention ((0, 0) the centre of the top-left
 pixel) and order (the printed marker's top-left, top-right, bottom-right,
@@ -21,6 +26,10 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
+from testbed.estimation.marker_edges import cell_centres, edge_fit, read_bits, refine_edges
+
+__all__ = ["MarkerDetection", "MarkerDetector", "detector_parameters", "dictionary_by_name", "refine_edges"]
 
 
 @dataclass(frozen=True)
@@ -62,112 +71,6 @@ def detector_parameters(refinement: str = "subpix", window: int | None = None
     return p
 
 
-def _bilinear(gray: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Grey values at sub-pixel points (..., 2) and whether each point is on the image."""
-    h, w = gray.shape
-    x = np.clip(pts[..., 0], 0.0, w - 1.001)
-    y = np.clip(pts[..., 1], 0.0, h - 1.001)
-    ok = (x == pts[..., 0]) & (y == pts[..., 1])
-    x0, y0 = x.astype(np.intp), y.astype(np.intp)
-    fx, fy = x - x0, y - y0
-    flat = gray.reshape(-1)
-    i = y0 * w + x0
-    g00, g01 = flat.take(i).astype(np.float32), flat.take(i + 1).astype(np.float32)
-    g10, g11 = flat.take(i + w).astype(np.float32), flat.take(i + w + 1).astype(np.float32)
-    top = g00 + (g01 - g00) * fx
-    return top + (g10 + (g11 - g10) * fx - top) * fy, ok
-
-
-_PROFILES = 12  # profiles across each edge
-_SAMPLES = 17  # samples along each profile, over ±0.6 cell
-_ITERATIONS = 3  # re-centring passes of the profiles on the edge
-_REACH = 0.6  # half-length of a profile, in cells (less than the one-cell border)
-# A profile end this far (fraction of the edge's contrast) from its edge's ink or paper level
-# means something else lies there; the noise is ~2 % of the contrast at the default camera.
-_INTRUSION = 0.25
-
-
-def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Corners of markers (M, 4, 2) re-located from their four outer edges.
-
-    Returns (corners (M, 4, 2), ok (M,), clear (M,)); where ok is False the
-    input corners are returned unchanged (and `clear` is False: OpenCV's own
-    corners are off by 0.1-0.4 px). `clear` is also False where some profile
-    does not run from ink to paper like the rest of its edge (an arm or
-    another body over the edge or the quiet zone beside it): such a marker is
-    still detected, but its edge positions are pulled by up to a pixel (0.3-1 mm
-    on the rod's markers during the grasp), so it must not be fused.
-
-    OpenCV's corner refinement (cornerSubPix) looks at a few pixels round each
-    corner and is biased by ~0.1-0.4 px on markers of a few pixels per cell
-    (the inner edges of the one-cell black border fall inside its window).
-    Here every outer edge is located along its middle 60 % from intensity
-    profiles across it: the edge position is where a step with the same area
-    would be (d* = a - ∫ n(d) dd over [-a, a], n the profile normalized
-    between ink and paper), which is unbiased for any symmetric blur and
-    linear in the noise. The edge points are undistorted (lines stay lines),
-    a line is fitted to each edge and adjacent lines are intersected; the
-    corners are distorted back into image pixels. All markers of a frame are
-    refined together (one array pass, not one per marker).
-    """
-    c = np.asarray(corners, float).reshape(-1, 4, 2)
-    M = len(c)
-    if M == 0:
-        return c, np.zeros(0, bool)
-    nxt = np.roll(c, -1, axis=1)
-    side = np.linalg.norm(nxt - c, axis=2)  # (M, 4)
-    cell = side.mean(axis=1) / cells  # (M,)
-    a = np.maximum(_REACH * cell, 1.0)  # (M,)
-    d = a[:, None] * np.linspace(-1.0, 1.0, _SAMPLES)  # (M, m)
-    ts = np.linspace(0.2, 0.8, _PROFILES)
-    tdir = (nxt - c) / np.maximum(side, 1e-9)[..., None]
-    normal = np.stack((tdir[..., 1], -tdir[..., 0]), axis=-1)  # (M, 4, 2)
-    mid = (c + nxt) / 2 - c.mean(axis=1, keepdims=True)
-    normal *= np.where(np.sum(mid * normal, axis=-1) < 0, -1.0, 1.0)[..., None]  # outward
-    base = c[:, :, None, :] + ts[None, None, :, None] * (nxt - c)[:, :, None, :]  # (M, 4, k, 2)
-    shift = np.zeros((M, 4, _PROFILES))
-    ok = side.min(axis=1) >= 4
-    dd = np.diff(d, axis=1)[:, None, None, :]
-    for _ in range(_ITERATIONS):
-        off = shift[..., None] + d[:, None, None, :]  # (M, 4, k, m)
-        pts = base[:, :, :, None, :] + off[..., None] * normal[:, :, None, None, :]
-        v, on = _bilinear(gray, pts)
-        ok &= on.all(axis=(1, 2, 3))
-        ink = v[..., :2].mean(axis=(2, 3))[..., None, None]  # per edge
-        paper = v[..., -2:].mean(axis=(2, 3))[..., None, None]
-        contrast = paper - ink
-        ok &= np.all(contrast[..., 0, 0] >= 10, axis=1)
-        scale = np.where(contrast > 0, contrast, 1.0)
-        n = (v - ink) / scale
-        area = np.sum((n[..., 1:] + n[..., :-1]) * 0.5 * dd, axis=-1)
-        shift = np.clip(shift + a[:, None, None] - area, -a[:, None, None], a[:, None, None])
-    # Each profile's own ends against its edge's levels (quiet zone and border intact).
-    rel_out = (v[..., -2:].mean(axis=-1) - ink[..., 0]) / scale[..., 0]
-    rel_in = (v[..., :2].mean(axis=-1) - ink[..., 0]) / scale[..., 0]
-    clear = np.all((rel_out > 1.0 - _INTRUSION) & (rel_in < _INTRUSION), axis=(1, 2))
-    edge = base + shift[..., None] * normal[:, :, None, :]  # (M, 4, k, 2)
-    und = camera.normalize(edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
-    # Total least squares line per edge: centroid and principal direction
-    # (the angle of the scatter's major axis, ½ atan2(2 Sxy, Sxx - Syy)).
-    cen = und.mean(axis=2)  # (M, 4, 2)
-    r = und - cen[:, :, None, :]
-    phi = 0.5 * np.arctan2(2 * np.sum(r[..., 0] * r[..., 1], axis=2),
-                           np.sum(r[..., 0] ** 2 - r[..., 1] ** 2, axis=2))
-    dirs = np.stack((np.cos(phi), np.sin(phi)), axis=-1)  # (M, 4, 2)
-    # Corner i ends edge i-1 and starts edge i: cen_i + s dir_i = cen_j + u dir_j.
-    dj, cj = np.roll(dirs, 1, axis=1), np.roll(cen, 1, axis=1)
-    det = dirs[..., 0] * -dj[..., 1] + dj[..., 0] * dirs[..., 1]
-    ok &= np.all(np.abs(det) > 1e-6, axis=1)
-    rhs = cj - cen
-    s_ = (rhs[..., 0] * -dj[..., 1] + dj[..., 0] * rhs[..., 1]) / np.where(np.abs(det) > 1e-6, det, 1.0)
-    out = cen + s_[..., None] * dirs
-    px = camera.project_normalized(out.reshape(-1, 2)).reshape(M, 4, 2) if camera is not None else out
-    moved = np.linalg.norm(px - c, axis=2).max(axis=1)
-    ok &= np.all(np.isfinite(px), axis=(1, 2)) & (moved <= np.maximum(2.0, 0.8 * cell))
-    return np.where(ok[:, None, None], px, c), ok, clear & ok
-
-
 def _to_gray(image: np.ndarray) -> np.ndarray:
     if image.ndim == 3:
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
@@ -203,6 +106,12 @@ class MarkerDetector:
         self._roi_detector = cv2.aruco.ArucoDetector(dictionary_, self._roi_params)
         self._full_min_perimeter_rate = self._detector.getDetectorParameters().minMarkerPerimeterRate
         self.cells = dictionary_.markerSize + 2
+        self._dictionary = dictionary_
+        self._codes: dict[int, np.ndarray] = {}
+        self._cell_weights = cell_centres(self.cells)
+        # A followed marker's bits may differ from its code in as many cells as the detector
+        # itself would correct (its error-correction rate of the dictionary's budget).
+        self.max_bit_errors = int(self._roi_params.errorCorrectionRate * dictionary_.maxCorrectionBits)
         self.edges = edges
         self.camera = camera
         self.known_ids = known_ids
@@ -264,41 +173,78 @@ class MarkerDetector:
                 for c, i in zip(corners, ids.ravel(), strict=True)]
 
     def detect(self, image: np.ndarray) -> list[MarkerDetection]:
-        """The markers of one frame: tracked regions and a rolling tile, or the full frame."""
+        """The markers of one frame: the tracked ones followed, the rest searched in boxes and a
+        rolling tile; the full frame only when nothing is tracked."""
         gray = _to_gray(image)
         self._count += 1
+        followed: list[MarkerDetection] = []
         if not (self.track and self._tracks):
             self.full_frames += 1
             found = self.detect_region(gray)
         else:
             self.tracked_frames += 1
+            if self.edges:
+                followed = self._follow(gray)
+            missing = self._missing()
+            done = {d.id for d in followed}
             found = []
             # The tile is searched on its own (not merged): merging it with a
             # tracked box would make one large region and cost more than both.
-            for box, side, ids in self._boxes(gray.shape):
+            for box, side, ids in self._boxes(gray.shape, set(self._tracks) - done):
                 got = self.detect_region(gray, box, side)
                 if not ids <= {d.id for d in got}:
                     # One threshold window can miss a marker (a cell pattern that
                     # thresholds badly at that scale): search again with OpenCV's three.
                     got = self.detect_region(gray, box, side, windows=(3, 23))
                 found.extend(got)
-            if self._missing():
+            if missing:
                 found.extend(self.detect_region(gray, self._next_tile(gray.shape)))
+            found = [d for d in found if d.id not in done]
         found = self._unique(found)
         if self.edges and found:
             px, _, clear = refine_edges(gray, np.array([f.corners for f in found]), self.cells, self.camera)
             found = [MarkerDetection(f.id, p, not c) for f, p, c in zip(found, px, clear, strict=True)]
+        found = followed + found
         if self.track:
             self._update(found)
         return found
 
     # -- tracking -------------------------------------------------------------
-    def _boxes(self, shape: tuple[int, ...]) -> list[tuple[tuple[int, int, int, int], float, set[int]]]:
-        """Search boxes round the predicted markers (overlapping ones merged), each with the
-        side (px) of the smallest marker predicted in it and the ids expected there."""
+    def _code(self, marker_id: int) -> np.ndarray:
+        """The data bits (n²,) of a marker id, True = paper (the dictionary's own bits)."""
+        code = self._codes.get(marker_id)
+        if code is None:
+            bits = cv2.aruco.Dictionary.getBitsFromByteList(
+                self._dictionary.bytesList[marker_id:marker_id + 1], self._dictionary.markerSize)
+            code = self._codes[marker_id] = bits.ravel().astype(bool)
+        return code
+
+    def _follow(self, gray: np.ndarray) -> list[MarkerDetection]:
+        """The markers tracked in the last frame, found again from their predicted corners alone:
+        edges located (and clear of anything over them) and the id's own bits read there."""
+        live = [(i, tr) for i, tr in self._tracks.items() if tr.misses == 0 and i < len(self._dictionary.bytesList)]
+        if not live:
+            return []
+        pred = np.array([tr.corners + tr.velocity * (self._count - tr.last) for _, tr in live])
+        fit = edge_fit(gray, pred, self.cells, self.camera)
+        keep = np.flatnonzero(fit.clear)
+        if len(keep) == 0:
+            return []
+        bits = read_bits(gray, fit.corners[keep], 0.5 * (fit.ink + fit.paper)[keep], self._cell_weights)
+        code = np.array([self._code(live[k][0]) for k in keep])
+        good = keep[(bits != code).sum(axis=1) <= self.max_bit_errors]
+        return [MarkerDetection(live[k][0], fit.corners[k]) for k in good]
+
+    def _boxes(self, shape: tuple[int, ...], which: set[int] | None = None
+               ) -> list[tuple[tuple[int, int, int, int], float, set[int]]]:
+        """Search boxes round the predicted markers (those in `which`, default all; overlapping
+        boxes merged), each with the side (px) of the smallest marker predicted in it and the
+        ids expected there."""
         h, w = shape[:2]
         boxes, perims, ids = [], [], []
         for i, tr in self._tracks.items():
+            if which is not None and i not in which:
+                continue
             gap = self._count - tr.last
             c = tr.corners + tr.velocity * gap
             side = float(np.max(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))

@@ -67,6 +67,9 @@ def square_corners(size: float) -> np.ndarray:
     return np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
 
 
+_UNIT_SQUARE = square_corners(1.0)
+
+
 @dataclass(frozen=True)
 class RigidFit:
     pose: np.ndarray  # (x, y, θ)
@@ -76,7 +79,7 @@ class RigidFit:
 
 def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
     """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
-    mc, pc = model.mean(axis=0), measured.mean(axis=0)
+    mc, pc = model.sum(axis=0) / len(model), measured.sum(axis=0) / len(measured)
     a, b = model - mc, measured - pc
     th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
     return th, pc - rot(th) @ mc
@@ -86,29 +89,43 @@ def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterati
     """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
 
     `info` (N, 2, 2) is each measured point's information matrix (inverse
-    covariance). Starts from the closed-form (Procrustes) solution, then
-    Gauss-Newton; the covariance is the inverse information of the fit.
+    covariance, symmetric). Starts from the closed-form (Procrustes) solution,
+    then Gauss-Newton; the covariance is the inverse information of the fit.
+    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n, so the
+    information is H = Σ [[W_n, W_n p_n], [p_nᵀ W_n, p_nᵀ W_n p_n]].
     """
     th, t = procrustes(model, measured)
     H = np.eye(3)
+    Wsum = info.sum(axis=0)
     for _ in range(iterations):
-        R = rot(th)
-        rm = model @ R.T
+        rm = model @ rot(th).T
         r = measured - (rm + t)
-        Jt = rm @ _J.T  # ∂(R m)/∂θ = R J m
-        Jac = np.zeros((len(model), 2, 3))
-        Jac[:, :, :2] = np.eye(2)
-        Jac[:, :, 2] = Jt
-        JW = np.einsum("nki,nkl->nil", Jac, info)  # Jᵀ W
-        H = np.einsum("nil,nlj->ij", JW, Jac)
-        g = np.einsum("nil,nl->i", JW, r)
-        d = np.linalg.solve(H, g)
+        p = rm @ _J.T
+        Wp = (info @ p[..., None])[..., 0]  # (N, 2)
+        Wr = (info @ r[..., None])[..., 0]
+        Hp = Wp.sum(axis=0)
+        H = np.array([[Wsum[0, 0], Wsum[0, 1], Hp[0]], [Wsum[1, 0], Wsum[1, 1], Hp[1]],
+                      [Hp[0], Hp[1], float(np.sum(p * Wp))]])
+        g = Wr.sum(axis=0)
+        d = np.linalg.solve(H, [g[0], g[1], float(np.sum(Wp * r))])
         t = t + d[:2]
-        th = th + d[2]
-    R = rot(th)
-    r = measured - (model @ R.T + t)
-    res = np.sqrt(np.einsum("ni,nij,nj->n", r, info, r))
+        th = th + float(d[2])
+    r = measured - (model @ rot(th).T + t)
+    res = np.sqrt(np.sum(r * (info @ r[..., None])[..., 0], axis=1))
     return RigidFit(np.array([t[0], t[1], wrap(th)]), np.linalg.inv(H), res)
+
+
+def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """RMS pixel residual (K,) of each marker's back-projected corners xy (K, 4, 2) against its
+    printed square of side `sizes` (K,) fitted rigidly (closed form), the plane residuals
+    carried to pixels by the corners' Jacobians A (K, 4, 2, 2)."""
+    sq = _UNIT_SQUARE * sizes[:, None, None]  # (K, 4, 2), centred
+    b = xy - xy.mean(axis=1, keepdims=True)
+    th = np.arctan2(np.sum(sq[..., 0] * b[..., 1] - sq[..., 1] * b[..., 0], axis=1), np.sum(sq * b, axis=(1, 2)))
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    r = b - np.stack((c * sq[..., 0] - s * sq[..., 1], s * sq[..., 0] + c * sq[..., 1]), axis=-1)
+    e = (A @ r[..., None])[..., 0]
+    return np.sqrt(np.sum(e * e, axis=(1, 2)) / 4)
 
 
 @dataclass(frozen=True)
@@ -135,6 +152,8 @@ class VisionPipeline:
         self.cfg = cfg
         self.camera = camera if camera is not None else CameraGeometry.from_config(cfg.camera)
         self.markers = {m.id: m for m in cfg.markers.marker}
+        # Each marker's corners in its body's frame, the model the body fit carries onto the table.
+        self._model = {m.id: np.asarray(m.position, float) + square_corners(m.size) for m in cfg.markers.marker}
         self.detector = detector or MarkerDetector(dictionary or cfg.markers.dictionary,
                                                    known_ids=set(self.markers), track=track,
                                                    track_ids={m.id for m in cfg.markers.marker
@@ -173,8 +192,13 @@ class VisionPipeline:
 
     def corner_sigma(self, corners: np.ndarray) -> float:
         """Corner noise (px) of a marker from its size in the image (pixels per cell)."""
-        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
-        return self.sigma * (max(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
+        return float(self.corner_sigmas(np.asarray(corners, float)[None])[0])
+
+    def corner_sigmas(self, corners: np.ndarray) -> np.ndarray:
+        """`corner_sigma` of markers (K, 4, 2) at once, (K,)."""
+        e = corners - corners[:, [3, 0, 1, 2]]
+        side = np.sqrt(np.sum(e * e, axis=2)).mean(axis=1)
+        return self.sigma * (np.maximum(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
 
     # -- per frame ------------------------------------------------------------
     def process(self, frame: Frame) -> VisionResult:
@@ -212,24 +236,22 @@ class VisionPipeline:
             # All corners of the frame at once: undistort, onto each marker's
             # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).
             ms = [self.markers[d.id] for d in known]
-            px = np.concatenate([d.corners for d in known])
+            corners = np.array([d.corners for d in known])  # (K, 4, 2)
             heights = np.repeat([m.height for m in ms], 4)
-            xy = self.camera.backproject(px, heights).reshape(-1, 4, 2)
+            xy = self.camera.backproject(corners.reshape(-1, 2), heights).reshape(-1, 4, 2)
             A = self.camera.pixel_jacobian(xy.reshape(-1, 2), heights)
-            AtA = np.einsum("nki,nkj->nij", A, A).reshape(-1, 4, 2, 2)
-            A = A.reshape(-1, 4, 2, 2)
+            AtA = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2)
+            sigmas = self.corner_sigmas(corners)
+            # Each marker alone against its printed square: corners that do not
+            # make that square (a wrong height, a partly hidden marker, a false
+            # detection) are not used.
+            rms = square_fit_rms(xy, np.array([m.size for m in ms]), A.reshape(-1, 4, 2, 2))
+            info = AtA / (sigmas**2)[:, None, None, None]
             for k, (d, m) in enumerate(zip(known, ms, strict=True)):
-                sigma = self.corner_sigma(d.corners)
-                # The marker alone against its printed square: corners that do
-                # not make that square (a wrong height, a partly hidden marker,
-                # a false detection) are not used.
-                th, shift = procrustes(square_corners(m.size), xy[k])
-                r = xy[k] - (square_corners(m.size) @ rot(th).T + shift)
-                rms = float(np.sqrt(np.mean(np.einsum("nij,nj->ni", A[k], r) ** 2) * 2))
-                if not math.isfinite(rms) or rms > self.max_reprojection_px:
+                if not math.isfinite(rms[k]) or rms[k] > self.max_reprojection_px:
                     rejected[d.id] = "reprojection"
                     continue
-                good[m.body].append((m, xy[k], AtA[k] / sigma**2, sigma))
+                good[m.body].append((m, xy[k], info[k], float(sigmas[k])))
         self.counters.update(rejected.values())
         out: list[Observation] = []
         for body in ("base", "object"):
@@ -244,7 +266,7 @@ class VisionPipeline:
 
     def _fit_body(self, items: list[tuple], rejected: dict[int, str]) -> RigidFit | None:
         while items:
-            model = np.concatenate([np.asarray(it[0].position) + square_corners(it[0].size) for it in items])
+            model = np.concatenate([self._model[it[0].id] for it in items])
             meas = np.concatenate([it[1] for it in items])
             info = np.concatenate([it[2] for it in items])
             fit = fit_rigid(model, meas, info)
