@@ -18,11 +18,35 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from testbed.model.camera_geometry import CameraGeometry
 
 CameraModel = CameraGeometry  # the pipeline's name for it
+
+# A fixed count of undistortion iterations, without OpenCV's re-projection test after each
+# (its EPS criterion): the fixed-point iteration gains ~×40 per step at this lens's corners,
+# so 12 leave < 1e-8 px on a k1 = -0.1 lens at half the cost of iterating to 1e-12.
+_UNDISTORT_ITERATIONS = (cv2.TERM_CRITERIA_COUNT, 12, 0.0)
+
+
+def undistort(camera: CameraGeometry, pixels: np.ndarray) -> np.ndarray:
+    """`camera.normalize` of pixels (N, 2) for the pipeline's per-frame points (edge samples,
+    corners): the same undistorted normalized coordinates to < 1e-8 px, at half the cost."""
+    px = np.ascontiguousarray(np.asarray(pixels, float).reshape(-1, 1, 2))
+    if len(px) == 0:
+        return np.zeros((0, 2))
+    return cv2.undistortPoints(px, camera.K, camera.dist, criteria=_UNDISTORT_ITERATIONS).reshape(-1, 2)
+
+
+def plane_jacobian(camera: CameraGeometry, xy: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """d pixel / d (x, y) (N, 2, 2) of table points xy (N, 2) on the planes z = height (N,),
+    analytic: a point p is p_c = R p + t in the camera, so ∂pixel/∂p = ∂pixel/∂t R, and
+    OpenCV's projection returns ∂pixel/∂t (columns 3-5 of its Jacobian)."""
+    p = np.column_stack((np.asarray(xy, float).reshape(-1, 2), height)).reshape(-1, 1, 3)
+    _, jac = cv2.projectPoints(p, camera.rvec, camera.t, camera.K, camera.dist)
+    return (jac[:, 3:6] @ camera.R[:, :2]).reshape(-1, 2, 2)
 
 
 class CalibrationFileError(Exception):

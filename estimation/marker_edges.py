@@ -14,9 +14,9 @@ middle 60 % from intensity profiles across it: the edge position is where a
 step with the same area would be (d* = a - ∫ n(d) dd over [-a, a], n the
 profile normalized between ink and paper), which is unbiased for any
 symmetric blur and linear in the noise. The profiles are re-centred on the
-edge a few times, the edge points undistorted (lines stay lines), a line
-fitted to each edge and adjacent lines intersected; the corners are
-distorted back into image pixels.
+edge a few times (the profiles of all markers sampled in one pass each), the
+edge points undistorted (lines stay lines), a line fitted to each edge and
+adjacent lines intersected; the corners are distorted back into image pixels.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from testbed.estimation.camera_model import undistort
 
 _PROFILES = 12  # profiles across each edge
 _SAMPLES = 17  # samples along each profile, over ±0.6 cell
@@ -33,11 +35,8 @@ _REACH = 0.6  # half-length of a profile, in cells (less than the one-cell borde
 # means something else lies there; the noise is ~2 % of the contrast at the default camera.
 _INTRUSION = 0.25
 _MIN_CONTRAST = 10.0  # grey levels between an edge's ink and paper
-_GRID = (_SAMPLES - 1) // 2  # grid steps per reach a
-_LONG = np.linspace(-2.0, 2.0, 4 * _GRID + 1, dtype=np.float32)  # (L,) a profile's samples, in reaches
-# From a window's first sample: its first two, its last two, then the running sums at its last
-# sample and at its first (the table's second half).
-_GATHER = np.array([0, 1, _SAMPLES - 2, _SAMPLES - 1, len(_LONG) + _SAMPLES - 1, len(_LONG)])
+_GRID = (_SAMPLES - 1) // 2  # sample steps per reach a
+_ACROSS = np.linspace(-1.0, 1.0, _SAMPLES, dtype=np.float32)  # (m,) across an edge, in reaches
 _ALONG = np.linspace(0.2, 0.8, _PROFILES, dtype=np.float32)[:, None]  # (k, 1) along each edge
 _NEXT = np.array([1, 2, 3, 0])  # corner i's edge runs to corner i+1
 _PREV = np.array([3, 0, 1, 2])
@@ -99,52 +98,52 @@ class _Profiles:
 def _profiles(c: np.ndarray, cells: int) -> _Profiles:
     e = c[:, _NEXT] - c
     side = np.hypot(e[..., 0], e[..., 1])  # (M, 4)
-    cell = side.mean(axis=1) / cells
+    cell = side.sum(axis=1) / (4 * cells)
     tdir = e / np.maximum(side, 1e-9)[..., None]
     normal = np.stack((tdir[..., 1], -tdir[..., 0]), axis=-1)
-    mid = c + 0.5 * e - c.mean(axis=1, keepdims=True)
+    mid = c + 0.5 * e - 0.25 * c.sum(axis=1, keepdims=True)
     normal *= np.where(np.sum(mid * normal, axis=-1) < 0, -1.0, 1.0)[..., None]  # outward
     base = (c[:, :, None, :] + _ALONG * e[:, :, None, :]).astype(np.float32)
     return _Profiles(c, base, normal.astype(np.float32), np.maximum(_REACH * cell, 1.0), cell,
                      side.min(axis=1) >= 4)
 
 
-def _centre(gray: np.ndarray, pr: _Profiles) -> tuple[np.ndarray, ...]:
-    """Each profile's edge offset along its normal (M, 4, k); its samples at the inner and the
-    outer end of its last window (M, 4, k); the edges' ink and contrast (M, 4, 1); and which
-    markers were measurable (M,).
+def _edge_in_window(inner: np.ndarray, outer: np.ndarray, trapezoid: np.ndarray, centre: np.ndarray,
+                    a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Edge offsets (M, 4, k) from windows [centre - a, centre + a] across the edges: the
+    step-equivalent position centre + a - ∫ n, n the samples normalized between the edge's ink
+    (its windows' inner ends) and paper (outer ends); `trapezoid` is each window's trapezoid
+    sum of raw samples (Σ v - (v_first + v_last) / 2). Also the edges' ink and contrast
+    (M, 4, 1) and whether every edge of a marker has the contrast to be located (M,)."""
+    ink = inner.sum(axis=2, keepdims=True) / _PROFILES
+    contrast = outer.sum(axis=2, keepdims=True) / _PROFILES - ink
+    scale = np.where(contrast > 0, contrast, 1.0)
+    area = (a / _GRID) * (trapezoid - (_SAMPLES - 1) * ink) / scale
+    return (np.clip(centre + a - area, -a, a), ink, scale,
+            (contrast[..., 0] >= _MIN_CONTRAST).all(axis=1))
 
-    The profiles are sampled once over [-2a, 2a] (`_LONG`); each pass takes the window
-    [s - a, s + a] on that grid nearest the last offset s (|s| <= a) and locates the edge in it
-    as s + a - ∫ n (exact wherever in the window the edge lies, so the window need only be
-    near it: on the grid, not at s exactly).
-    """
+
+def _centre(gray: np.ndarray, pr: _Profiles) -> tuple[np.ndarray, ...]:
+    """Each profile's edge offset along its normal (M, 4, k); its samples' means at the inner
+    and the outer end of its window (M, 4, k); the edges' ink and contrast (M, 4, 1); and which
+    markers were measurable (M,). Each pass samples the profiles over [s - a, s + a] round the
+    last offset s (re-centred on the edge) and locates the edge there."""
     a = pr.reach.astype(np.float32)[:, None, None]  # (M, 1, 1)
-    step = a / _GRID
     h, w = gray.shape
-    # Every sample lies within 2a of its edge.
+    # Every sample lies within 2a of its edge (|s| <= a).
     lo, hi = pr.corners.min(axis=1) - 2 * pr.reach[:, None] - 1, pr.corners.max(axis=1) + 2 * pr.reach[:, None] + 1
     fits = (lo >= 0).all(axis=1) & (hi[:, 0] <= w - 1.001) & (hi[:, 1] <= h - 1.001)
-    d = a[..., None] * _LONG  # (M, 1, 1, L)
-    v, ok = _sample(gray, pr.base[..., 0, None] + d * pr.normal[..., 0, None, None],
-                    pr.base[..., 1, None] + d * pr.normal[..., 1, None, None], fits)
-    ok = ok & pr.ok
-    # The samples and their running sums side by side: one gather per pass fetches a window's
-    # two ends at each side and its sum.
-    table = np.concatenate((v, np.cumsum(v, axis=-1, dtype=np.float64)), axis=-1)
-    shift = np.zeros(v.shape[:3], np.float32)
+    bx, by = pr.base[..., 0, None], pr.base[..., 1, None]  # (M, 4, k, 1)
+    nx, ny = pr.normal[..., 0, None, None], pr.normal[..., 1, None, None]  # (M, 4, 1, 1)
+    dx, dy = a[..., None] * _ACROSS * nx, a[..., None] * _ACROSS * ny  # (M, 4, 1, m)
+    shift = np.zeros(pr.base.shape[:3], np.float32)
+    ok = pr.ok
     for _ in range(_ITERATIONS):
-        start = (np.clip(np.rint(shift / step), -_GRID, _GRID) + _GRID).astype(np.intp)[..., None]
-        g = np.take_along_axis(table, start + _GATHER, axis=-1)
-        inner, outer = 0.5 * (g[..., 0] + g[..., 1]), 0.5 * (g[..., 2] + g[..., 3])
-        ink = inner.mean(axis=2, keepdims=True)  # (M, 4, 1) per edge
-        contrast = outer.mean(axis=2, keepdims=True) - ink
-        ok &= (contrast[..., 0] >= _MIN_CONTRAST).all(axis=1)
-        scale = np.where(contrast > 0, contrast, 1.0)
-        # Trapezoid rule on equal steps: step (Σ n - (n_first + n_last) / 2).
-        total = g[..., 4] - g[..., 5] + 0.5 * (g[..., 0] - g[..., 3]) - (_SAMPLES - 1) * ink
-        centre = (start[..., 0] - _GRID) * step
-        shift = np.clip(centre + a - step * total / scale, -a, a)
+        v, on = _sample(gray, (bx + shift[..., None] * nx) + dx, (by + shift[..., None] * ny) + dy, fits)
+        inner, outer = 0.5 * (v[..., 0] + v[..., 1]), 0.5 * (v[..., -2] + v[..., -1])
+        shift, ink, scale, contrasted = _edge_in_window(
+            inner, outer, v.sum(axis=-1) - 0.5 * (v[..., 0] + v[..., -1]), shift, a)
+        ok = ok & on & contrasted
     return shift, inner, outer, ink, scale, ok
 
 
@@ -153,7 +152,7 @@ def _intersect(und: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     and whether every pair of lines crossed (M,)."""
     # Total least squares line per edge: centroid and principal direction
     # (the angle of the scatter's major axis, ½ atan2(2 Sxy, Sxx - Syy)).
-    cen = und.mean(axis=2)  # (M, 4, 2)
+    cen = und.sum(axis=2) / _PROFILES  # (M, 4, 2)
     r = und - cen[:, :, None, :]
     rx, ry = r[..., 0], r[..., 1]
     phi = 0.5 * np.arctan2(2 * np.sum(rx * ry, axis=2), np.sum(rx * rx - ry * ry, axis=2))
@@ -186,14 +185,14 @@ def edge_fit(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None) -> 
     rel_in = (inner - ink) / scale
     clear = np.all((rel_out > 1.0 - _INTRUSION) & (rel_in < _INTRUSION), axis=(1, 2))
     edge = pr.base + shift[..., None] * pr.normal[:, :, None, :]  # (M, 4, k, 2)
-    und = camera.normalize(edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
+    und = undistort(camera, edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
     out, crossed = _intersect(und.astype(float))
     px = camera.project_normalized(out.reshape(-1, 2)).reshape(M, 4, 2) if camera is not None else out
     dev = px - c
     moved = np.sqrt((dev * dev).sum(axis=2).max(axis=1))
     ok &= crossed & np.isfinite(px).all(axis=(1, 2)) & (moved <= np.maximum(2.0, 0.8 * pr.cell))
-    ink_m = ink[..., 0].mean(axis=1)
-    return EdgeFit(np.where(ok[:, None, None], px, c), ok, clear & ok, ink_m, ink_m + scale[..., 0].mean(axis=1))
+    ink_m = 0.25 * ink[..., 0].sum(axis=1)
+    return EdgeFit(np.where(ok[:, None, None], px, c), ok, clear & ok, ink_m, ink_m + 0.25 * scale[..., 0].sum(axis=1))
 
 
 def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from testbed.estimation.camera_model import plane_jacobian, undistort
 from testbed.estimation.markers import MarkerDetection, MarkerDetector
 from testbed.messages import GripPointsObservation, PoseObservation
 from testbed.model.camera_geometry import CameraGeometry, Frame
@@ -91,28 +92,45 @@ def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterati
     `info` (N, 2, 2) is each measured point's information matrix (inverse
     covariance, symmetric). Starts from the closed-form (Procrustes) solution,
     then Gauss-Newton; the covariance is the inverse information of the fit.
-    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n, so the
-    information is H = Σ [[W_n, W_n p_n], [p_nᵀ W_n, p_nᵀ W_n p_n]].
     """
     th, t = procrustes(model, measured)
-    H = np.eye(3)
-    Wsum = info.sum(axis=0)
+    tx, ty = float(t[0]), float(t[1])
+    pts = list(zip(model.tolist(), measured.tolist(), info.reshape(-1, 4).tolist(), strict=True))
     for _ in range(iterations):
-        rm = model @ rot(th).T
-        r = measured - (rm + t)
-        p = rm @ _J.T
-        Wp = (info @ p[..., None])[..., 0]  # (N, 2)
-        Wr = (info @ r[..., None])[..., 0]
-        Hp = Wp.sum(axis=0)
-        H = np.array([[Wsum[0, 0], Wsum[0, 1], Hp[0]], [Wsum[1, 0], Wsum[1, 1], Hp[1]],
-                      [Hp[0], Hp[1], float(np.sum(p * Wp))]])
-        g = Wr.sum(axis=0)
-        d = np.linalg.solve(H, [g[0], g[1], float(np.sum(Wp * r))])
-        t = t + d[:2]
-        th = th + float(d[2])
-    r = measured - (model @ rot(th).T + t)
+        H, g = _gauss_newton_terms(pts, th, tx, ty)
+        cov = np.linalg.inv(H)
+        d = cov @ g
+        tx, ty, th = tx + float(d[0]), ty + float(d[1]), th + float(d[2])
+    if not iterations:
+        cov = np.linalg.inv(_gauss_newton_terms(pts, th, tx, ty)[0])
+    r = measured - (model @ rot(th).T + [tx, ty])
     res = np.sqrt(np.sum(r * (info @ r[..., None])[..., 0], axis=1))
-    return RigidFit(np.array([t[0], t[1], wrap(th)]), np.linalg.inv(H), res)
+    return RigidFit(np.array([tx, ty, wrap(th)]), cov, res)
+
+
+def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[np.ndarray, np.ndarray]:
+    """Information H (3×3) and gradient g (3,) of the rigid fit at (tx, ty, th).
+
+    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n and r_n its residual:
+    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r]. Written out per point: for the
+    few dozen corners of a body, scalar arithmetic costs less than numpy's calls on (N, 2, 2).
+    """
+    c, s = math.cos(th), math.sin(th)
+    h00 = h01 = h11 = h02 = h12 = h22 = g0 = g1 = g2 = 0.0
+    for (mx, my), (ux, uy), (w00, w01, _, w11) in pts:
+        rx, ry = c * mx - s * my, s * mx + c * my  # R m; p = R J m = (-ry, rx)
+        ex, ey = ux - rx - tx, uy - ry - ty
+        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry
+        h00 += w00
+        h01 += w01
+        h11 += w11
+        h02 += wpx
+        h12 += wpy
+        h22 += rx * wpy - ry * wpx
+        g0 += w00 * ex + w01 * ey
+        g1 += w01 * ex + w11 * ey
+        g2 += wpx * ex + wpy * ey
+    return (np.array([[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]]), np.array([g0, g1, g2]))
 
 
 def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -120,7 +138,7 @@ def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarr
     printed square of side `sizes` (K,) fitted rigidly (closed form), the plane residuals
     carried to pixels by the corners' Jacobians A (K, 4, 2, 2)."""
     sq = _UNIT_SQUARE * sizes[:, None, None]  # (K, 4, 2), centred
-    b = xy - xy.mean(axis=1, keepdims=True)
+    b = xy - 0.25 * xy.sum(axis=1, keepdims=True)
     th = np.arctan2(np.sum(sq[..., 0] * b[..., 1] - sq[..., 1] * b[..., 0], axis=1), np.sum(sq * b, axis=(1, 2)))
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
     r = b - np.stack((c * sq[..., 0] - s * sq[..., 1], s * sq[..., 0] + c * sq[..., 1]), axis=-1)
@@ -184,9 +202,9 @@ class VisionPipeline:
         if img.shape[1] != w or img.shape[0] != h:
             return "wrong_size"
         sub = img[::16, ::16]
-        if np.mean(sub >= 250) > 0.5:
+        if np.count_nonzero(sub >= 250) > 0.5 * sub.size:
             return "saturated"
-        if np.mean(sub <= 10) > 0.9 or int(sub.max()) - int(sub.min()) < 8:
+        if np.count_nonzero(sub <= 10) > 0.9 * sub.size or int(sub.max()) - int(sub.min()) < 8:
             return "black" if float(sub.mean()) < 128 else "saturated"
         return None
 
@@ -197,7 +215,7 @@ class VisionPipeline:
     def corner_sigmas(self, corners: np.ndarray) -> np.ndarray:
         """`corner_sigma` of markers (K, 4, 2) at once, (K,)."""
         e = corners - corners[:, [3, 0, 1, 2]]
-        side = np.sqrt(np.sum(e * e, axis=2)).mean(axis=1)
+        side = 0.25 * np.sqrt(np.sum(e * e, axis=2)).sum(axis=1)
         return self.sigma * (np.maximum(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
 
     # -- per frame ------------------------------------------------------------
@@ -238,8 +256,9 @@ class VisionPipeline:
             ms = [self.markers[d.id] for d in known]
             corners = np.array([d.corners for d in known])  # (K, 4, 2)
             heights = np.repeat([m.height for m in ms], 4)
-            xy = self.camera.backproject(corners.reshape(-1, 2), heights).reshape(-1, 4, 2)
-            A = self.camera.pixel_jacobian(xy.reshape(-1, 2), heights)
+            xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
+            A = plane_jacobian(self.camera, xy, heights)
+            xy = xy.reshape(-1, 4, 2)
             AtA = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2)
             sigmas = self.corner_sigmas(corners)
             # Each marker alone against its printed square: corners that do not
@@ -269,9 +288,11 @@ class VisionPipeline:
             model = np.concatenate([self._model[it[0].id] for it in items])
             meas = np.concatenate([it[1] for it in items])
             info = np.concatenate([it[2] for it in items])
-            fit = fit_rigid(model, meas, info)
+            # One Gauss-Newton step from the closed form is converged: the weighted optimum
+            # lies ~1e-4 rad from it, so the step leaves ~1e-8 (m, rad) of a second.
+            fit = fit_rigid(model, meas, info, iterations=1)
             res = fit.residual.reshape(len(items), 4) * np.array([it[3] for it in items])[:, None]
-            rms = np.sqrt(np.mean(res**2, axis=1))
+            rms = np.sqrt(np.sum(res * res, axis=1) / 4)
             worst = int(np.argmax(rms))
             if rms[worst] <= self.max_fit_residual_px:
                 return fit
