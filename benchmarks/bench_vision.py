@@ -1,4 +1,4 @@
-"""Vision pipeline speed and accuracy: ROI tracking against plain full-frame detection.
+"""Vision pipeline speed and accuracy: the tracked path against plain full-frame detection.
 
     .venv/bin/python benchmarks/bench_vision.py [--frames 300] [--sizes 1280x1024,2048x1536]
 
@@ -6,15 +6,19 @@ For each image size, renders one sequence with the mock camera (the robot
 translating at the base speed limit, turning at the rate limit, arms moving;
 noise and blur on), then on ONE core (cv2.setNumThreads(1)) times per frame
 
-- tracking: `VisionPipeline.process` (ROI tracking, edge refinement, rigid
-  fits and covariances: everything up to the observations), and
+- tracking: `VisionPipeline.process` (markers followed from their predicted
+  corners, edge refinement, rigid fits and covariances: everything up to the
+  observations), and
 - baseline: plain full-frame `cv2.aruco.ArucoDetector.detectMarkers` with
   OpenCV's default parameters (detection only, no poses),
 
-and prints frames per second, latency p50/p99 and their ratio; then the
-accuracy of both against the truth (base position and attitude, gripping
-points), the baseline's corners going through the same fits. Targets at
-1280×1024: ≥ 120 fps tracking, ≥ 5× the baseline, same or better accuracy.
+each as wall time and as the thread's CPU time (what the frame cost the core,
+without the time other processes held it: the figure to read on a shared
+machine), p50 and p99, and their ratio; then the accuracy of both against the
+truth (base position and attitude, gripping points), the baseline's corners
+going through the same fits. Targets at 1280×1024: tracking p50 ≤ 1 ms (goal
+0.7 ms) with no detector pass in the steady state, accuracy no worse than the
+baseline's.
 """
 
 from __future__ import annotations
@@ -77,20 +81,22 @@ def run(width: int, height: int, n: int) -> dict:
     render_s = time.perf_counter() - t0
 
     pipe = VisionPipeline(cfg, track=True)
-    lat_t, obs_t = [], []
+    lat_t, cpu_t, obs_t = [], [], []
     for f in frames:
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         r = pipe.process(f)
         lat_t.append(time.perf_counter() - t0)
+        cpu_t.append(time.thread_time() - c0)
         obs_t.append(r.observations)
 
     plain = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
         getattr(cv2.aruco, cfg.markers.dictionary)))
-    lat_b, dets_b = [], []
+    lat_b, cpu_b, dets_b = [], [], []
     for f in frames:
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         corners, ids, _ = plain.detectMarkers(f.image)
         lat_b.append(time.perf_counter() - t0)
+        cpu_b.append(time.thread_time() - c0)
         dets_b.append([] if ids is None else [MarkerDetection(int(i), c.reshape(4, 2).astype(float))
                                               for c, i in zip(corners, ids.ravel(), strict=True)])
     # The baseline's corners through the same fits (not timed: detection is its cost).
@@ -98,13 +104,16 @@ def run(width: int, height: int, n: int) -> dict:
     obs_b = [fit.observe(d, f.t)[0] for d, f in zip(dets_b, frames, strict=True)]
 
     # The first tracked frame is a full detection; report it apart from the steady state.
-    lt, lb = np.array(lat_t[1:]) * 1e3, np.array(lat_b) * 1e3
+    def stats(lat: list[float], cpu: list[float]) -> dict:
+        wall, core = np.array(lat) * 1e3, np.array(cpu) * 1e3
+        return {"fps": 1e3 / wall.mean(), "p50": np.percentile(wall, 50), "p99": np.percentile(wall, 99),
+                "cpu50": np.percentile(core, 50), "cpu99": np.percentile(core, 99)}
+
     return {"size": f"{width}x{height}", "render_ms": 1e3 * render_s / n,
-            "track": {"fps": 1e3 / lt.mean(), "p50": np.percentile(lt, 50), "p99": np.percentile(lt, 99),
-                      "first_ms": lat_t[0] * 1e3, "full_frames": pipe.detector.full_frames,
+            "track": {**stats(lat_t[1:], cpu_t[1:]), "first_ms": lat_t[0] * 1e3,
+                      "full_frames": pipe.detector.full_frames, "searched": pipe.detector.searched_frames,
                       **errors(obs_t, truth, cfg)},
-            "baseline": {"fps": 1e3 / lb.mean(), "p50": np.percentile(lb, 50), "p99": np.percentile(lb, 99),
-                         **errors(obs_b, truth, cfg)},
+            "baseline": {**stats(lat_b, cpu_b), **errors(obs_b, truth, cfg)},
             "counters": dict(pipe.counters)}
 
 
@@ -120,17 +129,19 @@ def main() -> None:
         r = run(w, h, args.frames)
         t, b = r["track"], r["baseline"]
         print(f"\n{r['size']}  (render {r['render_ms']:.0f} ms/frame, not timed)")
-        print(f"  {'':10} {'fps':>8} {'p50 ms':>8} {'p99 ms':>8} {'base mm':>9} {'att deg':>9} "
-              f"{'grip mm':>9} {'frames':>7}")
+        print(f"  {'':10} {'fps':>8} {'p50 ms':>8} {'p99 ms':>8} {'cpu p50':>8} {'cpu p99':>8} {'base mm':>9} "
+              f"{'att deg':>9} {'grip mm':>9} {'frames':>7}")
         for name, x in (("tracking", t), ("full-frame", b)):
-            print(f"  {name:10} {x['fps']:8.1f} {x['p50']:8.2f} {x['p99']:8.2f} {x['base_mm']:9.4f} "
-                  f"{x['att_deg']:9.5f} {x['grip_mm']:9.4f} {x['n_base']:7d}")
-        print(f"  speed-up {t['fps'] / b['fps']:.1f}x (p50 {b['p50'] / t['p50']:.1f}x); first frame "
-              f"{t['first_ms']:.1f} ms (full detection), full frames {t['full_frames']}; "
+            print(f"  {name:10} {x['fps']:8.1f} {x['p50']:8.3f} {x['p99']:8.3f} {x['cpu50']:8.3f} {x['cpu99']:8.3f} "
+                  f"{x['base_mm']:9.4f} {x['att_deg']:9.5f} {x['grip_mm']:9.4f} {x['n_base']:7d}")
+        print(f"  full-frame / tracking: p50 {b['p50'] / t['p50']:.1f}x, cpu p50 {b['cpu50'] / t['cpu50']:.1f}x, "
+              f"p99 {b['p99'] / t['p99']:.1f}x; first frame {t['first_ms']:.1f} ms (full detection), full frames "
+              f"{t['full_frames']}, tracked frames with a detector search {t['searched']}; "
               f"rejections {r['counters'] or 'none'}")
         if r["size"] == "1280x1024":
-            ok = t["fps"] >= 120 and t["fps"] >= 5 * b["fps"] and t["base_mm"] <= b["base_mm"] * 1.05
-            print(f"  targets (>= 120 fps, >= 5x, accuracy no worse): {'met' if ok else 'NOT met'}")
+            ok = t["cpu50"] <= 1.0 and t["searched"] == 0 and t["base_mm"] <= b["base_mm"] * 1.05
+            print(f"  targets (cpu p50 <= 1 ms, no detector search when tracked, accuracy no worse): "
+                  f"{'met' if ok else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -127,6 +127,7 @@ class MarkerDetector:
         self._count = 0
         self.full_frames = 0
         self.tracked_frames = 0
+        self.searched_frames = 0  # tracked frames where some marker was searched with the detector
 
     def reset(self) -> None:
         self._tracks.clear()
@@ -188,6 +189,7 @@ class MarkerDetector:
             missing = self._missing()
             done = {d.id for d in followed}
             found = []
+            self.searched_frames += bool(missing or set(self._tracks) - done)
             # The tile is searched on its own (not merged): merging it with a
             # tracked box would make one large region and cost more than both.
             for box, side, ids in self._boxes(gray.shape, set(self._tracks) - done):

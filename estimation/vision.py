@@ -81,8 +81,8 @@ class RigidFit:
 def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
     """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
     mc, pc = model.sum(axis=0) / len(model), measured.sum(axis=0) / len(measured)
-    a, b = model - mc, measured - pc
-    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    S = (model - mc).T @ (measured - pc)  # Σ a bᵀ: its trace is Σ a·b, S01 - S10 is Σ a × b
+    th = math.atan2(float(S[0, 1] - S[1, 0]), float(S[0, 0] + S[1, 1]))
     return th, pc - rot(th) @ mc
 
 
@@ -306,13 +306,11 @@ class VisionPipeline:
         return None
 
     def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
-        x, y, th = fit.pose
+        th = float(fit.pose[2])
         pts = body_to_table(fit.pose, self._grip)
-        # ∂p/∂(x, y, θ) for each point: [I, R J g].
-        G = np.zeros((4, 3))
-        for i, g in enumerate(self._grip):
-            G[2 * i:2 * i + 2, :2] = np.eye(2)
-            G[2 * i:2 * i + 2, 2] = rot(th) @ _J @ g
+        # ∂p/∂(x, y, θ) of each point: [I, R J g], and R g is the point less the rod's centre.
+        (ax, ay), (bx, by) = (pts - fit.pose[:2]).tolist()
+        G = np.array([[1.0, 0.0, -ay], [0.0, 1.0, ax], [1.0, 0.0, -by], [0.0, 1.0, bx]])
         return GripPointsObservation(t, pts, rot(th) @ self._approach, G @ fit.cov @ G.T)
 
 
