@@ -37,6 +37,12 @@ _INTRUSION = 0.25
 _MIN_CONTRAST = 10.0  # grey levels between an edge's ink and paper
 _GRID = (_SAMPLES - 1) // 2  # sample steps per reach a
 _ACROSS = np.linspace(-1.0, 1.0, _SAMPLES, dtype=np.float32)  # (m,) across an edge, in reaches
+# A profile's samples (m,) to its inner end (the mean of its first two), its outer end (its
+# last two) and its trapezoid sum on equal steps (Σ v - (v_first + v_last) / 2): one product.
+_ENDS = np.zeros((_SAMPLES, 3), np.float32)
+_ENDS[:2, 0] = _ENDS[-2:, 1] = 0.5
+_ENDS[:, 2] = 1.0
+_ENDS[[0, -1], 2] = 0.5
 _ALONG = np.linspace(0.2, 0.8, _PROFILES, dtype=np.float32)[:, None]  # (k, 1) along each edge
 _NEXT = np.array([1, 2, 3, 0])  # corner i's edge runs to corner i+1
 _PREV = np.array([3, 0, 1, 2])
@@ -108,17 +114,17 @@ def _profiles(c: np.ndarray, cells: int) -> _Profiles:
                      side.min(axis=1) >= 4)
 
 
-def _edge_in_window(inner: np.ndarray, outer: np.ndarray, trapezoid: np.ndarray, centre: np.ndarray,
-                    a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _edge_in_window(ends: np.ndarray, centre: np.ndarray, a: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Edge offsets (M, 4, k) from windows [centre - a, centre + a] across the edges: the
     step-equivalent position centre + a - ∫ n, n the samples normalized between the edge's ink
-    (its windows' inner ends) and paper (outer ends); `trapezoid` is each window's trapezoid
-    sum of raw samples (Σ v - (v_first + v_last) / 2). Also the edges' ink and contrast
-    (M, 4, 1) and whether every edge of a marker has the contrast to be located (M,)."""
-    ink = inner.sum(axis=2, keepdims=True) / _PROFILES
-    contrast = outer.sum(axis=2, keepdims=True) / _PROFILES - ink
+    (its windows' inner ends) and paper (outer ends). `ends` (M, 4, k, 3) is each window's
+    `_ENDS` (inner end, outer end, trapezoid sum of the raw samples). Also the edges' ink and
+    contrast (M, 4, 1) and whether every edge of a marker has the contrast to be located (M,)."""
+    levels = ends[..., :2].sum(axis=2) / _PROFILES  # (M, 4, 2): ink, paper per edge
+    ink, contrast = levels[..., 0, None], (levels[..., 1] - levels[..., 0])[..., None]
     scale = np.where(contrast > 0, contrast, 1.0)
-    area = (a / _GRID) * (trapezoid - (_SAMPLES - 1) * ink) / scale
+    area = (a / _GRID) * (ends[..., 2] - (_SAMPLES - 1) * ink) / scale
     return (np.clip(centre + a - area, -a, a), ink, scale,
             (contrast[..., 0] >= _MIN_CONTRAST).all(axis=1))
 
@@ -140,11 +146,10 @@ def _centre(gray: np.ndarray, pr: _Profiles) -> tuple[np.ndarray, ...]:
     ok = pr.ok
     for _ in range(_ITERATIONS):
         v, on = _sample(gray, (bx + shift[..., None] * nx) + dx, (by + shift[..., None] * ny) + dy, fits)
-        inner, outer = 0.5 * (v[..., 0] + v[..., 1]), 0.5 * (v[..., -2] + v[..., -1])
-        shift, ink, scale, contrasted = _edge_in_window(
-            inner, outer, v.sum(axis=-1) - 0.5 * (v[..., 0] + v[..., -1]), shift, a)
+        ends = v @ _ENDS
+        shift, ink, scale, contrasted = _edge_in_window(ends, shift, a)
         ok = ok & on & contrasted
-    return shift, inner, outer, ink, scale, ok
+    return shift, ends[..., 0], ends[..., 1], ink, scale, ok
 
 
 def _intersect(und: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
