@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from testbed.estimation.camera_model import plane_jacobian, undistort
 from testbed.estimation.markers import MarkerDetection, MarkerDetector
 from testbed.messages import GripPointsObservation, PoseObservation
 from testbed.model.camera_geometry import CameraGeometry, Frame
@@ -67,6 +68,9 @@ def square_corners(size: float) -> np.ndarray:
     return np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
 
 
+_UNIT_SQUARE = square_corners(1.0)
+
+
 @dataclass(frozen=True)
 class RigidFit:
     pose: np.ndarray  # (x, y, θ)
@@ -76,9 +80,9 @@ class RigidFit:
 
 def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
     """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
-    mc, pc = model.mean(axis=0), measured.mean(axis=0)
-    a, b = model - mc, measured - pc
-    th = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+    mc, pc = model.sum(axis=0) / len(model), measured.sum(axis=0) / len(measured)
+    S = (model - mc).T @ (measured - pc)  # Σ a bᵀ: its trace is Σ a·b, S01 - S10 is Σ a × b
+    th = math.atan2(float(S[0, 1] - S[1, 0]), float(S[0, 0] + S[1, 1]))
     return th, pc - rot(th) @ mc
 
 
@@ -86,29 +90,60 @@ def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterati
     """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
 
     `info` (N, 2, 2) is each measured point's information matrix (inverse
-    covariance). Starts from the closed-form (Procrustes) solution, then
-    Gauss-Newton; the covariance is the inverse information of the fit.
+    covariance, symmetric). Starts from the closed-form (Procrustes) solution,
+    then Gauss-Newton; the covariance is the inverse information of the fit.
     """
     th, t = procrustes(model, measured)
-    H = np.eye(3)
+    tx, ty = float(t[0]), float(t[1])
+    pts = list(zip(model.tolist(), measured.tolist(), info.reshape(-1, 4).tolist(), strict=True))
     for _ in range(iterations):
-        R = rot(th)
-        rm = model @ R.T
-        r = measured - (rm + t)
-        Jt = rm @ _J.T  # ∂(R m)/∂θ = R J m
-        Jac = np.zeros((len(model), 2, 3))
-        Jac[:, :, :2] = np.eye(2)
-        Jac[:, :, 2] = Jt
-        JW = np.einsum("nki,nkl->nil", Jac, info)  # Jᵀ W
-        H = np.einsum("nil,nlj->ij", JW, Jac)
-        g = np.einsum("nil,nl->i", JW, r)
-        d = np.linalg.solve(H, g)
-        t = t + d[:2]
-        th = th + d[2]
-    R = rot(th)
-    r = measured - (model @ R.T + t)
-    res = np.sqrt(np.einsum("ni,nij,nj->n", r, info, r))
-    return RigidFit(np.array([t[0], t[1], wrap(th)]), np.linalg.inv(H), res)
+        H, g = _gauss_newton_terms(pts, th, tx, ty)
+        cov = np.linalg.inv(H)
+        d = cov @ g
+        tx, ty, th = tx + float(d[0]), ty + float(d[1]), th + float(d[2])
+    if not iterations:
+        cov = np.linalg.inv(_gauss_newton_terms(pts, th, tx, ty)[0])
+    r = measured - (model @ rot(th).T + [tx, ty])
+    res = np.sqrt(np.sum(r * (info @ r[..., None])[..., 0], axis=1))
+    return RigidFit(np.array([tx, ty, wrap(th)]), cov, res)
+
+
+def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[np.ndarray, np.ndarray]:
+    """Information H (3×3) and gradient g (3,) of the rigid fit at (tx, ty, th).
+
+    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n and r_n its residual:
+    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r]. Written out per point: for the
+    few dozen corners of a body, scalar arithmetic costs less than numpy's calls on (N, 2, 2).
+    """
+    c, s = math.cos(th), math.sin(th)
+    h00 = h01 = h11 = h02 = h12 = h22 = g0 = g1 = g2 = 0.0
+    for (mx, my), (ux, uy), (w00, w01, _, w11) in pts:
+        rx, ry = c * mx - s * my, s * mx + c * my  # R m; p = R J m = (-ry, rx)
+        ex, ey = ux - rx - tx, uy - ry - ty
+        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry
+        h00 += w00
+        h01 += w01
+        h11 += w11
+        h02 += wpx
+        h12 += wpy
+        h22 += rx * wpy - ry * wpx
+        g0 += w00 * ex + w01 * ey
+        g1 += w01 * ex + w11 * ey
+        g2 += wpx * ex + wpy * ey
+    return (np.array([[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]]), np.array([g0, g1, g2]))
+
+
+def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """RMS pixel residual (K,) of each marker's back-projected corners xy (K, 4, 2) against its
+    printed square of side `sizes` (K,) fitted rigidly (closed form), the plane residuals
+    carried to pixels by the corners' Jacobians A (K, 4, 2, 2)."""
+    sq = _UNIT_SQUARE * sizes[:, None, None]  # (K, 4, 2), centred
+    b = xy - 0.25 * xy.sum(axis=1, keepdims=True)
+    th = np.arctan2(np.sum(sq[..., 0] * b[..., 1] - sq[..., 1] * b[..., 0], axis=1), np.sum(sq * b, axis=(1, 2)))
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    r = b - np.stack((c * sq[..., 0] - s * sq[..., 1], s * sq[..., 0] + c * sq[..., 1]), axis=-1)
+    e = (A @ r[..., None])[..., 0]
+    return np.sqrt(np.sum(e * e, axis=(1, 2)) / 4)
 
 
 @dataclass(frozen=True)
@@ -135,6 +170,8 @@ class VisionPipeline:
         self.cfg = cfg
         self.camera = camera if camera is not None else CameraGeometry.from_config(cfg.camera)
         self.markers = {m.id: m for m in cfg.markers.marker}
+        # Each marker's corners in its body's frame, the model the body fit carries onto the table.
+        self._model = {m.id: np.asarray(m.position, float) + square_corners(m.size) for m in cfg.markers.marker}
         self.detector = detector or MarkerDetector(dictionary or cfg.markers.dictionary,
                                                    known_ids=set(self.markers), track=track,
                                                    track_ids={m.id for m in cfg.markers.marker
@@ -165,16 +202,21 @@ class VisionPipeline:
         if img.shape[1] != w or img.shape[0] != h:
             return "wrong_size"
         sub = img[::16, ::16]
-        if np.mean(sub >= 250) > 0.5:
+        if np.count_nonzero(sub >= 250) > 0.5 * sub.size:
             return "saturated"
-        if np.mean(sub <= 10) > 0.9 or int(sub.max()) - int(sub.min()) < 8:
+        if np.count_nonzero(sub <= 10) > 0.9 * sub.size or int(sub.max()) - int(sub.min()) < 8:
             return "black" if float(sub.mean()) < 128 else "saturated"
         return None
 
     def corner_sigma(self, corners: np.ndarray) -> float:
         """Corner noise (px) of a marker from its size in the image (pixels per cell)."""
-        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
-        return self.sigma * (max(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
+        return float(self.corner_sigmas(np.asarray(corners, float)[None])[0])
+
+    def corner_sigmas(self, corners: np.ndarray) -> np.ndarray:
+        """`corner_sigma` of markers (K, 4, 2) at once, (K,)."""
+        e = corners - corners[:, [3, 0, 1, 2]]
+        side = 0.25 * np.sqrt(np.sum(e * e, axis=2)).sum(axis=1)
+        return self.sigma * (np.maximum(side / self._cells, 0.5) / 4.0) ** -self.sigma_exponent
 
     # -- per frame ------------------------------------------------------------
     def process(self, frame: Frame) -> VisionResult:
@@ -212,24 +254,23 @@ class VisionPipeline:
             # All corners of the frame at once: undistort, onto each marker's
             # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).
             ms = [self.markers[d.id] for d in known]
-            px = np.concatenate([d.corners for d in known])
+            corners = np.array([d.corners for d in known])  # (K, 4, 2)
             heights = np.repeat([m.height for m in ms], 4)
-            xy = self.camera.backproject(px, heights).reshape(-1, 4, 2)
-            A = self.camera.pixel_jacobian(xy.reshape(-1, 2), heights)
-            AtA = np.einsum("nki,nkj->nij", A, A).reshape(-1, 4, 2, 2)
-            A = A.reshape(-1, 4, 2, 2)
+            xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
+            A = plane_jacobian(self.camera, xy, heights)
+            xy = xy.reshape(-1, 4, 2)
+            AtA = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2)
+            sigmas = self.corner_sigmas(corners)
+            # Each marker alone against its printed square: corners that do not
+            # make that square (a wrong height, a partly hidden marker, a false
+            # detection) are not used.
+            rms = square_fit_rms(xy, np.array([m.size for m in ms]), A.reshape(-1, 4, 2, 2))
+            info = AtA / (sigmas**2)[:, None, None, None]
             for k, (d, m) in enumerate(zip(known, ms, strict=True)):
-                sigma = self.corner_sigma(d.corners)
-                # The marker alone against its printed square: corners that do
-                # not make that square (a wrong height, a partly hidden marker,
-                # a false detection) are not used.
-                th, shift = procrustes(square_corners(m.size), xy[k])
-                r = xy[k] - (square_corners(m.size) @ rot(th).T + shift)
-                rms = float(np.sqrt(np.mean(np.einsum("nij,nj->ni", A[k], r) ** 2) * 2))
-                if not math.isfinite(rms) or rms > self.max_reprojection_px:
+                if not math.isfinite(rms[k]) or rms[k] > self.max_reprojection_px:
                     rejected[d.id] = "reprojection"
                     continue
-                good[m.body].append((m, xy[k], AtA[k] / sigma**2, sigma))
+                good[m.body].append((m, xy[k], info[k], float(sigmas[k])))
         self.counters.update(rejected.values())
         out: list[Observation] = []
         for body in ("base", "object"):
@@ -244,12 +285,14 @@ class VisionPipeline:
 
     def _fit_body(self, items: list[tuple], rejected: dict[int, str]) -> RigidFit | None:
         while items:
-            model = np.concatenate([np.asarray(it[0].position) + square_corners(it[0].size) for it in items])
+            model = np.concatenate([self._model[it[0].id] for it in items])
             meas = np.concatenate([it[1] for it in items])
             info = np.concatenate([it[2] for it in items])
-            fit = fit_rigid(model, meas, info)
+            # One Gauss-Newton step from the closed form is converged: the weighted optimum
+            # lies ~1e-4 rad from it, so the step leaves ~1e-8 (m, rad) of a second.
+            fit = fit_rigid(model, meas, info, iterations=1)
             res = fit.residual.reshape(len(items), 4) * np.array([it[3] for it in items])[:, None]
-            rms = np.sqrt(np.mean(res**2, axis=1))
+            rms = np.sqrt(np.sum(res * res, axis=1) / 4)
             worst = int(np.argmax(rms))
             if rms[worst] <= self.max_fit_residual_px:
                 return fit
@@ -263,13 +306,11 @@ class VisionPipeline:
         return None
 
     def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
-        x, y, th = fit.pose
+        th = float(fit.pose[2])
         pts = body_to_table(fit.pose, self._grip)
-        # ∂p/∂(x, y, θ) for each point: [I, R J g].
-        G = np.zeros((4, 3))
-        for i, g in enumerate(self._grip):
-            G[2 * i:2 * i + 2, :2] = np.eye(2)
-            G[2 * i:2 * i + 2, 2] = rot(th) @ _J @ g
+        # ∂p/∂(x, y, θ) of each point: [I, R J g], and R g is the point less the rod's centre.
+        (ax, ay), (bx, by) = (pts - fit.pose[:2]).tolist()
+        G = np.array([[1.0, 0.0, -ay], [0.0, 1.0, ax], [1.0, 0.0, -by], [0.0, 1.0, bx]])
         return GripPointsObservation(t, pts, rot(th) @ self._approach, G @ fit.cov @ G.T)
 
 
