@@ -2,7 +2,8 @@
 
 `CanCodec` encodes the commands and decodes the status frames of the custom
 nodes defined in `testbed.dbc` (valve board, IMU, grippers, hardware
-e-stop) with cantools. Decoding validates before anything becomes data:
+e-stop) with the DBC's compiled codecs (`testbed.canproto.dbc.FrameCodec`, cantools'
+numbers). Decoding validates before anything becomes data:
 unknown ids, short frames, a wrong DLC, undecodable payloads and values
 outside the DBC ranges are counted in `BadFrames` by reason (with a text
 naming the frame) and dropped; nothing is raised into the loop.
@@ -28,10 +29,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
-import cantools
 import numpy as np
 
-from testbed.canproto.dbc import load_dbc
+from testbed.canproto.dbc import FrameCodec, frame_codecs, load_dbc
 from testbed.canproto.od import Mode
 from testbed.config import VALVE_CMD_MAX_ON, VALVE_CMD_UNIT, TestbedConfig
 from testbed.drivers.bus import BadFrames, BusHealth, CanBus, check_frame_length
@@ -76,20 +76,20 @@ class CanCodec:
         self._alive = 0
         self._gripper_counter = 0
         self._last_counter: dict[str, int] = {}
-        m = self.db.get_message_by_name
-        self._valve_cmd = m("VALVE_CMD")
-        self._gripper_cmd = m("GRIPPER_CMD")
-        self._decoders: dict[int, tuple[cantools.database.can.Message, Callable]] = {
-            m("IMU_RATE").frame_id: (m("IMU_RATE"), self._gyro),
-            m("VALVE_STATUS").frame_id: (m("VALVE_STATUS"), self._valves),
-            m("GRIPPER_STATUS").frame_id: (m("GRIPPER_STATUS"), self._grippers),
-            m("ESTOP_STATE").frame_id: (m("ESTOP_STATE"), self._estop),
+        m = frame_codecs(self.db)
+        self._valve_cmd = m["VALVE_CMD"]
+        self._gripper_cmd = m["GRIPPER_CMD"]
+        self._decoders: dict[int, tuple[FrameCodec, Callable]] = {
+            m["IMU_RATE"].frame_id: (m["IMU_RATE"], self._gyro),
+            m["VALVE_STATUS"].frame_id: (m["VALVE_STATUS"], self._valves),
+            m["GRIPPER_STATUS"].frame_id: (m["GRIPPER_STATUS"], self._grippers),
+            m["ESTOP_STATE"].frame_id: (m["ESTOP_STATE"], self._estop),
         }
         # Half a raw step of tolerance on the DBC ranges (scaling round-off).
         self._ranges = {
             fid: [(s.name, s.minimum - 0.5 * s.scale, s.maximum + 0.5 * s.scale)
-                  for s in msg.signals if s.minimum is not None and s.maximum is not None]
-            for fid, (msg, _) in self._decoders.items()}
+                  for s in codec.message.signals if s.minimum is not None and s.maximum is not None]
+            for fid, (codec, _) in self._decoders.items()}
 
     @property
     def ids(self) -> set[int]:
@@ -136,7 +136,7 @@ class CanCodec:
         if not check_frame_length(msg, dbmsg.length, self.bad, dbmsg.name):
             return None
         try:
-            v = dbmsg.decode(bytes(msg.data), decode_choices=False)
+            v = dbmsg.decode(msg.data)
         except Exception as e:  # whatever the payload, never into the loop
             self.bad.add("decode_error", msg, f"{dbmsg.name}: {e}")
             return None

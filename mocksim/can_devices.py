@@ -32,7 +32,7 @@ import canopen
 import cantools
 import numpy as np
 
-from testbed.canproto.dbc import load_dbc
+from testbed.canproto.dbc import frame_codecs, load_dbc
 from testbed.canproto.frames import frame_bits
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.mocksim.can_faults import CanFaults
@@ -104,6 +104,12 @@ class _MockNetwork(canopen.Network):
         self.tx(can.Message(arbitration_id=can_id, data=bytes(data), timestamp=self.t,
                             is_extended_id=can_id > 0x7FF, is_remote_frame=remote))
 
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """The frame to the nodes subscribed to its id (canopen's, without its node scanner:
+        the mock's nodes do not scan)."""
+        for callback in self.subscribers.get(can_id, ()):
+            callback(can_id, data, timestamp)
+
     def send_periodic(self, can_id: int, data, period: float, remote: bool = False) -> _VirtualTask:
         task = _VirtualTask(self, can_id, data, period)
         self.tasks = [k for k in self.tasks if k.active] + [task]
@@ -123,17 +129,18 @@ class _DbcNode:
 
     def __init__(self, net: _MockNetwork, db: cantools.database.can.Database):
         self.net, self.db = net, db
+        self.codecs = frame_codecs(db)
 
     def send(self, name: str, values: dict) -> None:
-        m = self.db.get_message_by_name(name)
+        m = self.codecs[name]
         self.net.send_message(m.frame_id, m.encode(values))
 
     def decode(self, name: str, data: bytearray) -> dict | None:
-        m = self.db.get_message_by_name(name)
+        m = self.codecs[name]
         if len(data) != m.length:
             return None
         try:
-            return m.decode(bytes(data), decode_choices=False)
+            return m.decode(data)
         except (cantools.database.DecodeError, ValueError):
             return None
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-def frame_bits(dlc: int, extended: bool = False) -> int:
+def _frame_bits(dlc: int, extended: bool) -> int:
     """Bits of one data frame on the CAN wire, with worst-case stuffing (+ 3 bits IFS).
 
     Standard frame: 47 + 8n bits, of which the 34 + 8n from SOF to the CRC are
@@ -13,3 +13,13 @@ def frame_bits(dlc: int, extended: bool = False) -> int:
     if extended:
         return 67 + 8 * n + (54 + 8 * n - 1) // 4
     return 47 + 8 * n + (34 + 8 * n - 1) // 4
+
+
+# Every frame in and out is counted on both sides of the wire: a table, not the arithmetic.
+_BITS = {(dlc, ext): _frame_bits(dlc, ext) for dlc in range(16) for ext in (False, True)}
+
+
+def frame_bits(dlc: int, extended: bool = False) -> int:
+    """Bits of one data frame on the CAN wire, with worst-case stuffing (+ 3 bits IFS)."""
+    bits = _BITS.get((dlc, extended))
+    return bits if bits is not None else _frame_bits(dlc, extended)

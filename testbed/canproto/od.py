@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import struct
 from enum import IntEnum, StrEnum
+from functools import cache
 from pathlib import Path
 
 from canopen import objectdictionary as odm
@@ -156,6 +157,7 @@ CW_FAULT_RESET = 0x0080
 CW_HOMING_START = 0x0010  # bit 4 in homing mode: a rising edge starts the homing method
 
 
+@cache  # every TPDO1 carries one: the pattern table is walked once per distinct word
 def state_from_statusword(sw: int) -> State402 | None:
     for state, (mask, value) in STATUSWORD_PATTERN.items():
         if sw & mask == value:
@@ -163,6 +165,7 @@ def state_from_statusword(sw: int) -> State402 | None:
     return None
 
 
+@cache  # every TPDO1 of a mock drive asks
 def statusword_for(state: State402, extra: int = 0) -> int:
     """The statusword a drive in `state` reports (voltage bit set when powered)."""
     value = STATUSWORD_PATTERN[state][1]
