@@ -452,7 +452,7 @@ def test_master_heartbeat_consumed_by_the_drives(rig, cfg):
     rig.start()
     rig.run(0.2)
     # keep the RPDOs and SYNC, but lose the master's heartbeat frames
-    rig.nodes.drives._next_master_hb = math.inf
+    rig.nodes.drives.heartbeat.next_due = math.inf
     rig.run(cfg.drive_timing.heartbeat_consumer + 0.1)
     assert {d.error_code for d in rig.mock.drives} == {0x8130}
 
