@@ -26,14 +26,15 @@ use. What the drive does on top:
   again.
 
 The drive is passive: `MockCanNetwork` (can_devices.py) feeds it frames and
-calls `sync_step(t, q, qd)` after a SYNC; `torque` is what it applies.
+calls `sync_step(t, q, qd)` after a SYNC; `torque` is what it applies. Its services, one
+module each: the PDO mapping and the PDOs (`cia402_pdo_map.MockPdoMapping`), the CiA 402
+state machine, faults and EMCY (`cia402_state_machine.MockStateMachine402`); here the
+life cycle (boot-up, NMT), object access over SDO, the watchdogs and the torque laws.
 """
 
 from __future__ import annotations
 
 import math
-import struct
-from dataclasses import dataclass
 
 import canopen
 import numpy as np
@@ -44,6 +45,8 @@ from testbed.canproto import od
 from testbed.canproto.od import Mode, State402
 from testbed.canproto.units import DriveScaling, motor_rated_mNm
 from testbed.config import DriveConfig, TestbedConfig
+from testbed.mocksim.cia402_pdo_map import LIVE_OBJECTS, MockPdoMapping, Pdo
+from testbed.mocksim.cia402_state_machine import MockStateMachine402
 from testbed.model import DualArmModel, RobotParams
 
 
@@ -70,15 +73,7 @@ def position_gains(inertia: float, bandwidth: float = 30.0, damping: float = 0.8
     return inertia * bandwidth ** 2, 2.0 * damping * inertia * bandwidth
 
 
-@dataclass
-class _Pdo:
-    cob_id: int
-    trans_type: int
-    entries: list[tuple[int, int, int]]
-    codec: struct.Struct
-
-
-class MockDrive:
+class MockDrive(MockStateMachine402, MockPdoMapping):
     """One mock drive on a canopen `Network` owned by `MockCanNetwork`: the "builtin"
     profile, the project's own drive (absolute encoder, the built-in dictionary unless the
     config names a device description)."""
@@ -144,8 +139,9 @@ class MockDrive:
         self.master_hb_t: float | None = None
         self._latched: dict[int, int] = {}
         self._dirty = True
-        self._rpdos: dict[int, _Pdo] = {}
-        self._tpdos: dict[int, _Pdo] = {}
+        self._rpdos: dict[int, Pdo] = {}
+        self._tpdos: dict[int, Pdo] = {}
+        self._rpdo_by_cob: dict[int, tuple[Pdo, ...]] = {}
         self._next_event: dict[int, float] = {}
 
     def _boot(self) -> None:
@@ -186,29 +182,9 @@ class MockDrive:
         var = obj if isinstance(obj, odm.ODVariable) else obj[sub]
         return var.decode_raw(self.node.get_data(index, sub))
 
-    def _live(self) -> dict[int, int]:
-        return {
-            od.STATUSWORD: self.statusword,
-            od.POSITION_ACTUAL: self.position,
-            od.VELOCITY_ACTUAL: self.velocity,
-            od.TORQUE_ACTUAL: self.torque_actual,
-            od.MODES_DISPLAY: int(self.mode),
-            od.ERROR_CODE: self.error_code,
-            od.ERROR_REGISTER: self.error_register,
-            od.MODES_OF_OPERATION: int(self.mode),
-            od.CONTROLWORD: self.controlword,
-            od.TARGET_TORQUE: self.target_torque,
-            od.TARGET_POSITION: self.target_position,
-            od.TORQUE_OFFSET: self.torque_offset,
-        }
-
-    _LIVE = frozenset((od.STATUSWORD, od.POSITION_ACTUAL, od.VELOCITY_ACTUAL, od.TORQUE_ACTUAL,
-                       od.MODES_DISPLAY, od.ERROR_CODE, od.ERROR_REGISTER, od.MODES_OF_OPERATION,
-                       od.CONTROLWORD, od.TARGET_TORQUE, od.TARGET_POSITION, od.TORQUE_OFFSET))
-
     def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
-        if subindex == 0 and index in self._LIVE:
-            return self._live()[index]
+        if subindex == 0 and index in LIVE_OBJECTS:
+            return int(getattr(self, LIVE_OBJECTS[index]))
         return None
 
     def _on_write(self, index: int, subindex: int, data: bytes, **kw: object) -> None:
@@ -238,161 +214,10 @@ class MockDrive:
             self.target_position = self.position  # the interpolator starts where the axis is
         self.mode = mode
 
-    def _check_mapping_write(self, index: int, sub: int, value: int) -> None:
-        com = index - 0x200  # 0x1600 -> 0x1400, 0x1A00 -> 0x1800
-        if not self._raw(com, 1) & od.PDO_NOT_VALID:
-            raise SdoAbortedError(od.ABORT_STATE)  # CiA 301: invalidate the PDO first
-        if sub == 0:
-            entries = [self._entry(index, k) for k in range(1, value + 1)]
-            try:
-                od.pdo_struct(self.dic, entries)
-            except ValueError:
-                raise SdoAbortedError(od.ABORT_PDO_TOO_LONG) from None
-        elif value:
-            try:
-                od.pdo_struct(self.dic, [(value >> 16, (value >> 8) & 0xFF, value & 0xFF)])
-            except ValueError:
-                raise SdoAbortedError(od.ABORT_CANNOT_MAP) from None
-
-    def _entry(self, index: int, k: int) -> tuple[int, int, int]:
-        v = self._raw(index, k)
-        return v >> 16, (v >> 8) & 0xFF, v & 0xFF
-
-    def _layouts(self) -> None:
-        """Rebuild the PDO codecs from the mapping the master wrote."""
-        self._dirty = False
-        for com_base, map_base, store in ((od.RPDO_COM, od.RPDO_MAP, self._rpdos),
-                                          (od.TPDO_COM, od.TPDO_MAP, self._tpdos)):
-            store.clear()
-            for n in range(od.N_PDO):
-                cob = self._raw(com_base + n, 1)
-                count = self._raw(map_base + n, 0)
-                if cob & od.PDO_NOT_VALID or count == 0:
-                    continue
-                entries = [self._entry(map_base + n, k) for k in range(1, count + 1)]
-                store[n + 1] = _Pdo(cob & 0x7FF, self._raw(com_base + n, 2), entries,
-                                    od.pdo_struct(self.dic, entries))
-        consumer = self._raw(od.CONSUMER_HEARTBEAT, 1)
-        self._consumer_ok = (consumer >> 16) & 0x7F == od.MASTER_NODE_ID
-        self._consumer_limit = (consumer & 0xFFFF) / 1000.0
-        self._cycle = self._raw(od.COMM_CYCLE_PERIOD) * 1e-6
-        self._torque_limit = min(self.scale.max_torque, abs(self.scale.torque(self._raw(od.MAX_TORQUE))))
-        ip = self._raw(od.INTERPOLATION_PERIOD, 1) * 10.0 ** self._raw(od.INTERPOLATION_PERIOD, 2)
-        self._interp_period = ip if ip > 0 else 0.0
-        self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self._tpdos}
-        for p in self._rpdos.values():
-            if p.cob_id not in self._rpdo_subscribed:
-                self.network.subscribe(p.cob_id, self._on_rpdo)
-                self._rpdo_subscribed.add(p.cob_id)
-
-    @property
-    def tpdos(self) -> dict[int, _Pdo]:
-        """The TPDOs as mapped now (number 1-4 -> COB-ID, transmission type, entries)."""
-        if self._dirty:
-            self._layouts()
-        return self._tpdos
-
-    @property
-    def rpdos(self) -> dict[int, _Pdo]:
-        if self._dirty:
-            self._layouts()
-        return self._rpdos
-
-    # -- CiA 402 state machine -------------------------------------------------------------
-    @property
-    def statusword(self) -> int:
-        extra = od.SW_FOLLOWS_COMMAND if self.state is State402.OPERATION_ENABLED else 0
-        return od.statusword_for(self.state, extra)
-
-    def _apply_controlword(self, cw: int) -> None:
-        """CiA 402-2 table 28 commands and the transitions of fig. 8."""
-        s, S = self.state, State402
-        edge = cw & od.CW_FAULT_RESET and not self.controlword & od.CW_FAULT_RESET
-        self.controlword = cw
-        if s is S.FAULT:
-            if edge and self.fault_persistent:  # the cause is still there: no transition 15
-                self._emcy(self.error_code, self.error_register)
-            elif edge:  # transition 15
-                self.state = S.SWITCH_ON_DISABLED
-                self.error_code = 0
-                self.error_register = 0
-                self._emcy(0x0000, 0)
-            return
-        if cw & od.CW_FAULT_RESET or s in (S.NOT_READY, S.FAULT_REACTION_ACTIVE):
-            return
-        disable_voltage = cw & 0x02 == 0
-        quick_stop = not disable_voltage and cw & 0x04 == 0
-        shutdown = cw & 0x07 == 0x06
-        switch_on = cw & 0x0F == 0x07
-        enable_op = cw & 0x0F == 0x0F
-        if disable_voltage:
-            self.state = S.SWITCH_ON_DISABLED  # 7, 9, 10, 12
-        elif quick_stop:
-            if s is S.OPERATION_ENABLED:  # 11
-                self.state = S.QUICK_STOP_ACTIVE
-                self.hold_position = self.position
-            elif s is not S.QUICK_STOP_ACTIVE:
-                self.state = S.SWITCH_ON_DISABLED  # 7, 10
-        elif s is S.SWITCH_ON_DISABLED:
-            if shutdown:
-                self.state = S.READY_TO_SWITCH_ON  # 2
-        elif s is S.READY_TO_SWITCH_ON:
-            if switch_on:
-                self.state = S.SWITCHED_ON  # 3
-            elif enable_op:
-                self.state = S.OPERATION_ENABLED  # 3 + 4
-        elif s is S.SWITCHED_ON:
-            if enable_op:
-                self.state = S.OPERATION_ENABLED  # 4
-            elif shutdown:
-                self.state = S.READY_TO_SWITCH_ON  # 6
-        elif s is S.OPERATION_ENABLED:
-            if switch_on:
-                self.state = S.SWITCHED_ON  # 5
-            elif shutdown:
-                self.state = S.READY_TO_SWITCH_ON  # 8
-        elif s is S.QUICK_STOP_ACTIVE and enable_op:
-            self.state = S.OPERATION_ENABLED  # 16 (quick stop option 5-8)
-
-    def fault(self, code: int, register: int | None = None, persistent: bool = False) -> None:
-        """Enter FAULT (fault reaction: torque off) and send the EMCY; `persistent`: its cause
-        stays, so a fault reset leaves the drive in FAULT."""
-        self.fault_persistent = persistent
-        if self.state is State402.FAULT:
-            return
-        self.state = State402.FAULT
-        self.error_code = code
-        self.error_register = od.emcy_register_for(code) if register is None else register
-        self.torque = 0.0
-        self._emcy(code, self.error_register)
-
-    def _emcy(self, code: int, register: int) -> None:
-        self.network.send_message(od.EMCY_BASE + self.node_id,
-                                  od.EMCY_STRUCT.pack(code, register, b"\0" * 5))
-
     # -- frames --------------------------------------------------------------------------
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state == "OPERATIONAL":
             self.sync_pending = True
-
-    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if self.node.nmt.state != "OPERATIONAL":
-            return
-        if self._dirty:
-            self._layouts()
-        for p in self._rpdos.values():
-            if p.cob_id != can_id:
-                continue
-            if len(data) != p.codec.size:
-                self._emcy(0x8210, od.ERR_REG_COMMUNICATION)  # PDO length error
-                return
-            values = dict(zip((e[0] for e in p.entries), p.codec.unpack(bytes(data)),
-                              strict=True))
-            self.last_rpdo_t = self.network.t  # the drive's own clock: when it received it
-            if p.trans_type <= 240:
-                self._latched.update(values)  # applied at the next SYNC
-            else:
-                self._apply(values)
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.master_hb_t = self.network.t  # the drive's own clock (a frame's stamp is its sender's)
@@ -471,10 +296,6 @@ class MockDrive:
                     if timer > 0 and t >= self._next_event.get(n, 0.0):
                         self._send_tpdo(p)
                         self._next_event[n] = t + timer
-
-    def _send_tpdo(self, p: _Pdo) -> None:
-        live = self._live()
-        self.network.send_message(p.cob_id, p.codec.pack(*(live[e[0]] for e in p.entries)))
 
     def _torque_law(self, rate: float) -> float:
         S = State402
