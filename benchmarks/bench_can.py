@@ -1,26 +1,27 @@
-"""Driver cost per cycle and bus load at 250 Hz with 4 CiA 402 drives.
+"""The CAN path's cost per 250 Hz tick and the bus load, 4 CiA 402 drives and the DBC nodes.
 
     .venv/bin/python benchmarks/bench_can.py [--seconds 10] [--repeats 3]
 
-Runs the master (`CanNodes`: poll + send_joint) against the mock
-(`MockCanNetwork`) on python-can's virtual bus in lockstep, with a trivial
-plant, and prints per control cycle:
+Runs the master (`CanNodes`: poll + send_joint, a valve command every PWM period) against
+the mock (`MockCanNetwork`: its step, the drives' SYNC answers, the IMU and status frames)
+in lockstep, with a trivial plant, on two channels in the same run:
 
-- the driver's cost (µs): master side only, `poll(t)` + `send_joint(cmd)`;
-- the baseline measured in the same run: raw python-can sending the same
-  frames (SYNC + 4 RPDOs, pre-packed) and receiving the same number of frames
-  with `recv(timeout=0)`, no decoding, no supervision; and their ratio;
-- the mock's cost (µs) for the same cycles (not on the controller's budget);
-- the bus load at 1 Mbit/s from the driver's estimate (worst-case stuffing)
-  next to the analytic schedule, and the frames per cycle.
-Best of `repeats`, so other load on the machine inflates only the spread.
+- the mock's own in-process channel (`testbed.mocksim.can_channel.LockstepBus`, what
+  `testbed sim` runs on: one frame object per message);
+- python-can's stock `virtual` interface (a deep copy of every frame per receiver and a
+  locked queue), the path the missions ran on before;
+
+and prints per tick (µs) the master's cost, the mock's, their sum (the CAN path of one
+tick of a `--bus` mission) and the ratio of the two channels; the bus load at 1 Mbit/s from
+the master's estimate (worst-case stuffing) next to the analytic schedule, and the frames
+per tick. Times are this process's CPU time (a shared machine's other load does not count
+in them), best of `repeats`, the two channels alternating.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import struct
 import time
 
 import can
@@ -31,7 +32,8 @@ from testbed.canproto.od import Mode
 from testbed.config import default_config
 from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanNodes
-from testbed.messages import JointCommand, JointMode
+from testbed.messages import JointCommand, JointMode, ValveCommand
+from testbed.mocksim.can_channel import LockstepBus
 from testbed.mocksim.can_devices import MockCanNetwork
 
 CFG = default_config()
@@ -69,11 +71,18 @@ class StillPlant:
         return ((False, False), (False, False))
 
 
-def run_driver(seconds: float, mode: Mode) -> dict:
+CHANNELS = {
+    "lockstep": lambda ch: LockstepBus(ch),
+    "virtual": lambda ch: can.Bus(interface="virtual", channel=ch, preserve_timestamps=True),
+}
+
+
+def run_path(seconds: float, mode: Mode, channel: str) -> dict:
+    """One lockstep run of master and mock on `channel` (a CHANNELS key); µs per tick."""
     ch = f"bench-{next(_ch)}"
 
-    def factory():
-        return can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+    def factory() -> can.BusABC:
+        return CHANNELS[channel](ch)
 
     plant = StillPlant()
     mock = MockCanNetwork(CFG, factory, plant, seed=0)
@@ -82,58 +91,31 @@ def run_driver(seconds: float, mode: Mode) -> dict:
     nodes.start(0.0, mode=mode, peer=mock.service)
     jm = JointMode.TORQUE if mode is Mode.CST else JointMode.POSITION
     n = int(round(seconds / DT))
+    valve_every = int(round(CFG.thrusters.pwm_period / DT))
+    on_times = np.full(len(CFG.thrusters.valve), 0.02)
     t_drv = t_mock = 0.0
-    rx = 0
     for k in range(n):
         t = k * DT
         clock.t = plant.t = t
-        w0 = time.perf_counter()
+        w0 = time.process_time()
         m = nodes.poll(t)
         nodes.send_joint(JointCommand(t=t, mode=jm, torque=np.zeros(4),
                                       position=m.joints.position))
-        w1 = time.perf_counter()
+        if k % valve_every == 0:
+            nodes.send_valves(ValveCommand(t=t, on_times=on_times, period=CFG.thrusters.pwm_period))
+        w1 = time.process_time()
         mock.step(t)
-        w2 = time.perf_counter()
+        w2 = time.process_time()
         t_drv += w1 - w0
         t_mock += w2 - w1
     h = nodes.health()
-    rx = h.bus.rx_frames
     assert h.drives.all_enabled and sum(h.drives.missed_tpdo) == 0 and h.bad_total == 0
     out = dict(driver_us=t_drv / n * 1e6, mock_us=t_mock / n * 1e6, load=h.bus.load,
-               tx_per_cycle=h.bus.tx_frames / n, rx_per_cycle=rx / n)
+               tx_per_cycle=h.bus.tx_frames / n, rx_per_cycle=h.bus.rx_frames / n)
+    out["total_us"] = out["driver_us"] + out["mock_us"]
     nodes.close()
     mock.close()
     return out
-
-
-def run_baseline(seconds: float, rx_per_cycle: float, tx_frames: int) -> float:
-    """Raw python-can: send the same frames, receive as many, no decoding."""
-    ch = f"bench-raw-{next(_ch)}"
-    master = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
-    peer = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
-    rpdo = struct.Struct("<HbH")
-    n = int(round(seconds / DT))
-    incoming = [can.Message(arbitration_id=0x181 + (i % 4), data=bytes(8))
-                for i in range(int(np.ceil(rx_per_cycle)))]
-    n_rx = int(round(rx_per_cycle))
-    spent = 0.0
-    for k in range(n):
-        for msg in incoming[:n_rx]:
-            peer.send(msg)
-        w0 = time.perf_counter()
-        got = 0
-        while master.recv(timeout=0) is not None:
-            got += 1
-        for i in range(tx_frames - 1):
-            master.send(can.Message(arbitration_id=0x201 + i % 4, data=rpdo.pack(0x0F, 10, k & 0x3FF),
-                                    timestamp=k * DT))
-        master.send(can.Message(arbitration_id=0x080, data=b"", timestamp=k * DT))
-        spent += time.perf_counter() - w0
-        while peer.recv(timeout=0) is not None:
-            pass
-    master.shutdown()
-    peer.shutdown()
-    return spent / n * 1e6
 
 
 def analytic_load() -> float:
@@ -149,19 +131,20 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     print(f"{CFG.rates.joint_loop:g} Hz, 4 drives, {a.seconds:g} s simulated "
-          f"({int(a.seconds / DT)} cycles), best of {a.repeats}")
+          f"({int(a.seconds / DT)} ticks), best of {a.repeats}; µs per tick")
+    print(f"{'mode':4} {'channel':9} {'master':>8} {'mock':>8} {'CAN path':>9}  frames tx/rx  bus load")
     for mode in (Mode.CST, Mode.CSP):
-        runs = [run_driver(a.seconds, mode) for _ in range(a.repeats)]
-        best = min(runs, key=lambda r: r["driver_us"])
-        tx = int(round(best["tx_per_cycle"]))
-        base = min(run_baseline(a.seconds, best["rx_per_cycle"], tx) for _ in range(a.repeats))
-        budget = DT * 1e6
-        print(f"{mode.name}: driver {best['driver_us']:7.1f} µs/cycle "
-              f"({100 * best['driver_us'] / budget:4.1f} % of the {budget:.0f} µs cycle), "
-              f"raw python-can baseline {base:6.1f} µs/cycle, ratio {best['driver_us'] / base:4.1f}x; "
-              f"mock {min(r['mock_us'] for r in runs):7.1f} µs/cycle; "
-              f"frames/cycle tx {best['tx_per_cycle']:.2f} rx {best['rx_per_cycle']:.2f}; "
-              f"bus load {100 * best['load']:.1f} %")
+        runs: dict[str, list[dict]] = {c: [] for c in CHANNELS}
+        for _ in range(a.repeats):
+            for c in CHANNELS:
+                runs[c].append(run_path(a.seconds, mode, c))
+        best = {c: min(rs, key=lambda r: r["total_us"]) for c, rs in runs.items()}
+        for c, b in best.items():
+            print(f"{mode.name:4} {c:9} {b['driver_us']:8.1f} {b['mock_us']:8.1f} {b['total_us']:9.1f}  "
+                  f"{b['tx_per_cycle']:5.2f}/{b['rx_per_cycle']:5.2f}  {100 * b['load']:5.1f} %")
+        lo, vi = best["lockstep"], best["virtual"]
+        print(f"{mode.name:4} ratio     {lo['driver_us'] / vi['driver_us']:8.2f} {lo['mock_us'] / vi['mock_us']:8.2f} "
+              f"{lo['total_us'] / vi['total_us']:9.2f}  (lockstep / virtual)")
     print(f"analytic bus load, CST schedule (worst-case stuffing): {100 * analytic_load():.1f} %")
 
 

@@ -287,6 +287,8 @@ class CanBus:
         self._buffer.direct = direct
 
     def _notify(self, msg: can.Message) -> None:
+        if not self._listeners:
+            return
         with self._listen_lock:  # the notifier thread (start-up) and the loop's sends
             for lst in self._listeners:
                 lst.on_message_received(msg)

@@ -2,7 +2,8 @@
 
 `TruthIO` reads the plant's ground truth and commands it directly (controller
 development). `BusIO` runs every joint, gyro, valve and gripper exchange through CAN
-frames on python-can's virtual bus: the real drivers (`testbed.loop.can_io.CanLoopIO`
+frames on the mock's in-process channel (`testbed.mocksim.can_channel.LockstepBus`, a
+python-can bus): the real drivers (`testbed.loop.can_io.CanLoopIO`
 over `testbed.drivers.canio.CanNodes`) against the mock's devices
 (`testbed.mocksim.can_devices`), in lockstep on the virtual clock; with a camera, its
 frames are rendered from truth and processed between ticks. `BusIO.state()` (the
@@ -40,6 +41,7 @@ from testbed.messages import (
     ValveCommand,
 )
 from testbed.mocksim.camera import MockCamera
+from testbed.mocksim.can_channel import LockstepBus
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia, position_gains
 from testbed.mocksim.plant import MockPlant
@@ -146,7 +148,7 @@ class BusIO(CanLoopIO):
         channel = f"testbed-sim-{os.getpid()}-{next(_channels)}"
 
         def factory() -> can.BusABC:
-            return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+            return LockstepBus(channel)
 
         self.mock = MockCanNetwork(cfg, factory, plant, seed)
         self.clock = VirtualClock()
@@ -178,7 +180,7 @@ class BusIO(CanLoopIO):
         return self.plant.t
 
     def advance(self, t_next: float) -> None:
-        """The mock's devices answer (frames on the virtual bus), the camera exposes, then the
+        """The mock's devices answer (frames on its channel), the camera exposes, then the
         plant steps to the next tick: lockstep on the virtual clock (docs/architecture.md §5, determinism)."""
         t = self.plant.t
         self.mock.step(t)

@@ -28,6 +28,7 @@ from testbed.drivers.bus import (
 )
 from testbed.drivers.canio import CanNodes
 from testbed.messages import JointCommand, JointMode, ValveCommand
+from testbed.mocksim.can_channel import LockstepBus
 from testbed.mocksim.can_devices import MockCanNetwork
 
 
@@ -81,6 +82,86 @@ def test_one_seed_gives_one_run_bit_for_bit(cfg, tmp_path):
                      (line.split() for line in path.read_text().splitlines())])
     assert len(logs[0]) > 1000 and logs[0] == logs[1]
     assert {f[2][0] for f in logs[0]} == {"T", "R"}  # master's frames logged as transmitted
+
+
+def _frames(path) -> list[tuple]:
+    return [(f.timestamp, f.arbitration_id, f.dlc, bytes(f.data), f.is_rx, f.is_error_frame,
+             f.is_remote_frame, f.is_extended_id) for f in can.LogReader(str(path))]
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf", ".asc"])
+def test_the_mocks_channel_writes_the_virtual_interfaces_can_log(cfg, tmp_path, suffix):
+    """The same run on python-can's virtual interface and on the mock's channel (no copy per
+    frame): every frame, both ways, with its time, direction and bytes, the same."""
+    paths = []
+    for lockstep in (False, True):
+        path = tmp_path / f"{'lockstep' if lockstep else 'virtual'}{suffix}"
+        r = Rig(cfg, log_path=path, seed=3, lockstep=lockstep, channel=f"same-{suffix}")
+        try:
+            r.start(Mode.CSP)
+
+            def extra(t, m, r=r):
+                k = round(t / DT)
+                if k % 25 == 0:
+                    r.nodes.send_valves(ValveCommand(t=t, on_times=np.full(8, 0.01 * (k % 3)), period=0.1))
+                if k == 40:
+                    r.mock.faults.drive_fault(2)  # an EMCY and a latched fault on the wire
+                    r.mock.faults.corrupt("truncate", ids=[cfg.imu.can_id])
+
+            r.run(0.4, lambda t, m: JointCommand(t=t, mode=JointMode.POSITION, torque=np.zeros(4),
+                                                 position=np.full(4, 0.05)), extra=extra)
+        finally:
+            r.close()
+        paths.append(path)
+    virtual, lockstep = (_frames(p) for p in paths)
+    assert len(virtual) > 1000 and lockstep == virtual
+    assert {f[4] for f in virtual} == {True, False}
+    if suffix == ".log":  # candump text: byte for byte, the received frames' channel name too
+        assert paths[1].read_bytes() == paths[0].read_bytes()
+
+
+def test_the_mocks_channel_hands_each_frame_over_as_the_one_object():
+    a, b, c = (LockstepBus("one-object") for _ in range(3))
+    other = can.Bus(interface="virtual", channel="one-object")  # python-can's own: another bus
+    try:
+        m = can.Message(arbitration_id=0x181, data=b"\x01\x02", timestamp=1.25, is_rx=False)
+        a.send(m)
+        assert b.recv(timeout=0) is m and c.recv(timeout=0) is m  # no copy
+        assert (m.is_rx, m.channel, m.timestamp) == (True, "one-object", 1.25)  # as virtual marks it
+        assert a.recv(timeout=0) is None and other.recv(timeout=0) is None
+        b.set_filters([{"can_id": 0x181, "can_mask": 0x7FF}])
+        a.send(can.Message(arbitration_id=0x182))
+        a.send(can.Message(arbitration_id=0x181, data=b"\x07"))
+        assert bytes(b.recv(timeout=0).data) == b"\x07" and b.recv(timeout=0) is None
+        assert [c.recv(timeout=0).arbitration_id for _ in range(2)] == [0x182, 0x181]
+        # a responder thread's blocking receive: woken by a send from another thread
+        got = []
+        th = threading.Thread(target=lambda: got.append(c.recv(timeout=5.0)))
+        th.start()
+        a.send(can.Message(arbitration_id=0x700, data=b"\x05"))
+        th.join(timeout=10.0)
+        assert [x.arbitration_id for x in got] == [0x700] and c.recv(timeout=0.001) is None
+        a.shutdown()
+        with pytest.raises(can.CanOperationError, match="closed bus"):
+            a.send(m)
+    finally:
+        for bus in (a, b, c, other):
+            bus.shutdown()
+
+
+def test_the_mocks_channel_echoes_a_bus_its_own_frames_only_when_asked():
+    a, b = LockstepBus("echo", receive_own_messages=True), LockstepBus("echo")
+    try:
+        m = can.Message(arbitration_id=0x123, data=b"\x01", is_rx=False)
+        a.send(m)
+        own = a.recv(timeout=0)
+        assert own is not m and own.is_rx is False and bytes(own.data) == b"\x01"
+        assert b.recv(timeout=0) is m and m.is_rx is True
+        b.send(can.Message(arbitration_id=0x124))
+        assert b.recv(timeout=0) is None and a.recv(timeout=0).arbitration_id == 0x124
+    finally:
+        a.shutdown()
+        b.shutdown()
 
 
 def test_can_log_with_an_unsupported_suffix_is_refused(tmp_path):

@@ -27,6 +27,7 @@ from testbed.drivers.bus import CanBus, VirtualClock
 from testbed.drivers.canio import CanMeasurements, CanNodes
 from testbed.drivers.cia402 import PDO_LAYOUT, DriveFault, DriveStartError
 from testbed.messages import JointCommand, JointMode
+from testbed.mocksim.can_channel import LockstepBus
 from testbed.mocksim.can_devices import MockCanNetwork
 from testbed.mocksim.cia402_device import effective_joint_inertia
 
@@ -91,10 +92,14 @@ def zero_torque(t: float, meas: CanMeasurements) -> JointCommand:
 class Rig:
     """Master (`CanNodes`) + mock (`MockCanNetwork`) + fake plant on a fresh virtual channel."""
 
-    def __init__(self, cfg, *, log_path=None, seed: int = 0, inertia=None):
+    def __init__(self, cfg, *, log_path=None, seed: int = 0, inertia=None, lockstep: bool = False,
+                 channel: str | None = None):
+        """python-can's virtual interface, or with `lockstep` the mock's own channel (what
+        `testbed sim` runs on); `channel` names it (by default a fresh name)."""
         self.cfg = cfg
-        ch = f"tb-{os.getpid()}-{next(_channels)}"
-        self.factory = lambda: can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+        ch = channel or f"tb-{os.getpid()}-{next(_channels)}"
+        self.factory = (lambda: LockstepBus(ch)) if lockstep else \
+            (lambda: can.Bus(interface="virtual", channel=ch, preserve_timestamps=True))
         self.channel = ch
         # by default the inertias the mock drives are tuned on (free-floating, nominal pose)
         self.plant = FakePlant(effective_joint_inertia(cfg) if inertia is None else inertia)
