@@ -34,7 +34,7 @@ class PumpedNetwork(canopen.Network):
         self.after_send: Callable[[], None] | None = None
 
     def send_message(self, can_id: int, data, remote: bool = False) -> None:
-        self.canbus.send(can.Message(arbitration_id=can_id, data=bytes(data),
+        self.canbus.send(can.Message(arbitration_id=can_id, data=bytearray(data),
                                      is_extended_id=can_id > 0x7FF, is_remote_frame=remote))
         if self.after_send is not None:
             self.after_send()

@@ -129,6 +129,7 @@ def tpdo_decoder(d: RemoteDrive, n: int, bad: BadFrames) -> Callable[[can.Messag
     codec = d.tpdo[n]
     size = codec.size
     what = f"{d.joint} TPDO{n}"
+    limit: list = [None, 0.0]  # (the scaling it is of, 1.5 x its max torque per mille)
 
     def decode(msg: can.Message) -> bool:
         if len(msg.data) != size or msg.dlc != size:
@@ -138,7 +139,9 @@ def tpdo_decoder(d: RemoteDrive, n: int, bad: BadFrames) -> Callable[[can.Messag
         if n == 1:
             sw, pos, tq = vals
             state = od.state_from_statusword(sw)
-            if state is None or abs(tq) > 1.5 * d.scale.max_torque_permille:
+            if limit[0] is not d.scale:  # start-up replaces it once 0x6076 is read
+                limit[:] = [d.scale, 1.5 * d.scale.max_torque_permille]
+            if state is None or abs(tq) > limit[1]:
                 bad.add("out_of_range", msg, f"{what}: statusword 0x{sw:04X}, torque {tq} per-mille")
                 return False
             d.statusword, d.state, d.position, d.torque = sw, state, pos, tq

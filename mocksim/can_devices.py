@@ -101,7 +101,7 @@ class _MockNetwork(canopen.Network):
         self.tasks: list[_VirtualTask] = []
 
     def send_message(self, can_id: int, data, remote: bool = False) -> None:
-        self.tx(can.Message(arbitration_id=can_id, data=bytes(data), timestamp=self.t,
+        self.tx(can.Message(arbitration_id=can_id, data=bytearray(data), timestamp=self.t,
                             is_extended_id=can_id > 0x7FF, is_remote_frame=remote))
 
     def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:

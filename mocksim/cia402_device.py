@@ -142,6 +142,8 @@ class MockDrive(MockStateMachine402, MockPdoMapping):
         self._rpdos: dict[int, Pdo] = {}
         self._tpdos: dict[int, Pdo] = {}
         self._rpdo_by_cob: dict[int, tuple[Pdo, ...]] = {}
+        self._sync_tpdos: list[Pdo] = []  # sent on SYNC (transmission types 0-240)
+        self._timed_tpdos: list[tuple[int, Pdo]] = []  # on their event timer (254, 255)
         self._next_event: dict[int, float] = {}
 
     def _boot(self) -> None:
@@ -285,17 +287,17 @@ class MockDrive(MockStateMachine402, MockPdoMapping):
         self.sample(angle, rate)  # encoder quantisation
         self.torque = self._torque_law(rate)
         self.torque_actual = int(round(self.scale.polarity * 1000.0 * self.torque / self.scale.rated_torque))
-        if synced and not self.silent:
-            for p in self._tpdos.values():
-                if p.trans_type == 0 or (p.trans_type <= 240 and self.sync_count % p.trans_type == 0):
+        if self.silent:
+            return
+        if synced:
+            for p in self._sync_tpdos:
+                if p.trans_type == 0 or self.sync_count % p.trans_type == 0:
                     self._send_tpdo(p)
-        if not self.silent:
-            for n, p in self._tpdos.items():
-                if p.trans_type >= 254:
-                    timer = self._event_timer.get(n, 0.0)
-                    if timer > 0 and t >= self._next_event.get(n, 0.0):
-                        self._send_tpdo(p)
-                        self._next_event[n] = t + timer
+        for n, p in self._timed_tpdos:
+            timer = self._event_timer.get(n, 0.0)
+            if timer > 0 and t >= self._next_event.get(n, 0.0):
+                self._send_tpdo(p)
+                self._next_event[n] = t + timer
 
     def _torque_law(self, rate: float) -> float:
         S = State402

@@ -96,6 +96,8 @@ class MockPdoMapping:
         ip = self._raw(od.INTERPOLATION_PERIOD, 1) * 10.0 ** self._raw(od.INTERPOLATION_PERIOD, 2)
         self._interp_period = ip if ip > 0 else 0.0
         self._event_timer = {n: self._raw(od.TPDO_COM + n - 1, 5) / 1000.0 for n in self._tpdos}
+        self._sync_tpdos = [p for p in self._tpdos.values() if p.trans_type <= 240]
+        self._timed_tpdos = [(n, p) for n, p in self._tpdos.items() if p.trans_type >= 254]
         self._rpdo_by_cob = {}
         for p in self._rpdos.values():
             self._rpdo_by_cob[p.cob_id] = (*self._rpdo_by_cob.get(p.cob_id, ()), p)

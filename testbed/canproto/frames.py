@@ -16,10 +16,12 @@ def _frame_bits(dlc: int, extended: bool) -> int:
 
 
 # Every frame in and out is counted on both sides of the wire: a table, not the arithmetic.
-_BITS = {(dlc, ext): _frame_bits(dlc, ext) for dlc in range(16) for ext in (False, True)}
+_BITS = tuple(tuple(_frame_bits(dlc, ext) for dlc in range(16)) for ext in (False, True))
 
 
 def frame_bits(dlc: int, extended: bool = False) -> int:
     """Bits of one data frame on the CAN wire, with worst-case stuffing (+ 3 bits IFS)."""
-    bits = _BITS.get((dlc, extended))
-    return bits if bits is not None else _frame_bits(dlc, extended)
+    try:
+        return _BITS[extended][dlc]
+    except (IndexError, TypeError):
+        return _frame_bits(dlc, extended)
