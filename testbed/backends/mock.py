@@ -30,7 +30,7 @@ from testbed.drivers.cia402 import DriveStartError
 from testbed.drivers.drive_setup import INCREMENTAL
 from testbed.estimation.vision import VisionPipeline
 from testbed.loop.can_io import CanLoopIO
-from testbed.loop.runtime import MeasuredState
+from testbed.loop.interfaces import DeviceInputs, MeasuredState
 from testbed.messages import (
     GripperCommand,
     GripperState,
@@ -112,12 +112,27 @@ class TruthIO:
     def quick_stop(self) -> None:
         pass
 
-    def safety_inputs(self, t: float) -> dict:
+    def safety_inputs(self, t: float) -> DeviceInputs:
         """Direct calls: every sensor is fresh and no device can fail."""
-        return {"t_joints": t, "t_gyro": t}
+        return DeviceInputs(t_joints=t, t_gyro=t)
+
+    has_drives = False  # no drives here: nothing for a fault reset to reach
+
+    def health(self) -> dict:
+        return {}
+
+    def reset_fault(self, t: float, joint: str | None = None) -> tuple[str, ...]:
+        return ()
+
+    def new_reset_outcomes(self) -> list:
+        return []
 
     def t_vision(self) -> float | None:
         return self.plant.t
+
+    def measured_state(self) -> TruthSource:
+        """The state source of the truth mode: this io's `state(t)`."""
+        return TruthSource(self)
 
     def bus_report(self) -> None:
         return None  # no bus
@@ -220,6 +235,10 @@ class BusIO(CanLoopIO):
 
     def t_vision(self) -> float | None:
         return self.plant.t  # truth-estimator mode: the poses are always fresh
+
+    def measured_state(self) -> TruthSource:
+        """The state source of the truth mode on the bus: this io's `state(t)`."""
+        return TruthSource(self)
 
     def _take_frames(self, t: float) -> list[Frame]:
         """Camera frames that have become available by t (capture time in each)."""

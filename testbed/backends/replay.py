@@ -13,10 +13,9 @@ from __future__ import annotations
 from collections import deque
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from testbed.backends.replay_bus import ReplayBus
 from testbed.canproto.od import Mode
+from testbed.config import TestbedConfig
 from testbed.drivers import bringup
 from testbed.drivers.bus import CanBus
 from testbed.drivers.canio import CanNodes
@@ -24,7 +23,8 @@ from testbed.json_payload import encode
 from testbed.loop.can_io import CanLoopIO
 from testbed.loop.runtime import Runtime
 from testbed.messages import GripperCommand, JointCommand, ValveCommand
-from testbed.telemetry.payloads import commands_payload, record_from_payload
+from testbed.recording.truth_states import RecordedTruthSource
+from testbed.telemetry.payloads import commands_payload
 
 if TYPE_CHECKING:  # the recording's side imports this module
     from testbed.recording.replay import RunRecord
@@ -42,13 +42,13 @@ class ReplayIO(CanLoopIO):
 
     name = "replay"
 
-    def __init__(self, run: RunRecord):
+    def __init__(self, cfg: TestbedConfig, run: RunRecord):
         self.run = run
         self._ticks = deque(float(c["t"]) for c in run.commands)
         self._recorded = deque(run.commands)
         self._t = self._ticks[0]
         self.replay_bus = ReplayBus(run.frames, lambda: self._t)
-        super().__init__(run.cfg, CanNodes(run.cfg, CanBus(self.replay_bus, run.cfg.can.bitrate, lambda: self._t)))
+        super().__init__(cfg, CanNodes(cfg, CanBus(self.replay_bus, cfg.can.bitrate, lambda: self._t)))
         self._vision = deque(run.vision)
         self._operator = deque(run.operator)
         self._sent: dict = {}
@@ -60,6 +60,10 @@ class ReplayIO(CanLoopIO):
         self._loop_ended = False
         self._shutting_down = False
         self._t_next: float | None = None  # shutdown: the next instant, the bus's clock at the next poll
+
+    def measured_state(self) -> RecordedTruthSource:
+        """A `--truth --bus` run's state source: the states it recorded, tick by tick."""
+        return RecordedTruthSource(self.run.states, self)
 
     def start(self, t: float) -> None:
         # The master's start-up SDO exchange, request by request from the recording.
@@ -132,22 +136,22 @@ class ReplayIO(CanLoopIO):
                                                            "replayed": mine.get(k)} for k in fields}})
 
     def _apply_operator(self, t: float) -> None:
-        """Operator commands act where they acted: polled at the end of the tick at t."""
+        """Operator commands act where they acted: asked at the end of the tick at t, as the
+        run's tap asked them, with the recorded command's detail."""
         rt = self.runtime
         while self._operator and float(self._operator[0]["t"]) <= t:
             e = self._operator.popleft()
-            what, d = e["reason"], e.get("detail", {})
+            what, d = e["reason"], dict(e.get("detail", {}))
             if what == "estop":
-                rt.estop_requested = True
+                rt.request_estop(d)
             elif what == "abort":
-                rt.abort_requested = d.get("note") or "operator"
+                rt.request_abort(d.get("note"), d)
             elif what == "start":
-                rt.start_requested = True
+                rt.request_start(d)
             elif what == "target" and d.get("target") is not None:
-                rt.ctl.supervisor.target = np.asarray(d["target"], float)
+                rt.request_set_target(d["target"], d)
             elif what == "fault_reset":
-                rt.request_fault_reset(d.get("joint"))
-            rt.events.append(record_from_payload(e))
+                rt.request_fault_reset(d.get("joint"), d)
 
     def close(self) -> None:
         """After a loop that ended, the drives' orderly shutdown as the recorded run made it (its

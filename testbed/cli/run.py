@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import math
 import signal
-from dataclasses import asdict
+from collections.abc import Callable
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
 
 import typer
 
@@ -22,6 +23,15 @@ from testbed.cli.main import (
     write_json,
 )
 from testbed.cli.progress import MissionProgress, progress_mode
+from testbed.cli.sim import check_start_timeout, recording_path
+
+if TYPE_CHECKING:
+    from testbed.config import TestbedConfig
+    from testbed.loop.realtime import RealtimeGrant
+    from testbed.loop.runtime import RunEnd
+    from testbed.mission.assembly import Assembly, RunSpec
+
+T = TypeVar("T")
 
 
 def _known(n: int | None) -> str:
@@ -53,7 +63,7 @@ def dry_run_mode(camera: str | None, target: tuple | None, no_valves: bool, join
 
 def load_trajectory(path: Path | None):
     """--joints-only's trajectory (the built-in one without --joints), or a one-line refusal."""
-    from testbed.loop.dry_run import JointTrajectory, TrajectoryError
+    from testbed.loop.dry_run import JointTrajectory, TrajectoryError  # off the CLI's start-up path
 
     try:
         return JointTrajectory.from_csv(path) if path is not None else JointTrajectory.builtin()
@@ -99,26 +109,7 @@ def run(
 ) -> None:
     """Run the mission on the physical testbed: start-up, alignment, acquisition, task, shutdown."""
     # imported when the command runs: off the CLI's start-up path
-    import can
-
-    from testbed.backends import backend_for
-    from testbed.canproto.od import DictionaryError
-    from testbed.cli.sim import check_recording_path, check_start_timeout, default_recording_path
-    from testbed.drivers.cameras import CameraError, refused_lines
-    from testbed.estimation.camera_model import CalibrationFileError
-    from testbed.json_payload import plain
-    from testbed.loop.dry_run import ClosedValves
-    from testbed.loop.fusion import FusedState, SensorFusion
-    from testbed.loop.realtime import request_realtime
-    from testbed.loop.runtime import START_TIMEOUT, Runtime, build_controller
-    from testbed.loop.safety import SafetySupervisor
-    from testbed.model import RobotParams
-    from testbed.model.geometry import RobotGeometry
-    from testbed.recording.mcap_file import open_run_recording
-    from testbed.recording.run_tap import RunTap
-    from testbed.telemetry.keys import EVERY, TOPICS
-    from testbed.telemetry.publisher import Telemetry
-    from testbed.telemetry.robot_claim import RobotTaken, open_as_robot
+    from testbed.mission.assembly import build_runtime, open_backend
 
     dry = dry_run_mode(camera, target, no_valves, joints_only, no_camera, joints)
     cfg = load_or_fail(config)
@@ -127,9 +118,46 @@ def run(
     mission = dry in (None, "no_valves")
     if not mission:  # no mission: nothing to publish or record but the bus (--can-log)
         telemetry, no_record = False, True
-    # endpoints and users file before any bus, device or session is opened
+    spec = _hardware_spec(cfg, config, camera, target, dry, can_log=can_log, reset_faults=reset_faults,
+                          max_time=max_time, wait_start=wait_start, start_timeout=start_timeout, record=record,
+                          no_record=no_record, telemetry=telemetry, insecure_listen=insecure_listen)
+    grant = _realtime(rt_priority)
+    if not mission:
+        io = _opened(spec, config, camera, lambda: open_backend(spec).io)
+        _dry_loop(cfg, io, dry, trajectory, max_time, grant.describe(), json_path)
+        return
+    progress = MissionProgress(console, progress_mode(console, quiet), limit_s=max_time)
+    run = _opened(spec, config, camera, lambda: build_runtime(replace(spec, observers=(progress,))))
+    _mission(run, progress, grant.describe(), json_path)
+
+
+def _hardware_spec(cfg: TestbedConfig, config: Path, camera: str | None, target: tuple | None, dry: str | None, *,
+                   can_log: Path | None, reset_faults: bool, max_time: float, wait_start: bool,
+                   start_timeout: float | None, record: Path | None, no_record: bool, telemetry: bool,
+                   insecure_listen: bool) -> RunSpec:
+    """The run on the testbed's bus and camera; the endpoints, users file and paths checked
+    before any bus, device or session is opened."""
+    from testbed.loop.runtime import START_TIMEOUT  # off the CLI's start-up path
+    from testbed.mission.assembly import RunSpec
+
     insecure = check_node_listen(cfg.zenoh, None, insecure_listen) if telemetry or camera == "remote" else False
     check_can_log(can_log)
+    start_timeout = start_timeout or START_TIMEOUT
+    return RunSpec(
+        cfg=cfg, backend="hardware", target=target, config_toml=config.read_text(),
+        backend_args={"camera": camera, "can_log": str(can_log) if can_log else None,
+                      "config_dir": str(config.parent), "reset_faults": reset_faults, "valves_closed": dry is not None},
+        # what a replay needs to rebuild this run's controller (testbed.recording.replay.load_run)
+        options_doc={"max_time": max_time, "wait_for_start": wait_start, "start_timeout": start_timeout,
+                     "settle_after_end": 1.0, "dry_run": dry},
+        record=recording_path(record, no_record, "hardware"), telemetry=telemetry,
+        port_hint=f"zenoh.listen in {config}", insecure_listen=insecure, wait_for_start=wait_start,
+        start_timeout=start_timeout, max_time=max_time, dry_run=dry, measured_overruns_trip=True)
+
+
+def _realtime(rt_priority: int) -> RealtimeGrant:
+    from testbed.loop.realtime import request_realtime  # off the CLI's start-up path
+
     try:
         grant = request_realtime(rt_priority)
     except ValueError as e:
@@ -137,21 +165,27 @@ def run(
     if rt_priority > 0 and not grant.granted:
         err_console.print(f"warning: {grant.describe()}: overruns are likely on a busy machine",
                           highlight=False, markup=False)
-    log = None if no_record else (record or default_recording_path("hardware"))
-    if log is not None:
-        check_recording_path(Path(log))
-    session = None
-    if telemetry or camera == "remote":
-        try:
-            session = open_as_robot(cfg.zenoh, cfg.robot.name, port_hint=f"zenoh.listen in {config}")
-        except RobotTaken as e:
-            fail(f"{config}: {e}")
-        except Exception as e:  # noqa: BLE001 - zenoh's errors are one line
-            fail(f"{config}: zenoh: {e}")
+    return grant
+
+
+def _opened(spec: RunSpec, config: Path, camera: str | None, opener: Callable[[], T]) -> T:
+    """The backend (or the whole run) opened, or the one line that says what could not be."""
+    # imported when the command runs: off the CLI's start-up path
+    import can
+
+    from testbed.canproto.od import DictionaryError
+    from testbed.drivers.cameras import CameraError, refused_lines
+    from testbed.estimation.camera_model import CalibrationFileError
+    from testbed.mission.assembly import Assembly, SessionError
+    from testbed.telemetry.robot_claim import RobotTaken
+
+    cfg = spec.cfg
     try:
-        io = backend_for("hardware")(cfg, camera, can_log=str(can_log) if can_log else None, session=session,
-                                     config_dir=str(config.parent), reset_faults=reset_faults,
-                                     valves_closed=dry is not None)
+        out = opener()
+    except RobotTaken as e:
+        fail(f"{config}: {e}")
+    except SessionError as e:
+        fail(f"{config}: zenoh: {e}")
     except CalibrationFileError as e:
         fail(f"{config}: camera calibration: {e}")
     except DictionaryError as e:
@@ -160,80 +194,63 @@ def run(
         fail(f"{config}: can: cannot open interface {cfg.can.interface!r} channel {cfg.can.channel!r}: {e}")
     except CameraError as e:
         fail(f"--camera {camera}: {e}")
+    io = out.io if isinstance(out, Assembly) else out
     for line in refused_lines(getattr(io.vision, "source", None)):  # once, at start-up
         err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
-    if not mission:
-        _dry_loop(cfg, io, dry, trajectory, max_time, grant.describe(), json_path)
-        return
-    params = RobotParams.from_config(cfg)
-    geom = RobotGeometry(cfg)
-    # what a replay needs to rebuild this run's controller (testbed.recording.replay.load_run)
-    rec = open_run_recording(log, config_toml=config.read_text(), scenario="hardware", seed=None,
-                             extra={"source": "hardware", "target_json": json.dumps(list(target)),
-                                    "options_json": json.dumps({"max_time": max_time, "wait_for_start": wait_start,
-                                                                "start_timeout": start_timeout or START_TIMEOUT,
-                                                                "settle_after_end": 1.0, "dry_run": dry}),
-                                    "controller_params_json": json.dumps(plain(asdict(params)))}) if log else None
-    tap = RunTap(cfg, telemetry=Telemetry(session, cfg, rates={k: EVERY for k in TOPICS}) if telemetry else None,
-                 recorder=rec, insecure_listen=insecure)
-    if rec is not None:
-        io.nodes.bus.add_listener(tap.can_listener(io.clock))
-    loop_io = tap.wrap(io)
-    progress = MissionProgress(console, progress_mode(console, quiet), limit_s=max_time)
-    ctl = build_controller(cfg, params, target, geom)
-    if dry == "no_valves":  # the loop told zero on-times, so the estimator and safety stage know no thrust
-        ctl.modulator = ClosedValves(ctl.modulator)
-    runtime = Runtime(cfg, loop_io, FusedState(SensorFusion(cfg, params), loop_io),
-                      ctl, SafetySupervisor(cfg, params, geometry=geom),
-                      measured_overruns_trip=True, observers=[tap, progress], wait_for_start=wait_start,
-                      start_timeout=start_timeout or START_TIMEOUT)
-    tap.bind(runtime)
-    progress.bind(runtime)
+    return out
+
+
+def _mission(run: Assembly, progress: MissionProgress, scheduler: str, json_path: Path | None) -> None:
+    """The mission through the loop (SIGTERM: its orderly stop), its result and summary."""
+    from testbed.mission.result import HardwareResult, trips_from  # off the CLI's start-up path
+
+    spec, io, runtime = run.spec, run.io, run.runtime
 
     def on_sigterm(signum, frame) -> None:  # orderly shutdown from the loop, not from here
-        runtime.stop_requested = "sigterm"
+        runtime.request_stop("sigterm")
 
     old = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         with progress:
-            end = runtime.run(max_time)
+            end = run.run()
     finally:
         signal.signal(signal.SIGTERM, old)
-        io.close()
-    res = {"outcome": end.outcome, "reason": end.reason, "t_end": end.t_end, "timing": end.timing,
-           "late_ticks": io.late, "safety_trips": end.trips, "stop": end.stop, "rest": end.rest,
-           "estimator": "ekf", "io": "hardware",
-           "scheduler": grant.describe(),
-           "log": str(log) if log else None}
-    if dry == "no_valves":
+    res = HardwareResult(outcome=end.outcome, reason=end.reason, t_end=end.t_end, timing=end.timing,
+                         late_ticks=io.late, safety_trips=trips_from(end.trips), stop=end.stop, rest=end.rest,
+                         estimator="ekf", io="hardware", scheduler=scheduler, log=spec.record)
+    asked = runtime.ctl.modulator.asked if spec.dry_run == "no_valves" else 0
+    if spec.dry_run == "no_valves":
         # the mission's own end is kept apart: no air, so it placed nothing whatever it says
-        res |= {"outcome": "dry_run", "reason": "no_valves", "mission": {"outcome": end.outcome, "reason": end.reason},
-                "dry_run": {"mode": "no_valves", "base_actuated": False, "burns_asked": ctl.modulator.asked}}
-    tap.finish(end, res)
-    tap.close()
-    if session is not None:
-        session.close()
-    for e in end.events:
-        if e.kind == "safety" and e.reason == "startup":
-            err_console.print(f"start-up: {e.detail.get('error')}", highlight=False, markup=False)
-    console.print(f"{end.outcome}: {end.reason} (tick p99 {end.timing.get('p99_s', 0) * 1e3:.2f} ms, "
-                  f"{end.timing.get('overruns_total', 0)} overruns, {_known(end.timing.get('overruns_cpu'))} of them "
-                  f"the code's own (CPU time over budget), {io.late} late ticks)")
-    if dry == "no_valves":
-        console.print(f"dry run (--no-valves): the base was never actuated (valves commanded closed all run; "
-                      f"the mission asked for a burn in {ctl.modulator.asked} valve periods); the mission's own "
-                      f"end: {end.outcome}: {end.reason}", highlight=False, markup=False, soft_wrap=True)
-    write_json(json_path, res)
+        res = replace(res, outcome="dry_run", reason="no_valves",
+                      mission={"outcome": end.outcome, "reason": end.reason},
+                      dry_run={"mode": "no_valves", "base_actuated": False, "burns_asked": asked})
+    run.finish(end, res.to_json())
+    _summary(end, io.late, asked if spec.dry_run == "no_valves" else None)
+    write_json(json_path, res.to_json())
     started = not any(e.kind == "safety" and e.reason == "startup" for e in end.events)
-    if dry == "no_valves" and started and not end.trips:
+    if spec.dry_run == "no_valves" and started and not end.trips:
         return
     if end.outcome != "placed":
         raise typer.Exit(3)
 
 
+def _summary(end: RunEnd, late: int, burns_asked: int | None) -> None:
+    for e in end.events:
+        if e.kind == "safety" and e.reason == "startup":
+            err_console.print(f"start-up: {e.detail.get('error')}", highlight=False, markup=False)
+    tm = end.timing
+    console.print(f"{end.outcome}: {end.reason} (tick p99 {tm.get('p99_s', 0) * 1e3:.2f} ms, "
+                  f"{tm.get('overruns_total', 0)} overruns, {_known(tm.get('overruns_cpu'))} of them "
+                  f"the code's own (CPU time over budget), {late} late ticks)")
+    if burns_asked is not None:
+        console.print(f"dry run (--no-valves): the base was never actuated (valves commanded closed all run; "
+                      f"the mission asked for a burn in {burns_asked} valve periods); the mission's own "
+                      f"end: {end.outcome}: {end.reason}", highlight=False, markup=False, soft_wrap=True)
+
+
 def _dry_loop(cfg, io, mode: str, trajectory, max_time: float, scheduler: str, json_path: Path | None) -> None:
     """--joints-only / --no-camera: the dry loop, the drives' orderly shutdown, the summary."""
-    from testbed.loop.dry_run import dry_loop
+    from testbed.loop.dry_run import dry_loop  # off the CLI's start-up path
 
     stop: dict[str, str | None] = {"why": None}
 

@@ -92,6 +92,14 @@ def check_recording_path(path: Path) -> None:
         fail(f"recording {str(path)!r}: cannot create its folder: {e.strerror}")
 
 
+def recording_path(record: Path | None, no_record: bool, name: str) -> str | None:
+    """The run's MCAP: --record, or runs/<time>-<name>.mcap; None with --no-record."""
+    log = None if no_record else str(record if record is not None else default_recording_path(name))
+    if log is not None:
+        check_recording_path(Path(log))
+    return log
+
+
 @app.command("sim")
 def sim(
     scenario: str = typer.Option("default", "--scenario", "-s",
@@ -132,27 +140,11 @@ def sim(
         scen = load_scenario(scenario, cfg)
     except ScenarioError as e:
         fail(str(e))
-    if bus and not truth:
-        fail("--bus goes with --truth (the full stack always runs on the bus)")
-    if can_log is not None and truth and not bus:
-        fail("--can-log needs the bus: drop --truth or add --bus")
-    check_can_log(can_log)
-    if scen.faults and truth and not bus:
-        fail(f"scenario {scen.name!r} injects device faults: they need the bus (drop --truth or add --bus)")
-    if vision not in ("local", "remote"):
-        fail(f"--vision {vision!r}: expected local or remote")
-    if vision == "remote" and truth:
-        fail("--vision remote needs the full stack (drop --truth)")
-    check_start_timeout(start_timeout)
-    if record is not None and no_record:
-        fail("--record and --no-record contradict each other")
-    if listen is not None and not listen.startswith("tcp/"):
-        fail(f"--listen {listen!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7448")
+    _refuse_contradictions(scen.name, bool(scen.faults), truth=truth, bus=bus, can_log=can_log, vision=vision,
+                           start_timeout=start_timeout, record=record, no_record=no_record, listen=listen)
     insecure = check_node_listen(cfg.zenoh, [listen] if listen else None, insecure_listen) \
         if telemetry or vision == "remote" else False
-    log = None if no_record else str(record if record is not None else default_recording_path(scen.name))
-    if log is not None:
-        check_recording_path(Path(log))
+    log = recording_path(record, no_record, scen.name)
     opts = RunOptions(seed=scen.seed if seed is None else seed, estimator="truth" if truth else "ekf",
                       imperfections=not ideal, model_error=model_error, max_time=max_time,
                       io="truth" if truth and not bus else "bus", can_log=str(can_log) if can_log else None,
@@ -164,7 +156,30 @@ def sim(
             res = run_mission(cfg, scen, opts, observers=[progress])
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
         fail(str(e))
-    print_summary(res)
-    write_json(json_path, res)
-    if res["outcome"] != "placed":
+    doc = res.to_json()
+    print_summary(doc)
+    write_json(json_path, doc)
+    if res.outcome != "placed":
         raise typer.Exit(3)
+
+
+def _refuse_contradictions(name: str, has_faults: bool, *, truth: bool, bus: bool, can_log: Path | None,
+                           vision: str, start_timeout: float | None, record: Path | None, no_record: bool,
+                           listen: str | None) -> None:
+    """One line and exit 2 for options that cannot go together (before anything is opened)."""
+    if bus and not truth:
+        fail("--bus goes with --truth (the full stack always runs on the bus)")
+    if can_log is not None and truth and not bus:
+        fail("--can-log needs the bus: drop --truth or add --bus")
+    check_can_log(can_log)
+    if has_faults and truth and not bus:
+        fail(f"scenario {name!r} injects device faults: they need the bus (drop --truth or add --bus)")
+    if vision not in ("local", "remote"):
+        fail(f"--vision {vision!r}: expected local or remote")
+    if vision == "remote" and truth:
+        fail("--vision remote needs the full stack (drop --truth)")
+    check_start_timeout(start_timeout)
+    if record is not None and no_record:
+        fail("--record and --no-record contradict each other")
+    if listen is not None and not listen.startswith("tcp/"):
+        fail(f"--listen {listen!r}: expected a zenoh endpoint such as tcp/127.0.0.1:7448")

@@ -15,6 +15,7 @@ import numpy as np
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers.bus import BUS_OFF, FAILED, PASSIVE
 from testbed.drivers.canio import CanHealth, CanMeasurements, CanNodes
+from testbed.loop.interfaces import DeviceInputs
 from testbed.messages import GripperCommand, GripperState, JointCommand, ValveCommand, ValveState
 
 
@@ -73,7 +74,7 @@ class ValveWatch:
                      if c >= self.confirm or z >= self.confirm)
 
 
-def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t: float) -> dict:
+def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t: float) -> DeviceInputs:
     """The safety stage's view of the CAN devices (drives, IMU, e-stop node, valve board)."""
     faults = {JOINT_NAMES[i]: str(f) for i, f in enumerate(h.drives.active_faults) if f is not None}
     lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
@@ -81,18 +82,20 @@ def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t
     # stale check; the EKF refuses it too (MissionEKF.update_gyro).
     usable = m.latest_usable_gyro
     g = usable or m.latest_gyro
-    return {"t_joints": m.joints.t, "joints_valid": bool(np.all(m.joints.valid)),
-            "t_gyro": None if g is None else g.t, "gyro_valid": usable is not None,
-            "drive_faults": faults, "heartbeat_lost": lost,
-            "bus_off": h.bus.state in (BUS_OFF, FAILED), "error_passive": h.bus.state == PASSIVE,
-            "estop_hardware": bool(m.estop is not None and m.estop.pressed),
-            "estop_hardware_stale": bool(h.estop_stale),
-            "valves_stuck": valves.stuck(m.valves)}
+    return DeviceInputs(t_joints=m.joints.t, joints_valid=bool(np.all(m.joints.valid)),
+                        t_gyro=None if g is None else g.t, gyro_valid=usable is not None,
+                        drive_faults=faults, heartbeat_lost=lost,
+                        bus_off=h.bus.state in (BUS_OFF, FAILED), error_passive=h.bus.state == PASSIVE,
+                        estop_hardware=bool(m.estop is not None and m.estop.pressed),
+                        estop_hardware_stale=bool(h.estop_stale),
+                        valves_stuck=valves.stuck(m.valves))
 
 
 class CanLoopIO:
     """The loop's devices on CAN, the same on the mock and on the physical testbed: one poll
     of the bus per tick, the commands out, and the safety stage's view of the devices."""
+
+    has_drives = True  # the CiA 402 drives: a fault reset reaches them
 
     def __init__(self, cfg: TestbedConfig, nodes: CanNodes):
         self.cfg = cfg
@@ -149,7 +152,7 @@ class CanLoopIO:
     def new_reset_outcomes(self) -> list:
         return self.nodes.drives.new_reset_outcomes()
 
-    def safety_inputs(self, t: float) -> dict:
+    def safety_inputs(self, t: float) -> DeviceInputs:
         return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
 
     def health(self) -> dict:

@@ -21,6 +21,7 @@ import os
 import time
 from dataclasses import dataclass
 
+from testbed.loop.interfaces import IOWrapper
 from testbed.loop.timing import sleep_until
 
 RT_RUNTIME = "/proc/sys/kernel/sched_rt_runtime_us"
@@ -76,20 +77,17 @@ def _read_int(path: str) -> int | None:
         return None
 
 
-class PacedIO:
+class PacedIO(IOWrapper):
     """A lockstep io paced to at most `pace` x real time: after each `advance`, sleep until
     the wall clock has caught up with the simulated time. Everything else is the io's own."""
 
     def __init__(self, io, pace: float, wall_ns=time.monotonic_ns, sleep=time.sleep):
         if not pace > 0:
             raise ValueError(f"pace {pace!r}: expected a real-time factor > 0")
-        self._io = io
+        super().__init__(io)
         self._pace = pace
         self._wall_ns, self._sleep = wall_ns, sleep
         self._origin: tuple[float, int] | None = None  # (simulated s, wall ns) at the first advance
-
-    def __getattr__(self, name: str):
-        return getattr(self._io, name)
 
     def advance(self, t_next: float) -> None:
         if self._origin is None:

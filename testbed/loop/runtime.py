@@ -44,89 +44,27 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from testbed.config import TestbedConfig
-from testbed.control.allocation import ThrusterAllocator
-from testbed.control.laws import ComputedTorqueLaw, Gains
-from testbed.control.modulation import SigmaDeltaModulator
 from testbed.control.phases import Phase, Reason
-from testbed.control.supervisor import Supervisor, SupervisorStatus
+from testbed.control.supervisor import Supervisor
 from testbed.json_payload import plain
-from testbed.loop.safety import SAFE_STATES, ProposedActuation, SafetyInputs, SafetyOutput, SafetySupervisor
+from testbed.loop.actuation import Actuation
+from testbed.loop.controller import Controller, build_controller
+from testbed.loop.drive_resets import DriveResets
+from testbed.loop.interfaces import DeviceInputs, LoopIO, MeasuredState, Observer, StateSource
+from testbed.loop.requests import RequestDesk, RuntimeState
+from testbed.loop.safety import ProposedActuation, SafetyInputs, SafetySupervisor
 from testbed.loop.timing import FixedRateScheduler, TickHistogram, TickTimer
-from testbed.messages import (
-    BaseWrench,
-    Event,
-    GripperCommand,
-    GripperState,
-    JointCommand,
-    JointMode,
-    RobotState,
-    ValveCommand,
-)
-from testbed.model import RobotParams
-from testbed.model.geometry import RobotGeometry
+from testbed.messages import BaseWrench, Event, GripperCommand, JointCommand, JointMode, RobotState
 
 # The parts of a tick timed on their own (the deadline monitor times the whole tick).
 STAGES = ("estimator", "control", "safety", "actuation", "estimator+control+safety")
 # s of wall time a run armed and waiting for the operator's start holds before it ends: a
 # forgotten run does not stay armed (drives enabled, valves live) for ever.
 START_TIMEOUT = 600.0
-
-
-class LoopIO(Protocol):
-    """What the loop needs of the testbed; the backends of `testbed.backends.BACKENDS` meet it."""
-
-    name: str
-
-    def start(self, t: float) -> None: ...
-    def ready(self, t: float) -> bool: ...
-    def now(self) -> float: ...
-    def advance(self, t_next: float) -> None: ...
-    def grippers(self, t: float) -> GripperState: ...
-    def send_joint(self, cmd: JointCommand) -> None: ...
-    def send_valves(self, cmd: ValveCommand) -> None: ...
-    def send_grippers(self, cmd: GripperCommand) -> None: ...
-    def quick_stop(self) -> None: ...
-    def safety_inputs(self, t: float) -> dict: ...
-
-
-class StateSource(Protocol):
-    """The controller's state: the EKF on sensors (fusion.SensorFusion), or the mock's truth."""
-
-    def sense(self, t: float) -> RobotState: ...
-    @property
-    def ready(self) -> bool: ...
-    @property
-    def trusted(self) -> bool: ...
-    def t_vision(self) -> float | None: ...
-    def on_valves(self, cmd: ValveCommand) -> None: ...
-    def on_joint_torques(self, t: float, tau: np.ndarray) -> None: ...
-    def on_grasp(self, t: float, grasped: bool) -> None: ...
-
-
-class MeasuredState:
-    """Base of a state source whose state is given, not predicted (the mock's truth, or the
-    states a run recorded): the commands that feed an estimator's prediction change nothing."""
-
-    def on_valves(self, cmd: ValveCommand) -> None:
-        pass
-
-    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
-        pass
-
-    def on_grasp(self, t: float, grasped: bool) -> None:
-        pass
-
-
-class Observer(Protocol):
-    """Takes a copy of each supervisor tick (scoring, telemetry, recording), and of the tick a
-    stop of the base began (`on_stop`, optional: a trip or the mission's end)."""
-
-    def on_supervisor(self, t: float, state: RobotState, status: SupervisorStatus, sup: Supervisor) -> None: ...
 
 
 @dataclass
@@ -144,26 +82,6 @@ class RunEnd:
     rest: dict | None = None  # how it ended on the estimate (RestFigures.as_dict)
 
 
-@dataclass
-class Controller:
-    """The controller cores of one mission (plain objects, stepped by the loop)."""
-
-    supervisor: Supervisor
-    law: ComputedTorqueLaw
-    allocator: ThrusterAllocator
-    modulator: SigmaDeltaModulator
-
-
-def build_controller(cfg: TestbedConfig, params: RobotParams, target: np.ndarray,
-                     geom: RobotGeometry | None = None) -> Controller:
-    """The controller cores for one mission to `target` (x, y, θ of the rod), from the config."""
-    c = cfg.control
-    law = ComputedTorqueLaw(params, Gains.from_bandwidths(c.translation_bandwidth, c.rotation_bandwidth,
-                                                          c.joint_bandwidth, c.damping))
-    return Controller(Supervisor(cfg, params, np.asarray(target, float), geom or RobotGeometry(cfg)), law,
-                      ThrusterAllocator(cfg, centroid=(params.x_co, params.y_co)), SigmaDeltaModulator(cfg))
-
-
 class StartupError(RuntimeError):
     """Start-up did not complete (devices silent, no vision fix, safety not armable)."""
 
@@ -172,8 +90,12 @@ class StartTimeout(StartupError):
     """Armed, but no operator's start came within the run's start timeout."""
 
 
-class Runtime:
-    """The fixed-rate loop: drivers → estimator → supervisor → safety → actuation."""
+class Runtime(RequestDesk):
+    """The fixed-rate loop: drivers → estimator → supervisor → safety → actuation.
+
+    Others ask, the loop acts: `request_start`, `request_abort`, `request_estop`,
+    `request_set_target`, `request_fault_reset` (the operator's commands) and `request_stop`
+    (Ctrl-C, SIGTERM) are judged at once and applied at the next tick, from any thread."""
 
     def __init__(self, cfg: TestbedConfig, io: LoopIO, source: StateSource, ctl: Controller,
                  safety: SafetySupervisor, *, observers: list | None = None,
@@ -192,23 +114,15 @@ class Runtime:
         self.tick_load = tick_load
         self.on_tick = on_tick  # (t, phase name) each tick: the mock's fault schedule
         self.startup_timeout = startup_timeout
-        self.n_valves = len(cfg.thrusters.valve)
         self.wait_for_start = wait_for_start  # armed, then wait for an operator's cmd/start
         if not start_timeout > 0:
             raise ValueError(f"start timeout must be > 0 s, got {start_timeout}")
         # on the wall clock: the operator's time, whatever pace the run's clock keeps (the
         # mock's lockstep runs it many times faster while nothing moves)
         self.start_timeout = start_timeout
-        self.start_requested = False
-        # starting (bus, drives, estimator, arming) → waiting (for cmd/start) → running →
-        # stopping (mission over: settle, braking) → ended; the status queryable reports it.
-        self.state = "starting"
-        self.estop_requested = False  # operator e-stop (cmd/estop), latched
-        self.abort_requested: str | None = None
-        self.stop_requested: str | None = None  # Ctrl-C / SIGTERM: "sigint" / "sigterm"
-        self.fault_reset_requested: str | None = None  # cmd/fault_reset: a joint, "" for every drive
-        self._resets_pending: set[str] = set()
-        self._rearm_wanted = False  # a drive fault was reset while waiting: re-arm once clear
+        self._init_requests()
+        self.resets = DriveResets(io)
+        self.actuation = Actuation(cfg, io, source, ctl, safety)
         self.events: list[Event] = []
         self._overruns_in_row = 0
         self._overruns_total = 0
@@ -228,85 +142,52 @@ class Runtime:
         except Exception as e:  # noqa: BLE001 - a drive that does not answer, a bus that fails: named
             raise StartupError(f"bus and drives: {e}") from None
         while True:
+            self._apply_requests()
             t = io.now()
             self.source.sense(t)
-            inputs = self._safety_inputs(t, None)
-            self.safety.step(t, inputs, ProposedActuation())
+            dev = io.safety_inputs(t)
+            self.safety.step(t, self._safety_inputs(t, None, dev), ProposedActuation())
             if io.ready(t) and self.source.ready and self.safety.arm(t):
                 return self._wait_for_start(t) if self.wait_for_start else t
             if t - t0 > self.startup_timeout:
-                if not io.ready(t):
-                    faults = "; ".join(inputs.drive_faults.values())  # a drive in FAULT: which and why
-                    why = "devices not reporting" + (f" (drive fault: {faults})" if faults else "")
-                elif not self.source.ready:
-                    why = "no consistent vision fix (estimator not initialized)"
-                else:
-                    why = "safety not armable: " + ", ".join(r.value for r in self.safety.blocking())
-                raise StartupError(f"start-up did not complete within {self.startup_timeout:g} s: {why}")
+                raise StartupError(f"start-up did not complete within {self.startup_timeout:g} s: "
+                                   f"{self._startup_blocker(t, dev)}")
             io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
+
+    def _startup_blocker(self, t: float, dev: DeviceInputs) -> str:
+        if not self.io.ready(t):
+            faults = "; ".join(dev.drive_faults.values())  # a drive in FAULT: which and why
+            return "devices not reporting" + (f" (drive fault: {faults})" if faults else "")
+        if not self.source.ready:
+            return "no consistent vision fix (estimator not initialized)"
+        return "safety not armable: " + ", ".join(r.value for r in self.safety.blocking())
 
     def _wait_for_start(self, t: float) -> float:
         """Armed and holding until an operator's start (or abort, e-stop, stop request), at
         most `start_timeout` s of the wall clock."""
-        self.state = "waiting"
+        self.state = RuntimeState.WAITING
         io = self.io
         wall0 = self.wall()
-        while not self.start_requested:
-            if self.estop_requested or self.abort_requested or self.stop_requested:
-                what = "e-stop" if self.estop_requested else "abort" if self.abort_requested else "stop request"
+        while not self._started:
+            if self._estop or self._abort or self._stop:
+                what = "e-stop" if self._estop else "abort" if self._abort else "stop request"
                 raise StartupError(f"{what} while waiting for the operator's start")
             if self.wall() - wall0 > self.start_timeout:
                 raise StartTimeout(f"no operator's start within {self.start_timeout:g} s of waiting armed "
                                    f"(--start-timeout); the run ends without moving")
             io.send_joint(JointCommand(t, JointMode.TORQUE, np.zeros(4)))
             io.advance(t + self.dt)
+            self._apply_requests()
             t = io.now()
             self.source.sense(t)
             out = self.safety.step(t, self._safety_inputs(t, None), ProposedActuation())
             self.events.extend(out.events)  # a trip while waiting is an event like any other
-            self._fault_resets(t)
-            if self._rearm_wanted and self.safety.reset(t):
-                self._rearm_wanted = False
+            self.resets.step(t, self.state, self.events)
+            if self.resets.rearm_wanted and self.safety.reset(t):
+                self.resets.rearm_wanted = False
                 self.events.append(Event(t, "safety", "reset", {"after": "drive fault reset"}))
         return t
-
-    # -- the operator's drive fault reset ---------------------------------------------------
-    def request_fault_reset(self, joint: str | None = None) -> tuple[bool, str]:
-        """cmd/fault_reset: reset a latched drive fault (CiA 402 transition 15) while the run
-        holds (waiting for its start, or stopped after the mission with no burn under way).
-        Returns (accepted, why). The outcome is an event at the next ticks: `drive`
-        `fault_reset` (cleared), or `fault_reset_failed` naming the drive and its EMCY."""
-        if self.state not in ("waiting", "stopping"):
-            return False, f"a fault reset only while the run holds (runtime is {self.state})"
-        if self.safety.braking:
-            return False, "the base is still braking"
-        if not callable(getattr(self.io, "reset_fault", None)):
-            return False, "no drives on this run's io"
-        faults = self.io.safety_inputs(self.io.now()).get("drive_faults", {})
-        targets = [j for j in faults if joint is None or j == joint]
-        if not targets:
-            return False, f"no drive fault latched{'' if joint is None else f' on {joint}'}"
-        self.fault_reset_requested = joint or ""
-        return True, "resetting " + "; ".join(faults[j] for j in targets)
-
-    def _fault_resets(self, t: float) -> None:
-        """Start a requested reset; report each drive's outcome as an event."""
-        if self.fault_reset_requested is not None:
-            self._resets_pending |= set(self.io.reset_fault(t, self.fault_reset_requested or None))
-            self.fault_reset_requested = None
-        if not self._resets_pending:
-            return
-        for o in self.io.new_reset_outcomes():
-            self._resets_pending.discard(o.joint)
-            drive = f"{o.joint} (node {o.node_id})"
-            emcy = None if o.fault is None else f"0x{o.fault.code:04X}: {o.fault.text}"
-            if o.cleared:
-                self.events.append(Event(t, "drive", "fault_reset", {"drive": drive, "cleared": emcy}))
-                self._rearm_wanted = self.state == "waiting"
-            else:
-                self.events.append(Event(t, "drive", "fault_reset_failed", {
-                    "drive": drive, "emcy": emcy, "fault": None if o.fault is None else str(o.fault)}))
 
     @property
     def wrench(self) -> BaseWrench:
@@ -319,19 +200,7 @@ class Runtime:
 
     def health_checks(self, t: float) -> dict:
         """The devices and the estimator as the health topic shows them (1 Hz: not in the tick)."""
-        dev = self.io.safety_inputs(t)
-        out = {"safety": self.safety.state.value, "estimate_trusted": bool(self.source.trusted),
-               "bus_off": bool(dev.get("bus_off")), "estop_hardware": bool(dev.get("estop_hardware")),
-               "drive_faults": ", ".join(dev.get("drive_faults", {})) or None,
-               "heartbeat_lost": ", ".join(dev.get("heartbeat_lost", ())) or None,
-               **{f"{k}_age_s": a if math.isfinite(a) else None
-                  for k, a in self.safety.sensor_ages(t).items() if k in ("joints", "gyro")},
-               "vision_age_s": None if self.source.t_vision() is None else t - self.source.t_vision()}
-        h = getattr(self.io, "health", None)
-        if callable(h):
-            out.update({k: v if isinstance(v, (bool, int, float, str)) or v is None else str(v)
-                        for k, v in h().items()})
-        return out
+        return health_checks(self.io, self.source, self.safety, t)
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self, max_time: float, settle_after_end: float = 1.0, rest_timeout: float = 10.0) -> RunEnd:
@@ -340,8 +209,8 @@ class Runtime:
         try:
             t_start = self.start_up()
         except StartupError as e:
-            self._shutdown(self.io.now())
-            self.state = "ended"
+            self.actuation.shutdown(self.io.now(), self.events)
+            self.state = RuntimeState.ENDED
             return RunEnd("aborted", "start_timeout" if isinstance(e, StartTimeout) else "startup", None,
                           self.io.now(), self.timing(),
                           events=[Event(self.io.now(), "safety", "startup", {"error": str(e)})])
@@ -350,7 +219,7 @@ class Runtime:
         sup.start(t_start, state)
         self._sp = sup.setpoint(t_start, state)
         self._t_sp = t_start
-        self.state = "running"
+        self.state = RuntimeState.RUNNING
         self._end_t: float | None = None
         self._k = 0
         while True:
@@ -358,17 +227,17 @@ class Runtime:
                 t = self._loop(t_start, max_time, settle_after_end, rest_timeout)
                 break
             except KeyboardInterrupt:
-                if self.stop_requested is None and self._end_t is None:
+                if self._stop is None and self._end_t is None:
                     # The first Ctrl-C is SIGTERM's orderly stop: the base brought to rest.
-                    self.stop_requested = "sigint"
+                    self._stop = "sigint"
                     continue
-                self._shutdown(self.io.now())  # a second one, or during the stop: at once
+                self.actuation.shutdown(self.io.now(), self.events)  # a second one, or during the stop: at once
                 sup.abort(self.io.now(), Reason.OPERATOR_ABORT, "sigint")
                 return self._end(self._end_t, self.io.now())
             except BaseException:  # a bug: leave the testbed safe, then re-raise
-                self._shutdown(self.io.now())
+                self.actuation.shutdown(self.io.now(), self.events)
                 raise
-        self._shutdown(t)
+        self.actuation.shutdown(t, self.events)
         return self._end(self._end_t, t)
 
     def _loop(self, t_start: float, max_time: float, settle: float, rest_timeout: float) -> float:
@@ -384,13 +253,14 @@ class Runtime:
             self._tell_observers(t)
             if sup.phase in (Phase.DONE, Phase.ABORT) and self._end_t is None:
                 self._end_t = t
-                self.state = "stopping"
+                self.state = RuntimeState.STOPPING
             if self._end_t is not None and self._stopped(t, self._end_t, settle, rest_timeout):
                 return t
             if t - t_start >= max_time and self._end_t is None:
                 return t
-            if self.stop_requested and self._end_t is None:
-                sup.abort(t, Reason.OPERATOR_ABORT, self.stop_requested)
+            self._apply_requests()  # a stop asked during the tick (a signal) ends the mission here
+            if self._stop and self._end_t is None:
+                sup.abort(t, Reason.OPERATOR_ABORT, self._stop)
             self._k += 1
             self.io.advance(t + self.dt)
 
@@ -401,7 +271,7 @@ class Runtime:
         if stop is not None and not self._stop_told:
             self._stop_told = True
             for obs in self.observers:
-                on_stop = getattr(obs, "on_stop", None)
+                on_stop = getattr(obs, "on_stop", None)  # optional in Observer
                 if on_stop is not None:
                     on_stop(t, stop)
         if self._observe is not None:  # a copy for scoring, after the timed tick
@@ -421,7 +291,7 @@ class Runtime:
                 and t - rest >= settle - 1e-9)
 
     def _end(self, end_t: float | None, t: float) -> RunEnd:
-        self.state = "ended"
+        self.state = RuntimeState.ENDED
         sup = self.ctl.supervisor
         trips = [{"reason": r.reason.value, "t_detect": r.t_detect, "t_safe": r.t_safe,
                   "time_to_safe_s": r.time_to_safe, "braking": r.braking,
@@ -440,41 +310,16 @@ class Runtime:
         return out
 
     def _tick(self, k: int, t: float) -> None:
-        sched, ctl, sup = self.sched, self.ctl, self.ctl.supervisor
+        self._apply_requests()
+        sup = self.ctl.supervisor
         w0 = self.wall()
         state = self.source.sense(t)
         w1 = self.wall()
         if self.on_tick is not None:
             self.on_tick(t, sup.phase.value)
-        if self.abort_requested and sup.phase not in (Phase.DONE, Phase.ABORT):
-            sup.abort(t, Reason.OPERATOR_ABORT, self.abort_requested)
-        gripper = None
-        if sched.is_due("supervisor", k):
-            status = sup.step(t, state, self.io.grippers(t))
-            ctl.law.payload = sup.payload
-            if any(e.kind == "step" or (e.kind == "grasp" and e.reason == "both grippers holding")
-                   for e in status.events):
-                # A new maneuver (or the rod now held) is a new reference and new dynamics:
-                # what the integrators learned for the last one would be released into it.
-                ctl.law.reset_integrators()
-            self._sp, self._t_sp = sup.setpoint(t, state), t
-            self._u = ctl.law.command(state.q, state.qd, self._sp)
-            ctl.law.integrate(state.q, self._sp, self.dt * self.sched.divisors["supervisor"])
-            self._wrench = BaseWrench(t, self._u[5:7].copy(), float(self._u[4]))
-            for e in status.events:
-                if e.kind == "grasp" and e.reason == "both grippers holding":
-                    self.source.on_grasp(t, True)
-                if e.kind == "phase" and e.reason == "placed":
-                    self.source.on_grasp(t, False)
-            self.events.extend(status.events)
-            if self.observers:
-                self._observe = (t, state, status)
-            if status.grippers != self._grippers_cmd:
-                self._grippers_cmd = status.grippers
-                gripper = GripperCommand(t, status.grippers)
-            tau = self._u[:4]
-        else:
-            tau = ctl.law.joint_torques(state.q[:4], state.qd[:4], self._sp, t - self._t_sp)
+        if self._abort and sup.phase not in (Phase.DONE, Phase.ABORT):
+            sup.abort(t, Reason.OPERATOR_ABORT, self._abort)
+        gripper, tau = self._control(k, t, state)
         ending = sup.phase in (Phase.DONE, Phase.ABORT)
         proposed = ProposedActuation(
             joints=JointCommand(t, JointMode.TORQUE, np.asarray(tau, float)),
@@ -483,8 +328,8 @@ class Runtime:
         w2 = self.wall()
         out = self.safety.step(t, self._safety_inputs(t, state), proposed)
         w3 = self.wall()
-        self._act(k, t, out)
-        self._fault_resets(t)
+        self.actuation.act(t, out, self._wrench, self.sched.is_due("valves", k), self.events)
+        self.resets.step(t, self.state, self.events)
         st = self.stages
         st["estimator"].add(w1 - w0)  # the bus poll and the EKF
         st["control"].add(w2 - w1)
@@ -492,42 +337,35 @@ class Runtime:
         st["actuation"].add(self.wall() - w3)
         st["estimator+control+safety"].add(w3 - w0)
 
-    def _act(self, k: int, t: float, out: SafetyOutput) -> None:
-        io, sup = self.io, self.ctl.supervisor
-        if out.events:
-            self.events.extend(out.events)
-            if sup.phase not in (Phase.DONE, Phase.ABORT):
-                first = out.events[0]
-                sup.abort(t, first.reason, f"safety: {first.reason}")
-        if out.quick_stop:
-            io.quick_stop()
-        if out.joints is not None:
-            io.send_joint(out.joints)
-            self.source.on_joint_torques(t, np.asarray(out.joints.torque, float)
-                                         if out.joints.mode is JointMode.TORQUE else np.zeros(4))
-        if out.gripper is not None:
-            io.send_grippers(out.gripper)
-        valve_slot = self.sched.is_due("valves", k)
-        if not (valve_slot or out.send_valves_now):
-            return
-        if out.state in SAFE_STATES and not out.braking:
-            self.ctl.modulator.reset()
-            cmd = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
-        else:
-            # The mission's wrench, limited, or the safety stage's braking burn: the same
-            # allocation and modulation, then the valve stage. A burn's first command goes out
-            # at once (it replaces the PWM period under way) without the mission's carried impulse.
-            if out.send_valves_now:
-                self.ctl.modulator.reset()
-            w = out.wrench if out.wrench is not None else self._wrench
-            a = self.ctl.allocator.allocate(np.asarray(w.force, float), float(w.torque))
-            cmd = self.safety.filter_valves(t, self.ctl.modulator.update(t, a.thrusts))
-        self._send_valves(cmd)
-
-    def _send_valves(self, cmd: ValveCommand) -> None:
-        self.io.send_valves(cmd)
-        self.safety.on_valves_sent(cmd)
-        self.source.on_valves(cmd)
+    def _control(self, k: int, t: float, state: RobotState) -> tuple[GripperCommand | None, np.ndarray]:
+        """The supervisor and the base law at their rate (50 Hz), the joint torques every tick."""
+        ctl, sup = self.ctl, self.ctl.supervisor
+        if not self.sched.is_due("supervisor", k):
+            return None, ctl.law.joint_torques(state.q[:4], state.qd[:4], self._sp, t - self._t_sp)
+        gripper = None
+        status = sup.step(t, state, self.io.grippers(t))
+        ctl.law.payload = sup.payload
+        if any(e.kind == "step" or (e.kind == "grasp" and e.reason == "both grippers holding")
+               for e in status.events):
+            # A new maneuver (or the rod now held) is a new reference and new dynamics:
+            # what the integrators learned for the last one would be released into it.
+            ctl.law.reset_integrators()
+        self._sp, self._t_sp = sup.setpoint(t, state), t
+        self._u = ctl.law.command(state.q, state.qd, self._sp)
+        ctl.law.integrate(state.q, self._sp, self.dt * self.sched.divisors["supervisor"])
+        self._wrench = BaseWrench(t, self._u[5:7].copy(), float(self._u[4]))
+        for e in status.events:
+            if e.kind == "grasp" and e.reason == "both grippers holding":
+                self.source.on_grasp(t, True)
+            if e.kind == "phase" and e.reason == "placed":
+                self.source.on_grasp(t, False)
+        self.events.extend(status.events)
+        if self.observers:
+            self._observe = (t, state, status)
+        if status.grippers != self._grippers_cmd:
+            self._grippers_cmd = status.grippers
+            gripper = GripperCommand(t, status.grippers)
+        return gripper, self._u[:4]
 
     def _account_overrun(self, t: float, measured: float) -> None:
         """Overruns as the safety stage counts them: the measured tick on hardware, the
@@ -538,41 +376,52 @@ class Runtime:
         self._overruns_in_row = self._overruns_in_row + 1 if over else 0
         self._overruns_total += int(over)
 
-    # -- safety inputs ----------------------------------------------------------------------
-    def _safety_inputs(self, t: float, state: RobotState | None) -> SafetyInputs:
-        dev = self.io.safety_inputs(t)
-        sup = self.ctl.supervisor
-        mon = sup.monitor
-        last = mon.last_clearance
-        # Before the grasp, in the mission or after its end (an abort, a hold: the monitor keeps
-        # measuring), the clearance reaches the safety stage.
-        before_grasp = sup.before_grasp and last is not None
-        return SafetyInputs(
-            t_vision=self.source.t_vision(),
-            estop_operator=self.estop_requested,
-            overruns_in_row=self._overruns_in_row, overruns_total=self._overruns_total,
-            state=state, estimate_trusted=self.source.trusted,
-            phase=sup.phase.value, grasped=bool(state.grasped) if state is not None else False,
-            # The requirements monitor owns the clearance floor of each step (a retreat starts
-            # closer than the layer); the safety stage trips on the same floor.
-            clearance=last[1].min if before_grasp else None,
-            boundary_layer=mon.floor if before_grasp else None,
-            approach_monotone=mon.approach_monotone,
-            **dev)
-
-    # -- shutdown ---------------------------------------------------------------------------
-    def _shutdown(self, t: float) -> None:
-        """Valves closed at once, drives holding; never raises (the caller closes the io)."""
-        try:
-            self.ctl.modulator.reset()
-            closed = ValveCommand(t, np.zeros(self.n_valves), self.cfg.thrusters.pwm_period)
-            self.io.send_valves(closed)
-            self.safety.on_valves_sent(closed)
-            self.io.send_joint(JointCommand(t, JointMode.HOLD, np.zeros(4), None))
-            self.safety.disarm(t)
-        except Exception as e:  # noqa: BLE001 - shutdown must finish; the fault is in the events
-            self.events.append(Event(t, "safety", "shutdown_error", {"error": repr(e)}))
+    def _safety_inputs(self, t: float, state: RobotState | None, dev: DeviceInputs | None = None) -> SafetyInputs:
+        return safety_inputs(self.ctl.supervisor, self.source, self.io.safety_inputs(t) if dev is None else dev,
+                             state, estop_operator=self._estop, overruns=(self._overruns_in_row,
+                                                                         self._overruns_total))
 
 
-__all__ = ["START_TIMEOUT", "Controller", "LoopIO", "Observer", "RunEnd", "Runtime", "StartTimeout", "StartupError",
-           "StateSource"]
+def safety_inputs(sup: Supervisor, source: StateSource, dev: DeviceInputs, state: RobotState | None, *,
+                  estop_operator: bool, overruns: tuple[int, int]) -> SafetyInputs:
+    """What the safety stage looks at this tick: the devices, the estimate, the mission's
+    phase and its requirements monitor, the operator's e-stop and the tick overruns."""
+    mon = sup.monitor
+    last = mon.last_clearance
+    # Before the grasp, in the mission or after its end (an abort, a hold: the monitor keeps
+    # measuring), the clearance reaches the safety stage.
+    before_grasp = sup.before_grasp and last is not None
+    return SafetyInputs(
+        t_joints=dev.t_joints, joints_valid=dev.joints_valid, t_gyro=dev.t_gyro, gyro_valid=dev.gyro_valid,
+        t_vision=source.t_vision(), drive_faults=dev.drive_faults, heartbeat_lost=dev.heartbeat_lost,
+        bus_off=dev.bus_off, valves_stuck=dev.valves_stuck, error_passive=dev.error_passive,
+        estop_operator=estop_operator, estop_hardware=dev.estop_hardware,
+        estop_hardware_stale=dev.estop_hardware_stale,
+        overruns_in_row=overruns[0], overruns_total=overruns[1],
+        state=state, estimate_trusted=source.trusted,
+        phase=sup.phase.value, grasped=bool(state.grasped) if state is not None else False,
+        # The requirements monitor owns the clearance floor of each step (a retreat starts
+        # closer than the layer); the safety stage trips on the same floor.
+        clearance=last[1].min if before_grasp else None,
+        boundary_layer=mon.floor if before_grasp else None,
+        approach_monotone=mon.approach_monotone)
+
+
+def health_checks(io: LoopIO, source: StateSource, safety: SafetySupervisor, t: float) -> dict:
+    """The devices and the estimator as the health topic shows them, plus the backend's own
+    checks (the bus, the drives)."""
+    dev = io.safety_inputs(t)
+    t_vision = source.t_vision()
+    out = {"safety": safety.state.value, "estimate_trusted": bool(source.trusted),
+           "bus_off": bool(dev.bus_off), "estop_hardware": bool(dev.estop_hardware),
+           "drive_faults": ", ".join(dev.drive_faults) or None,
+           "heartbeat_lost": ", ".join(dev.heartbeat_lost) or None,
+           **{f"{k}_age_s": a if math.isfinite(a) else None
+              for k, a in safety.sensor_ages(t).items() if k in ("joints", "gyro")},
+           "vision_age_s": None if t_vision is None else t - t_vision}
+    out.update({k: v if isinstance(v, (bool, int, float, str)) or v is None else str(v)
+                for k, v in io.health().items()})
+    return out
+
+__all__ = ["START_TIMEOUT", "Controller", "DeviceInputs", "LoopIO", "MeasuredState", "Observer", "RunEnd",
+           "Runtime", "RuntimeState", "StartTimeout", "StartupError", "StateSource", "build_controller"]

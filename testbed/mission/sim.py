@@ -14,41 +14,40 @@ Rates (cfg.rates): joint loop 250 Hz (torques), supervisor and base control
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import tomli_w
 
-from testbed.backends import backend_for
-from testbed.backends.mock import TruthSource, truth_state
-from testbed.backends.remote_vision import RemotePipeline
+from testbed.backends.mock import truth_state
 from testbed.config import TestbedConfig
 from testbed.control.phases import Phase
 from testbed.control.supervisor import Supervisor
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE
-from testbed.json_payload import plain
-from testbed.loop.fusion import FusedState, SensorFusion
-from testbed.loop.realtime import PacedIO
+from testbed.loop.fusion import SensorFusion
 from testbed.loop.rest import RestWatch
-from testbed.loop.runtime import START_TIMEOUT, Observer, RunEnd, Runtime, build_controller
-from testbed.loop.safety import SafetySupervisor
+from testbed.loop.runtime import START_TIMEOUT, Observer, RunEnd
+from testbed.mission.assembly import Assembly, RunSpec, build_runtime
 from testbed.mission.fault_schedule import FaultSchedule
+from testbed.mission.result import (
+    EstimationError,
+    EstimatorHealth,
+    GraspRecord,
+    InjectedFault,
+    MissionResult,
+    OperatorCommand,
+    PhaseSpan,
+    PlacementRecord,
+    trips_from,
+)
 from testbed.mission.scenario import Scenario
 from testbed.mission.scoring import MissionScore
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 from testbed.model import RobotParams, rot
 from testbed.model.geometry import RobotGeometry
-from testbed.recording.mcap_file import open_run_recording
-from testbed.recording.run_tap import RunTap
-from testbed.telemetry.keys import EVERY, TOPICS
-from testbed.telemetry.publisher import Telemetry
-from testbed.telemetry.robot_claim import open_as_robot
-from testbed.telemetry.session import open_session
 
 
 @dataclass(frozen=True)
@@ -91,128 +90,52 @@ def make_plant(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions) -> Mock
     return plant
 
 
-def open_tap(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: RobotParams,
-             plant: MockPlant, io, session=None) -> RunTap:
-    """Telemetry (a zenoh session from cfg.zenoh) and/or the MCAP recording of this run.
-
-    The recording's metadata is what a replay needs to rebuild the run's controller:
-    the config, the scenario, the seed, the options and the controller's model.
-    """
-    rec = None
-    if opts.record:
-        rec = open_run_recording(
-            opts.record, config_toml=tomli_w.dumps(cfg.model_dump(mode="json", exclude_none=True)),
-            scenario=scenario.name, seed=opts.seed,
-            extra={"scenario_json": json.dumps(plain(scenario.to_dict())),
-                   "options_json": json.dumps(plain(asdict(opts))),
-                   "controller_params_json": json.dumps(plain(asdict(params))),
-                   "source": "mock", "io": io.name})
-    telemetry = None
-    if opts.telemetry:
-        telemetry = Telemetry(session, cfg, node="runtime", rates={k: EVERY for k in TOPICS})
-    tap = RunTap(cfg, telemetry=telemetry, recorder=rec, truth=lambda: truth_state(plant.truth()),
-                 insecure_listen=opts.insecure_listen)
-    nodes = getattr(io, "nodes", None)
-    if nodes is not None and rec is not None:
-        nodes.bus.add_listener(tap.can_listener(nodes.bus.clock))
-    return tap
-
-
-def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None,
-                observers: Sequence[Observer] = ()) -> dict:
-    """Run one mission to its end; return the result dictionary of docs/architecture.md §6.
-
-    `observers` also watch the loop (the CLI's progress); one with a `bind(runtime)` method is
-    given the runtime before it starts."""
-    opts = opts or RunOptions(seed=scenario.seed or 0)
-    wall0 = time.perf_counter()
-    geom = RobotGeometry(cfg)
-    params = controller_params(cfg, opts)
-    target = np.asarray(scenario.target_pose, float)
-    controller = build_controller(cfg, params, target, geom)
-    plant = make_plant(cfg, scenario, opts)
-    score = MissionScore(cfg, geom)
-
+def mission_spec(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions, params: RobotParams,
+                 plant: MockPlant, observers: Sequence[Observer] = ()) -> RunSpec:
+    """The RunSpec of a mission on the mock: its backend on `plant`, its recording's metadata
+    (the config, the scenario, the seed, the options and the controller's model)."""
     full = opts.estimator == "ekf"
     if full and opts.io != "bus":
         raise ValueError("the EKF needs the sensors: estimator 'ekf' runs with io 'bus'")
     if scenario.faults and opts.io != "bus":
         raise ValueError(f"scenario {scenario.name!r} injects faults on the devices: it needs io 'bus'")
-    if opts.vision not in ("local", "remote"):
-        raise ValueError(f"vision must be 'local' or 'remote', got {opts.vision!r}")
-    session = remote = None
-    if opts.telemetry or opts.vision == "remote":
-        session = open_as_robot(cfg.zenoh, cfg.robot.name, opener=open_session,
-                                listen=list(opts.zenoh_listen) if opts.zenoh_listen is not None else None,
-                                port_hint="--listen tcp/127.0.0.1:PORT, or zenoh.listen in the config")
-    if opts.vision == "remote" and full:
-        remote = RemotePipeline(session, cfg.robot.name)
-        if not remote.wait_for_node():
-            remote.close()
-            session.close()
-            raise ValueError("--vision remote: no vision node (testbed vision --source zenoh --publish) "
-                             f"alive under testbed/{cfg.robot.name}/alive/vision within 10 s")
     if opts.io == "bus":
-        io = backend_for("mock-bus")(cfg, plant, opts.seed, opts.can_log, camera=full, pipeline=remote)
+        backend, args = "mock-bus", {"plant": plant, "seed": opts.seed, "can_log": opts.can_log, "camera": full}
     else:
-        io = backend_for("mock-truth")(cfg, plant)
-    fusion = SensorFusion(cfg, params) if full else None
-    source = FusedState(fusion, io) if fusion is not None else TruthSource(io)
-    faults = FaultSchedule(cfg, scenario.faults, io) if scenario.faults else None
-    safety = SafetySupervisor(cfg, params, geometry=geom)
-    scorer = _Scorer(score, plant, target, io.name, fusion, RestWatch(safety.stop_speed, safety.stop_rate))
-    tap = open_tap(cfg, scenario, opts, params, plant, io, session) if (opts.record or opts.telemetry) else None
-    loop_io = tap.wrap(io) if tap is not None else io
-    if opts.pace > 0:
-        loop_io = PacedIO(loop_io, opts.pace)
-    if fusion is not None:
-        source = FusedState(fusion, loop_io)
-    elif tap is not None:
-        source = tap.record_source(source)  # what a replay needs in place of the truth
-    runtime = Runtime(cfg, loop_io, source, controller, safety,
-                      observers=[scorer] + ([tap] if tap is not None else []) + list(observers),
-                      tick_load=faults.tick_load if faults is not None else None,
-                      on_tick=faults.tick if faults is not None else None, wait_for_start=opts.wait_for_start,
-                      start_timeout=opts.start_timeout)
-    if tap is not None:
-        tap.bind(runtime)
-    for obs in observers:
-        if callable(getattr(obs, "bind", None)):
-            obs.bind(runtime)
-    try:
-        end = runtime.run(opts.max_time, opts.settle_after_end, opts.rest_timeout)
-        bus = io.bus_report()
-    except BaseException:
-        if tap is not None:
-            tap.close()
-        if session is not None:
-            session.close()
-        raise
-    finally:
-        io.close()
-        if remote is not None:
-            remote.close()
-    res = _result(cfg, scenario, opts, end, plant, score, time.perf_counter() - wall0)
-    res["rest"] = scorer.rest_figures()
-    res["log"] = opts.record
-    res["operator_commands"] = [{"t": e.t, "command": e.reason} | dict(e.detail)
-                                for e in end.events if e.kind == "operator"]
-    if tap is not None:
-        tap.finish(end, res)
-        tap.close()
-    if session is not None:
-        session.close()
-    if fusion is not None:
-        h = fusion.health()
-        res["estimator_health"] = {"diverged": h.diverged, "reason": h.reason, "accepted": h.accepted,
-                                   "rejected": h.rejected, "nis_mean": h.nis_mean, "nis_dof": h.nis_dof,
-                                   "object_reacquired": h.object_reacquired,
-                                   "frames_without_observation": dict(fusion.counters.frames_without_observation)}
-        res["estimation_consistency"] = scorer.consistency()
-    res["faults"] = [{"t": e.t, "kind": e.reason, "injected": e.detail.get("injected")}
-                     for e in (faults.events if faults is not None else [])]
-    # the master's view of the bus, with the mock's count of babbled frames to score it against
-    res["can"] = None if bus is None else bus | {"mock_babbled": dict(io.mock.faults.babbled)}
+        backend, args = "mock-truth", {"plant": plant}
+    faults = scenario.faults
+    return RunSpec(cfg=cfg, backend=backend, backend_args=args, target=tuple(scenario.target_pose),
+                   estimator="ekf" if full else "measured", params=params, scenario=scenario.name,
+                   scenario_doc=scenario.to_dict(), seed=opts.seed, options_doc=asdict(opts), record=opts.record,
+                   telemetry=opts.telemetry, vision=opts.vision, zenoh_listen=opts.zenoh_listen,
+                   port_hint="--listen tcp/127.0.0.1:PORT, or zenoh.listen in the config",
+                   insecure_listen=opts.insecure_listen, truth=lambda: truth_state(plant.truth()),
+                   wait_for_start=opts.wait_for_start, start_timeout=opts.start_timeout, max_time=opts.max_time,
+                   settle_after_end=opts.settle_after_end, rest_timeout=opts.rest_timeout, pace=opts.pace,
+                   fault_schedule=(lambda io: FaultSchedule(cfg, faults, io)) if faults else None,
+                   observers=tuple(observers))
+
+
+def run_mission(cfg: TestbedConfig, scenario: Scenario, opts: RunOptions | None = None,
+                observers: Sequence[Observer] = ()) -> MissionResult:
+    """Run one mission to its end; return its result (docs/architecture.md §6).
+
+    `observers` also watch the loop (the CLI's progress); one with a `bind(runtime)` method is
+    given the runtime before it starts."""
+    opts = opts or RunOptions(seed=scenario.seed or 0)
+    wall0 = time.perf_counter()
+    params = controller_params(cfg, opts)
+    plant = make_plant(cfg, scenario, opts)
+    target = np.asarray(scenario.target_pose, float)
+    score = MissionScore(cfg, RobotGeometry(cfg))
+    scorer = _Scorer(score, plant, target, "bus" if opts.io == "bus" else "truth")
+    run = build_runtime(mission_spec(cfg, scenario, opts, params, plant, [scorer, *observers]))
+    scorer.attach(run.fusion, RestWatch(run.safety.stop_speed, run.safety.stop_rate))
+    bus: list[dict | None] = []
+    end = run.run(before_close=lambda: bus.append(run.io.bus_report()))
+    res = mission_result(scenario, opts, end, plant, score, time.perf_counter() - wall0, scorer, run)
+    res.can = None if bus[0] is None else bus[0] | {"mock_babbled": dict(run.io.mock.faults.babbled)}
+    run.finish(end, res.to_json())
     return res
 
 
@@ -220,13 +143,18 @@ class _Scorer:
     """Scores the run from the mock's truth at every supervisor tick (never fed back), and the
     stop of the base from the tick it began (`rest`, a RestWatch on truth)."""
 
-    def __init__(self, score: MissionScore, plant: MockPlant, target: np.ndarray, io_name: str,
-                 fusion: SensorFusion | None, rest: RestWatch):
-        self.score, self.plant, self.target, self.io_name, self.fusion = score, plant, target, io_name, fusion
+    def __init__(self, score: MissionScore, plant: MockPlant, target: np.ndarray, io_name: str):
+        self.score, self.plant, self.target, self.io_name = score, plant, target, io_name
+        self.fusion: SensorFusion | None = None
         self.nees: dict[str, list[float]] = {"base_pose": [], "object_pose": []}
-        self.rest = rest
+        self.rest: RestWatch | None = None
         self._contacts_at_stop = 0
         self._c_body = np.array(score.cfg.robot.centroid, float)
+
+    def attach(self, fusion: SensorFusion | None, rest: RestWatch) -> None:
+        """The run's EKF (None in truth mode: nothing to score against truth) and the watch of
+        the base's stop on truth (the safety stage's rest thresholds)."""
+        self.fusion, self.rest = fusion, rest
 
     def on_stop(self, t: float, stop) -> None:
         truth = self.plant.truth()
@@ -293,35 +221,35 @@ class _Scorer:
             "samples": {k: len(v) for k, v in self.nees.items()}, "dof": 3}
 
 
-def _result(cfg, scenario: Scenario, opts: RunOptions, end: RunEnd, plant: MockPlant,
-            score: MissionScore, wall: float) -> dict:
+def mission_result(scenario: Scenario, opts: RunOptions, end: RunEnd, plant: MockPlant, score: MissionScore,
+                   wall: float, scorer: _Scorer, run: Assembly) -> MissionResult:
+    """The result of the mission from the mock's truth (the scorer's) and the loop's end."""
     truth = plant.truth()
     score.close(truth.t)
-    outcome = end.outcome
-    placed = outcome == "placed"
-    ok = placed and score.placement is not None
-    return {
-        "success": bool(ok),
-        "outcome": outcome,
-        "reason": end.reason,
-        "seed": opts.seed,
-        "scenario": scenario.name,
-        "phases": [{"name": p.name, "t_start": p.t_start, "t_end": p.t_end} for p in score.phases],
-        "grasp": score.grasp,
-        "placement": score.placement,
-        "min_clearance_m": None if math.isinf(score.min_clearance) else float(score.min_clearance),
-        "collisions": int(plant.collision_count()),
-        "table_violations": int(plant.table_violations()),
-        "fuel_Ns": float(truth.impulse_Ns),
-        "sim_time_s": float(truth.t),
-        "wall_time_s": float(wall),
-        "realtime_factor": float(truth.t / wall) if wall > 0 else None,
-        "log": None,
-        "estimator": opts.estimator,
-        "io": opts.io,
-        "can_log": opts.can_log,
-        "estimation_error": score.estimation_error() if opts.estimator == "ekf" else None,
-        "timing": end.timing,
-        "safety_trips": end.trips,
-        "stop": None if end.stop is None else end.stop | {"rest_estimate": end.rest},
-    }
+    ok = end.outcome == "placed" and score.placement is not None
+    fusion = run.fusion
+    res = MissionResult(
+        success=bool(ok), outcome=end.outcome, reason=end.reason, seed=opts.seed, scenario=scenario.name,
+        phases=[PhaseSpan(p.name, p.t_start, p.t_end) for p in score.phases],
+        grasp=None if score.grasp is None else GraspRecord.from_score(score.grasp),
+        placement=None if score.placement is None else PlacementRecord.from_score(score.placement),
+        min_clearance_m=None if math.isinf(score.min_clearance) else float(score.min_clearance),
+        collisions=int(plant.collision_count()), table_violations=int(plant.table_violations()),
+        fuel_Ns=float(truth.impulse_Ns), sim_time_s=float(truth.t), wall_time_s=float(wall),
+        realtime_factor=float(truth.t / wall) if wall > 0 else None, log=opts.record, estimator=opts.estimator,
+        io=opts.io, can_log=opts.can_log,
+        estimation_error=EstimationError(**score.estimation_error()) if opts.estimator == "ekf" else None,
+        timing=end.timing, safety_trips=trips_from(end.trips),
+        stop=None if end.stop is None else end.stop | {"rest_estimate": end.rest},
+        rest=scorer.rest_figures(),
+        operator_commands=[OperatorCommand(e.t, e.reason, dict(e.detail)) for e in end.events if e.kind == "operator"],
+        faults=[InjectedFault(e.t, e.reason, e.detail.get("injected")) for e in (
+            run.schedule.events if run.schedule is not None else [])])
+    if fusion is not None:
+        h = fusion.health()
+        res.estimator_health = EstimatorHealth(
+            diverged=h.diverged, reason=h.reason, accepted=h.accepted, rejected=h.rejected, nis_mean=h.nis_mean,
+            nis_dof=h.nis_dof, object_reacquired=h.object_reacquired,
+            frames_without_observation=dict(fusion.counters.frames_without_observation))
+        res.estimation_consistency = scorer.consistency()
+    return res

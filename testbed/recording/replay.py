@@ -35,16 +35,15 @@ from testbed.backends import backend_for
 from testbed.backends.replay import EndOfRecording
 from testbed.backends.replay_bus import RecordedFrame
 from testbed.config import TestbedConfig, parse_config
-from testbed.loop.fusion import FusedState, SensorFusion
-from testbed.loop.runtime import Observer, Runtime, build_controller
-from testbed.loop.safety import SafetySupervisor
+from testbed.loop.runtime import Observer
 from testbed.messages import GripperCommand, JointCommand, JointMode, ValveCommand
+from testbed.mission.assembly import RunSpec, build_runtime
 from testbed.mission.scenario import Scenario, parse_scenario
 from testbed.model import RobotParams
-from testbed.model.geometry import RobotGeometry
 from testbed.recording.mcap_file import CAN_TOPIC, Recording, RecordingError, read_recording
+from testbed.recording.run_metadata import MetadataError, RunMetadata
 from testbed.recording.run_tap import VISION_RESULTS
-from testbed.recording.truth_states import TRUTH_STATES, RecordedTruthSource, is_truth_mode, replay_refusal
+from testbed.recording.truth_states import TRUTH_STATES, is_truth_mode, replay_refusal
 from testbed.telemetry.keys import key
 from testbed.telemetry.payloads import record_from_payload
 
@@ -58,10 +57,10 @@ class RunRecord:
     """What a replay needs from a recording, decoded."""
 
     path: Path
+    meta: RunMetadata  # the "run" record
     cfg: TestbedConfig
     scenario: Scenario | None  # None: a run on the physical testbed
     target: np.ndarray  # (x, y, θ) where the rod was to be placed
-    options: dict
     params: RobotParams
     frames: list[RecordedFrame]
     vision: list[tuple[float, object]]  # (arrival time, VisionResult)
@@ -71,26 +70,24 @@ class RunRecord:
     damage: str | None  # where a truncated or damaged file stopped
     states: list[tuple[float, object]] = field(default_factory=list)  # truth modes: (tick, RobotState)
 
+    @property
+    def options(self) -> dict:
+        return self.meta.options
+
 
 def load_run(path: str | Path) -> RunRecord:
     """Decode a run's MCAP (tolerant: a truncated file gives what it holds up to its damage)."""
     rec = read_recording(path, tolerant=True)
-    run = rec.run
-    missing = [k for k in ("config_toml", "options_json", "controller_params_json") if k not in run]
-    if "scenario_json" not in run and "target_json" not in run:
-        missing.append("scenario_json or target_json")
-    if missing:
-        raise ReplayError(f"{path}: not a replayable run recording (no {', '.join(missing)} in its 'run' "
-                          "metadata; recorded by `testbed sim` or `testbed run`?)")
     try:
-        cfg = parse_config(tomllib.loads(run["config_toml"]), source=f"{path}: run metadata config_toml")
+        meta = RunMetadata.from_record(rec.run, where=str(path))
+        cfg = parse_config(tomllib.loads(meta.config_toml), source=f"{path}: run metadata config_toml")
         # a mock run has its scenario; a hardware run only its target (the world was real)
-        scenario = (parse_scenario(json.loads(run["scenario_json"]), cfg, source=f"{path}: scenario_json")
-                    if "scenario_json" in run else None)
-        target = (np.asarray(scenario.target_pose, float) if scenario is not None
-                  else np.asarray(json.loads(run["target_json"]), float))
-        options = json.loads(run["options_json"])
-        params = RobotParams(**json.loads(run["controller_params_json"]))
+        scenario = (parse_scenario(meta.scenario_doc, cfg, source=f"{path}: scenario_json")
+                    if meta.scenario_doc is not None else None)
+        target = np.asarray(scenario.target_pose if scenario is not None else meta.target, float)
+        params = RobotParams(**meta.controller_params)
+    except MetadataError as e:
+        raise ReplayError(str(e)) from None
     except (ValueError, TypeError) as e:
         raise ReplayError(f"{path}: run metadata: {e}") from None
     frames: list[RecordedFrame] = []
@@ -118,7 +115,7 @@ def load_run(path: str | Path) -> RunRecord:
         raise ReplayError(f"{path}: no control/commands in the recording: nothing to replay")
     result = json.loads(rec.metadata["result"]["json"]) if "result" in rec.metadata else None
     damage = f"offset {rec.damage.offset}: {rec.damage.problem}" if rec.damage else None
-    return RunRecord(Path(path), cfg, scenario, target, options, params, frames, vision, commands, operator, result,
+    return RunRecord(Path(path), meta, cfg, scenario, target, params, frames, vision, commands, operator, result,
                      damage, states)
 
 
@@ -163,39 +160,30 @@ def replay(path: str | Path, observers: Sequence[Observer] = ()) -> ReplaySummar
     runtime, one with `expect(t_end)` the recording's last tick, where the replay should end."""
     wall0 = time.perf_counter()
     run = load_run(path)
-    cfg, opts = run.cfg, run.options
-    refusal = replay_refusal(opts, bool(run.states))
+    meta = run.meta
+    refusal = replay_refusal(meta.options, bool(run.states))
     if refusal is not None:
         raise ReplayError(f"{path}: {refusal}")
-    geom = RobotGeometry(cfg)
-    target = run.target
-    io = backend_for("replay")(run)
     # the run's state source: its EKF on the recorded sensors, or the states recorded in truth mode
-    source = (RecordedTruthSource(run.states, io) if is_truth_mode(opts)
-              else FusedState(SensorFusion(cfg, run.params), io))
-    runtime = Runtime(cfg, io, source, build_controller(cfg, run.params, target, geom),
-                      SafetySupervisor(cfg, run.params, geometry=geom),
-                      observers=list(observers), wait_for_start=bool(opts.get("wait_for_start", False)))
-    io.runtime = runtime
+    asm = build_runtime(RunSpec(
+        cfg=run.cfg, backend="replay", backend_args={"run": run}, target=tuple(run.target),
+        estimator="measured" if is_truth_mode(meta.options) else "ekf", params=run.params,
+        wait_for_start=bool(meta.option("wait_for_start")), max_time=float(meta.option("max_time")),
+        settle_after_end=float(meta.option("settle_after_end")), observers=tuple(observers)))
+    io, runtime = asm.io, asm.runtime
+    io.runtime = runtime  # the replay compares the loop's wrench and gives it the recorded commands
     for obs in observers:
-        if callable(getattr(obs, "bind", None)):
-            obs.bind(runtime)
         if callable(getattr(obs, "expect", None)):
             obs.expect(float(run.commands[-1]["t"]))
     why = "loop ended"
-    outcome = reason = None
     try:
-        end = runtime.run(float(opts.get("max_time", 900.0)), float(opts.get("settle_after_end", 1.0)))
-        io.finish()
-        outcome, reason = end.outcome, end.reason
-        t_end = end.t_stop
+        end = asm.run(before_close=io.finish)
+        outcome, reason, t_end = end.outcome, end.reason, end.t_stop
     except EndOfRecording as e:
         why = str(e)
         sup = runtime.ctl.supervisor
         outcome, reason = sup.outcome or "incomplete", sup.reason if sup.outcome else "end of recording"
         t_end = io.now()
-    finally:
-        io.close()
     rec = run.result or {}
     can_rep = io.replay_bus.report()
     can_doc = {k: getattr(can_rep, k) for k in can_rep.__dataclass_fields__} | {
@@ -254,8 +242,7 @@ def into_mock(path: str | Path) -> dict:
     if run.scenario is None:
         raise ReplayError(f"{path}: a run on the physical testbed: --into-mock needs the mock's scenario")
     cfg = run.cfg
-    o = run.options
-    opts = RunOptions(seed=int(o.get("seed", 0)), imperfections=bool(o.get("imperfections", True)))
+    opts = RunOptions(seed=int(run.meta.option("seed")), imperfections=bool(run.meta.option("imperfections")))
     plant = make_plant(cfg, run.scenario, opts)
     io = backend_for("mock-bus")(cfg, plant, opts.seed)
     rec = read_recording(path, tolerant=True)

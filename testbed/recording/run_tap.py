@@ -32,6 +32,8 @@ import numpy as np
 
 from testbed.config import TestbedConfig
 from testbed.json_payload import encode
+from testbed.loop.interfaces import IOWrapper
+from testbed.loop.requests import Reply
 from testbed.messages import Event, GripperCommand, JointCommand, RobotState, ValveCommand
 from testbed.recording.mcap_file import CAN_TOPIC, Recorder
 from testbed.telemetry.commands import Command, CommandReply, accept, refuse
@@ -279,73 +281,48 @@ class RunTap:
         if rt is None:
             return status_payload(t, self.cfg.robot.name, self.node, "idle")
         sup = rt.ctl.supervisor
-        return status_payload(t, self.cfg.robot.name, self.node, rt.state, sup.phase,
+        return status_payload(t, self.cfg.robot.name, self.node, rt.state.value, sup.phase,
                               {"step": sup.step_name, "target": [float(x) for x in sup.target],
                                "safety": rt.safety.state.value, "gas_Ns": self.gas_Ns})
 
-    def _operator(self, cmd: Command, what: str) -> Event:
-        rt = self.runtime
+    @staticmethod
+    def _detail(cmd: Command) -> dict:
+        """The operator event's detail: the command, its note, its target or joint."""
         detail = {"command": cmd.name, "note": cmd.note}
         if cmd.target is not None:
             detail["target"] = [float(x) for x in cmd.target]
-        e = Event(rt.io.now(), "operator", what, detail)
-        rt.events.append(e)  # sent with the tick's other events
-        return e
+        if cmd.name == "fault_reset" and cmd.joint is not None:
+            detail["joint"] = cmd.joint
+        return detail
+
+    @staticmethod
+    def _reply(what: str, reply: Reply) -> CommandReply:
+        return accept(what, reply.why) if reply.accepted else refuse(what, reply.why)
 
     def _estop(self, cmd: Command) -> CommandReply:
-        self.runtime.estop_requested = True  # latched; the safety stage trips at the next tick
-        self._operator(cmd, "estop")
-        return accept("estop", "e-stop latched: valves closed, drives holding")
+        return self._reply("estop", self.runtime.request_estop(self._detail(cmd)))
 
     def _abort(self, cmd: Command) -> CommandReply:
-        rt = self.runtime
-        if rt.state in ("ended", "stopping"):
-            return refuse("abort", f"the mission has {rt.state}")
-        rt.abort_requested = cmd.note or "operator"
-        self._operator(cmd, "abort")
-        return accept("abort", "aborting: safe state, then stop")
+        return self._reply("abort", self.runtime.request_abort(cmd.note, self._detail(cmd)))
 
     def _start(self, cmd: Command) -> CommandReply:
-        rt = self.runtime
-        if rt.state != "waiting" or rt.start_requested:
-            state = "starting the mission" if rt.start_requested and rt.state == "waiting" else rt.state
-            return refuse("start", f"not waiting for a start (runtime is {state})")
-        if rt.safety.active:
-            return refuse("start", "safety tripped: " + ", ".join(r.value for r in rt.safety.active))
-        rt.start_requested = True
-        self._operator(cmd, "start")
-        return accept("start", "mission starting")
+        return self._reply("start", self.runtime.request_start(self._detail(cmd)))
 
     def _fault_reset(self, cmd: Command) -> CommandReply:
-        ok, why = self.runtime.request_fault_reset(cmd.joint)
-        if not ok:
-            return refuse("fault_reset", why)
-        e = self._operator(cmd, "fault_reset")
-        if cmd.joint is not None:
-            e.detail["joint"] = cmd.joint
-        return accept("fault_reset", why)
+        return self._reply("fault_reset", self.runtime.request_fault_reset(cmd.joint, self._detail(cmd)))
 
     def _target(self, cmd: Command) -> CommandReply:
-        rt = self.runtime
-        if rt.state not in ("starting", "waiting"):
-            return refuse("target", f"the target is set before the start (runtime is {rt.state})")
-        rt.ctl.supervisor.target = np.asarray(cmd.target, float)
-        self._operator(cmd, "target")
-        x, y, th = cmd.target
-        return accept("target", f"target set to x {x:.3f} m, y {y:.3f} m, θ {math.degrees(th):.1f}°")
+        return self._reply("target", self.runtime.request_set_target(cmd.target, self._detail(cmd)))
 
 
-class TapIO:
+class TapIO(IOWrapper):
     """The loop's io with the tap in its path; everything else is the io's own."""
 
     def __init__(self, io, tap: RunTap):
-        self._io = io
+        super().__init__(io)
         self._tap = tap
         self._sent: dict[str, object] = {}
         self._t_sent: float | None = None  # when the tick's commands went out
-
-    def __getattr__(self, name: str):
-        return getattr(self._io, name)
 
     def vision_results(self, t: float) -> list:
         out = self._io.vision_results(t)

@@ -19,8 +19,10 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Mapping
 
-from testbed.loop.runtime import MeasuredState
-from testbed.messages import RobotState
+import numpy as np
+
+from testbed.loop.interfaces import MeasuredState
+from testbed.messages import RobotState, ValveCommand
 from testbed.telemetry.payloads import state_payload
 
 TRUTH_STATES = "source/states"  # recording only: the state the loop was given, at each call
@@ -54,13 +56,30 @@ class RecordingSource:
         self._source = source
         self._write = write
 
-    def __getattr__(self, name: str):
-        return getattr(self._source, name)
-
     def sense(self, t: float) -> RobotState:
         s = self._source.sense(t)
         self._write(TRUTH_STATES, state_payload(s), t)
         return s
+
+    @property
+    def ready(self) -> bool:
+        return self._source.ready
+
+    @property
+    def trusted(self) -> bool:
+        return self._source.trusted
+
+    def t_vision(self) -> float | None:
+        return self._source.t_vision()
+
+    def on_valves(self, cmd: ValveCommand) -> None:
+        self._source.on_valves(cmd)
+
+    def on_joint_torques(self, t: float, tau: np.ndarray) -> None:
+        self._source.on_joint_torques(t, tau)
+
+    def on_grasp(self, t: float, grasped: bool) -> None:
+        self._source.on_grasp(t, grasped)
 
 
 class RecordedTruthSource(MeasuredState):

@@ -136,17 +136,17 @@ def test_an_imu_failing_its_self_test_is_flagged_on_the_wire_and_not_fresh_for_s
         return out
 
     before = polls(25)
-    assert len(before) >= 18 and all(d["gyro_valid"] and d["t_gyro"] == g[-1].t for g, d in before)
+    assert len(before) >= 18 and all(d.gyro_valid and d.t_gyro == g[-1].t for g, d in before)
     rig.mock.faults.imu_self_test_failed()
     during = polls(25)[1:]  # the first poll may still carry a sample sent before the fault
     flagged = [s for g, _ in during for s in g]
     assert len(during) >= 18 and all(s.status & 0x01 and not s.usable for s in flagged)
     assert len({s.rate for s in flagged}) == 1  # frozen
-    assert all(d["t_gyro"] is not None and not d["gyro_valid"] for _, d in during)
+    assert all(d.t_gyro is not None and not d.gyro_valid for _, d in during)
     assert rig.nodes.health().ages["gyro"] < 0.01  # by frame age alone the IMU looks alive
     rig.mock.faults.imu_self_test_failed(False)
     after = polls(25)[1:]
-    assert len(after) >= 18 and all(d["gyro_valid"] for _, d in after)
+    assert len(after) >= 18 and all(d.gyro_valid for _, d in after)
 
 
 # -- grippers and e-stop --------------------------------------------------------------------------

@@ -57,15 +57,13 @@ def _reset(rt: Runtime) -> str:
 
 
 def _start(rt: Runtime) -> str:
-    if rt.safety.active:
-        return "start refused: safety tripped: " + ", ".join(r.value for r in rt.safety.active)
-    rt.start_requested = True
-    return "start accepted"
+    reply = rt.request_start()
+    return "start accepted" if reply.accepted else f"start refused: {reply.why}"
 
 
 def test_a_drive_fault_while_waiting_is_reset_and_the_mission_can_start():
     rt, replies, end = _waiting_run({0.5: _fault(False), 0.7: _reset, 1.0: _start,
-                                     1.6: lambda rt: setattr(rt, "stop_requested", "sigterm")})
+                                     1.6: lambda rt: rt.request_stop("sigterm")})
     fault = "theta2 (node 2) emcy 0x2310: continuous over-current"
     assert replies == [f"accepted: resetting {fault}", "start accepted"]
     drive = [e for e in rt.events if e.kind == "drive"]
@@ -79,7 +77,7 @@ def test_a_drive_fault_while_waiting_is_reset_and_the_mission_can_start():
 
 def test_a_reset_that_leaves_the_drive_in_fault_is_an_event_naming_it_and_its_emcy():
     rt, replies, end = _waiting_run({0.5: _fault(True), 0.7: _reset, 1.0: _start,
-                                     1.2: lambda rt: setattr(rt, "stop_requested", "sigterm")})
+                                     1.2: lambda rt: rt.request_stop("sigterm")})
     assert replies[1] == "start refused: safety tripped: drive_fault, stale_joints"
     (e,) = [e for e in rt.events if e.kind == "drive"]
     assert (e.reason, e.detail) == ("fault_reset_failed", {
@@ -91,6 +89,6 @@ def test_a_reset_that_leaves_the_drive_in_fault_is_an_event_naming_it_and_its_em
 
 def test_a_fault_reset_is_refused_unless_the_run_holds():
     rt, replies, _ = _waiting_run({0.3: _reset, 0.5: _start, 0.7: _reset,
-                                0.9: lambda rt: setattr(rt, "stop_requested", "sigterm")})
+                                0.9: lambda rt: rt.request_stop("sigterm")})
     assert replies == ["refused: no drive fault latched", "start accepted",
                        "refused: a fault reset only while the run holds (runtime is running)"]

@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from testbed.backends.mock import TruthIO, TruthSource
 from testbed.config import default_config, default_toml_text
-from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.runtime import RunEnd, Runtime, RuntimeState, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.messages import ValveCommand
 from testbed.mission.scenario import load_scenario
@@ -47,7 +49,7 @@ def test_a_stop_request_ends_the_mission_with_valves_closed_and_drives_holding()
 
     def stop_at_5s(t: float, phase: str) -> None:
         if t >= 5.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_5s
     end = rt.run(max_time=60.0)
@@ -67,7 +69,7 @@ def _timing_with_clocks(wall_step: float, cpu_step: float) -> tuple[RunEnd, dict
 
     def stop_at_2s(t: float, phase: str) -> None:
         if t >= 2.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_2s
     end = rt.run(max_time=60.0)
@@ -98,7 +100,7 @@ def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
     fault = "theta2 (node 2) emcy 0x2310: continuous over-current"
     io.ready = lambda t: False  # the drive never enables
     base = io.safety_inputs
-    io.safety_inputs = lambda t: base(t) | {"drive_faults": {"theta2": fault}}
+    io.safety_inputs = lambda t: replace(base(t), drive_faults={"theta2": fault})
     end = rt.run(max_time=60.0)
     assert (end.outcome, end.reason) == ("aborted", "startup")
     assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: devices not reporting "
@@ -122,11 +124,11 @@ def _waiting_on_a_clock(start_timeout: float, wall_per_tick: float, start_at_wal
 
     def ticking(t_next: float) -> None:
         wall[0] += wall_per_tick
-        waited[0] += rt.state == "waiting"
-        if start_at_wall is not None and wall[0] >= start_at_wall and rt.state == "waiting":
-            rt.start_requested = True
-        if rt.state == "running" and io.now() > 2.0:
-            rt.stop_requested = "sigterm"
+        waited[0] += rt.state is RuntimeState.WAITING
+        if start_at_wall is not None and wall[0] >= start_at_wall and rt.state is RuntimeState.WAITING:
+            rt.request_start()
+        if rt.state is RuntimeState.RUNNING and io.now() > 2.0:
+            rt.request_stop("sigterm")
         advance(t_next)
 
     io.advance = ticking
@@ -141,7 +143,7 @@ def test_a_run_waiting_for_its_start_ends_aborted_when_the_start_timeout_expires
     assert (end.outcome, end.reason) == ("aborted", "start_timeout")
     assert end.events[-1].detail["error"] == ("no operator's start within 2 s of waiting armed (--start-timeout); "
                                               "the run ends without moving")
-    assert end.t_end is None and rt.state == "ended" and waited == 5
+    assert end.t_end is None and rt.state is RuntimeState.ENDED and waited == 5
     assert np.all(io.valves[-1].on_times == 0.0)  # never fired: the stop closed the valves
 
 
@@ -174,7 +176,7 @@ def test_the_laws_integrators_start_from_zero_at_each_maneuver():
 
     def stop_at_16s(t: float, phase: str) -> None:
         if t >= 16.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_16s
     rt.run(max_time=60.0)
