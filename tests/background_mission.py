@@ -9,6 +9,7 @@ import zenoh
 from zenoh_nodes import eventually
 
 from testbed.config import TestbedConfig
+from testbed.mission.result import MissionResult
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.telemetry.client import query_json, send_command
@@ -20,7 +21,7 @@ class Mission:
 
     def __init__(self, cfg: TestbedConfig, opts: RunOptions, scenario: str = "default"):
         self.cfg = cfg
-        self.result: dict | None = None
+        self.result: MissionResult | None = None
         self.error: BaseException | None = None
         self.done = threading.Event()
         self._th = threading.Thread(target=self._run, args=(cfg, opts, scenario), daemon=True)

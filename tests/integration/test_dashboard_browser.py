@@ -134,9 +134,9 @@ def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tm
         res = mission.join(30)
         _wait(page, "document.getElementById('events').innerText.includes('safety: estop_operator')", 5)
         assert "operator: estop" in page.inner_text("#events")
-        assert res["outcome"] == "aborted"
-        assert [t["reason"] for t in res["safety_trips"]][:1] == ["estop_operator"]
-        assert [c["command"] for c in res["operator_commands"]] == ["start", "estop"]
+        assert res.outcome == "aborted"
+        assert [t.reason for t in res.safety_trips][:1] == ["estop_operator"]
+        assert [c.command for c in res.operator_commands] == ["start", "estop"]
         assert dash.stats.malformed == 0 and errors == []
         assert console_errors == [] and not_ok == []
     finally:
@@ -206,7 +206,7 @@ def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browse
         _wait(page, "document.getElementById('reply').dataset.command === 'abort'", 5)
         assert page.inner_text("#reply") == "abort: accepted — aborting: safe state, then stop"
         res = mission.join(20)
-        assert (res["outcome"], res["reason"]) == ("aborted", "startup")  # it never started
+        assert (res.outcome, res.reason) == ("aborted", "startup")  # it never started
         _wait(page, "document.getElementById('events').innerText.includes("
                     "\"abort while waiting for the operator's start\")", 5)
         log = page.inner_text("#events")
@@ -328,9 +328,9 @@ def test_other_sites_and_rebinding_pages_cannot_command_the_pages_own_buttons_ca
         _wait(own, "document.getElementById('reply').dataset.command === 'abort'", 5)
         assert own.inner_text("#reply") == "abort: accepted — aborting: safe state, then stop"
         res = mission.join(30)
-        assert res["outcome"] == "aborted"
-        assert [c["command"] for c in res["operator_commands"]] == ["target", "start", "abort"]
-        assert res["operator_commands"][0]["target"] == pytest.approx([0.6, 0.1, 1.5707963267948966])
+        assert res.outcome == "aborted"
+        assert [c.command for c in res.operator_commands] == ["target", "start", "abort"]
+        assert res.operator_commands[0].detail["target"] == pytest.approx([0.6, 0.1, 1.5707963267948966])
     finally:
         for p in (own, evil, rebound):
             p.close()

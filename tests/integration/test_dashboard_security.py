@@ -132,10 +132,10 @@ def test_foreign_requests_are_refused_403_and_the_waiting_run_stays_waiting(wait
     assert request(port, "POST", "/api/cmd/abort", b'{"reason": "test"}', **hdr, Origin=own) == (
         200, {"command": "abort", "accepted": True, "reason": "aborting: safe state, then stop"})
     res = mission.join(30)
-    assert res["outcome"] == "aborted"
+    assert res.outcome == "aborted"
     # none of the refused start, estop, abort and target ever reached the node
-    assert [c["command"] for c in res["operator_commands"]] == ["target", "start", "abort"]
-    assert res["operator_commands"][0]["target"] == [0.5, 0.2, 0.0]
+    assert [c.command for c in res.operator_commands] == ["target", "start", "abort"]
+    assert res.operator_commands[0].detail["target"] == [0.5, 0.2, 0.0]
 
 
 def test_every_response_forbids_framing_by_another_site(waiting_run):

@@ -89,10 +89,10 @@ def test_recorded_mission_replays_bit_identically(recorded):
     assert s.differing_ticks == 0 and s.differences == []
     assert s.can["identical"] and s.can["tx_differing"] == s.can["tx_missing"] == s.can["tx_extra"] == 0
     assert s.can["rx_delivered"] == s.can["rx_total"] > 0 and s.can["tx_matched"] == s.can["tx_total"] > 0
-    assert (s.outcome, s.reason) == (s.recorded_outcome, s.recorded_reason) == (res["outcome"], res["reason"])
+    assert (s.outcome, s.reason) == (s.recorded_outcome, s.recorded_reason) == (res.outcome, res.reason)
     assert s.end == "loop ended" and s.damage is None
     # the mission's clock runs on through the drives' orderly shutdown (3 ticks), the loop's does not
-    assert s.sim_time_s == pytest.approx(res["sim_time_s"], abs=0.02)
+    assert s.sim_time_s == pytest.approx(res.sim_time_s, abs=0.02)
     # deterministic: a second replay reports exactly the same (but for its wall time)
     assert _report(replay(path)) == _report(s)
 

@@ -30,7 +30,7 @@ def recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("report") / "r.mcap"
     res = run_mission(CFG, load_scenario("default", CFG),
                       RunOptions(seed=0, estimator="truth", io="bus", max_time=SIM_S, record=str(path)))
-    assert res["outcome"] == "timeout"
+    assert res.outcome == "timeout"
     return path
 
 

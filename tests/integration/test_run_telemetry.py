@@ -118,7 +118,7 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
             proc.kill()
             proc.wait()
     got = json.loads(out.splitlines()[-1])
-    assert res["outcome"] == "timeout"
+    assert res.outcome == "timeout"
     assert got["bad"] == []
     stats = {k.removeprefix(f"testbed/{ROBOT}/"): v for k, v in got["stats"].items()}
     assert set(stats) == set(TOPICS)  # every key of docs/architecture.md §6, the mock's truth included
@@ -183,14 +183,14 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     assert not replies["viewer_abort"].accepted and "no reply" in replies["viewer_abort"].reason
     assert not replies["viewer_target"].accepted
     assert replies["estop"] == accept("estop", "e-stop latched: valves closed, drives holding")
-    assert res["outcome"] == "aborted"
-    trip = [x for x in res["safety_trips"] if x["reason"] == "estop_operator"]
-    assert trip, res["safety_trips"]
-    (cmd,) = [c for c in res["operator_commands"] if c["command"] == "estop"]
-    assert cmd["t"] >= replies["status"]["t"]
+    assert res.outcome == "aborted"
+    trip = [x for x in res.safety_trips if x.reason == "estop_operator"]
+    assert trip, res.safety_trips
+    (cmd,) = [c for c in res.operator_commands if c.command == "estop"]
+    assert cmd.t >= replies["status"]["t"]
     dt = 1.0 / CFG.rates.joint_loop
-    assert 0 < trip[0]["t_detect"] - cmd["t"] <= dt + 1e-9  # acted on at the next tick
-    assert [c["command"] for c in res["operator_commands"]] == ["estop"]  # the viewer's never arrived
+    assert 0 < trip[0].t_detect - cmd.t <= dt + 1e-9  # acted on at the next tick
+    assert [c.command for c in res.operator_commands] == ["estop"]  # the viewer's never arrived
 
 
 def test_remote_vision_results_keep_their_capture_time_and_frame():
@@ -262,9 +262,9 @@ def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
     assert replies["start"] == accept("start", "mission starting")
     assert not replies["start_again"].accepted and "not waiting" in replies["start_again"].reason
     assert replies["running"]["detail"]["target"] == [1.2, 0.9, 0.5]
-    assert [c["command"] for c in res["operator_commands"]] == ["target", "start"]
-    assert res["operator_commands"][0]["target"] == [1.2, 0.9, 0.5]
-    assert res["outcome"] == "timeout"  # it ran its 2 s after the start
+    assert [c.command for c in res.operator_commands] == ["target", "start"]
+    assert res.operator_commands[0].detail["target"] == [1.2, 0.9, 0.5]
+    assert res.outcome == "timeout"  # it ran its 2 s after the start
 
 
 def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit():

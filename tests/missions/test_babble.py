@@ -28,7 +28,7 @@ def runs():
 
 def test_every_babbled_frame_is_refused_counted_and_named(runs):
     quiet, loud = runs
-    bus = loud["can"]
+    bus = loud.can
     sent = bus["mock_babbled"]
     assert set(sent) == {"unknown_id", "wrong_length", "remote", "out_of_range"}
     # at 1 Mbit/s the babbler gets the ~55 % the testbed leaves: thousands of frames a second
@@ -39,9 +39,9 @@ def test_every_babbled_frame_is_refused_counted_and_named(runs):
     assert by_reason["remote_frame"] == sent["remote"]
     assert by_reason["out_of_range"] == sent["out_of_range"]
     assert by_reason["short_frame"] + by_reason["wrong_dlc"] == sent["wrong_length"]
-    assert quiet["can"]["bad_total"] == 0 and quiet["can"]["mock_babbled"] == {}
+    assert quiet.can["bad_total"] == 0 and quiet.can["mock_babbled"] == {}
     # the bus was full, and the master still saw it as healthy (no error frames, active)
-    assert bus["peak_load"] > 0.95 > quiet["can"]["peak_load"]
+    assert bus["peak_load"] > 0.95 > quiet.can["peak_load"]
     assert bus["state"] == "active" and bus["error_frames"] == 0
     text = "\n".join(bus["recent_bad"])
     assert "id=0x7E" in text and "unknown_id" in text
@@ -50,13 +50,13 @@ def test_every_babbled_frame_is_refused_counted_and_named(runs):
 
 def test_nothing_is_lost_and_nothing_trips(runs):
     quiet, loud = runs
-    assert loud["safety_trips"] == [] and loud["outcome"] == quiet["outcome"] == "timeout"
+    assert loud.safety_trips == [] and loud.outcome == quiet.outcome == "timeout"
     for key in ("missed_tpdo", "sequence_gaps"):
-        assert loud["can"][key] == quiet["can"][key]
+        assert loud.can[key] == quiet.can[key]
     # every good frame came through in the same tick: the estimate is the same to the last bit
-    assert loud["estimation_error"] == quiet["estimation_error"]
-    assert loud["phases"] == quiet["phases"]
-    assert loud["estimator_health"]["accepted"] == quiet["estimator_health"]["accepted"]
+    assert loud.estimation_error == quiet.estimation_error
+    assert loud.phases == quiet.phases
+    assert loud.estimator_health.accepted == quiet.estimator_health.accepted
 
 
 def test_the_fault_matrix_row_of_a_babble_rides_through(runs):
@@ -65,10 +65,10 @@ def test_the_fault_matrix_row_of_a_babble_rides_through(runs):
     assert exp.reason is None
     row = evaluate("babble", "alignment", exp, CFG, loud)
     assert row.passed, row.problems
-    assert row.refused == f"{loud['can']['bad_total']} / {loud['can']['bad_total']}" and row.safe
-    short = loud | {"can": loud["can"] | {"bad_total": loud["can"]["bad_total"] - 3}}
+    assert row.refused == f"{loud.can['bad_total']} / {loud.can['bad_total']}" and row.safe
+    short = loud | {"can": loud.can | {"bad_total": loud.can["bad_total"] - 3}}
     assert evaluate("babble", "alignment", exp, CFG, short).problems == [
-        f"{loud['can']['bad_total'] - 3} bad frames counted, the mock sent {loud['can']['bad_total']}"]
+        f"{loud.can['bad_total'] - 3} bad frames counted, the mock sent {loud.can['bad_total']}"]
     trip = {"reason": "stale_gyro", "t_detect": 2.0, "t_safe": 2.0, "time_to_safe_s": 0.0, "braking": False}
     tripped = loud | {"safety_trips": [trip], "outcome": "aborted", "reason": "stale_gyro"}
     assert evaluate("babble", "alignment", exp, CFG, tripped).problems == [

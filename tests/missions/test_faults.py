@@ -54,15 +54,15 @@ def test_fault_reaches_its_safe_state_and_aborts_with_its_reason(kind):
     # the stop is bounded at 2 s here (10 s by default): a base that may not be braked coasts
     # on, and where it comes to rest is tests/missions/test_safe_stop.py's and the fault matrix's matter
     r = run_mission(CFG, scen, RunOptions(seed=1, max_time=T_FAULT + 4.0, rest_timeout=2.0))
-    assert r["outcome"] == "aborted", r["outcome"]
-    assert r["reason"] == reason
-    trips = r["safety_trips"]
+    assert r.outcome == "aborted", r.outcome
+    assert r.reason == reason
+    trips = r.safety_trips
     first = trips[0]
-    assert first["reason"] == reason
-    t_start = r["faults"][0]["t"]
+    assert first.reason == reason
+    t_start = r.faults[0].t
     assert t_start == pytest.approx(T_FAULT, abs=TICK)
-    assert 0.0 <= first["t_detect"] - t_start <= bound, (first["t_detect"] - t_start, bound)
+    assert 0.0 <= first.t_detect - t_start <= bound, (first.t_detect - t_start, bound)
     # The safe state: reached at once, or after a bounded braking burn.
-    assert first["t_safe"] is not None
-    assert first["time_to_safe_s"] <= (6.0 if first["braking"] else TICK)
-    assert r["collisions"] == 0 and r["table_violations"] == 0
+    assert first.t_safe is not None
+    assert first.time_to_safe_s <= (6.0 if first.braking else TICK)
+    assert r.collisions == 0 and r.table_violations == 0

@@ -25,24 +25,24 @@ CFG = default_config()
 def test_full_stack_estimate_tracks_truth_during_the_alignment():
     scen = load_scenario("default", CFG)
     r = run_mission(CFG, scen, RunOptions(seed=3, max_time=4.0))
-    assert r["estimator"] == "ekf" and r["io"] == "bus" and r["outcome"] == "timeout"  # cut short on purpose
-    assert r["collisions"] == 0 and r["safety_trips"] == []
-    e = r["estimation_error"]
-    assert e["base_position_rms_m"] <= 0.001
-    assert e["base_attitude_rms_rad"] <= math.radians(0.1)
-    assert [p["name"] for p in r["phases"]][0] == "alignment"
-    assert r["estimator_health"]["diverged"] is False
+    assert r.estimator == "ekf" and r.io == "bus" and r.outcome == "timeout"  # cut short on purpose
+    assert r.collisions == 0 and r.safety_trips == []
+    e = r.estimation_error
+    assert e.base_position_rms_m <= 0.001
+    assert e.base_attitude_rms_rad <= math.radians(0.1)
+    assert [p.name for p in r.phases][0] == "alignment"
+    assert r.estimator_health.diverged is False
 
 
 def _full_stack_mission(name: str) -> dict:
     scen = load_scenario(name, CFG)
     r = run_mission(CFG, scen, RunOptions(seed=scen.seed or 0, model_error=0.1))
-    assert r["estimator"] == "ekf"
+    assert r.estimator == "ekf"
     assert_placed_within_limits(r)
-    e = r["estimation_error"]
-    assert e["base_position_rms_m"] <= 0.001 and e["base_attitude_rms_rad"] <= math.radians(0.1)
-    assert e["grip_points_rms_m"] <= 0.001
-    assert r["safety_trips"] == []
+    e = r.estimation_error
+    assert e.base_position_rms_m <= 0.001 and e.base_attitude_rms_rad <= math.radians(0.1)
+    assert e.grip_points_rms_m <= 0.001
+    assert r.safety_trips == []
     return r
 
 

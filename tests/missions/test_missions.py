@@ -54,11 +54,11 @@ def test_random_scenarios_placed_on_the_ideal_mock(seed):
 
 def test_infeasible_case4_ends_infeasible_without_moving_into_contact():
     r = _run("case4_infeasible", imperfections=True, model_error=0.0)
-    assert r["outcome"] == "infeasible" and r["success"] is False
-    assert r["reason"] == "infeasible"
-    assert r["collisions"] == 0 and r["grasp"] is None
-    assert r["min_clearance_m"] > 0.0
-    assert [ph["name"] for ph in r["phases"]] == ["alignment", "abort"]
+    assert r.outcome == "infeasible" and r.success is False
+    assert r.reason == "infeasible"
+    assert r.collisions == 0 and r.grasp is None
+    assert r.min_clearance_m > 0.0
+    assert [ph.name for ph in r.phases] == ["alignment", "abort"]
 
 
 def test_sim_cli_writes_the_result_json(tmp_path):
@@ -75,7 +75,7 @@ def test_sim_cli_writes_the_result_json(tmp_path):
                 "min_clearance_m", "collisions", "table_violations", "fuel_Ns", "sim_time_s", "wall_time_s",
                 "realtime_factor", "log", "estimator", "estimation_error"):
         assert key in r
-    assert r["estimator"] == "truth" and r["scenario"] == "case2" and r["log"] == str(rec)
+    assert r.estimator == "truth" and r.scenario == "case2" and r.log == str(rec)
 
 
 def test_sim_cli_refuses_a_bad_scenario(tmp_path):

@@ -25,7 +25,7 @@ def test_builtin_cases_placed_through_the_bus(case):
     scen = load_scenario(case, CFG)
     r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
                                           model_error=0.1))
-    assert r["io"] == "bus"
+    assert r.io == "bus"
     assert_placed_within_limits(r)
 
 
@@ -34,7 +34,7 @@ def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
     path = tmp_path / f"run{suffix}"
     scen = load_scenario("default", CFG)
     r = run_mission(CFG, scen, RunOptions(seed=0, io="bus", estimator="truth", can_log=str(path), max_time=3.0))
-    assert r["can_log"] == str(path) and path.stat().st_size > 0
+    assert r.can_log == str(path) and path.stat().st_size > 0
     db = load_dbc(CFG)
     dbc_ids = {m.frame_id: m for m in db.messages}
     frames = list(can.LogReader(str(path)))
@@ -51,5 +51,5 @@ def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
     assert {"VALVE_CMD", "IMU_RATE"} <= set(decoded)
     # time stamps are on the run's (virtual) clock: from 0 to the mission's end
     ts = [f.timestamp for f in frames]
-    assert min(ts) >= 0.0 and max(ts) <= r["sim_time_s"] + 0.01
+    assert min(ts) >= 0.0 and max(ts) <= r.sim_time_s + 0.01
     assert all(b >= a for a, b in zip(ts, ts[1:], strict=False))

@@ -21,7 +21,7 @@ def test_a_run_ends_with_quick_stop_disable_voltage_and_pre_operational_for_each
     log = tmp_path / "run.log"
     scen = load_scenario("default", cfg)
     r = run_mission(cfg, scen, RunOptions(seed=0, io="bus", estimator="truth", can_log=str(log), max_time=1.0))
-    assert r["outcome"] == "timeout"
+    assert r.outcome == "timeout"
     frames = list(can.LogReader(str(log)))
     i_nmt = max(i for i, f in enumerate(frames) if f.arbitration_id == od.NMT_ID and bytes(f.data) == b"\x80\x00")
     for n in range(1, 5):

@@ -71,8 +71,8 @@ def _centroid_velocity(q, qd) -> np.ndarray:
 def test_a_braking_trip_fires_the_valves_against_the_motion_and_stops_the_base(tmp_path):
     scen = load_scenario("default", CFG)
     r, sent = _run(tmp_path, scen, Fault("drive_fault", t=T_FAULT, params={"joint": "theta2"}))
-    trip = r["safety_trips"][0]
-    t0 = trip["t_detect"]
+    trip = r.safety_trips[0]
+    t0 = trip.t_detect
     q, qd = _truth_at(tmp_path / "run.mcap", t0)
     v = _centroid_velocity(q, qd)
     speed = float(np.hypot(*v))
@@ -86,37 +86,37 @@ def test_a_braking_trip_fires_the_valves_against_the_motion_and_stops_the_base(t
         pushes = (rot(qt[4]) @ DIRS[on > 0].T).T @ _centroid_velocity(qt, qdt)
         assert np.all(pushes < 0), (t, on)
     # what was actuated is what the result says
-    assert trip["braking"] and r["stop"]["braking"] and r["stop"]["pulses"] == len(fired)
-    assert r["stop"]["valve_on_time_s"] == pytest.approx(sum(float(on.sum()) for _, on in fired), abs=1e-3)
+    assert trip.braking and r.stop["braking"] and r.stop["pulses"] == len(fired)
+    assert r.stop["valve_on_time_s"] == pytest.approx(sum(float(on.sum()) for _, on in fired), abs=1e-3)
     # at rest within the burn's bound, having covered the stopping distance
-    rest, a = r["rest"], SAFETY.brake_accel(grasped=False)
-    assert rest["reached"] and rest["contacts"] == 0 and r["collisions"] == 0
+    rest, a = r.rest, SAFETY.brake_accel(grasped=False)
+    assert rest["reached"] and rest["contacts"] == 0 and r.collisions == 0
     assert rest["t_s"] - t0 <= SAFETY.brake_time_factor * speed / a + CFG.thrusters.pwm_period
     assert rest["speed_m_s"] <= SAFETY.stop_speed and abs(rest["rate_deg_s"]) <= np.degrees(SAFETY.stop_rate)
     assert rest["travel_m"] == pytest.approx(speed**2 / (2 * a), rel=0.2)
     # the valves closed after the burn and stayed closed
     t_last = fired[-1][0]
     assert all(np.all(on == 0) for t, on in after if t > t_last)
-    assert trip["t_safe"] == pytest.approx(r["stop"]["t_safe_s"]) and trip["t_safe"] > t_last
+    assert trip.t_safe == pytest.approx(r.stop["t_safe_s"]) and trip.t_safe > t_last
 
 
 def test_a_no_brake_trip_closes_the_valves_at_once_and_they_stay_closed(tmp_path):
     scen = load_scenario("default", CFG)
     r, sent = _run(tmp_path, scen, Fault("imu_silent", t=T_FAULT), rest_timeout=2.0)
-    trip = r["safety_trips"][0]
-    assert trip["reason"] == "stale_gyro"
-    t0 = trip["t_detect"]
+    trip = r.safety_trips[0]
+    assert trip.reason == "stale_gyro"
+    t0 = trip.t_detect
     after = [(t, on) for t, on in sent if t >= t0 - 1e-9]
     assert after and after[0][0] - t0 <= TICK  # closed at once, off the PWM schedule
     assert all(np.all(on == 0) for _, on in after)
-    assert not trip["braking"] and not r["stop"]["braking"] and r["stop"]["pulses"] == 0
-    assert trip["time_to_safe_s"] == 0.0
+    assert not trip.braking and not r.stop["braking"] and r.stop["pulses"] == 0
+    assert trip.time_to_safe_s == 0.0
     # no burn: the base coasts on at its speed, and the run ends at the stop's bound
-    rest = r["rest"]
+    rest = r.rest
     assert not rest["reached"] and rest["speed_m_s"] > 0.02
     # the loop ends at the bound; the plant then steps on through the drives' orderly shutdown
     # on the wire (quick stop, disable, pre-operational: a few SDO round trips, not a tick's work)
-    assert t0 + 2.0 - 2 * TICK <= r["sim_time_s"] <= t0 + 2.0 + 2 * TICK + SHUTDOWN_ALLOWANCE
+    assert t0 + 2.0 - 2 * TICK <= r.sim_time_s <= t0 + 2.0 + 2 * TICK + SHUTDOWN_ALLOWANCE
 
 
 def test_a_monitor_abort_ends_at_rest_without_contact(tmp_path):
@@ -124,17 +124,17 @@ def test_a_monitor_abort_ends_at_rest_without_contact(tmp_path):
     the clearance below the monitor's floor (17 mm) at about 20 mm/s."""
     r, sent = _run(tmp_path, load_scenario("case2", CFG),
                    Fault("base_push", t=1.0, params={"force": [-0.9, 0.0], "duration": 1.0}))
-    assert (r["outcome"], r["reason"]) == ("aborted", "clearance_violation")
+    assert (r.outcome, r.reason) == ("aborted", "clearance_violation")
     # the monitor's abort, and the safety stage's own trip on the same floor
-    assert [t["reason"] for t in r["safety_trips"]] == ["clearance"]
-    trip, stop, rest = r["safety_trips"][0], r["stop"], r["rest"]
+    assert [t.reason for t in r.safety_trips] == ["clearance"]
+    trip, stop, rest = r.safety_trips[0], r.stop, r.rest
     assert stop["cause"] == "clearance_violation" and not stop["tripped"]
-    assert trip["t_detect"] == pytest.approx(stop["t_start_s"]) and trip["braking"]
-    assert any(np.any(on > 0) for t, on in sent if t >= trip["t_detect"] - 1e-9)
+    assert trip.t_detect == pytest.approx(stop["t_start_s"]) and trip.braking
+    assert any(np.any(on > 0) for t, on in sent if t >= trip.t_detect - 1e-9)
     assert rest["reached"] and rest["t_s"] - stop["t_start_s"] < SAFETY.max_brake_time
-    assert rest["contacts"] == 0 and r["collisions"] == 0
-    assert 0.0 < rest["min_clearance_m"] < trip["detail"]["layer_m"]
-    assert rest["travel_m"] < trip["detail"]["clearance_m"]  # it stopped short of the rod
+    assert rest["contacts"] == 0 and r.collisions == 0
+    assert 0.0 < rest["min_clearance_m"] < trip.detail["layer_m"]
+    assert rest["travel_m"] < trip.detail["clearance_m"]  # it stopped short of the rod
 
 
 NEAR_APPROACH = {  # the default rod, the robot at its pre-approach point, arms preset
@@ -151,7 +151,7 @@ def test_a_non_monotone_approach_trips_the_safety_stage(tmp_path):
     scen = parse_scenario(NEAR_APPROACH, CFG)
     r, _ = _run(tmp_path, scen, Fault("base_push", phase="P2", after=3.0,
                                       params={"force": [0.0, -2.0], "duration": 0.5}))
-    assert (r["outcome"], r["reason"]) == ("aborted", "non_monotone_approach")
-    assert [t["reason"] for t in r["safety_trips"]] == ["non_monotone"]
-    rest = r["rest"]
-    assert rest["reached"] and rest["contacts"] == 0 and r["collisions"] == 0
+    assert (r.outcome, r.reason) == ("aborted", "non_monotone_approach")
+    assert [t.reason for t in r.safety_trips] == ["non_monotone"]
+    rest = r.rest
+    assert rest["reached"] and rest["contacts"] == 0 and r.collisions == 0
