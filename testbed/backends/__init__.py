@@ -3,8 +3,10 @@
 `BACKENDS` maps a backend name to (module, class); `backend_for(name)` imports the
 module and returns the class, so the hardware path never imports the mock (MuJoCo).
 Adding a backend is one module whose class meets the loop's I/O interface
-(`testbed.loop.runtime.LoopIO`: start, ready, now, advance, the measurements and
-commands, safety_inputs, close) and one line here.
+(`testbed.loop.interfaces.LoopIO`: start, ready, now, advance, the measurements and
+commands, safety_inputs, health, the drives' fault reset, close; with `measured_state()`
+if it can run without the EKF) and one line here; `testbed.mission.assembly.RunSpec`
+names it.
 
 The composition layer's cameras are here too: the drivers' camera table
 (`testbed.drivers.cameras`) gets the mock's camera ("mock") when this package is

@@ -146,7 +146,7 @@ def test_a_live_mission_moves_advances_plots_and_the_estop_aborts_it(browser, tm
 
 
 def test_with_the_lab_config_a_viewer_gets_no_controls_and_cannot_command(browser, lab_users, monkeypatch):
-    import testbed.mission.sim as sim
+    import testbed.mission.assembly as sim  # where the run opens its session
 
     port = free_port()
     lab = str(lab_config_path())

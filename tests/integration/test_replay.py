@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 from zenoh_nodes import session
 
 import testbed.cli.replay  # noqa: F401  registers the command
-import testbed.recording.replay as replay_mod
+import testbed.mission.assembly as assembly_mod
 from testbed.cli.main import app
 from testbed.config import default_config
 from testbed.json_payload import encode
@@ -55,7 +55,7 @@ def recorded(tmp_path_factory):
             cfg = default_config()
             scen = load_scenario("default", cfg)
             res = run_mission(cfg, scen, RunOptions(seed=scen.seed or 0, max_time=RUN_TIME, record=str(path)))
-            result.write_text(json.dumps({k: res[k] for k in ("outcome", "reason", "sim_time_s")}))
+            result.write_text(json.dumps({"outcome": res.outcome, "reason": res.reason, "sim_time_s": res.sim_time_s}))
     return path, json.loads(result.read_text())
 
 
@@ -89,10 +89,10 @@ def test_recorded_mission_replays_bit_identically(recorded):
     assert s.differing_ticks == 0 and s.differences == []
     assert s.can["identical"] and s.can["tx_differing"] == s.can["tx_missing"] == s.can["tx_extra"] == 0
     assert s.can["rx_delivered"] == s.can["rx_total"] > 0 and s.can["tx_matched"] == s.can["tx_total"] > 0
-    assert (s.outcome, s.reason) == (s.recorded_outcome, s.recorded_reason) == (res.outcome, res.reason)
+    assert (s.outcome, s.reason) == (s.recorded_outcome, s.recorded_reason) == (res["outcome"], res["reason"])
     assert s.end == "loop ended" and s.damage is None
     # the mission's clock runs on through the drives' orderly shutdown (3 ticks), the loop's does not
-    assert s.sim_time_s == pytest.approx(res.sim_time_s, abs=0.02)
+    assert s.sim_time_s == pytest.approx(res["sim_time_s"], abs=0.02)
     # deterministic: a second replay reports exactly the same (but for its wall time)
     assert _report(replay(path)) == _report(s)
 
@@ -102,7 +102,7 @@ def test_changed_joint_law_shows_where_commands_differ(recorded, monkeypatch):
     """The joint loop's torques (between supervisor ticks) scaled by 1.25: the replay must find it.
     (The RPDOs carry torques in per-mille of the rated 5 N m: the locked joints' few mN m of the
     first seconds move by whole steps only with a change this large.)"""
-    real = replay_mod.build_controller
+    real = assembly_mod.build_controller
 
     def changed(*args, **kwargs):
         ctl = real(*args, **kwargs)
@@ -110,7 +110,7 @@ def test_changed_joint_law_shows_where_commands_differ(recorded, monkeypatch):
         ctl.law.joint_torques = lambda *a, **k: 1.25 * np.asarray(law_torques(*a, **k), float)
         return ctl
 
-    monkeypatch.setattr(replay_mod, "build_controller", changed)
+    monkeypatch.setattr(assembly_mod, "build_controller", changed)
     s = replay(recorded[0])
     assert not s.identical
     assert 0 < s.differing_ticks <= s.ticks

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 import testbed.cli.replay  # noqa: F401  registers the commands
 import testbed.cli.sim  # noqa: F401
-import testbed.recording.replay as replay_mod
+import testbed.mission.assembly as assembly_mod
 from testbed.cli.main import app
 from testbed.recording.mcap_file import read_recording
 from testbed.recording.replay import ReplayError, into_mock, replay
@@ -62,7 +62,7 @@ def test_a_truth_bus_recording_replays_identically_through_its_recorded_states(t
 
 def test_a_changed_controller_differs_on_the_truth_bus_replay(truth_bus, monkeypatch):
     """The recorded states are the source: a controller that reads them otherwise is found."""
-    real = replay_mod.build_controller
+    real = assembly_mod.build_controller
 
     def changed(*args, **kwargs):
         ctl = real(*args, **kwargs)
@@ -70,7 +70,7 @@ def test_a_changed_controller_differs_on_the_truth_bus_replay(truth_bus, monkeyp
         ctl.law.joint_torques = lambda *a, **k: 1.25 * torques(*a, **k)
         return ctl
 
-    monkeypatch.setattr(replay_mod, "build_controller", changed)
+    monkeypatch.setattr(assembly_mod, "build_controller", changed)
     s = replay(truth_bus[0])
     assert not s.identical and 0 < s.differing_ticks <= s.ticks
     assert set(s.differences[0]["fields"]) == {"joint_torque"}
@@ -94,7 +94,7 @@ def test_a_truth_recording_without_the_bus_is_refused_in_one_line_naming_its_mod
 def test_a_replay_that_ends_early_counts_its_ticks_consistently(truth_bus, monkeypatch):
     """The replay's safety stage never arms: start-up gives up after 3 s, while the recording
     runs on; the recorded ticks it never reached are counted apart, not as differing ticks."""
-    monkeypatch.setattr(replay_mod.SafetySupervisor, "arm", lambda self, t: False)
+    monkeypatch.setattr(assembly_mod.SafetySupervisor, "arm", lambda self, t: False)
     s = replay(truth_bus[0])
     recorded = read_recording(truth_bus[0]).counts["control/commands"]
     assert (s.outcome, s.reason) == ("aborted", "startup") and not s.identical

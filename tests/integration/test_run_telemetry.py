@@ -169,7 +169,7 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     def node_session(zc, **kw):  # the mission's session checks the lab accounts
         return original(zc, users_file=lab_users, **kw)
 
-    import testbed.mission.sim as sim
+    import testbed.mission.assembly as sim  # where the run opens its session
 
     sim.open_session, saved = node_session, sim.open_session
     try:

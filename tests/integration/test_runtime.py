@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -232,3 +233,47 @@ def test_sim_and_run_refuse_a_start_timeout_that_is_not_a_positive_number(tmp_pa
     r = runner.invoke(app, ["run", "--config", str(cfg), "--camera", "0", "--target", "0", "0", "0",
                             "--start-timeout", "0", "--no-telemetry", "--no-record"])
     assert (r.exit_code, r.output) == (2, "error: --start-timeout 0: must be a number of seconds > 0\n")
+
+
+def test_requests_are_judged_when_made_and_applied_at_the_next_tick():
+    """The operator's commands and the process's stop: each reply says at once whether it is
+    accepted and why; what is accepted acts at the next tick, whichever thread asked."""
+    scen = load_scenario("default", CFG)
+    plant = make_plant(CFG, scen, RunOptions(seed=1, io="truth", estimator="truth"))
+    io = _RecordingIO(CFG, plant)
+    params = RobotParams.from_config(CFG)
+    geom = RobotGeometry(CFG)
+    rt = Runtime(CFG, io, TruthSource(io), build_controller(CFG, params, np.asarray(scen.target_pose), geom),
+                 SafetySupervisor(CFG, params, geometry=geom), wait_for_start=True)
+    target = np.asarray(scen.target_pose, float) + [0.01, 0.0, 0.0]
+    seen: dict[str, object] = {}
+    advance = io.advance
+
+    def operator(t_next: float) -> None:
+        if rt.state is RuntimeState.WAITING and "target" not in seen:
+            seen["target"] = rt.request_set_target(target, {"command": "target"})
+            seen["target_now"] = rt.ctl.supervisor.target.copy()  # not yet: at the next tick
+            seen["start"] = rt.request_start({"command": "start"})
+            seen["again"] = rt.request_start()
+        elif rt.state is RuntimeState.RUNNING and "late" not in seen:
+            seen["late"] = rt.request_set_target(target)
+            seen["applied"] = rt.ctl.supervisor.target.copy()
+        elif rt.state is RuntimeState.RUNNING and io.now() > 1.0 and "stop" not in seen:
+            seen["stop"] = True
+            asker = threading.Thread(target=rt.request_stop, args=("sigterm",))
+            asker.start()
+            asker.join()
+        advance(t_next)
+
+    io.advance = operator
+    end = rt.run(max_time=30.0)
+    x, y, th = target
+    assert seen["target"] == (True, f"target set to x {x:.3f} m, y {y:.3f} m, θ {np.degrees(th):.1f}°")
+    assert np.all(seen["target_now"] == scen.target_pose) and np.all(seen["applied"] == target)
+    assert seen["start"] == (True, "mission starting")
+    assert seen["again"] == (False, "not waiting for a start (runtime is starting the mission)")
+    assert seen["late"] == (False, "the target is set before the start (runtime is running)")
+    assert (end.outcome, end.reason) == ("aborted", "operator_abort") and 1.0 < end.t_end <= 1.0 + 4 * rt.dt
+    assert [(e.reason, e.detail) for e in end.events if e.kind == "operator"] == [
+        ("target", {"command": "target"}), ("start", {"command": "start"})]
+    assert rt.state is RuntimeState.ENDED
