@@ -3,11 +3,14 @@
 
 from __future__ import annotations
 
+import threading
+from dataclasses import replace
+
 import numpy as np
 
 from testbed.backends.mock import TruthIO, TruthSource
 from testbed.config import default_config, default_toml_text
-from testbed.loop.runtime import RunEnd, Runtime, build_controller
+from testbed.loop.runtime import RunEnd, Runtime, RuntimeState, build_controller
 from testbed.loop.safety import SafetySupervisor
 from testbed.messages import ValveCommand
 from testbed.mission.scenario import load_scenario
@@ -47,7 +50,7 @@ def test_a_stop_request_ends_the_mission_with_valves_closed_and_drives_holding()
 
     def stop_at_5s(t: float, phase: str) -> None:
         if t >= 5.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_5s
     end = rt.run(max_time=60.0)
@@ -67,7 +70,7 @@ def _timing_with_clocks(wall_step: float, cpu_step: float) -> tuple[RunEnd, dict
 
     def stop_at_2s(t: float, phase: str) -> None:
         if t >= 2.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_2s
     end = rt.run(max_time=60.0)
@@ -98,7 +101,7 @@ def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
     fault = "theta2 (node 2) emcy 0x2310: continuous over-current"
     io.ready = lambda t: False  # the drive never enables
     base = io.safety_inputs
-    io.safety_inputs = lambda t: base(t) | {"drive_faults": {"theta2": fault}}
+    io.safety_inputs = lambda t: replace(base(t), drive_faults={"theta2": fault})
     end = rt.run(max_time=60.0)
     assert (end.outcome, end.reason) == ("aborted", "startup")
     assert end.events[-1].detail["error"] == ("start-up did not complete within 3 s: devices not reporting "
@@ -122,11 +125,11 @@ def _waiting_on_a_clock(start_timeout: float, wall_per_tick: float, start_at_wal
 
     def ticking(t_next: float) -> None:
         wall[0] += wall_per_tick
-        waited[0] += rt.state == "waiting"
-        if start_at_wall is not None and wall[0] >= start_at_wall and rt.state == "waiting":
-            rt.start_requested = True
-        if rt.state == "running" and io.now() > 2.0:
-            rt.stop_requested = "sigterm"
+        waited[0] += rt.state is RuntimeState.WAITING
+        if start_at_wall is not None and wall[0] >= start_at_wall and rt.state is RuntimeState.WAITING:
+            rt.request_start()
+        if rt.state is RuntimeState.RUNNING and io.now() > 2.0:
+            rt.request_stop("sigterm")
         advance(t_next)
 
     io.advance = ticking
@@ -141,7 +144,7 @@ def test_a_run_waiting_for_its_start_ends_aborted_when_the_start_timeout_expires
     assert (end.outcome, end.reason) == ("aborted", "start_timeout")
     assert end.events[-1].detail["error"] == ("no operator's start within 2 s of waiting armed (--start-timeout); "
                                               "the run ends without moving")
-    assert end.t_end is None and rt.state == "ended" and waited == 5
+    assert end.t_end is None and rt.state is RuntimeState.ENDED and waited == 5
     assert np.all(io.valves[-1].on_times == 0.0)  # never fired: the stop closed the valves
 
 
@@ -174,7 +177,7 @@ def test_the_laws_integrators_start_from_zero_at_each_maneuver():
 
     def stop_at_16s(t: float, phase: str) -> None:
         if t >= 16.0:
-            rt.stop_requested = "sigterm"
+            rt.request_stop("sigterm")
 
     rt.on_tick = stop_at_16s
     rt.run(max_time=60.0)
@@ -230,3 +233,47 @@ def test_sim_and_run_refuse_a_start_timeout_that_is_not_a_positive_number(tmp_pa
     r = runner.invoke(app, ["run", "--config", str(cfg), "--camera", "0", "--target", "0", "0", "0",
                             "--start-timeout", "0", "--no-telemetry", "--no-record"])
     assert (r.exit_code, r.output) == (2, "error: --start-timeout 0: must be a number of seconds > 0\n")
+
+
+def test_requests_are_judged_when_made_and_applied_at_the_next_tick():
+    """The operator's commands and the process's stop: each reply says at once whether it is
+    accepted and why; what is accepted acts at the next tick, whichever thread asked."""
+    scen = load_scenario("default", CFG)
+    plant = make_plant(CFG, scen, RunOptions(seed=1, io="truth", estimator="truth"))
+    io = _RecordingIO(CFG, plant)
+    params = RobotParams.from_config(CFG)
+    geom = RobotGeometry(CFG)
+    rt = Runtime(CFG, io, TruthSource(io), build_controller(CFG, params, np.asarray(scen.target_pose), geom),
+                 SafetySupervisor(CFG, params, geometry=geom), wait_for_start=True)
+    target = np.asarray(scen.target_pose, float) + [0.01, 0.0, 0.0]
+    seen: dict[str, object] = {}
+    advance = io.advance
+
+    def operator(t_next: float) -> None:
+        if rt.state is RuntimeState.WAITING and "target" not in seen:
+            seen["target"] = rt.request_set_target(target, {"command": "target"})
+            seen["target_now"] = rt.ctl.supervisor.target.copy()  # not yet: at the next tick
+            seen["start"] = rt.request_start({"command": "start"})
+            seen["again"] = rt.request_start()
+        elif rt.state is RuntimeState.RUNNING and "late" not in seen:
+            seen["late"] = rt.request_set_target(target)
+            seen["applied"] = rt.ctl.supervisor.target.copy()
+        elif rt.state is RuntimeState.RUNNING and io.now() > 1.0 and "stop" not in seen:
+            seen["stop"] = True
+            asker = threading.Thread(target=rt.request_stop, args=("sigterm",))
+            asker.start()
+            asker.join()
+        advance(t_next)
+
+    io.advance = operator
+    end = rt.run(max_time=30.0)
+    x, y, th = target
+    assert seen["target"] == (True, f"target set to x {x:.3f} m, y {y:.3f} m, θ {np.degrees(th):.1f}°")
+    assert np.all(seen["target_now"] == scen.target_pose) and np.all(seen["applied"] == target)
+    assert seen["start"] == (True, "mission starting")
+    assert seen["again"] == (False, "not waiting for a start (runtime is starting the mission)")
+    assert seen["late"] == (False, "the target is set before the start (runtime is running)")
+    assert (end.outcome, end.reason) == ("aborted", "operator_abort") and 1.0 < end.t_end <= 1.0 + 4 * rt.dt
+    assert [(e.reason, e.detail) for e in end.events if e.kind == "operator"] == [
+        ("target", {"command": "target"}), ("start", {"command": "start"})]
+    assert rt.state is RuntimeState.ENDED
