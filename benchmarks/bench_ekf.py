@@ -1,6 +1,7 @@
-"""µs per EKF tick at 250 Hz (predict + encoder + gyro + late vision), against a baseline.
+"""CPU µs per EKF tick at 250 Hz (predict, encoders, gyro, late vision), against the previous code.
 
-    .venv/bin/python benchmarks/bench_ekf.py [--seconds 20] [--seed 1]
+    .venv/bin/python benchmarks/bench_ekf.py [--seconds 20] [--seed 1] [--repeats 3]
+                                             [--baseline REV]
 
 A MockPlant (imperfections on) is driven open-loop by valve pulses and joint
 torques; the sensor streams are recorded first (encoders at 250 Hz, gyro at
@@ -8,13 +9,19 @@ torques; the sensor streams are recorded first (encoders at 250 Hz, gyro at
 typical covariances, 25-50 ms late), then replayed into MissionEKF tick by
 tick in the order the runtime would: predict to the tick, joints, gyro
 samples since the last tick, vision observations that arrived. Only the
-filter calls are timed.
+filter calls are timed, in CPU time of this thread (time.thread_time_ns), so
+the other processes on a shared machine do not count; each call's figure is
+its fastest of `--repeats` replays.
+
+Baseline, measured in the same run on the same streams: the estimation/ekf*.py
+of git revision `--baseline` (default: the commit before the per-tick cuts),
+imported beside today's (benchmarks/baseline.py). The two filters' states are
+compared too (they differ only by floating-point rounding). Also printed: a
+plain filterpy KalmanFilter of the same size (23 states, 8 measurements, constant
+F, one predict and one update per tick), the floor of any filterpy-based filter.
 
 Target: estimator + supervisor + safety tick p99 ≤ 1 ms, so the
-EKF tick should stay well below (aim p99 ≤ 0.5 ms). Baseline, measured in
-the same run: a plain filterpy KalmanFilter of the same size (23 states,
-8 measurements) with a constant F, one predict and one update per tick —
-the floor of any filterpy-based filter of this size.
+EKF tick should stay well below (aim p99 ≤ 0.5 ms).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import math
 import time
 
 import numpy as np
+from baseline import import_at, revision
 from filterpy.kalman import KalmanFilter
 
 from testbed.config import JOINT_NAMES, default_config
@@ -36,6 +44,9 @@ from testbed.messages import (
 )
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
+
+BASELINE = "acd252a86ff4a86589a27ed1cb327b0e1713cc00"  # main before the per-tick cuts
+CALLS = ("predict", "joints", "gyro", "vision")
 
 BASE_COV = np.diag([3e-5 ** 2, 3e-5 ** 2, math.radians(0.003) ** 2])
 OBJ_COV = np.diag([4e-5 ** 2, 4e-5 ** 2, math.radians(0.015) ** 2])
@@ -115,6 +126,70 @@ def time_ekf(cfg, streams) -> tuple[np.ndarray, np.ndarray, MissionEKF]:
     return np.array(per_tick), np.array(vision_tick), ekf
 
 
+def time_calls(ekf_cls, cfg, streams) -> tuple[dict[str, np.ndarray], np.ndarray, MissionEKF]:
+    """CPU ns of every filter call by kind (CALLS; per tick, 0 where the tick had none), and
+    the state after every tick."""
+    ticks, joints, gyro, valves, vision = streams
+    ekf = ekf_cls(cfg)
+    out = {c: np.zeros(len(ticks), dtype=np.int64) for c in CALLS}
+    xs = np.zeros((len(ticks), 23))
+    vi = gi = ci = 0
+    clock = time.thread_time_ns
+    for k, t in enumerate(ticks):
+        while ci < len(valves) and valves[ci].t <= t + 1e-9:
+            ekf.apply_valve_command(valves[ci])
+            ci += 1
+        t0 = clock()
+        ekf.predict(t)
+        t1 = clock()
+        ekf.update_joints(joints[k])
+        t2 = clock()
+        out["predict"][k], out["joints"][k] = t1 - t0, t2 - t1
+        while gi < len(gyro) and gyro[gi].t <= t + 1e-9:
+            t0 = clock()
+            ekf.update_gyro(gyro[gi])
+            out["gyro"][k] += clock() - t0
+            gi += 1
+        while vi < len(vision) and vision[vi][0] <= t + 1e-9:
+            t0 = clock()
+            ekf.update_vision(vision[vi][1])  # one frame's observations together
+            out["vision"][k] += clock() - t0
+            vi += 1
+        xs[k] = ekf.x
+    return out, xs, ekf
+
+
+def compare(cfg, streams, baseline: str, repeats: int) -> dict:
+    """Today's MissionEKF and the baseline revision's on the same streams, `repeats` times
+    alternately; per call kind the fastest of the repeats, tick by tick."""
+    old_cls = import_at(baseline, "estimation", "ekf").MissionEKF
+    best: dict[str, dict[str, np.ndarray]] = {}
+    states = {}
+    for _ in range(repeats):
+        for name, cls in (("new", MissionEKF), ("baseline", old_cls)):
+            calls, xs, ekf = time_calls(cls, cfg, streams)
+            states[name] = (xs, ekf)
+            b = best.setdefault(name, calls)
+            for c in CALLS:
+                np.minimum(b[c], calls[c], out=b[c])
+    warm = slice(251, None)  # after init and a second of warm-up
+    inited = np.isfinite(states["new"][0][:, 0])
+    res = {"states": states}
+    for name, b in best.items():
+        res[name] = {c: b[c][warm] / 1e3 for c in CALLS}  # µs
+        res[name]["tick"] = sum(res[name][c] for c in CALLS)
+    res["ticks"] = int(inited[warm].sum())
+    return res
+
+
+def _stats(a: np.ndarray) -> tuple[float, float, float, int]:
+    """(mean, p50, p99) of the ticks that made the call, µs, and their count."""
+    a = a[a > 0]
+    if not a.size:
+        return math.nan, math.nan, math.nan, 0
+    return float(a.mean()), float(np.percentile(a, 50)), float(np.percentile(a, 99)), int(a.size)
+
+
 def time_baseline(n: int) -> np.ndarray:
     kf = KalmanFilter(dim_x=23, dim_z=8)
     kf.F = np.eye(23) + np.diag(np.full(22, 0.004), 1)
@@ -137,23 +212,32 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3, help="replays of each filter (fastest counts)")
+    ap.add_argument("--baseline", default=BASELINE, help="git revision of the baseline estimation/")
     args = ap.parse_args()
     cfg = default_config()
     streams = record(cfg, args.seed, args.seconds)
-    ekf_t, vis_t, ekf = time_ekf(cfg, streams)
-    base = time_baseline(len(ekf_t))
+    res = compare(cfg, streams, args.baseline, args.repeats)
+    new, old = res["new"], res["baseline"]
+    print(f"EKF calls over {len(new['tick'])} ticks at 250 Hz, CPU µs (fastest of {args.repeats}); "
+          f"baseline: estimation/ at {revision(args.baseline)}")
+    print(f"  {'call':<9s} {'n':>6s}  {'mean':>7s} {'p50':>7s} {'p99':>7s}   {'baseline mean':>13s} "
+          f"{'p50':>7s} {'p99':>7s}   {'ratio (mean)':>12s}")
+    for c in (*CALLS, "tick"):
+        mn, p50, p99, n = _stats(new[c])
+        bm, b50, b99, _ = _stats(old[c])
+        print(f"  {c:<9s} {n:6d}  {mn:7.1f} {p50:7.1f} {p99:7.1f}   {bm:13.1f} {b50:7.1f} {b99:7.1f}   "
+              f"{mn / bm:11.2f}x")
+    (xn, ekf), (xb, _) = res["states"]["new"], res["states"]["baseline"]
+    ok = np.isfinite(xn[:, 0]) & np.isfinite(xb[:, 0])
+    print(f"state, new against baseline over the run: max |dx| {np.max(np.abs(xn[ok] - xb[ok])):.2e} "
+          f"(largest |x| {np.max(np.abs(xb[ok])):.2f}); bit for bit: {bool(np.array_equal(xn[ok], xb[ok]))}")
+    base = time_baseline(len(new["tick"]))
+    print(f"floor: filterpy KalmanFilter 23x8, constant F, predict + update: p50 {np.percentile(base, 50):.1f} µs "
+          f"(wall clock)")
+    p99 = _stats(new["tick"])[2]
+    print(f"target: EKF tick p99 <= 500 µs: {'met' if p99 <= 500 else 'NOT met'} ({p99:.0f} µs)")
     h = ekf.health()
-    p = np.percentile
-    print(f"EKF tick (predict + joints + gyro + vision) over {len(ekf_t)} ticks at 250 Hz:")
-    print(f"  all ticks     p50 {p(ekf_t, 50):7.1f} µs   p99 {p(ekf_t, 99):7.1f} µs   "
-          f"max {ekf_t.max():7.1f} µs")
-    print(f"  vision ticks  p50 {p(vis_t, 50):7.1f} µs   p99 {p(vis_t, 99):7.1f} µs   "
-          f"({len(vis_t)} ticks with a late frame, 2 observations each)")
-    print("baseline: filterpy KalmanFilter 23x8, constant F, predict + update")
-    print(f"  p50 {p(base, 50):7.1f} µs   p99 {p(base, 99):7.1f} µs")
-    print(f"ratio EKF / baseline: p50 {p(ekf_t, 50) / p(base, 50):.1f}x   "
-          f"p99 {p(ekf_t, 99) / p(base, 99):.1f}x")
-    print(f"target: EKF tick p99 <= 500 µs: {'met' if p(ekf_t, 99) <= 500 else 'NOT met'}")
     print(f"filter health: diverged={h.diverged} rejected={h.rejected}")
 
 

@@ -2,11 +2,13 @@
 
 Prints the MockPlant's real-time factor in the way the runtime drives it
 (step(1/joint_loop) in lockstep, valve commands every PWM period, joint torques
-every tick) next to a baseline measured in the same run: MuJoCo's own mj_step
-on the same model without the plant wrapper. Best of several repeats, so other
-load on the machine inflates nothing but the spread.
+every tick) next to baselines measured in the same run: MuJoCo's own mj_step
+on the same model without the plant wrapper, and the MockPlant of git revision
+`--baseline` (mocksim/ as it was then, benchmarks/baseline.py) on the same inputs.
+Times are CPU time of this thread, best of several repeats, so other load on the
+machine inflates nothing but the spread.
 
-    .venv/bin/python benchmarks/bench_mock.py [--seconds 5] [--repeats 3]
+    .venv/bin/python benchmarks/bench_mock.py [--seconds 5] [--repeats 3] [--baseline REV]
 """
 
 from __future__ import annotations
@@ -17,11 +19,14 @@ import time
 
 import mujoco
 import numpy as np
+from baseline import import_at, revision
 
 from testbed.config import default_config, with_overrides
 from testbed.mocksim import mjcf
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
+
+BASELINE = "acd252a86ff4a86589a27ed1cb327b0e1713cc00"  # main before mocksim/plant.py was split
 
 CFG = default_config()
 Q0 = np.array([1.5, 0.2, 1.6, -0.2, 0.0, 0.0, 0.0])
@@ -32,9 +37,9 @@ OBJECT = np.array([1.2, 0.9, 0.0])
 def _best(fn, repeats: int) -> float:
     best = math.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.thread_time() - t0)
     return best
 
 
@@ -54,8 +59,8 @@ def bare(seconds: float, repeats: int, integrator: str = "RK4", contact: bool = 
 
 
 def plant_rtf(seconds: float, repeats: int, imp: Imperfections | None, valves: bool,
-              cfg=CFG) -> float:
-    plant = MockPlant(cfg, seed=1, imperfections=imp)
+              cfg=CFG, plant_cls=MockPlant) -> float:
+    plant = plant_cls(cfg, seed=1, imperfections=imp)
     tick = 1.0 / CFG.rates.joint_loop
     period = CFG.thrusters.pwm_period
     ticks = round(seconds / tick)
@@ -79,9 +84,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per run")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline", default=BASELINE, help="git revision of the baseline mocksim/")
     a = ap.parse_args()
     s, r = a.seconds, a.repeats
-    print(f"mock physics at {CFG.rates.physics:g} Hz, {s:g} s simulated, best of {r}")
+    old = import_at(a.baseline, "mocksim", "plant").MockPlant
+    print(f"mock physics at {CFG.rates.physics:g} Hz, {s:g} s simulated, best of {r}, CPU time")
     base = bare(s, r)
     rows = [
         ("baseline: bare mj_step, RK4, collision on", base),
@@ -91,6 +98,7 @@ def main() -> None:
          plant_rtf(s, r, Imperfections.none(), False)),
         ("MockPlant ideal, joints + valves at 10 Hz", plant_rtf(s, r, Imperfections.none(), True)),
         ("MockPlant all imperfections, joints + valves", plant_rtf(s, r, None, True)),
+        (f"  same, MockPlant of {revision(a.baseline)}", plant_rtf(s, r, None, True, plant_cls=old)),
         ("  same at rates.physics = 500 Hz (a lab's choice)",
          plant_rtf(s, r, None, True, with_overrides(CFG, rates={"physics": 500.0}))),
     ]

@@ -10,6 +10,7 @@ frame are fused together as one stacked correction (MissionEKF.update_vision).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,7 +53,7 @@ class EncoderUpdate(AidSource):
         self.sigma = quantum / math.sqrt(12.0)  # uniform quantization error
         self.sigma_rate = np.hypot(quantum / math.sqrt(12.0), tuning.joint_velocity_sigma)
         self._cache: dict = {}
-        self._all = np.arange(4)
+        self._every = self._subset(np.arange(4))
 
     def update(self, ekf: MissionEKF, m: JointMeasurement) -> bool:
         valid = np.asarray(m.valid, dtype=bool)
@@ -71,24 +72,18 @@ class EncoderUpdate(AidSource):
                 ekf.initializer.add_joints(m)
             ekf.supervision.drop(self.sensor)
             return False
-        idx = self._all if all_ok else np.flatnonzero(ok)
-        if idx.size == 0:
-            ekf.supervision.drop(self.sensor)
-            return False
-        z = np.concatenate((pos[idx], vel[idx]))
-        H0, Hdt, R, rows = self._matrices(idx)
+        if all_ok:
+            z, (R, rows, model) = np.concatenate((pos, vel)), self._every
+        else:
+            idx = np.flatnonzero(ok)
+            if idx.size == 0:
+                ekf.supervision.drop(self.sensor)
+                return False
+            z, (R, rows, model) = np.concatenate((pos[idx], vel[idx])), self._subset(idx)
+        return ekf.fuse(m.t, [Measurement(self.sensor, z, R, model, (), rows)])[0]
 
-        def model(x, dt):
-            h = x[rows]
-            if dt == 0.0:
-                return h, H0
-            h[:idx.size] += x[7 + idx] * dt
-            return h, H0 + Hdt * dt
-
-        return ekf.fuse(m.t, [Measurement(self.sensor, z, R, model, ())])[0]
-
-    def _matrices(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """H at dt = 0, ∂H/∂dt, R and the state rows of the joints idx (cached per subset)."""
+    def _subset(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable]:
+        """R, the state rows and the model h(x, dt) of the joints idx (cached per subset)."""
         key = idx.tobytes()
         cached = self._cache.get(key)
         if cached is None:
@@ -100,7 +95,16 @@ class EncoderUpdate(AidSource):
             Hdt[np.arange(k), 7 + idx] = 1.0
             R = np.diag(np.concatenate((self.sigma[idx], self.sigma_rate[idx])) ** 2)
             rows = np.concatenate((idx, 7 + idx))
-            cached = self._cache[key] = (H0, Hdt, R, rows)
+            rates = 7 + idx
+
+            def model(x, dt):
+                h = x[rows]
+                if dt == 0.0:
+                    return h, H0
+                h[:k] += x[rates] * dt
+                return h, H0 + Hdt * dt
+
+            cached = self._cache[key] = (R, rows, model)
         return cached
 
 
@@ -151,7 +155,7 @@ def edge_floor(cov: np.ndarray, var: float) -> np.ndarray:
     return c * (var / per_axis)
 
 
-def pose_model(rows: list[int]):
+def pose_model(rows: list[int]) -> Callable:
     """h(x, dt) = pose extrapolated by its velocity over dt, for a pose at state `rows`."""
     vel = [r + 7 for r in rows] if rows[0] < 7 else [r + 3 for r in rows]
     H0 = np.zeros((3, NX))
@@ -191,6 +195,7 @@ class BaseVisionUpdate(AidSource):
     def __init__(self, tuning: EkfTuning):
         self._floor = VisionFloor(tuning)
         self._model = pose_model(BASE_POSE)
+        self._rows = np.array(BASE_POSE)
 
     def measurement(self, ekf: MissionEKF, obs: PoseObservation) -> Measurement | None:
         pose, cov = np.asarray(obs.pose, float), np.asarray(obs.cov, float)
@@ -200,7 +205,8 @@ class BaseVisionUpdate(AidSource):
         if not ekf.initialized:
             ekf.start(ekf.initializer.add_base(obs))  # the fix takes the view's own covariance
             return None
-        return Measurement(self.sensor, pose, cov + self._floor(obs.n_markers), self._model, (2,))
+        return Measurement(self.sensor, pose, cov + self._floor(obs.n_markers), self._model, (2,),
+                           self._rows)
 
 
 class ObjectVisionUpdate(AidSource):
@@ -220,6 +226,7 @@ class ObjectVisionUpdate(AidSource):
         self.tuning = tuning
         self._grip_body = np.asarray(cfg.object.gripping_points, float)
         self._model = pose_model(OBJ_POSE)
+        self._rows = np.array(OBJ_POSE)
         self._run_length = dict(tuning.max_consecutive_rejects).get(self.sensor, 12)
         self.reset()
 
@@ -261,7 +268,7 @@ class ObjectVisionUpdate(AidSource):
             return None
         if ekf.grasped:
             cov = cov + np.diag([tn.grasp_sigma ** 2] * 2 + [tn.grasp_angle_sigma ** 2])
-        return Measurement(self.sensor, pose, cov, self._model, (2,))
+        return Measurement(self.sensor, pose, cov, self._model, (2,), self._rows)
 
     def on_rejected(self, ekf: MissionEKF, item: Measurement) -> None:
         if ekf.grasped:

@@ -16,6 +16,7 @@ from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.model import DualArmModel, RobotParams
 
 from . import ekf_models as em
+from .ekf_linalg import inverse, solve
 from .ekf_models import (
     BASE_POSE,
     BIAS,
@@ -48,6 +49,19 @@ class _Kalman(ExtendedKalmanFilter):
         self.x = u
 
 
+@dataclass(frozen=True)
+class StepTemplate:
+    """What a step of a given length has constant: F's template (the Jacobian but its θ0
+    column), the constant part of Q, the white-acceleration coefficients [[dt³/3, dt²/2],
+    [dt²/2, dt]], and the linear state prediction x⁺ = kin x + gain q̈."""
+
+    F: np.ndarray
+    Qd: np.ndarray
+    coef: np.ndarray
+    kin: np.ndarray
+    gain: np.ndarray
+
+
 @dataclass
 class Grasp:
     offset: np.ndarray  # (x, y, φ) of the object in C_B
@@ -72,6 +86,7 @@ class FilterCore:
         self._obj_mass, self._obj_inertia = float(cfg.object.mass), float(cfg.object.inertia)
         self._Sq = np.array([tn.joint_torque_psd] * 4
                             + [tn.base_torque_psd, tn.base_force_psd, tn.base_force_psd])
+        self._stiction_var = self._friction ** 2 * tn.stiction_time
         self._tmpl: dict = {}
         self.object_contact = False  # grippers around the free rod: its process noise is larger
         self.reset()
@@ -94,7 +109,9 @@ class FilterCore:
         kf = self.kf
         kf.x = kf.x + dx
         P = kf.P - Ka @ Kb.T
-        kf.P = 0.5 * (P + P.T)
+        P = P + P.T
+        P *= 0.5
+        kf.P = P
 
     # -- prediction -----------------------------------------------------------
     def propagate(self, t: float) -> np.ndarray:
@@ -135,7 +152,7 @@ class FilterCore:
             wvar = (W * W) @ (frac * self.tuning.thrust_scatter ** 2)
         else:
             wvar = _ZERO3
-        Minv = np.linalg.inv(M)
+        Minv = inverse(M)
         self._inertial = gen - b  # M q̈ without d: what an inertia error scales
         if self.grasp is None:
             a = Minv @ self._inertial
@@ -146,19 +163,31 @@ class FilterCore:
             # predicted the joints at 2°/s between encoder samples, and the carry never
             # settled. So q̈_j = 0 and the composite moves as one rigid body: M_bb q̈_b = Q_b − b_b.
             a = np.zeros(7)
-            a[TH0:] = np.linalg.solve(M[TH0:, TH0:], self._inertial[TH0:])
+            a[TH0:] = solve(M[TH0:, TH0:], self._inertial[TH0:])
         a[X0] += x[15]
         a[Y0] += x[16]
         return a, Minv, wvar
 
-    def _templates(self, dt: float) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
-        """F and the constant part of Q for a step of dt (cached: the tick is fixed)."""
+    def _templates(self, dt: float) -> StepTemplate:
+        """The constant matrices of a step of dt (cached: the tick is fixed)."""
         key = (round(dt, 9), self.grasp is not None, self.object_contact)
         hit = self._tmpl.get(key)
         if hit is not None:
             return hit
         tn = self.tuning
         h2, h3 = 0.5 * dt * dt, dt ** 3 / 3.0
+        free = self.grasp is None
+        # x⁺ = Φ x + G q̈: q += q̇ dt + ½ q̈ dt², q̇ += q̈ dt; the free rod at constant
+        # velocity under d (q̈ holds d on X0, Y0 already).
+        kin = EYE.copy()
+        kin[Q, QD] = np.eye(7) * dt
+        if free:
+            kin[OBJ, OBJD] = np.eye(3) * dt
+            kin[17:19, DIST] = np.eye(2) * h2
+            kin[20:22, DIST] = np.eye(2) * dt
+        gain = np.zeros((NX, 7))
+        gain[Q] = np.eye(7) * h2
+        gain[QD] = np.eye(7) * dt
         F = EYE.copy()
         F[Q, QD] = np.eye(7) * dt
         F[X0:Y0 + 1, DIST] = np.eye(2) * h2
@@ -169,7 +198,7 @@ class FilterCore:
         Qd = np.zeros((NX, NX))
         Qd[BIAS, BIAS] = self._bias_q * dt
         Qd[15, 15] = Qd[16, 16] = tn.disturbance_rw * dt
-        if self.grasp is None:
+        if free:
             acc, alpha = ((tn.object_contact_accel_psd, tn.object_contact_alpha_psd) if self.object_contact
                           else (tn.object_accel_psd, tn.object_alpha_psd))
             for i, psd in ((17, acc), (18, acc), (19, alpha)):
@@ -178,7 +207,7 @@ class FilterCore:
                 Qd[i + 3, i + 3] = psd * dt
         if len(self._tmpl) > 8:
             self._tmpl.clear()
-        hit = self._tmpl[key] = (F, Qd, (h3, h2, dt))
+        hit = self._tmpl[key] = StepTemplate(F, Qd, np.array([[h3, h2], [h2, dt]]), kin, gain)
         return hit
 
     def _step(self, ta: float, tb: float) -> np.ndarray:
@@ -186,40 +215,34 @@ class FilterCore:
         dt = tb - ta
         x = self.kf.x
         a, Minv, wvar = self._accel(x, ta, tb)
-        Ft, Qt, (c3, c2, c1) = self._templates(dt)
-        xn = x.copy()
-        xn[Q] += x[QD] * dt + a * c2
-        xn[QD] += a * dt
-        d = x[DIST]
-        if self.grasp is None:
-            xn[OBJ] += x[OBJD] * dt
-            xn[17:19] += d * c2
-            xn[20:22] += d * dt
-        F = Ft.copy()
+        tm = self._templates(dt)
+        c2 = 0.5 * dt * dt
+        xn = tm.kin @ x + tm.gain @ a
+        d0, d1 = x[15], x[16]
+        F = tm.F.copy()
         # ∂q̈_XY/∂θ0 = J (q̈_XY − d) (rotation invariance about O); ∂q̈_XY/∂d = I (template).
-        gx, gy = -(a[Y0] - d[1]), a[X0] - d[0]
+        gx, gy = -(a[Y0] - d1), a[X0] - d0
         F[X0, TH0], F[Y0, TH0] = c2 * gx, c2 * gy
         F[X0D, TH0], F[Y0D, TH0] = dt * gx, dt * gy
         kf = self.kf
-        kf.F, kf.Q = F, self._process_noise(Qt, Minv, wvar, (c3, c2, c1))
+        kf.F, kf.Q = F, self._process_noise(tm.Qd, Minv, wvar, tm.coef)
         kf.predict(u=xn)
         if self.grasp is not None:
             F = self.attach() @ F
         return F
 
     def _process_noise(self, Qt: np.ndarray, Minv: np.ndarray, wvar: np.ndarray,
-                       coef: tuple[float, float, float]) -> np.ndarray:
+                       coef: np.ndarray) -> np.ndarray:
         """Q of a step: generalized-force noise through M⁻¹ (white over the step), the thrust
         scatter with its correlation time, on top of the step's constant part Qt."""
         tn = self.tuning
-        c3, c2, c1 = coef
         Sq = self._Sq.copy()
         # Near zero speed the dry friction is anywhere in ±friction (stiction): its full range.
-        sech2 = 1.0 - self._tanh_q ** 2
-        Sq[:4] += self._friction ** 2 * tn.stiction_time * sech2
-        Sq[TH0] += wvar[2] * tn.thrust_correlation
-        Sq[X0] += max(wvar[0], wvar[1]) * tn.thrust_correlation
-        Sq[Y0] = Sq[X0]
+        Sq[:4] += self._stiction_var * (1.0 - self._tanh_q ** 2)
+        if wvar is not _ZERO3:  # valves open in this step
+            Sq[TH0] += wvar[2] * tn.thrust_correlation
+            Sq[X0] += max(wvar[0], wvar[1]) * tn.thrust_correlation
+            Sq[Y0] = Sq[X0]
         # The model's masses and inertias are known to `model_uncertainty` (relative): the
         # generalized forces they turn into accelerations carry that error, correlated over
         # a maneuver's accelerations (model_correlation).
@@ -227,9 +250,9 @@ class FilterCore:
             Sq += (tn.model_uncertainty * self._inertial) ** 2 * tn.model_correlation
         Qc = (Minv * Sq) @ Minv
         Qd = Qt.copy()
-        Qd[Q, Q] = Qc * c3
-        Qd[Q, QD] = Qd[QD, Q] = Qc * c2
-        Qd[QD, QD] = Qc * c1
+        # The (q, q̇) block, the state's first 14 entries: [[Qc dt³/3, Qc dt²/2],
+        # [Qc dt²/2, Qc dt]] in one product.
+        Qd[:14, :14] = np.multiply.outer(coef, Qc).transpose(0, 2, 1, 3).reshape(14, 14)
         return Qd
 
     # -- grasp ----------------------------------------------------------------

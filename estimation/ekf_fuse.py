@@ -19,6 +19,7 @@ import numpy as np
 from testbed.model.frames import wrap
 
 from .ekf_gating import batched_nis, block_nis
+from .ekf_linalg import inverse
 from .ekf_tuning import EkfTuning
 
 if TYPE_CHECKING:  # the facade, for the type hints only (it imports this module)
@@ -34,6 +35,19 @@ class Measurement:
     R: np.ndarray
     model: Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
     angles: tuple[int, ...]  # rows of z that are angles (their innovation is wrapped)
+    rows: np.ndarray | None = None  # the state entries z measures: H at dt = 0 selects them
+
+
+def selection(items: list[Measurement], dt: float) -> np.ndarray | None:
+    """The state rows the stacked H selects (None: H is not a selection). P Hᵀ and H P Hᵀ
+    are then columns and rows of P, exactly the products with a 0/1 matrix."""
+    if dt != 0.0:
+        return None
+    if len(items) == 1:
+        return items[0].rows
+    if any(it.rows is None for it in items):
+        return None
+    return np.concatenate([it.rows for it in items])
 
 
 def stack_innovations(items: list[Measurement], x: np.ndarray, dt: float
@@ -80,14 +94,20 @@ class MeasurementFusion:
             return [False] * n
         x, P, dt, rec = prior
         y, H, R, sizes = stack_innovations(items, x, dt)
-        PHt = P @ H.T
-        S = H @ PHt + R
+        rows = selection(items, dt)
+        if rows is None:
+            PHt = P @ H.T
+            S = H @ PHt + R
+        else:
+            PHt = P[:, rows]
+            S = PHt[rows] + R
         ok, keep, Si = self._gate(ekf, t, items, sizes, y, S)
         if not keep:
             return ok
         if len(keep) < len(y):
             y, H, PHt, S = y[keep], H[keep], PHt[:, keep], S[np.ix_(keep, keep)]
-        if not self._correct(ekf, rec, y, H, PHt, S, Si):
+            rows = None if rows is None else rows[keep]
+        if not self._correct(ekf, rec, y, H if rows is None else rows, PHt, S, Si):
             return [False] * n
         # (Health is checked once per predict: an update only shrinks the covariance.)
         return ok
@@ -147,13 +167,14 @@ class MeasurementFusion:
 
     def _correct(self, ekf: MissionEKF, rec: int | None, y: np.ndarray, H: np.ndarray,
                  PHt: np.ndarray, S: np.ndarray, Si: np.ndarray | None) -> bool:
-        """The gain and the correction, now or at history record `rec` and carried forward.
+        """The gain and the correction, now or at history record `rec` and carried forward;
+        H is the measurement matrix, or the state rows it selects (an integer vector).
         False when S is singular (nothing fused)."""
         if len(y) == 1:
             Si = 1.0 / S
         elif Si is None:
             try:
-                Si = np.linalg.inv(S)
+                Si = inverse(S)
             except np.linalg.LinAlgError:
                 return False
         K = PHt @ Si
@@ -161,7 +182,8 @@ class MeasurementFusion:
         core, hist = ekf.core, ekf.history
         if rec is None:
             core.correct(dx, K, PHt)
-            hist.A = hist.A - K @ (H @ hist.A)  # (I − K H) A
+            HA = hist.A[H] if H.ndim == 1 else H @ hist.A
+            hist.A = hist.A - K @ HA  # (I − K H) A
             if core.grasp is not None:
                 hist.A = core.attach() @ hist.A
         else:

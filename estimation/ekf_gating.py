@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from .ekf_linalg import inverse, solve
 from .ekf_models import TH0, X0, Y0
 from .ekf_tuning import EkfTuning
 
@@ -51,12 +52,15 @@ class SensorStats:
 
 
 def batched_nis(y: np.ndarray, S: np.ndarray, n: int, m: int) -> np.ndarray | None:
-    """The marginal NIS of n stacked blocks of size m, in one batched solve (None: singular)."""
-    blocks = np.stack([S[i * m:(i + 1) * m, i * m:(i + 1) * m] for i in range(n)])
+    """The marginal NIS of n stacked blocks of size m (None: a block is singular)."""
+    out = np.empty(n)
     try:
-        return np.einsum("ni,ni->n", y.reshape(n, m), np.linalg.solve(blocks, y.reshape(n, m, 1))[:, :, 0])
+        for i in range(n):
+            b = slice(i * m, (i + 1) * m)
+            out[i] = y[b] @ solve(S[b, b], y[b])
     except np.linalg.LinAlgError:
         return None
+    return out
 
 
 def block_nis(yb: np.ndarray, Sb: np.ndarray, S: np.ndarray, alone: bool
@@ -67,12 +71,12 @@ def block_nis(yb: np.ndarray, Sb: np.ndarray, S: np.ndarray, alone: bool
         return (float(yb[0] * yb[0] / Sb[0, 0]) if Sb[0, 0] > 0 else math.nan), None
     if alone:
         try:
-            Si = np.linalg.inv(S)
+            Si = inverse(S)
             return float(yb @ Si @ yb), Si
         except np.linalg.LinAlgError:
             return math.nan, None
     try:
-        return float(yb @ np.linalg.solve(Sb, yb)), None
+        return float(yb @ solve(Sb, yb)), None
     except np.linalg.LinAlgError:
         return math.nan, None
 

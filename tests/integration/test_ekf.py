@@ -15,6 +15,7 @@ differently configured filters.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -26,6 +27,7 @@ from scipy.stats import chi2
 from testbed.config import JOINT_NAMES, default_config
 from testbed.estimation.ekf import EkfTuning, MissionEKF
 from testbed.estimation.ekf_aid_sources import edge_floor
+from testbed.estimation.ekf_fuse import Measurement
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE, ValveSchedule, pose_from_points
 from testbed.estimation.vision import VisionPipeline, fit_rigid, square_corners
 from testbed.messages import (
@@ -400,6 +402,29 @@ def test_late_vision_fused_at_capture_time_beats_fusing_it_on_arrival():
 
 
 # -- supervision ------------------------------------------------------------------
+def test_a_selection_h_updates_exactly_as_the_dense_product():
+    """Encoders and a vision pose at the estimate's own time read state entries directly:
+    the update by columns and rows of P (Measurement.rows) gives the dense H's numbers."""
+    run = simulate(1, duration=3.0)
+    ekf = MissionEKF(CFG)
+    replay(run, ekf, until=2.0)
+    R, rows, model = ekf.encoders._every
+    x = ekf.x
+    z_j = x[rows] + 2e-6  # innovations within the gates that move the estimate
+    z_b = x[BASE_POSE] + np.array([1e-5, -1e-5, 1e-5])
+    base = ekf.base_vision.measurement(ekf, PoseObservation(ekf.t, "base", z_b, np.eye(3) * 1e-9, 4))
+    out = []
+    for sel in (True, False):
+        e = copy.deepcopy(ekf)
+        joints = Measurement("joints", z_j, R, model, (), rows if sel else None)
+        pose = replace(base, rows=base.rows if sel else None)
+        assert e.fuse(e.t, [joints]) == [True] and e.fuse(e.t, [pose]) == [True]
+        out.append((e.x, e.covariance(), e.history.A))
+    assert np.max(np.abs(out[0][0] - x)) > 1e-7  # the updates did something
+    for a, b in zip(*out, strict=True):
+        assert np.array_equal(a, b)
+
+
 def test_chi2_gate_rejects_an_outlier():
     run = simulate(1)
     hit = {}
