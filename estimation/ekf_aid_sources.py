@@ -157,7 +157,8 @@ def edge_floor(cov: np.ndarray, var: float) -> np.ndarray:
 
 def pose_model(rows: list[int]) -> Callable:
     """h(x, dt) = pose extrapolated by its velocity over dt, for a pose at state `rows`."""
-    vel = [r + 7 for r in rows] if rows[0] < 7 else [r + 3 for r in rows]
+    vel = np.array([r + 7 for r in rows] if rows[0] < 7 else [r + 3 for r in rows])
+    rows = np.array(rows)  # an index array: faster to take than a list, the same entries
     H0 = np.zeros((3, NX))
     H0[[0, 1, 2], rows] = 1.0
     Hv = np.zeros((3, NX))

@@ -23,7 +23,6 @@ from .ekf_models import (
     DIST,
     NX,
     OBJ,
-    OBJ_POSE,
     OBJ_TH,
     OBJD,
     QD,
@@ -39,6 +38,21 @@ from .ekf_tuning import EkfTuning
 
 EYE = np.eye(NX)
 _ZERO3 = np.zeros(3)
+_BASE_POSE = np.array(BASE_POSE)  # an index array: faster to take than the list
+
+
+def _attach_template() -> np.ndarray:
+    """The constant part of `FilterCore.attach`'s projection: the object's rows replaced by
+    the attached pose's and velocity's dependence on the base that does not vary."""
+    T = EYE.copy()
+    T[OBJ] = 0.0
+    T[OBJD] = 0.0
+    T[17, X0] = T[18, Y0] = T[19, TH0] = 1.0  # ∂(x, y, θ)_o / ∂(X0, Y0, θ0), but its θ0 column
+    T[20, X0D] = T[21, Y0D] = T[22, TH0D] = 1.0
+    return T
+
+
+_ATTACH = _attach_template()
 
 
 class _Kalman(ExtendedKalmanFilter):
@@ -259,15 +273,12 @@ class FilterCore:
     def attach(self) -> np.ndarray:
         """Put the object on the base (x_o = g(x_base)) and project P; returns the projection."""
         x, P = self.kf.x, self.kf.P
-        pose, G = em.attached_pose(x[BASE_POSE], self.grasp.offset)
-        T = EYE.copy()
-        T[OBJ] = 0.0
-        T[np.ix_(OBJ_POSE, BASE_POSE)] = G
+        pose, G = em.attached_pose(x[_BASE_POSE], self.grasp.offset)
+        T = _ATTACH.copy()
+        T[17, TH0], T[18, TH0] = G[0, 2], G[1, 2]  # the rest of G is constant (_ATTACH)
         # Velocity: v_o = v_O + θ̇0 J (p_o − O), ω_o = θ̇0 (linearized in θ̇0 and the rates).
-        r = pose[:2] - x[[X0, Y0]]
+        r = pose[:2] - x[X0:Y0 + 1]
         w = x[TH0D]
-        T[OBJD] = 0.0
-        T[20, X0D] = T[21, Y0D] = T[22, TH0D] = 1.0
         T[20, TH0D], T[21, TH0D] = -r[1], r[0]
         T[20, TH0], T[21, TH0] = -w * r[0], -w * r[1]
         x[OBJ] = pose
