@@ -126,59 +126,64 @@ def time_ekf(cfg, streams) -> tuple[np.ndarray, np.ndarray, MissionEKF]:
     return np.array(per_tick), np.array(vision_tick), ekf
 
 
-def time_calls(ekf_cls, cfg, streams) -> tuple[dict[str, np.ndarray], np.ndarray, MissionEKF]:
-    """CPU ns of every filter call by kind (CALLS; per tick, 0 where the tick had none), and
-    the state after every tick."""
+def time_calls(ekfs: list, streams) -> tuple[list[dict[str, np.ndarray]], list[np.ndarray]]:
+    """CPU ns of every call of each filter by kind (CALLS; per tick, 0 where the tick had
+    none), and each filter's state after every tick. The filters are stepped in lockstep,
+    the one that goes first alternating tick by tick, so a change in the machine's load
+    falls on all of them alike."""
     ticks, joints, gyro, valves, vision = streams
-    ekf = ekf_cls(cfg)
-    out = {c: np.zeros(len(ticks), dtype=np.int64) for c in CALLS}
-    xs = np.zeros((len(ticks), 23))
+    n = len(ekfs)
+    out = [{c: np.zeros(len(ticks), dtype=np.int64) for c in CALLS} for _ in ekfs]
+    xs = [np.zeros((len(ticks), 23)) for _ in ekfs]
     vi = gi = ci = 0
     clock = time.thread_time_ns
     for k, t in enumerate(ticks):
-        while ci < len(valves) and valves[ci].t <= t + 1e-9:
-            ekf.apply_valve_command(valves[ci])
-            ci += 1
-        t0 = clock()
-        ekf.predict(t)
-        t1 = clock()
-        ekf.update_joints(joints[k])
-        t2 = clock()
-        out["predict"][k], out["joints"][k] = t1 - t0, t2 - t1
-        while gi < len(gyro) and gyro[gi].t <= t + 1e-9:
+        ci0, gi0, vi0 = ci, gi, vi
+        for j in (range(n) if k % 2 == 0 else range(n - 1, -1, -1)):
+            ekf, o = ekfs[j], out[j]
+            ci, gi, vi = ci0, gi0, vi0
+            while ci < len(valves) and valves[ci].t <= t + 1e-9:
+                ekf.apply_valve_command(valves[ci])
+                ci += 1
             t0 = clock()
-            ekf.update_gyro(gyro[gi])
-            out["gyro"][k] += clock() - t0
-            gi += 1
-        while vi < len(vision) and vision[vi][0] <= t + 1e-9:
-            t0 = clock()
-            ekf.update_vision(vision[vi][1])  # one frame's observations together
-            out["vision"][k] += clock() - t0
-            vi += 1
-        xs[k] = ekf.x
-    return out, xs, ekf
+            ekf.predict(t)
+            t1 = clock()
+            ekf.update_joints(joints[k])
+            t2 = clock()
+            o["predict"][k], o["joints"][k] = t1 - t0, t2 - t1
+            while gi < len(gyro) and gyro[gi].t <= t + 1e-9:
+                t0 = clock()
+                ekf.update_gyro(gyro[gi])
+                o["gyro"][k] += clock() - t0
+                gi += 1
+            while vi < len(vision) and vision[vi][0] <= t + 1e-9:
+                t0 = clock()
+                ekf.update_vision(vision[vi][1])  # one frame's observations together
+                o["vision"][k] += clock() - t0
+                vi += 1
+            xs[j][k] = ekf.x
+    return out, xs
 
 
 def compare(cfg, streams, baseline: str, repeats: int) -> dict:
-    """Today's MissionEKF and the baseline revision's on the same streams, `repeats` times
-    alternately; per call kind the fastest of the repeats, tick by tick."""
-    old_cls = import_at(baseline, "estimation", "ekf").MissionEKF
+    """Today's MissionEKF and the baseline revision's on the same streams, in lockstep,
+    `repeats` times; per call kind the fastest of the repeats, tick by tick."""
+    classes = {"new": MissionEKF, "baseline": import_at(baseline, "estimation", "ekf").MissionEKF}
     best: dict[str, dict[str, np.ndarray]] = {}
     states = {}
     for _ in range(repeats):
-        for name, cls in (("new", MissionEKF), ("baseline", old_cls)):
-            calls, xs, ekf = time_calls(cls, cfg, streams)
-            states[name] = (xs, ekf)
-            b = best.setdefault(name, calls)
+        ekfs = [cls(cfg) for cls in classes.values()]
+        calls, xs = time_calls(ekfs, streams)
+        for name, c_, x, ekf in zip(classes, calls, xs, ekfs, strict=True):
+            states[name] = (x, ekf)
+            b = best.setdefault(name, c_)
             for c in CALLS:
-                np.minimum(b[c], calls[c], out=b[c])
+                np.minimum(b[c], c_[c], out=b[c])
     warm = slice(251, None)  # after init and a second of warm-up
-    inited = np.isfinite(states["new"][0][:, 0])
     res = {"states": states}
     for name, b in best.items():
         res[name] = {c: b[c][warm] / 1e3 for c in CALLS}  # µs
         res[name]["tick"] = sum(res[name][c] for c in CALLS)
-    res["ticks"] = int(inited[warm].sum())
     return res
 
 
