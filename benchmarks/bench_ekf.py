@@ -15,7 +15,8 @@ its fastest of `--repeats` replays.
 
 Baseline, measured in the same run on the same streams: the estimation/ekf*.py
 of git revision `--baseline` (default: the commit before the per-tick cuts),
-imported beside today's (benchmarks/baseline.py). The two filters' states are
+imported beside today's (benchmarks/baseline.py), stepped in lockstep with it
+(which goes first alternates tick by tick). The two filters' states are
 compared too (they differ only by floating-point rounding). Also printed: a
 plain filterpy KalmanFilter of the same size (23 states, 8 measurements, constant
 F, one predict and one update per tick), the floor of any filterpy-based filter.
