@@ -285,6 +285,6 @@ def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit(
             node.wait()
     assert node.returncode == 0, err
     local = run_mission(CFG, load_scenario("default", CFG), opts)
-    assert remote["estimator_health"]["accepted"]["vision_base"] > 100
+    assert remote.estimator_health.accepted["vision_base"] > 100
     for k in ("estimation_error", "estimation_consistency", "estimator_health", "phases", "fuel_Ns"):
-        assert remote[k] == local[k], k
+        assert getattr(remote, k) == getattr(local, k), k

@@ -75,7 +75,7 @@ def test_sim_cli_writes_the_result_json(tmp_path):
                 "min_clearance_m", "collisions", "table_violations", "fuel_Ns", "sim_time_s", "wall_time_s",
                 "realtime_factor", "log", "estimator", "estimation_error"):
         assert key in r
-    assert r.estimator == "truth" and r.scenario == "case2" and r.log == str(rec)
+    assert r["estimator"] == "truth" and r["scenario"] == "case2" and r["log"] == str(rec)
 
 
 def test_sim_cli_refuses_a_bad_scenario(tmp_path):
