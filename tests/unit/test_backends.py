@@ -32,7 +32,7 @@ def test_the_mock_camera_is_registered_by_the_composition_layer_not_the_drivers(
     drivers_table = subprocess.run(
         [sys.executable, "-c", "import testbed.drivers.cameras as c; print(sorted(c.BACKENDS))"],
         capture_output=True, text=True, check=True).stdout
-    assert drivers_table.strip() == "['genicam', 'images', 'opencv', 'video']"
+    assert drivers_table.strip() == "['genicam', 'images', 'opencv', 'playback', 'video']"
 
 
 HARDWARE_RUN = """
