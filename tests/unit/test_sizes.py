@@ -19,20 +19,7 @@ ROOTS = ("testbed", "drivers", "estimation", "control", "mocksim")
 MODULE_LINES, FUNCTION_LINES, CLASS_LINES = 500, 60, 300
 
 # "path" exempts a module and everything in it, "path:Qualified.name" one function or class.
-EXCEPTIONS: dict[str, str] = {
-    "mocksim/camera.py": "being split",
-    "drivers/cia402.py": "being split",
-    "mocksim/plant.py": "being split",
-    "testbed/loop/safety.py": "being split",
-    "control/supervisor.py": "being split",
-    "testbed/loop/runtime.py": "being split",
-    "testbed/config.py": "being split",
-    "testbed/cli/run.py": "being split",
-    "testbed/cli/sim.py": "being split",
-    "testbed/mission/sim.py": "being split",
-    "estimation/markers.py": "being split",
-    "mocksim/cia402_device.py:MockDrive": "being split (the CAN room's, with drivers/cia402.py)",
-}
+EXCEPTIONS: dict[str, str] = {}  # none: every piece is within its limit
 
 
 @dataclass(frozen=True)
