@@ -12,14 +12,12 @@ from typer.testing import CliRunner
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command
 from testbed.cli.main import app
-from testbed.config import default_config
 from testbed.drivers.can_names import FrameNamer
 
 runner = CliRunner()
-CFG = default_config()
 
 
-def test_the_monitor_names_every_frame_of_a_missions_first_second(tmp_path):
+def test_the_monitor_names_every_frame_of_a_missions_first_second(cfg, tmp_path):
     log = tmp_path / "first.log"
     r = runner.invoke(app, ["sim", "--truth", "--bus", "--max-time", "1", "--can-log", str(log), "--no-record",
                             "--no-telemetry"])
@@ -39,13 +37,13 @@ def test_the_monitor_names_every_frame_of_a_missions_first_second(tmp_path):
     sdo = next(f for f in frames if f["kind"] == "sdo")
     assert sdo["detail"] == "upload 0x1000:00 Device type"
     rates = {row["name"]: row["rate_hz"] for row in summary["ids"]}
-    assert rates["SYNC"] == pytest.approx(CFG.rates.joint_loop, rel=0.02)
-    assert rates["IMU_RATE"] == pytest.approx(CFG.imu.rate, rel=0.02)
+    assert rates["SYNC"] == pytest.approx(cfg.rates.joint_loop, rel=0.02)
+    assert rates["IMU_RATE"] == pytest.approx(cfg.imu.rate, rel=0.02)
     assert 0.1 < summary["load"] < 1.0
 
 
-def test_nmt_emcy_and_error_frames_are_named():
-    n = FrameNamer(CFG)
+def test_nmt_emcy_and_error_frames_are_named(cfg):
+    n = FrameNamer(cfg)
     f = n.name(can.Message(arbitration_id=0x000, data=[0x01, 0], is_extended_id=False))
     assert (f.kind, f.detail) == ("nmt", "start all nodes")
     f = n.name(can.Message(arbitration_id=0x083, data=[0x10, 0x82, 0x11, 0, 0, 0, 0, 0], is_extended_id=False))
@@ -55,10 +53,10 @@ def test_nmt_emcy_and_error_frames_are_named():
     assert n.name(can.Message(arbitration_id=0x7FF, data=[1], is_extended_id=False)).kind == "unknown"
 
 
-def test_the_live_monitor_on_the_mock_devices():
+def test_the_live_monitor_on_the_mock_devices(cfg):
     r = runner.invoke(app, ["bus", "monitor", "--mock", "--seconds", "0.5", "--quiet"])
     assert r.exit_code == 0, r.output
     import re
 
     rate = float(re.search(r"^0x180 +([\d.]+) Hz +\d+  IMU_RATE$", r.output, re.M).group(1))
-    assert rate == pytest.approx(CFG.imu.rate, rel=0.01) and ", 0 unnamed" in r.output
+    assert rate == pytest.approx(cfg.imu.rate, rel=0.01) and ", 0 unnamed" in r.output

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 import testbed.cli.vision  # noqa: F401  registers the commands
 from testbed.cli.main import app
-from testbed.config import default_config, with_overrides
+from testbed.config import with_overrides
 from testbed.estimation.calibration import (
     CalibrationError,
     calibrate_intrinsics,
@@ -34,7 +34,6 @@ from testbed.mocksim.camera import MockCamera
 REAL = REAL_PHOTOS
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real photographs not present at {REAL}")
 PHOTOS = [REAL / f"img_0{i}.jpg" for i in range(4)]
-CFG = default_config()
 runner = CliRunner()
 
 
@@ -67,7 +66,7 @@ def test_intrinsics_from_the_real_charuco_photos_match_opencv():
 
 
 @needs_real
-def test_cli_calibrate_intrinsics_writes_the_json_the_config_reads(tmp_path):
+def test_cli_calibrate_intrinsics_writes_the_json_the_config_reads(cfg, tmp_path):
     out = tmp_path / "intrinsics.json"
     r = runner.invoke(app, ["calibrate", "intrinsics", "--board", "5x7", "--square", "0.040", "--marker",
                             "0.020", "--dictionary", "DICT_6X6_250", "--out", str(out), *map(str, PHOTOS)])
@@ -78,8 +77,8 @@ def test_cli_calibrate_intrinsics_writes_the_json_the_config_reads(tmp_path):
     K, dist, size = read_intrinsics(out)
     assert size == (640, 480) and K[2, 2] == 1.0
     # The config names it (relative to the config's folder) and the camera model uses it.
-    cfg = with_overrides(CFG, camera={"intrinsics_file": "intrinsics.json"})
-    cam = camera_model(cfg, tmp_path)
+    named = with_overrides(cfg, camera={"intrinsics_file": "intrinsics.json"})
+    cam = camera_model(named, tmp_path)
     assert cam.size == (640, 480) and np.allclose(cam.K, doc["camera_matrix"])
 
 
@@ -107,13 +106,13 @@ def test_cli_calibrate_intrinsics_without_enough_views(tmp_path):
     assert "the board was found in 0 image(s); at least 3 views are needed" in " ".join(r.output.split())
 
 
-def test_table_calibration_recovers_the_camera_pose(tmp_path):
-    cfg = with_overrides(CFG, camera={"position": [0.03, -0.02], "yaw_deg": 1.5, "height_above_table": 3.23})
-    cam = MockCamera(cfg, seed=4, drops=False)
+def test_table_calibration_recovers_the_camera_pose(cfg, tmp_path):
+    moved = with_overrides(cfg, camera={"position": [0.03, -0.02], "yaw_deg": 1.5, "height_above_table": 3.23})
+    cam = MockCamera(moved, seed=4, drops=False)
     q = np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.5, -0.2])
     img = cam.render_image(q, np.array([0.6, 0.7, 0.3]))
-    nominal = camera_model(CFG)  # calibrating starts from the nominal intrinsics
-    cal = calibrate_table([img], nominal.K, nominal.dist, CFG)
+    nominal = camera_model(cfg)  # calibrating starts from the nominal intrinsics
+    cal = calibrate_table([img], nominal.K, nominal.dist, cfg)
     C = -cal.R.T @ cal.t
     assert np.allclose(C, [0.03, -0.02, 3.23], atol=3e-3)
     yaw = math.degrees(math.atan2(cal.R[0, 1], cal.R[0, 0]))
@@ -126,17 +125,17 @@ def test_table_calibration_recovers_the_camera_pose(tmp_path):
     r = runner.invoke(app, ["calibrate", "table", "--out", str(out), str(frame)])
     assert r.exit_code == 0, r.output
     R, t = read_extrinsics(out)
-    model = camera_model(with_overrides(CFG, camera={"extrinsics_file": str(out)}))
-    truth = camera_model(cfg)
+    model = camera_model(with_overrides(cfg, camera={"extrinsics_file": str(out)}))
+    truth = camera_model(moved)
     px = truth.project_at([[0.5, 0.4], [-1.0, 0.8]], 0.25)
     assert np.allclose(model.backproject(px, 0.25), [[0.5, 0.4], [-1.0, 0.8]], atol=1e-3)
 
 
-def test_table_calibration_needs_two_table_markers():
-    blank = np.full((CFG.camera.height, CFG.camera.width), 120, np.uint8)
-    cam = camera_model(CFG)
+def test_table_calibration_needs_two_table_markers(cfg):
+    blank = np.full((cfg.camera.height, cfg.camera.width), 120, np.uint8)
+    cam = camera_model(cfg)
     with pytest.raises(CalibrationError, match=r"found 0 of the table markers \[20, 21, 22, 23\]"):
-        calibrate_table([blank], cam.K, cam.dist, CFG)
+        calibrate_table([blank], cam.K, cam.dist, cfg)
 
 
 def test_bad_calibration_files_name_the_file_and_key(tmp_path):

@@ -22,12 +22,10 @@ from testbed.drivers.cameras.files import ImageFolderSource, VideoFileSource
 from testbed.drivers.cameras.opencv import OpenCVCamera
 from testbed.mocksim.camera import MockCamera
 
-CFG = default_config()
 
-
-def open_source(spec, *, size=None, capture_factory=None, fps=None):
+def open_source(cfg, spec, *, size=None, capture_factory=None, fps=None):
     cam = {} if size is None else {"width": size[0], "height": size[1]}
-    return open_camera(spec, with_overrides(CFG, camera=cam), capture_factory=capture_factory, fps=fps)
+    return open_camera(spec, with_overrides(cfg, camera=cam), capture_factory=capture_factory, fps=fps)
 
 
 class FakeCapture:
@@ -174,12 +172,12 @@ def test_the_registry_names_every_backend_and_infers_specs(tmp_path):
         ("video", "clip.mp4"), ("opencv", "3")]
 
 
-def test_run_and_vision_open_the_camera_with_the_configured_settings():
+def test_run_and_vision_open_the_camera_with_the_configured_settings(cfg):
     # testbed run (hardware.HardwareIO) and testbed vision both call open_camera(spec, cfg):
     # the exposure, gain, fourcc and buffers of cfg.camera reach the device.
     fake = ReadBackCapture({})
-    cfg = with_overrides(CFG, camera={"exposure": 0.002, "gain": 3.0, "fourcc": "MJPG", "buffers": 3})
-    cam = open_camera("/dev/video0", cfg, capture_factory=lambda dev, api: fake, start=False)
+    tuned = with_overrides(cfg, camera={"exposure": 0.002, "gain": 3.0, "fourcc": "MJPG", "buffers": 3})
+    cam = open_camera("/dev/video0", tuned, capture_factory=lambda dev, api: fake, start=False)
     assert fake.settings[cv2.CAP_PROP_EXPOSURE] == pytest.approx(20.0)
     assert fake.settings[cv2.CAP_PROP_GAIN] == 3.0 and fake.settings[cv2.CAP_PROP_BUFFERSIZE] == 3.0
     assert fake.settings[cv2.CAP_PROP_FOURCC] == float(cv2.VideoWriter_fourcc(*"MJPG"))
@@ -210,13 +208,13 @@ def test_gstreamer_pipelines_use_the_gstreamer_backend():
     assert seen["api"] == cv2.CAP_GSTREAMER
 
 
-def test_video_file_frames_and_times(tmp_path):
+def test_video_file_frames_and_times(cfg, tmp_path):
     path = tmp_path / "clip.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
     for i in range(5):
         w.write(np.full((48, 64, 3), 40 * i, np.uint8))
     w.release()
-    src = open_source(str(path))
+    src = open_source(cfg, str(path))
     assert isinstance(src, VideoFileSource) and isinstance(src, Camera)
     frames = []
     while (f := src.read()) is not None:
@@ -234,12 +232,12 @@ def test_a_corrupt_video_is_a_clear_error(tmp_path):
         VideoFileSource(tmp_path / "nothing.mp4")
 
 
-def test_image_folder_in_name_order_with_corrupt_files_reported(tmp_path):
+def test_image_folder_in_name_order_with_corrupt_files_reported(cfg, tmp_path):
     for name, v in (("b.png", 2), ("a.png", 1)):
         cv2.imwrite(str(tmp_path / name), np.full((8, 8), v, np.uint8))
     (tmp_path / "c.jpg").write_bytes(b"\xff\xd8 broken")
     (tmp_path / "notes.txt").write_text("not an image")
-    src = open_source(str(tmp_path), fps=10.0)
+    src = open_source(cfg, str(tmp_path), fps=10.0)
     assert isinstance(src, ImageFolderSource)
     a, b, c = src.read(), src.read(), src.read()
     assert src.read() is None and src.exhausted
@@ -259,15 +257,15 @@ def test_the_mock_camera_is_a_frame_source():
     assert isinstance(cam, Camera) and cam.info()["size"] == [1280, 1024] and refused_lines(cam) == []
 
 
-def test_the_mock_backend_renders_the_default_scene_as_a_run_does():
+def test_the_mock_backend_renders_the_default_scene_as_a_run_does(cfg):
     q, obj = np.array([1.0, -0.8, 2.2, 0.8, 0.3, -0.5, -0.2]), np.array([0.6, 0.7, 0.3])
-    src = open_camera("mock", CFG, state=(q, obj))
+    src = open_camera("mock", cfg, state=(q, obj))
     f0, f1 = src.read(), src.read()
-    assert (f0.index, f1.index) == (0, 1) and f1.t == pytest.approx(1 / CFG.camera.fps)
-    ref = MockCamera(CFG, seed=0, drops=False).render_image(q, obj)  # the same renderer, same seed
+    assert (f0.index, f1.index) == (0, 1) and f1.t == pytest.approx(1 / cfg.camera.fps)
+    ref = MockCamera(cfg, seed=0, drops=False).render_image(q, obj)  # the same renderer, same seed
     assert np.array_equal(f0.image, ref)
     with pytest.raises(ValueError, match="needs the robot's and the rod's state"):
-        open_camera("mock", CFG)
+        open_camera("mock", cfg)
 
 
 class ModeCapture(FakeCapture):
@@ -284,15 +282,15 @@ class ModeCapture(FakeCapture):
         return super().get(prop)
 
 
-def test_a_live_camera_is_set_to_the_configured_size_and_must_give_it():
+def test_a_live_camera_is_set_to_the_configured_size_and_must_give_it(cfg):
     c = default_config().camera
     size = (c.width, c.height)
     fake = ModeCapture()
-    src = open_source("/dev/video0", size=size, capture_factory=lambda dev, api: fake)
+    src = open_source(cfg, "/dev/video0", size=size, capture_factory=lambda dev, api: fake)
     src.close()
     assert (fake.settings[cv2.CAP_PROP_FRAME_WIDTH], fake.settings[cv2.CAP_PROP_FRAME_HEIGHT]) == size
     stuck = ModeCapture(mode=(640, 480))  # a camera left in another mode
     with pytest.raises(CameraError, match=rf"^camera:/dev/video0: gives 640x480 images, the config's camera is "
                                           rf"{c.width}x{c.height} \(camera.width, camera.height\)"):
-        open_source("/dev/video0", size=size, capture_factory=lambda dev, api: stuck)
+        open_source(cfg, "/dev/video0", size=size, capture_factory=lambda dev, api: stuck)
     assert stuck.released

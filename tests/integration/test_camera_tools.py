@@ -14,11 +14,9 @@ from typer.testing import CliRunner
 
 import testbed.cli.commands  # noqa: F401  registers every sub-command
 from testbed.cli.main import app
-from testbed.config import default_config
 from testbed.estimation.camera_model import camera_model, read_extrinsics, read_intrinsics
 
 runner = CliRunner()
-CFG = default_config()
 
 
 def _ok(args):
@@ -27,7 +25,7 @@ def _ok(args):
     return r.output
 
 
-def test_snapshots_then_calibration_reproduce_the_mock_camera(tmp_path):
+def test_snapshots_then_calibration_reproduce_the_mock_camera(cfg, tmp_path):
     _ok(["camera", "snapshot", "--camera", "mock:board", "--out", str(tmp_path / "board"), "--count", "48",
          "--every", "0"])
     boards = sorted(str(p) for p in (tmp_path / "board").glob("*.png"))
@@ -37,7 +35,7 @@ def test_snapshots_then_calibration_reproduce_the_mock_camera(tmp_path):
     out = _ok(["calibrate", "table", "--intrinsics", str(tmp_path / "intrinsics.json"), "--out",
                str(tmp_path / "extrinsics.json"), *sorted(str(p) for p in (tmp_path / "table").glob("*.png"))])
     assert "from markers [20, 21, 22, 23]" in out
-    truth = camera_model(CFG)
+    truth = camera_model(cfg)
     K, _, size = read_intrinsics(tmp_path / "intrinsics.json")
     assert size == truth.size
     assert abs(K[0, 0] / truth.K[0, 0] - 1) < 0.005 and abs(K[1, 1] / truth.K[1, 1] - 1) < 0.005
@@ -78,7 +76,7 @@ def test_an_unknown_backend_or_missing_camera_is_one_line():
     assert r.exit_code == 2 and "give --camera SPEC (or --mock" in r.output
 
 
-def test_vision_show_writes_the_annotated_frame(tmp_path):
+def test_vision_show_writes_the_annotated_frame(cfg, tmp_path):
     from testbed.cli.camera import mock_state
     from testbed.estimation.annotate import annotate, reprojection_rms
     from testbed.estimation.vision import VisionPipeline
@@ -90,9 +88,9 @@ def test_vision_show_writes_the_annotated_frame(tmp_path):
     img = cv2.imread(str(png))
     assert img.shape == (1024, 1280, 3) and not np.array_equal(img[..., 0], img[..., 2])  # coloured overlay
     # What is drawn: each body's reprojection error, from its estimated pose, is sub-pixel.
-    frame = MockCameraSource(CFG, state=mock_state(CFG)).read()
-    result = VisionPipeline(CFG).process(frame)
-    _, errors = annotate(frame.image, result, CFG, camera_model(CFG))
+    frame = MockCameraSource(cfg, state=mock_state(cfg)).read()
+    result = VisionPipeline(cfg).process(frame)
+    _, errors = annotate(frame.image, result, cfg, camera_model(cfg))
     assert set(errors) == {"base", "object"} and max(errors.values()) < 0.5
     base = next(o for o in result.observations if getattr(o, "body", "") == "base")
-    assert reprojection_rms(result, base, CFG, camera_model(CFG)) == errors["base"]
+    assert reprojection_rms(result, base, cfg, camera_model(cfg)) == errors["base"]

@@ -15,10 +15,8 @@ from testbed.backends.bench import Bench
 from testbed.canproto.dbc import load_dbc
 from testbed.cli.devices import fire
 from testbed.cli.main import app
-from testbed.config import default_config
 
 runner = CliRunner()
-CFG = default_config()
 
 
 def _run(args, code=0):
@@ -27,7 +25,7 @@ def _run(args, code=0):
     return r.output
 
 
-def test_valves_test_opens_exactly_that_valve_for_the_commanded_time(tmp_path):
+def test_valves_test_opens_exactly_that_valve_for_the_commanded_time(cfg, tmp_path):
     log = tmp_path / "valves.log"
     doc = json.loads(_run(["valves", "test", "FL_y", "--ms", "20", "--mock", "--json", "--can-log", str(log)]))
     assert doc["valve"] == "FL_y" and doc["index"] == 1 and doc["seen_open_mask"] == 0b10
@@ -35,14 +33,14 @@ def test_valves_test_opens_exactly_that_valve_for_the_commanded_time(tmp_path):
     assert doc["before"]["open_mask"] == 0 and doc["after"]["open_mask"] == 0
     assert doc["before"]["supply_pressure_pa"] == pytest.approx(6.0e5, abs=20)
     # The CAN log: one VALVE_CMD with ON_TIME_1 = 20 ms and every other valve 0, then all closed.
-    db = load_dbc(CFG)
+    db = load_dbc(cfg)
     cmd = db.get_message_by_name("VALVE_CMD")
     sent = [cmd.decode(bytes(m.data)) for m in can.LogReader(str(log)) if m.arbitration_id == cmd.frame_id]
     assert [{k: v for k, v in s.items() if k.startswith("ON_TIME") and v} for s in sent] == [{"ON_TIME_1": 20}, {}]
 
 
-def test_the_valve_is_open_for_the_on_time_less_its_delays():
-    bench = Bench(CFG, mock=True)
+def test_the_valve_is_open_for_the_on_time_less_its_delays(cfg):
+    bench = Bench(cfg, mock=True)
     opened = []
     bench.on_step = lambda t: opened.append(bench.plant.valve_open_mask())
     try:
@@ -53,15 +51,15 @@ def test_the_valve_is_open_for_the_on_time_less_its_delays():
     assert np.all(mask & ~0b10 == 0)  # no other valve ever opened
     runs = np.diff(np.concatenate(([0], (mask >> 1) & 1, [0])))
     durations = (np.flatnonzero(runs == -1) - np.flatnonzero(runs == 1)) * 1e-3
-    th = CFG.thrusters
+    th = cfg.thrusters
     assert durations == pytest.approx([0.020 + th.close_delay - th.open_delay] * 3, abs=1e-3)  # ±1 ms
     assert doc["repeat"] == 3 and len(doc["commands"]) == 4
 
 
-def test_valves_sweep_sees_each_valve_alone():
+def test_valves_sweep_sees_each_valve_alone(cfg):
     lines = _run(["valves", "sweep", "--ms", "30", "--pause", "0", "--mock", "--json"]).splitlines()
     docs = [json.loads(x) for x in lines]
-    assert [d["valve"] for d in docs] == [v.name for v in CFG.thrusters.valve]
+    assert [d["valve"] for d in docs] == [v.name for v in cfg.thrusters.valve]
     assert [d["seen_open_mask"] for d in docs] == [1 << i for i in range(8)] and all(d["ok"] for d in docs)
 
 
@@ -79,11 +77,11 @@ def test_valve_commands_refuse_bad_input_in_one_line():
     assert "not a multiple of thrusters.resolution (1 ms)" in " ".join(out.split())
 
 
-def test_imu_watch_gives_rate_temperature_status_and_the_bias_at_rest():
+def test_imu_watch_gives_rate_temperature_status_and_the_bias_at_rest(cfg):
     doc = json.loads(_run(["imu", "watch", "--seconds", "2", "--mock", "--json"]))
-    assert doc["rate_hz"] == pytest.approx(CFG.imu.rate, rel=0.01) and doc["sequence_gaps"] == 0
+    assert doc["rate_hz"] == pytest.approx(cfg.imu.rate, rel=0.01) and doc["sequence_gaps"] == 0
     assert doc["temperature_c"] == [25.0, 25.0] and doc["status_bits"] == []
-    assert doc["noise_density_deg"] == pytest.approx(CFG.imu.noise_density_deg, rel=0.15)
+    assert doc["noise_density_deg"] == pytest.approx(cfg.imu.noise_density_deg, rel=0.15)
     # the mean at rest is within a few standard errors of the mock's bias (≤ a few °/h)
     assert abs(doc["bias_deg_h"]) < 4 * doc["bias_stderr_deg_h"] + 5.0
 

@@ -18,7 +18,7 @@ from testbed.backends.hardware import HardwareIO
 from testbed.backends.mock import BusIO
 from testbed.canproto.dbc import load_dbc
 from testbed.cli.main import app
-from testbed.config import default_config, load_config
+from testbed.config import load_config
 from testbed.control.modulation import SigmaDeltaModulator
 from testbed.loop.dry_run import ClosedValves, JointTrajectory, dry_loop
 from testbed.messages import ValveCommand
@@ -27,7 +27,6 @@ from testbed.mission.sim import RunOptions, make_plant
 
 RUNNER = CliRunner()
 DEFAULT = resources.files("testbed").joinpath("data/default.toml").read_text()
-CFG = default_config()
 
 
 def _run(tmp_path, *args: str):
@@ -78,12 +77,12 @@ def test_a_bad_joint_trajectory_is_one_line_naming_file_and_line(tmp_path, text,
     assert f"--joints {traj}: {where}" in line
 
 
-def test_closed_valves_send_zero_on_times_and_count_the_burns_asked():
-    closed = ClosedValves(SigmaDeltaModulator(CFG))
-    n = len(CFG.thrusters.valve)
+def test_closed_valves_send_zero_on_times_and_count_the_burns_asked(cfg):
+    closed = ClosedValves(SigmaDeltaModulator(cfg))
+    n = len(cfg.thrusters.valve)
     for k in range(10):
-        cmd = closed.update(k * CFG.thrusters.pwm_period, np.full(n, 0.5))
-        assert np.all(cmd.on_times == 0.0) and cmd.period == CFG.thrusters.pwm_period
+        cmd = closed.update(k * cfg.thrusters.pwm_period, np.full(n, 0.5))
+        assert np.all(cmd.on_times == 0.0) and cmd.period == cfg.thrusters.pwm_period
     assert closed.asked == 10  # half a newton on every valve: a burn every period, none sent
     closed.update(1.0, np.zeros(n))
     assert closed.asked == 10
@@ -114,17 +113,17 @@ def test_the_hardware_backend_with_the_valves_closed_puts_zero_on_times_on_the_w
         sniffer.shutdown()
 
 
-def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_closed(tmp_path):
+def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_closed(cfg, tmp_path):
     """The dry loop on the mock's drives (the bus in lockstep): the joints, as the mock's truth
     has them, follow the offsets; every VALVE_CMD on the CAN log is closed; the base stays put."""
     traj_path = tmp_path / "traj.csv"
     traj_path.write_text("t,theta1,theta2,theta1p,theta2p\n0,0,0,0,0\n0.6,0.05,-0.05,0.03,-0.03\n"
                          "1.2,0.05,-0.05,0.03,-0.03\n")
     traj = JointTrajectory.from_csv(traj_path)
-    scen = load_scenario("default", CFG)
-    plant = make_plant(CFG, scen, RunOptions(seed=1, io="bus", estimator="truth"))
+    scen = load_scenario("default", cfg)
+    plant = make_plant(cfg, scen, RunOptions(seed=1, io="bus", estimator="truth"))
     log = tmp_path / "dry.log"
-    io = BusIO(CFG, plant, seed=1, can_log=log)
+    io = BusIO(cfg, plant, seed=1, can_log=log)
     base0 = plant.truth().q[4:].copy()
     samples = []
     advance = io.advance
@@ -135,7 +134,7 @@ def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_c
 
     io.advance = sampled
     try:
-        end = dry_loop(CFG, io, "joints_only", 0.0, trajectory=traj)
+        end = dry_loop(cfg, io, "joints_only", 0.0, trajectory=traj)
     finally:
         io.close()
     assert end.reason == "done", end
@@ -147,7 +146,7 @@ def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_c
     assert all(e < math.radians(2.0) for e in end.max_tracking_error.values()), end.max_tracking_error
     # the base: no thrust; only the arms' reaction moves it (free-floating), a little
     assert np.linalg.norm(plant.truth().q[5:7] - base0[1:3]) < 0.02
-    db = load_dbc(CFG)
+    db = load_dbc(cfg)
     vcmd = db.get_message_by_name("VALVE_CMD")
     n_frames = 0
     for msg in can.LogReader(str(log)):
@@ -158,26 +157,26 @@ def test_joints_only_follows_the_trajectory_on_the_mock_drives_with_the_valves_c
     assert n_frames >= end.valve_commands
 
 
-def test_no_camera_holds_the_drives_and_hears_the_imu_with_the_valves_closed(tmp_path):
+def test_no_camera_holds_the_drives_and_hears_the_imu_with_the_valves_closed(cfg, tmp_path):
     """The bus check on the mock's drives (lockstep): every tick's joint samples, the IMU at
     the rate its frames come, the joints held where they stood, every VALVE_CMD closed."""
-    scen = load_scenario("default", CFG)
-    plant = make_plant(CFG, scen, RunOptions(seed=1, io="bus", estimator="truth"))
+    scen = load_scenario("default", cfg)
+    plant = make_plant(cfg, scen, RunOptions(seed=1, io="bus", estimator="truth"))
     log = tmp_path / "bus.log"
-    io = BusIO(CFG, plant, seed=1, can_log=log)
+    io = BusIO(cfg, plant, seed=1, can_log=log)
     q0 = plant.truth().q[:4].copy()
     try:
-        end = dry_loop(CFG, io, "no_camera", 1.0)
+        end = dry_loop(cfg, io, "no_camera", 1.0)
     finally:
         io.close()
-    assert end.reason == "done" and end.t_run == pytest.approx(1.0, abs=2 / CFG.rates.joint_loop)
+    assert end.reason == "done" and end.t_run == pytest.approx(1.0, abs=2 / cfg.rates.joint_loop)
     assert end.joint_samples == end.ticks and end.max_tracking_error == {}
-    assert end.gyro_rate_hz == pytest.approx(CFG.imu.rate, rel=0.05), end
+    assert end.gyro_rate_hz == pytest.approx(cfg.imu.rate, rel=0.05), end
     assert np.allclose(plant.truth().q[:4], q0, atol=math.radians(0.2))
-    db = load_dbc(CFG)
+    db = load_dbc(cfg)
     vcmd = db.get_message_by_name("VALVE_CMD")
     sent = [m for m in can.LogReader(str(log)) if m.arbitration_id == vcmd.frame_id]
-    assert len(sent) == end.valve_commands >= CFG.rates.valves
+    assert len(sent) == end.valve_commands >= cfg.rates.valves
     assert all(v == 0 for m in sent for k, v in db.decode_message(m.arbitration_id, m.data).items()
                if k.startswith("ON_TIME_"))
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 
 from testbed.backends.mock import BusIO, TruthSource
-from testbed.config import default_config
 from testbed.loop.runtime import RunEnd, Runtime, build_controller
 from testbed.loop.safety import SafetySupervisor, TripReason
 from testbed.mission.scenario import load_scenario
@@ -14,20 +13,18 @@ from testbed.mission.sim import RunOptions, make_plant
 from testbed.model import RobotParams
 from testbed.model.geometry import RobotGeometry
 
-CFG = default_config()
 
-
-def _waiting_run(script: dict[float, object]) -> tuple[Runtime, list[str], RunEnd]:
+def _waiting_run(cfg, script: dict[float, object]) -> tuple[Runtime, list[str], RunEnd]:
     """A run that waits for its start; `script` maps run times to actions on the runtime (each
     called once, between ticks, as the operator's commands are); returns the runtime after the
     run, the replies of the actions that returned one, and how the run ended."""
-    scen = load_scenario("default", CFG)
-    plant = make_plant(CFG, scen, RunOptions(seed=1, io="bus", estimator="truth"))
-    io = BusIO(CFG, plant, seed=1)
-    params = RobotParams.from_config(CFG)
-    geom = RobotGeometry(CFG)
-    rt = Runtime(CFG, io, TruthSource(io), build_controller(CFG, params, np.asarray(scen.target_pose), geom),
-                 SafetySupervisor(CFG, params, geometry=geom), wait_for_start=True)
+    scen = load_scenario("default", cfg)
+    plant = make_plant(cfg, scen, RunOptions(seed=1, io="bus", estimator="truth"))
+    io = BusIO(cfg, plant, seed=1)
+    params = RobotParams.from_config(cfg)
+    geom = RobotGeometry(cfg)
+    rt = Runtime(cfg, io, TruthSource(io), build_controller(cfg, params, np.asarray(scen.target_pose), geom),
+                 SafetySupervisor(cfg, params, geometry=geom), wait_for_start=True)
     todo = sorted(script.items(), key=lambda x: x[0])
     replies: list[str] = []
     advance = io.advance
@@ -63,8 +60,8 @@ def _start(rt: Runtime) -> str:
     return "start accepted"
 
 
-def test_a_drive_fault_while_waiting_is_reset_and_the_mission_can_start():
-    rt, replies, end = _waiting_run({0.5: _fault(False), 0.7: _reset, 1.0: _start,
+def test_a_drive_fault_while_waiting_is_reset_and_the_mission_can_start(cfg):
+    rt, replies, end = _waiting_run(cfg, {0.5: _fault(False), 0.7: _reset, 1.0: _start,
                                      1.6: lambda rt: setattr(rt, "stop_requested", "sigterm")})
     fault = "theta2 (node 2) emcy 0x2310: continuous over-current"
     assert replies == [f"accepted: resetting {fault}", "start accepted"]
@@ -77,8 +74,8 @@ def test_a_drive_fault_while_waiting_is_reset_and_the_mission_can_start():
     assert (end.outcome, end.reason) == ("aborted", "operator_abort") and end.t_end > 1.5
 
 
-def test_a_reset_that_leaves_the_drive_in_fault_is_an_event_naming_it_and_its_emcy():
-    rt, replies, end = _waiting_run({0.5: _fault(True), 0.7: _reset, 1.0: _start,
+def test_a_reset_that_leaves_the_drive_in_fault_is_an_event_naming_it_and_its_emcy(cfg):
+    rt, replies, end = _waiting_run(cfg, {0.5: _fault(True), 0.7: _reset, 1.0: _start,
                                      1.2: lambda rt: setattr(rt, "stop_requested", "sigterm")})
     assert replies[1] == "start refused: safety tripped: drive_fault, stale_joints"
     (e,) = [e for e in rt.events if e.kind == "drive"]
@@ -89,8 +86,8 @@ def test_a_reset_that_leaves_the_drive_in_fault_is_an_event_naming_it_and_its_em
     assert (end.outcome, end.reason) == ("aborted", "startup")
 
 
-def test_a_fault_reset_is_refused_unless_the_run_holds():
-    rt, replies, _ = _waiting_run({0.3: _reset, 0.5: _start, 0.7: _reset,
+def test_a_fault_reset_is_refused_unless_the_run_holds(cfg):
+    rt, replies, _ = _waiting_run(cfg, {0.3: _reset, 0.5: _start, 0.7: _reset,
                                 0.9: lambda rt: setattr(rt, "stop_requested", "sigterm")})
     assert replies == ["refused: no drive fault latched", "start accepted",
                        "refused: a fault reset only while the run holds (runtime is running)"]

@@ -27,7 +27,6 @@ from typer.testing import CliRunner
 from testbed.cli import bridge as _bridge_cli  # noqa: F401  registers the commands
 from testbed.cli.ctl import client_zenoh
 from testbed.cli.main import app
-from testbed.config import default_config
 from testbed.json_payload import encode
 from testbed.loop.safety import SafetySupervisor
 from testbed.messages import (
@@ -64,15 +63,12 @@ from testbed.ui.foxglove_bridge import NO_SCHEMA, NO_TIME, NOT_JSON, NOT_OBJECT,
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 
-CFG = default_config()
-SAFETY = SafetySupervisor(CFG)  # its status before arming: the `safety` payload with no stop
-ROBOT = CFG.robot.name
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 DEADLINE_S = 12.0
 MIN_MESSAGES = 5  # per channel: a stream, not one sample
 
 
-def _payloads(t: float) -> list[tuple[str, dict]]:
+def _payloads(cfg, t: float) -> list[tuple[str, dict]]:
     """One payload of every telemetry schema, on its key, built by the telemetry's builders."""
     q = np.array([1.0, 0.5, 2.0, -0.5, -1.5707963, -0.75, 0.25]) + 1e-3 * t
     st = RobotState(t, q, np.zeros(7), np.array([0.2, 0.0, 1.5707963]), np.zeros(3), False, "truth")
@@ -95,27 +91,27 @@ def _payloads(t: float) -> list[tuple[str, dict]]:
         ("control/errors", errors_payload(t, {"dp1_m": 0.5 - 0.01 * t, "dp2_m": 0.5, "dn_rad": float("nan")})),
         ("health", health_payload(t, "test", "ok", loop_period_s=0.004, loop_max_s=0.005, overruns=0,
                                   checks={"camera_fps": 60.0})),
-        ("safety", safety_payload(replace(SAFETY.status(), t=t))),
+        ("safety", safety_payload(replace(SafetySupervisor(cfg).status(), t=t))),  # before arming: no stop
         ("events", event_payload(Event(t, "phase", "start", {"from": "init", "to": "alignment"}))),
     ]
 
 
-def _expected_topics() -> dict[str, str]:
+def _expected_topics(cfg) -> dict[str, str]:
     out = {}
     for rel, schemas in TOPICS.items():
         for s in schemas:
-            out[f"/testbed/{ROBOT}/{rel}" + (f"/{s.removeprefix('testbed.')}" if len(schemas) > 1 else "")] = s
+            out[f"/testbed/{cfg.robot.name}/{rel}" + (f"/{s.removeprefix('testbed.')}" if len(schemas) > 1 else "")] = s
     return out
 
 
-def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_against_its_schema():
-    expected = _expected_topics()
+def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_against_its_schema(cfg):
+    expected = _expected_topics(cfg, )
     port = free_port()
-    node_zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
+    node_zc = cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
     with open_session(node_zc, log=lambda line: None) as node, \
-            FoxgloveBridge(ROBOT, port=0, log_time="run") as bridge, \
-            open_session(client_zenoh(CFG.zenoh, [loopback(port)]), log=lambda line: None) as client:
-        tel = Telemetry(node, CFG, node="test", rates={k: EVERY for k in TOPICS})
+            FoxgloveBridge(cfg.robot.name, port=0, log_time="run") as bridge, \
+            open_session(client_zenoh(cfg.zenoh, [loopback(port)]), log=lambda line: None) as client:
+        tel = Telemetry(node, cfg, node="test", rates={k: EVERY for k in TOPICS})
         bridge.subscribe(client)
         channels: dict[int, dict] = {}  # advertised, by channel id
         subs: dict[int, int] = {}  # subscription id -> channel id
@@ -130,11 +126,11 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
             while time.monotonic() < deadline:
                 t = 0.02 * n
                 n += 1
-                for rel, p in _payloads(t):
+                for rel, p in _payloads(cfg, t):
                     assert tel.publish(rel, p)
                     sent[(p["schema"], p["t"])] = encode(p)
-                node.put(key(ROBOT, "state"), b"not json {")  # malformed: counted, skipped
-                node.put(key(ROBOT, "control/errors"), b'{"t": 1.0, "errors": {}}')
+                node.put(key(cfg.robot.name, "state"), b"not json {")  # malformed: counted, skipped
+                node.put(key(cfg.robot.name, "control/errors"), b'{"t": 1.0, "errors": {}}')
                 if n % 25 == 0:  # a subscription the server took for an unknown channel (its
                     # advertise raced it, under load) is asked again under a new id
                     quiet = [c for c in channels if channels[c]["topic"] not in got]
@@ -174,9 +170,9 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
     for ch in channels.values():
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
         assert ch["schema"] == schema_text(ch["schemaName"])
-        assert ch["metadata"]["zenoh_key"] == key(ROBOT, ch["topic"].removeprefix(f"/testbed/{ROBOT}/")
-                                                    .removesuffix("/pose_observation")
-                                                    .removesuffix("/grip_points_observation"))
+        rel = ch["topic"].removeprefix(f"/testbed/{cfg.robot.name}/")
+        assert ch["metadata"]["zenoh_key"] == key(cfg.robot.name, rel.removesuffix("/pose_observation")
+                                                  .removesuffix("/grip_points_observation"))
         validators[ch["topic"]] = jsonschema.Draft202012Validator(json.loads(ch["schema"]))
     # every message: valid against its channel's schema, the bytes published, log time = t
     for topic, msgs in got.items():
@@ -194,11 +190,11 @@ def test_a_foxglove_client_gets_every_key_as_a_channel_with_messages_valid_again
     assert stats.errors == 0
 
 
-def test_the_bridge_advertises_nothing_a_client_could_command_with_and_checks_the_origin():
+def test_the_bridge_advertises_nothing_a_client_could_command_with_and_checks_the_origin(cfg):
     from websockets.exceptions import InvalidStatus
 
     refused: list[str] = []
-    with FoxgloveBridge(ROBOT, port=0, allowed_origins=("https://app.foxglove.dev", "http://lab-pc:3000"),
+    with FoxgloveBridge(cfg.robot.name, port=0, allowed_origins=("https://app.foxglove.dev", "http://lab-pc:3000"),
                         on_refused=refused.append) as bridge:
         # no client publishing, services, parameters or anything else: read only
         for origin in (None, "https://app.foxglove.dev", "http://lab-pc:3000"):
@@ -219,24 +215,24 @@ def test_the_bridge_advertises_nothing_a_client_could_command_with_and_checks_th
         assert bridge.gate.upstream[0].startswith("127.")
 
 
-def test_channel_names_and_malformed_payloads_without_network():
-    with FoxgloveBridge(ROBOT, port=0) as b:
-        obs = key(ROBOT, "vision/observations")
-        assert b.topic_for(key(ROBOT, "state"), "testbed.state") == f"/testbed/{ROBOT}/state"
+def test_channel_names_and_malformed_payloads_without_network(cfg):
+    with FoxgloveBridge(cfg.robot.name, port=0) as b:
+        obs = key(cfg.robot.name, "vision/observations")
+        assert b.topic_for(key(cfg.robot.name, "state"), "testbed.state") == f"/testbed/{cfg.robot.name}/state"
         assert b.topic_for(obs, "testbed.grip_points_observation") == f"/{obs}/grip_points_observation"
         # a key outside TOPICS: the first schema seen keeps the plain name, others are suffixed
-        other = key(ROBOT, "vision/results")
+        other = key(cfg.robot.name, "vision/results")
         assert b.topic_for(other, "testbed.vision_result") == f"/{other}"
         assert b.topic_for(other, "testbed.event") == f"/{other}/event"
         assert b.topic_for(other, "testbed.vision_result") == f"/{other}"
         for data in (b"\xff\xfe", b"[1, 2]", b'{"schema": "testbed.nope", "t": 0}', b'{"schema": "testbed.state"}',
                      b'{"schema": "testbed.state", "t": NaN}', b'{"schema": "testbed.state", "t": true}'):
-            assert not b.forward(key(ROBOT, "state"), data)
+            assert not b.forward(key(cfg.robot.name, "state"), data)
         assert b.stats.malformed == {NOT_JSON: 1, NOT_OBJECT: 1, NO_SCHEMA: 1, NO_TIME: 3}
         assert b.channels() == {}
-        assert b.forward(key(ROBOT, "events"), encode(event_payload(Event(1.5, "info", "x"))))
-        assert b.channels() == {f"/testbed/{ROBOT}/events": "testbed.event"}
-        assert b.stats.forwarded == 1 and b.stats.per_channel == {f"/testbed/{ROBOT}/events": 1}
+        assert b.forward(key(cfg.robot.name, "events"), encode(event_payload(Event(1.5, "info", "x"))))
+        assert b.channels() == {f"/testbed/{cfg.robot.name}/events": "testbed.event"}
+        assert b.stats.forwarded == 1 and b.stats.per_channel == {f"/testbed/{cfg.robot.name}/events": 1}
 
 
 def test_cli_a_taken_port_is_one_line_and_exit_2():

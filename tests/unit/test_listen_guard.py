@@ -21,7 +21,7 @@ import testbed.cli.run  # noqa: F401
 import testbed.cli.sim  # noqa: F401
 from testbed.cli import bridge as _bridge  # noqa: F401
 from testbed.cli.main import app
-from testbed.config import default_config, default_toml_text
+from testbed.config import default_toml_text
 from testbed.recording.run_tap import RunTap
 from testbed.telemetry.listen_guard import (
     ListenRefused,
@@ -35,7 +35,6 @@ from testbed.telemetry.listen_guard import (
 )
 from testbed.telemetry.session import free_port, lab_config_path, loopback
 
-CFG = default_config()
 RUNNER = CliRunner()
 LAB = str(lab_config_path())
 
@@ -78,11 +77,11 @@ def test_off_loopback_is_refused_naming_the_safe_option_or_warned_with_insecure_
                        "lab network)")
 
 
-def test_a_node_off_loopback_needs_the_acl_and_a_users_file_of_its_own(tmp_path):
+def test_a_node_off_loopback_needs_the_acl_and_a_users_file_of_its_own(cfg, tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("operator:op-secret\n")
     users.chmod(0o600)
-    zc = CFG.zenoh
+    zc = cfg.zenoh
     assert check_node(zc) is None  # the default: loopback
     with pytest.raises(ListenRefused, match=r"^zenoh endpoint tcp/0\.0\.0\.0:7447 is not on loopback: any host "
                                             r"on the network could command the robot; give the lab config "
@@ -180,6 +179,6 @@ def test_dashboard_and_bridge_off_loopback_exit_2_in_one_line():
         "on a closed lab network")
 
 
-def test_health_says_insecure_listen_when_the_node_listens_so():
-    assert RunTap(CFG, insecure_listen=True).health(0.0)["checks"]["insecure_listen"] is True
-    assert "insecure_listen" not in RunTap(CFG).health(0.0)["checks"]
+def test_health_says_insecure_listen_when_the_node_listens_so(cfg):
+    assert RunTap(cfg, insecure_listen=True).health(0.0)["checks"]["insecure_listen"] is True
+    assert "insecure_listen" not in RunTap(cfg).health(0.0)["checks"]

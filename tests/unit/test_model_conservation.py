@@ -13,30 +13,26 @@ import mujoco
 import numpy as np
 import pytest
 
-from testbed.config import default_config
 from testbed.mocksim import mjcf
 from testbed.mocksim.imperfections import Imperfections
-from testbed.model import DualArmModel, RobotParams
 
-CFG = default_config()
-MODEL = DualArmModel(RobotParams.from_config(CFG))
 TOL = 1e-8
 DURATION = 10.0
 
 
-def _relative_drift(q0, qd0, q1, qd1) -> tuple[float, float, float]:
-    P0, L0 = MODEL.momentum(q0, qd0)
-    P1, L1 = MODEL.momentum(q1, qd1)
-    E0, E1 = MODEL.kinetic_energy(q0, qd0), MODEL.kinetic_energy(q1, qd1)
+def _relative_drift(model, q0, qd0, q1, qd1) -> tuple[float, float, float]:
+    P0, L0 = model.momentum(q0, qd0)
+    P1, L1 = model.momentum(q1, qd1)
+    E0, E1 = model.kinetic_energy(q0, qd0), model.kinetic_energy(q1, qd1)
     return (float(np.linalg.norm(P1 - P0) / np.linalg.norm(P0)), abs(L1 - L0) / abs(L0),
             abs(E1 - E0) / E0)
 
 
-def _rk4_model(q, qd, h, n):
+def _rk4_model(model, q, qd, h, n):
     u = np.zeros(7)
 
     def f(x):
-        return np.concatenate((x[7:], MODEL.forward_dynamics(x[:7], x[7:], u)))
+        return np.concatenate((x[7:], model.forward_dynamics(x[:7], x[7:], u)))
 
     x = np.concatenate((q, qd))
     for _ in range(n):
@@ -55,11 +51,11 @@ def _random_state(rng):
 
 
 @pytest.mark.parametrize("seed", [1, 2])
-def test_model_keeps_momentum_and_energy_over_10s(seed):
+def test_model_keeps_momentum_and_energy_over_10s(model, seed):
     q0, qd0 = _random_state(np.random.default_rng(seed))
     h = 2e-3  # RK4's error is O(h^4): ~1e-12 relative here
-    q1, qd1 = _rk4_model(q0, qd0, h, round(DURATION / h))
-    dP, dL, dE = _relative_drift(q0, qd0, q1, qd1)
+    q1, qd1 = _rk4_model(model, q0, qd0, h, round(DURATION / h))
+    dP, dL, dE = _relative_drift(model, q0, qd0, q1, qd1)
     assert dP < TOL, f"linear momentum drifted {dP:.2e}"
     assert dL < TOL, f"angular momentum drifted {dL:.2e}"
     assert dE < TOL, f"kinetic energy drifted {dE:.2e}"
@@ -78,11 +74,11 @@ def _mujoco_momentum(m, d) -> tuple[np.ndarray, float]:
 
 
 @pytest.mark.parametrize("seed", [3, 4])
-def test_mujoco_mock_keeps_momentum_over_10s(seed):
+def test_mujoco_mock_keeps_momentum_over_10s(cfg, model, seed):
     """The mock's engine, zero tilt and drag: no contact occurs from these states
     (arms spread forward, slow), so nothing but the integrator acts."""
     rng = np.random.default_rng(seed)
-    m = mjcf.build_model(CFG, Imperfections.none())
+    m = mjcf.build_model(cfg, Imperfections.none())
     d = mujoco.MjData(m)
     q0 = np.array([rng.uniform(1.3, 1.7), rng.uniform(-0.3, 0.3), rng.uniform(1.4, 1.8),
                    rng.uniform(-0.3, 0.3), rng.uniform(-math.pi, math.pi), 0.0, 0.0])
@@ -90,7 +86,7 @@ def test_mujoco_mock_keeps_momentum_over_10s(seed):
                           rng.uniform(-0.02, 0.02, 2)))
     mjcf.set_state(m, d, q0, qd0, np.array([1.5, 1.2, 0.0]), np.zeros(3))
     P0, L0 = _mujoco_momentum(m, d)
-    E0 = MODEL.kinetic_energy(q0, qd0)
+    E0 = model.kinetic_energy(q0, qd0)
     touched = 0
     for _ in range(round(DURATION / m.opt.timestep) // 100):
         mujoco.mj_step(m, d, 100)
@@ -100,11 +96,11 @@ def test_mujoco_mock_keeps_momentum_over_10s(seed):
     q1, qd1 = mjcf.robot_q(d)
     dP = float(np.linalg.norm(P1 - P0) / np.linalg.norm(P0))
     dL = abs(L1 - L0) / abs(L0)
-    dE = abs(MODEL.kinetic_energy(q1, qd1) - E0) / E0
+    dE = abs(model.kinetic_energy(q1, qd1) - E0) / E0
     assert dP < TOL, f"linear momentum drifted {dP:.2e}"
     assert dL < TOL, f"angular momentum drifted {dL:.2e}"
     assert dE < TOL, f"kinetic energy drifted {dE:.2e}"
     # MuJoCo's momentum is the model's momentum of the same state.
-    Pm, Lm = MODEL.momentum(q1, qd1)
+    Pm, Lm = model.momentum(q1, qd1)
     np.testing.assert_allclose(P1, Pm, rtol=1e-12, atol=1e-15)
     assert L1 == pytest.approx(Lm, rel=1e-12)
