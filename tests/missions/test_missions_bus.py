@@ -10,32 +10,38 @@ from __future__ import annotations
 import can
 import pytest
 from mission_checks import assert_placed_within_limits, breadth
+from paths import SHORT_MISSION
 
 from testbed.canproto.dbc import load_dbc
-from testbed.config import default_config
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 
-CFG = default_config()
 
-
-# the bus adds nothing case-specific: CI runs case4 (the most maneuvers), the others are breadth
-@pytest.mark.parametrize("case", ["case4"] + breadth("case1", "case2", "case3"))
-def test_builtin_cases_placed_through_the_bus(case):
-    scen = load_scenario(case, CFG)
-    r = run_mission(CFG, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
+def _placed_through_the_bus(cfg, spec: str) -> None:
+    scen = load_scenario(spec, cfg)
+    r = run_mission(cfg, scen, RunOptions(seed=scen.seed, io="bus", estimator="truth", imperfections=True,
                                           model_error=0.1))
     assert r["io"] == "bus"
     assert_placed_within_limits(r)
 
 
+def test_the_short_mission_is_placed_through_the_bus(cfg):
+    _placed_through_the_bus(cfg, str(SHORT_MISSION))
+
+
+# the bus adds nothing case-specific: CI places the short mission's three phases, the cases are breadth
+@pytest.mark.parametrize("case", breadth("case1", "case2", "case3", "case4"))
+def test_builtin_cases_placed_through_the_bus(cfg, case):
+    _placed_through_the_bus(cfg, case)
+
+
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
-def test_can_log_of_a_mission_reads_back_and_decodes(tmp_path, suffix):
+def test_can_log_of_a_mission_reads_back_and_decodes(cfg, tmp_path, suffix):
     path = tmp_path / f"run{suffix}"
-    scen = load_scenario("default", CFG)
-    r = run_mission(CFG, scen, RunOptions(seed=0, io="bus", estimator="truth", can_log=str(path), max_time=3.0))
+    scen = load_scenario("default", cfg)
+    r = run_mission(cfg, scen, RunOptions(seed=0, io="bus", estimator="truth", can_log=str(path), max_time=3.0))
     assert r["can_log"] == str(path) and path.stat().st_size > 0
-    db = load_dbc(CFG)
+    db = load_dbc(cfg)
     dbc_ids = {m.frame_id: m for m in db.messages}
     frames = list(can.LogReader(str(path)))
     assert len(frames) > 3 * 250  # SYNC + PDOs at 250 Hz for 3 s at least
