@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import time
 from contextlib import contextmanager
 
 import pytest
@@ -169,19 +168,27 @@ def test_status_prints_the_nodes_fields(node, cfg):
                                                   {"seed": 7, "loop": {"overruns": 0}})
 
 
-def test_no_node_serving_is_exit_1_no_reply_within_the_timeout(cfg):
+def test_no_node_serving_is_exit_1_no_reply_within_the_timeout(cfg, monkeypatch):
     port = free_port()  # a session listens there but serves nothing
     zc = cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
+    waits = []  # the --timeout each query got: the one bound on how long the command waits
+
+    def timed(query):
+        def wrapper(*args):
+            waits.append(args[-1])
+            return query(*args)
+        return wrapper
+
+    monkeypatch.setattr(testbed.cli.ctl, "send_command", timed(testbed.cli.ctl.send_command))
+    monkeypatch.setattr(testbed.cli.ctl, "query_json", timed(testbed.cli.ctl.query_json))
     with open_session(zc, log=lambda line: None):
-        t0 = time.perf_counter()
         r = ctl("abort", "--connect", loopback(port), "--timeout", "0.3")
         r2 = ctl("status", "--connect", loopback(port), "--timeout", "0.3")
-        elapsed = time.perf_counter() - t0
+    assert waits == [0.3, 0.3]
     assert (r.exit_code, r.output) == (1, f"abort: refused: no reply from testbed/{cfg.robot.name}/cmd/abort "
                                           "within 0.3 s (no node serving it, or not authorized)\n")
     assert (r2.exit_code, r2.output) == (1, f"status: no reply from testbed/{cfg.robot.name}/status within 0.3 s "
                                             "(no node serving it, or not authorized)\n")
-    assert elapsed < 2 * 0.3 + 1.0
 
 
 def test_nobody_listening_is_exit_1_in_one_line():

@@ -13,22 +13,20 @@ from typer.testing import CliRunner
 
 from testbed.cli import bridge as _bridge_cli  # noqa: F401  registers the commands
 from testbed.cli.main import app
-from testbed.config import default_config
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.recording.mcap_file import MAGIC, RecordingError, read_recording
 from testbed.recording.report import DPI, FIGSIZE, SERIES, make_report
 
-CFG = default_config()
 SIM_S = 8.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 W, H = round(FIGSIZE[0] * DPI), round(FIGSIZE[1] * DPI)
 
 
 @pytest.fixture(scope="module")
-def recording(tmp_path_factory):
+def recording(cfg, tmp_path_factory):
     path = tmp_path_factory.mktemp("report") / "r.mcap"
-    res = run_mission(CFG, load_scenario("default", CFG),
+    res = run_mission(cfg, load_scenario("default", cfg),
                       RunOptions(seed=0, estimator="truth", io="bus", max_time=SIM_S, record=str(path)))
     assert res["outcome"] == "timeout"
     return path
@@ -53,7 +51,7 @@ def _chunks(path) -> list[tuple[int, int]]:
     return out
 
 
-def test_report_png_and_summary_match_the_recording(recording, tmp_path):
+def test_report_png_and_summary_match_the_recording(cfg, recording, tmp_path):
     out = tmp_path / "report.png"
     s = make_report(recording, out)
     img = _png(out)
@@ -65,7 +63,7 @@ def test_report_png_and_summary_match_the_recording(recording, tmp_path):
     assert rec.complete and s.truncated is None
     for topic in ("state", "truth", "control/errors", "control/phase", "events"):
         assert s.samples[topic] == rec.counts[topic] > 0, topic
-    assert s.samples["state"] >= SIM_S * CFG.rates.telemetry_state
+    assert s.samples["state"] >= SIM_S * cfg.rates.telemetry_state
     changes, finite, last = [], dict.fromkeys(SERIES, 0), 0.0
     for m in rec.messages(["control/phase", "control/errors", "state"]):  # one pass: it decodes every chunk
         if m.topic == "control/phase":

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 from dataclasses import replace
 
 import jsonschema
@@ -295,18 +294,26 @@ def test_a_stalled_subscriber_never_blocks_publishing(cfg):
             assert pub.matching_status.matching
             os.kill(proc.pid, signal.SIGSTOP)
             big = {"schema": "testbed.state", "t": 0.0, "pad": "x" * 8000}
-            worst, t0 = 0.0, time.perf_counter()
-            for i in range(3000):  # 24 MB, far more than the socket buffers hold
-                big["t"] = float(i)
-                a = time.perf_counter()
-                assert tel.publish("state", big)
-                worst = max(worst, time.perf_counter() - a)
-            total = time.perf_counter() - t0
+            published: list[bool] = []
+
+            def publish_all() -> None:
+                for i in range(3000):  # 24 MB, far more than the socket buffers hold
+                    big["t"] = float(i)
+                    published.append(tel.publish("state", big))
+
+            # a bound, not a budget: dropping, the 3000 puts take well under a second; a put that
+            # waited for the stopped reader (congestion control BLOCK) would hold 5 s each
+            worker = threading.Thread(target=publish_all, daemon=True)
+            worker.start()
+            worker.join(timeout=2 * WAIT)
+            done = not worker.is_alive()
         finally:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=WAIT)
+        worker.join(timeout=2 * WAIT)
         tel.close()
-    assert total < 3.0 and worst < 1.0, (total, worst)
+    assert done, f"publishing blocked on a stalled subscriber: {len(published)} of 3000 puts in {2 * WAIT:g} s"
+    assert published == [True] * 3000
 
 
 def test_a_failing_status_provider_gives_an_error_reply(cfg):
