@@ -32,7 +32,7 @@ from testbed.messages import RobotState
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.recording.mcap_file import Recorder, RecordingError, read_recording
-from testbed.recording.replay import ReplayError, into_mock, load_run, replay, republish
+from testbed.recording.replay import REPLAY_ONLY, ReplayError, into_mock, load_run, replay, republish
 from testbed.telemetry.keys import key
 from testbed.telemetry.payloads import state_payload
 from testbed.telemetry.session import free_port, loopback
@@ -272,14 +272,21 @@ def test_republish_delivers_every_state_in_order(recorded):
             assert time.monotonic() < deadline, "subscriber never connected"
             pub.put(key(robot, "probe"), encode({"t": 0.0}))
             threading_wait(0.02)
-        doc = republish(recorded[0], pub, speed=1000)
+        # paced at real time on a clock of its own: each pause moves it on, none is waited out
+        clock = [0.0]
+        doc = republish(recorded[0], pub, speed=1.0, sleep=lambda s: clock.__setitem__(0, clock[0] + s),
+                        clock=lambda: clock[0])
         deadline = time.monotonic() + WAIT
         while len(states) < len(want) and time.monotonic() < deadline:
             threading_wait(0.01)
         s1.undeclare()
         s2.undeclare()
     assert doc["damage"] is None and doc["messages"] > len(want)
-    assert doc["wall_s"] < 5.0  # 8 s of run time at 1000×: the pacing does not dominate
+    # the last message went out when the run's log time said, a pause's rounding (2 ms) at most early
+    log_s = [ns * 1e-9 for _, ns, _ in read_recording(recorded[0], tolerant=True).raw_messages(
+        [t for t in read_recording(recorded[0]).topics if t not in REPLAY_ONLY])]
+    span = max(log_s) - log_s[0]
+    assert span - 0.002 <= doc["wall_s"] <= span + 1e-9 and span > 0.9 * RUN_TIME
     assert states == want
 
 
