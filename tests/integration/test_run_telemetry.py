@@ -16,7 +16,7 @@ import threading
 import zenoh
 from zenoh_nodes import eventually, status_when_ready
 
-from testbed.config import default_config, with_overrides
+from testbed.config import with_overrides
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.telemetry.client import query_json, send_command
@@ -24,8 +24,6 @@ from testbed.telemetry.commands import accept
 from testbed.telemetry.keys import TOPICS, topic_rates
 from testbed.telemetry.session import free_port, lab_config_path, loopback, open_session
 
-CFG = default_config()
-ROBOT = CFG.robot.name
 SIM_S = 6.0  # s of mission, full stack: start-up, alignment under way
 MISSION_WAIT = 120.0  # s: bound of a wait on a mission's start-up (a loaded machine), normally ~1 s
 
@@ -43,10 +41,10 @@ def connect_when_listening(zc) -> zenoh.Session:
     return s
 
 
-def status_when(s: zenoh.Session, pred) -> dict | None:
+def status_when(cfg, s: zenoh.Session, pred) -> dict | None:
     """The node's first status for which pred holds (queried to a deadline, not a count of tries)."""
     def probe():
-        st = query_json(s, ROBOT, "status", timeout=0.5)
+        st = query_json(s, cfg.robot.name, "status", timeout=0.5)
         return st if st is not None and pred(st) else None
     return eventually(probe, MISSION_WAIT)
 
@@ -100,17 +98,17 @@ _SUBSCRIBER = textwrap.dedent("""
 """)
 
 
-def _connected(port: int, **zenoh):
-    return with_overrides(CFG, zenoh={"listen": [], "connect": [loopback(port)], **zenoh})
+def _connected(cfg, port: int, **zenoh):
+    return with_overrides(cfg, zenoh={"listen": [], "connect": [loopback(port)], **zenoh})
 
 
-def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_schema():
+def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_schema(cfg):
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-c", _SUBSCRIBER, loopback(port), ROBOT],
+    proc = subprocess.Popen([sys.executable, "-c", _SUBSCRIBER, loopback(port), cfg.robot.name],
                             stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"
-        res = run_mission(_connected(port), load_scenario("default", CFG),
+        res = run_mission(_connected(cfg, port), load_scenario("default", cfg),
                           RunOptions(seed=0, max_time=SIM_S, telemetry=True))
         out, _ = proc.communicate(timeout=60)
     finally:
@@ -120,9 +118,9 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
     got = json.loads(out.splitlines()[-1])
     assert res["outcome"] == "timeout"
     assert got["bad"] == []
-    stats = {k.removeprefix(f"testbed/{ROBOT}/"): v for k, v in got["stats"].items()}
+    stats = {k.removeprefix(f"testbed/{cfg.robot.name}/"): v for k, v in got["stats"].items()}
     assert set(stats) == set(TOPICS)  # every key of docs/architecture.md §6, the mock's truth included
-    rates = topic_rates(CFG)
+    rates = topic_rates(cfg)
     for rel, st in stats.items():
         assert set(st["schemas"]) <= set(TOPICS[rel])
         rate = rates[rel]
@@ -143,25 +141,25 @@ def test_a_running_mission_publishes_every_key_at_its_rate_valid_against_its_sch
     assert [a for a in got["alive"] if a[0].endswith("alive/runtime")][-1][1] == "SampleKind.DELETE"
 
 
-def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_command(lab_users):
+def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_command(cfg, lab_users):
     port = free_port()
-    node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": [], "acl_file": str(lab_config_path())})
+    node = with_overrides(cfg, zenoh={"listen": [loopback(port)], "connect": [], "acl_file": str(lab_config_path())})
     replies: dict[str, object] = {}
 
     def client(user: str, password: str):
-        zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client",
+        zc = cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client",
                                           "user": user, "password": password})
         return connect_when_listening(zc)
 
     def operator() -> None:
         # waits on the node's status, then: a viewer tries to abort and re-target, the operator e-stops
         with client("viewer", "view-secret") as viewer, client("operator", "op-secret") as op:
-            replies["status"] = status_when(viewer, lambda st: st["state"] == "running" and st["t"] > 2.0)
-            status_when_ready(op, ROBOT)
-            replies["viewer_abort"] = send_command(viewer, ROBOT, "abort", {"reason": "viewer"}, timeout=0.5)
-            replies["viewer_target"] = send_command(viewer, ROBOT, "target", {"x": 0, "y": 0, "theta": 0},
+            replies["status"] = status_when(cfg, viewer, lambda st: st["state"] == "running" and st["t"] > 2.0)
+            status_when_ready(op, cfg.robot.name)
+            replies["viewer_abort"] = send_command(viewer, cfg.robot.name, "abort", {"reason": "viewer"}, timeout=0.5)
+            replies["viewer_target"] = send_command(viewer, cfg.robot.name, "target", {"x": 0, "y": 0, "theta": 0},
                                                     timeout=0.5)
-            replies["estop"] = send_command(op, ROBOT, "estop", {"reason": "test"}, timeout=5)
+            replies["estop"] = send_command(op, cfg.robot.name, "estop", {"reason": "test"}, timeout=5)
 
     th = threading.Thread(target=operator, daemon=True)
     original = open_session
@@ -174,7 +172,7 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     sim.open_session, saved = node_session, sim.open_session
     try:
         th.start()
-        res = run_mission(node, load_scenario("default", CFG),
+        res = run_mission(node, load_scenario("default", cfg),
                           RunOptions(seed=0, estimator="truth", io="bus", max_time=120.0, telemetry=True))
     finally:
         sim.open_session = saved
@@ -188,12 +186,12 @@ def test_operator_estop_stops_a_running_mission_within_one_tick_a_viewer_cannot_
     assert trip, res["safety_trips"]
     (cmd,) = [c for c in res["operator_commands"] if c["command"] == "estop"]
     assert cmd["t"] >= replies["status"]["t"]
-    dt = 1.0 / CFG.rates.joint_loop
+    dt = 1.0 / cfg.rates.joint_loop
     assert 0 < trip[0]["t_detect"] - cmd["t"] <= dt + 1e-9  # acted on at the next tick
     assert [c["command"] for c in res["operator_commands"]] == ["estop"]  # the viewer's never arrived
 
 
-def test_remote_vision_results_keep_their_capture_time_and_frame():
+def test_remote_vision_results_keep_their_capture_time_and_frame(cfg):
     import numpy as np
 
     from testbed.backends.remote_vision import RESULTS, RemoteVision
@@ -204,8 +202,8 @@ def test_remote_vision_results_keep_their_capture_time_and_frame():
     from testbed.telemetry.payloads import vision_result_payload
 
     port = free_port()
-    zc = CFG.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
-    client = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]})
+    zc = cfg.zenoh.model_copy(update={"listen": [loopback(port)], "connect": []})
+    client = cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)]})
     cov = np.diag([1e-8, 2e-8, 3e-8])
     sent = [VisionResult(7, 1.234567891, "cam", [], [PoseObservation(1.234567891, "base", np.array([0.1, 0.2, 0.3]),
                                                                      cov, 4),
@@ -213,8 +211,8 @@ def test_remote_vision_results_keep_their_capture_time_and_frame():
                                                                       cov, 2)]),
             VisionResult(8, 1.251234567, "cam", [], [], "no markers")]
     with open_session(zc, log=lambda line: None) as runtime_s, open_session(client, log=lambda line: None) as cam_s:
-        remote = RemoteVision(runtime_s, ROBOT)
-        pub = cam_s.declare_publisher(key(ROBOT, RESULTS))
+        remote = RemoteVision(runtime_s, cfg.robot.name)
+        pub = cam_s.declare_publisher(key(cfg.robot.name, RESULTS))
         got: list = []
 
         def publish_and_take():  # until the subscription is routed (ms on loopback)
@@ -235,24 +233,24 @@ def test_remote_vision_results_keep_their_capture_time_and_frame():
     assert remote.malformed == 1  # counted, skipped, never raised
 
 
-def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
+def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command(cfg):
     port = free_port()
-    node = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
+    node = with_overrides(cfg, zenoh={"listen": [loopback(port)], "connect": []})
     replies: dict[str, object] = {}
-    client_zc = CFG.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client"})
+    client_zc = cfg.zenoh.model_copy(update={"listen": [], "connect": [loopback(port)], "mode": "client"})
 
     def operator() -> None:
         with connect_when_listening(client_zc) as s:
-            replies["waiting"] = status_when(s, lambda st: st["state"] == "waiting")
-            replies["bad_target"] = send_command(s, ROBOT, "target", {"x": 50.0, "y": 0.0, "theta": 0.0})
-            replies["target"] = send_command(s, ROBOT, "target", {"x": 1.2, "y": 0.9, "theta": 0.5})
-            replies["start"] = send_command(s, ROBOT, "start")
-            replies["start_again"] = send_command(s, ROBOT, "start")
-            replies["running"] = query_json(s, ROBOT, "status")
+            replies["waiting"] = status_when(cfg, s, lambda st: st["state"] == "waiting")
+            replies["bad_target"] = send_command(s, cfg.robot.name, "target", {"x": 50.0, "y": 0.0, "theta": 0.0})
+            replies["target"] = send_command(s, cfg.robot.name, "target", {"x": 1.2, "y": 0.9, "theta": 0.5})
+            replies["start"] = send_command(s, cfg.robot.name, "start")
+            replies["start_again"] = send_command(s, cfg.robot.name, "start")
+            replies["running"] = query_json(s, cfg.robot.name, "status")
 
     th = threading.Thread(target=operator, daemon=True)
     th.start()
-    res = run_mission(node, load_scenario("default", CFG),
+    res = run_mission(node, load_scenario("default", cfg),
                       RunOptions(seed=0, estimator="truth", io="bus", max_time=2.0, telemetry=True,
                                  wait_for_start=True))
     th.join(timeout=30)
@@ -267,7 +265,7 @@ def test_a_waiting_run_takes_a_target_then_starts_on_the_operators_command():
     assert res["outcome"] == "timeout"  # it ran its 2 s after the start
 
 
-def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit():
+def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit(cfg):
     """The mock's frames to a `testbed vision --source zenoh --publish` process and its results
     back: the EKF, the controller and the mission are exactly those of the local run."""
     port = free_port()
@@ -275,16 +273,16 @@ def test_sim_with_remote_vision_in_another_process_is_the_local_run_bit_for_bit(
                              "--connect", loopback(port)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     try:
-        cfg = with_overrides(CFG, zenoh={"listen": [loopback(port)], "connect": []})
+        node_cfg = with_overrides(cfg, zenoh={"listen": [loopback(port)], "connect": []})
         opts = RunOptions(seed=0, max_time=3.0)
-        remote = run_mission(cfg, load_scenario("default", CFG), RunOptions(seed=0, max_time=3.0, vision="remote"))
+        remote = run_mission(node_cfg, load_scenario("default", cfg), RunOptions(seed=0, max_time=3.0, vision="remote"))
         _, err = node.communicate(timeout=60)  # the node ends when the sim's camera goes away
     finally:
         if node.poll() is None:
             node.kill()
             node.wait()
     assert node.returncode == 0, err
-    local = run_mission(CFG, load_scenario("default", CFG), opts)
+    local = run_mission(cfg, load_scenario("default", cfg), opts)
     assert remote["estimator_health"]["accepted"]["vision_base"] > 100
     for k in ("estimation_error", "estimation_consistency", "estimator_health", "phases", "fuel_Ns"):
         assert remote[k] == local[k], k
