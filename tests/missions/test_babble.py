@@ -9,21 +9,19 @@ from dataclasses import replace
 import pytest
 
 from testbed.campaigns.fault_matrix import evaluate, expectations
-from testbed.config import default_config
 from testbed.mission.scenario import Fault, load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 
-CFG = default_config()
 RUN_S = 4.0
 
 
 @pytest.fixture(scope="module")
-def runs():
+def runs(cfg):
     """The same full-stack start of the default mission, without and with 2 s of babble."""
-    base = load_scenario("default", CFG)
+    base = load_scenario("default", cfg)
     babble = replace(base, faults=(Fault("babble", t=1.5, params={"duration": 2.0}),))
-    return (run_mission(CFG, base, RunOptions(seed=1, max_time=RUN_S)),
-            run_mission(CFG, babble, RunOptions(seed=1, max_time=RUN_S)))
+    return (run_mission(cfg, base, RunOptions(seed=1, max_time=RUN_S)),
+            run_mission(cfg, babble, RunOptions(seed=1, max_time=RUN_S)))
 
 
 def test_every_babbled_frame_is_refused_counted_and_named(runs):
@@ -59,18 +57,18 @@ def test_nothing_is_lost_and_nothing_trips(runs):
     assert loud["estimator_health"]["accepted"] == quiet["estimator_health"]["accepted"]
 
 
-def test_the_fault_matrix_row_of_a_babble_rides_through(runs):
+def test_the_fault_matrix_row_of_a_babble_rides_through(cfg, runs):
     _, loud = runs
-    exp = expectations(CFG)["babble"]
+    exp = expectations(cfg)["babble"]
     assert exp.reason is None
-    row = evaluate("babble", "alignment", exp, CFG, loud)
+    row = evaluate("babble", "alignment", exp, cfg, loud)
     assert row.passed, row.problems
     assert row.refused == f"{loud['can']['bad_total']} / {loud['can']['bad_total']}" and row.safe
     short = loud | {"can": loud["can"] | {"bad_total": loud["can"]["bad_total"] - 3}}
-    assert evaluate("babble", "alignment", exp, CFG, short).problems == [
+    assert evaluate("babble", "alignment", exp, cfg, short).problems == [
         f"{loud['can']['bad_total'] - 3} bad frames counted, the mock sent {loud['can']['bad_total']}"]
     trip = {"reason": "stale_gyro", "t_detect": 2.0, "t_safe": 2.0, "time_to_safe_s": 0.0, "braking": False}
     tripped = loud | {"safety_trips": [trip], "outcome": "aborted", "reason": "stale_gyro"}
-    assert evaluate("babble", "alignment", exp, CFG, tripped).problems == [
+    assert evaluate("babble", "alignment", exp, cfg, tripped).problems == [
         "tripped on a fault to ride through: stale_gyro at 2.000 s",
         "outcome aborted (stale_gyro), expected the mission to go on"]
