@@ -51,7 +51,7 @@ from testbed.model.frames import body_to_table, rot, wrap
 # tests/integration/test_vision_pipeline.py); a lab re-measures it on its own camera (the
 # spread of the poses of static markers). The effective σ is what reaches the
 # pose: it leaves out error modes that only scale a marker about its centre.
-CORNER_SIGMA_PX = 0.0164
+CORNER_SIGMA_PX = 0.0159
 CORNER_SIGMA_EXPONENT = 0.75
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
 

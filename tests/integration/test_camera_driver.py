@@ -163,7 +163,7 @@ def test_clamped_settings_show_the_value_asked_and_the_value_got():
 
 def test_the_registry_names_every_backend_and_infers_specs(tmp_path):
     # the drivers' five and the mock's, which the composition layer (testbed.backends) registers
-    assert set(BACKENDS) == {"opencv", "genicam", "video", "images", "mock"}
+    assert set(BACKENDS) == {"opencv", "genicam", "video", "images", "playback", "mock"}
     (tmp_path / "frames").mkdir()
     assert [parse_spec(s) for s in ("0", "/dev/video2", "a ! appsink", "genicam:2131", "mock", "mock:board",
                                     str(tmp_path / "frames"), "x.png", "clip.mp4", "opencv:3")] == [

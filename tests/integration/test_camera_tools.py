@@ -40,9 +40,15 @@ def test_snapshots_then_calibration_reproduce_the_mock_camera(cfg, tmp_path):
     assert size == truth.size
     assert abs(K[0, 0] / truth.K[0, 0] - 1) < 0.005 and abs(K[1, 1] / truth.K[1, 1] - 1) < 0.005
     R, t = read_extrinsics(tmp_path / "extrinsics.json")
-    position_error = np.linalg.norm(-R.T @ t - truth.center)
+    error = -R.T @ t - truth.center
     angle_error = math.degrees(math.acos(min(1.0, (np.trace(R @ truth.R.T) - 1) / 2)))
-    assert position_error < 1e-3 and angle_error < 0.05
+    assert np.linalg.norm(error[:2]) < 1e-3 and angle_error < 0.05
+    # Seen from above, height and focal length trade against each other: the table's pose is
+    # exact given the intrinsics when the height is off by the focal length's own relative error
+    # (48 noisy board views leave fx a few 0.01 % off, i.e. about 1-2 mm of 3.2 m).
+    height = truth.center[2]  # above the table's markers
+    assert abs(error[2] / height - (K[0, 0] / truth.K[0, 0] - 1)) < 2e-4, (error, K[0, 0] / truth.K[0, 0] - 1)
+    assert abs(K[0, 0] / truth.K[0, 0] - 1) < 1e-3
 
 
 def test_the_printable_board_is_the_one_calibrate_intrinsics_detects_at_scale(tmp_path):
