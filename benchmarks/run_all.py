@@ -242,14 +242,18 @@ def bench_can(s: dict) -> list[Row]:
 
     rows = []
     for mode in (Mode.CST, Mode.CSP):
-        runs = [bench_can.run_driver(s["seconds"], mode) for _ in range(s["repeats"])]
-        best = min(runs, key=lambda r: r["driver_us"])
-        tx = int(round(best["tx_per_cycle"]))
-        base = min(bench_can.run_baseline(s["seconds"], best["rx_per_cycle"], tx) for _ in range(s["repeats"]))
-        rows.append(Row("CAN", f"driver per 250 Hz cycle, {mode.name}", best["driver_us"], "µs",
-                        "raw python-can, same frames", base, "of a 4000 µs cycle"))
+        runs: dict[str, list[dict]] = {c: [] for c in bench_can.CHANNELS}
+        for _ in range(s["repeats"]):  # the two channels alternate: both see the same load
+            for c in bench_can.CHANNELS:
+                runs[c].append(bench_can.run_path(s["seconds"], mode, c))
+        best = {c: min(rs, key=lambda r: r["total_us"]) for c, rs in runs.items()}
+        lo, vi = best["lockstep"], best["virtual"]
+        rows.append(Row("CAN", f"CAN path per 250 Hz tick (master + mock), {mode.name}", lo["total_us"], "µs",
+                        "python-can stock virtual bus, same frames", vi["total_us"], "of a 4000 µs cycle"))
+        rows.append(Row("CAN", f"master per tick, {mode.name}", lo["driver_us"], "µs",
+                        "python-can stock virtual bus", vi["driver_us"]))
         if mode is Mode.CST:
-            rows.append(Row("CAN", "bus load at 1 Mbit/s, CST", 100 * best["load"], "%",
+            rows.append(Row("CAN", "bus load at 1 Mbit/s, CST", 100 * lo["load"], "%",
                             "analytic schedule (worst-case stuffing)", 100 * bench_can.analytic_load()))
     return rows
 
