@@ -12,7 +12,7 @@ from testbed.backends.mock import TruthIO, TruthSource
 from testbed.config import default_config, default_toml_text
 from testbed.loop.runtime import RunEnd, Runtime, RuntimeState, build_controller
 from testbed.loop.safety import SafetySupervisor
-from testbed.messages import ValveCommand
+from testbed.messages import JointCommand, JointMode, ValveCommand
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, make_plant
 from testbed.model import RobotParams
@@ -25,6 +25,11 @@ class _RecordingIO(TruthIO):
     def __init__(self, cfg, plant):
         super().__init__(cfg, plant)
         self.valves: list[ValveCommand] = []
+        self.joint_commands: list[JointCommand] = []
+
+    def send_joint(self, cmd: JointCommand) -> None:
+        self.joint_commands.append(cmd)
+        super().send_joint(cmd)
 
     def send_valves(self, cmd: ValveCommand) -> None:
         self.valves.append(cmd)
@@ -58,7 +63,7 @@ def test_a_stop_request_ends_the_mission_with_valves_closed_and_drives_holding()
     assert 5.0 <= end.t_end <= 5.0 + 2 * rt.dt
     assert end.t_stop >= end.t_end + 1.0  # the settle time was observed
     assert np.all(io.valves[-1].on_times == 0.0)
-    assert io._hold is not None  # the last joint command was HOLD
+    assert io.joint_commands[-1].mode is JointMode.HOLD
 
 
 def _timing_with_clocks(wall_step: float, cpu_step: float) -> tuple[RunEnd, dict]:
