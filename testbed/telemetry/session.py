@@ -4,7 +4,9 @@ when a listen port is taken; loopback endpoints for tests."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import os
 import socket
 import sys
 from collections.abc import Callable
@@ -25,11 +27,42 @@ def lab_config_path() -> Path:
     return Path(str(resources.files("testbed") / "data" / LAB_CONFIG))
 
 
+_EPHEMERAL = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_PORT_FLOOR = 10000  # below the registered services most machines run
+_next_port = itertools.count()
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(_EPHEMERAL.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default range starts here
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 free right now (for tests and Monte Carlo workers)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 free right now (for tests and Monte Carlo workers).
+
+    Chosen below the kernel's ephemeral range: a port the kernel hands out for bind(0) is
+    also what it gives the next outgoing connection, so between this call and the node's
+    bind another process's client socket could take it. Each process starts at its own
+    offset (from its pid) and walks the range, so parallel test workers rarely meet.
+    """
+    low = _ephemeral_low()
+    if low - _PORT_FLOOR < 1000:  # no room below the ephemeral range here: the kernel's choice
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+    span = low - _PORT_FLOOR
+    start = os.getpid() * 7919
+    for _ in range(span):
+        port = _PORT_FLOOR + (start + 13 * next(_next_port)) % span
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise OSError(f"no free TCP port on 127.0.0.1 in {_PORT_FLOOR}-{low - 1}")
 
 
 def loopback(port: int) -> str:
