@@ -30,9 +30,10 @@ def test_an_unknown_backend_is_refused_with_the_known_names():
 def test_the_mock_camera_is_registered_by_the_composition_layer_not_the_drivers():
     assert cameras.BACKENDS["mock"] == ("testbed.mocksim.camera_source", "MockCameraSource")
     drivers_table = subprocess.run(
-        [sys.executable, "-c", "import testbed.drivers.cameras as c; print(sorted(c.BACKENDS))"],
-        capture_output=True, text=True, check=True).stdout
-    assert drivers_table.strip() == "['genicam', 'images', 'opencv', 'playback', 'video']"
+        [sys.executable, "-c", "import testbed.drivers.cameras as c; print(' '.join(sorted(c.BACKENDS)))"],
+        capture_output=True, text=True, check=True).stdout.split()
+    # the drivers' own backends, whatever their number (a new one is a module and a table line)
+    assert "mock" not in drivers_table and {"opencv", "genicam", "images"} <= set(drivers_table), drivers_table
 
 
 HARDWARE_RUN = """
