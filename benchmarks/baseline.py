@@ -4,13 +4,19 @@
 at git revision `rev` into a temporary package and imports `module` from it. Relative
 imports inside the folder resolve to the old copies; absolute ones (`testbed.config`,
 `testbed.model`, ...) to today's code, so only the folder's own code is the old one.
+
+`stage_revision(rev)` stages a whole revision instead, for the benchmarks that run an old
+revision's CLI beside today's (bench_revision.py, profile_fullstack.py).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import types
 from pathlib import Path
@@ -54,3 +60,47 @@ def revision(rev: str) -> str:
                               text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return rev
+
+
+# The subsystem folders pyproject's package-dir maps into the `testbed` package.
+SUBSYSTEMS = ("drivers", "estimation", "control", "mocksim")
+
+
+def stage_revision(rev: str) -> Path:
+    """The whole code of git revision `rev` in its installed layout (`testbed/` with the
+    subsystem folders inside, as pyproject's package-dir maps them), in a temporary folder:
+    `command_at(folder, ...)` runs its CLI. Raises RuntimeError naming the revision when git
+    cannot give it."""
+    where = Path(tempfile.mkdtemp(prefix=f"testbed-{rev}-"))
+    src = where / "src"
+    src.mkdir()
+    try:
+        archive = subprocess.run(["git", "archive", rev], cwd=ROOT, capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(src)], input=archive, check=True)
+    except (OSError, subprocess.CalledProcessError) as e:
+        raise RuntimeError(f"baseline: git cannot give revision {rev!r} in {ROOT}: "
+                           f"{getattr(e, 'stderr', b'').decode(errors='replace') or e}".strip()) from None
+    shutil.copytree(src / "testbed", where / "testbed")
+    for name in SUBSYSTEMS:
+        shutil.copytree(src / name, where / "testbed" / name)
+    return where
+
+
+def command_at(staged: Path | None, *args: str) -> list[str]:
+    """The command line of `testbed ARGS...` on a staged revision's code (None: today's),
+    with this interpreter and its installed libraries. `-S` keeps the site folder's editable
+    finder, which maps `testbed` to today's checkout, out; the libraries come from PYTHONPATH
+    (`environment_at`)."""
+    run = "import sys; from testbed.cli.main import main; sys.argv[0] = 'testbed'; main()"
+    if staged is None:
+        return [sys.executable, "-c", run, *args]
+    return [sys.executable, "-S", "-c", run, *args]
+
+
+def environment_at(staged: Path | None) -> dict[str, str]:
+    """The environment for `command_at(staged, ...)`: the staged code first, then this
+    interpreter's site-packages."""
+    env = dict(os.environ)
+    if staged is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(staged), sysconfig.get_paths()["purelib"]])
+    return env

@@ -18,6 +18,9 @@ higher is better). The `target` column quotes the issue's target where it names 
 A benchmark that fails is reported in the table (and results.json) and the others still run.
 Writes `--out` (default benchmarks/results.json): figures, baselines, ratios, settings, and
 the machine (nproc, CPU model, python version, date, git revision).
+
+`revision` runs today's full stack beside an earlier revision's (bench_revision.py: the
+revision the speed work started from, staged whole), one core each, in the same minute.
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ DEFAULT = {
     "can": {"seconds": 10.0, "repeats": 3},
     "telemetry": {"ticks": 5000, "repeats": 3, "samples": 2000},
     "replay": {"minutes": 3.0, "speed": 50.0},
+    "revision": {"rev": "acd252a", "max_time": 60.0},
 }
 QUICK = {
     "model": {"n": 500},
@@ -94,6 +98,7 @@ QUICK = {
     "can": {"seconds": 2.0, "repeats": 1},
     "telemetry": {"ticks": 1000, "repeats": 1, "samples": 300},
     "replay": {"minutes": 0.25, "speed": 50.0},
+    "revision": {"rev": "acd252a", "max_time": 60.0},  # the two runs side by side: ~1 min
 }
 
 
@@ -288,10 +293,26 @@ def bench_replay(s: dict) -> list[Row]:
     ]
 
 
+def bench_revision(s: dict) -> list[Row]:
+    import bench_revision
+
+    m = bench_revision.measure(s["rev"], "default", s["max_time"])
+    today, before = m["today"], m["before"]
+    _progress(f"today {today['realtime_factor']:.2f}×, {m['revision']} {before['realtime_factor']:.2f}× "
+              f"({today['sim_s']:.1f} s simulated each, side by side, one core each)")
+    what = f"default mission {s['max_time']:g} s, one core"
+    return [
+        Row("full stack", f"real-time factor, {what}", today["realtime_factor"], "×",
+            f"revision {m['revision']}, same minute", before["realtime_factor"], "≥ 5× (goal 10×)"),
+        Row("full stack", f"process CPU, {what}", today["cpu_s"], "s", f"revision {m['revision']}, same minute",
+            before["cpu_s"]),
+    ]
+
+
 BENCHES: dict[str, Callable[[dict], list[Row]]] = {
     "model": bench_model, "allocation": bench_allocation, "ekf": bench_ekf, "loop": bench_loop,
     "vision": bench_vision, "render": bench_render, "mock": bench_mock, "can": bench_can,
-    "telemetry": bench_telemetry, "replay": bench_replay,
+    "telemetry": bench_telemetry, "replay": bench_replay, "revision": bench_revision,
 }
 
 
