@@ -14,10 +14,12 @@ the other processes on a shared machine do not count; each call's figure is
 its fastest of `--repeats` replays.
 
 Baseline, measured in the same run on the same streams: the estimation/ekf*.py
-of git revision `--baseline` (default: the commit before the per-tick cuts),
-imported beside today's (benchmarks/baseline.py), stepped in lockstep with it
+and the dynamic model (testbed/model/dynamics.py) of git revision `--baseline`
+(default: the commit before the latest per-tick cuts), imported beside today's
+(benchmarks/baseline.py), stepped in lockstep with it
 (which goes first alternates tick by tick). The two filters' states are
-compared too (they differ only by floating-point rounding). Also printed: a
+compared too (bit for bit where the arithmetic is the same, else the largest
+difference). Also printed: a
 plain filterpy KalmanFilter of the same size (23 states, 8 measurements, constant
 F, one predict and one update per tick), the floor of any filterpy-based filter.
 
@@ -46,7 +48,7 @@ from testbed.messages import (
 from testbed.mocksim.imperfections import Imperfections
 from testbed.mocksim.plant import MockPlant
 
-BASELINE = "acd252a86ff4a86589a27ed1cb327b0e1713cc00"  # main before the per-tick cuts
+BASELINE = "c88b4aa25899bc285f26d22a589516eea8c12fdb"  # main before the second round of per-tick cuts
 CALLS = ("predict", "joints", "gyro", "vision")
 
 BASE_COV = np.diag([3e-5 ** 2, 3e-5 ** 2, math.radians(0.003) ** 2])
@@ -169,7 +171,11 @@ def time_calls(ekfs: list, streams) -> tuple[list[dict[str, np.ndarray]], list[n
 def compare(cfg, streams, baseline: str, repeats: int) -> dict:
     """Today's MissionEKF and the baseline revision's on the same streams, in lockstep,
     `repeats` times; per call kind the fastest of the repeats, tick by tick."""
-    classes = {"new": MissionEKF, "baseline": import_at(baseline, "estimation", "ekf").MissionEKF}
+    old = import_at(baseline, "estimation", "ekf")
+    # The baseline filter on the baseline's dynamic model too (its M and bias are half its predict).
+    old_core = import_at(baseline, "estimation", "ekf_core")
+    old_core.DualArmModel = import_at(baseline, "testbed/model", "dynamics").DualArmModel
+    classes = {"new": MissionEKF, "baseline": old.MissionEKF}
     best: dict[str, dict[str, np.ndarray]] = {}
     states = {}
     for _ in range(repeats):

@@ -174,7 +174,7 @@ def pose_model(rows: list[int]) -> Callable:
 
 def _finite(*arrays) -> bool:
     # A NaN or inf anywhere makes the sum non-finite (one reduction per array).
-    return all(math.isfinite(float(np.sum(a))) for a in arrays)
+    return all(math.isfinite(float(a.sum())) for a in arrays)
 
 
 class VisionFloor:

@@ -10,7 +10,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.model import DualArmModel, RobotParams
@@ -55,12 +54,12 @@ def _attach_template() -> np.ndarray:
 _ATTACH = _attach_template()
 
 
-class _Kalman(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear state prediction supplied by the caller."""
+@dataclass
+class FilterState:
+    """The estimate and its covariance (replaced, not edited in place, by the steps)."""
 
-    def predict_x(self, u=0):
-        # filterpy's documented extension point: the caller computed f(x, u).
-        self.x = u
+    x: np.ndarray
+    P: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -85,8 +84,8 @@ class Grasp:
 class FilterCore:
     """x (23, layout in ekf_models), P and their time t; `propagate(t)` through the dynamics.
 
-    filterpy's ExtendedKalmanFilter (`kf`) holds x and P and propagates P with the F and
-    Q set per step; the measurement updates apply their correction with `correct`.
+    `kf` holds x and P; `propagate` steps them (P⁺ = F P Fᵀ + Q), the measurement updates
+    apply their correction with `correct`.
     """
 
     def __init__(self, cfg: TestbedConfig, params: RobotParams, tuning: EkfTuning):
@@ -106,9 +105,7 @@ class FilterCore:
         self.reset()
 
     def reset(self) -> None:
-        self.kf = _Kalman(NX, 1)
-        self.kf.x = np.zeros(NX)
-        self.kf.P = np.eye(NX)
+        self.kf = FilterState(np.zeros(NX), np.eye(NX))
         self.t = -math.inf  # time of the estimate (−inf until initialized)
         self.tau = np.zeros(4)  # joint torques applied, N m
         self.grasp: Grasp | None = None
@@ -147,8 +144,7 @@ class FilterCore:
         """q̈, M⁻¹ and the thrust's generalized-force rms (7,) over [ta, tb)."""
         q, qd = x[Q], x[QD]
         model = self.grasp.model if self.grasp else self.model_free
-        M = model.mass_matrix(q)
-        b = model.bias(q, qd)
+        M, b = model.mass_and_bias(q, qd)
         dt = tb - ta
         gen = np.zeros(7)
         self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
@@ -239,8 +235,10 @@ class FilterCore:
         F[X0, TH0], F[Y0, TH0] = c2 * gx, c2 * gy
         F[X0D, TH0], F[Y0D, TH0] = dt * gx, dt * gy
         kf = self.kf
-        kf.F, kf.Q = F, self._process_noise(tm.Qd, Minv, wvar, tm.coef)
-        kf.predict(u=xn)
+        # The products filterpy's EKF predict makes (without its copies of the prior; the
+        # filter no longer imports filterpy, whose import loads scipy.stats: 0.6 s a process).
+        kf.x = xn
+        kf.P = F @ kf.P @ F.T + self._process_noise(tm.Qd, Minv, wvar, tm.coef)
         if self.grasp is not None:
             F = self.attach() @ F
         return F
@@ -265,8 +263,11 @@ class FilterCore:
         Qc = (Minv * Sq) @ Minv
         Qd = Qt.copy()
         # The (q, q̇) block, the state's first 14 entries: [[Qc dt³/3, Qc dt²/2],
-        # [Qc dt²/2, Qc dt]] in one product.
-        Qd[:14, :14] = np.multiply.outer(coef, Qc).transpose(0, 2, 1, 3).reshape(14, 14)
+        # [Qc dt²/2, Qc dt]] (white acceleration over the step).
+        (h3, h2), (_, dt) = coef.tolist()
+        Qd[:7, :7] = Qc * h3
+        Qd[:7, 7:14] = Qd[7:14, :7] = Qc * h2
+        Qd[7:14, 7:14] = Qc * dt
         return Qd
 
     # -- grasp ----------------------------------------------------------------

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from .ekf_linalg import inverse, solve
 from .ekf_models import TH0, X0, Y0
@@ -86,7 +86,9 @@ class Supervision:
 
     def __init__(self, tuning: EkfTuning):
         self.tuning = tuning
-        self.gate = {k: float(chi2.ppf(tuning.gate_probability, k)) for k in range(1, 9)}
+        # The χ² quantile as scipy.stats.chi2.ppf computes it (2 P⁻¹(k/2, p)), without
+        # importing scipy.stats (about 0.6 s of every process start).
+        self.gate = {k: 2.0 * float(gammaincinv(k / 2, tuning.gate_probability)) for k in range(1, 9)}
         self.max_rejects = dict(tuning.max_consecutive_rejects)
         self.reset()
 

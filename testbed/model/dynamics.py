@@ -85,6 +85,36 @@ class DualArmModel:
         self._masses, self._inertias = masses, inertias
         self._body_rows = [np.flatnonzero(body == b) for b in range(5)]
         self._ang = np.array([g_base, g1, g2, g1p, g2p])  # absolute angle = ang @ q
+        self._pair_form(body)
+
+    def _pair_form(self, body: np.ndarray) -> None:
+        """M and bias as fixed linear maps of a few trigonometric terms.
+
+        W_kl is non-zero only for two terms of one body, and cos(φ_k − φ_k) = 1, sin = 0, so
+        Aᵀ (W ∘ cos(φ_k − φ_l)) A is constant but for the 5 pairs k < l of one body (links 2,
+        1', 2'), each adding cos(φ_k − φ_l) W_kl (a_k a_lᵀ + a_l a_kᵀ); Eᵀ G + Gᵀ E adds
+        w_k (u'_k a_kᵀ + a_k u'_kᵀ) per term. So M = M₀ + [cos Δ_p, sin φ_k, cos φ_k] · T,
+        one product, and likewise the bias: the pair (k, l) gives
+        −W_kl sin(φ_l − φ_k) (a_k φ̇_l² − a_l φ̇_k²), and −Eᵀ Σ w_k φ̇_k² u_k.
+        """
+        A, W, w = self._A, self._W, self._w
+        K = len(w)
+        pk, pl = np.array([(k, l) for k in range(K) for l in range(k + 1, K) if body[k] == body[l]]).T
+        ex, ey = _e(X0), _e(Y0)
+        M0 = self._M_const + np.einsum("k,ki,kj->ij", np.diag(W), A, A)
+        rows = [W[k, l] * (np.outer(A[k], A[l]) + np.outer(A[l], A[k])) for k, l in zip(pk, pl, strict=True)]
+        rows += [-w[k] * (np.outer(ex, A[k]) + np.outer(A[k], ex)) for k in range(K)]  # × sin φ_k
+        rows += [w[k] * (np.outer(ey, A[k]) + np.outer(A[k], ey)) for k in range(K)]  # × cos φ_k
+        self._M0 = M0.ravel()
+        self._TM = np.array([r.ravel() for r in rows])  # (P + 2K, 49)
+        # cs = (cos φ, sin φ): cos Δ = c_k c_l + s_k s_l, sin(φ_l − φ_k) = c_k s_l − s_k c_l
+        # from the products cs[gk] * cs[gl] of one gather each.
+        self._gk = np.concatenate((pk, pk + K, pk, pk + K))
+        self._gl = np.concatenate((pl, pl + K, pl + K, pl))
+        self._pk, self._pl, self._np = pk, pl, len(pk)
+        wp = W[pk, pl]
+        self._TB = np.vstack((-wp[:, None] * A[pk], wp[:, None] * A[pl],
+                              -w[:, None] * ex, -w[:, None] * ey))  # (2P + 2K, 7)
 
     # -- dynamics -------------------------------------------------------------
     def _trig(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,24 +124,34 @@ class DualArmModel:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """Symmetric positive-definite M(q), 7×7, coordinates of docs/architecture.md §3."""
         c, s = self._trig(np.asarray(q, dtype=float))
-        C = np.outer(c, c) + np.outer(s, s)
-        M = self._M_const + self._A.T @ (self._W * C) @ self._A
-        G = np.stack((-s * self._w, c * self._w)) @ self._A  # (2, 7)
-        M[X0:, :] += G
-        M[:, X0:] += G.T
-        return M
+        return self._mass(c, s, self._pairs(c, s)[0])
 
     def bias(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis and centrifugal terms: M q̈ + bias = Q(u)."""
-        q = np.asarray(q, dtype=float)
-        c, s = self._trig(q)
-        phid2 = (self._A @ np.asarray(qd, dtype=float)) ** 2
-        S = np.outer(c, s) - np.outer(s, c)  # S_lk = sin(φ_k − φ_l)
-        b = -(self._A.T @ ((self._W * S) @ phid2))
-        wp = self._w * phid2
-        b[X0] -= wp @ c
-        b[Y0] -= wp @ s
-        return b
+        c, s = self._trig(np.asarray(q, dtype=float))
+        return self._bias(c, s, self._pairs(c, s)[1], np.asarray(qd, dtype=float))
+
+    def mass_and_bias(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M(q), bias(q, q̇)) with the terms' sines and cosines evaluated once, the same
+        bits as `mass_matrix` and `bias`."""
+        c, s = self._trig(np.asarray(q, dtype=float))
+        cos_d, sin_d = self._pairs(c, s)
+        return self._mass(c, s, cos_d), self._bias(c, s, sin_d, np.asarray(qd, dtype=float))
+
+    def _pairs(self, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """cos(φ_k − φ_l) and sin(φ_l − φ_k) of the pairs (see `_pair_form`)."""
+        cs = np.concatenate((c, s))
+        prod = cs[self._gk] * cs[self._gl]
+        n = self._np
+        return prod[:n] + prod[n:2 * n], prod[2 * n:3 * n] - prod[3 * n:]
+
+    def _mass(self, c: np.ndarray, s: np.ndarray, cos_d: np.ndarray) -> np.ndarray:
+        return (self._M0 + np.concatenate((cos_d, s, c)) @ self._TM).reshape(N, N)
+
+    def _bias(self, c: np.ndarray, s: np.ndarray, sin_d: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        phid2 = (self._A @ qd) ** 2
+        return np.concatenate((sin_d * phid2[self._pl], sin_d * phid2[self._pk], c * phid2,
+                               s * phid2)) @ self._TB
 
     def force_map(self, q: np.ndarray) -> np.ndarray:
         """B(q) with Q = B u for u = (τ1, τ2, τ1', τ2', τc, fcx, fcy).
