@@ -238,15 +238,17 @@ class FilterCore:
         # The products filterpy's EKF predict makes (without its copies of the prior; the
         # filter no longer imports filterpy, whose import loads scipy.stats: 0.6 s a process).
         kf.x = xn
-        kf.P = F @ kf.P @ F.T + self._process_noise(tm.Qd, Minv, wvar, tm.coef)
+        P = F @ kf.P @ F.T + tm.Qd
+        P[:14, :14] += self._process_noise(Minv, wvar, tm.coef)
+        kf.P = P
         if self.grasp is not None:
             F = self.attach() @ F
         return F
 
-    def _process_noise(self, Qt: np.ndarray, Minv: np.ndarray, wvar: np.ndarray,
-                       coef: np.ndarray) -> np.ndarray:
-        """Q of a step: generalized-force noise through M⁻¹ (white over the step), the thrust
-        scatter with its correlation time, on top of the step's constant part Qt."""
+    def _process_noise(self, Minv: np.ndarray, wvar: np.ndarray, coef: np.ndarray) -> np.ndarray:
+        """Q's (q, q̇) block of a step (the step's constant part, `StepTemplate.Qd`, is zero
+        there): generalized-force noise through M⁻¹ (white over the step) and the thrust
+        scatter with its correlation time."""
         tn = self.tuning
         Sq = self._Sq.copy()
         # Near zero speed the dry friction is anywhere in ±friction (stiction): its full range.
@@ -261,14 +263,9 @@ class FilterCore:
         if tn.model_uncertainty > 0:
             Sq += (tn.model_uncertainty * self._inertial) ** 2 * tn.model_correlation
         Qc = (Minv * Sq) @ Minv
-        Qd = Qt.copy()
-        # The (q, q̇) block, the state's first 14 entries: [[Qc dt³/3, Qc dt²/2],
-        # [Qc dt²/2, Qc dt]] (white acceleration over the step).
-        (h3, h2), (_, dt) = coef.tolist()
-        Qd[:7, :7] = Qc * h3
-        Qd[:7, 7:14] = Qd[7:14, :7] = Qc * h2
-        Qd[7:14, 7:14] = Qc * dt
-        return Qd
+        # [[Qc dt³/3, Qc dt²/2], [Qc dt²/2, Qc dt]] (white acceleration over the step): the
+        # Kronecker product coef ⊗ Qc, one broadcast product, its (2, 7, 2, 7) layout read as 14×14.
+        return (coef[:, None, :, None] * Qc[None, :, None, :]).reshape(14, 14)
 
     # -- grasp ----------------------------------------------------------------
     def attach(self) -> np.ndarray:
