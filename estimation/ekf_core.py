@@ -150,7 +150,7 @@ class FilterCore:
         self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
         gen[:4] = self.tau - self._friction * self._tanh_q
         open_t = self.valves.open_time(ta, tb)
-        if open_t.any():
+        if open_t is not self.valves.closed and open_t.any():  # (most steps: no command open)
             frac = open_t * (1.0 / dt)
             W = self.valves.wrench
             wb = W @ frac  # mean body wrench (fx, fy, moment about O) over the step

@@ -86,7 +86,7 @@ class ValveSchedule:
         self.keep = float(keep)
         # [t, coil_off (n,), open_start (n,), open_end (n,), earliest start, latest end]
         self._cmds: list[list] = []
-        self._zeros = np.zeros(self.n)
+        self.closed = np.zeros(self.n)  # `open_time` when no command's window meets the interval
 
     def reset(self) -> None:
         self._cmds = []
@@ -137,7 +137,7 @@ class ValveSchedule:
                 continue  # nothing open in this command's windows then (the usual case)
             o = np.clip(np.minimum(e, tb) - np.maximum(s, ta), 0.0, None)
             out = o if out is None else out + o
-        return self._zeros if out is None else out
+        return self.closed if out is None else out
 
 
 def _span(start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
