@@ -10,7 +10,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.model import DualArmModel, RobotParams
@@ -55,12 +54,12 @@ def _attach_template() -> np.ndarray:
 _ATTACH = _attach_template()
 
 
-class _Kalman(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear state prediction supplied by the caller."""
+@dataclass
+class FilterState:
+    """The estimate and its covariance (replaced, not edited in place, by the steps)."""
 
-    def predict_x(self, u=0):
-        # filterpy's documented extension point: the caller computed f(x, u).
-        self.x = u
+    x: np.ndarray
+    P: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -85,8 +84,8 @@ class Grasp:
 class FilterCore:
     """x (23, layout in ekf_models), P and their time t; `propagate(t)` through the dynamics.
 
-    filterpy's ExtendedKalmanFilter (`kf`) holds x and P and propagates P with the F and
-    Q set per step; the measurement updates apply their correction with `correct`.
+    `kf` holds x and P; `propagate` steps them (P⁺ = F P Fᵀ + Q), the measurement updates
+    apply their correction with `correct`.
     """
 
     def __init__(self, cfg: TestbedConfig, params: RobotParams, tuning: EkfTuning):
@@ -106,9 +105,7 @@ class FilterCore:
         self.reset()
 
     def reset(self) -> None:
-        self.kf = _Kalman(NX, 1)
-        self.kf.x = np.zeros(NX)
-        self.kf.P = np.eye(NX)
+        self.kf = FilterState(np.zeros(NX), np.eye(NX))
         self.t = -math.inf  # time of the estimate (−inf until initialized)
         self.tau = np.zeros(4)  # joint torques applied, N m
         self.grasp: Grasp | None = None
@@ -147,14 +144,13 @@ class FilterCore:
         """q̈, M⁻¹ and the thrust's generalized-force rms (7,) over [ta, tb)."""
         q, qd = x[Q], x[QD]
         model = self.grasp.model if self.grasp else self.model_free
-        M = model.mass_matrix(q)
-        b = model.bias(q, qd)
+        M, b = model.mass_and_bias(q, qd)
         dt = tb - ta
         gen = np.zeros(7)
         self._tanh_q = np.tanh(qd[:4] / self.tuning.friction_rate)
         gen[:4] = self.tau - self._friction * self._tanh_q
         open_t = self.valves.open_time(ta, tb)
-        if open_t.any():
+        if open_t is not self.valves.closed and open_t.any():  # (most steps: no command open)
             frac = open_t * (1.0 / dt)
             W = self.valves.wrench
             wb = W @ frac  # mean body wrench (fx, fy, moment about O) over the step
@@ -239,16 +235,20 @@ class FilterCore:
         F[X0, TH0], F[Y0, TH0] = c2 * gx, c2 * gy
         F[X0D, TH0], F[Y0D, TH0] = dt * gx, dt * gy
         kf = self.kf
-        kf.F, kf.Q = F, self._process_noise(tm.Qd, Minv, wvar, tm.coef)
-        kf.predict(u=xn)
+        # The products filterpy's EKF predict makes (without its copies of the prior; the
+        # filter no longer imports filterpy, whose import loads scipy.stats: 0.6 s a process).
+        kf.x = xn
+        P = F @ kf.P @ F.T + tm.Qd
+        P[:14, :14] += self._process_noise(Minv, wvar, tm.coef)
+        kf.P = P
         if self.grasp is not None:
             F = self.attach() @ F
         return F
 
-    def _process_noise(self, Qt: np.ndarray, Minv: np.ndarray, wvar: np.ndarray,
-                       coef: np.ndarray) -> np.ndarray:
-        """Q of a step: generalized-force noise through M⁻¹ (white over the step), the thrust
-        scatter with its correlation time, on top of the step's constant part Qt."""
+    def _process_noise(self, Minv: np.ndarray, wvar: np.ndarray, coef: np.ndarray) -> np.ndarray:
+        """Q's (q, q̇) block of a step (the step's constant part, `StepTemplate.Qd`, is zero
+        there): generalized-force noise through M⁻¹ (white over the step) and the thrust
+        scatter with its correlation time."""
         tn = self.tuning
         Sq = self._Sq.copy()
         # Near zero speed the dry friction is anywhere in ±friction (stiction): its full range.
@@ -263,11 +263,9 @@ class FilterCore:
         if tn.model_uncertainty > 0:
             Sq += (tn.model_uncertainty * self._inertial) ** 2 * tn.model_correlation
         Qc = (Minv * Sq) @ Minv
-        Qd = Qt.copy()
-        # The (q, q̇) block, the state's first 14 entries: [[Qc dt³/3, Qc dt²/2],
-        # [Qc dt²/2, Qc dt]] in one product.
-        Qd[:14, :14] = np.multiply.outer(coef, Qc).transpose(0, 2, 1, 3).reshape(14, 14)
-        return Qd
+        # [[Qc dt³/3, Qc dt²/2], [Qc dt²/2, Qc dt]] (white acceleration over the step): the
+        # Kronecker product coef ⊗ Qc, one broadcast product, its (2, 7, 2, 7) layout read as 14×14.
+        return (coef[:, None, :, None] * Qc[None, :, None, :]).reshape(14, 14)
 
     # -- grasp ----------------------------------------------------------------
     def attach(self) -> np.ndarray:
