@@ -3,7 +3,9 @@
 `import_at(rev, folder, module)` copies the `.py` files of a repository folder as they were
 at git revision `rev` into a temporary package and imports `module` from it. Relative
 imports inside the folder resolve to the old copies; absolute ones (`testbed.config`,
-`testbed.model`, ...) to today's code, so only the folder's own code is the old one.
+`testbed.model`, ...) to today's code, so only the folder's own code is the old one; with
+`package` (the folder's import name, e.g. "testbed.estimation") its absolute imports of its
+own modules resolve to the old copies too.
 """
 
 from __future__ import annotations
@@ -16,15 +18,15 @@ import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-_made: dict[tuple[str, str], str] = {}
+_made: dict[tuple[str, str, str | None], str] = {}
 
 
-def import_at(rev: str, folder: str, module: str) -> types.ModuleType:
+def import_at(rev: str, folder: str, module: str, package: str | None = None) -> types.ModuleType:
     """`folder/module.py` as of git revision `rev` (its folder's files at that revision).
 
     Raises RuntimeError naming the revision when git cannot give it (no repository, an
     unknown revision)."""
-    key = (rev, folder)
+    key = (rev, folder, package)
     pkg = _made.get(key)
     if pkg is None:
         try:
@@ -41,6 +43,8 @@ def import_at(rev: str, folder: str, module: str) -> types.ModuleType:
             if name.endswith(".py") and name != "__init__.py":
                 src = subprocess.run(["git", "show", f"{rev}:{folder}/{name}"], cwd=ROOT,
                                      capture_output=True, check=True).stdout
+                if package:
+                    src = src.replace(f"{package}.".encode(), f"{pkg}.".encode())
                 (where / name).write_bytes(src)
         sys.path.insert(0, str(where.parent))
         _made[key] = pkg

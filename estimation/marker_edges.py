@@ -14,15 +14,25 @@ middle 60 % from intensity profiles across it: the edge position is where a
 step with the same area would be (d* = a - ∫ n(d) dd over [-a, a], n the
 profile normalized between ink and paper), which is unbiased for any
 symmetric blur and linear in the noise. The profiles are re-centred on the
-edge a few times (the profiles of all markers sampled in one pass each), the
-edge points undistorted (lines stay lines), a line fitted to each edge and
-adjacent lines intersected; the corners are distorted back into image pixels.
+edge a few times, the edge points undistorted (lines stay lines), a line
+fitted to each edge and adjacent lines intersected; the corners are
+distorted back into image pixels.
+
+Sampling (`Patches`): the pixels round the markers of a frame (each marker's
+corners' box widened by the profiles' reach) are copied once into one small
+float32 image, and every pass samples all profiles of all markers with one
+`cv2.remap` on it: bilinear in float arithmetic on a float image (on the 8-bit
+image it would round the values to whole grey levels; OpenCV ≥ 5 interpolates
+float images exactly, where 4.x rounded the weights to 1/32 px), one call in
+place of a dozen array operations per pass.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from testbed.estimation.camera_model import undistort
@@ -36,46 +46,42 @@ _REACH = 0.6  # half-length of a profile, in cells (less than the one-cell borde
 _INTRUSION = 0.25
 _MIN_CONTRAST = 10.0  # grey levels between an edge's ink and paper
 _GRID = (_SAMPLES - 1) // 2  # sample steps per reach a
-_ACROSS = np.linspace(-1.0, 1.0, _SAMPLES, dtype=np.float32)  # (m,) across an edge, in reaches
+_ACROSS = np.linspace(-1.0, 1.0, _SAMPLES)[:, None]  # (m, 1) across an edge, in reaches
 # A profile's samples (m,) to its inner end (the mean of its first two), its outer end (its
 # last two) and its trapezoid sum on equal steps (Σ v - (v_first + v_last) / 2): one product.
 _ENDS = np.zeros((_SAMPLES, 3), np.float32)
 _ENDS[:2, 0] = _ENDS[-2:, 1] = 0.5
 _ENDS[:, 2] = 1.0
 _ENDS[[0, -1], 2] = 0.5
-_ALONG = np.linspace(0.2, 0.8, _PROFILES, dtype=np.float32)[:, None]  # (k, 1) along each edge
+_ALONG = np.linspace(0.2, 0.8, _PROFILES)[:, None]  # (k, 1) along each edge
 _NEXT = np.array([1, 2, 3, 0])  # corner i's edge runs to corner i+1
 _PREV = np.array([3, 0, 1, 2])
+_EDGE = 1.001  # points stay this far (px) inside the far border: their right neighbour exists
 
 
-def bilinear(gray: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Grey values (float32) at sub-pixel points x, y (float32 arrays of one shape, 0 <= x <=
-    w - 1.001 and likewise y: the caller keeps the points on the image)."""
-    w = gray.shape[1]
-    flat = np.ascontiguousarray(gray).reshape(-1)
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = x - x0, y - y0
-    i = (y0 * w + x0).astype(np.intp)
-    # The four neighbours through views of the image shifted by 1, w and w + 1 pixels.
-    g00, g01 = flat.take(i).astype(np.float32), flat[1:].take(i).astype(np.float32)
-    g10, g11 = flat[w:].take(i).astype(np.float32), flat[w + 1:].take(i).astype(np.float32)
-    top = g00 + (g01 - g00) * fx
-    return top + (g10 + (g11 - g10) * fx - top) * fy
+class Patches:
+    """The pixels round M markers (boxes lo..hi (M, 2) of the image, clipped to it) stacked in one
+    float32 image; points are sampled there by `sample`, bilinear, with one `cv2.remap`."""
 
+    def __init__(self, gray: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+        h, w = gray.shape[:2]
+        boxes, rows = [], [0]
+        for lx, ly, hx, hy in np.column_stack((lo, hi)).tolist():
+            if not math.isfinite(lx + ly + hx + hy):
+                lx = ly = hx = hy = 0.0
+            x0, y0 = min(max(math.floor(lx), 0), w - 1), min(max(math.floor(ly), 0), h - 1)
+            x1, y1 = max(min(math.ceil(hx) + 2, w), x0 + 1), max(min(math.ceil(hy) + 2, h), y0 + 1)
+            boxes.append((x0, y0, x1, y1))
+            rows.append(rows[-1] + y1 - y0)
+        self.image = np.zeros((rows[-1], max(b[2] - b[0] for b in boxes)), np.float32)
+        for (x0, y0, x1, y1), r in zip(boxes, rows, strict=False):
+            self.image[r:r + y1 - y0, :x1 - x0] = gray[y0:y1, x0:x1]
+        # An image point x + i y of marker k is at (x - x0) + i (y - y0 + rows[k]) in the stack.
+        self.offset = np.array([complex(b[0], b[1] - r) for b, r in zip(boxes, rows, strict=False)])
 
-def _sample(gray: np.ndarray, x: np.ndarray, y: np.ndarray, fits: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Grey values at points (M, ...) and, per marker, whether all its points are on the image.
-
-    `fits` (M,) says which markers lie well inside the image (no point can be off it);
-    only when some do not are the points clipped and checked one by one.
-    """
-    if fits.all():
-        return bilinear(gray, x, y), fits
-    h, w = gray.shape
-    xc, yc = np.clip(x, 0.0, w - 1.001), np.clip(y, 0.0, h - 1.001)
-    on = ((xc == x) & (yc == y)).reshape(len(x), -1).all(axis=1)
-    return bilinear(gray, xc, yc), on
+    def sample(self, z: np.ndarray) -> np.ndarray:
+        """Grey values (float32, z's shape) at stack points z (2-D complex, x + i y)."""
+        return cv2.remap(self.image, z.real.astype(np.float32), z.imag.astype(np.float32), cv2.INTER_LINEAR)
 
 
 @dataclass(frozen=True)
@@ -87,88 +93,100 @@ class EdgeFit:
     clear: np.ndarray  # (M,) ok, and no profile crosses anything but ink and paper
     ink: np.ndarray  # (M,) grey level of the black border
     paper: np.ndarray  # (M,) grey level of the quiet zone
+    patches: Patches | None = None  # the pixels sampled (for `read_bits` at the new corners)
 
 
 @dataclass(frozen=True)
 class _Profiles:
-    """Where the profiles of M markers lie: start points on each edge and the outward normals."""
+    """Where the profiles of M markers' E = 4 M edges lie, points as complex numbers x + i y."""
 
     corners: np.ndarray  # (M, 4, 2)
-    base: np.ndarray  # (M, 4, k, 2) float32, points on each edge the profiles cross
-    normal: np.ndarray  # (M, 4, 2) float32, outward unit normal of each edge
+    base: np.ndarray  # (E, k) points on each edge the profiles cross (image pixels)
+    normal: np.ndarray  # (E, 1) outward unit normal of each edge
     reach: np.ndarray  # (M,) half-length a of a profile (px)
     cell: np.ndarray  # (M,) cell size (px)
     ok: np.ndarray  # (M,) sides long enough to refine
 
 
 def _profiles(c: np.ndarray, cells: int) -> _Profiles:
-    e = c[:, _NEXT] - c
-    side = np.hypot(e[..., 0], e[..., 1])  # (M, 4)
+    z = c.view(complex)[..., 0]  # (M, 4)
+    e = z[:, _NEXT] - z
+    side = np.abs(e)
     cell = side.sum(axis=1) / (4 * cells)
-    tdir = e / np.maximum(side, 1e-9)[..., None]
-    normal = np.stack((tdir[..., 1], -tdir[..., 0]), axis=-1)
-    mid = c + 0.5 * e - 0.25 * c.sum(axis=1, keepdims=True)
-    normal *= np.where(np.sum(mid * normal, axis=-1) < 0, -1.0, 1.0)[..., None]  # outward
-    base = (c[:, :, None, :] + _ALONG * e[:, :, None, :]).astype(np.float32)
-    return _Profiles(c, base, normal.astype(np.float32), np.maximum(_REACH * cell, 1.0), cell,
+    normal = -1j * e / np.maximum(side, 1e-9)  # the edge direction turned by -90°
+    mid = z + 0.5 * e - 0.25 * z.sum(axis=1, keepdims=True)
+    normal *= np.where((mid * normal.conj()).real < 0, -1.0, 1.0)  # outward
+    base = z.reshape(-1, 1) + _ALONG.T * e.reshape(-1, 1)
+    return _Profiles(c, base, normal.reshape(-1, 1), np.maximum(_REACH * cell, 1.0), cell,
                      side.min(axis=1) >= 4)
 
 
-def _edge_in_window(ends: np.ndarray, centre: np.ndarray, a: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Edge offsets (M, 4, k) from windows [centre - a, centre + a] across the edges: the
+def _edge_in_window(ends: np.ndarray, centre: np.ndarray, a: np.ndarray, step: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge offsets (E, k) from windows [centre - a, centre + a] across the edges: the
     step-equivalent position centre + a - ∫ n, n the samples normalized between the edge's ink
-    (its windows' inner ends) and paper (outer ends). `ends` (M, 4, k, 3) is each window's
-    `_ENDS` (inner end, outer end, trapezoid sum of the raw samples). Also the edges' ink and
-    contrast (M, 4, 1) and whether every edge of a marker has the contrast to be located (M,)."""
-    levels = ends[..., :2].sum(axis=2) / _PROFILES  # (M, 4, 2): ink, paper per edge
-    ink, contrast = levels[..., 0, None], (levels[..., 1] - levels[..., 0])[..., None]
-    scale = np.where(contrast > 0, contrast, 1.0)
-    area = (a / _GRID) * (ends[..., 2] - (_SAMPLES - 1) * ink) / scale
-    return (np.clip(centre + a - area, -a, a), ink, scale,
-            (contrast[..., 0] >= _MIN_CONTRAST).all(axis=1))
+    (its windows' inner ends) and paper (outer ends), ∫ on the samples' step (E, 1). `ends`
+    (3, E, k) is each window's `_ENDS` (inner end, outer end, trapezoid sum of the raw
+    samples). Also the edges' ink and contrast (E, 1)."""
+    levels = ends[:2].sum(axis=2, keepdims=True) * (1.0 / _PROFILES)  # (2, E, 1): ink, paper
+    ink, contrast = levels[0], levels[1] - levels[0]
+    area = step * (ends[2] - (_SAMPLES - 1) * ink) / np.where(contrast > 0, contrast, 1.0)
+    return np.minimum(np.maximum(centre + a - area, -a), a), ink, contrast
 
 
-def _centre(gray: np.ndarray, pr: _Profiles) -> tuple[np.ndarray, ...]:
-    """Each profile's edge offset along its normal (M, 4, k); its samples' means at the inner
-    and the outer end of its window (M, 4, k); the edges' ink and contrast (M, 4, 1); and which
-    markers were measurable (M,). Each pass samples the profiles over [s - a, s + a] round the
-    last offset s (re-centred on the edge) and locates the edge there."""
-    a = pr.reach.astype(np.float32)[:, None, None]  # (M, 1, 1)
+def _centre(gray: np.ndarray, pr: _Profiles) -> tuple:
+    """Each profile's edge offset along its normal (E, k); its samples' means at the inner
+    and the outer end of its window (E, k); the edges' ink and contrast (E, 1); which
+    markers were measurable (M,); and the patches sampled. Each pass samples the profiles over
+    [s - a, s + a] round the last offset s (re-centred on the edge) and locates the edge there,
+    all profiles of all markers in one `Patches.sample`."""
+    M, (E, k) = len(pr.corners), pr.base.shape
     h, w = gray.shape
     # Every sample lies within 2a of its edge (|s| <= a).
-    lo, hi = pr.corners.min(axis=1) - 2 * pr.reach[:, None] - 1, pr.corners.max(axis=1) + 2 * pr.reach[:, None] + 1
-    fits = (lo >= 0).all(axis=1) & (hi[:, 0] <= w - 1.001) & (hi[:, 1] <= h - 1.001)
-    bx, by = pr.base[..., 0, None], pr.base[..., 1, None]  # (M, 4, k, 1)
-    nx, ny = pr.normal[..., 0, None, None], pr.normal[..., 1, None, None]  # (M, 4, 1, 1)
-    dx, dy = a[..., None] * _ACROSS * nx, a[..., None] * _ACROSS * ny  # (M, 4, 1, m)
-    shift = np.zeros(pr.base.shape[:3], np.float32)
-    ok = pr.ok
+    pad = 2 * pr.reach[:, None] + 1
+    lo, hi = pr.corners.min(axis=1) - pad, pr.corners.max(axis=1) + pad
+    fits = bool(((lo >= 0).all(axis=1) & (hi[:, 0] <= w - _EDGE) & (hi[:, 1] <= h - _EDGE)).all())
+    patches = Patches(gray, lo, hi)
+    off = np.repeat(patches.offset, 4)[:, None]  # (E, 1)
+    a = np.repeat(pr.reach, 4)[:, None]  # (E, 1)
+    # Sample j of profile (e, i) at base + s normal + a t_j normal: (m, E k), the profiles last.
+    base, normal = pr.base - off, pr.normal
+    across = np.repeat(_ACROSS * (a * normal).T, k, axis=1)
+    shift = np.zeros((E, k))
+    on = np.ones(M, bool)
+    contrast = np.full((E, 1), np.inf)
     for _ in range(_ITERATIONS):
-        v, on = _sample(gray, (bx + shift[..., None] * nx) + dx, (by + shift[..., None] * ny) + dy, fits)
-        ends = v @ _ENDS
-        shift, ink, scale, contrasted = _edge_in_window(ends, shift, a)
-        ok = ok & on & contrasted
-    return shift, ends[..., 0], ends[..., 1], ink, scale, ok
+        z = (base + shift * normal).reshape(1, -1) + across
+        if not fits:
+            # Points off the image: clipped onto it, and their markers not measured.
+            o = np.repeat(off, k, axis=1).reshape(1, -1)
+            zi = z + o
+            x, y = np.clip(zi.real, 0.0, w - _EDGE), np.clip(zi.imag, 0.0, h - _EDGE)
+            on &= ((x == zi.real) & (y == zi.imag)).reshape(_SAMPLES, M, -1).all(axis=(0, 2))
+            z = x + 1j * y - o
+        ends = (_ENDS.T @ patches.sample(z)).reshape(3, E, k)
+        shift, ink, con = _edge_in_window(ends, shift, a, a / _GRID)
+        contrast = np.minimum(contrast, con)
+    ok = pr.ok & on & (contrast.reshape(M, 4) >= _MIN_CONTRAST).all(axis=1)
+    return shift, ends[0], ends[1], ink, np.where(con > 0, con, 1.0), ok, patches
 
 
-def _intersect(und: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (M, 4, 2) where the lines fitted to consecutive edges' points (M, 4, k, 2) meet,
-    and whether every pair of lines crossed (M,)."""
-    # Total least squares line per edge: centroid and principal direction
-    # (the angle of the scatter's major axis, ½ atan2(2 Sxy, Sxx - Syy)).
-    cen = und.sum(axis=2) / _PROFILES  # (M, 4, 2)
-    r = und - cen[:, :, None, :]
-    rx, ry = r[..., 0], r[..., 1]
-    phi = 0.5 * np.arctan2(2 * np.sum(rx * ry, axis=2), np.sum(rx * rx - ry * ry, axis=2))
-    ux, uy = np.cos(phi), np.sin(phi)  # (M, 4)
-    # Corner i ends edge i-1 and starts edge i: cen_i + s dir_i = cen_j + t dir_j.
-    vx, vy = ux[:, _PREV], uy[:, _PREV]
-    det = vx * uy - ux * vy
+def _intersect(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (M, 4) where the lines fitted to consecutive edges' points (M, 4, k) meet, and
+    whether every pair of lines crossed (M,). Points as complex numbers x + i y."""
+    # Total least squares line per edge: centroid and principal direction, the angle of the
+    # scatter's major axis ½ arg Σ r² (Σ r² = Sxx - Syy + 2i Sxy), as a unit complex u.
+    cen = z.sum(axis=2) / _PROFILES  # (M, 4)
+    r = z - cen[..., None]
+    u = np.sqrt((r * r).sum(axis=2))
+    u /= np.where(u == 0, 1.0, np.abs(u))
+    # Corner i ends edge i-1 and starts edge i: cen_i + s u_i = cen_j + t u_j, solved with the
+    # cross product a × b = Im(conj(a) b).
+    v = u[:, _PREV].conj()
+    det = (v * u).imag
     crossed = np.abs(det) > 1e-6
-    rhs = cen[:, _PREV] - cen
-    s = (vx * rhs[..., 1] - vy * rhs[..., 0]) / np.where(crossed, det, 1.0)
-    return cen + s[..., None] * np.stack((ux, uy), axis=-1), crossed.all(axis=1)
+    s = (v * (cen[:, _PREV] - cen)).imag / np.where(crossed, det, 1.0)
+    return cen + s * u, crossed.all(axis=1)
 
 
 def edge_fit(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None) -> EdgeFit:
@@ -178,26 +196,29 @@ def edge_fit(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None) -> 
     `camera` (a CameraGeometry) undistorts the edge points before the lines are fitted;
     without it the lines are fitted in image pixels.
     """
-    c = np.asarray(corners, float).reshape(-1, 4, 2)
+    c = np.array(corners, float).reshape(-1, 4, 2)
     M = len(c)
     if M == 0:
         z = np.zeros(0, bool)
         return EdgeFit(c, z, z, np.zeros(0), np.zeros(0))
     pr = _profiles(c, cells)
-    shift, inner, outer, ink, scale, ok = _centre(gray, pr)
+    shift, inner, outer, ink, scale, ok, patches = _centre(gray, pr)
     # Each profile's own ends against its edge's levels (quiet zone and border intact).
-    rel_out = (outer - ink) / scale
-    rel_in = (inner - ink) / scale
-    clear = np.all((rel_out > 1.0 - _INTRUSION) & (rel_in < _INTRUSION), axis=(1, 2))
-    edge = pr.base + shift[..., None] * pr.normal[:, :, None, :]  # (M, 4, k, 2)
-    und = undistort(camera, edge.reshape(-1, 2)).reshape(edge.shape) if camera is not None else edge
-    out, crossed = _intersect(und.astype(float))
+    clear = (((outer - ink) > (1.0 - _INTRUSION) * scale) & ((inner - ink) < _INTRUSION * scale))
+    clear = clear.reshape(M, -1).all(axis=1)
+    edge = (pr.base + shift * pr.normal).reshape(M, 4, -1)  # (M, 4, k)
+    if camera is not None:
+        und = undistort(camera, np.stack((edge.real, edge.imag), axis=-1).reshape(-1, 2))
+        edge = und.view(complex).reshape(edge.shape)
+    out, crossed = _intersect(edge)
+    out = np.stack((out.real, out.imag), axis=-1)
     px = camera.project_normalized(out.reshape(-1, 2)).reshape(M, 4, 2) if camera is not None else out
     dev = px - c
     moved = np.sqrt((dev * dev).sum(axis=2).max(axis=1))
     ok &= crossed & np.isfinite(px).all(axis=(1, 2)) & (moved <= np.maximum(2.0, 0.8 * pr.cell))
-    ink_m = 0.25 * ink[..., 0].sum(axis=1)
-    return EdgeFit(np.where(ok[:, None, None], px, c), ok, clear & ok, ink_m, ink_m + 0.25 * scale[..., 0].sum(axis=1))
+    ink_m = 0.25 * ink.reshape(M, 4).sum(axis=1)
+    return EdgeFit(np.where(ok[:, None, None], px, c), ok, clear & ok, ink_m,
+                   ink_m + 0.25 * scale.reshape(M, 4).sum(axis=1), patches)
 
 
 def refine_edges(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None
@@ -226,10 +247,11 @@ def cell_centres(cells: int) -> np.ndarray:
     return np.column_stack(((1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v))  # TL, TR, BR, BL
 
 
-def read_bits(gray: np.ndarray, corners: np.ndarray, threshold: np.ndarray, weights: np.ndarray
-              ) -> np.ndarray:
-    """The data bits (M, n²) of markers with these corners (M, 4, 2), True where a cell is paper:
-    each cell read at its centre (`weights` from `cell_centres`) against its marker's
-    `threshold` (M,), the middle of its ink and paper. The cells must lie on the image."""
-    pts = weights @ corners  # (M, n², 2)
-    return bilinear(gray, pts[..., 0], pts[..., 1]) > threshold[:, None]
+def read_bits(patches: Patches, which: np.ndarray, corners: np.ndarray, threshold: np.ndarray,
+              weights: np.ndarray) -> np.ndarray:
+    """The data bits (K, n²) of markers `which` (K,) of `patches` with these corners (K, 4, 2),
+    True where a cell is paper: each cell read at its centre (`weights` from `cell_centres`)
+    against its marker's `threshold` (K,), the middle of its ink and paper. The cells lie inside
+    the corners, so within the marker's patch when the corners moved less than the reach."""
+    pts = weights @ corners  # (K, n², 2)
+    return patches.sample(pts[..., 0] + 1j * pts[..., 1] - patches.offset[which][:, None]) > threshold[:, None]

@@ -232,7 +232,8 @@ class MarkerDetector:
         keep = np.flatnonzero(fit.clear)
         if len(keep) == 0:
             return []
-        bits = read_bits(gray, fit.corners[keep], 0.5 * (fit.ink + fit.paper)[keep], self._cell_weights)
+        bits = read_bits(fit.patches, keep, fit.corners[keep], 0.5 * (fit.ink + fit.paper)[keep],
+                         self._cell_weights)
         code = np.array([self._code(live[k][0]) for k in keep])
         good = keep[(bits != code).sum(axis=1) <= self.max_bit_errors]
         return [MarkerDetection(live[k][0], fit.corners[k]) for k in good]
