@@ -1,6 +1,8 @@
-"""Vision pipeline speed and accuracy: the tracked path against plain full-frame detection.
+"""Vision pipeline speed and accuracy: the tracked path against the previous code and against
+plain full-frame detection.
 
     .venv/bin/python benchmarks/bench_vision.py [--frames 300] [--sizes 1280x1024,2048x1536]
+        [--baseline REV]
 
 For each image size, renders one sequence with the mock camera (the robot
 translating at the base speed limit, turning at the rate limit, arms moving;
@@ -8,7 +10,11 @@ noise and blur on), then on ONE core (cv2.setNumThreads(1)) times per frame
 
 - tracking: `VisionPipeline.process` (markers followed from their predicted
   corners, edge refinement, rigid fits and covariances: everything up to the
-  observations), and
+  observations),
+- previous: the same with estimation/ as of git revision `--baseline` (default
+  the commit before the tracked path's cuts, through `baseline.import_at`), the
+  two pipelines taking each frame in turn so the machine's load falls on both
+  alike; their corners and poses are compared frame by frame, and
 - baseline: plain full-frame `cv2.aruco.ArucoDetector.detectMarkers` with
   OpenCV's default parameters (detection only, no poses),
 
@@ -29,6 +35,7 @@ import time
 
 import cv2
 import numpy as np
+from baseline import import_at, revision
 
 from testbed.config import default_config, with_overrides
 from testbed.estimation.markers import MarkerDetection
@@ -36,6 +43,8 @@ from testbed.estimation.vision import VisionPipeline
 from testbed.messages import GripPointsObservation, PoseObservation
 from testbed.mocksim.camera import MockCamera
 from testbed.model import body_to_table, wrap
+
+PREVIOUS = "c88b4aa"  # estimation/ before the tracked path's cuts (one remap per pass, batched fits)
 
 
 def camera_config(width: int, height: int):
@@ -72,7 +81,24 @@ def errors(results, truth, cfg) -> dict:
             "n_base": len(pos), "n_grip": len(gp) // 2}
 
 
-def run(width: int, height: int, n: int) -> dict:
+def agreement(new: list, old: list) -> dict:
+    """The largest differences between two pipelines' results on the same frames: corners (px),
+    poses (m or rad) and covariances (relative); and whether they saw the same markers."""
+    px = pose = cov = 0.0
+    same = True
+    for a, b in zip(new, old, strict=True):
+        ca, cb = {m.id: m.corners for m in a.markers}, {m.id: m.corners for m in b.markers}
+        same &= ca.keys() == cb.keys() and len(a.observations) == len(b.observations)
+        px = max([px] + [float(np.abs(ca[i] - cb[i]).max()) for i in ca.keys() & cb.keys()])
+        for x, y in zip(a.observations, b.observations, strict=False):
+            vx = x.pose if isinstance(x, PoseObservation) else x.points
+            vy = y.pose if isinstance(y, PoseObservation) else y.points
+            pose = max(pose, float(np.abs(vx - vy).max()))
+            cov = max(cov, float(np.abs(x.cov - y.cov).max() / np.abs(y.cov).max()))
+    return {"corners_px": px, "pose": pose, "cov_rel": cov, "same_markers": same}
+
+
+def run(width: int, height: int, n: int, previous: str = PREVIOUS) -> dict:
     cfg = camera_config(width, height)
     cam = MockCamera(cfg, seed=1, drops=False)
     truth = trajectory(cfg, n)
@@ -81,13 +107,19 @@ def run(width: int, height: int, n: int) -> dict:
     render_s = time.perf_counter() - t0
 
     pipe = VisionPipeline(cfg, track=True)
-    lat_t, cpu_t, obs_t = [], [], []
+    old = import_at(previous, "estimation", "vision", package="testbed.estimation").VisionPipeline(cfg, track=True)
+    lat_t, cpu_t, obs_t, cpu_p, res_p = [], [], [], [], []
     for f in frames:
         c0, t0 = time.thread_time(), time.perf_counter()
         r = pipe.process(f)
         lat_t.append(time.perf_counter() - t0)
         cpu_t.append(time.thread_time() - c0)
-        obs_t.append(r.observations)
+        obs_t.append(r)
+        c0 = time.thread_time()
+        res_p.append(old.process(f))
+        cpu_p.append(time.thread_time() - c0)
+    agree = agreement(obs_t, res_p)
+    obs_t = [r.observations for r in obs_t]
 
     plain = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
         getattr(cv2.aruco, cfg.markers.dictionary)))
@@ -107,12 +139,14 @@ def run(width: int, height: int, n: int) -> dict:
     def stats(lat: list[float], cpu: list[float]) -> dict:
         wall, core = np.array(lat) * 1e3, np.array(cpu) * 1e3
         return {"fps": 1e3 / wall.mean(), "p50": np.percentile(wall, 50), "p99": np.percentile(wall, 99),
-                "cpu50": np.percentile(core, 50), "cpu99": np.percentile(core, 99)}
+                "cpu50": np.percentile(core, 50), "cpu99": np.percentile(core, 99), "cpu_mean": core.mean()}
 
     return {"size": f"{width}x{height}", "render_ms": 1e3 * render_s / n,
             "track": {**stats(lat_t[1:], cpu_t[1:]), "first_ms": lat_t[0] * 1e3,
                       "full_frames": pipe.detector.full_frames, "searched": pipe.detector.searched_frames,
                       **errors(obs_t, truth, cfg)},
+            "previous": {"cpu50": np.percentile(np.array(cpu_p[1:]) * 1e3, 50),
+                         "cpu_mean": 1e3 * float(np.mean(cpu_p[1:])), "revision": revision(previous), **agree},
             "baseline": {**stats(lat_b, cpu_b), **errors(obs_b, truth, cfg)},
             "counters": dict(pipe.counters)}
 
@@ -121,13 +155,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--sizes", default="1280x1024,2048x1536")
+    ap.add_argument("--baseline", default=PREVIOUS, help="git revision of the previous code (estimation/)")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # the one-core figure
     print(f"OpenCV {cv2.__version__}, {args.frames} frames per size, one thread")
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
-        r = run(w, h, args.frames)
-        t, b = r["track"], r["baseline"]
+        r = run(w, h, args.frames, args.baseline)
+        t, b, p = r["track"], r["baseline"], r["previous"]
         print(f"\n{r['size']}  (render {r['render_ms']:.0f} ms/frame, not timed)")
         print(f"  {'':10} {'fps':>8} {'p50 ms':>8} {'p99 ms':>8} {'cpu p50':>8} {'cpu p99':>8} {'base mm':>9} "
               f"{'att deg':>9} {'grip mm':>9} {'frames':>7}")
@@ -138,6 +173,12 @@ def main() -> None:
               f"p99 {b['p99'] / t['p99']:.1f}x; first frame {t['first_ms']:.1f} ms (full detection), full frames "
               f"{t['full_frames']}, tracked frames with a detector search {t['searched']}; "
               f"rejections {r['counters'] or 'none'}")
+        print(f"  tracked path, CPU ms/frame (mean, p50): now {t['cpu_mean']:.3f}, {t['cpu50']:.3f}; previous "
+              f"({p['revision']}) {p['cpu_mean']:.3f}, {p['cpu50']:.3f}; previous / now "
+              f"{p['cpu_mean'] / t['cpu_mean']:.2f}x (p50 {p['cpu50'] / t['cpu50']:.2f}x)")
+        print(f"  now against previous, same frames: corners within {p['corners_px']:.1e} px, poses "
+              f"{p['pose']:.1e} (m, rad), covariances {p['cov_rel']:.1e} (relative); same markers and "
+              f"observations: {'yes' if p['same_markers'] else 'NO'}")
         if r["size"] == "1280x1024":
             ok = t["cpu50"] <= 1.0 and t["searched"] == 0 and t["base_mm"] <= b["base_mm"] * 1.05
             print(f"  targets (cpu p50 <= 1 ms, no detector search when tracked, accuracy no worse): "

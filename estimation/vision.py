@@ -31,7 +31,6 @@ Nothing here raises on bad input: every problem is a reason in `counters`.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -78,14 +77,6 @@ class RigidFit:
     residual: np.ndarray  # (N,) per-corner residual length in units of its σ (√(rᵀ W r))
 
 
-def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
-    """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
-    mc, pc = model.sum(axis=0) / len(model), measured.sum(axis=0) / len(measured)
-    S = (model - mc).T @ (measured - pc)  # Σ a bᵀ: its trace is Σ a·b, S01 - S10 is Σ a × b
-    th = math.atan2(float(S[0, 1] - S[1, 0]), float(S[0, 0] + S[1, 1]))
-    return th, pc - rot(th) @ mc
-
-
 def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterations: int = 2) -> RigidFit:
     """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
 
@@ -93,44 +84,43 @@ def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterati
     covariance, symmetric). Starts from the closed-form (Procrustes) solution,
     then Gauss-Newton; the covariance is the inverse information of the fit.
     """
-    th, t = procrustes(model, measured)
-    tx, ty = float(t[0]), float(t[1])
-    pts = list(zip(model.tolist(), measured.tolist(), info.reshape(-1, 4).tolist(), strict=True))
-    for _ in range(iterations):
-        H, g = _gauss_newton_terms(pts, th, tx, ty)
-        cov = np.linalg.inv(H)
-        d = cov @ g
-        tx, ty, th = tx + float(d[0]), ty + float(d[1]), th + float(d[2])
-    if not iterations:
-        cov = np.linalg.inv(_gauss_newton_terms(pts, th, tx, ty)[0])
-    r = measured - (model @ rot(th).T + [tx, ty])
-    res = np.sqrt(np.sum(r * (info @ r[..., None])[..., 0], axis=1))
-    return RigidFit(np.array([tx, ty, wrap(th)]), cov, res)
+    return fit_rigid_bodies(model, measured, info, np.zeros(len(model), int), 1, iterations)[0]
 
 
-def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[np.ndarray, np.ndarray]:
-    """Information H (3×3) and gradient g (3,) of the rigid fit at (tx, ty, th).
+def fit_rigid_bodies(model: np.ndarray, measured: np.ndarray, info: np.ndarray, body: np.ndarray,
+                     bodies: int, iterations: int = 2) -> list[RigidFit]:
+    """`fit_rigid` of several bodies at once: point n belongs to body `body[n]` (< `bodies`,
+    each with points), every sum of the fits one product with the points' body indicator.
 
-    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n and r_n its residual:
-    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r]. Written out per point: for the
-    few dozen corners of a body, scalar arithmetic costs less than numpy's calls on (N, 2, 2).
+    Points as complex numbers: the closed form's angle is arg Σ conj(a) b (a, b the centred
+    model and measured points: Σ a·b + i Σ a × b), R(θ) m is e^{iθ} m. Point n's Jacobian
+    is [I, p_n] with p_n = ∂(R m_n)/∂θ = i R m_n and r_n its residual:
+    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r].
     """
-    c, s = math.cos(th), math.sin(th)
-    h00 = h01 = h11 = h02 = h12 = h22 = g0 = g1 = g2 = 0.0
-    for (mx, my), (ux, uy), (w00, w01, _, w11) in pts:
-        rx, ry = c * mx - s * my, s * mx + c * my  # R m; p = R J m = (-ry, rx)
-        ex, ey = ux - rx - tx, uy - ry - ty
-        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry
-        h00 += w00
-        h01 += w01
-        h11 += w11
-        h02 += wpx
-        h12 += wpy
-        h22 += rx * wpy - ry * wpx
-        g0 += w00 * ex + w01 * ey
-        g1 += w01 * ex + w11 * ey
-        g2 += wpx * ex + wpy * ey
-    return (np.array([[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]]), np.array([g0, g1, g2]))
+    S = (np.asarray(body) == np.arange(bodies)[:, None]).astype(float)  # (B, N)
+    count = S.sum(axis=1)
+    zm = model[:, 0] + 1j * model[:, 1]
+    zu = measured[:, 0] + 1j * measured[:, 1]
+    mc, uc = (S @ zm) / count, (S @ zu) / count
+    th = np.angle(S @ (np.conj(zm - mc[body]) * (zu - uc[body])))
+    t = uc - np.exp(1j * th) * mc
+    w00, w01, w10, w11 = info.reshape(-1, 4).T
+    for _ in range(max(iterations, 1)):
+        rm = np.exp(1j * th)[body] * zm
+        e = zu - rm - t[body]
+        rx, ry, ex, ey = rm.real, rm.imag, e.real, e.imag
+        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry  # W p, p = (-ry, rx)
+        h = np.stack((w00, w01, w11, wpx, wpy, rx * wpy - ry * wpx,
+                      w00 * ex + w01 * ey, w01 * ex + w11 * ey, wpx * ex + wpy * ey)) @ S.T  # (9, B)
+        cov = np.linalg.inv(h[[0, 1, 3, 1, 2, 4, 3, 4, 5]].T.reshape(-1, 3, 3))
+        if iterations:
+            d = (cov @ h[6:].T[..., None])[..., 0]
+            t, th = t + (d[:, 0] + 1j * d[:, 1]), th + d[:, 2]
+    r = zu - np.exp(1j * th)[body] * zm - t[body]
+    rx, ry = r.real, r.imag
+    res = np.sqrt(w00 * rx * rx + (w01 + w10) * rx * ry + w11 * ry * ry)
+    return [RigidFit(np.array([t[b].real, t[b].imag, wrap(float(th[b]))]), cov[b], res[body == b])
+            for b in range(bodies)]
 
 
 def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -159,6 +149,29 @@ class VisionResult:
     rejected: dict[int, str] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _FrameCorners:
+    """The known markers' corners of one frame on their planes (K markers, 4 corners each)."""
+
+    ids: list[int]
+    model: np.ndarray  # (K, 4, 2) the corners in their body's frame
+    xy: np.ndarray  # (K, 4, 2) back-projected onto the markers' planes (table frame)
+    info: np.ndarray  # (K, 4, 2, 2) their information
+    sigmas: np.ndarray  # (K,) corner noise (px)
+    fits: np.ndarray  # (K,) the marker makes its printed square
+
+    def points(self, ks: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Model points, measured points and information of markers ks, for `fit_rigid`."""
+        return self.model[ks].reshape(-1, 2), self.xy[ks].reshape(-1, 2), self.info[ks].reshape(-1, 2, 2)
+
+    def worst(self, fit: RigidFit, ks: list[int]) -> tuple[int, float]:
+        """The marker whose corners fit worst (index in ks) and its RMS residual (px)."""
+        res = fit.residual.reshape(len(ks), 4) * self.sigmas[ks][:, None]
+        rms = np.sqrt(np.sum(res * res, axis=1) / 4)
+        worst = int(np.argmax(rms))
+        return worst, float(rms[worst])
+
+
 class VisionPipeline:
     """Markers to observations for one camera; `process(frame)` per frame, never raises."""
 
@@ -172,6 +185,11 @@ class VisionPipeline:
         self.markers = {m.id: m for m in cfg.markers.marker}
         # Each marker's corners in its body's frame, the model the body fit carries onto the table.
         self._model = {m.id: np.asarray(m.position, float) + square_corners(m.size) for m in cfg.markers.marker}
+        # The markers' table as arrays (a row per marker), for the per-frame gathers.
+        self._row = {m.id: k for k, m in enumerate(cfg.markers.marker)}
+        self._models = np.array([self._model[m.id] for m in cfg.markers.marker]).reshape(-1, 4, 2)
+        self._heights = np.array([m.height for m in cfg.markers.marker], float)
+        self._sizes = np.array([m.size for m in cfg.markers.marker], float)
         self.detector = detector or MarkerDetector(dictionary or cfg.markers.dictionary,
                                                    known_ids=set(self.markers), track=track,
                                                    track_ids={m.id for m in cfg.markers.marker
@@ -241,7 +259,7 @@ class VisionPipeline:
     def observe(self, dets: list[MarkerDetection], t: float) -> tuple[list[Observation], dict[int, str]]:
         """Observations from detected markers (capture time t) and the markers rejected, with why."""
         rejected: dict[int, str] = {}
-        good: dict[str, list[tuple]] = {"base": [], "object": [], "table": []}
+        good: dict[str, list[int]] = {"base": [], "object": [], "table": []}
         known = []
         for d in dets:
             if d.id not in self.markers:
@@ -250,31 +268,18 @@ class VisionPipeline:
                 rejected[d.id] = "occluded"
             else:
                 known.append(d)
-        if known:
-            # All corners of the frame at once: undistort, onto each marker's
-            # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).
-            ms = [self.markers[d.id] for d in known]
-            corners = np.array([d.corners for d in known])  # (K, 4, 2)
-            heights = np.repeat([m.height for m in ms], 4)
-            xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
-            A = plane_jacobian(self.camera, xy, heights)
-            xy = xy.reshape(-1, 4, 2)
-            AtA = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2)
-            sigmas = self.corner_sigmas(corners)
-            # Each marker alone against its printed square: corners that do not
-            # make that square (a wrong height, a partly hidden marker, a false
-            # detection) are not used.
-            rms = square_fit_rms(xy, np.array([m.size for m in ms]), A.reshape(-1, 4, 2, 2))
-            info = AtA / (sigmas**2)[:, None, None, None]
-            for k, (d, m) in enumerate(zip(known, ms, strict=True)):
-                if not math.isfinite(rms[k]) or rms[k] > self.max_reprojection_px:
+        frame = self._corners(known) if known else None
+        if frame is not None:
+            for k, d in enumerate(known):
+                if not frame.fits[k]:
                     rejected[d.id] = "reprojection"
                     continue
-                good[m.body].append((m, xy[k], info[k], float(sigmas[k])))
+                good[self.markers[d.id].body].append(k)
         self.counters.update(rejected.values())
         out: list[Observation] = []
+        fits = self._fit_bodies(frame, good, rejected) if frame is not None else {}
         for body in ("base", "object"):
-            fit = self._fit_body(good[body], rejected)
+            fit = fits.get(body)
             if fit is None:
                 continue
             n = len(good[body])
@@ -283,26 +288,56 @@ class VisionPipeline:
                 out.append(self._grip_points(t, fit))
         return out, rejected
 
-    def _fit_body(self, items: list[tuple], rejected: dict[int, str]) -> RigidFit | None:
-        while items:
-            model = np.concatenate([self._model[it[0].id] for it in items])
-            meas = np.concatenate([it[1] for it in items])
-            info = np.concatenate([it[2] for it in items])
+    def _corners(self, known: list[MarkerDetection]) -> _FrameCorners:
+        """All corners of the frame at once: undistorted, onto each marker's plane, and
+        ∂pixel/∂(x, y) there (one OpenCV call each); each marker checked against its square."""
+        rows = np.array([self._row[d.id] for d in known])
+        corners = np.array([d.corners for d in known])  # (K, 4, 2)
+        heights = self._heights[rows].repeat(4)
+        xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
+        A = plane_jacobian(self.camera, xy, heights)
+        sigmas = self.corner_sigmas(corners)
+        xy = xy.reshape(-1, 4, 2)
+        # Each marker alone against its printed square: corners that do not make that square
+        # (a wrong height, a partly hidden marker, a false detection) are not used.
+        rms = square_fit_rms(xy, self._sizes[rows], A.reshape(-1, 4, 2, 2))
+        info = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2) / (sigmas**2)[:, None, None, None]
+        return _FrameCorners([d.id for d in known], self._models[rows], xy, info, sigmas,
+                             np.isfinite(rms) & (rms <= self.max_reprojection_px))
+
+    def _fit_bodies(self, frame: _FrameCorners, good: dict[str, list[int]], rejected: dict[int, str]
+                    ) -> dict[str, RigidFit]:
+        """The base's and the object's fits, both in one `fit_rigid_bodies`; a body whose markers
+        disagree is refitted alone without the worst (`_fit_body`)."""
+        bodies = [b for b in ("base", "object") if good[b]]
+        if not bodies:
+            return {}
+        ks = [k for b in bodies for k in good[b]]
+        label = np.repeat(np.arange(len(bodies)), [4 * len(good[b]) for b in bodies])
+        fits = fit_rigid_bodies(*frame.points(ks), label, len(bodies), iterations=1)
+        out = {}
+        for b, fit in zip(bodies, fits, strict=True):
+            if frame.worst(fit, good[b])[1] <= self.max_fit_residual_px:
+                out[b] = fit
+            elif (fit := self._fit_body(frame, good[b], rejected)) is not None:
+                out[b] = fit
+        return out
+
+    def _fit_body(self, frame: _FrameCorners, ks: list[int], rejected: dict[int, str]) -> RigidFit | None:
+        while ks:
             # One Gauss-Newton step from the closed form is converged: the weighted optimum
             # lies ~1e-4 rad from it, so the step leaves ~1e-8 (m, rad) of a second.
-            fit = fit_rigid(model, meas, info, iterations=1)
-            res = fit.residual.reshape(len(items), 4) * np.array([it[3] for it in items])[:, None]
-            rms = np.sqrt(np.sum(res * res, axis=1) / 4)
-            worst = int(np.argmax(rms))
-            if rms[worst] <= self.max_fit_residual_px:
+            fit = fit_rigid(*frame.points(ks), iterations=1)
+            worst, rms = frame.worst(fit, ks)
+            if rms <= self.max_fit_residual_px:
                 return fit
             # The markers disagree: with three or more drop the worst; two that
             # disagree cannot say which is wrong, so the body is not observed.
-            drop = [worst] if len(items) >= 3 else list(range(len(items)))
-            for k in sorted(drop, reverse=True):
-                rejected[items[k][0].id] = "inconsistent"
+            drop = [worst] if len(ks) >= 3 else list(range(len(ks)))
+            for j in sorted(drop, reverse=True):
+                rejected[frame.ids[ks[j]]] = "inconsistent"
                 self.counters["inconsistent"] += 1
-                del items[k]
+                del ks[j]
         return None
 
     def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
