@@ -79,9 +79,9 @@ class Patches:
         # An image point x + i y of marker k is at (x - x0) + i (y - y0 + rows[k]) in the stack.
         self.offset = np.array([complex(b[0], b[1] - r) for b, r in zip(boxes, rows, strict=False)])
 
-    def sample(self, z: np.ndarray) -> np.ndarray:
-        """Grey values (float32, z's shape) at stack points z (2-D complex, x + i y)."""
-        return cv2.remap(self.image, z.real.astype(np.float32), z.imag.astype(np.float32), cv2.INTER_LINEAR)
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Grey values (float32) at stack points x, y (float32 arrays of one 2-D shape)."""
+        return cv2.remap(self.image, x, y, cv2.INTER_LINEAR)
 
 
 @dataclass(frozen=True)
@@ -128,10 +128,12 @@ def _edge_in_window(ends: np.ndarray, centre: np.ndarray, a: np.ndarray, step: n
     (its windows' inner ends) and paper (outer ends), ∫ on the samples' step (E, 1). `ends`
     (3, E, k) is each window's `_ENDS` (inner end, outer end, trapezoid sum of the raw
     samples). Also the edges' ink and contrast (E, 1)."""
-    levels = ends[:2].sum(axis=2, keepdims=True) * (1.0 / _PROFILES)  # (2, E, 1): ink, paper
+    levels = np.add.reduce(ends[:2], axis=2, keepdims=True) * (1.0 / _PROFILES)  # (2, E, 1)
     ink, contrast = levels[0], levels[1] - levels[0]
-    area = step * (ends[2] - (_SAMPLES - 1) * ink) / np.where(contrast > 0, contrast, 1.0)
-    return np.minimum(np.maximum(centre + a - area, -a), a), ink, contrast
+    # centre + a - step (T - (m - 1) ink) / contrast, as centre + β - α T per edge.
+    alpha = step / np.where(contrast > 0, contrast, 1.0)
+    beta = a + (_SAMPLES - 1) * alpha * ink
+    return np.minimum(np.maximum(centre + beta - alpha * ends[2], -a), a), ink, contrast
 
 
 def _centre(gray: np.ndarray, pr: _Profiles) -> tuple:
@@ -144,28 +146,33 @@ def _centre(gray: np.ndarray, pr: _Profiles) -> tuple:
     h, w = gray.shape
     # Every sample lies within 2a of its edge (|s| <= a).
     pad = 2 * pr.reach[:, None] + 1
-    lo, hi = pr.corners.min(axis=1) - pad, pr.corners.max(axis=1) + pad
-    fits = bool(((lo >= 0).all(axis=1) & (hi[:, 0] <= w - _EDGE) & (hi[:, 1] <= h - _EDGE)).all())
+    lo, hi = np.minimum.reduce(pr.corners, axis=1) - pad, np.maximum.reduce(pr.corners, axis=1) + pad
+    fits = bool(lo.min() >= 0 and (hi <= [w - _EDGE, h - _EDGE]).all())
     patches = Patches(gray, lo, hi)
-    off = np.repeat(patches.offset, 4)[:, None]  # (E, 1)
-    a = np.repeat(pr.reach, 4)[:, None]  # (E, 1)
-    # Sample j of profile (e, i) at base + s normal + a t_j normal: (m, E k), the profiles last.
-    base, normal = pr.base - off, pr.normal
-    across = np.repeat(_ACROSS * (a * normal).T, k, axis=1)
-    shift = np.zeros((E, k))
+    off = patches.offset.repeat(4)[:, None]  # (E, 1)
+    a = pr.reach.repeat(4)[:, None].astype(np.float32)  # (E, 1)
+    # Sample j of profile (e, i) at base + s normal + a t_j normal, x and y apart as float32:
+    # (m, E k), the profiles last.
+    base = pr.base - off
+    bx, by = base.real.astype(np.float32), base.imag.astype(np.float32)
+    nx, ny = pr.normal.real.astype(np.float32), pr.normal.imag.astype(np.float32)
+    across = _ACROSS * (a * pr.normal).T.repeat(k, axis=1)
+    ax, ay = across.real.astype(np.float32), across.imag.astype(np.float32)
+    shift = np.zeros((E, k), np.float32)
     on = np.ones(M, bool)
-    contrast = np.full((E, 1), np.inf)
+    contrast = np.full((E, 1), np.inf, np.float32)
+    step = a / _GRID
     for _ in range(_ITERATIONS):
-        z = (base + shift * normal).reshape(1, -1) + across
+        x, y = (bx + shift * nx).reshape(1, -1) + ax, (by + shift * ny).reshape(1, -1) + ay
         if not fits:
             # Points off the image: clipped onto it, and their markers not measured.
-            o = np.repeat(off, k, axis=1).reshape(1, -1)
-            zi = z + o
-            x, y = np.clip(zi.real, 0.0, w - _EDGE), np.clip(zi.imag, 0.0, h - _EDGE)
-            on &= ((x == zi.real) & (y == zi.imag)).reshape(_SAMPLES, M, -1).all(axis=(0, 2))
-            z = x + 1j * y - o
-        ends = (_ENDS.T @ patches.sample(z)).reshape(3, E, k)
-        shift, ink, con = _edge_in_window(ends, shift, a, a / _GRID)
+            o = off.repeat(k, axis=1).reshape(1, -1)
+            xi, yi = x + o.real, y + o.imag
+            xc, yc = np.clip(xi, 0.0, w - _EDGE), np.clip(yi, 0.0, h - _EDGE)
+            on &= ((xc == xi) & (yc == yi)).reshape(_SAMPLES, M, -1).all(axis=(0, 2))
+            x, y = (xc - o.real).astype(np.float32), (yc - o.imag).astype(np.float32)
+        ends = (_ENDS.T @ patches.sample(x, y)).reshape(3, E, k)
+        shift, ink, con = _edge_in_window(ends, shift, a, step)
         contrast = np.minimum(contrast, con)
     ok = pr.ok & on & (contrast.reshape(M, 4) >= _MIN_CONTRAST).all(axis=1)
     return shift, ends[0], ends[1], ink, np.where(con > 0, con, 1.0), ok, patches
@@ -254,4 +261,6 @@ def read_bits(patches: Patches, which: np.ndarray, corners: np.ndarray, threshol
     against its marker's `threshold` (K,), the middle of its ink and paper. The cells lie inside
     the corners, so within the marker's patch when the corners moved less than the reach."""
     pts = weights @ corners  # (K, n², 2)
-    return patches.sample(pts[..., 0] + 1j * pts[..., 1] - patches.offset[which][:, None]) > threshold[:, None]
+    off = patches.offset[which][:, None]
+    x, y = (pts[..., 0] - off.real).astype(np.float32), (pts[..., 1] - off.imag).astype(np.float32)
+    return patches.sample(x, y) > threshold[:, None]

@@ -52,7 +52,7 @@ from testbed.model.frames import body_to_table, rot, wrap
 # pose: it leaves out error modes that only scale a marker about its centre.
 CORNER_SIGMA_PX = 0.0159
 CORNER_SIGMA_EXPONENT = 0.75
-_J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
+_H = [0, 1, 3, 1, 2, 4, 3, 4, 5]  # the rigid fit's 3×3 information from its 6 distinct sums
 
 Observation = PoseObservation | GripPointsObservation
 
@@ -67,7 +67,7 @@ def square_corners(size: float) -> np.ndarray:
     return np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
 
 
-_UNIT_SQUARE = square_corners(1.0)
+_UNIT_SQUARE_Z = square_corners(1.0) @ [1.0, 1j]  # the unit square's corners as x + i y
 
 
 @dataclass(frozen=True)
@@ -98,11 +98,12 @@ def fit_rigid_bodies(model: np.ndarray, measured: np.ndarray, info: np.ndarray, 
     H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r].
     """
     S = (np.asarray(body) == np.arange(bodies)[:, None]).astype(float)  # (B, N)
-    count = S.sum(axis=1)
-    zm = model[:, 0] + 1j * model[:, 1]
-    zu = measured[:, 0] + 1j * measured[:, 1]
+    count = np.add.reduce(S, axis=1)
+    zm = np.ascontiguousarray(model, float).view(complex)[:, 0]
+    zu = np.ascontiguousarray(measured, float).view(complex)[:, 0]
     mc, uc = (S @ zm) / count, (S @ zu) / count
-    th = np.angle(S @ (np.conj(zm - mc[body]) * (zu - uc[body])))
+    q = S @ ((zm - mc[body]).conj() * (zu - uc[body]))
+    th = np.arctan2(q.imag, q.real)
     t = uc - np.exp(1j * th) * mc
     w00, w01, w10, w11 = info.reshape(-1, 4).T
     for _ in range(max(iterations, 1)):
@@ -110,11 +111,11 @@ def fit_rigid_bodies(model: np.ndarray, measured: np.ndarray, info: np.ndarray, 
         e = zu - rm - t[body]
         rx, ry, ex, ey = rm.real, rm.imag, e.real, e.imag
         wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry  # W p, p = (-ry, rx)
-        h = np.stack((w00, w01, w11, wpx, wpy, rx * wpy - ry * wpx,
+        h = np.array((w00, w01, w11, wpx, wpy, rx * wpy - ry * wpx,
                       w00 * ex + w01 * ey, w01 * ex + w11 * ey, wpx * ex + wpy * ey)) @ S.T  # (9, B)
-        cov = np.linalg.inv(h[[0, 1, 3, 1, 2, 4, 3, 4, 5]].T.reshape(-1, 3, 3))
+        cov = np.linalg.inv(h[_H].T.reshape(-1, 3, 3))
         if iterations:
-            d = (cov @ h[6:].T[..., None])[..., 0]
+            d = np.einsum("bij,jb->bi", cov, h[6:])
             t, th = t + (d[:, 0] + 1j * d[:, 1]), th + d[:, 2]
     r = zu - np.exp(1j * th)[body] * zm - t[body]
     rx, ry = r.real, r.imag
@@ -127,13 +128,17 @@ def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarr
     """RMS pixel residual (K,) of each marker's back-projected corners xy (K, 4, 2) against its
     printed square of side `sizes` (K,) fitted rigidly (closed form), the plane residuals
     carried to pixels by the corners' Jacobians A (K, 4, 2, 2)."""
-    sq = _UNIT_SQUARE * sizes[:, None, None]  # (K, 4, 2), centred
-    b = xy - 0.25 * xy.sum(axis=1, keepdims=True)
-    th = np.arctan2(np.sum(sq[..., 0] * b[..., 1] - sq[..., 1] * b[..., 0], axis=1), np.sum(sq * b, axis=(1, 2)))
-    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
-    r = b - np.stack((c * sq[..., 0] - s * sq[..., 1], s * sq[..., 0] + c * sq[..., 1]), axis=-1)
-    e = (A @ r[..., None])[..., 0]
-    return np.sqrt(np.sum(e * e, axis=(1, 2)) / 4)
+    # As complex numbers: the square's corners q (centred), the measured ones b (centred); the
+    # best turn is arg Σ conj(q) b and the residual b - e^{iθ} q.
+    q = _UNIT_SQUARE_Z * sizes[:, None]  # (K, 4)
+    z = xy[..., 0] + 1j * xy[..., 1]
+    b = z - np.add.reduce(z, axis=1, keepdims=True) * 0.25
+    turn = np.add.reduce(q.conj() * b, axis=1, keepdims=True)
+    r = b - q * (turn / np.where(turn == 0, 1.0, np.abs(turn)))
+    # A r, the residual in pixels: A's columns times r's parts.
+    ex = A[..., 0, 0] * r.real + A[..., 0, 1] * r.imag
+    ey = A[..., 1, 0] * r.real + A[..., 1, 1] * r.imag
+    return np.sqrt(np.add.reduce(ex * ex + ey * ey, axis=1) * 0.25)
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,9 @@ def test_patches_sample_exactly_bilinear_at_any_sub_pixel_point():
     hi = lo + [[60.0, 40.0], [80.0, 100.0], [45.0, 30.0]]
     p = Patches(gray, lo, hi)
     pts = [rng.uniform(lo[k], hi[k], (500, 2)) for k in range(3)]
-    z = np.array([q[:, 0] + 1j * q[:, 1] - p.offset[k] for k, q in enumerate(pts)])  # (3, 500)
-    got = p.sample(z)
+    x = np.array([q[:, 0] - p.offset[k].real for k, q in enumerate(pts)], np.float32)  # (3, 500)
+    y = np.array([q[:, 1] - p.offset[k].imag for k, q in enumerate(pts)], np.float32)
+    got = p.sample(x, y)
     want = np.array([_bilinear(gray, q[:, 0], q[:, 1]) for q in pts])
     assert got.shape == (3, 500)
     assert np.abs(got - want).max() < 0.01
