@@ -25,19 +25,12 @@ from testbed.model.camera_geometry import CameraGeometry
 
 CameraModel = CameraGeometry  # the pipeline's name for it
 
-# A fixed count of undistortion iterations, without OpenCV's re-projection test after each
-# (its EPS criterion): the fixed-point iteration gains ~×40 per step at this lens's corners,
-# so 12 leave < 1e-8 px on a k1 = -0.1 lens at half the cost of iterating to 1e-12.
-_UNDISTORT_ITERATIONS = (cv2.TERM_CRITERIA_COUNT, 12, 0.0)
-
-
-def undistort(camera: CameraGeometry, pixels: np.ndarray) -> np.ndarray:
-    """`camera.normalize` of pixels (N, 2) for the pipeline's per-frame points (edge samples,
-    corners): the same undistorted normalized coordinates to < 1e-8 px, at half the cost."""
-    px = np.ascontiguousarray(np.asarray(pixels, float).reshape(-1, 1, 2))
-    if len(px) == 0:
-        return np.zeros((0, 2))
-    return cv2.undistortPoints(px, camera.K, camera.dist, criteria=_UNDISTORT_ITERATIONS).reshape(-1, 2)
+# The pipeline's per-frame points (edge points, corners) are undistorted with a fixed count of
+# iterations (`CameraGeometry.normalize(px, UNDISTORT_ITERATIONS)`), without OpenCV's
+# re-projection test after each: the fixed-point iteration gains ×6 per step at the image
+# corners of a k1 = -0.1 lens and ×40 or more inside, so 12 leave < 2e-8 px anywhere on the
+# default camera (1e-11 px on its inner 80 %) at half the cost of iterating to 1e-12.
+UNDISTORT_ITERATIONS = 12
 
 
 def plane_jacobian(camera: CameraGeometry, xy: np.ndarray, height: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from testbed.estimation.camera_model import undistort
+from testbed.estimation.camera_model import UNDISTORT_ITERATIONS
 
 _PROFILES = 12  # profiles across each edge
 _SAMPLES = 17  # samples along each profile, over ±0.6 cell
@@ -215,7 +215,7 @@ def edge_fit(gray: np.ndarray, corners: np.ndarray, cells: int, camera=None) -> 
     clear = clear.reshape(M, -1).all(axis=1)
     edge = (pr.base + shift * pr.normal).reshape(M, 4, -1)  # (M, 4, k)
     if camera is not None:
-        und = undistort(camera, np.stack((edge.real, edge.imag), axis=-1).reshape(-1, 2))
+        und = camera.normalize(np.stack((edge.real, edge.imag), axis=-1).reshape(-1, 2), UNDISTORT_ITERATIONS)
         edge = und.view(complex).reshape(edge.shape)
     out, crossed = _intersect(edge)
     out = np.stack((out.real, out.imag), axis=-1)

@@ -107,6 +107,7 @@ class MarkerDetector:
         self._full_min_perimeter_rate = self._detector.getDetectorParameters().minMarkerPerimeterRate
         self.cells = dictionary_.markerSize + 2
         self._dictionary = dictionary_
+        self._n_ids = len(dictionary_.bytesList)  # (each read of bytesList converts the whole table)
         self._codes: dict[int, np.ndarray] = {}
         self._cell_weights = cell_centres(self.cells)
         # A followed marker's bits may differ from its code in as many cells as the detector
@@ -224,7 +225,7 @@ class MarkerDetector:
     def _follow(self, gray: np.ndarray) -> list[MarkerDetection]:
         """The markers tracked in the last frame, found again from their predicted corners alone:
         edges located (and clear of anything over them) and the id's own bits read there."""
-        live = [(i, tr) for i, tr in self._tracks.items() if tr.misses == 0 and i < len(self._dictionary.bytesList)]
+        live = [(i, tr) for i, tr in self._tracks.items() if tr.misses == 0 and i < self._n_ids]
         if not live:
             return []
         pred = np.array([tr.corners + tr.velocity * (self._count - tr.last) for _, tr in live])

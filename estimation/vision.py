@@ -31,17 +31,18 @@ Nothing here raises on bad input: every problem is a reason in `counters`.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from testbed.estimation.camera_model import plane_jacobian, undistort
+from testbed.estimation.camera_model import UNDISTORT_ITERATIONS, plane_jacobian
 from testbed.estimation.markers import MarkerDetection, MarkerDetector
 from testbed.messages import GripPointsObservation, PoseObservation
 from testbed.model.camera_geometry import CameraGeometry, Frame
-from testbed.model.frames import body_to_table, rot, wrap
+from testbed.model.frames import wrap
 
 # Corner noise of the detector (px, 1 σ per coordinate) for a marker imaged at
 # 4 px per cell, and how it grows on smaller markers: σ = σ0 (cell_px / 4)^-p.
@@ -52,7 +53,7 @@ from testbed.model.frames import body_to_table, rot, wrap
 # pose: it leaves out error modes that only scale a marker about its centre.
 CORNER_SIGMA_PX = 0.0159
 CORNER_SIGMA_EXPONENT = 0.75
-_H = [0, 1, 3, 1, 2, 4, 3, 4, 5]  # the rigid fit's 3×3 information from its 6 distinct sums
+_LEVELS = np.arange(256.0)  # the grey levels of an 8-bit image
 
 Observation = PoseObservation | GripPointsObservation
 
@@ -83,45 +84,80 @@ def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterati
     `info` (N, 2, 2) is each measured point's information matrix (inverse
     covariance, symmetric). Starts from the closed-form (Procrustes) solution,
     then Gauss-Newton; the covariance is the inverse information of the fit.
+    Written out in scalars: for the few dozen corners of a body, Python's float arithmetic
+    costs half what numpy's calls on (N, 2) arrays do.
     """
-    return fit_rigid_bodies(model, measured, info, np.zeros(len(model), int), 1, iterations)[0]
+    pts = list(zip(model.tolist(), measured.tolist(), info.reshape(-1, 4).tolist(), strict=True))
+    th, tx, ty = _procrustes(pts)
+    for _ in range(max(iterations, 1)):
+        H, g = _gauss_newton_terms(pts, th, tx, ty)
+        cov = _inverse3(*H)
+        if iterations:
+            (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cov
+            tx += a0 * g[0] + a1 * g[1] + a2 * g[2]
+            ty += b0 * g[0] + b1 * g[1] + b2 * g[2]
+            th += c0 * g[0] + c1 * g[1] + c2 * g[2]
+    c, s = math.cos(th), math.sin(th)
+    res = []
+    for (mx, my), (ux, uy), (w00, w01, w10, w11) in pts:
+        rx, ry = ux - (c * mx - s * my) - tx, uy - (s * mx + c * my) - ty
+        res.append(math.sqrt(w00 * rx * rx + (w01 + w10) * rx * ry + w11 * ry * ry))
+    return RigidFit(np.array([tx, ty, wrap(th)]), np.array(cov), np.array(res))
 
 
-def fit_rigid_bodies(model: np.ndarray, measured: np.ndarray, info: np.ndarray, body: np.ndarray,
-                     bodies: int, iterations: int = 2) -> list[RigidFit]:
-    """`fit_rigid` of several bodies at once: point n belongs to body `body[n]` (< `bodies`,
-    each with points), every sum of the fits one product with the points' body indicator.
+def _procrustes(pts: list) -> tuple[float, float, float]:
+    """Closed-form rigid 2-D fit (θ, tx, ty) with measured ≈ R(θ) model + t, equal weights:
+    θ = atan2(Σ a × b, Σ a·b) of the centred model and measured points a, b."""
+    n = len(pts)
+    mcx = sum(p[0][0] for p in pts) / n
+    mcy = sum(p[0][1] for p in pts) / n
+    ucx = sum(p[1][0] for p in pts) / n
+    ucy = sum(p[1][1] for p in pts) / n
+    dot = cross = 0.0
+    for (mx, my), (ux, uy), _ in pts:
+        ax, ay, bx, by = mx - mcx, my - mcy, ux - ucx, uy - ucy
+        dot += ax * bx + ay * by
+        cross += ax * by - ay * bx
+    th = math.atan2(cross, dot)
+    c, s = math.cos(th), math.sin(th)
+    return th, ucx - (c * mcx - s * mcy), ucy - (s * mcx + c * mcy)
 
-    Points as complex numbers: the closed form's angle is arg Σ conj(a) b (a, b the centred
-    model and measured points: Σ a·b + i Σ a × b), R(θ) m is e^{iθ} m. Point n's Jacobian
-    is [I, p_n] with p_n = ∂(R m_n)/∂θ = i R m_n and r_n its residual:
+
+def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[tuple, tuple]:
+    """Information H (its six sums h00, h01, h11, h02, h12, h22) and gradient g (3,) of the rigid
+    fit at (tx, ty, th).
+
+    Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n and r_n its residual:
     H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r].
     """
-    S = (np.asarray(body) == np.arange(bodies)[:, None]).astype(float)  # (B, N)
-    count = np.add.reduce(S, axis=1)
-    zm = np.ascontiguousarray(model, float).view(complex)[:, 0]
-    zu = np.ascontiguousarray(measured, float).view(complex)[:, 0]
-    mc, uc = (S @ zm) / count, (S @ zu) / count
-    q = S @ ((zm - mc[body]).conj() * (zu - uc[body]))
-    th = np.arctan2(q.imag, q.real)
-    t = uc - np.exp(1j * th) * mc
-    w00, w01, w10, w11 = info.reshape(-1, 4).T
-    for _ in range(max(iterations, 1)):
-        rm = np.exp(1j * th)[body] * zm
-        e = zu - rm - t[body]
-        rx, ry, ex, ey = rm.real, rm.imag, e.real, e.imag
-        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry  # W p, p = (-ry, rx)
-        h = np.array((w00, w01, w11, wpx, wpy, rx * wpy - ry * wpx,
-                      w00 * ex + w01 * ey, w01 * ex + w11 * ey, wpx * ex + wpy * ey)) @ S.T  # (9, B)
-        cov = np.linalg.inv(h[_H].T.reshape(-1, 3, 3))
-        if iterations:
-            d = np.einsum("bij,jb->bi", cov, h[6:])
-            t, th = t + (d[:, 0] + 1j * d[:, 1]), th + d[:, 2]
-    r = zu - np.exp(1j * th)[body] * zm - t[body]
-    rx, ry = r.real, r.imag
-    res = np.sqrt(w00 * rx * rx + (w01 + w10) * rx * ry + w11 * ry * ry)
-    return [RigidFit(np.array([t[b].real, t[b].imag, wrap(float(th[b]))]), cov[b], res[body == b])
-            for b in range(bodies)]
+    c, s = math.cos(th), math.sin(th)
+    h00 = h01 = h11 = h02 = h12 = h22 = g0 = g1 = g2 = 0.0
+    for (mx, my), (ux, uy), (w00, w01, _, w11) in pts:
+        rx, ry = c * mx - s * my, s * mx + c * my  # R m; p = R J m = (-ry, rx)
+        ex, ey = ux - rx - tx, uy - ry - ty
+        wpx, wpy = w01 * rx - w00 * ry, w11 * rx - w01 * ry
+        h00 += w00
+        h01 += w01
+        h11 += w11
+        h02 += wpx
+        h12 += wpy
+        h22 += rx * wpy - ry * wpx
+        g0 += w00 * ex + w01 * ey
+        g1 += w01 * ex + w11 * ey
+        g2 += wpx * ex + wpy * ey
+    return (h00, h01, h11, h02, h12, h22), (g0, g1, g2)
+
+
+def _inverse3(h00: float, h01: float, h11: float, h02: float, h12: float, h22: float) -> list[list[float]]:
+    """The inverse of the symmetric 3×3 [[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]], by
+    its cofactors; numpy's LinAlgError when it is singular (a body's points all on one spot)."""
+    c00, c01, c02 = h11 * h22 - h12 * h12, h02 * h12 - h01 * h22, h01 * h12 - h02 * h11
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    if not det or not math.isfinite(det):
+        raise np.linalg.LinAlgError("singular rigid-fit information")
+    c11, c12, c22 = h00 * h22 - h02 * h02, h01 * h02 - h00 * h12, h00 * h11 - h01 * h01
+    return [[c00 / det, c01 / det, c02 / det], [c01 / det, c11 / det, c12 / det],
+            [c02 / det, c12 / det, c22 / det]]
 
 
 def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -172,7 +208,7 @@ class _FrameCorners:
     def worst(self, fit: RigidFit, ks: list[int]) -> tuple[int, float]:
         """The marker whose corners fit worst (index in ks) and its RMS residual (px)."""
         res = fit.residual.reshape(len(ks), 4) * self.sigmas[ks][:, None]
-        rms = np.sqrt(np.sum(res * res, axis=1) / 4)
+        rms = np.sqrt(np.add.reduce(res * res, axis=1) * 0.25)
         worst = int(np.argmax(rms))
         return worst, float(rms[worst])
 
@@ -224,11 +260,16 @@ class VisionPipeline:
         w, h = self.camera.size
         if img.shape[1] != w or img.shape[0] != h:
             return "wrong_size"
-        sub = img[::16, ::16]
-        if np.count_nonzero(sub >= 250) > 0.5 * sub.size:
+        # Every 16th pixel (and channel) of every 16th row, as the counts of its grey levels:
+        # one gather and one histogram give every figure below.
+        counts = np.bincount(img[::16, ::16].ravel(), minlength=256)
+        below = np.cumsum(counts)  # below[v]: samples <= v
+        n = int(below[-1])
+        if n - int(below[249]) > 0.5 * n:
             return "saturated"
-        if np.count_nonzero(sub <= 10) > 0.9 * sub.size or int(sub.max()) - int(sub.min()) < 8:
-            return "black" if float(sub.mean()) < 128 else "saturated"
+        lo, hi = int(np.searchsorted(below, 1)), int(np.searchsorted(below, n))  # min, max
+        if int(below[10]) > 0.9 * n or hi - lo < 8:
+            return "black" if float(counts @ _LEVELS) / n < 128 else "saturated"
         return None
 
     def corner_sigma(self, corners: np.ndarray) -> float:
@@ -299,7 +340,8 @@ class VisionPipeline:
         rows = np.array([self._row[d.id] for d in known])
         corners = np.array([d.corners for d in known])  # (K, 4, 2)
         heights = self._heights[rows].repeat(4)
-        xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
+        xy = self.camera.normalized_to_plane(self.camera.normalize(corners.reshape(-1, 2), UNDISTORT_ITERATIONS),
+                                            heights)
         A = plane_jacobian(self.camera, xy, heights)
         sigmas = self.corner_sigmas(corners)
         xy = xy.reshape(-1, 4, 2)
@@ -312,19 +354,10 @@ class VisionPipeline:
 
     def _fit_bodies(self, frame: _FrameCorners, good: dict[str, list[int]], rejected: dict[int, str]
                     ) -> dict[str, RigidFit]:
-        """The base's and the object's fits, both in one `fit_rigid_bodies`; a body whose markers
-        disagree is refitted alone without the worst (`_fit_body`)."""
-        bodies = [b for b in ("base", "object") if good[b]]
-        if not bodies:
-            return {}
-        ks = [k for b in bodies for k in good[b]]
-        label = np.repeat(np.arange(len(bodies)), [4 * len(good[b]) for b in bodies])
-        fits = fit_rigid_bodies(*frame.points(ks), label, len(bodies), iterations=1)
+        """The base's and the object's fits (where it has markers that agree)."""
         out = {}
-        for b, fit in zip(bodies, fits, strict=True):
-            if frame.worst(fit, good[b])[1] <= self.max_fit_residual_px:
-                out[b] = fit
-            elif (fit := self._fit_body(frame, good[b], rejected)) is not None:
+        for b in ("base", "object"):
+            if good[b] and (fit := self._fit_body(frame, good[b], rejected)) is not None:
                 out[b] = fit
         return out
 
@@ -346,12 +379,15 @@ class VisionPipeline:
         return None
 
     def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
-        th = float(fit.pose[2])
-        pts = body_to_table(fit.pose, self._grip)
-        # ∂p/∂(x, y, θ) of each point: [I, R J g], and R g is the point less the rod's centre.
-        (ax, ay), (bx, by) = (pts - fit.pose[:2]).tolist()
+        x, y, th = fit.pose.tolist()
+        c, s = math.cos(th), math.sin(th)
+        (g1, h1), (g2, h2) = self._grip.tolist()
+        ax, ay, bx, by = c * g1 - s * h1, s * g1 + c * h1, c * g2 - s * h2, s * g2 + c * h2  # R g
+        n1, n2 = self._approach.tolist()
+        # ∂p/∂(x, y, θ) of each point p = (x, y) + R g: [I, R J g].
         G = np.array([[1.0, 0.0, -ay], [0.0, 1.0, ax], [1.0, 0.0, -by], [0.0, 1.0, bx]])
-        return GripPointsObservation(t, pts, rot(th) @ self._approach, G @ fit.cov @ G.T)
+        return GripPointsObservation(t, np.array([[x + ax, y + ay], [x + bx, y + by]]),
+                                     np.array([c * n1 - s * n2, s * n1 + c * n2]), G @ fit.cov @ G.T)
 
 
 def observation_to_json(obs: Observation) -> dict:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol, runtime_checkable
 
 import cv2
@@ -68,12 +69,14 @@ class CameraGeometry:
         fields.update(changes)
         return CameraGeometry(**fields)
 
-    @property
+    # Derived once per camera (the geometry is immutable: `replace` makes a new one); both are
+    # needed for every frame's projections and back-projections.
+    @cached_property
     def center(self) -> np.ndarray:
         """Optical centre C in the table frame, (3,)."""
         return -self.R.T @ self.t
 
-    @property
+    @cached_property
     def rvec(self) -> np.ndarray:
         return cv2.Rodrigues(self.R)[0].ravel()
 
@@ -102,12 +105,15 @@ class CameraGeometry:
         return img.reshape(-1, 2)
 
     # -- back-projection ------------------------------------------------------
-    def normalize(self, pixels: np.ndarray) -> np.ndarray:
-        """Undistorted normalized coordinates (N, 2) of pixels (N, 2)."""
+    def normalize(self, pixels: np.ndarray, iterations: int | None = None) -> np.ndarray:
+        """Undistorted normalized coordinates (N, 2) of pixels (N, 2): OpenCV's fixed-point
+        iteration to convergence, or a fixed count of `iterations` without its re-projection
+        test after each (what a per-frame caller that knows its lens can afford)."""
         px = np.ascontiguousarray(np.asarray(pixels, float).reshape(-1, 1, 2))
         if len(px) == 0:
             return np.zeros((0, 2))
-        return cv2.undistortPoints(px, self.K, self.dist, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        criteria = _UNDISTORT_CRITERIA if iterations is None else (cv2.TERM_CRITERIA_COUNT, iterations, 0.0)
+        return cv2.undistortPoints(px, self.K, self.dist, criteria=criteria).reshape(-1, 2)
 
     def plane_homography(self, height: float) -> np.ndarray:
         """H_h: table (x, y, 1) on the plane z = height → undistorted normalized (x, y, 1)."""
