@@ -107,6 +107,7 @@ class MarkerDetector:
         self._full_min_perimeter_rate = self._detector.getDetectorParameters().minMarkerPerimeterRate
         self.cells = dictionary_.markerSize + 2
         self._dictionary = dictionary_
+        self._n_ids = len(dictionary_.bytesList)  # (each read of bytesList converts the whole table)
         self._codes: dict[int, np.ndarray] = {}
         self._cell_weights = cell_centres(self.cells)
         # A followed marker's bits may differ from its code in as many cells as the detector
@@ -224,7 +225,7 @@ class MarkerDetector:
     def _follow(self, gray: np.ndarray) -> list[MarkerDetection]:
         """The markers tracked in the last frame, found again from their predicted corners alone:
         edges located (and clear of anything over them) and the id's own bits read there."""
-        live = [(i, tr) for i, tr in self._tracks.items() if tr.misses == 0 and i < len(self._dictionary.bytesList)]
+        live = [(i, tr) for i, tr in self._tracks.items() if tr.misses == 0 and i < self._n_ids]
         if not live:
             return []
         pred = np.array([tr.corners + tr.velocity * (self._count - tr.last) for _, tr in live])
@@ -232,7 +233,8 @@ class MarkerDetector:
         keep = np.flatnonzero(fit.clear)
         if len(keep) == 0:
             return []
-        bits = read_bits(gray, fit.corners[keep], 0.5 * (fit.ink + fit.paper)[keep], self._cell_weights)
+        bits = read_bits(fit.patches, keep, fit.corners[keep], 0.5 * (fit.ink + fit.paper)[keep],
+                         self._cell_weights)
         code = np.array([self._code(live[k][0]) for k in keep])
         good = keep[(bits != code).sum(axis=1) <= self.max_bit_errors]
         return [MarkerDetection(live[k][0], fit.corners[k]) for k in good]

@@ -38,11 +38,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from testbed.estimation.camera_model import plane_jacobian, undistort
+from testbed.estimation.camera_model import UNDISTORT_ITERATIONS, plane_jacobian
 from testbed.estimation.markers import MarkerDetection, MarkerDetector
 from testbed.messages import GripPointsObservation, PoseObservation
 from testbed.model.camera_geometry import CameraGeometry, Frame
-from testbed.model.frames import body_to_table, rot, wrap
+from testbed.model.frames import wrap
 
 # Corner noise of the detector (px, 1 σ per coordinate) for a marker imaged at
 # 4 px per cell, and how it grows on smaller markers: σ = σ0 (cell_px / 4)^-p.
@@ -53,7 +53,7 @@ from testbed.model.frames import body_to_table, rot, wrap
 # pose: it leaves out error modes that only scale a marker about its centre.
 CORNER_SIGMA_PX = 0.0159
 CORNER_SIGMA_EXPONENT = 0.75
-_J = np.array([[0.0, -1.0], [1.0, 0.0]])  # d/dθ R(θ) = R(θ) J
+_LEVELS = np.arange(256.0)  # the grey levels of an 8-bit image
 
 Observation = PoseObservation | GripPointsObservation
 
@@ -68,7 +68,7 @@ def square_corners(size: float) -> np.ndarray:
     return np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
 
 
-_UNIT_SQUARE = square_corners(1.0)
+_UNIT_SQUARE_Z = square_corners(1.0) @ [1.0, 1j]  # the unit square's corners as x + i y
 
 
 @dataclass(frozen=True)
@@ -78,42 +78,57 @@ class RigidFit:
     residual: np.ndarray  # (N,) per-corner residual length in units of its σ (√(rᵀ W r))
 
 
-def procrustes(model: np.ndarray, measured: np.ndarray) -> tuple[float, np.ndarray]:
-    """Closed-form rigid 2-D fit (θ, t) with measured ≈ R(θ) model + t, equal weights."""
-    mc, pc = model.sum(axis=0) / len(model), measured.sum(axis=0) / len(measured)
-    S = (model - mc).T @ (measured - pc)  # Σ a bᵀ: its trace is Σ a·b, S01 - S10 is Σ a × b
-    th = math.atan2(float(S[0, 1] - S[1, 0]), float(S[0, 0] + S[1, 1]))
-    return th, pc - rot(th) @ mc
-
-
 def fit_rigid(model: np.ndarray, measured: np.ndarray, info: np.ndarray, iterations: int = 2) -> RigidFit:
     """Pose (x, y, θ) carrying body points `model` (N, 2) onto `measured` (N, 2).
 
     `info` (N, 2, 2) is each measured point's information matrix (inverse
     covariance, symmetric). Starts from the closed-form (Procrustes) solution,
     then Gauss-Newton; the covariance is the inverse information of the fit.
+    Written out in scalars: for the few dozen corners of a body, Python's float arithmetic
+    costs half what numpy's calls on (N, 2) arrays do.
     """
-    th, t = procrustes(model, measured)
-    tx, ty = float(t[0]), float(t[1])
     pts = list(zip(model.tolist(), measured.tolist(), info.reshape(-1, 4).tolist(), strict=True))
-    for _ in range(iterations):
+    th, tx, ty = _procrustes(pts)
+    for _ in range(max(iterations, 1)):
         H, g = _gauss_newton_terms(pts, th, tx, ty)
-        cov = np.linalg.inv(H)
-        d = cov @ g
-        tx, ty, th = tx + float(d[0]), ty + float(d[1]), th + float(d[2])
-    if not iterations:
-        cov = np.linalg.inv(_gauss_newton_terms(pts, th, tx, ty)[0])
-    r = measured - (model @ rot(th).T + [tx, ty])
-    res = np.sqrt(np.sum(r * (info @ r[..., None])[..., 0], axis=1))
-    return RigidFit(np.array([tx, ty, wrap(th)]), cov, res)
+        cov = _inverse3(*H)
+        if iterations:
+            (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cov
+            tx += a0 * g[0] + a1 * g[1] + a2 * g[2]
+            ty += b0 * g[0] + b1 * g[1] + b2 * g[2]
+            th += c0 * g[0] + c1 * g[1] + c2 * g[2]
+    c, s = math.cos(th), math.sin(th)
+    res = []
+    for (mx, my), (ux, uy), (w00, w01, w10, w11) in pts:
+        rx, ry = ux - (c * mx - s * my) - tx, uy - (s * mx + c * my) - ty
+        res.append(math.sqrt(w00 * rx * rx + (w01 + w10) * rx * ry + w11 * ry * ry))
+    return RigidFit(np.array([tx, ty, wrap(th)]), np.array(cov), np.array(res))
 
 
-def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[np.ndarray, np.ndarray]:
-    """Information H (3×3) and gradient g (3,) of the rigid fit at (tx, ty, th).
+def _procrustes(pts: list) -> tuple[float, float, float]:
+    """Closed-form rigid 2-D fit (θ, tx, ty) with measured ≈ R(θ) model + t, equal weights:
+    θ = atan2(Σ a × b, Σ a·b) of the centred model and measured points a, b."""
+    n = len(pts)
+    mcx = sum(p[0][0] for p in pts) / n
+    mcy = sum(p[0][1] for p in pts) / n
+    ucx = sum(p[1][0] for p in pts) / n
+    ucy = sum(p[1][1] for p in pts) / n
+    dot = cross = 0.0
+    for (mx, my), (ux, uy), _ in pts:
+        ax, ay, bx, by = mx - mcx, my - mcy, ux - ucx, uy - ucy
+        dot += ax * bx + ay * by
+        cross += ax * by - ay * bx
+    th = math.atan2(cross, dot)
+    c, s = math.cos(th), math.sin(th)
+    return th, ucx - (c * mcx - s * mcy), ucy - (s * mcx + c * mcy)
+
+
+def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[tuple, tuple]:
+    """Information H (its six sums h00, h01, h11, h02, h12, h22) and gradient g (3,) of the rigid
+    fit at (tx, ty, th).
 
     Point n's Jacobian is [I, p_n] with p_n = ∂(R m_n)/∂θ = R J m_n and r_n its residual:
-    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r]. Written out per point: for the
-    few dozen corners of a body, scalar arithmetic costs less than numpy's calls on (N, 2, 2).
+    H = Σ [[W, W p], [pᵀ W, pᵀ W p]], g = Σ [W r, pᵀ W r].
     """
     c, s = math.cos(th), math.sin(th)
     h00 = h01 = h11 = h02 = h12 = h22 = g0 = g1 = g2 = 0.0
@@ -130,20 +145,36 @@ def _gauss_newton_terms(pts: list, th: float, tx: float, ty: float) -> tuple[np.
         g0 += w00 * ex + w01 * ey
         g1 += w01 * ex + w11 * ey
         g2 += wpx * ex + wpy * ey
-    return (np.array([[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]]), np.array([g0, g1, g2]))
+    return (h00, h01, h11, h02, h12, h22), (g0, g1, g2)
+
+
+def _inverse3(h00: float, h01: float, h11: float, h02: float, h12: float, h22: float) -> list[list[float]]:
+    """The inverse of the symmetric 3×3 [[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]], by
+    its cofactors; numpy's LinAlgError when it is singular (a body's points all on one spot)."""
+    c00, c01, c02 = h11 * h22 - h12 * h12, h02 * h12 - h01 * h22, h01 * h12 - h02 * h11
+    det = h00 * c00 + h01 * c01 + h02 * c02
+    if not det or not math.isfinite(det):
+        raise np.linalg.LinAlgError("singular rigid-fit information")
+    c11, c12, c22 = h00 * h22 - h02 * h02, h01 * h02 - h00 * h12, h00 * h11 - h01 * h01
+    return [[c00 / det, c01 / det, c02 / det], [c01 / det, c11 / det, c12 / det],
+            [c02 / det, c12 / det, c22 / det]]
 
 
 def square_fit_rms(xy: np.ndarray, sizes: np.ndarray, A: np.ndarray) -> np.ndarray:
     """RMS pixel residual (K,) of each marker's back-projected corners xy (K, 4, 2) against its
     printed square of side `sizes` (K,) fitted rigidly (closed form), the plane residuals
     carried to pixels by the corners' Jacobians A (K, 4, 2, 2)."""
-    sq = _UNIT_SQUARE * sizes[:, None, None]  # (K, 4, 2), centred
-    b = xy - 0.25 * xy.sum(axis=1, keepdims=True)
-    th = np.arctan2(np.sum(sq[..., 0] * b[..., 1] - sq[..., 1] * b[..., 0], axis=1), np.sum(sq * b, axis=(1, 2)))
-    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
-    r = b - np.stack((c * sq[..., 0] - s * sq[..., 1], s * sq[..., 0] + c * sq[..., 1]), axis=-1)
-    e = (A @ r[..., None])[..., 0]
-    return np.sqrt(np.sum(e * e, axis=(1, 2)) / 4)
+    # As complex numbers: the square's corners q (centred), the measured ones b (centred); the
+    # best turn is arg Σ conj(q) b and the residual b - e^{iθ} q.
+    q = _UNIT_SQUARE_Z * sizes[:, None]  # (K, 4)
+    z = xy[..., 0] + 1j * xy[..., 1]
+    b = z - np.add.reduce(z, axis=1, keepdims=True) * 0.25
+    turn = np.add.reduce(q.conj() * b, axis=1, keepdims=True)
+    r = b - q * (turn / np.where(turn == 0, 1.0, np.abs(turn)))
+    # A r, the residual in pixels: A's columns times r's parts.
+    ex = A[..., 0, 0] * r.real + A[..., 0, 1] * r.imag
+    ey = A[..., 1, 0] * r.real + A[..., 1, 1] * r.imag
+    return np.sqrt(np.add.reduce(ex * ex + ey * ey, axis=1) * 0.25)
 
 
 @dataclass(frozen=True)
@@ -159,6 +190,29 @@ class VisionResult:
     rejected: dict[int, str] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _FrameCorners:
+    """The known markers' corners of one frame on their planes (K markers, 4 corners each)."""
+
+    ids: list[int]
+    model: np.ndarray  # (K, 4, 2) the corners in their body's frame
+    xy: np.ndarray  # (K, 4, 2) back-projected onto the markers' planes (table frame)
+    info: np.ndarray  # (K, 4, 2, 2) their information
+    sigmas: np.ndarray  # (K,) corner noise (px)
+    fits: np.ndarray  # (K,) the marker makes its printed square
+
+    def points(self, ks: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Model points, measured points and information of markers ks, for `fit_rigid`."""
+        return self.model[ks].reshape(-1, 2), self.xy[ks].reshape(-1, 2), self.info[ks].reshape(-1, 2, 2)
+
+    def worst(self, fit: RigidFit, ks: list[int]) -> tuple[int, float]:
+        """The marker whose corners fit worst (index in ks) and its RMS residual (px)."""
+        res = fit.residual.reshape(len(ks), 4) * self.sigmas[ks][:, None]
+        rms = np.sqrt(np.add.reduce(res * res, axis=1) * 0.25)
+        worst = int(np.argmax(rms))
+        return worst, float(rms[worst])
+
+
 class VisionPipeline:
     """Markers to observations for one camera; `process(frame)` per frame, never raises."""
 
@@ -172,6 +226,11 @@ class VisionPipeline:
         self.markers = {m.id: m for m in cfg.markers.marker}
         # Each marker's corners in its body's frame, the model the body fit carries onto the table.
         self._model = {m.id: np.asarray(m.position, float) + square_corners(m.size) for m in cfg.markers.marker}
+        # The markers' table as arrays (a row per marker), for the per-frame gathers.
+        self._row = {m.id: k for k, m in enumerate(cfg.markers.marker)}
+        self._models = np.array([self._model[m.id] for m in cfg.markers.marker]).reshape(-1, 4, 2)
+        self._heights = np.array([m.height for m in cfg.markers.marker], float)
+        self._sizes = np.array([m.size for m in cfg.markers.marker], float)
         self.detector = detector or MarkerDetector(dictionary or cfg.markers.dictionary,
                                                    known_ids=set(self.markers), track=track,
                                                    track_ids={m.id for m in cfg.markers.marker
@@ -201,11 +260,16 @@ class VisionPipeline:
         w, h = self.camera.size
         if img.shape[1] != w or img.shape[0] != h:
             return "wrong_size"
-        sub = img[::16, ::16]
-        if np.count_nonzero(sub >= 250) > 0.5 * sub.size:
+        # Every 16th pixel (and channel) of every 16th row, as the counts of its grey levels:
+        # one gather and one histogram give every figure below.
+        counts = np.bincount(img[::16, ::16].ravel(), minlength=256)
+        below = np.cumsum(counts)  # below[v]: samples <= v
+        n = int(below[-1])
+        if n - int(below[249]) > 0.5 * n:
             return "saturated"
-        if np.count_nonzero(sub <= 10) > 0.9 * sub.size or int(sub.max()) - int(sub.min()) < 8:
-            return "black" if float(sub.mean()) < 128 else "saturated"
+        lo, hi = int(np.searchsorted(below, 1)), int(np.searchsorted(below, n))  # min, max
+        if int(below[10]) > 0.9 * n or hi - lo < 8:
+            return "black" if float(counts @ _LEVELS) / n < 128 else "saturated"
         return None
 
     def corner_sigma(self, corners: np.ndarray) -> float:
@@ -241,7 +305,7 @@ class VisionPipeline:
     def observe(self, dets: list[MarkerDetection], t: float) -> tuple[list[Observation], dict[int, str]]:
         """Observations from detected markers (capture time t) and the markers rejected, with why."""
         rejected: dict[int, str] = {}
-        good: dict[str, list[tuple]] = {"base": [], "object": [], "table": []}
+        good: dict[str, list[int]] = {"base": [], "object": [], "table": []}
         known = []
         for d in dets:
             if d.id not in self.markers:
@@ -250,31 +314,18 @@ class VisionPipeline:
                 rejected[d.id] = "occluded"
             else:
                 known.append(d)
-        if known:
-            # All corners of the frame at once: undistort, onto each marker's
-            # plane, and ∂pixel/∂(x, y) there (one OpenCV call each).
-            ms = [self.markers[d.id] for d in known]
-            corners = np.array([d.corners for d in known])  # (K, 4, 2)
-            heights = np.repeat([m.height for m in ms], 4)
-            xy = self.camera.normalized_to_plane(undistort(self.camera, corners.reshape(-1, 2)), heights)
-            A = plane_jacobian(self.camera, xy, heights)
-            xy = xy.reshape(-1, 4, 2)
-            AtA = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2)
-            sigmas = self.corner_sigmas(corners)
-            # Each marker alone against its printed square: corners that do not
-            # make that square (a wrong height, a partly hidden marker, a false
-            # detection) are not used.
-            rms = square_fit_rms(xy, np.array([m.size for m in ms]), A.reshape(-1, 4, 2, 2))
-            info = AtA / (sigmas**2)[:, None, None, None]
-            for k, (d, m) in enumerate(zip(known, ms, strict=True)):
-                if not math.isfinite(rms[k]) or rms[k] > self.max_reprojection_px:
+        frame = self._corners(known) if known else None
+        if frame is not None:
+            for k, d in enumerate(known):
+                if not frame.fits[k]:
                     rejected[d.id] = "reprojection"
                     continue
-                good[m.body].append((m, xy[k], info[k], float(sigmas[k])))
+                good[self.markers[d.id].body].append(k)
         self.counters.update(rejected.values())
         out: list[Observation] = []
+        fits = self._fit_bodies(frame, good, rejected) if frame is not None else {}
         for body in ("base", "object"):
-            fit = self._fit_body(good[body], rejected)
+            fit = fits.get(body)
             if fit is None:
                 continue
             n = len(good[body])
@@ -283,35 +334,60 @@ class VisionPipeline:
                 out.append(self._grip_points(t, fit))
         return out, rejected
 
-    def _fit_body(self, items: list[tuple], rejected: dict[int, str]) -> RigidFit | None:
-        while items:
-            model = np.concatenate([self._model[it[0].id] for it in items])
-            meas = np.concatenate([it[1] for it in items])
-            info = np.concatenate([it[2] for it in items])
+    def _corners(self, known: list[MarkerDetection]) -> _FrameCorners:
+        """All corners of the frame at once: undistorted, onto each marker's plane, and
+        ∂pixel/∂(x, y) there (one OpenCV call each); each marker checked against its square."""
+        rows = np.array([self._row[d.id] for d in known])
+        corners = np.array([d.corners for d in known])  # (K, 4, 2)
+        heights = self._heights[rows].repeat(4)
+        xy = self.camera.normalized_to_plane(self.camera.normalize(corners.reshape(-1, 2), UNDISTORT_ITERATIONS),
+                                            heights)
+        A = plane_jacobian(self.camera, xy, heights)
+        sigmas = self.corner_sigmas(corners)
+        xy = xy.reshape(-1, 4, 2)
+        # Each marker alone against its printed square: corners that do not make that square
+        # (a wrong height, a partly hidden marker, a false detection) are not used.
+        rms = square_fit_rms(xy, self._sizes[rows], A.reshape(-1, 4, 2, 2))
+        info = (A.transpose(0, 2, 1) @ A).reshape(-1, 4, 2, 2) / (sigmas**2)[:, None, None, None]
+        return _FrameCorners([d.id for d in known], self._models[rows], xy, info, sigmas,
+                             np.isfinite(rms) & (rms <= self.max_reprojection_px))
+
+    def _fit_bodies(self, frame: _FrameCorners, good: dict[str, list[int]], rejected: dict[int, str]
+                    ) -> dict[str, RigidFit]:
+        """The base's and the object's fits (where it has markers that agree)."""
+        out = {}
+        for b in ("base", "object"):
+            if good[b] and (fit := self._fit_body(frame, good[b], rejected)) is not None:
+                out[b] = fit
+        return out
+
+    def _fit_body(self, frame: _FrameCorners, ks: list[int], rejected: dict[int, str]) -> RigidFit | None:
+        while ks:
             # One Gauss-Newton step from the closed form is converged: the weighted optimum
             # lies ~1e-4 rad from it, so the step leaves ~1e-8 (m, rad) of a second.
-            fit = fit_rigid(model, meas, info, iterations=1)
-            res = fit.residual.reshape(len(items), 4) * np.array([it[3] for it in items])[:, None]
-            rms = np.sqrt(np.sum(res * res, axis=1) / 4)
-            worst = int(np.argmax(rms))
-            if rms[worst] <= self.max_fit_residual_px:
+            fit = fit_rigid(*frame.points(ks), iterations=1)
+            worst, rms = frame.worst(fit, ks)
+            if rms <= self.max_fit_residual_px:
                 return fit
             # The markers disagree: with three or more drop the worst; two that
             # disagree cannot say which is wrong, so the body is not observed.
-            drop = [worst] if len(items) >= 3 else list(range(len(items)))
-            for k in sorted(drop, reverse=True):
-                rejected[items[k][0].id] = "inconsistent"
+            drop = [worst] if len(ks) >= 3 else list(range(len(ks)))
+            for j in sorted(drop, reverse=True):
+                rejected[frame.ids[ks[j]]] = "inconsistent"
                 self.counters["inconsistent"] += 1
-                del items[k]
+                del ks[j]
         return None
 
     def _grip_points(self, t: float, fit: RigidFit) -> GripPointsObservation:
-        th = float(fit.pose[2])
-        pts = body_to_table(fit.pose, self._grip)
-        # ∂p/∂(x, y, θ) of each point: [I, R J g], and R g is the point less the rod's centre.
-        (ax, ay), (bx, by) = (pts - fit.pose[:2]).tolist()
+        x, y, th = fit.pose.tolist()
+        c, s = math.cos(th), math.sin(th)
+        (g1, h1), (g2, h2) = self._grip.tolist()
+        ax, ay, bx, by = c * g1 - s * h1, s * g1 + c * h1, c * g2 - s * h2, s * g2 + c * h2  # R g
+        n1, n2 = self._approach.tolist()
+        # ∂p/∂(x, y, θ) of each point p = (x, y) + R g: [I, R J g].
         G = np.array([[1.0, 0.0, -ay], [0.0, 1.0, ax], [1.0, 0.0, -by], [0.0, 1.0, bx]])
-        return GripPointsObservation(t, pts, rot(th) @ self._approach, G @ fit.cov @ G.T)
+        return GripPointsObservation(t, np.array([[x + ax, y + ay], [x + bx, y + by]]),
+                                     np.array([c * n1 - s * n2, s * n1 + c * n2]), G @ fit.cov @ G.T)
 
 
 def observation_to_json(obs: Observation) -> dict:
