@@ -210,6 +210,18 @@ class CanHealth:
     clipped_commands: int = 0
 
 
+@dataclass(frozen=True)
+class DeviceHealth:
+    """The part of `CanHealth` the safety stage reads every tick, without its copies of the
+    counters and logs: each drive's active fault and lost heartbeat (q order), the bus
+    state, the e-stop node stale."""
+
+    active_faults: tuple[DriveFault | None, ...]
+    heartbeat_lost: tuple[bool, ...]
+    bus_state: str
+    estop_stale: bool
+
+
 class CanNodes:
     """The bus, the joint drives, the valve board, IMU, grippers and e-stop as one object.
 
@@ -313,6 +325,14 @@ class CanNodes:
                          estop_stale=ages["EstopState"] > ESTOP_STALE,
                          sequence_gaps=dict(self.codec.sequence_gaps),
                          clipped_commands=self.codec.clipped_commands)
+
+    def device_health(self) -> DeviceHealth:
+        """`health()`'s figures the safety stage reads each tick, at a fraction of its cost."""
+        drives = self.drives.drives
+        t_estop = self._t_rx.get("EstopState")
+        age = math.inf if t_estop is None else self._t - t_estop
+        return DeviceHealth(tuple(d.fault for d in drives), tuple(d.hb_lost for d in drives),
+                            self.bus.health().state, age > ESTOP_STALE)
 
     def close(self) -> None:
         self.bus.close()

@@ -14,7 +14,7 @@ import numpy as np
 
 from testbed.config import JOINT_NAMES, TestbedConfig
 from testbed.drivers.bus import BUS_OFF, FAILED, PASSIVE
-from testbed.drivers.canio import CanHealth, CanMeasurements, CanNodes
+from testbed.drivers.canio import CanMeasurements, CanNodes, DeviceHealth
 from testbed.loop.interfaces import DeviceInputs
 from testbed.messages import GripperCommand, GripperState, JointCommand, ValveCommand, ValveState
 
@@ -41,6 +41,7 @@ class ValveWatch:
         self._count = np.zeros(len(self.names), int)
         self._closed = np.zeros(len(self.names), int)
         self._last_status: float | None = None
+        self._stuck: tuple[str, ...] = ()  # the counts change only on a new status frame
 
     def command(self, cmd: ValveCommand) -> None:
         self._cmds = [c for c in self._cmds if c.t > cmd.t - 2 * self.period] + [cmd]
@@ -70,22 +71,23 @@ class ValveWatch:
             self._count = np.where(mask & ~may, self._count + 1, 0)
             # a valve seen open when it must be resets its count; not seen at all: unchanged
             self._closed = np.where(must & ~mask, self._closed + 1, np.where(must, 0, self._closed))
-        return tuple(n for n, c, z in zip(self.names, self._count, self._closed, strict=True)
-                     if c >= self.confirm or z >= self.confirm)
+            self._stuck = tuple(n for n, c, z in zip(self.names, self._count, self._closed, strict=True)
+                                if c >= self.confirm or z >= self.confirm)
+        return self._stuck
 
 
-def device_safety_inputs(m: CanMeasurements, h: CanHealth, valves: ValveWatch, t: float) -> DeviceInputs:
+def device_safety_inputs(m: CanMeasurements, h: DeviceHealth, valves: ValveWatch, t: float) -> DeviceInputs:
     """The safety stage's view of the CAN devices (drives, IMU, e-stop node, valve board)."""
-    faults = {JOINT_NAMES[i]: str(f) for i, f in enumerate(h.drives.active_faults) if f is not None}
-    lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.drives.heartbeat_lost) if x)
+    faults = {JOINT_NAMES[i]: str(f) for i, f in enumerate(h.active_faults) if f is not None}
+    lost = tuple(JOINT_NAMES[i] for i, x in enumerate(h.heartbeat_lost) if x)
     # A sample the IMU flags (self-test failed, saturated) does not refresh the gyro for the
     # stale check; the EKF refuses it too (MissionEKF.update_gyro).
     usable = m.latest_usable_gyro
     g = usable or m.latest_gyro
-    return DeviceInputs(t_joints=m.joints.t, joints_valid=bool(np.all(m.joints.valid)),
+    return DeviceInputs(t_joints=m.joints.t, joints_valid=bool(np.asarray(m.joints.valid).all()),
                         t_gyro=None if g is None else g.t, gyro_valid=usable is not None,
                         drive_faults=faults, heartbeat_lost=lost,
-                        bus_off=h.bus.state in (BUS_OFF, FAILED), error_passive=h.bus.state == PASSIVE,
+                        bus_off=h.bus_state in (BUS_OFF, FAILED), error_passive=h.bus_state == PASSIVE,
                         estop_hardware=bool(m.estop is not None and m.estop.pressed),
                         estop_hardware_stale=bool(h.estop_stale),
                         valves_stuck=valves.stuck(m.valves))
@@ -153,7 +155,7 @@ class CanLoopIO:
         return self.nodes.drives.new_reset_outcomes()
 
     def safety_inputs(self, t: float) -> DeviceInputs:
-        return device_safety_inputs(self.measurements(t), self.nodes.health(), self._valves, t)
+        return device_safety_inputs(self.measurements(t), self.nodes.device_health(), self._valves, t)
 
     def health(self) -> dict:
         """The bus and drives as the health topic shows them."""

@@ -318,6 +318,6 @@ class SafetySupervisor:
 def _actuation_proposed(p: ProposedActuation) -> bool:
     """Base actuation proposed (it needs a trusted estimate)."""
     w = p.wrench
-    if w is not None and (np.any(np.asarray(w.force) != 0.0) or w.torque != 0.0):
+    if w is not None and (w.torque != 0.0 or (np.asarray(w.force) != 0.0).any()):
         return True
-    return p.valves is not None and bool(np.any(np.asarray(p.valves.on_times) > 0.0))
+    return p.valves is not None and bool((np.asarray(p.valves.on_times) > 0.0).any())

@@ -42,6 +42,19 @@ class BaseEnvelope:
         half = 0.5 * np.array(cfg.table.size, float)
         self.fence = half - cfg.table.keep_out  # |x|, |y| limits before the stopping distance
         self.c2 = self.geom.c2_bounds(0.0)
+        # Disks that hold every point of `robot_points`, about the middle of the base (body
+        # frame) and the rod's centre: rotation keeps lengths, so a pose whose disks stay
+        # inside the fence cannot have a point beyond it, and the points need not be built.
+        base = self.geom.base_body
+        self.reach_centre = 0.5 * (base.min(axis=0) + base.max(axis=0))
+        bx, by = self.reach_centre
+        shoulder2 = math.hypot(params.w - bx, by)  # O' = O + w along the base's x axis
+        self.robot_reach = max(float(np.hypot(*(base - self.reach_centre).T).max()),
+                               math.hypot(bx, by) + params.l1 + params.l2,
+                               shoulder2 + params.l1p + params.l2p)
+        self.object_reach = float(np.hypot(*self.geom.object_body.T).max())
+        self._v_state: RobotState | None = None
+        self._v = np.zeros(2)
 
     def total_mass(self, grasped: bool) -> float:
         return self.params.total_mass + (self.object_mass if grasped else 0.0)
@@ -54,10 +67,16 @@ class BaseEnvelope:
         return speed * speed / (2.0 * self.brake_accel(grasped))
 
     def centroid_velocity(self, state: RobotState) -> np.ndarray:
-        """Table-frame velocity of the base centroid: Ȯ + θ̇0 k × R(θ0) c."""
+        """Table-frame velocity of the base centroid: Ȯ + θ̇0 k × R(θ0) c. The states are
+        frozen records: the last one's velocity is kept, since a step asks for it up to four
+        times (the trips, the motion flag, the limits, the rest watch)."""
+        if state is self._v_state:
+            return self._v
         r = rot(float(state.q[4])) @ self.c_body
         w = float(state.qd[4])
-        return np.asarray(state.qd[5:7], float) + w * np.array([-r[1], r[0]])
+        self._v = np.asarray(state.qd[5:7], float) + w * np.array([-r[1], r[0]])
+        self._v_state = state
+        return self._v
 
     def centroid(self, state: RobotState) -> np.ndarray:
         return np.asarray(state.q[5:7], float) + rot(float(state.q[4])) @ self.c_body
@@ -79,6 +98,21 @@ class BaseEnvelope:
         if w is not None:
             mask |= B[2] * w > 1e-12
         return mask
+
+    def surely_inside(self, state: RobotState, grasped: bool, lim: np.ndarray) -> bool:
+        """Every point of `robot_points` within ±`lim` (x, y), judged on the reach disks
+        alone (a 1 µm margin over the arithmetic's rounding); False: build the points."""
+        q = state.q
+        th, (bx, by) = float(q[4]), self.reach_centre
+        c, s = math.cos(th), math.sin(th)
+        x, y = float(q[5]) + c * bx - s * by, float(q[6]) + s * bx + c * by
+        r = self.robot_reach + 1e-6
+        if not (abs(x) + r < lim[0] and abs(y) + r < lim[1]):
+            return False
+        if not grasped:
+            return True
+        o, r = state.object_pose, self.object_reach + 1e-6
+        return abs(float(o[0])) + r < lim[0] and abs(float(o[1])) + r < lim[1]
 
     def robot_points(self, state: RobotState) -> np.ndarray:
         """Points that must stay inside the fence: base corners, joints and

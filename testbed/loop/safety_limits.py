@@ -26,6 +26,7 @@ class ArmedLimits:
         self.speed_limit = cfg.limits.base_speed
         self.rate_limit = math.radians(cfg.limits.base_rate_deg)
         self.max_torque = np.array([d.max_torque for d in cfg.drives], float)
+        self._neg_max_torque = -self.max_torque
 
     def over_soft(self, speed: float, w: float) -> tuple[bool, bool]:
         return (speed > 0.0 and speed >= self.soft * self.speed_limit,
@@ -53,8 +54,9 @@ class ArmedLimits:
         joints = p.joints
         if joints is not None:
             tau = np.asarray(joints.torque, float)
-            clipped = np.clip(tau, -self.max_torque, self.max_torque)
-            if np.any(clipped != tau):
+            # minimum/maximum: np.clip's values (NaN kept) without its dispatch per tick
+            clipped = np.minimum(np.maximum(tau, self._neg_max_torque), self.max_torque)
+            if (clipped != tau).any():
                 limited.append("joint_torque")
                 joints = replace(joints, torque=clipped)
         wrench, valves = p.wrench, p.valves

@@ -139,18 +139,24 @@ class TripConditions:
                                            "rate_limit_rad_s": self.rate_limit}
         d_stop = env.stopping_distance(speed, grasped)
         lim = env.fence - d_stop
-        pts = env.robot_points(replace(st, grasped=grasped))
-        excess = np.abs(pts) - lim
-        if np.any(excess > 0.0):
-            i = int(np.argmax(excess.max(axis=1)))
-            out[TripReason.GEOFENCE] = {"point": pts[i].tolist(), "limit_m": lim.tolist(),
-                                        "stopping_distance_m": d_stop, "speed_mps": speed,
-                                        "excess_m": float(excess.max())}
+        if not env.surely_inside(st, grasped, lim):
+            self._fence(out, st, grasped, lim, d_stop, speed)
         q = np.asarray(st.q, float)
         if not env.arms_admissible(q):
             out[TripReason.JOINT_LIMIT] = {"joints_rad": q[:4].tolist(),
                                            "problems": env.c2.problems(q[:4])}
         return out
+
+    def _fence(self, out: Conditions, st: RobotState, grasped: bool, lim: np.ndarray,
+               d_stop: float, speed: float) -> None:
+        """The geofence on the robot's points, where the reach disks could cross it."""
+        pts = self.env.robot_points(st if st.grasped == grasped else replace(st, grasped=grasped))
+        excess = np.abs(pts) - lim
+        if (excess > 0.0).any():
+            i = int(np.argmax(excess.max(axis=1)))
+            out[TripReason.GEOFENCE] = {"point": pts[i].tolist(), "limit_m": lim.tolist(),
+                                        "stopping_distance_m": d_stop, "speed_mps": speed,
+                                        "excess_m": float(excess.max())}
 
     def _mission(self, inp: SafetyInputs) -> Conditions:
         out: Conditions = {}

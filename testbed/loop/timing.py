@@ -24,6 +24,7 @@ the same code is deterministic under the virtual clock.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -68,6 +69,7 @@ class TickHistogram:
             raise ValueError(f"TickHistogram: bins_per_decade must be >= 1, got {bins_per_decade!r}")
         n = int(math.ceil(round(math.log10(hi / lo) * bins_per_decade, 9)))
         self.edges = lo * 10.0 ** (np.arange(n + 1) / bins_per_decade)
+        self._edges = self.edges.tolist()
         self.counts = np.zeros(n + 2, dtype=np.int64)
         self.count = 0
         self.total = 0.0
@@ -75,7 +77,9 @@ class TickHistogram:
         self.min = math.inf
 
     def add(self, dt: float) -> None:
-        i = int(np.searchsorted(self.edges, dt, side="right"))
+        # bisect on a list is np.searchsorted(side="right")'s bin (NaN last too) at a tenth
+        # of the cost: several histograms take a sample every tick
+        i = bisect.bisect_right(self._edges, dt)
         self.counts[i] += 1
         self.count += 1
         self.total += dt

@@ -132,7 +132,7 @@ def test_an_imu_failing_its_self_test_is_flagged_on_the_wire_and_not_fresh_for_s
         for _ in range(n):
             m = rig.cycle()
             if m.gyro:
-                out.append((m.gyro, device_safety_inputs(m, rig.nodes.health(), watch, rig.t)))
+                out.append((m.gyro, device_safety_inputs(m, rig.nodes.device_health(), watch, rig.t)))
         return out
 
     before = polls(25)

@@ -526,3 +526,26 @@ def test_the_burn_follows_the_safety_sections_tuning(cfg, geom):
     full = np.linalg.norm(tripped((0.06, 0.0))[1].wrench.force)
     half = np.linalg.norm(tripped((0.06, 0.0), thrust_margin=0.45)[1].wrench.force)
     assert half == pytest.approx(0.5 * full, rel=1e-9) and full == pytest.approx(0.45, abs=0.005)  # bring-up.md
+
+
+def test_reach_disks_hold_every_fence_point(make):
+    """The geofence skips building the robot's points when its reach disks are inside the
+    fence: on random poses (arms in any configuration, the rod held or not), every point is
+    inside whenever the disks say so, and near the fence the disks do not say so."""
+    s = make()
+    env = s.envelope
+    rng = np.random.default_rng(3)
+    said_inside = 0
+    for _ in range(3000):
+        q = np.r_[rng.uniform(-math.pi, math.pi, 5), rng.uniform(-1.5, 1.5, 2)]
+        grasped = bool(rng.integers(2))
+        obj = np.r_[q[5:7] + rng.uniform(-0.8, 0.8, 2), rng.uniform(-math.pi, math.pi)]
+        st = RobotState(T, q, np.zeros(7), obj, np.zeros(3), grasped=grasped)
+        lim = env.fence - rng.uniform(0.0, 0.3)
+        if env.surely_inside(st, grasped, lim):
+            said_inside += 1
+            assert (np.abs(env.robot_points(st)) < lim).all()
+    assert said_inside > 300
+    q = Q0.copy()
+    q[5] = env.fence[0] - 0.3  # a point within the reach of the fence
+    assert not env.surely_inside(state(q, sup=s), False, env.fence)
