@@ -51,7 +51,7 @@ def _as_vector(name: str, value, n: int) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name}: must be finite, got {a.tolist()}")
     return a
 
@@ -81,6 +81,7 @@ class MockPlant:
         self.dt = float(self.model.opt.timestep)
         m, d, ix = self.model, self.data, self.index
         self._max_torque = np.array([cfg.drive_for(j).max_torque for j in JOINT_NAMES])
+        self._min_torque = -self._max_torque
         self._bank = ThrusterBank(cfg, imp, tank_mass)
         self._thrust = ThrustInput(cfg, self._bank, d)
         self._contacts = ContactWatch(cfg, m, d, ix)
@@ -138,7 +139,8 @@ class MockPlant:
     def set_joint_torques(self, tau: np.ndarray) -> None:
         """Joint torques (τ1, τ2, τ1', τ2') in N m, clipped at the drives' max_torque; held."""
         tau = _as_vector("set_joint_torques: tau", tau, 4)
-        tau = np.clip(tau, -self._max_torque, self._max_torque)
+        # np.clip's values (finite here) without its dispatch: the drives set them every tick
+        tau = np.minimum(np.maximum(tau, self._min_torque), self._max_torque)
         self.data.qfrc_applied[mjcf.DOF_JOINTS] = tau
         self._contacts.torques_changed(tau)
 
