@@ -7,10 +7,12 @@ the same run.
 
 Each measurement is one mission in a fresh process, the current tree and the baseline
 revision (`git archive` of it, staged in the installed layout: `testbed/` with the
-subsystems inside) alternating, best of `repeats`. Per tick it prints the process's CPU time
-(µs), the part of it in MuJoCo's stepping (`MockPlant._physics`, the same code on both
-sides) and the rest (the loop, the safety stage, the CAN master and the mock's devices, the
-scorer), their ratios, and the real-time factor on CPU time. Same seed and scenario on both
+subsystems inside) alternating, best of `repeats`. Per tick of the loop (`Runtime._loop`,
+after start-up) it prints the process's CPU time (µs), the part of it in MuJoCo's stepping
+(`MockPlant._physics`, the same code on both sides) and the rest (the loop, the safety
+stage, the CAN master and the mock's devices, the scorer), their ratios; the start-up and
+end apart (model build, bring-up over SDO, shutdown); and the mission's real-time factor
+on CPU time, all of it included. Same seed and scenario on both
 sides: the result lines must agree (the outcome, the ticks), so they are printed too.
 """
 
@@ -47,6 +49,7 @@ def child(scenario: str, max_time: float) -> dict:
     import time
 
     from testbed.config import default_config
+    from testbed.loop.runtime import Runtime
     from testbed.mission.scenario import load_scenario
     from testbed.mission.sim import RunOptions, run_mission
     from testbed.mocksim.plant import MockPlant
@@ -62,6 +65,17 @@ def child(scenario: str, max_time: float) -> dict:
             spent[0] += time.process_time() - c
 
     MockPlant._physics = timed
+    loop = Runtime._loop
+    in_loop = [0.0]
+
+    def timed_loop(self, *a, **k):
+        c = time.process_time()
+        try:
+            return loop(self, *a, **k)
+        finally:
+            in_loop[0] += time.process_time() - c
+
+    Runtime._loop = timed_loop
     cfg = default_config()
     scen = load_scenario(scenario, cfg)
     opts = RunOptions(seed=scen.seed or 0, io="bus", estimator="truth", max_time=max_time)
@@ -70,8 +84,9 @@ def child(scenario: str, max_time: float) -> dict:
     cpu = time.process_time() - c0
     n = r["timing"]["count"]
     return {"ticks": n, "sim_s": r["sim_time_s"], "outcome": r["outcome"], "cpu_s": cpu,
-            "tick_us": cpu / n * 1e6, "physics_us": spent[0] / n * 1e6,
-            "rest_us": (cpu - spent[0]) / n * 1e6, "rtf_cpu": r["sim_time_s"] / cpu}
+            "tick_us": in_loop[0] / n * 1e6, "physics_us": spent[0] / n * 1e6,
+            "rest_us": (in_loop[0] - spent[0]) / n * 1e6, "setup_s": cpu - in_loop[0],
+            "rtf_cpu": r["sim_time_s"] / cpu}
 
 
 def _run(staged: Path | None, scenario: str, max_time: float) -> dict:
@@ -103,9 +118,10 @@ def _print(m: dict) -> None:
     print(f"--truth --bus {m['scenario']}, {m['max_time']:g} s: {n['ticks']} ticks (baseline {b['ticks']}), "
           f"outcome {n['outcome']} (baseline {b['outcome']})")
     print(f"{'µs/tick (CPU)':24s} {'baseline ' + m['baseline']:>18s} {'now':>10s} {'ratio':>8s}")
-    for key, name in (("tick_us", "whole tick"), ("physics_us", "  MuJoCo stepping"),
+    for key, name in (("tick_us", "the loop's tick"), ("physics_us", "  MuJoCo stepping"),
                       ("rest_us", "  everything else")):
         print(f"{name:24s} {b[key]:18.1f} {n[key]:10.1f} {b[key] / n[key]:7.2f}x")
+    print(f"{'start-up and end (s)':24s} {b['setup_s']:18.2f} {n['setup_s']:10.2f}")
     print(f"{'real-time factor (CPU)':24s} {b['rtf_cpu']:18.2f} {n['rtf_cpu']:10.2f} "
           f"{n['rtf_cpu'] / b['rtf_cpu']:7.2f}x")
 

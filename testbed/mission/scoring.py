@@ -25,6 +25,41 @@ class PhaseSpan:
     t_end: float | None = None
 
 
+class ClearanceFloor:
+    """Whether a clearance set can be skipped: only its minimum over the run is scored.
+
+    Every member is fixed by points on the base, the links and the rod, and a gap between
+    two members (0 on contact, the layer-free distance else, their minimum too) changes by
+    at most twice the farthest any of those points moved. From the last pose where the set
+    was computed, the points moved at most |ΔO| + max(R_b |Δθ0|, l1 |Δ(θ0+θ1)| +
+    l2 |Δ(θ0+θ1+θ2)|, w |Δθ0| + l1' |Δ(θ0+θ1')| + l2' |Δ(θ0+θ1'+θ2')|) on the robot (R_b:
+    the base's farthest corner from O) and |Δc| + R_o |Δθ| on the rod; while the last value
+    less twice that stays above the minimum so far, this tick cannot lower the minimum."""
+
+    def __init__(self, geom: RobotGeometry):
+        p = geom.params
+        self.l1, self.l2, self.l1p, self.l2p, self.w = p.l1, p.l2, p.l1p, p.l2p, p.w
+        self.r_base = float(np.hypot(*geom.base_body.T).max())
+        self.r_object = float(np.hypot(*geom.object_body.T).max())
+        self._last: tuple[np.ndarray, np.ndarray, bool, float] | None = None
+
+    def computed(self, q: np.ndarray, obj: np.ndarray, exclude_tips: bool, value: float) -> None:
+        self._last = (np.array(q, float), np.array(obj, float), exclude_tips, value)
+
+    def above(self, q: np.ndarray, obj: np.ndarray, exclude_tips: bool, floor: float) -> bool:
+        """True: the clearance now is surely above `floor` (no new minimum)."""
+        if self._last is None or self._last[2] != exclude_tips or not math.isfinite(floor):
+            return False
+        q0, o0, _, value = self._last
+        d = [float(x) for x in np.abs(np.asarray(q, float) - q0)]
+        a1, a12 = abs(q[4] + q[0] - q0[4] - q0[0]), abs(q[4] + q[0] + q[1] - q0[4] - q0[0] - q0[1])
+        b1, b12 = abs(q[4] + q[2] - q0[4] - q0[2]), abs(q[4] + q[2] + q[3] - q0[4] - q0[2] - q0[3])
+        robot = math.hypot(d[5], d[6]) + max(self.r_base * d[4], self.l1 * a1 + self.l2 * a12,
+                                              self.w * d[4] + self.l1p * b1 + self.l2p * b12)
+        rod = math.hypot(obj[0] - o0[0], obj[1] - o0[1]) + self.r_object * abs(obj[2] - o0[2])
+        return value - 2.0 * max(robot, rod) - 1e-9 > floor
+
+
 @dataclass
 class MissionScore:
     cfg: TestbedConfig
@@ -40,6 +75,7 @@ class MissionScore:
     def __post_init__(self) -> None:
         if self.model is None:
             self.model = DualArmModel(RobotParams.from_config(self.cfg))
+        self._floor = ClearanceFloor(self.geom)
 
     def on_events(self, events: list[Event]) -> None:
         for e in events:
@@ -63,8 +99,12 @@ class MissionScore:
         """Per supervisor tick before the grasp: clearance (tips excepted in the
         final approach) and the approach errors. `clearances`: the same figures
         already computed on this very truth state (truth mode), to reuse."""
-        c = clearances or self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
-        self.min_clearance = min(self.min_clearance, c.min)
+        if clearances is not None:
+            self.min_clearance = min(self.min_clearance, clearances.min)
+        elif not self._floor.above(truth.q, truth.object_pose, approaching, self.min_clearance):
+            c = self.geom.clearances(truth.q, truth.object_pose, 0.0, exclude_tips=approaching)
+            self._floor.computed(truth.q, truth.object_pose, approaching, c.min)
+            self.min_clearance = min(self.min_clearance, c.min)
         if approaching:
             self.approach_errors.append(np.linalg.norm(self.grip_errors(truth.q, truth.object_pose), axis=1))
 
