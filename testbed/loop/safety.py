@@ -178,9 +178,8 @@ class SafetySupervisor:
         st = inp.state
         if st is None or not inp.estimate_trusted:
             return
-        v = self.envelope.centroid_velocity(st)
         quiet = self.brake.burn is None and t >= self._open_until - TIME_EPS
-        self.rest.sample(t, self.envelope.centroid(st), float(np.hypot(*v)), float(st.qd[4]), quiet,
+        self.rest.sample(t, self.envelope.centroid(st), self.envelope.centroid_speed(st), float(st.qd[4]), quiet,
                          None if inp.grasped or st.grasped else inp.clearance)
 
     def on_valves_sent(self, cmd: ValveCommand) -> None:

@@ -159,7 +159,7 @@ class BrakePlanner:
         m = env.motion(inp)
         b = self.burn
         if b is not None and m is not None:
-            v_body, _, _ = m
+            v_body = env.body_velocity(inp.state)
             lin, ang = b.v_dir is not None, b.w_sign != 0.0
             B = env.valve_wrench
             opposes = np.zeros(env.n_valves, bool)

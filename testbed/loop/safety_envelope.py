@@ -55,6 +55,7 @@ class BaseEnvelope:
         self.object_reach = float(np.hypot(*self.geom.object_body.T).max())
         self._v_state: RobotState | None = None
         self._v = np.zeros(2)
+        self._speed = 0.0
 
     def total_mass(self, grasped: bool) -> float:
         return self.params.total_mass + (self.object_mass if grasped else 0.0)
@@ -75,19 +76,28 @@ class BaseEnvelope:
         r = rot(float(state.q[4])) @ self.c_body
         w = float(state.qd[4])
         self._v = np.asarray(state.qd[5:7], float) + w * np.array([-r[1], r[0]])
+        self._speed = float(np.hypot(*self._v))
         self._v_state = state
         return self._v
+
+    def centroid_speed(self, state: RobotState) -> float:
+        """|centroid_velocity(state)| (m/s), kept with it."""
+        self.centroid_velocity(state)
+        return self._speed
 
     def centroid(self, state: RobotState) -> np.ndarray:
         return np.asarray(state.q[5:7], float) + rot(float(state.q[4])) @ self.c_body
 
-    def motion(self, inp: SafetyInputs) -> tuple[np.ndarray, float, float] | None:
-        """(centroid velocity in body components, its norm, base rate), from a trusted estimate."""
+    def motion(self, inp: SafetyInputs) -> tuple[float, float] | None:
+        """(centroid speed, base rate) from a trusted estimate; `body_velocity` its direction."""
         st = inp.state
         if st is None or not inp.estimate_trusted:
             return None
-        v = self.centroid_velocity(st)
-        return rot(float(st.q[4])).T @ v, float(np.hypot(*v)), float(st.qd[4])
+        return self.centroid_speed(st), float(st.qd[4])
+
+    def body_velocity(self, state: RobotState) -> np.ndarray:
+        """The centroid velocity in body components (only near the speed limit is it needed)."""
+        return rot(float(state.q[4])).T @ self.centroid_velocity(state)
 
     def accelerating_valves(self, v_body: np.ndarray | None, w: float | None) -> np.ndarray:
         """Mask of the valves whose thrust adds to the body velocity (or to the rate)."""

@@ -37,12 +37,13 @@ class ArmedLimits:
         m = self.env.motion(inp)
         if m is None:
             return cmd, False
-        v_body, speed, w = m
+        speed, w = m
         over_v, over_w = self.over_soft(speed, w)
         if not (over_v or over_w):
             return cmd, False
         on = np.asarray(cmd.on_times, float).copy()
-        mask = self.env.accelerating_valves(v_body if over_v else None, w if over_w else None) & (on > 0)
+        v_body = self.env.body_velocity(inp.state) if over_v else None
+        mask = self.env.accelerating_valves(v_body, w if over_w else None) & (on > 0)
         if not np.any(mask):
             return cmd, False
         on[mask] = 0.0
@@ -62,11 +63,11 @@ class ArmedLimits:
         wrench, valves = p.wrench, p.valves
         m = self.env.motion(inp)
         if wrench is not None and m is not None:
-            v_body, speed, w = m
+            speed, w = m
             over_v, over_w = self.over_soft(speed, w)
             f, tau = np.asarray(wrench.force, float), float(wrench.torque)
             if over_v:
-                u = v_body / speed
+                u = self.env.body_velocity(inp.state) / speed
                 along = float(f @ u)
                 if along > 0.0:  # remove the accelerating component only
                     f = f - along * u

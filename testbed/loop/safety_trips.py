@@ -63,8 +63,8 @@ class TripConditions:
 
     def note_motion(self, inp: SafetyInputs) -> None:
         if inp.estimate_trusted and inp.state is not None:
-            v = self.env.centroid_velocity(inp.state)
-            self.moving = bool(np.hypot(*v) > self.stop_speed or abs(inp.state.qd[4]) > self.stop_rate)
+            speed = self.env.centroid_speed(inp.state)
+            self.moving = bool(speed > self.stop_speed or abs(inp.state.qd[4]) > self.stop_rate)
 
     def sensor_ages(self, t: float) -> dict[str, float]:
         """Age (s) of the last valid joints, gyro and vision sample as the stale checks see
@@ -130,8 +130,7 @@ class TripConditions:
     def _state(self, st: RobotState, inp: SafetyInputs) -> Conditions:
         out: Conditions = {}
         env = self.env
-        v = env.centroid_velocity(st)
-        speed, rate = float(np.hypot(*v)), float(st.qd[4])
+        speed, rate = env.centroid_speed(st), float(st.qd[4])
         grasped = inp.grasped or st.grasped
         if speed > self.speed_limit or abs(rate) > self.rate_limit:
             out[TripReason.SPEED_LIMIT] = {"speed_mps": speed, "rate_rad_s": rate,
