@@ -23,6 +23,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,39 +44,33 @@ def stage(rev: str, dest: Path) -> Path:
     return dest
 
 
+def _time_method(cls: type, name: str) -> list[float]:
+    """Wrap `cls.name` to add its CPU time (s) into the returned one-element list."""
+    inner = getattr(cls, name)
+    spent = [0.0]
+
+    def timed(self, *a, **k):
+        c = time.process_time()
+        try:
+            return inner(self, *a, **k)
+        finally:
+            spent[0] += time.process_time() - c
+
+    setattr(cls, name, timed)
+    return spent
+
+
 def child(scenario: str, max_time: float) -> dict:
     """One `--truth --bus` mission in this process: CPU time per tick, total and in MuJoCo."""
     # Imported here, not at the top: a staged revision's path goes in front first (main).
-    import time
-
     from testbed.config import default_config
     from testbed.loop.runtime import Runtime
     from testbed.mission.scenario import load_scenario
     from testbed.mission.sim import RunOptions, run_mission
     from testbed.mocksim.plant import MockPlant
 
-    physics = MockPlant._physics
-    spent = [0.0]
-
-    def timed(self, *a, **k):
-        c = time.process_time()
-        try:
-            return physics(self, *a, **k)
-        finally:
-            spent[0] += time.process_time() - c
-
-    MockPlant._physics = timed
-    loop = Runtime._loop
-    in_loop = [0.0]
-
-    def timed_loop(self, *a, **k):
-        c = time.process_time()
-        try:
-            return loop(self, *a, **k)
-        finally:
-            in_loop[0] += time.process_time() - c
-
-    Runtime._loop = timed_loop
+    spent = _time_method(MockPlant, "_physics")
+    in_loop = _time_method(Runtime, "_loop")
     cfg = default_config()
     scen = load_scenario(scenario, cfg)
     opts = RunOptions(seed=scen.seed or 0, io="bus", estimator="truth", max_time=max_time)
