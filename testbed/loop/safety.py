@@ -178,9 +178,8 @@ class SafetySupervisor:
         st = inp.state
         if st is None or not inp.estimate_trusted:
             return
-        v = self.envelope.centroid_velocity(st)
         quiet = self.brake.burn is None and t >= self._open_until - TIME_EPS
-        self.rest.sample(t, self.envelope.centroid(st), float(np.hypot(*v)), float(st.qd[4]), quiet,
+        self.rest.sample(t, self.envelope.centroid(st), self.envelope.centroid_speed(st), float(st.qd[4]), quiet,
                          None if inp.grasped or st.grasped else inp.clearance)
 
     def on_valves_sent(self, cmd: ValveCommand) -> None:
@@ -318,6 +317,6 @@ class SafetySupervisor:
 def _actuation_proposed(p: ProposedActuation) -> bool:
     """Base actuation proposed (it needs a trusted estimate)."""
     w = p.wrench
-    if w is not None and (np.any(np.asarray(w.force) != 0.0) or w.torque != 0.0):
+    if w is not None and (w.torque != 0.0 or (np.asarray(w.force) != 0.0).any()):
         return True
-    return p.valves is not None and bool(np.any(np.asarray(p.valves.on_times) > 0.0))
+    return p.valves is not None and bool((np.asarray(p.valves.on_times) > 0.0).any())
