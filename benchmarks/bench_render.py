@@ -58,7 +58,8 @@ def baseline_camera(rev: str) -> type:
         if name.startswith("camera") and name.endswith(".py"):
             src = subprocess.run(["git", "show", f"{rev}:mocksim/{name}"], cwd=ROOT, capture_output=True,
                                  text=True, check=True).stdout
-            (where / name).write_text(src.replace("testbed.mocksim.camera", f"{pkg}.camera"))
+            src = src.replace("testbed.mocksim.camera", f"{pkg}.camera")
+            (where / name).write_text(src.replace("from testbed.mocksim import camera", f"from {pkg} import camera"))
     sys.path.insert(0, str(where.parent))
     module: types.ModuleType = importlib.import_module(f"{pkg}.camera")
     return module.MockCamera

@@ -26,6 +26,15 @@ import cv2
 import numpy as np
 
 from testbed.config import TestbedConfig
+from testbed.mocksim.camera_points import (
+    JOINTS_END,
+    JOINTS_START,
+    STILL_COLUMNS,
+    PointTable,
+    joint_points,
+    link_normals,
+    pose_rows,
+)
 from testbed.mocksim.camera_prints import QUIET_CELLS
 from testbed.model import RobotParams
 from testbed.model.camera_geometry import CameraGeometry
@@ -40,7 +49,7 @@ CIRCLE = 24  # joint housings: vertices of the polygon (a 24-gon is < 0.1 px off
 SUB = 8  # fixed-point bits of polygon vertices given to cv2.fillPoly
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: made per frame, and a frozen init costs a call per field
 class Polygon:
     px: np.ndarray  # (N, 2) outline in image pixels
     value: float  # grey level
@@ -51,7 +60,7 @@ def polygon(px: np.ndarray, value: float) -> Polygon:
     return Polygon(px, value, np.rint(px * (1 << SUB)).astype(np.int32))
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Patch:
     """A printed marker with its white margin, lying on the plane z = height."""
 
@@ -63,7 +72,7 @@ class Patch:
     bounds: tuple[int, int, int, int]  # x0, y0, x1, y1: the pixels its print may touch (unclipped)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Layer:
     """One moving body's drawing (painter's order: polygons first) and where it is in the image."""
 
@@ -89,6 +98,9 @@ class Projector:
         self.RT = np.ascontiguousarray(geometry.R.T)
         self.t = geometry.t
         self.K = geometry.K
+        # The usual lens (k1 only, no skew): the zero terms left out, which changes no bit
+        # (they add exact zeros).
+        self.radial_only = self.exact and self.k2 == self.k3 == self.p1 == self.p2 == 0 and self.K[0, 1] == 0
 
     def __call__(self, pts: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of table points (N, 3)."""
@@ -109,6 +121,8 @@ class Projector:
 
     def distort(self, pc: np.ndarray) -> np.ndarray:
         """Pixels of camera-frame points (N, 3): the pinhole, the lens' distortion, then K."""
+        if self.radial_only:
+            return self._radial(pc)
         z = 1.0 / pc[:, 2]
         x, y = pc[:, 0] * z, pc[:, 1] * z
         xx, yy, xy = x * x, y * y, x * y
@@ -119,18 +133,31 @@ class Projector:
         K = self.K
         return np.column_stack((K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]))
 
+    def _radial(self, pc: np.ndarray) -> np.ndarray:
+        z = 1.0 / pc[:, 2]
+        x, y = pc[:, 0] * z, pc[:, 1] * z
+        r2 = x * x
+        r2 += y * y
+        radial = r2 * self.k1
+        radial += 1.0
+        out = np.empty((len(z), 2))
+        K = self.K
+        x *= radial
+        x *= K[0, 0]
+        x += K[0, 2]
+        out[:, 0] = x
+        y *= radial
+        y *= K[1, 1]
+        y += K[1, 2]
+        out[:, 1] = y
+        return out
+
 
 def densify(poly: np.ndarray, per_edge: int = PER_EDGE) -> np.ndarray:
     """Points along a closed polygon's edges, so straight table edges bend with the lens."""
     poly = np.asarray(poly, float)
     s = np.arange(per_edge)[:, None] / per_edge
     return np.concatenate([a + s * (b - a) for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True)])
-
-
-def _place(pose: tuple[float, float, float], pts: np.ndarray) -> np.ndarray:
-    """Body-frame points (N, 2) at table pose (x, y, θ)."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return pts @ np.array([[c, s], [-s, c]]) + (pose[0], pose[1])
 
 
 class BodyScene:
@@ -151,114 +178,121 @@ class BodyScene:
         a, b = cfg.object.length / 2, cfg.object.width / 2
         self.tops = {"base": np.array([[xa, ya], [xb, ya], [xb, yb], [xa, yb]]),
                      "object": np.array([[-a, -b], [a, -b], [a, b], [-a, b]])}
+        self._outline_n = len(densify(self.tops["base"]))
+        self._build(cells, cfg.base.joint_radius)
+
+    def _build(self, cells: int, joint_radius: float) -> None:
+        """The point table (`camera_points`): rows object, base, arm 1, arm 2 (drawn), the key
+        points (moving), the markers' centres (not projected); and each row's height."""
         half = 0.5 + QUIET_CELLS / cells
         square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-        self._body: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for body, top in (("object", self.object_top), ("base", self.base_top)):
+        table, z, ends = PointTable(), [], []
+        for pose, body, top in ((0, "object", self.object_top), (1, "base", self.base_top)):
             outline = densify(self.tops[body])
             ms = self.markers[body]
-            pts = np.concatenate([outline, outline] + [np.asarray(m.position) + square * m.size for m in ms])
-            z = np.concatenate([np.zeros(len(outline)), np.full(len(outline), top)]
-                               + [np.full(4, m.height) for m in ms])
-            self._body[body] = (pts, z)
-        self._outline_n = len(densify(self.tops["base"]))
+            table.rigid(np.concatenate([outline, outline] + [np.asarray(m.position) + square * m.size for m in ms]),
+                        pose)
+            z += [np.zeros(len(outline)), np.full(len(outline), top)] + [np.full(4, m.height) for m in ms]
+            ends.append(table.rows)
+        self._n = (ends[0], ends[1])
         s = np.arange(PER_EDGE) / PER_EDGE  # corner weights of the densified link rectangle
         W = np.zeros((4 * PER_EDGE, 4))
         for e in range(4):
             W[e * PER_EDGE:(e + 1) * PER_EDGE, e] = 1 - s
             W[e * PER_EDGE:(e + 1) * PER_EDGE, (e + 1) % 4] = s
-        self._link_w = W
         ang = np.arange(CIRCLE) * (2 * math.pi / CIRCLE)
-        self._circle = np.column_stack((np.cos(ang), np.sin(ang))) * cfg.base.joint_radius
-        n_body = len(self._body["object"][0]) + len(self._body["base"][0])
-        n_arm = 4 * (4 * PER_EDGE + CIRCLE)
-        self._z = np.concatenate([self._body["object"][1], self._body["base"][1], np.full(n_arm, arm_height)])
-        keys = np.concatenate([np.full(4, self.object_top), np.full(6, arm_height), np.full(4, self.base_top)])
-        self._z_moving = np.concatenate([self._z, keys, keys])
-        self._offsets = self.project.offsets(self._z_moving)
-        self._n = (len(self._body["object"][0]), n_body)
+        circle = np.column_stack((np.cos(ang), np.sin(ang))) * joint_radius
+        for link, (j0, j1) in ((0, (0, 1)), (2, (3, 4))):  # each arm: its two links, its two housings
+            table.link(W, link), table.link(W, link + 1), table.circle(circle, j0), table.circle(circle, j1)
+        z.append(np.full(table.rows - self._n[1], self.arm_height))
+        self._drawn = table.rows
+        for pose, cols in ((2, JOINTS_START), (4, JOINTS_END)):  # the key points of the blur
+            table.rigid(self.tops["object"], pose), table.joints(cols), table.rigid(self.tops["base"], pose + 1)
+            z += [np.full(4, self.object_top), np.full(6, self.arm_height), np.full(4, self.base_top)]
+        self._projected = table.rows
+        for pose, body in ((0, "object"), (1, "base")):
+            table.rigid(np.array([m.position for m in self.markers[body]], float).reshape(-1, 2), pose)
+        G, self._C = table.matrices()
+        still = np.r_[0:self._drawn, self._projected:table.rows]  # a still frame: no key points
+        self._G, self._G_still = G, np.ascontiguousarray(G[still][:, STILL_COLUMNS])
+        self._C_still = self._C[still]
+        self._centres = table.rows - self._projected  # the markers' centres: the last rows
+        z = np.concatenate(z)
+        self._offsets, self._offsets_still = self.project.offsets(z), self.project.offsets(z[:self._drawn])
         self._mean_keys = np.zeros((4, 14))  # each layer's mean over its key points
         for i, (k0, k1) in enumerate(((0, 4), (4, 7), (7, 10), (10, 14))):
             self._mean_keys[i, k0:k1] = 1.0 / (k1 - k0)
+        n, (no, nb) = self._outline_n, self._n
+        self._corner_rows = np.r_[2 * n:no, no + 2 * n:nb]  # the markers' margin corners
 
     def joint_points(self, q) -> np.ndarray:
-        """(6, 2): O, elbow 1, end-effector 1, O', elbow 1', end-effector 2 (the model's
-        `joint_points`, in scalar math: this runs three times a frame)."""
-        w, l1, l2, l1p, l2p = self._arm
-        t0, x0, y0 = q[4], q[5], q[6]
-        a1, b1 = t0 + q[0], t0 + q[2]
-        a12, b12 = a1 + q[1], b1 + q[3]
-        ox, oy = x0 + w * math.cos(t0), y0 + w * math.sin(t0)
-        e1x, e1y = x0 + l1 * math.cos(a1), y0 + l1 * math.sin(a1)
-        e2x, e2y = ox + l1p * math.cos(b1), oy + l1p * math.sin(b1)
-        return np.array([[x0, y0], [e1x, e1y], [e1x + l2 * math.cos(a12), e1y + l2 * math.sin(a12)],
-                         [ox, oy], [e2x, e2y], [e2x + l2p * math.cos(b12), e2y + l2p * math.sin(b12)]])
-
-    def _arm_points(self, joints: np.ndarray) -> np.ndarray:
-        """Outline points of arm 1 then arm 2: each its two links, then its two joint housings."""
-        corners = []
-        for i, j in ((0, 1), (1, 2), (3, 4), (4, 5)):  # the links' rectangles, scalar
-            (ax, ay), (bx, by) = joints[i], joints[j]
-            dx, dy = bx - ax, by - ay
-            k = self.link_radius / max(math.hypot(dx, dy), 1e-12)
-            nx, ny = -dy * k, dx * k
-            corners.append(((ax + nx, ay + ny), (bx + nx, by + ny), (bx - nx, by - ny), (ax - nx, ay - ny)))
-        links = self._link_w @ np.array(corners)  # (4 links, 4·PER_EDGE, 2)
-        circles = joints[[0, 1, 3, 4], None] + self._circle
-        return np.concatenate((links[0], links[1], circles[0], circles[1], links[2], links[3], circles[2], circles[3]))
-
-    def _keys(self, q, obj) -> list[np.ndarray]:
-        """The key points whose image motion is each body's blur: the tops' corners, the joints."""
-        return [_place(obj, self.tops["object"]), self.joint_points(q),
-                _place((q[5], q[6], q[4]), self.tops["base"])]
+        """(6, 2): O, elbow 1, end-effector 1, O', elbow 1', end-effector 2."""
+        return np.array(joint_points(self._arm, list(map(float, q))))
 
     def layers(self, q, obj, qd=None, ov=None) -> list[Layer]:
         """The layers (object, arm 1, arm 2, base) at state (q, object pose) with velocities
         (qd, ov) over the exposure."""
-        base = (q[5], q[6], q[4])
-        xy = [_place(obj, self._body["object"][0]), _place(base, self._body["base"][0]),
-              self._arm_points(self.joint_points(q))]
-        moving = qd is not None and self.exposure > 0 and (np.any(qd) or np.any(ov))
+        q, obj = np.asarray(q, float), np.asarray(obj, float)
+        moving = qd is not None and self.exposure > 0 and bool(np.any(qd) or np.any(ov))
+        ql, ol = q.tolist(), obj.tolist()
+        joints = joint_points(self._arm, ql)
+        rows = pose_rows(*ol) + pose_rows(ql[5], ql[6], ql[4])
         if moving:
-            for sgn in (-0.5, 0.5):
-                xy += self._keys(q + qd * (sgn * self.exposure), obj + ov * (sgn * self.exposure))
-        xy = np.concatenate(xy)
-        px = self.project.at(xy, self._offsets[:len(xy)])
+            e = 0.5 * self.exposure
+            qa, qb = (q - qd * e).tolist(), (q + qd * e).tolist()
+            oa, ob = (obj - ov * e).tolist(), (obj + ov * e).tolist()
+            rows += (pose_rows(*oa) + pose_rows(qa[5], qa[6], qa[4]) + pose_rows(*ob) + pose_rows(qb[5], qb[6], qb[4])
+                     + joints + link_normals(joints, self.link_radius) + joint_points(self._arm, qa)
+                     + joint_points(self._arm, qb))
+            xy = self._G @ np.array(rows)
+            xy += self._C
+            px = self.project.at(xy[:self._projected], self._offsets)
+        else:
+            xy = self._G_still @ np.array(rows + joints + link_normals(joints, self.link_radius))
+            xy += self._C_still
+            px = self.project.at(xy[:self._drawn], self._offsets_still)
+        centres = xy[len(xy) - self._centres:].tolist()
+        return self._layers(px, centres, (ol[0], ol[1], ol[2]), (ql[5], ql[6], ql[4]), moving)
+
+    def _layers(self, px: np.ndarray, centres: list, obj: tuple, base: tuple, moving: bool) -> list[Layer]:
         no, nb = self._n
         m, arm = 4 * PER_EDGE, 2 * (4 * PER_EDGE + CIRCLE)
-        starts = (0, nb, nb + arm, no)  # object, arm 1, arm 2, base
-        ends = (no, nb + arm, nb + 2 * arm, nb)
-        drawn = px[:nb + 2 * arm]
-        lo = np.minimum.reduceat(drawn, (0, no, nb, nb + arm))[[0, 2, 3, 1]]
-        hi = np.maximum.reduceat(drawn, (0, no, nb, nb + arm))[[0, 2, 3, 1]]
-        fixed = np.rint(drawn * (1 << SUB)).astype(np.int32)
+        cuts = (0, no, nb, nb + arm)
+        lo = np.minimum.reduceat(px[:self._drawn], cuts)[[0, 2, 3, 1]]  # object, arm 1, arm 2, base
+        hi = np.maximum.reduceat(px[:self._drawn], cuts)[[0, 2, 3, 1]]
+        fixed = np.rint(px[:self._drawn] * (1 << SUB)).astype(np.int32)
         arms = [[Polygon(px[s:s + m], ARM_GREY, fixed[s:s + m]),
                  Polygon(px[s + m:s + 2 * m], ARM_GREY, fixed[s + m:s + 2 * m]),
                  Polygon(px[s + 2 * m:s + 2 * m + CIRCLE], JOINT_GREY, fixed[s + 2 * m:s + 2 * m + CIRCLE]),
-                 Polygon(px[s + 2 * m + CIRCLE:e], JOINT_GREY, fixed[s + 2 * m + CIRCLE:e])]
-                for s, e in zip(starts[1:3], ends[1:3], strict=True)]
-        items = [self._body_items("object", obj, px[:no], fixed[:no]), *arms,
-                 self._body_items("base", base, px[no:nb], fixed[no:nb])]
+                 Polygon(px[s + 2 * m + CIRCLE:s + arm], JOINT_GREY, fixed[s + 2 * m + CIRCLE:s + arm])]
+                for s in (nb, nb + arm)]
+        obj_items, base_items = self._body_items(px, fixed, centres, obj, base)
+        items = [obj_items, *arms, base_items]
         if not moving:
             return [Layer(tuple(it), lo[i], hi[i], (0.0, 0.0), 0.0) for i, it in enumerate(items)]
-        keys = px[nb + 2 * arm:]
+        keys = px[self._drawn:]
         d = keys[14:] - keys[:14]  # key points: object (4), arm 1 (3), arm 2 (3), base (4)
-        motion = self._mean_keys @ d
-        travel = np.maximum.reduceat(np.sqrt((d * d).sum(axis=1)), (0, 4, 7, 10))
-        return [Layer(tuple(it), lo[i], hi[i], (float(motion[i, 0]), float(motion[i, 1])), float(travel[i]))
+        motion = (self._mean_keys @ d).tolist()
+        travel = np.maximum.reduceat(np.sqrt((d * d).sum(axis=1)), (0, 4, 7, 10)).tolist()
+        return [Layer(tuple(it), lo[i], hi[i], (motion[i][0], motion[i][1]), travel[i])
                 for i, it in enumerate(items)]
 
-    def _body_items(self, body: str, pose, px: np.ndarray, fixed: np.ndarray) -> list:
-        n = self._outline_n
-        hull = cv2.convexHull(px[:2 * n].astype(np.float32)).reshape(-1, 2).astype(float)
-        wall, face = (OBJECT_WALL, OBJECT_TOP) if body == "object" else (BASE_WALL, BASE_TOP)
-        items: list = [polygon(hull, wall), Polygon(px[n:2 * n], face, fixed[n:2 * n])]
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        corners = px[2 * n:].reshape(-1, 4, 2)
+    def _body_items(self, px: np.ndarray, fixed: np.ndarray, centres: list, obj: tuple, base: tuple
+                    ) -> tuple[list, list]:
+        """The object's and the base's items: walls (the hull of bottom and top outlines), top,
+        markers (their centres on the table `centres`, object's then base's)."""
+        n, no = self._outline_n, self._n[0]
+        corners = px[self._corner_rows].reshape(-1, 4, 2)
         lo = (np.floor(corners.min(axis=1)) - 2).astype(int).tolist()  # the print's rim: < 2 px
         hi = (np.ceil(corners.max(axis=1)) + 3).astype(int).tolist()
-        for i, m in enumerate(self.markers[body]):
-            mx, my = m.position
-            centre = (pose[0] + c * mx - s * my, pose[1] + s * mx + c * my, pose[2])
-            items.append(Patch(m.id, centre, m.size, m.height, corners[i], (*lo[i], *hi[i])))
-        return items
+        out, k = [], 0
+        for body, pose, r0, wall, face in (("object", obj, 0, OBJECT_WALL, OBJECT_TOP),
+                                           ("base", base, no, BASE_WALL, BASE_TOP)):
+            hull = cv2.convexHull(px[r0:r0 + 2 * n].astype(np.float32)).reshape(-1, 2).astype(float)
+            items: list = [polygon(hull, wall), Polygon(px[r0 + n:r0 + 2 * n], face, fixed[r0 + n:r0 + 2 * n])]
+            for m in self.markers[body]:
+                cx, cy = centres[k]
+                items.append(Patch(m.id, (cx, cy, pose[2]), m.size, m.height, corners[k], (*lo[k], *hi[k])))
+                k += 1
+            out.append(items)
+        return out[0], out[1]

@@ -49,16 +49,18 @@ class LayerPainter:
 
     def paint(self, layers: list[Layer], hidden: set[int]) -> list[tuple[Box, np.ndarray]]:
         """Each layer's box and its noise-free float32 image, in painter's order."""
-        reaches = [camera_motion.reach(self.psf_sigma, layer.motion) for layer in layers]
-        drawn = [self._draw(layer, hidden, r + 3) for layer, r in zip(layers, reaches, strict=True)]
-        out = []
-        for layer, box, r in zip(layers, drawn, reaches, strict=True):
+        sigma = self.psf_sigma
+        drawn = []
+        for layer in layers:
+            kx, ky = camera_motion.kernels(sigma, layer.motion)
+            r = max(len(kx), len(ky)) // 2  # the kernel's reach
+            box = self._draw(layer, hidden, r + 3)
             if box is not None:
-                out.append((box, self._blurred(box, layer.motion, r)))
-        for box in drawn:
-            if box is not None:
-                y0, y1, x0, x1 = box
-                self.canvas[y0:y1, x0:x1] = self.sharp8[y0:y1, x0:x1]
+                drawn.append((box, kx, ky, r, layer.motion))
+        out = [(box, self._blurred(box, kx, ky, r, motion)) for box, kx, ky, r, motion in drawn]
+        canvas, sharp = self.canvas, self.sharp8
+        for (y0, y1, x0, x1), *_ in drawn:
+            canvas[y0:y1, x0:x1] = sharp[y0:y1, x0:x1]
         return out
 
     def _draw(self, layer: Layer, hidden: set[int], pad: int) -> Box | None:
@@ -68,16 +70,18 @@ class LayerPainter:
         x1, y1 = min(math.ceil(xb) + pad + 1, w), min(math.ceil(yb) + pad + 1, h)
         if x1 <= x0 or y1 <= y0:
             return None
+        canvas = self.canvas
         for item in layer.items:
-            if isinstance(item, Polygon):
-                cv2.fillPoly(self.canvas, [item.fixed], round(item.value), cv2.LINE_AA, SUB)
+            if item.__class__ is Polygon:
+                cv2.fillPoly(canvas, [item.fixed], round(item.value), cv2.LINE_AA, SUB)
             elif item.id not in hidden:
                 self._patch(item)
         return y0, y1, x0, x1
 
     def _patch(self, patch: Patch) -> None:
         x0, y0, x1, y1 = patch.bounds
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, self.size[0]), min(y1, self.size[1])
+        w, h = self.size
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1 <= x0 or y1 <= y0:
             return
         pr = self.prints[patch.id]
@@ -89,13 +93,13 @@ class LayerPainter:
         f = region.astype(np.float32)
         f *= 1.0 - sample(pr.A, m)
         f += sample(pr.P, m)
-        region[:] = cv2.convertScaleAbs(f)
+        cv2.convertScaleAbs(f, dst=region)
 
-    def _blurred(self, box: Box, motion: tuple[float, float], r: int) -> np.ndarray:
+    def _blurred(self, box: Box, kx: np.ndarray, ky: np.ndarray, r: int, motion: tuple[float, float]) -> np.ndarray:
         y0, y1, x0, x1 = box
         if self.psf_sigma <= 0 and motion == (0.0, 0.0):
             return self.canvas[y0:y1, x0:x1].astype(np.float32)
         w, h = self.size
         ey0, ex0 = max(y0 - r, 0), max(x0 - r, 0)
         src = self.canvas[ey0:min(y1 + r, h), ex0:min(x1 + r, w)]
-        return camera_motion.blur(src, self.psf_sigma, motion)[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0]
+        return camera_motion.blur(src, kx, ky)[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0]

@@ -61,12 +61,11 @@ def axis_kernel(sigma: float, length: float) -> np.ndarray:
     return k
 
 
-def blur(src: np.ndarray, sigma: float, motion: tuple[float, float]) -> np.ndarray:
-    """`src` (uint8 or float32) through the PSF and the motion `motion` (dx, dy px): float32."""
-    kx, ky = axis_kernel(sigma, motion[0]), axis_kernel(sigma, motion[1])
+def kernels(sigma: float, motion: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y kernels of a layer moving by `motion` (dx, dy px) over the exposure."""
+    return axis_kernel(sigma, motion[0]), axis_kernel(sigma, motion[1])
+
+
+def blur(src: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+    """`src` (uint8 or float32) through the kernels `kx`, `ky` (`kernels`): float32."""
     return cv2.sepFilter2D(src, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REPLICATE)
-
-
-def reach(sigma: float, motion: tuple[float, float]) -> int:
-    """Pixels the kernel of `motion` reaches from its centre (the larger axis)."""
-    return max(len(axis_kernel(sigma, motion[0])), len(axis_kernel(sigma, motion[1]))) // 2

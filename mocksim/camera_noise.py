@@ -75,6 +75,5 @@ class SensorNoise:
         for i, ((y0, y1, x0, x1), value) in enumerate(every):
             f, oy, ox, sign = draws[1 + 4 * i:5 + 4 * i]
             noise = self.fields[f][y0 + oy:y1 + oy, x0 + ox:x1 + ox]
-            op = cv2.add if sign else cv2.subtract
-            out[y0:y1, x0:x1] = op(value, noise, dtype=cv2.CV_8U)
+            (cv2.add if sign else cv2.subtract)(value, noise, dst=out[y0:y1, x0:x1], dtype=cv2.CV_8U)
         return out

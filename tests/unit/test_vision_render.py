@@ -240,6 +240,12 @@ def test_the_renderers_projection_is_the_camera_models():
     p = Projector(g)
     assert np.abs(p(pts) - g.project(pts)).max() < 1e-9
     assert np.abs(p.at(pts[:, :2], p.offsets(pts[:, 2])) - g.project(pts)).max() < 1e-9
+    # The default lens (k1 only, no skew) takes the short path: it leaves out terms that are
+    # exact zeros, so its pixels are those of the full formula bit for bit.
+    short = Projector(CameraGeometry.from_config(CFG.camera))
+    full = Projector(CameraGeometry.from_config(CFG.camera))
+    full.radial_only = False
+    assert short.radial_only and np.array_equal(short(pts), full(pts))
 
 
 def test_the_blur_kernel_is_the_psf_swept_along_the_motion():
