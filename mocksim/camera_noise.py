@@ -21,9 +21,17 @@ Per pixel the noise is N(0, σ²) and the rounding to integers adds 1/12 grey²
 as in any camera, so the 8-bit frame's per-pixel σ is √(σ² + 1/12); pixels
 are independent of their neighbours; the same seed gives the same frames bit
 for bit. With σ = 0 the frame is the rounded image, nothing drawn.
+
+A frame is not a full-frame copy either, when it can be helped: each bank entry
+keeps the last frame made from it, and when that frame is no longer held by
+anyone (its only reference is the sensor's), the next frame from that entry is
+written into it, its previous boxes put back from the bank first. Frames are
+read-only (a consumer writing into one would write into a later frame).
 """
 
 from __future__ import annotations
+
+import sys
 
 import cv2
 import numpy as np
@@ -44,6 +52,8 @@ class SensorNoise:
         self.fresh = [(b, np.ascontiguousarray(background[b[0]:b[1], b[2]:b[3]])) for b in fresh]
         self.clean = cv2.convertScaleAbs(background)  # ≥ 0: rounds to 0..255
         self._recent: list[int] = []
+        self._made: list[np.ndarray | None] = [None] * self.BANK  # the last frame from each bank entry
+        self._written: list[list[Box]] = [[] for _ in range(self.BANK)]  # and its boxes
         self._highs: dict[int, np.ndarray] = {}
         if self.sigma <= 0:
             return
@@ -71,9 +81,24 @@ class SensorNoise:
         free = [k for k in range(self.BANK) if k not in self._recent]
         k = free[draws[0]]
         self._recent = (self._recent + [k])[-self.RECENT:]
-        out = self.bank[k].copy()
+        out = self._reuse(k)
+        self._written[k] = [box for box, _ in every]
         for i, ((y0, y1, x0, x1), value) in enumerate(every):
             f, oy, ox, sign = draws[1 + 4 * i:5 + 4 * i]
             noise = self.fields[f][y0 + oy:y1 + oy, x0 + ox:x1 + ox]
             (cv2.add if sign else cv2.subtract)(value, noise, dst=out[y0:y1, x0:x1], dtype=cv2.CV_8U)
+        out.flags.writeable = False
+        return out
+
+    def _reuse(self, k: int) -> np.ndarray:
+        """A writable frame holding bank entry k: the last one made from it if nobody else holds
+        it (its boxes put back), else a copy of the entry."""
+        out = self._made[k]
+        if out is not None and sys.getrefcount(out) <= 3:  # the list, `out`, the call's argument
+            out.flags.writeable = True
+            bank = self.bank[k]
+            for y0, y1, x0, x1 in self._written[k]:
+                out[y0:y1, x0:x1] = bank[y0:y1, x0:x1]
+            return out
+        out = self._made[k] = self.bank[k].copy()
         return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 import pytest
@@ -226,6 +227,28 @@ def test_same_seed_same_frames_bit_for_bit():
     assert all(np.array_equal(f.image, g.image) for f, g in zip(a, b, strict=True) if f is not None)
     assert any(f is not None and g is not None and not np.array_equal(f.image, g.image)
                for f, g in zip(a, c, strict=True))
+
+
+def test_a_frame_held_is_never_written_again_and_a_frame_let_go_is_reused_unchanged():
+    # The sensor writes a new frame into the last one made from the same bank entry once
+    # nobody holds that one: frames kept (all of them) and frames let go (copied, then dropped)
+    # must be the same, and a kept frame must not change while later ones are rendered.
+    rng = np.random.default_rng(3)
+    scenes = [random_scene(CFG, rng) for _ in range(14)]
+    kept_cam, loose_cam = MockCamera(CFG, seed=4, drops=False), MockCamera(CFG, seed=4, drops=False)
+    kept = [kept_cam.render_image(q, obj, qd, ov) for q, qd, obj, ov in scenes]
+    snapshot = [f.copy() for f in kept]
+    loose, made = [], []
+    for q, qd, obj, ov in scenes:
+        f = loose_cam.render_image(q, obj, qd, ov)
+        loose.append(f.copy())
+        made.append(weakref.ref(f))
+        del f
+    assert all(np.array_equal(a, b) for a, b in zip(kept, loose, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(kept, snapshot, strict=True))
+    assert len({id(f) for f in kept}) == len(kept)  # every held frame its own buffer
+    assert not kept[0].flags.writeable  # a consumer cannot write into a frame the sensor reuses
+    assert len({id(r()) for r in made if r() is not None}) <= 8 < len(scenes)  # let go: reused
 
 
 def test_the_renderers_projection_is_the_camera_models():
