@@ -6,14 +6,16 @@ What it draws and how, by module:
   markers through the lens), rendered once at construction;
 - `camera_bodies`: the moving bodies at one pose (object, arm 1, arm 2, base:
   painter's order by height) as layers of polygons and marker patches, every
-  point through the lens in one projection;
+  point placed by one matrix product (`camera_points`) and through the lens in
+  one projection;
 - `camera_prints`: the marker and board prints and their sampling through the
   lens map (perspective-correct, distortion included);
 - `camera_layers`: the fast path's drawing: each layer drawn sharp over the
   scene inside its own box, then that box through the lens PSF and the
   layer's motion blur (`camera_motion`);
 - `camera_noise`: the sensor: a pre-noised background picked per frame, fresh
-  noise in every measured box, rounding to 8 bits (mono8);
+  noise in every measured box, rounding to 8 bits (mono8); frames are
+  read-only (one let go is reused for a later frame);
 - `camera_reference`: the former full-frame renderer, the reference the fast
   path is tested and benchmarked against (benchmarks/bench_render.py).
 

@@ -9,9 +9,10 @@ Painter's order by height is exact for horizontal surfaces seen from above
           object's top, so an arm passing over an object marker hides it)
     base: walls, then its top at the base markers' height, its markers
 
-Each frame every point of every body (outlines, marker corners, the key
-points whose image motion gives a body's blur) is placed on the table with
-scalar rotations and goes through the lens in one projection (`Projector`:
+Each frame every point of every body (outlines, marker corners and centres,
+the key points whose image motion gives a body's blur) is placed on the table
+by one matrix product (`camera_points`) and goes through the lens in one
+projection (`Projector`:
 the camera model's matrices and distortion, precomputed). Outlines are
 densified (8 points an edge) so straight edges bend with the lens: the chord
 of an edge's arc between two points is < 0.01 px off it.
@@ -283,8 +284,11 @@ class BodyScene:
         markers (their centres on the table `centres`, object's then base's)."""
         n, no = self._outline_n, self._n[0]
         corners = px[self._corner_rows].reshape(-1, 4, 2)
-        lo = (np.floor(corners.min(axis=1)) - 2).astype(int).tolist()  # the print's rim: < 2 px
-        hi = (np.ceil(corners.max(axis=1)) + 3).astype(int).tolist()
+        bounds = []  # the pixels each print may touch (its rim: < 2 px), in scalar math: 6 markers
+        for c in corners.tolist():
+            xs, ys = [p[0] for p in c], [p[1] for p in c]
+            bounds.append((math.floor(min(xs)) - 2, math.floor(min(ys)) - 2, math.ceil(max(xs)) + 3,
+                           math.ceil(max(ys)) + 3))
         out, k = [], 0
         for body, pose, r0, wall, face in (("object", obj, 0, OBJECT_WALL, OBJECT_TOP),
                                            ("base", base, no, BASE_WALL, BASE_TOP)):
@@ -292,7 +296,7 @@ class BodyScene:
             items: list = [polygon(hull, wall), Polygon(px[r0 + n:r0 + 2 * n], face, fixed[r0 + n:r0 + 2 * n])]
             for m in self.markers[body]:
                 cx, cy = centres[k]
-                items.append(Patch(m.id, (cx, cy, pose[2]), m.size, m.height, corners[k], (*lo[k], *hi[k])))
+                items.append(Patch(m.id, (cx, cy, pose[2]), m.size, m.height, corners[k], bounds[k]))
                 k += 1
             out.append(items)
         return out[0], out[1]

@@ -90,12 +90,14 @@ def print_map(norm: np.ndarray, hinv: np.ndarray, pose: tuple[float, float, floa
     c, s = math.cos(th), math.sin(th)
     k = cells * pr.texels_per_cell / size
     o = pr.margin + (cells / 2 + QUIET_CELLS) * pr.texels_per_cell - 0.5
-    to_print = np.array([[k * c, k * s, o - k * (c * cx + s * cy)],
-                         [k * s, -k * c, o - k * (s * cx - c * cy)], [0.0, 0.0, 1.0]])
-    H = to_print @ hinv
-    if abs(H[2, 0]) + abs(H[2, 1]) <= 1e-12 * abs(H[2, 2]):
-        return cv2.transform(norm, H[:2] / H[2, 2])
-    return cv2.perspectiveTransform(norm, H)
+    rows = [[k * c, k * s, o - k * (c * cx + s * cy)], [k * s, -k * c, o - k * (s * cx - c * cy)]]
+    (g0, g1, g2), (h0, h1, h2), (w0, w1, w2) = hinv.tolist()
+    if abs(w0) + abs(w1) <= 1e-12 * abs(w2):  # affine: H's last row is hinv's, (0, 0, w2)
+        # the top rows of to_print @ hinv / w2 in scalar math (six markers a frame); cv2.transform
+        # applies them in float32
+        return cv2.transform(norm, np.array([[(a * g0 + b * h0 + t * w0) / w2, (a * g1 + b * h1 + t * w1) / w2,
+                                               (a * g2 + b * h2 + t * w2) / w2] for a, b, t in rows]))
+    return cv2.perspectiveTransform(norm, np.array(rows + [[0.0, 0.0, 1.0]]) @ hinv)
 
 
 def sample(texture: np.ndarray, m: np.ndarray) -> np.ndarray:
