@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 import can
+import cv2
 import numpy as np
 
 from testbed.canproto.od import Mode
@@ -154,6 +155,12 @@ class BusIO(CanLoopIO):
         # The overhead camera: frames rendered from truth at the frame times and
         # delivered after their latency (docs/architecture.md §5, determinism).
         self.camera = MockCamera(cfg, seed) if camera else None
+        if camera:
+            # One thread for OpenCV too: the run is one thread in lockstep, and on the frames'
+            # small boxes OpenCV's pool costs more CPU than it saves (a 10 s default mission:
+            # 8.2 s of CPU with the pool, 7.3 s without, 7 % longer on an idle machine), and
+            # takes the core another run or test process needs. The same pixels either way.
+            cv2.setNumThreads(1)
         # the frames' processing: here, or a vision node in another process (remote_vision)
         self.pipeline = (pipeline or VisionPipeline(cfg)) if camera else None
         self._results: list = []

@@ -103,7 +103,8 @@ class Runtime(RequestDesk):
                  measured_overruns_trip: bool = False,
                  tick_load: Callable[[float], float] | None = None,
                  on_tick: Callable[[float, str], None] | None = None, startup_timeout: float = 3.0,
-                 wait_for_start: bool = False, start_timeout: float = START_TIMEOUT):
+                 wait_for_start: bool = False, start_timeout: float = START_TIMEOUT,
+                 sleep: Callable[[float], None] = time.sleep):
         self.cfg, self.io, self.source, self.ctl, self.safety = cfg, io, source, ctl, safety
         self.observers = list(observers or [])
         self.sched = FixedRateScheduler.from_config(cfg)
@@ -117,9 +118,9 @@ class Runtime(RequestDesk):
         self.wait_for_start = wait_for_start  # armed, then wait for an operator's cmd/start
         if not start_timeout > 0:
             raise ValueError(f"start timeout must be > 0 s, got {start_timeout}")
-        # on the wall clock: the operator's time, whatever pace the run's clock keeps (the
-        # mock's lockstep runs it many times faster while nothing moves)
+        # on the wall clock: the operator's time, whatever pace the run's clock keeps
         self.start_timeout = start_timeout
+        self.sleep = sleep  # the wait's pause: `wall` and `sleep` go together (inject both)
         self._init_requests()
         self.resets = DriveResets(io)
         self.actuation = Actuation(cfg, io, source, ctl, safety)
@@ -168,7 +169,7 @@ class Runtime(RequestDesk):
         most `start_timeout` s of the wall clock."""
         self.state = RuntimeState.WAITING
         io = self.io
-        wall0 = self.wall()
+        wall0, t0 = self.wall(), t
         while not self._started:
             if self._estop or self._abort or self._stop:
                 what = "e-stop" if self._estop else "abort" if self._abort else "stop request"
@@ -187,6 +188,11 @@ class Runtime(RequestDesk):
             if self.resets.rearm_wanted and self.safety.reset(t):
                 self.resets.rearm_wanted = False
                 self.events.append(Event(t, "safety", "reset", {"after": "drive fault reset"}))
+            # Waiting is the operator's time: a lockstep mock would simulate it as fast as it
+            # can (a whole core for nothing). Hardware is never ahead (io.advance slept).
+            ahead = (t - t0) - (self.wall() - wall0)
+            if ahead > 0:
+                self.sleep(ahead)
         return t
 
     @property

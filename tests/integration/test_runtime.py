@@ -7,6 +7,7 @@ import threading
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from testbed.backends.mock import TruthIO, TruthSource
 from testbed.config import default_config, default_toml_text
@@ -113,19 +114,27 @@ def test_start_up_with_a_drive_in_fault_names_the_drive_and_its_fault():
                                               f"(drive fault: {fault})")
 
 
-def _waiting_on_a_clock(start_timeout: float, wall_per_tick: float, start_at_wall: float | None = None):
+def _waiting_on_a_clock(start_timeout: float, wall_per_tick: float, start_at_wall: float | None = None,
+                        slept: list[float] | None = None):
     """A run armed and waiting for its start, whose wall clock moves `wall_per_tick` s at each
-    tick of the loop (as a run paced to real time at 1 / (wall_per_tick / dt)); the operator's
-    start comes once the wall clock reaches `start_at_wall` (None: never)."""
+    tick of the loop (as a run paced to real time at 1 / (wall_per_tick / dt)) and by what the
+    run sleeps (each sleep appended to `slept`); the operator's start comes once the wall clock
+    reaches `start_at_wall` (None: never)."""
     scen = load_scenario("default", CFG)
     plant = make_plant(CFG, scen, RunOptions(seed=1, io="truth", estimator="truth"))
     io = _RecordingIO(CFG, plant)
     params = RobotParams.from_config(CFG)
     geom = RobotGeometry(CFG)
     wall, waited = [0.0], [0]
+
+    def sleep(s: float) -> None:
+        wall[0] += s
+        if slept is not None:
+            slept.append(s)
+
     rt = Runtime(CFG, io, TruthSource(io), build_controller(CFG, params, np.asarray(scen.target_pose), geom),
                  SafetySupervisor(CFG, params, geometry=geom), wall=lambda: wall[0], cpu=None,
-                 wait_for_start=True, start_timeout=start_timeout)
+                 wait_for_start=True, start_timeout=start_timeout, sleep=sleep)
     advance = io.advance
 
     def ticking(t_next: float) -> None:
@@ -151,6 +160,18 @@ def test_a_run_waiting_for_its_start_ends_aborted_when_the_start_timeout_expires
                                               "the run ends without moving")
     assert end.t_end is None and rt.state is RuntimeState.ENDED and waited == 5
     assert np.all(io.valves[-1].on_times == 0.0)  # never fired: the stop closed the valves
+
+
+def test_a_lockstep_run_waits_for_its_start_on_the_wall_clock_not_faster():
+    # The mock's lockstep takes 0.1 ms of wall time per 4 ms tick here: unpaced, 1 s of waiting
+    # would be 10 000 ticks (40 s simulated). The wait sleeps the rest of each tick instead.
+    slept: list[float] = []
+    rt, _, end, waited = _waiting_on_a_clock(start_timeout=5.0, wall_per_tick=1e-4, start_at_wall=1.0,
+                                             slept=slept)
+    assert end.t_end is not None and (end.outcome, end.reason) == ("aborted", "operator_abort")
+    assert abs(waited - 1.0 / rt.dt) <= 2, waited  # 250 ticks of 4 ms for 1 s of wall time
+    assert sum(slept) == pytest.approx(1.0 - waited * 1e-4, abs=2 * rt.dt)
+    assert max(slept) <= rt.dt  # never more than a tick at once: commands are answered between ticks
 
 
 def test_a_start_within_the_start_timeout_runs_the_mission():
