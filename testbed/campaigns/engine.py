@@ -176,7 +176,9 @@ def slurm_options(cluster: ClusterConfig) -> dict:
             "job_script_prologue": list(cluster.job_script_prologue), "python": cluster.python,
             "interface": cluster.interface, "local_directory": cluster.local_directory,
             "log_directory": cluster.log_directory, "job_name": "testbed-campaign",
-            "scheduler_options": {"dashboard": False}}  # no dashboard pages on the cluster's scheduler
+            # No dashboard pages on the cluster's scheduler, and its HTTP server (health only
+            # then) on the scheduler's own interface: dask's default ":8787" is every interface.
+            "scheduler_options": {"dashboard": False, "dashboard_address": None}}
     return {k: v for k, v in opts.items() if v is not None}
 
 

@@ -155,6 +155,7 @@ def test_faults_repeats_its_engine_option():
 
 
 def test_the_slurm_job_follows_the_cluster_section():
+    psutil = pytest.importorskip("psutil")  # with distributed (the campaigns extra)
     cfg = ClusterConfig(jobs=3, cores=4, processes=4, memory="8GiB", walltime="1-00:00:00", queue="compute",
                         account="lab", job_extra_directives=["--qos=normal"],
                         job_script_prologue=["source /opt/testbed/.venv/bin/activate"],
@@ -163,7 +164,9 @@ def test_the_slurm_job_follows_the_cluster_section():
     with engine.open_slurm(cfg) as slurm:  # its scheduler on lo: 127.0.0.1; no job submitted
         script = slurm.job_script()
         address = slurm.scheduler_address
+        listening = {c.laddr.ip for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN}
     assert address.startswith("tcp://127.0.0.1:")
+    assert listening == {"127.0.0.1"}, listening  # its HTTP server too (dask's default: every interface)
     head = [x for x in script.splitlines() if x.startswith("#SBATCH")]
     assert head == ["#SBATCH -J testbed-campaign", "#SBATCH -p compute", "#SBATCH -A lab", "#SBATCH -n 1",
                     "#SBATCH --cpus-per-task=4", "#SBATCH --mem=8G", "#SBATCH -t 1-00:00:00",
