@@ -49,8 +49,9 @@ def import_at(rev: str, folder: str, module: str, package: str | None = None) ->
             if name.endswith(".py") and name != "__init__.py":
                 src = subprocess.run(["git", "show", f"{rev}:{folder}/{name}"], cwd=ROOT,
                                      capture_output=True, check=True).stdout
-                if package:
+                if package:  # `testbed.x.mod` and `from testbed.x import mod` alike
                     src = src.replace(f"{package}.".encode(), f"{pkg}.".encode())
+                    src = src.replace(f"from {package} import".encode(), f"from {pkg} import".encode())
                 (where / name).write_bytes(src)
         sys.path.insert(0, str(where.parent))
         _made[key] = pkg

@@ -22,17 +22,11 @@ spends, whatever else the machine runs):
 from __future__ import annotations
 
 import argparse
-import importlib
-import subprocess
-import sys
-import tempfile
 import time
-import types
-from pathlib import Path
 
 import cv2
 import numpy as np
-from baseline import ROOT, revision
+from baseline import import_at, revision
 from bench_vision import camera_config  # same field of view at another resolution (one definition)
 
 from testbed.config import TestbedConfig, default_config
@@ -44,25 +38,9 @@ BASELINE = "c88b4aa"  # main before the renderer's per-frame cuts
 
 
 def baseline_camera(rev: str) -> type:
-    """`MockCamera` of git revision `rev`: its mocksim/camera*.py in a package of their own.
-
-    (benchmarks/baseline.py keeps absolute imports on today's code; the camera's modules
-    import each other absolutely, so here those imports are pointed at the old copies.)"""
-    names = subprocess.run(["git", "ls-tree", "--name-only", f"{rev}:mocksim"], cwd=ROOT, capture_output=True,
-                           text=True, check=True).stdout.split()
-    pkg = f"baseline_camera_{revision(rev)}"
-    where = Path(tempfile.mkdtemp(prefix="testbed-baseline-")) / pkg
-    where.mkdir()
-    (where / "__init__.py").write_text("")
-    for name in names:
-        if name.startswith("camera") and name.endswith(".py"):
-            src = subprocess.run(["git", "show", f"{rev}:mocksim/{name}"], cwd=ROOT, capture_output=True,
-                                 text=True, check=True).stdout
-            src = src.replace("testbed.mocksim.camera", f"{pkg}.camera")
-            (where / name).write_text(src.replace("from testbed.mocksim import camera", f"from {pkg} import camera"))
-    sys.path.insert(0, str(where.parent))
-    module: types.ModuleType = importlib.import_module(f"{pkg}.camera")
-    return module.MockCamera
+    """`MockCamera` of git revision `rev`: mocksim/ as it was then, its own imports of itself
+    pointed at the old copies (the camera's modules import each other absolutely)."""
+    return import_at(rev, "mocksim", "camera", package="testbed.mocksim").MockCamera
 
 
 class _FrameTimes:
