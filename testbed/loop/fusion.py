@@ -21,7 +21,8 @@ from testbed.estimation.ekf import EkfHealth, MissionEKF
 from testbed.estimation.vision import VisionResult
 from testbed.messages import GyroMeasurement, JointMeasurement, RobotState, ValveCommand
 from testbed.model import DualArmModel, RobotParams
-from testbed.model.dynamics import TH0, X0, Y0
+from testbed.model.distances import point_segment_distance
+from testbed.model.frames import body_to_table
 
 
 @dataclass
@@ -68,37 +69,18 @@ class SensorFusion:
     def arms_over_rod(self) -> bool:
         """An arm (links, grippers) near one of the rod's markers, on the current estimate.
 
-        Asked once per camera frame: the links' and grippers' segments from the joint angles
-        in scalar math (DualArmModel.joint_points' expressions), the markers' distances to
-        all of them in one broadcast (a few numpy calls, not a pass through the geometry's
-        general routines)."""
+        Asked once per camera frame: the model's joint points give the links, each gripper
+        runs on from its link 2's tip; the markers' distances to all of them in one call."""
         if not self.ekf.initialized or not len(self._rod_markers):
             return False
         st = self.ekf.state()
-        q, (ox, oy, oth) = st.q.tolist(), st.object_pose.tolist()
-        p = self.model.params
-        X, Y, t0 = q[X0], q[Y0], q[TH0]
-        a1, b1 = t0 + q[0], t0 + q[2]
-        a12, b12 = a1 + q[1], b1 + q[3]
-        c1, s1, c12, s12 = math.cos(a1), math.sin(a1), math.cos(a12), math.sin(a12)
-        d1, e1, d12, e12 = math.cos(b1), math.sin(b1), math.cos(b12), math.sin(b12)
-        e1x, e1y = X + p.l1 * c1, Y + p.l1 * s1
-        t1x, t1y = e1x + p.l2 * c12, e1y + p.l2 * s12
-        ox2, oy2 = X + p.w * math.cos(t0), Y + p.w * math.sin(t0)
-        e2x, e2y = ox2 + p.l1p * d1, oy2 + p.l1p * e1
-        t2x, t2y = e2x + p.l2p * d12, e2y + p.l2p * e12
-        g = self._gripper
-        # links 1, 2, 1', 2', then the grippers on from the tips along links 2 and 2'.
-        a = np.array(((X, Y), (e1x, e1y), (ox2, oy2), (e2x, e2y), (t1x, t1y), (t2x, t2y)))
-        b = np.array(((e1x, e1y), (t1x, t1y), (e2x, e2y), (t2x, t2y),
-                      (t1x + g * c12, t1y + g * s12), (t2x + g * d12, t2y + g * e12)))
-        c, s = math.cos(oth), math.sin(oth)
-        pts = self._rod_markers @ np.array(((c, s), (-s, c))) + (ox, oy)
-        d = b - a
-        r = pts[:, None, :] - a  # (markers, segments, 2)
-        u = np.clip((r * d).sum(axis=2) / (d * d).sum(axis=1), 0.0, 1.0)
-        gap = r - u[..., None] * d
-        return bool((gap * gap).sum(axis=2).min() < self._near_arms ** 2)
+        P = self.model.joint_points(st.q)  # O, elbow 1, tip 1, O', elbow 1', tip 2
+        tip, d = P[[2, 5]], P[[2, 5]] - P[[1, 4]]
+        grip = tip + d * (self._gripper / np.hypot(d[:, 0], d[:, 1]))[:, None]
+        a = P[[0, 1, 3, 4, 2, 5]]  # links 1, 2, 1', 2', then the grippers
+        b = np.concatenate((P[[1, 2, 4, 5]], grip))
+        pts = body_to_table(st.object_pose, self._rod_markers)
+        return bool(point_segment_distance(pts[:, None], a, b).min() < self._near_arms)
 
     def on_result(self, res: VisionResult) -> None:
         """Fuse a frame's vision result at the frame's capture time."""
