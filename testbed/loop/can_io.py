@@ -37,52 +37,40 @@ class ValveWatch:
         self.period, self.confirm, self.slack, self.inner = th.pwm_period, confirm, slack, inner_slack
         self.open_delay = th.open_delay
         self.delay = th.open_delay + th.close_delay
-        self._cmds: list[tuple[float, list[float]]] = []  # (t, on-times) of the recent commands
-        self._count = [0] * len(self.names)
-        self._closed = [0] * len(self.names)
+        self._cmds: list[ValveCommand] = []
+        self._count = np.zeros(len(self.names), int)
+        self._closed = np.zeros(len(self.names), int)
         self._last_status: float | None = None
         self._stuck: tuple[str, ...] = ()  # the counts change only on a new status frame
 
     def command(self, cmd: ValveCommand) -> None:
-        self._cmds = [c for c in self._cmds if c[0] > cmd.t - 2 * self.period] + \
-            [(cmd.t, np.asarray(cmd.on_times, float).tolist())]
+        self._cmds = [c for c in self._cmds if c.t > cmd.t - 2 * self.period] + [cmd]
 
-    def _windows(self, t: float) -> tuple[list[bool], list[bool]]:
+    def _windows(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(may be open, must be open) at t, per valve. A command rules until the next one:
         the board restarts its period on each (a close or a burn sent off the PWM schedule
-        cuts the pulses under way). Scalar sums in numpy's order: the same bits on 8 valves
-        without an array per comparison."""
-        n = len(self.names)
-        may, must = [False] * n, [False] * n
-        cmds = self._cmds
-        for i, (ct, on_times) in enumerate(cmds):
-            end = ct + self.period
-            if i + 1 < len(cmds):
-                end = min(end, cmds[i + 1][0])
-            span = end - ct
-            in_may = ct - self.slack <= t < end + self.slack
-            in_must = ct + self.open_delay + self.inner <= t < end
-            if not (in_may or in_must):
-                continue
-            for k in range(n):
-                on = min(on_times[k], span)
-                if in_may and t <= ct + on + self.delay + self.slack:
-                    may[k] = True
-                if in_must and t <= ct + on - self.inner and on > 0:
-                    must[k] = True
+        cuts the pulses under way)."""
+        may = np.zeros(len(self.names), bool)
+        must = np.zeros(len(self.names), bool)
+        for i, c in enumerate(self._cmds):
+            end = c.t + self.period
+            if i + 1 < len(self._cmds):
+                end = min(end, self._cmds[i + 1].t)
+            on = np.minimum(np.asarray(c.on_times, float), end - c.t)
+            if c.t - self.slack <= t < end + self.slack:
+                may |= t <= c.t + on + self.delay + self.slack
+            if c.t + self.open_delay + self.inner <= t < end:
+                must |= (t <= c.t + on - self.inner) & (on > 0)
         return may, must
 
     def stuck(self, status: ValveState | None) -> tuple[str, ...]:
         if status is not None and status.t != self._last_status:
             self._last_status = status.t
-            bits = status.open_mask
+            mask = np.array([(status.open_mask >> i) & 1 for i in range(len(self.names))], bool)
             may, must = self._windows(status.t)
-            for k in range(len(self.names)):
-                seen = bool((bits >> k) & 1)
-                self._count[k] = self._count[k] + 1 if seen and not may[k] else 0
-                # a valve seen open when it must be resets its count; not seen at all: unchanged
-                if must[k]:
-                    self._closed[k] = 0 if seen else self._closed[k] + 1
+            self._count = np.where(mask & ~may, self._count + 1, 0)
+            # a valve seen open when it must be resets its count; not seen at all: unchanged
+            self._closed = np.where(must & ~mask, self._closed + 1, np.where(must, 0, self._closed))
             self._stuck = tuple(n for n, c, z in zip(self.names, self._count, self._closed, strict=True)
                                 if c >= self.confirm or z >= self.confirm)
         return self._stuck
