@@ -74,8 +74,10 @@ def test_a_campaign_on_a_dask_cluster(tmp_path, monkeypatch):
     reference = lines(tmp_path / "pool")
     here = engine.code_revision()
     assert {r["revision"] for r in reference.values()} == {here}
+    # Its HTTP server on loopback and a free port: dask's 8787 may be another cluster's (or the
+    # SLURM test's, on the other xdist worker), and None would still try 8787 first.
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False}) as cluster:
         address = cluster.scheduler_address
         # Through the command line: the lines of the pool, each from a worker of the cluster.
         out = tmp_path / "dask"
