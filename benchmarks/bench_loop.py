@@ -15,21 +15,22 @@ import argparse
 from collections.abc import Callable
 
 from testbed.config import default_config
+from testbed.mission.result import MissionResult
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 
 
-def _line(name: str, r: dict) -> str:
-    tm = r["timing"]
+def _line(name: str, r: MissionResult) -> str:
+    tm = r.timing
     st = tm["stages"]
     parts = "  ".join(f"{k} {v['p50_s'] * 1e3:.3f}/{v['p99_s'] * 1e3:.3f}" for k, v in st.items())
-    return (f"{name:22s} {r['outcome']:8s} ticks {tm['count']:6d}  tick p50/p99 {tm['p50_s'] * 1e3:.3f}/"
-            f"{tm['p99_s'] * 1e3:.3f} ms  overruns {tm['overruns_total']}  RTF {r['realtime_factor']:.2f}x\n"
+    return (f"{name:22s} {r.outcome:8s} ticks {tm['count']:6d}  tick p50/p99 {tm['p50_s'] * 1e3:.3f}/"
+            f"{tm['p99_s'] * 1e3:.3f} ms  overruns {tm['overruns_total']}  RTF {r.realtime_factor:.2f}x\n"
             f"{'':22s} stages p50/p99 ms: {parts}")
 
 
 def measure(minutes: float = 10.0, max_time: float | None = None,
-            on_run: Callable[[str, dict], None] | None = None) -> dict:
+            on_run: Callable[[str, MissionResult], None] | None = None) -> dict:
     """Full-stack missions back to back until `minutes` of loop time, then the truth-loop
     baseline on the default scenario; `max_time` (s) caps each mission (None: RunOptions')."""
     cfg = default_config()
@@ -42,9 +43,9 @@ def measure(minutes: float = 10.0, max_time: float | None = None,
         runs.append((name, r))
         if on_run is not None:
             on_run(name, r)
-        total += r["sim_time_s"]
-        overruns += r["timing"]["overruns_total"]
-        ticks += r["timing"]["count"]
+        total += r.sim_time_s
+        overruns += r.timing["overruns_total"]
+        ticks += r.timing["count"]
         if total >= 60 * minutes:
             break
     scen = load_scenario("default", cfg)
@@ -62,8 +63,8 @@ def main() -> None:
     f = m["runs"][0][1]
     print(f"{len(m['runs'])} full-stack missions, {total / 60:.1f} min of loop time, {m['ticks']} ticks: "
           f"{m['overruns']} overruns")
-    print(f"ratio full/baseline (default mission): tick p99 {f['timing']['p99_s'] / base['timing']['p99_s']:.2f}, "
-          f"real-time factor {f['realtime_factor'] / base['realtime_factor']:.3f}")
+    print(f"ratio full/baseline (default mission): tick p99 {f.timing['p99_s'] / base.timing['p99_s']:.2f}, "
+          f"real-time factor {f.realtime_factor / base.realtime_factor:.3f}")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from testbed.config import default_config
+from testbed.mission.result import MissionResult
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.recording import run_tap
@@ -42,7 +43,7 @@ from testbed.telemetry.session import free_port, loopback, open_session
 WAIT = 10.0  # s, bound of the subscriber's connection and of the last samples' arrival
 
 
-def timed_run(cfg, scen, max_time: float, record: str | None) -> tuple[dict, float, float]:
+def timed_run(cfg, scen, max_time: float, record: str | None) -> tuple[MissionResult, float, float]:
     """(result, wall s, process CPU s) of one mission."""
     w0, c0 = time.perf_counter(), time.process_time()
     res = run_mission(cfg, scen, RunOptions(seed=scen.seed or 0, max_time=max_time, record=record))
@@ -159,12 +160,12 @@ def main() -> None:
     wall_rec, cpu_rec, wall_0, cpu_0 = m["wall_rec"], m["cpu_rec"], m["wall_0"], m["cpu_0"]
     size, scan, ticks, n_msgs = m["size"], m["scan"], m["ticks"], m["n_msgs"]
 
-    run_t = res["sim_time_s"]
+    run_t = res.sim_time_s
     minutes = run_t / 60.0
     ideal = run_t / a.speed
     rows = [
-        ("mission", f"{res['outcome']} — {res['reason']}; {run_t:.1f} s of run time, {ticks} ticks, "
-                    f"{n_msgs} messages (baseline run: {res0['outcome']}, {res0['sim_time_s']:.1f} s)"),
+        ("mission", f"{res.outcome} — {res.reason}; {run_t:.1f} s of run time, {ticks} ticks, "
+                    f"{n_msgs} messages (baseline run: {res0.outcome}, {res0.sim_time_s:.1f} s)"),
         ("file size", f"{size / 1e6:.2f} MB = {size / 1e6 / minutes:.2f} MB per minute of run time"),
         ("run wall: recorded / baseline", f"{wall_rec:.2f} s / {wall_0:.2f} s (ratio {wall_rec / wall_0:.3f})"),
         ("recording cost per tick (wall)", f"{(wall_rec - wall_0) / ticks * 1e6:.1f} µs "

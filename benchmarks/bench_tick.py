@@ -77,11 +77,11 @@ def child(scenario: str, max_time: float) -> dict:
     c0 = time.process_time()
     r = run_mission(cfg, scen, opts)
     cpu = time.process_time() - c0
-    n = r["timing"]["count"]
-    return {"ticks": n, "sim_s": r["sim_time_s"], "outcome": r["outcome"], "cpu_s": cpu,
+    n = r.timing["count"]
+    return {"ticks": n, "sim_s": r.sim_time_s, "outcome": r.outcome, "cpu_s": cpu,
             "tick_us": in_loop[0] / n * 1e6, "physics_us": spent[0] / n * 1e6,
             "rest_us": (in_loop[0] - spent[0]) / n * 1e6, "setup_s": cpu - in_loop[0],
-            "rtf_cpu": r["sim_time_s"] / cpu}
+            "rtf_cpu": r.sim_time_s / cpu}
 
 
 def _run(staged: Path | None, scenario: str, max_time: float) -> dict:

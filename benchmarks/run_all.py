@@ -155,14 +155,14 @@ def bench_loop(s: dict) -> list[Row]:
     from testbed.config import default_config
 
     m = bench_loop.measure(s["minutes"], s["max_time"],
-                           on_run=lambda name, r: _progress(f"{name}: {r['outcome']}, {r['sim_time_s']:.1f} s "
-                                                            f"simulated, RTF {r['realtime_factor']:.2f}×"))
+                           on_run=lambda name, r: _progress(f"{name}: {r.outcome}, {r.sim_time_s:.1f} s "
+                                                            f"simulated, RTF {r.realtime_factor:.2f}×"))
     first, base = m["runs"][0][1], m["baseline"]
-    ft, bt = first["timing"], base["timing"]
+    ft, bt = first.timing, base.timing
     truth = "truth-state loop"
     stage = "estimator+control+safety"
     n = len(m["runs"])
-    wall = sum(r["wall_time_s"] for _, r in m["runs"])
+    wall = sum(r.wall_time_s for _, r in m["runs"])
     budget_ms = 1e3 / default_config().rates.joint_loop  # the tick budget is the period
     return [
         Row("supervisor tick", f"{stage} p50", ft["stages"][stage]["p50_s"] * 1e3, "ms", truth,
@@ -175,7 +175,7 @@ def bench_loop(s: dict) -> list[Row]:
         Row("supervisor tick", f"overruns (tick > {budget_ms:g} ms), {n} mission(s), {m['loop_s'] / 60:.1f} min",
             m["overruns"], "ticks", truth, bt["overruns_total"], "0 over 10 min"),
         Row("supervisor tick", "full-stack real-time factor", m["loop_s"] / wall, "×", truth,
-            base["realtime_factor"], "≥ 10×"),
+            base.realtime_factor, "≥ 10×"),
     ]
 
 
@@ -282,7 +282,7 @@ def bench_replay(s: dict) -> list[Row]:
 
     m = bench_replay.measure(s["minutes"], s["speed"], log=_progress)
     res, rep, rp = m["res"], m["rep"], m["rp"]
-    run_t = res["sim_time_s"]
+    run_t = res.sim_time_s
     speed = s["speed"]
     return [
         Row("replay", "closed-loop replay speed", rep.sim_time_s / rep.wall_time_s, "× real time",

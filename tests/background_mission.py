@@ -35,7 +35,7 @@ class Mission:
         finally:
             self.done.set()
 
-    def join(self, timeout: float) -> dict:
+    def join(self, timeout: float) -> MissionResult:
         assert self.done.wait(timeout), f"the mission did not end within {timeout:g} s"
         if self.error is not None:
             raise self.error

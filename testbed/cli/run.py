@@ -224,9 +224,10 @@ def _mission(run: Assembly, progress: MissionProgress, scheduler: str, json_path
         res = replace(res, outcome="dry_run", reason="no_valves",
                       mission={"outcome": end.outcome, "reason": end.reason},
                       dry_run={"mode": "no_valves", "base_actuated": False, "burns_asked": asked})
-    run.finish(end, res.to_json())
+    doc = res.to_json()
+    run.finish(end, doc)
     _summary(end, io.late, asked if spec.dry_run == "no_valves" else None)
-    write_json(json_path, res.to_json())
+    write_json(json_path, doc)
     started = not any(e.kind == "safety" and e.reason == "startup" for e in end.events)
     if spec.dry_run == "no_valves" and started and not end.trips:
         return

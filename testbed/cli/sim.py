@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.table import Table
@@ -21,54 +22,56 @@ from testbed.cli.main import (
 )
 from testbed.cli.progress import MissionProgress, progress_mode
 
+if TYPE_CHECKING:
+    from testbed.mission.result import MissionResult
 
-def print_summary(res: dict) -> None:
-    t = Table(title=f"mission '{res['scenario']}' (seed {res['seed']}, state: {res['estimator']}, "
-                    f"devices: {res.get('io', 'bus')})")
+
+def print_summary(res: MissionResult) -> None:
+    t = Table(title=f"mission '{res.scenario}' (seed {res.seed}, state: {res.estimator}, devices: {res.io})")
     t.add_column("item")
     t.add_column("value")
-    t.add_row("outcome", f"{res['outcome']} — {res['reason']}")
-    for p in res["phases"]:
-        end = p["t_end"] if p["t_end"] is not None else float("nan")
-        t.add_row(f"phase {p['name']}", f"{p['t_start']:7.2f} → {end:7.2f} s")
-    g = res.get("grasp")
-    if g:
-        t.add_row("grasp error", ", ".join(f"{e * 1e3:.2f} mm" for e in g["position_error_m"])
-                  + f"; heading {math.degrees(g['heading_error_rad']):.3f}°")
-        t.add_row("contact speed", ", ".join(f"{v * 1e3:.2f} mm/s" for v in g["contact_speed_mps"])
-                  + f"; monotone approach: {'yes' if g['monotone'] else 'NO'}")
-    pl = res.get("placement")
-    if pl:
-        t.add_row("placement error", f"{pl['position_error_m'] * 1e3:.2f} mm, "
-                                     f"{math.degrees(pl['orientation_error_rad']):.3f}°")
-    mc = res.get("min_clearance_m")
+    t.add_row("outcome", f"{res.outcome} — {res.reason}")
+    for p in res.phases:
+        end = p.t_end if p.t_end is not None else float("nan")
+        t.add_row(f"phase {p.name}", f"{p.t_start:7.2f} → {end:7.2f} s")
+    g = res.grasp
+    if g is not None:
+        t.add_row("grasp error", ", ".join(f"{e * 1e3:.2f} mm" for e in g.position_error_m)
+                  + f"; heading {math.degrees(g.heading_error_rad):.3f}°")
+        t.add_row("contact speed", ", ".join(f"{v * 1e3:.2f} mm/s" for v in g.contact_speed_mps)
+                  + f"; monotone approach: {'yes' if g.monotone else 'NO'}")
+    pl = res.placement
+    if pl is not None:
+        t.add_row("placement error", f"{pl.position_error_m * 1e3:.2f} mm, "
+                                     f"{math.degrees(pl.orientation_error_rad):.3f}°")
+    mc = res.min_clearance_m
     t.add_row("min clearance (before grasp)", "n/a" if mc is None else f"{mc * 1e3:.1f} mm")
-    t.add_row("collisions / table violations", f"{res['collisions']} / {res['table_violations']}")
-    t.add_row("gas used", f"{res['fuel_Ns']:.2f} N s")
-    e = res.get("estimation_error")
-    if e:
-        t.add_row("estimation error (RMS)", f"base {e['base_position_rms_m'] * 1e3:.3f} mm, "
-                                            f"{math.degrees(e['base_attitude_rms_rad']):.4f}°; grip points "
-                                            f"{(e['grip_points_rms_m'] or 0) * 1e3:.3f} mm")
-    for trip in res.get("safety_trips") or []:
-        tts = trip["time_to_safe_s"]
-        t.add_row("safety trip", f"{trip['reason']} at {trip['t_detect']:.3f} s, safe "
+    t.add_row("collisions / table violations", f"{res.collisions} / {res.table_violations}")
+    t.add_row("gas used", f"{res.fuel_Ns:.2f} N s")
+    e = res.estimation_error
+    if e is not None:
+        t.add_row("estimation error (RMS)", f"base {e.base_position_rms_m * 1e3:.3f} mm, "
+                                            f"{math.degrees(e.base_attitude_rms_rad):.4f}°; grip points "
+                                            f"{(e.grip_points_rms_m or 0) * 1e3:.3f} mm")
+    for trip in res.safety_trips:
+        tts = trip.time_to_safe_s
+        t.add_row("safety trip", f"{trip.reason} at {trip.t_detect:.3f} s, safe "
                                  + ("not reached" if tts is None else f"{tts * 1e3:.0f} ms later")
-                                 + (" (braking)" if trip.get("braking") else ""))
-    rest = res.get("rest")
+                                 + (" (braking)" if trip.braking else ""))
+    rest = res.rest
     if rest:
         speed = rest["speed_m_s"] or 0.0
         t.add_row("stop of the base", f"{rest['cause']}: " + (
             f"at rest {rest['t_s'] - rest['t_stop_s']:.2f} s later" if rest["reached"]
             else f"NOT at rest ({speed * 1e3:.1f} mm/s at the end)") + f", travel {rest['travel_m'] * 1e3:.1f} mm")
-    tm = res.get("timing")
+    tm = res.timing
     if tm and tm.get("count"):
         t.add_row("controller tick", f"p50 {tm['p50_s'] * 1e3:.2f} ms, p99 {tm['p99_s'] * 1e3:.2f} ms, "
                                      f"max {tm['max_s'] * 1e3:.2f} ms")
-    if res.get("log"):
-        t.add_row("recording", f"{res['log']} (testbed replay / report)")
-    t.add_row("time", f"{res['sim_time_s']:.1f} s simulated in {res['wall_time_s']:.2f} s "
-                      f"(real-time factor {res['realtime_factor']:.1f}×)")
+    if res.log:
+        t.add_row("recording", f"{res.log} (testbed replay / report)")
+    t.add_row("time", f"{res.sim_time_s:.1f} s simulated in {res.wall_time_s:.2f} s "
+                      f"(real-time factor {res.realtime_factor:.1f}×)")
     console.print(t)
 
 
@@ -156,9 +159,8 @@ def sim(
             res = run_mission(cfg, scen, opts, observers=[progress])
     except (ValueError, OSError) as e:  # zenoh endpoint, recording file
         fail(str(e))
-    doc = res.to_json()
-    print_summary(doc)
-    write_json(json_path, doc)
+    print_summary(res)
+    write_json(json_path, res.to_json())
     if res.outcome != "placed":
         raise typer.Exit(3)
 

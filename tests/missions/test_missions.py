@@ -22,6 +22,7 @@ from typer.testing import CliRunner
 import testbed.cli.sim  # noqa: F401  registers `testbed sim`
 from testbed.cli.main import app
 from testbed.config import default_toml_text
+from testbed.mission.result import MissionResult
 from testbed.mission.scenario import load_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.telemetry.session import free_port, loopback
@@ -29,7 +30,7 @@ from testbed.telemetry.session import free_port, loopback
 RUNNER = CliRunner()
 
 
-def _run(cfg, spec: str, imperfections: bool, model_error: float, seed: int | None = None) -> dict:
+def _run(cfg, spec: str, imperfections: bool, model_error: float, seed: int | None = None) -> MissionResult:
     scen = load_scenario(spec, cfg)
     return run_mission(cfg, scen, RunOptions(seed=scen.seed if seed is None else seed, io="truth", estimator="truth",
                                              imperfections=imperfections, model_error=model_error))

@@ -22,6 +22,7 @@ import pytest
 
 from testbed.canproto.dbc import load_dbc
 from testbed.loop.safety import SafetySupervisor
+from testbed.mission.result import MissionResult
 from testbed.mission.scenario import Fault, load_scenario, parse_scenario
 from testbed.mission.sim import RunOptions, run_mission
 from testbed.model import rot
@@ -40,7 +41,7 @@ def _dirs(cfg) -> np.ndarray:
     return np.array([v.direction for v in cfg.thrusters.valve], float)  # body frame
 
 
-def _run(cfg, tmp_path, scenario, fault: Fault, **opts) -> tuple[dict, list[tuple[float, np.ndarray]]]:
+def _run(cfg, tmp_path, scenario, fault: Fault, **opts) -> tuple[MissionResult, list[tuple[float, np.ndarray]]]:
     """The mission with one fault, truth mode on the bus: its result and the VALVE_CMD frames
     the master sent (time, on-times in s)."""
     log = tmp_path / "run.log"
