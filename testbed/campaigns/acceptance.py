@@ -65,7 +65,8 @@ LIMITS = (
 
 
 def failure_reasons(r: dict) -> list[str]:
-    """Why a run counts as failed (the campaign's limits); empty for a good run."""
+    """Why a run counts as failed (the campaign's limits); empty for a good run. `r` is the
+    run's result line (results.jsonl), as every function here reads it."""
     why = []
     if r.get("outcome") != "placed":
         why.append(f"outcome {r.get('outcome')}: {r.get('reason')}")

@@ -91,7 +91,10 @@ class Job:
 
 
 def run_row(job: Job) -> Row:
-    """Run one row (in a worker process). Never raises: an exception is the row's failure."""
+    """Run one row (in a worker process). Never raises: an exception is the row's failure.
+
+    The row is judged on the run's result document (`to_json()`, taken once here): the form the
+    recording stores it in, which `check_recording` compares with."""
     from testbed.mission.scenario import load_scenario  # noqa: PLC0415  workers import the stack themselves
     from testbed.mission.sim import RunOptions, run_mission  # noqa: PLC0415
 
@@ -103,7 +106,7 @@ def run_row(job: Job) -> Row:
         fault = Fault(job.kind, phase=PHASES[job.phase], after=AFTER[job.phase], params=params)
         scen = replace(load_scenario(SCENARIO, cfg), faults=(fault,))
         result = run_mission(cfg, scen, RunOptions(seed=job.seed, max_time=max_time(cfg, job.phase, job.kind),
-                                                   record=job.recording))
+                                                   record=job.recording)).to_json()
         problem = check_recording(job.recording, result)
         t0 = injection_time(result, job.kind)
         t_demand = (first_demand(job.recording, cfg, params["valve"], t0)

@@ -1,5 +1,6 @@
-"""One row of the fault matrix from its run: `evaluate` turns the result dict (and the
-recording's check) into a `Row` whose `problems` say why it fails, if it does."""
+"""One row of the fault matrix from its run: `evaluate` turns the result document
+(`MissionResult.to_json()`) and the recording's check into a `Row` whose `problems` say why
+it fails, if it does."""
 
 from __future__ import annotations
 

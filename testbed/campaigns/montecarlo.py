@@ -71,7 +71,8 @@ __all__ = ["CAMPAIGN", "DEFAULT_MAX_TIME", "FAILURES", "GRASP_HEADING_LIMIT_DEG"
 
 
 def run_one(job: tuple[Campaign, int], pace: float = 0.0) -> dict:
-    """One mission of the campaign: the result dict of docs/architecture.md §6 plus the scenario's document.
+    """One mission of the campaign as its result line: the result JSON of docs/architecture.md §6
+    (`to_json()`, taken here: everything after reads the line) plus the scenario's document.
 
     Never raises: a crash is a failed run to report (outcome "exception"), not a lost one.
     `pace` (RunOptions.pace) only slows the wall clock; the run is the same bit for bit.
@@ -98,7 +99,7 @@ def run_one(job: tuple[Campaign, int], pace: float = 0.0) -> dict:
         res = run_mission(cfg, scen, opts)
     except Exception as e:  # noqa: BLE001  reported as the run's outcome, with the scenario to repeat it
         return base | extra | {"outcome": "exception", "reason": f"{type(e).__name__}: {e}", "success": False}
-    return res | base | extra
+    return res.to_json() | base | extra
 
 
 

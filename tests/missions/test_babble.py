@@ -61,14 +61,15 @@ def test_the_fault_matrix_row_of_a_babble_rides_through(cfg, runs):
     _, loud = runs
     exp = expectations(cfg)["babble"]
     assert exp.reason is None
-    row = evaluate("babble", "alignment", exp, cfg, loud)
+    doc = loud.to_json()  # the fault matrix judges a row on the result's document
+    row = evaluate("babble", "alignment", exp, cfg, doc)
     assert row.passed, row.problems
     assert row.refused == f"{loud.can['bad_total']} / {loud.can['bad_total']}" and row.safe
-    short = loud | {"can": loud.can | {"bad_total": loud.can["bad_total"] - 3}}
+    short = doc | {"can": loud.can | {"bad_total": loud.can["bad_total"] - 3}}
     assert evaluate("babble", "alignment", exp, cfg, short).problems == [
         f"{loud.can['bad_total'] - 3} bad frames counted, the mock sent {loud.can['bad_total']}"]
     trip = {"reason": "stale_gyro", "t_detect": 2.0, "t_safe": 2.0, "time_to_safe_s": 0.0, "braking": False}
-    tripped = loud | {"safety_trips": [trip], "outcome": "aborted", "reason": "stale_gyro"}
+    tripped = doc | {"safety_trips": [trip], "outcome": "aborted", "reason": "stale_gyro"}
     assert evaluate("babble", "alignment", exp, cfg, tripped).problems == [
         "tripped on a fault to ride through: stale_gyro at 2.000 s",
         "outcome aborted (stale_gyro), expected the mission to go on"]
