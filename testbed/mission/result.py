@@ -9,14 +9,13 @@ other stages own keep their own dictionaries: `timing` (`TickStats.as_dict` and 
 on the mock's truth, with `contacts`), `can` (the master's bus report) and
 `estimation_consistency` (NEES means and sample counts).
 
-The campaigns read a result as its JSON document: `MissionResult` answers `result["key"]`,
-`result.get("key")` and `result | other` with the document's values until they move to the
-fields.
+Code reads a result by its fields. The JSON document is built by `to_json()`, once, where it
+leaves the run: the `--json` file, the recording's `result` metadata, a campaign's result line.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -128,30 +127,8 @@ class EstimatorHealth(_Record):
     frames_without_observation: dict
 
 
-class _Document(_Record):
-    """The campaigns' view of a result: its JSON document by key."""
-
-    def __getitem__(self, key: str) -> Any:
-        return self.to_json()[key]
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return self.to_json().get(key, default)
-
-    def __contains__(self, key: object) -> bool:
-        return key in self.to_json()
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.to_json())
-
-    def keys(self):
-        return self.to_json().keys()
-
-    def __or__(self, other: Mapping) -> dict[str, Any]:
-        return self.to_json() | dict(other)
-
-
 @dataclass
-class MissionResult(_Document):
+class MissionResult(_Record):
     """A mission on the mock, scored from its ground truth (docs/architecture.md §6)."""
 
     success: bool
@@ -188,7 +165,7 @@ class MissionResult(_Document):
 
 
 @dataclass
-class HardwareResult(_Document):
+class HardwareResult(_Record):
     """A run on the physical testbed (`testbed run --json`): what it measured."""
 
     outcome: str  # placed / aborted / infeasible / timeout, or dry_run
