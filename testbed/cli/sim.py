@@ -50,9 +50,14 @@ def print_summary(res: MissionResult) -> None:
     t.add_row("gas used", f"{res.fuel_Ns:.2f} N s")
     e = res.estimation_error
     if e is not None:
-        t.add_row("estimation error (RMS)", f"base {e.base_position_rms_m * 1e3:.3f} mm, "
-                                            f"{math.degrees(e.base_attitude_rms_rad):.4f}°; grip points "
-                                            f"{(e.grip_points_rms_m or 0) * 1e3:.3f} mm")
+        # None: no supervisor tick was scored (a run that ended before its first), or no final approach.
+        def mm(x: float | None) -> str:
+            return "n/a" if x is None else f"{x * 1e3:.3f} mm"
+
+        att = e.base_attitude_rms_rad
+        t.add_row("estimation error (RMS)", f"base {mm(e.base_position_rms_m)}, "
+                                            + ("n/a" if att is None else f"{math.degrees(att):.4f}°")
+                                            + f"; grip points {mm(e.grip_points_rms_m)}")
     for trip in res.safety_trips:
         tts = trip.time_to_safe_s
         t.add_row("safety trip", f"{trip.reason} at {trip.t_detect:.3f} s, safe "

@@ -104,3 +104,17 @@ def test_the_ekf_and_dry_run_keys_appear_only_when_the_run_has_them():
     assert list(hw.to_json()) == [k for k in HARDWARE if k not in DRY_RUN_ONLY]
     dry = replace(hw, outcome="dry_run", mission={"outcome": "aborted"}, dry_run={"mode": "no_valves"})
     assert list(dry.to_json()) == list(HARDWARE)
+
+
+def test_the_summary_of_an_ekf_run_with_no_scored_tick_says_n_a(capsys):
+    """A run that ends before the supervisor's first tick has no RMS to print: "n/a", not a crash."""
+    from testbed.cli.sim import print_summary  # noqa: PLC0415  (the CLI's table, not the contract)
+
+    res = MissionResult(success=False, outcome="aborted", reason="startup", seed=0, scenario="default", phases=[],
+                        grasp=None, placement=None, min_clearance_m=None, collisions=0, table_violations=0,
+                        fuel_Ns=0.0, sim_time_s=0.1, wall_time_s=0.1, realtime_factor=1.0, log=None,
+                        estimator="ekf", io="bus", can_log=None, timing={}, safety_trips=[], stop=None,
+                        estimation_error=EstimationError(None, None, None))
+    print_summary(res)
+    line = next(x for x in capsys.readouterr().out.splitlines() if "estimation error" in x)
+    assert "base n/a, n/a; grip points n/a" in line, line
