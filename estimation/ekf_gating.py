@@ -32,7 +32,7 @@ class EkfHealth:
     accepted: dict[str, int]
     rejected: dict[str, int]
     dropped: dict[str, int]  # not fused for other reasons: before init, too old, duplicate
-    nis_mean: dict[str, float]  # mean NIS of the accepted updates (dof: nis_dof)
+    nis_mean: dict[str, float]  # mean NIS of the updates accepted by the gate (dof: nis_dof)
     nis_recent: dict[str, float]  # EWMA of the NIS
     nis_dof: dict[str, float]  # mean measurement dimension per sensor
     last_update: dict[str, float | None]  # capture time of the last accepted update
@@ -45,6 +45,9 @@ class SensorStats:
     rejected: int = 0
     dropped: int = 0
     consecutive: int = 0  # rejects in a row
+    # The NIS statistics are over the gated updates only: `accepted` also counts the
+    # initializing fix, which has no innovation.
+    nis_count: int = 0
     nis_sum: float = 0.0
     dof_sum: float = 0.0
     nis_recent: float | None = None
@@ -127,6 +130,7 @@ class Supervision:
         st = self.stats[sensor]
         st.accepted += 1
         st.consecutive = 0
+        st.nis_count += 1
         st.nis_sum += nis
         st.dof_sum += m
         st.nis_recent = nis if st.nis_recent is None else \
@@ -172,10 +176,10 @@ class Supervision:
             accepted={k: v.accepted for k, v in st.items()},
             rejected={k: v.rejected for k, v in st.items()},
             dropped={k: v.dropped for k, v in st.items()},
-            nis_mean={k: v.nis_sum / v.accepted if v.accepted else math.nan
+            nis_mean={k: v.nis_sum / v.nis_count if v.nis_count else math.nan
                       for k, v in st.items()},
             nis_recent={k: math.nan if v.nis_recent is None else v.nis_recent
                         for k, v in st.items()},
-            nis_dof={k: v.dof_sum / v.accepted if v.accepted else math.nan
+            nis_dof={k: v.dof_sum / v.nis_count if v.nis_count else math.nan
                      for k, v in st.items()},
             last_update={k: v.last for k, v in st.items()}, object_reacquired=object_reacquired)

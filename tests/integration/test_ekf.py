@@ -28,6 +28,7 @@ from testbed.config import JOINT_NAMES, default_config
 from testbed.estimation.ekf import EkfTuning, MissionEKF
 from testbed.estimation.ekf_aid_sources import edge_floor
 from testbed.estimation.ekf_fuse import Measurement
+from testbed.estimation.ekf_gating import Supervision
 from testbed.estimation.ekf_models import BASE_POSE, OBJ_POSE, ValveSchedule, pose_from_points
 from testbed.estimation.vision import VisionPipeline, fit_rigid, square_corners
 from testbed.messages import (
@@ -423,6 +424,19 @@ def test_a_selection_h_updates_exactly_as_the_dense_product():
     assert np.max(np.abs(out[0][0] - x)) > 1e-7  # the updates did something
     for a, b in zip(*out, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_nis_statistics_are_over_the_gated_updates_alone():
+    """The initializing fix counts as the vision's first accepted update but has no
+    innovation: the mean NIS and its dof are over the updates the gate passed."""
+    sup = Supervision(EkfTuning())
+    sup.initialized_at(0.0)
+    sup.accepted("vision_base", 2.5, 3, 0.1)
+    h = sup.report(0.1, True, 0)
+    assert h.accepted["vision_base"] == 2
+    assert h.nis_mean["vision_base"] == 2.5 and h.nis_dof["vision_base"] == 3.0
+    _, ekf, _ = reference(1)  # a whole run: every vision update is a 3-dof pose
+    assert ekf.health().nis_dof["vision_base"] == 3.0 == ekf.health().nis_dof["vision_object"]
 
 
 def test_chi2_gate_rejects_an_outlier():
