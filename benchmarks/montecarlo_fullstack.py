@@ -46,8 +46,10 @@ def main() -> None:
     c.print(f"estimation error RMS, worst run: base {est['worst_base_position_rms_mm']:.3f} mm, "
             f"{est['worst_base_attitude_rms_deg']:.4f}°; grip points during the approach "
             f"{est['worst_grip_points_rms_mm']:.3f} mm; diverged runs {est['diverged_runs']}")
-    # Each run's time-averaged NEES counted as one χ²(dof) sample: the 95 % interval of their
-    # mean over N runs is χ²(dof·N)/N at 2.5 % and 97.5 %.
+    # The widest interval: each run's time-averaged NEES counted as one χ²(dof) sample, so the
+    # 95 % interval of their mean over N runs is χ²(dof·N)/N at 2.5 % and 97.5 %. A run holds more
+    # than one independent sample (how many, its ticks' correlation decides), so the true
+    # interval is narrower: a mean outside this one is inconsistent for certain, one inside may not be.
     lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
     c.print(f"NEES mean over {n} runs (3 dof, 95 % interval {lo:.2f}-{hi:.2f}): base pose "
             f"{est['base_pose_nees_mean']:.2f}, object pose (until the grasp) {est['object_pose_nees_mean']:.2f}")
