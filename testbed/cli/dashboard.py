@@ -54,21 +54,31 @@ def dashboard_cmd(
         endpoints = [parse_endpoint(ep) for ep in connect] if connect else None
     except ValueError as e:
         fail(f"--connect: {e}")
-    try:
-        dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab,
-                         insecure_listen=insecure_listen).start()
-    except DashboardError as e:
-        fail(str(e))
-    if dash.listen_warning is not None:
-        err_console.print(dash.listen_warning, highlight=False, markup=False, soft_wrap=True)
+    # Ctrl-C and SIGTERM end the serving loop from before the server answers: its threads can
+    # serve the first requests before this thread reaches the loop (a busy machine), and a
+    # Ctrl-C then is an orderly stop too, not a KeyboardInterrupt out of the command.
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    typer.echo(f"dashboard: {dash.url} (zenoh: {dash.connection}; Ctrl-C to stop)")
+
+    def on_signal(*_: object) -> None:
+        if stop.is_set():  # a second Ctrl-C: out now, even from a start-up that hangs
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while not stop.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
+        try:
+            dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab,
+                             insecure_listen=insecure_listen).start()
+        except DashboardError as e:
+            fail(str(e))
+        try:
+            if dash.listen_warning is not None:
+                err_console.print(dash.listen_warning, highlight=False, markup=False, soft_wrap=True)
+            typer.echo(f"dashboard: {dash.url} (zenoh: {dash.connection}; Ctrl-C to stop)")
+            while not stop.wait(0.5):
+                pass
+        finally:
+            dash.close()
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        dash.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

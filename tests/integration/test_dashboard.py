@@ -388,3 +388,34 @@ def test_roles_come_from_the_lab_acl():
     assert command_role(text, "viewer", ROBOT) == "viewer"
     assert command_role(text, "node", ROBOT) == "viewer"  # publishes, never commands
     assert command_role(text, "stranger", ROBOT) == "viewer"  # default deny
+
+
+def test_a_ctrl_c_before_the_serving_loop_is_an_orderly_stop(monkeypatch):
+    """The server's threads can answer before the command's thread reaches its loop (a busy
+    machine); a Ctrl-C in that window stops the dashboard cleanly (exit 0, closed), as in the loop."""
+    import os  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    from typer.testing import CliRunner  # noqa: PLC0415
+
+    import testbed.cli.dashboard  # noqa: F401, PLC0415  registers the command
+    from testbed.cli.main import app  # noqa: PLC0415
+
+    start, closed = Dashboard.start, []
+
+    def start_then_ctrl_c(self):
+        started = start(self)
+        os.kill(os.getpid(), signal.SIGINT)  # delivered here, before the command's loop
+        return started
+
+    def close(self, real=Dashboard.close):
+        closed.append(self.port)
+        real(self)
+
+    monkeypatch.setattr(Dashboard, "start", start_then_ctrl_c)
+    monkeypatch.setattr(Dashboard, "close", close)
+    before = signal.getsignal(signal.SIGINT)
+    r = CliRunner().invoke(app, ["dashboard", "--port", "0", "--connect", loopback(free_port())])
+    assert r.exit_code == 0, r.output
+    assert closed and "dashboard: http://127.0.0.1:" in r.output
+    assert signal.getsignal(signal.SIGINT) is before  # the handlers are given back
