@@ -10,6 +10,8 @@ from __future__ import annotations
 import re
 import signal
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -54,18 +56,7 @@ def dashboard_cmd(
         endpoints = [parse_endpoint(ep) for ep in connect] if connect else None
     except ValueError as e:
         fail(f"--connect: {e}")
-    # Ctrl-C and SIGTERM end the serving loop from before the server answers: its threads can
-    # serve the first requests before this thread reaches the loop (a busy machine), and a
-    # Ctrl-C then is an orderly stop too, not a KeyboardInterrupt out of the command.
-    stop = threading.Event()
-
-    def on_signal(*_: object) -> None:
-        if stop.is_set():  # a second Ctrl-C: out now, even from a start-up that hangs
-            raise KeyboardInterrupt
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with stop_on_signals() as stop:
         try:
             dash = Dashboard(cfg, endpoints, host=host, port=port, robot=robot, lab=lab,
                              insecure_listen=insecure_listen).start()
@@ -79,6 +70,25 @@ def dashboard_cmd(
                 pass
         finally:
             dash.close()
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event that Ctrl-C or SIGTERM sets, for the block's time (the handlers are given back).
+
+    Installed before the server starts: its threads can serve the first requests before this
+    thread reaches its loop (a busy machine), and a Ctrl-C then is an orderly stop too, not a
+    KeyboardInterrupt out of the command. A second Ctrl-C gets out of a start-up that hangs."""
+    stop = threading.Event()
+
+    def on_signal(*_: object) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
