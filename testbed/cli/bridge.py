@@ -17,6 +17,7 @@ import zenoh
 
 from testbed.cli.ctl import ConnectOpt, PasswordOpt, UserOpt, client_zenoh
 from testbed.cli.main import app, fail, load_or_fail
+from testbed.cli.stop_signals import stop_on_signals
 
 RETRY_S = 0.5  # s between attempts to reach the node
 
@@ -56,30 +57,29 @@ def foxglove_bridge_cmd(
     cfg, zc = _bridge_client(config, connect, user, password, host, log_time, duration, insecure_listen)
     robot = cfg.robot.name
     origins = (FOXGLOVE_APP, *(o.rstrip("/") for o in allow_origin or ()))
-    try:  # the server first: a taken port fails before waiting for any node
-        bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
-                                on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"),
-                                allowed_origins=origins,
-                                on_refused=lambda why: _say(f"refused a WebSocket client: {why}"))
-    except BridgeError as e:
-        fail(f"--port {port}: {e}")
-    stop = threading.Event()  # never set: Ctrl-C or the duration ends the wait
-    session = None
     where = ", ".join(zc.connect)
     end = time.monotonic() + duration if duration is not None else math.inf
-    try:
-        _say(f"Foxglove WebSocket server on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)")
-        session = _wait_for_node(zc, where, end, duration, stop)
-        bridge.subscribe(session)
-        _say(f"republishing testbed/{robot}/** from {where} (client session, multicast scouting off); "
-             "Ctrl-C to stop")
-        stop.wait(None if duration is None else max(0.0, end - time.monotonic()))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        bridge.close()
-        if session is not None:
-            session.close()
+    with stop_on_signals() as stop:  # Ctrl-C or SIGTERM; else the duration ends the wait
+        try:  # the server first: a taken port fails before waiting for any node
+            bridge = FoxgloveBridge(robot, host=host, port=port, log_time=log_time,  # type: ignore[arg-type]
+                                    on_channel=lambda topic, schema: _say(f"channel {topic} ({schema})"),
+                                    allowed_origins=origins,
+                                    on_refused=lambda why: _say(f"refused a WebSocket client: {why}"))
+        except BridgeError as e:
+            fail(f"--port {port}: {e}")
+        session = None
+        try:
+            _say(f"Foxglove WebSocket server on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)")
+            session = _wait_for_node(zc, where, end, duration, stop)
+            if session is not None:
+                bridge.subscribe(session)
+                _say(f"republishing testbed/{robot}/** from {where} (client session, multicast scouting off); "
+                     "Ctrl-C to stop")
+                stop.wait(None if duration is None else max(0.0, end - time.monotonic()))
+        finally:
+            bridge.close()
+            if session is not None:
+                session.close()
     _say(_stopped_line(bridge.stats))
 
 
@@ -115,11 +115,14 @@ def _bridge_client(config: Path | None, connect: list[str] | None, user: str | N
 
 
 def _wait_for_node(zc, where: str, end: float, duration: float | None, stop: threading.Event):
-    """A zenoh session to the node, retried every RETRY_S until `end`; fails (exit 1) past it."""
+    """A zenoh session to the node, retried every RETRY_S until `end`; fails (exit 1) past it.
+    None when `stop` is set first (Ctrl-C while waiting)."""
     from testbed.telemetry.session import open_session  # off the CLI's start-up path
 
     waited = False
     while time.monotonic() < end:
+        if stop.is_set():
+            return None
         try:
             return open_session(zc)
         except zenoh.ZError:

@@ -8,10 +8,6 @@ traceback).
 from __future__ import annotations
 
 import re
-import signal
-import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +15,7 @@ import typer
 
 from testbed.cli.ctl import ENDPOINT_FORM, parse_endpoint
 from testbed.cli.main import app, err_console, fail, load_or_fail
+from testbed.cli.stop_signals import stop_on_signals
 
 
 @app.command("dashboard")
@@ -71,24 +68,3 @@ def dashboard_cmd(
         finally:
             dash.close()
 
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """An event that Ctrl-C or SIGTERM sets, for the block's time (the handlers are given back).
-
-    Installed before the server starts: its threads can serve the first requests before this
-    thread reaches its loop (a busy machine), and a Ctrl-C then is an orderly stop too, not a
-    KeyboardInterrupt out of the command. A second Ctrl-C gets out of a start-up that hangs."""
-    stop = threading.Event()
-
-    def on_signal(*_: object) -> None:
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)

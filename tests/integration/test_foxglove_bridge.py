@@ -13,6 +13,8 @@ scouting off; every wait is bounded (receive timeouts and a deadline), no bare s
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import struct
 import time
@@ -254,6 +256,23 @@ def test_cli_without_a_node_waits_then_says_so_within_its_duration():
     assert lines[0].startswith("Foxglove WebSocket server on ws://127.0.0.1:")
     assert lines[1] == f"waiting for a testbed node at {where} ..."
     assert lines[-1] == f"error: no testbed node reached at {where} within --duration 0.6 s"
+
+
+def test_cli_a_ctrl_c_as_the_server_starts_is_an_orderly_stop(monkeypatch):
+    """A Ctrl-C the moment the server is up (before the command waits for a node: a busy
+    machine) stops the bridge like one in its wait: closed, its closing line, exit 0."""
+    real_init = FoxgloveBridge.__init__
+
+    def init_then_ctrl_c(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(FoxgloveBridge, "__init__", init_then_ctrl_c)
+    before = signal.getsignal(signal.SIGINT)
+    res = CliRunner().invoke(app, ["foxglove-bridge", "--port", "0", "--connect", loopback(free_port())])
+    assert res.exit_code == 0, res.output
+    assert res.output.strip().splitlines()[-1] == "bridge stopped: 0 messages on 0 channels"
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_cli_bad_endpoint_is_one_line_and_exit_2():
