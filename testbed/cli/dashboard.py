@@ -63,8 +63,6 @@ def dashboard_cmd(
             if dash.listen_warning is not None:
                 err_console.print(dash.listen_warning, highlight=False, markup=False, soft_wrap=True)
             typer.echo(f"dashboard: {dash.url} (zenoh: {dash.connection}; Ctrl-C to stop)")
-            while not stop.wait(0.5):
-                pass
+            stop.wait()  # the signal handler sets it (no polling: nothing else ends the wait)
         finally:
             dash.close()
-
